@@ -1,0 +1,140 @@
+"""``ShapeAnalysis``: a thin cached facade over the engine for one mesh.
+
+The GUI, the CLI and the benchmarks all go through this class, so every costly
+per-mesh quantity (geodesic solvers, diameter, eigenpairs, per-vertex
+descriptors, FPS points) is computed once and shared. Every method is a call
+of a pure engine function; the facade only caches. It is not thread-safe:
+use one instance per worker thread, or guard it.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import numpy as np
+
+from .geodesic import GeodesicSolver, geodesic_diameter
+from .mesh import Mesh, load_mesh
+from .progress import ProgressCallback, report, substage
+
+
+class ShapeAnalysis:
+    """Cached analysis of one cleaned mesh.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The cleaned mesh (see :func:`sirf_viewer.engine.mesh.load_mesh`).
+    seed : int
+        Seed for every random choice made here (SDF rays, AGD sources).
+    """
+
+    def __init__(self, mesh: Mesh, seed: int = 0) -> None:
+        self.mesh = mesh
+        self.seed = int(seed)
+        self.solver = GeodesicSolver(mesh)
+        self._cache: dict = {}
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":
+        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input."""
+        return cls(load_mesh(path), seed=seed)
+
+    # ------------------------------------------------------------ geometry
+
+    @property
+    def diameter(self) -> float:
+        """Geodesic diameter (double sweep, heat method), mesh units."""
+        if "diameter" not in self._cache:
+            self._cache["diameter"] = geodesic_diameter(self.solver)
+        return self._cache["diameter"]
+
+    @property
+    def area(self) -> float:
+        """Total surface area, squared mesh units."""
+        V, F = self.mesh.vertices, self.mesh.faces
+        return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
+
+    def eigenpairs(self, k: int = 100, progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+        """Laplace-Beltrami eigenpairs: ``(evals (k,) float64, evecs (n_vertices, k) float64)``.
+
+        Cached; a request for fewer pairs than cached is served from the cache.
+        """
+        from .hks import eigenpairs
+
+        cached = self._cache.get("eig")
+        if cached is None or cached[0].size < k:
+            report(progress, "eigenpairs", 0.0)
+            cached = eigenpairs(self.mesh, k=k)
+            self._cache["eig"] = cached
+            report(progress, "eigenpairs", 1.0)
+        return cached[0][:k], cached[1][:, :k]
+
+    # ---------------------------------------------------------- descriptors
+
+    def vertex_descriptors(self, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+        """(n_vertices, 8) float64: SDF, SI-HKS 1-6, AGD (paper eq. 1). Cached."""
+        if "descriptors" not in self._cache:
+            from .descriptors import vertex_descriptors
+
+            eig = self.eigenpairs(100, progress=substage(progress, 0.0, 0.4))
+            self._cache["descriptors"] = vertex_descriptors(
+                self.mesh, solver=self.solver, eig=eig, seed=self.seed, progress=substage(progress, 0.4, 1.0))
+        return self._cache["descriptors"]
+
+    def feature_points(self, n_points: int, seed: int = 0,
+                       progress: Optional[ProgressCallback] = None) -> np.ndarray:
+        """(n_points,) int64 farthest-point samples (cleaned vertex ids). Cached per (n, seed)."""
+        from .sampling import farthest_point_sampling
+
+        key = ("fps", int(n_points), int(seed))
+        if key not in self._cache:
+            self._cache[key] = farthest_point_sampling(self.mesh, int(n_points), seed=int(seed),
+                                                       graph=self.solver.edge_graph, progress=progress)
+        return self._cache[key]
+
+    # ---------------------------------------------------------------- rings
+
+    def ring_radius(self, params=None) -> float:
+        """Outer ring radius in mesh units: ``params.radius_fraction`` x geodesic diameter."""
+        from .rings import RingParams
+
+        params = params or RingParams()
+        return float(params.radius_fraction * self.diameter)
+
+    def rings(self, centers, params=None, start_angle: float = 0.0,
+              progress: Optional[ProgressCallback] = None):
+        """Iso-geodesic rings (:class:`~sirf_viewer.engine.rings.RingSet`) at cleaned vertex ids ``centers``.
+
+        The last result is cached, so ``ring_descriptors`` followed by ``rings`` on the
+        same centres computes the rings once.
+        """
+        from .rings import RingParams, compute_rings
+
+        params = params or RingParams()
+        centers = np.atleast_1d(np.asarray(centers, dtype=np.int64))
+        key = (centers.tobytes(), params, float(start_angle))
+        last = self._cache.get("rings")
+        if last is not None and last[0] == key:
+            return last[1]
+        rings = compute_rings(self.mesh, centers, self.ring_radius(params), params=params,
+                              graph=self.solver.edge_graph, start_angle=start_angle, progress=progress)
+        self._cache["rings"] = (key, rings)
+        return rings
+
+    def ring_descriptors(self, centers, params=None, start_angle: float = 0.0,
+                         progress: Optional[ProgressCallback] = None) -> np.ndarray:
+        """Ring descriptors F(v) of paper eq. 2 at cleaned vertex ids ``centers``.
+
+        Returns
+        -------
+        (n_points, n_rings, n_samples, 8) float64
+            Per-vertex descriptors interpolated on the ring samples; NaN where a ring
+            failed (``self.rings(centers, params).ok`` flags the usable points).
+        """
+        values = self.vertex_descriptors(progress=substage(progress, 0.0, 0.6))
+        rings = self.rings(centers, params, start_angle=start_angle, progress=substage(progress, 0.6, 0.95))
+        descriptors = rings.interpolate(self.mesh.faces, values)
+        report(progress, "ring descriptors", 1.0)
+        return descriptors
