@@ -188,6 +188,8 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
         if head not in ("OFF", "COFF", "NOFF", "CNOFF"):
             raise MeshError(f"{path}: unsupported OFF variant '{tokens[0]}'")
         pos = 1
+    elif not tokens[0].lstrip("+-").isdigit():
+        raise MeshError(f"{path}: not an OFF file (it does not start with an OFF header)")
     if len(tokens) < pos + 3:
         raise MeshError(f"{path}: the OFF header is truncated")
     n_v, n_f = int(tokens[pos]), int(tokens[pos + 1])
@@ -315,7 +317,10 @@ def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool,
     area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     keep = np.ones(m, dtype=bool)
     face_of_edge = np.arange(3 * m) % m
-    order = np.lexsort((-area[face_of_edge], inverse))  # by edge, largest face first
+    # at each non-manifold edge keep the two faces best embedded in the surface:
+    # most manifold neighbours first (a dangling fin has none), then the largest
+    manifold_neighbours = (counts[inverse] == 2).reshape(3, m).sum(axis=0)
+    order = np.lexsort((-area[face_of_edge], -manifold_neighbours[face_of_edge], inverse))
     seen: dict[int, int] = {}
     for row in order:
         edge = int(inverse[row])
