@@ -1,0 +1,145 @@
+"""Geodesic-error evaluation of correspondences (paper section 4.1, Fig. 6).
+
+The error of a match is the geodesic distance, on the target, between the matched
+vertex and the true one, divided by the target's geodesic diameter. Distance
+fields are computed from the distinct true target vertices only and cached
+(:class:`DistanceFields`), so scoring several methods on one pair costs one field
+per distinct ground-truth vertex in total.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional, Union
+
+import numpy as np
+
+from .geodesic import GeodesicSolver, Method
+from .progress import ProgressCallback, report
+
+DEFAULT_THRESHOLDS = np.linspace(0.0, 0.25, 26)
+
+
+class DistanceFields:
+    """Cached single-source geodesic distance fields on one mesh (float32 rows).
+
+    Parameters
+    ----------
+    solver : GeodesicSolver
+    method : "heat" or "fmm"
+        Heat is ~3x faster (error ~0.2% of the diameter, NOTES); fmm is the paper's.
+    """
+
+    def __init__(self, solver: GeodesicSolver, method: Method = "heat") -> None:
+        self.solver = solver
+        self.method = method
+        self._rows: dict[int, np.ndarray] = {}
+
+    @property
+    def n_vertices(self) -> int:
+        return self.solver.mesh.n_vertices
+
+    def rows(self, sources: np.ndarray, progress: Optional[ProgressCallback] = None,
+             stage: str = "geodesics") -> np.ndarray:
+        """(len(sources), n_vertices) float32 distances from each source vertex, mesh units."""
+        sources = np.asarray(sources, dtype=np.int64).reshape(-1)
+        todo = [int(s) for s in np.unique(sources) if int(s) not in self._rows]
+        for k, s in enumerate(todo):
+            if k % 16 == 0:
+                report(progress, stage, k / len(todo))
+            self._rows[s] = self.solver.distance(s, self.method).astype(np.float32)
+        report(progress, stage, 1.0)
+        if sources.size == 0:
+            return np.zeros((0, self.n_vertices), dtype=np.float32)
+        return np.stack([self._rows[int(s)] for s in sources])
+
+
+DistanceSource = Union[GeodesicSolver, DistanceFields, np.ndarray, Callable[[int], np.ndarray]]
+
+
+def _as_fields(target: DistanceSource) -> DistanceFields | np.ndarray | Callable[[int], np.ndarray]:
+    if isinstance(target, GeodesicSolver):
+        return DistanceFields(target)
+    return target
+
+
+def geodesic_errors(target: DistanceSource, predicted_tgt: np.ndarray, true_tgt: np.ndarray,
+                    diameter: float, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """Geodesic error of each match, as a fraction of the target's geodesic diameter.
+
+    Parameters
+    ----------
+    target : GeodesicSolver, DistanceFields, (n_vertices, n_vertices) array or callable
+        Where target distances come from: a solver (one field per distinct true vertex),
+        a :class:`DistanceFields` cache (reuse it across methods), a full distance matrix,
+        or ``f(vertex) -> (n_vertices,)`` distances.
+    predicted_tgt, true_tgt : (n,) int
+        Matched and true target vertex ids (cleaned).
+    diameter : float
+        Geodesic diameter of the target, mesh units (> 0).
+
+    Returns
+    -------
+    (n,) float64
+        Errors in units of the diameter.
+    """
+    predicted = np.asarray(predicted_tgt, dtype=np.int64).reshape(-1)
+    true = np.asarray(true_tgt, dtype=np.int64).reshape(-1)
+    if predicted.shape != true.shape:
+        raise ValueError(f"predicted ({predicted.size}) and true ({true.size}) targets differ in length")
+    if not diameter > 0:
+        raise ValueError(f"diameter must be positive, got {diameter}")
+    if predicted.size == 0:
+        return np.zeros(0)
+    fields = _as_fields(target)
+    distinct, inverse = np.unique(true, return_inverse=True)
+    if isinstance(fields, DistanceFields):
+        rows = fields.rows(distinct, progress=progress)
+        dist = rows[inverse.reshape(-1), predicted]
+    elif isinstance(fields, np.ndarray):
+        dist = fields[true, predicted]
+    else:
+        dist = np.empty(predicted.size)
+        for k, vertex in enumerate(distinct):
+            report(progress, "geodesics", k / distinct.size)
+            members = np.flatnonzero(inverse.reshape(-1) == k)
+            dist[members] = np.asarray(fields(int(vertex)))[predicted[members]]
+        report(progress, "geodesics", 1.0)
+    return np.asarray(dist, dtype=np.float64) / float(diameter)
+
+
+def mirror_forgiven_errors(target: DistanceSource, predicted_tgt: np.ndarray, true_tgt: np.ndarray,
+                           true_sym_tgt: np.ndarray, diameter: float,
+                           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n,) float64: per match, the smaller error against the direct and the mirrored ground truth."""
+    fields = _as_fields(target)
+    direct = geodesic_errors(fields, predicted_tgt, true_tgt, diameter, progress)
+    mirrored = geodesic_errors(fields, predicted_tgt, true_sym_tgt, diameter, progress)
+    return np.minimum(direct, mirrored)
+
+
+def accuracy_curve(errors: np.ndarray, thresholds: np.ndarray = DEFAULT_THRESHOLDS) -> np.ndarray:
+    """Fraction of matches with error <= t, for each threshold t.
+
+    Parameters
+    ----------
+    errors : (n,) float
+        Geodesic errors (fractions of the diameter); NaN counts as a miss.
+    thresholds : (m,) float
+
+    Returns
+    -------
+    (m,) float64 in [0, 1]
+    """
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1)
+    thresholds = np.asarray(thresholds, dtype=np.float64).reshape(-1)
+    if errors.size == 0:
+        return np.zeros(thresholds.size)
+    finite = np.where(np.isfinite(errors), errors, np.inf)
+    return (finite[None, :] <= thresholds[:, None] + 1e-12).mean(axis=1)
+
+
+def summarize(errors: np.ndarray, threshold: float = 0.15) -> dict[str, float]:
+    """``{"within": fraction <= threshold, "mean_error": mean}`` of one set of errors."""
+    errors = np.asarray(errors, dtype=np.float64)
+    return {"within": float(accuracy_curve(errors, [threshold])[0]),
+            "mean_error": float(np.nanmean(errors)) if errors.size else float("nan")}
