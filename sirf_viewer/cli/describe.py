@@ -1,0 +1,61 @@
+"""``sirf describe``: FPS points, iso-geodesic rings and ring descriptors of one mesh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from . import CliError
+from ._io import atomic_path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "describe", help="FPS points, rings and ring descriptors of a mesh",
+        description="Sample feature points by geodesic farthest point sampling, build their iso-geodesic "
+                    "rings and interpolate the 8 low-level descriptors (SDF, SI-HKS 1-6, AGD) on them "
+                    "(paper eq. 2). Writes one .npz file.")
+    parser.add_argument("mesh", help="mesh file (OFF, OBJ, PLY, STL)")
+    parser.add_argument("-o", "--output", required=True, help="output .npz file")
+    parser.add_argument("--points", type=int, default=1000, help="number of FPS feature points (default 1000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first FPS point (default 0)")
+    parser.add_argument("--radius", type=float, default=0.08,
+                        help="outer ring radius as a fraction of the geodesic diameter (default 0.08)")
+    parser.add_argument("--rings", type=int, default=4, help="number of rings Nr (default 4)")
+    parser.add_argument("--samples", type=int, default=80, help="samples per ring Ns (default 80)")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES
+    from sirf_viewer.engine.rings import RingParams
+
+    if not str(args.output).endswith(".npz"):
+        raise CliError(f"{args.output}: the output must be a .npz file")
+    if args.points < 1:
+        raise CliError(f"--points must be at least 1 (got {args.points})")
+    try:
+        params = RingParams(n_rings=args.rings, n_samples=args.samples, radius_fraction=args.radius)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    shape = ShapeAnalysis.from_file(args.mesh, seed=args.seed)
+    if args.points > shape.mesh.n_vertices:
+        raise CliError(f"{args.mesh}: --points {args.points} is more than the mesh's {shape.mesh.n_vertices} vertices")
+    centers = shape.feature_points(args.points, seed=args.seed)
+    descriptors = shape.ring_descriptors(centers, params)
+    rings = shape.rings(centers, params)
+    meta = {"mesh": str(args.mesh), "content_hash": shape.mesh.content_hash, "points": args.points,
+            "seed": args.seed, "radius_fraction": args.radius, "n_rings": args.rings,
+            "n_samples": args.samples, "geodesic_diameter": shape.diameter,
+            "descriptor_names": list(DESCRIPTOR_NAMES), "rings_ok": int(rings.ok.sum())}
+    with atomic_path(args.output) as tmp:
+        np.savez_compressed(
+            tmp, points=shape.mesh.original_ids[centers], points_clean=centers,
+            ring_positions=rings.positions, ring_faces=rings.faces, ring_barycentric=rings.barycentric,
+            ring_status=rings.status, ring_radii=rings.radii, ring_descriptors=descriptors,
+            metadata=np.array(json.dumps(meta)))
+    print(f"{args.mesh}: {args.points} points, {int(rings.ok.sum())} with usable rings -> {args.output}")
+    return 0
