@@ -1,0 +1,254 @@
+"""Global shape descriptors for retrieval: the spatially-sensitive bag of features.
+
+After Shape Google (Bronstein, Bronstein, Guibas, Ovsjanikov 2011). Each sampled
+point ``x`` carries a *word distribution* ``theta(x)`` (non-negative, summing to 1);
+the spatially-sensitive bag of features (SS-BoF) of a shape is the matrix
+
+    F = sum_{i, j} theta(x_i) theta(x_j)^T exp(-d_ij^2 / sigma^2)
+
+over all ordered pairs of sampled points, with ``d_ij`` the geodesic distance
+between them divided by the shape's geodesic diameter (so ``sigma`` is a fraction
+of the diameter and the descriptor is scale invariant). Shapes are compared by the
+L2 distance between their normalised SS-BoF vectors.
+
+Two ways to get ``theta`` (paper section 4.2):
+
+* **SI-RF**: the sparse codes of the sampled points act as soft vocabulary
+  assignments (:func:`pooled_codes`): ``|code|`` summed over the circular shifts
+  (shift invariant), one word per (descriptor dimension, basis), each point's
+  vector normalised to sum 1.
+* **SI-HKS baseline**: the original SS-BoF, with a vocabulary learned by seeded
+  k-means (:func:`learn_vocabulary`) and a Gaussian soft assignment
+  (:func:`soft_assignment`).
+
+Normalisation (:func:`ss_bof`): ``F`` is divided by its total (so it is a joint
+distribution of word pairs of nearby points, independent of the number of points),
+the upper triangle is taken with off-diagonal entries times ``sqrt(2)`` (so the
+vector's L2 norm is ``F``'s Frobenius norm), and with ``normalise="l2"`` (the
+default) the vector is scaled to unit L2 norm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import numpy as np
+from scipy.cluster.vq import kmeans2
+
+from .progress import ProgressCallback, report
+
+Normalisation = Literal["l2", "sum"]
+DEFAULT_SIGMA = 0.1  # spatial kernel width, fraction of the geodesic diameter
+
+
+class RetrievalInputError(ValueError):
+    """Per-point features, distances or vocabularies of inconsistent shape."""
+
+
+@dataclass(frozen=True, eq=False)
+class Vocabulary:
+    """A bag-of-features vocabulary learned by k-means on standardised features.
+
+    Attributes
+    ----------
+    words : (n_words, n_features) float64
+        Cluster centres, in standardised units.
+    mean, scale : (n_features,) float64
+        Standardisation ``(features - mean) / scale`` applied before assignment.
+    sigma : float
+        Width of the Gaussian soft assignment, standardised units.
+    """
+
+    words: np.ndarray
+    mean: np.ndarray
+    scale: np.ndarray
+    sigma: float
+
+    @property
+    def n_words(self) -> int:
+        return int(self.words.shape[0])
+
+
+def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
+                     sigma: Optional[float] = None, n_iter: int = 50) -> Vocabulary:
+    """Seeded k-means (k-means++ start) on per-point features.
+
+    Parameters
+    ----------
+    features : (n_samples, n_features) float
+        Training features (for example SI-HKS of points from many shapes); NaN rows are dropped.
+    n_words : int
+        Vocabulary size.
+    seed : int
+        Seed of the k-means++ initialisation.
+    sigma : float, optional
+        Soft-assignment width in standardised units; by default the median distance
+        from a training sample to its nearest word.
+    n_iter : int
+        k-means iterations.
+    """
+    X = np.asarray(features, dtype=np.float64)
+    if X.ndim != 2:
+        raise RetrievalInputError(f"features must be (n_samples, n_features), got shape {X.shape}")
+    X = X[np.isfinite(X).all(axis=1)]
+    if X.shape[0] < n_words:
+        raise RetrievalInputError(f"{X.shape[0]} finite training samples for {n_words} words")
+    mean = X.mean(axis=0)
+    scale = X.std(axis=0)
+    scale[scale <= 0] = 1.0
+    Z = (X - mean) / scale
+    words, _ = kmeans2(Z, int(n_words), iter=int(n_iter), minit="++", seed=np.random.default_rng(seed))
+    if sigma is None:
+        sigma = float(np.median(np.sqrt(_squared_distances(Z, words).min(axis=1))))
+        sigma = sigma if sigma > 0 else 1.0
+    return Vocabulary(words, mean, scale, float(sigma))
+
+
+def soft_assignment(features: np.ndarray, vocabulary: Vocabulary) -> np.ndarray:
+    """(n_points, n_words) float64 Gaussian soft assignment, each row summing to 1.
+
+    ``theta_k(x) = c(x) exp(-||p(x) - w_k||^2 / (2 sigma^2))`` on standardised features;
+    a row of NaN features gives a row of zeros (the point votes for nothing).
+    """
+    X = np.asarray(features, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != vocabulary.words.shape[1]:
+        raise RetrievalInputError(f"features of shape {X.shape} for a vocabulary of "
+                                  f"{vocabulary.words.shape[1]}-dimensional words")
+    good = np.isfinite(X).all(axis=1)
+    theta = np.zeros((X.shape[0], vocabulary.n_words))
+    if good.any():
+        sq = _squared_distances((X[good] - vocabulary.mean) / vocabulary.scale, vocabulary.words)
+        logits = -sq / (2.0 * vocabulary.sigma ** 2)
+        logits -= logits.max(axis=1, keepdims=True)  # stable: the nearest word has weight 1
+        weights = np.exp(logits)
+        theta[good] = weights / weights.sum(axis=1, keepdims=True)
+    return theta
+
+
+def pooled_codes(codes: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
+    """Sparse codes as soft word assignments: (n_points, n_dims * n_bases) float64, rows sum to 1.
+
+    Parameters
+    ----------
+    codes : (n_points, n_dims, n_bases, n_shifts) float
+        Shift-invariant sparse codes (``engine.sisc.encode``).
+    valid : (n_points,) bool, optional
+        Points to keep; the others (and points whose codes are all zero or not finite)
+        get a zero row and take no part in the SS-BoF.
+
+    Notes
+    -----
+    ``|code|`` is summed over the shifts, which makes the word weights invariant to
+    the starting point of the rings. Word index = ``dim * n_bases + basis``.
+    """
+    C = np.asarray(codes, dtype=np.float64)
+    if C.ndim != 4:
+        raise RetrievalInputError(f"codes must be (n_points, n_dims, n_bases, n_shifts), got shape {C.shape}")
+    weights = np.abs(C).sum(axis=3).reshape(C.shape[0], -1)
+    keep = np.isfinite(weights).all(axis=1)
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool).reshape(-1)
+    weights[~keep] = 0.0
+    total = weights.sum(axis=1, keepdims=True)
+    return np.divide(weights, total, out=np.zeros_like(weights), where=total > 0)
+
+
+def spatial_kernel(distances: np.ndarray, sigma: float = DEFAULT_SIGMA) -> np.ndarray:
+    """(n_points, n_points) float64 ``exp(-d^2 / sigma^2)``; same units for ``d`` and ``sigma``."""
+    if not sigma > 0:
+        raise RetrievalInputError(f"sigma must be positive, got {sigma}")
+    D = np.asarray(distances, dtype=np.float64)
+    return np.exp(-(D / sigma) ** 2)
+
+
+def ss_bof(theta: np.ndarray, distances: np.ndarray, sigma: float = DEFAULT_SIGMA,
+           normalise: Normalisation = "l2") -> np.ndarray:
+    """Spatially-sensitive bag of features of one shape.
+
+    Parameters
+    ----------
+    theta : (n_points, n_words) float
+        Word distribution of each sampled point (rows sum to 1, or 0 for ignored points).
+    distances : (n_points, n_points) float
+        Distances between the points, in units of the geodesic diameter.
+    sigma : float
+        Spatial kernel width, fraction of the geodesic diameter.
+    normalise : "l2" or "sum"
+        ``"sum"``: ``F`` divided by its total; ``"l2"``: then scaled to unit L2 norm.
+
+    Returns
+    -------
+    (n_words * (n_words + 1) / 2,) float64
+        Upper triangle of ``F`` (row-major, diagonal included), off-diagonal entries times sqrt(2).
+    """
+    T = np.asarray(theta, dtype=np.float64)
+    D = np.asarray(distances, dtype=np.float64)
+    if T.ndim != 2 or D.shape != (T.shape[0], T.shape[0]):
+        raise RetrievalInputError(f"theta {T.shape} and distances {D.shape} do not match "
+                                  "(expected (n_points, n_words) and (n_points, n_points))")
+    F = T.T @ spatial_kernel(0.5 * (D + D.T), sigma) @ T
+    return _vectorise(F, normalise)
+
+
+def bag_of_features(theta: np.ndarray) -> np.ndarray:
+    """(n_words,) float64 plain bag of features: the mean word distribution (sums to 1)."""
+    T = np.asarray(theta, dtype=np.float64)
+    total = T.sum()
+    return T.sum(axis=0) / total if total > 0 else T.sum(axis=0)
+
+
+def l2_distance_matrix(vectors: np.ndarray) -> np.ndarray:
+    """(n_shapes, n_shapes) float64 Euclidean distances between rows of ``vectors`` (n_shapes, D)."""
+    X = np.asarray(vectors, dtype=np.float64)
+    sq = np.einsum("ij,ij->i", X, X)
+    D2 = sq[:, None] + sq[None, :] - 2.0 * (X @ X.T)
+    D = np.sqrt(np.maximum(D2, 0.0))
+    np.fill_diagonal(D, 0.0)
+    return D
+
+
+def point_distances(solver, points: np.ndarray, diameter: float, method: str = "heat",
+                    progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_points, n_points) float64 geodesic distances between sampled points / diameter, symmetrised.
+
+    Parameters
+    ----------
+    solver : GeodesicSolver
+        Of the mesh the points belong to.
+    points : (n_points,) int
+        Cleaned vertex ids.
+    diameter : float
+        Geodesic diameter, mesh units.
+    method : "heat" or "fmm"
+        The heat method (default) is ~3x faster; its error (~0.2% of the diameter) is far
+        below the kernel width.
+    """
+    points = np.asarray(points, dtype=np.int64).reshape(-1)
+    D = np.empty((points.size, points.size))
+    for k, source in enumerate(points):
+        if k % 50 == 0:
+            report(progress, "point distances", k / points.size)
+        D[k] = solver.distance(int(source), method)[points]
+    report(progress, "point distances", 1.0)
+    return 0.5 * (D + D.T) / float(diameter)
+
+
+def _vectorise(F: np.ndarray, normalise: Normalisation) -> np.ndarray:
+    if normalise not in ("l2", "sum"):
+        raise RetrievalInputError(f"unknown normalisation {normalise!r} (use 'l2' or 'sum')")
+    total = F.sum()
+    if total > 0:
+        F = F / total
+    rows, cols = np.triu_indices(F.shape[0])
+    vec = F[rows, cols] * np.where(rows == cols, 1.0, np.sqrt(2.0))
+    if normalise == "l2":
+        norm = np.linalg.norm(vec)
+        if norm > 0:
+            vec = vec / norm
+    return vec
+
+
+def _squared_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    sq = np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None, :] - 2.0 * A @ B.T
+    return np.maximum(sq, 0.0)
