@@ -1,0 +1,100 @@
+"""``sirf batch``: retrieval descriptors of every mesh of a folder, on Dask, cached and resumable."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from . import CliError
+
+DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "batch", help="descriptors of every mesh of a folder (Dask, cached)",
+        description="For every mesh under DATASET_DIR (recursively; OFF, OBJ, PLY, STL): FPS points, "
+                    "the 8 low-level descriptors, SI-HKS, geodesic distances between the points and, with a "
+                    "dictionary, the sparse codes pooled per point and SI-RF. One .npz per mesh in CACHE_DIR, "
+                    "named by the mesh's content hash and the parameters; meshes already cached are skipped. "
+                    "Failures are listed in CACHE_DIR/failures.csv and make the exit status 1.")
+    parser.add_argument("dataset", metavar="DATASET_DIR", help="folder of mesh files")
+    parser.add_argument("-o", "--output", metavar="CACHE_DIR", required=True, help="cache folder")
+    parser.add_argument("--points", type=int, default=1500, help="FPS points per mesh (default 1500)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--dictionary", metavar="D", default=None,
+                        help=f"SISC dictionary file (default {DEFAULT_DICTIONARY.name} from assets/)")
+    parser.add_argument("--no-dictionary", action="store_true",
+                        help="skip SI-RF (only SI-HKS and geometry are cached)")
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="address of a running Dask scheduler, tcp://HOST:PORT (default: a local cluster)")
+    parser.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    parser.add_argument("--memory-limit", default="4GB", help="memory limit per local worker (default 4GB)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine import batch
+
+    dictionary = None
+    if not args.no_dictionary:
+        dictionary = args.dictionary or DEFAULT_DICTIONARY
+        if not Path(dictionary).is_file():
+            raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
+    try:
+        params = batch.make_params(args.points, args.seed, dictionary)
+        files = batch.find_meshes(args.dataset)
+    except batch.BatchError as exc:
+        raise CliError(str(exc)) from exc
+    if not files:
+        raise CliError(f"{args.dataset}: no mesh files found")
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(files), unit="shape", desc="sirf batch", file=sys.stderr, dynamic_ncols=True)
+
+    def on_result(result, total):
+        if bar is not None:
+            bar.update(1)
+            if result.status == "failed":
+                bar.write(f"failed: {result.file}: {result.error}", file=sys.stderr)
+        elif result.status == "failed":
+            print(f"failed: {result.file}: {result.error}", file=sys.stderr)
+
+    try:
+        summary = batch.run_batch(args.dataset, args.output, params, batch.describe_for_retrieval,
+                                  scheduler=args.scheduler, n_workers=args.workers,
+                                  memory_limit=args.memory_limit, on_result=on_result, files=files)
+    except batch.BatchError as exc:
+        raise CliError(str(exc)) from exc
+    finally:
+        if bar is not None:
+            bar.close()
+    print_summary(summary, args.output)
+    return 1 if summary.failed else 0
+
+
+def print_summary(summary, cache_dir) -> None:
+    """Counts, per-shape time and peak memory per worker, on stdout."""
+    done = [r for r in summary.results if r.status == "done"]
+    print(f"{len(summary.results)} shapes in {summary.wall_seconds:.1f} s: done: {len(done)}, "
+          f"cached: {summary.count('cached')}, failed: {len(summary.failed)} -> {cache_dir}")
+    if done:
+        wall = np.array([r.seconds for r in done])
+        cpu = np.array([r.cpu_seconds for r in done])
+        print(f"per shape: wall {wall.mean():.1f} s mean, {np.median(wall):.1f} s median, {wall.max():.1f} s max; "
+              f"cpu {cpu.mean():.1f} s mean")
+    peak = defaultdict(float)
+    for r in summary.results:
+        if r.worker:
+            peak[r.worker] = max(peak[r.worker], r.peak_rss_mb)
+    for worker, mb in sorted(peak.items()):
+        print(f"worker {worker}: peak memory {mb:.0f} MiB")
+    if summary.failed:
+        print(f"{len(summary.failed)} failure(s) listed in {Path(cache_dir) / 'failures.csv'}")
