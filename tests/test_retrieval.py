@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import csv
+import json
+import re
+
 import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
@@ -139,3 +143,78 @@ def test_kernel_rejects_bad_sigma():
         spatial_kernel(np.zeros((2, 2)), 0.0)
     with pytest.raises(RetrievalInputError):
         ss_bof(np.ones((3, 2)), np.zeros((2, 2)))
+
+
+def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=6):
+    """A batch cache whose shapes favour words (and SI-HKS values) by class name."""
+    from sirf_viewer.engine.batch import BatchParams, BatchSummary, MeshResult, write_manifest, write_npz_atomic
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    classes = sorted({re.sub(r"\d+\.off$", "", n) for n in names})
+    results = []
+    for k, name in enumerate(names):
+        c = classes.index(re.sub(r"\d+\.off$", "", name))
+        X = rng.random((n_points, 3))
+        theta = rng.random((n_points, n_words)) * 0.2
+        theta[:, c % n_words] += 1.0
+        sihks = rng.normal(size=(n_points, 6)) * 0.1 + c
+        entry = {"point_distances": cdist(X, X).astype(np.float16), "sihks": sihks,
+                 "code_words": (theta / theta.sum(axis=1, keepdims=True)).astype(np.float32)}
+        write_npz_atomic(cache / f"h{k}.npz", entry)
+        results.append(MeshResult(file=name, status="done", cache=f"h{k}.npz"))
+    results.append(MeshResult(file="broken.off", status="failed", error="MeshError: bad"))
+    write_manifest(cache, tmp_path, BatchParams(), BatchSummary(results))
+    return cache
+
+
+def test_cli_retrieve_writes_the_report(tmp_path, capsys):
+    from sirf_viewer.cli import main
+
+    names = [f"{c}{i}.off" for c in ("cat", "dog", "wolf") for i in range(4)]
+    cache = synthetic_cache(tmp_path, names, np.random.default_rng(6))
+    report = tmp_path / "report"
+    assert main(["retrieve", str(cache), "-o", str(report), "--words", "5"]) == 0
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert set(metrics) == {"sirf", "sihks"}
+    for row in metrics.values():
+        assert set(row) == {"NN", "FT", "ST", "E", "DCG"}
+        assert all(0.0 <= v <= 100.0 for v in row.values())
+    assert metrics["sirf"]["NN"] == 100.0 and metrics["sirf"]["FT"] == 100.0  # classes are well apart
+    with open(report / "distances_sirf.csv") as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0] == ["file"] + names and [r[0] for r in rows[1:]] == names
+    D = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
+    assert np.allclose(D, D.T) and np.allclose(np.diag(D), 0.0)
+    assert (report / "precision_recall.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    per_class = (report / "per_class.csv").read_text().splitlines()
+    assert len(per_class) == 1 + 2 * 3
+    assert "SI-RF" in (report / "table.md").read_text()
+    assert "1 shape(s) failed" in capsys.readouterr().out
+
+
+def test_cli_retrieve_with_a_labels_file_and_a_class_of_one(tmp_path):
+    from sirf_viewer.cli import main
+
+    names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
+    cache = synthetic_cache(tmp_path, names, np.random.default_rng(7))
+    labels = tmp_path / "labels.csv"
+    # cat2 in a class of its own; dog2 not listed (left out)
+    labels.write_text("file,class\ncat0.off,feline\ncat1.off,feline\ncat2.off,odd\n"
+                      "dog0.off,canine\ndog1,canine\n")
+    report = tmp_path / "report"
+    assert main(["retrieve", str(cache), "--labels", str(labels), "-o", str(report), "--words", "4"]) == 0
+    with open(report / "distances_sihks.csv") as handle:
+        header = next(csv.reader(handle))
+    assert header[1:] == ["cat0.off", "cat1.off", "cat2.off", "dog0.off", "dog1.off"]
+    rows = [r.split(",") for r in (report / "per_class.csv").read_text().splitlines()[1:]]
+    odd = [r for r in rows if r[1] == "odd"]
+    assert odd and odd[0][2] == "1" and odd[0][3] == "nan"
+
+
+def test_class_labels_from_names():
+    from sirf_viewer.engine.retrieval import class_labels_from_names
+
+    assert class_labels_from_names(["cat0.off", "cat10.off", "horse_3.ply", "7.off"]) == ["cat", "cat", "horse", "7"]
+    assert class_labels_from_names(["dogs/a1.off", "cats/b.off"]) == ["dogs", "cats"]
+    assert class_labels_from_names(["vtx/cat0.off", "vtx/dog2.off"]) == ["cat", "dog"]

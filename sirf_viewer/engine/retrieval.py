@@ -31,6 +31,7 @@ default) the vector is scaled to unit L2 norm.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
@@ -252,3 +253,81 @@ def _vectorise(F: np.ndarray, normalise: Normalisation) -> np.ndarray:
 def _squared_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     sq = np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None, :] - 2.0 * A @ B.T
     return np.maximum(sq, 0.0)
+
+
+# ------------------------------------------------------------------ a whole collection
+
+
+def class_labels_from_names(files: list[str]) -> list[str]:
+    """Default class of each shape, from its path relative to the dataset folder.
+
+    When the meshes lie in more than one folder, the class is the name of the folder
+    holding the file (``dogs/a.off`` -> ``dogs``); otherwise it is the file name without
+    its suffix, trailing digits and trailing ``_-. `` (``cat0.off`` -> ``cat``,
+    ``horse_12.ply`` -> ``horse``). A name made only of digits keeps them.
+    """
+    parents = {str(Path(f).parent) for f in files}
+    labels = []
+    for f in files:
+        path = Path(f)
+        if len(parents) > 1:
+            labels.append(path.parent.name or ".")
+        else:
+            stem = path.stem.rstrip("0123456789").rstrip("_-. ")
+            labels.append(stem or path.stem)
+    return labels
+
+
+def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndarray],
+                     sigma: float = DEFAULT_SIGMA, normalise: Normalisation = "l2",
+                     progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_shapes, n_words (n_words + 1) / 2) float64 SS-BoF of each shape from its pooled sparse codes.
+
+    Parameters
+    ----------
+    code_words : list of (n_points_s, n_words) float
+        :func:`pooled_codes` of each shape (the words must be the same dictionary).
+    point_distances : list of (n_points_s, n_points_s) float
+        Distances between each shape's points / its geodesic diameter.
+    """
+    out = []
+    for k, (theta, dist) in enumerate(zip(code_words, point_distances)):
+        report(progress, "SI-RF SS-BoF", k / max(1, len(code_words)))
+        out.append(ss_bof(theta, dist, sigma, normalise))
+    report(progress, "SI-RF SS-BoF", 1.0)
+    return np.array(out)
+
+
+def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
+                      n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
+                      samples_per_shape: int = 300, normalise: Normalisation = "l2",
+                      progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, Vocabulary]:
+    """The original SS-BoF baseline: k-means vocabulary on SI-HKS, soft assignment, spatial pairs.
+
+    The vocabulary is learned without labels from ``samples_per_shape`` points drawn
+    (seeded) from every shape of the collection.
+
+    Parameters
+    ----------
+    features : list of (n_points_s, n_features) float
+        SI-HKS (or any per-point feature) of each shape's points.
+    point_distances : list of (n_points_s, n_points_s) float
+        As in :func:`sirf_descriptors`.
+
+    Returns
+    -------
+    vectors : (n_shapes, n_words (n_words + 1) / 2) float64
+    vocabulary : Vocabulary
+    """
+    rng = np.random.default_rng(seed)
+    training = []
+    for X in features:
+        take = rng.choice(X.shape[0], size=min(samples_per_shape, X.shape[0]), replace=False)
+        training.append(np.asarray(X)[np.sort(take)])
+    vocabulary = learn_vocabulary(np.concatenate(training), n_words=n_words, seed=seed)
+    out = []
+    for k, (X, dist) in enumerate(zip(features, point_distances)):
+        report(progress, "SI-HKS SS-BoF", k / max(1, len(features)))
+        out.append(ss_bof(soft_assignment(X, vocabulary), dist, sigma, normalise))
+    report(progress, "SI-HKS SS-BoF", 1.0)
+    return np.array(out), vocabulary

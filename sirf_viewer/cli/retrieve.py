@@ -1,0 +1,202 @@
+"""``sirf retrieve``: SS-BoF retrieval over a ``sirf batch`` cache, scored with the PSB metrics."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import CliError
+from ._io import atomic_path
+
+METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
+PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only
+    "SI-HKS (paper, McGill)": {"NN": 89.1, "FT": 57.4, "ST": 71.2, "E": 50.7, "DCG": 85.1},
+    "SI-RF (paper, McGill)": {"NN": 93.5, "FT": 72.7, "ST": 90.3, "E": 64.3, "DCG": 92.3},
+}
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "retrieve", help="shape retrieval over a batch cache: metrics, PR curve, distances",
+        description="Builds the spatially-sensitive bag of features of every shape cached by 'sirf batch' "
+                    "(SI-RF: sparse codes as soft words; SI-HKS: k-means vocabulary), ranks the shapes by L2 "
+                    "distance and scores the rankings (NN, FT, ST, E, DCG; Shilane et al. 2004).")
+    parser.add_argument("cache", metavar="CACHE_DIR", help="folder written by 'sirf batch'")
+    parser.add_argument("--labels", metavar="LABELS.csv", default=None,
+                        help="CSV 'file,class' (file as listed by sirf batch, or its base name); default: "
+                             "sub-folder name, or the file name without trailing digits")
+    parser.add_argument("-o", "--output", metavar="REPORT_DIR", required=True, help="report folder")
+    parser.add_argument("--sigma", type=float, default=None,
+                        help="spatial kernel width, fraction of the geodesic diameter (default 0.1)")
+    parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the k-means vocabulary (default 0)")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine import batch, retrieval
+    from sirf_viewer.engine.retrieval_metrics import evaluate_retrieval
+
+    sigma = retrieval.DEFAULT_SIGMA if args.sigma is None else args.sigma
+    if not sigma > 0:
+        raise CliError(f"--sigma must be positive (got {sigma})")
+    try:
+        manifest = batch.read_manifest(args.cache)
+    except batch.BatchError as exc:
+        raise CliError(str(exc)) from exc
+    files, caches = usable_shapes(manifest, Path(args.cache))
+    labels = read_labels(args.labels, files) if args.labels else retrieval.class_labels_from_names(files)
+    keep = [k for k, label in enumerate(labels) if label is not None]
+    if len(keep) < len(files):
+        print(f"{len(files) - len(keep)} cached shape(s) have no label in {args.labels}: left out")
+    files, caches, labels = [files[k] for k in keep], [caches[k] for k in keep], [labels[k] for k in keep]
+    if len(files) < 2:
+        raise CliError(f"{args.cache}: {len(files)} usable shape(s); retrieval needs at least 2")
+    vectors = global_descriptors(caches, sigma, args.words, args.seed)
+    report_dir = Path(args.output)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    metrics, per_class, curves = {}, {}, {}
+    for method, X in vectors.items():
+        D = retrieval.l2_distance_matrix(X)
+        scores = evaluate_retrieval(D, labels)
+        metrics[method] = {k: round(100.0 * v, 2) for k, v in scores.mean().items()}
+        per_class[method] = scores.per_class()
+        curves[method] = (scores.recall, scores.precision)
+        write_distances(report_dir / f"distances_{method}.csv", files, D)
+    write_json(report_dir / "metrics.json", metrics)
+    write_per_class(report_dir / "per_class.csv", per_class)
+    settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
+                "seed": args.seed, "params": manifest.get("params", {})}
+    write_json(report_dir / "settings.json", settings)
+    table = table_text(metrics, settings)
+    with atomic_path(report_dir / "table.md") as tmp:
+        Path(tmp).write_text(table)
+    plot_precision_recall(report_dir / "precision_recall.png", curves)
+    print(table)
+    print(f"report -> {report_dir}")
+    return 0
+
+
+def usable_shapes(manifest: dict, cache: Path) -> tuple[list[str], list[Path]]:
+    """Files of the last batch run whose cache file exists, in manifest order."""
+    files, caches = [], []
+    for shape in manifest.get("shapes", []):
+        path = cache / shape.get("cache", "")
+        if shape.get("status") in ("done", "cached") and path.is_file():
+            files.append(shape["file"])
+            caches.append(path)
+    n_failed = sum(s.get("status") == "failed" for s in manifest.get("shapes", []))
+    if n_failed:
+        print(f"{n_failed} shape(s) failed in the batch run and are left out (see {cache / 'failures.csv'})")
+    return files, caches
+
+
+def read_labels(path: str, files: list[str]) -> list:
+    """Class of each file from a 'file,class' CSV (header optional); None when a file is not listed."""
+    table: dict[str, str] = {}
+    try:
+        with open(path, newline="") as handle:
+            for row_number, row in enumerate(csv.reader(handle), start=1):
+                if not row or not "".join(row).strip():
+                    continue
+                if len(row) < 2:
+                    raise CliError(f"{path}: line {row_number}: expected 'file,class'")
+                name, label = row[0].strip(), row[1].strip()
+                if row_number == 1 and (name.lower(), label.lower()) == ("file", "class"):
+                    continue
+                table[name] = label
+    except OSError as exc:
+        raise CliError(f"{path}: cannot read the labels ({exc.strerror})") from exc
+    out = []
+    for f in files:
+        label = table.get(f, table.get(Path(f).name, table.get(Path(f).stem)))
+        out.append(label)
+    return out
+
+
+def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int) -> dict[str, np.ndarray]:
+    """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}."""
+    from sirf_viewer.engine import retrieval
+
+    entries = []
+    for path in caches:
+        with np.load(path, allow_pickle=False) as data:
+            names = set(data.files)
+            if "sihks" not in names or "point_distances" not in names:
+                raise CliError(f"{path}: not a retrieval cache entry (run 'sirf batch' again)")
+            entries.append({name: data[name] for name in ("sihks", "point_distances", "code_words")
+                            if name in names})
+    distances = [e["point_distances"].astype(np.float64) for e in entries]
+    out = {}
+    if all("code_words" in e for e in entries):
+        out["sirf"] = retrieval.sirf_descriptors([e["code_words"] for e in entries], distances, sigma)
+    else:
+        print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
+    out["sihks"], _ = retrieval.sihks_descriptors([e["sihks"] for e in entries], distances,
+                                                  n_words=n_words, sigma=sigma, seed=seed)
+    return out
+
+
+def table_text(metrics: dict, settings: dict) -> str:
+    """Markdown table like the paper's Table 1 (percentages), with the paper's McGill rows for reference."""
+    names = ("NN", "FT", "ST", "E", "DCG")
+    lines = [f"Retrieval on {settings['shapes']} shapes in {settings['classes']} classes "
+             f"(sigma = {settings['sigma']:g} of the geodesic diameter; values in %)", "",
+             "| Method | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for method, row in metrics.items():
+        lines.append(f"| {METHOD_TITLES.get(method, method)} | " + " | ".join(f"{row[n]:.1f}" for n in names) + " |")
+    for title, row in PAPER_MCGILL.items():
+        lines.append(f"| *{title}* | " + " | ".join(f"{row[n]:.1f}" for n in names) + " |")
+    lines += ["", "The paper's rows are on the McGill benchmark, not on this collection: reference only."]
+    return "\n".join(lines) + "\n"
+
+
+def write_distances(path: Path, files: list[str], D: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["file"] + files)
+            for name, row in zip(files, D):
+                writer.writerow([name] + [f"{x:.8g}" for x in row])
+
+
+def write_per_class(path: Path, per_class: dict) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["method", "class", "size", "NN", "FT", "ST", "E", "DCG"])
+            for method, table in per_class.items():
+                for label, row in table.items():
+                    writer.writerow([method, label, row["size"]] +
+                                    [f"{100 * row[n]:.2f}" for n in ("NN", "FT", "ST", "E", "DCG")])
+
+
+def write_json(path: Path, data: dict) -> None:
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(json.dumps(data, indent=2, allow_nan=True) + "\n")
+
+
+def plot_precision_recall(path: Path, curves: dict) -> None:
+    """Precision against recall (like the paper's Fig. 7), PNG via matplotlib's Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5, 4), dpi=150)
+    ax = fig.add_subplot(1, 1, 1)
+    for method, (recall, precision) in curves.items():
+        ax.plot(recall, precision, marker="o", markersize=3, label=METHOD_TITLES.get(method, method))
+    ax.set_xlabel("Recall")
+    ax.set_ylabel("Precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
