@@ -1,0 +1,143 @@
+"""The control panel: plain widgets, no logic (the main window connects them)."""
+
+from __future__ import annotations
+
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout,
+                               QLabel, QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
+
+from .bridge import MATCH_DESCRIPTORS, MATCH_METHODS
+
+COLORMAPS = ("viridis", "plasma", "inferno", "magma", "cividis", "coolwarm", "jet", "turbo", "RdYlBu_r")
+STAGES = ("descriptors", "dictionary", "coding", "matching")
+
+# engine stage names -> the bar that shows them (first keyword found wins)
+_STAGE_WORDS = (
+    ("dictionary", ("dictionary", "learn", "sisc", "atoms", "iteration")),
+    ("coding", ("cod", "encod", "sirf", "feature")),
+    ("matching", ("match", "corres", "spectral", "refin", "nearest", "evaluat", "geodesics", "error")),
+    ("descriptors", ("descriptor", "sdf", "hks", "agd", "eigen", "laplac", "ring", "fps", "sampl", "diameter")),
+)
+
+
+def stage_bar(stage: str) -> str:
+    """Which of :data:`STAGES` an engine stage name belongs to (unknown names go to "matching")."""
+    text = stage.lower()
+    for bar, words in _STAGE_WORDS:
+        if any(word in text for word in words):
+            return bar
+    return "matching"
+
+
+def _spin(lo, hi, value, step=1, decimals=None, tip=""):
+    box = QDoubleSpinBox() if decimals is not None else QSpinBox()
+    box.setRange(lo, hi)
+    box.setSingleStep(step)
+    if decimals is not None:
+        box.setDecimals(decimals)
+    box.setValue(value)
+    box.setToolTip(tip)
+    return box
+
+
+class ControlPanel(QWidget):
+    """All the viewer's controls, grouped as in the paper's workflow."""
+
+    def __init__(self, descriptor_names: tuple[str, ...], parent=None) -> None:
+        super().__init__(parent)
+        layout = QVBoxLayout(self)
+        layout.addWidget(self._shading_group(descriptor_names))
+        layout.addWidget(self._rings_group())
+        layout.addWidget(self._compute_group())
+        layout.addWidget(self._correspondence_group())
+        layout.addStretch(1)
+
+    def _shading_group(self, names) -> QGroupBox:
+        box = QGroupBox("Shading")
+        form = QFormLayout(box)
+        self.descriptor = QComboBox()
+        self.descriptor.addItems(list(names))
+        self.descriptor.setToolTip("Per-vertex descriptor that colours both shapes (paper eq. 1)")
+        self.colormap = QComboBox()
+        self.colormap.addItems(list(COLORMAPS))
+        self.color_bar = QCheckBox("Colour bar")
+        self.color_bar.setChecked(True)
+        self.link_cameras = QCheckBox("Link cameras (Ctrl+L)")
+        self.link_cameras.setChecked(True)
+        form.addRow("Descriptor", self.descriptor)
+        form.addRow("Colormap", self.colormap)
+        form.addRow(self.color_bar)
+        form.addRow(self.link_cameras)
+        return box
+
+    def _rings_group(self) -> QGroupBox:
+        box = QGroupBox("Rings (click a vertex)")
+        form = QFormLayout(box)
+        self.radius = _spin(0.01, 0.5, 0.08, 0.01, 3, "Outer ring radius as a fraction of the geodesic diameter")
+        self.n_rings = _spin(1, 12, 4, tip="Nr: number of rings")
+        self.n_samples = _spin(8, 400, 80, 8, tip="Ns: samples per ring")
+        self.show_features = QCheckBox("Feature points (F)")
+        self.n_features = _spin(1, 2000, 30, 5, tip="How many FPS feature points to show with their rings")
+        form.addRow("Radius / diameter", self.radius)
+        form.addRow("Nr", self.n_rings)
+        form.addRow("Ns", self.n_samples)
+        row = QHBoxLayout()
+        row.addWidget(self.show_features)
+        row.addWidget(self.n_features)
+        form.addRow(row)
+        return box
+
+    def _compute_group(self) -> QGroupBox:
+        box = QGroupBox("Compute")
+        layout = QVBoxLayout(box)
+        buttons = QHBoxLayout()
+        self.learn = QPushButton("Learn dictionary")
+        self.match = QPushButton("Match")
+        self.cancel = QPushButton("Cancel")
+        self.cancel.setEnabled(False)
+        for button in (self.learn, self.match, self.cancel):
+            buttons.addWidget(button)
+        layout.addLayout(buttons)
+        form = QFormLayout()
+        self.bars: dict[str, QProgressBar] = {}
+        for stage in STAGES:
+            bar = QProgressBar()
+            bar.setRange(0, 1000)
+            bar.setValue(0)
+            bar.setTextVisible(True)
+            bar.setFormat("%p%")
+            self.bars[stage] = bar
+            form.addRow(stage.capitalize(), bar)
+        layout.addLayout(form)
+        self.stage_label = QLabel("idle")
+        self.dictionary_label = QLabel("dictionary: none")
+        self.dictionary_label.setWordWrap(True)
+        layout.addWidget(self.stage_label)
+        layout.addWidget(self.dictionary_label)
+        return box
+
+    def _correspondence_group(self) -> QGroupBox:
+        box = QGroupBox("Correspondence")
+        form = QFormLayout(box)
+        self.match_descriptor = QComboBox()
+        self.match_descriptor.addItems(list(MATCH_DESCRIPTORS))
+        self.method = QComboBox()
+        self.method.addItems(list(MATCH_METHODS))
+        self.n_match_samples = _spin(10, 5000, 1000, 50, tip="FPS points matched from A to B")
+        self.n_lines = _spin(0, 5000, 150, 10, tip="How many correspondence lines to draw")
+        self.threshold = _spin(0.0, 1.0, 0.15, 0.01, 3, "Geodesic error (fraction of the diameter) counted correct")
+        self.accuracy = QLabel("-")
+        self.accuracy.setToolTip("Fraction of all matches with geodesic error <= threshold")
+        self.ground_truth = QLabel("ground truth: none")
+        self.ground_truth.setWordWrap(True)
+        form.addRow("Feature", self.match_descriptor)
+        form.addRow("Method", self.method)
+        form.addRow("Points", self.n_match_samples)
+        form.addRow("Lines drawn", self.n_lines)
+        form.addRow("Threshold", self.threshold)
+        form.addRow("Correct", self.accuracy)
+        form.addRow(self.ground_truth)
+        return box
+
+    def reset_bars(self) -> None:
+        for bar in self.bars.values():
+            bar.setValue(0)
