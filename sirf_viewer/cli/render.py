@@ -1,0 +1,199 @@
+"""``sirf render``: the viewer's figures without a window (off-screen VTK through EGL).
+
+Views:
+
+* ``shapes`` - A (and B) side by side, shaded by a per-vertex descriptor (paper Fig. 1),
+  optionally with the rings of given vertices and of FPS feature points;
+* ``correspondence`` - one match of A to B drawn as lines in one renderer (paper Fig. 5, one panel);
+* ``figure5`` - the 2x2 figure: SI-HKS raw, SI-RF raw / SI-HKS spectral, SI-RF spectral.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from . import CliError
+
+VIEWS = ("shapes", "correspondence", "figure5")
+FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 800x600, got {text!r}") from None
+    if w < 16 or h < 16 or w > 8192 or h > 8192:
+        raise argparse.ArgumentTypeError(f"size {text} is out of range (16..8192 per side)")
+    return w, h
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "render", help="render a figure (shading, rings, correspondences) to PNG without a window",
+        description="Draw the viewer's figures off-screen (no X server needed; VTK renders through EGL) "
+                    "and write a PNG. Line widths, point sizes and fonts scale with --scale.")
+    parser.add_argument("shape_a", help="mesh file of shape A")
+    parser.add_argument("shape_b", nargs="?", help="mesh file of shape B (needed for correspondence views)")
+    parser.add_argument("--out", "-o", required=True, help="output .png file")
+    parser.add_argument("--view", choices=VIEWS, default=None,
+                        help="what to draw (default: figure5 with two shapes, shapes with one)")
+    parser.add_argument("--size", type=_size, default=(800, 500), help="figure size at scale 1, WxH (default 800x500)")
+    parser.add_argument("--scale", type=float, default=1.0, help="resolution multiplier 1-4 (default 1)")
+    parser.add_argument("--transparent", action="store_true", help="transparent background")
+    parser.add_argument("--descriptor", default="SDF", help="shading for --view shapes (default SDF); "
+                        "one of SDF, 'SI-HKS 1'..'SI-HKS 6', AGD, or 'none'")
+    parser.add_argument("--cmap", default="viridis", help="matplotlib colormap (default viridis)")
+    parser.add_argument("--ring-vertex", type=int, action="append", default=[], metavar="ID",
+                        help="draw the rings of this vertex of A (0-based file id; repeatable)")
+    parser.add_argument("--feature-points", type=int, default=0, metavar="N",
+                        help="draw N FPS feature points with their rings (default 0)")
+    parser.add_argument("--radius", type=float, default=0.08, help="ring radius / geodesic diameter (default 0.08)")
+    parser.add_argument("--rings", type=int, default=4, help="Nr (default 4)")
+    parser.add_argument("--samples", type=int, default=80, help="Ns (default 80)")
+    parser.add_argument("--feature", choices=("SI-RF", "SI-HKS"), default="SI-RF",
+                        help="feature for --view correspondence (default SI-RF)")
+    parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
+                        help="matching method for --view correspondence (default raw)")
+    parser.add_argument("--points", type=int, default=1000, help="FPS points matched (default 1000)")
+    parser.add_argument("--lines", type=int, default=150, help="correspondence lines drawn (default 150)")
+    parser.add_argument("--threshold", type=float, default=0.15,
+                        help="geodesic error (fraction of the diameter) drawn green (default 0.15)")
+    parser.add_argument("--ground-truth", metavar="MAP", help="map file 'source target' (0-based), or "
+                        "'A.vts,B.vts'; default: found next to the meshes (demo map, TOSCA corres/)")
+    parser.add_argument("--dictionary", help="SI-RF dictionary .npz (default: assets/default_dictionary.npz)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of FPS and matching (default 0)")
+    return parser
+
+
+def _check(args) -> str:
+    view = args.view or ("figure5" if args.shape_b else "shapes")
+    if view != "shapes" and not args.shape_b:
+        raise CliError(f"--view {view} needs two shapes (A and B)")
+    if not 1.0 <= args.scale <= 4.0:
+        raise CliError(f"--scale must be between 1 and 4 (got {args.scale})")
+    if not str(args.out).lower().endswith(".png"):
+        raise CliError(f"{args.out}: the output must be a .png file")
+    if args.lines < 0 or args.points < 1:
+        raise CliError("--lines must be >= 0 and --points >= 1")
+    return view
+
+
+def _shapes_views(args, a, b):
+    import numpy as np
+
+    from sirf_viewer import scene
+    from sirf_viewer.scene import engine_calls as calls
+    from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
+
+    names = calls.descriptor_names()
+    column = None
+    if args.descriptor.lower() != "none":
+        if args.descriptor not in names:
+            raise CliError(f"--descriptor {args.descriptor!r} is not one of: {', '.join(names)}, none")
+        column = names.index(args.descriptor)
+    params = None
+    if args.ring_vertex or args.feature_points:
+        try:
+            params = calls.ring_params(args.rings, args.samples, args.radius)
+        except ValueError as exc:
+            raise CliError(str(exc)) from exc
+    views = []
+    for shape, ring_ids in ((a, args.ring_vertex), (b, [])):
+        if shape is None:
+            continue
+        values = None if column is None else calls.shading_values(shape)[:, column]
+        view = scene.shape_view(shape.mesh, values, title=args.descriptor if column is not None else None,
+                                cmap=args.cmap)
+        view.layers[0].scalar_bar_title = None if column is None else f"{args.descriptor} ({len(views) + 1})"
+        tube = tube_radius_for(shape.mesh.vertices)
+        if ring_ids:
+            centers = shape.mesh.clean_ids(ring_ids)
+            rings = calls.compute_ring_set(shape, centers, params)
+            for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/click"):
+                view.put(layer)
+            view.put(scene.point_layer(shape.mesh.vertices[centers], "pick",
+                                       radius=0.006 * bbox_diagonal(shape.mesh.vertices)))
+        if args.feature_points:
+            rings = calls.feature_rings(shape, args.feature_points, params, seed=args.seed)
+            for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/fps"):
+                view.put(layer)
+            view.put(scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
+                                       radius=0.005 * bbox_diagonal(shape.mesh.vertices)))
+        views.append(view)
+    del np
+    return views
+
+
+def _ground_truth(args, a, b):
+    from sirf_viewer.scene import engine_calls as calls
+
+    if args.ground_truth:
+        if "," in args.ground_truth:
+            va, vb = args.ground_truth.split(",", 1)
+            return calls.ground_truth_from_vts(va, vb, a.mesh, b.mesh)
+        return calls.ground_truth_from_map(args.ground_truth, a.mesh, b.mesh)
+    return calls.find_ground_truth(a.path, b.path, a.mesh, b.mesh, calls.demo_files())
+
+
+def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
+    from sirf_viewer import scene
+    from sirf_viewer.scene import engine_calls as calls
+
+    settings = calls.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
+                                   dictionary=args.dictionary or "")
+    result = calls.run_match(a, b, settings, dictionary)
+    errors = None
+    if gt is not None:
+        errors = calls.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh)
+    title = f"{descriptor} {method}"
+    if errors is not None:
+        title += f"  {float((errors <= args.threshold).mean()):.1%} correct"
+    view = scene.correspondence_view(a.mesh, b.mesh, result.source_vertices, result.target_vertices, errors=errors,
+                                     threshold=args.threshold, n_lines=args.lines, title=title, seed=args.seed)
+    return view, errors
+
+
+def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine.mesh import MeshError
+
+    try:
+        return _run(args)
+    except (CliError, MeshError):
+        raise
+    except ValueError as exc:  # engine errors (bad data, missing ground truth, ...) are the user's to fix
+        raise CliError(str(exc)) from exc
+
+
+def _run(args: argparse.Namespace) -> int:
+    view_kind = _check(args)
+    from sirf_viewer.scene.export import use_egl_if_headless
+
+    use_egl_if_headless()
+    from sirf_viewer.scene import engine_calls as calls
+    from sirf_viewer.scene.export import export_png
+
+    a = calls.load_shape(args.shape_a)
+    b = calls.load_shape(args.shape_b) if args.shape_b else None
+    shape = (1, 1)
+    if view_kind == "shapes":
+        views = _shapes_views(args, a, b)
+        shape = (1, len(views))
+    else:
+        dictionary = calls.load_dictionary(args.dictionary) if args.dictionary else None
+        gt = _ground_truth(args, a, b)
+        panels = [(args.feature, args.method)] if view_kind == "correspondence" else list(FIG5_PANELS)
+        views = []
+        for descriptor, method in panels:
+            view, errors = _match_view(args, a, b, gt, descriptor, method, dictionary)
+            views.append(view)
+            if errors is not None:
+                print(f"{descriptor} {method}: {float((errors <= args.threshold).mean()):.3f} of "
+                      f"{errors.size} matches within {args.threshold:g} of the geodesic diameter")
+        if view_kind == "figure5":
+            shape = (2, 2)
+    width, height = export_png(views, args.out, args.size, scale=args.scale, shape=shape,
+                               transparent=args.transparent)
+    print(f"wrote {args.out} ({width}x{height})")
+    return 0

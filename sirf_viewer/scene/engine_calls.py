@@ -1,0 +1,246 @@
+"""Engine calls shared by the viewer (run in its worker threads) and ``sirf render``.
+
+No Qt and no plotter here: plain functions over ``ShapeAnalysis``. Each takes the
+caller's ``progress(stage, fraction)`` callback where the engine step is long. Engine
+modules that are optional (descriptors, the matching pipeline) are imported on use,
+so a missing one becomes an error message instead of a crash.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from sirf_viewer.engine.mesh import MeshError
+from sirf_viewer.engine.progress import ProgressCallback, report
+
+FALLBACK_DESCRIPTOR_NAMES = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
+MATCH_DESCRIPTORS = ("SI-RF", "SI-HKS")
+MATCH_METHODS = ("raw", "spectral", "refined")
+
+
+def descriptor_names() -> tuple[str, ...]:
+    """``DESCRIPTOR_NAMES`` of engine/descriptors.py (the paper's 8-vector), or the agreed fallback."""
+    try:
+        from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES
+    except ImportError:
+        return FALLBACK_DESCRIPTOR_NAMES
+    return tuple(DESCRIPTOR_NAMES)
+
+
+@dataclass
+class LoadedShape:
+    """A loaded shape: the analysis for compute jobs and a second one for interactive ring jobs.
+
+    ``ShapeAnalysis`` is not thread-safe, so the two worker threads each get their own instance.
+    """
+
+    path: str
+    analysis: Any            # ShapeAnalysis for the compute thread
+    interactive: Any         # ShapeAnalysis for the ring thread
+
+    @property
+    def mesh(self):
+        return self.analysis.mesh
+
+
+def load_shape(path: str | os.PathLike) -> LoadedShape:
+    """Load ``path`` into two :class:`~sirf_viewer.engine.analysis.ShapeAnalysis` instances.
+
+    Raises ``MeshError`` (a ValueError naming the file) on bad input.
+    """
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+
+    path = os.fspath(path)
+    compute = ShapeAnalysis.from_file(path)
+    return LoadedShape(path=path, analysis=compute, interactive=ShapeAnalysis(compute.mesh, seed=compute.seed))
+
+
+def demo_files() -> Optional[tuple[str, str, str]]:
+    """``(demo_a.off, demo_b.off, demo_map.txt)`` from the engine's demo module, or None."""
+    try:
+        from sirf_viewer.engine.demo import demo_paths
+
+        return tuple(str(p) for p in demo_paths(generate_if_missing=True))  # type: ignore[return-value]
+    except Exception:
+        here = Path(__file__).resolve().parents[2] / "assets"
+        paths = tuple(str(here / n) for n in ("demo_a.off", "demo_b.off", "demo_map.txt"))
+        return paths if all(os.path.isfile(p) for p in paths[:2]) else None
+
+
+def shading_values(shape: LoadedShape, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_vertices, 8) float64 per-vertex descriptors (SDF, SI-HKS 1-6, AGD) and the diameter warmed up."""
+    values = np.asarray(shape.analysis.vertex_descriptors(progress=progress), dtype=np.float64)
+    report(progress, "descriptors", 1.0)
+    return values
+
+
+def ring_params(n_rings: int, n_samples: int, radius_fraction: float):
+    """An engine ``RingParams`` (raises a ValueError naming the bad parameter)."""
+    from sirf_viewer.engine.rings import RingParams
+
+    if n_rings < 1:
+        raise ValueError(f"Nr must be at least 1, got {n_rings}")
+    if n_samples < 3:
+        raise ValueError(f"Ns must be at least 3, got {n_samples}")
+    if not 0 < radius_fraction < 1:
+        raise ValueError(f"ring radius must be a fraction of the diameter in (0, 1), got {radius_fraction}")
+    return RingParams(n_rings=int(n_rings), n_samples=int(n_samples), radius_fraction=float(radius_fraction))
+
+
+@dataclass
+class RingResult:
+    """What the GUI draws for a ring request."""
+
+    centers: np.ndarray      # (n_points,) int64 cleaned vertex ids
+    positions: np.ndarray    # (n_points, n_rings, n_samples, 3) float64
+    ok: np.ndarray           # (n_points,) bool
+    radii: np.ndarray        # (n_rings,) float64 mesh units
+    diameter: float
+
+
+def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params,
+                     progress: Optional[ProgressCallback] = None) -> RingResult:
+    """Rings at ``centers`` through the interactive analysis (run on the ring thread)."""
+    analysis = shape.interactive
+    rings = analysis.rings(np.asarray(centers, dtype=np.int64), params, progress=progress)
+    return RingResult(np.asarray(rings.centers), np.asarray(rings.positions), np.asarray(rings.ok),
+                      np.asarray(rings.radii), float(analysis.diameter))
+
+
+def feature_rings(shape: LoadedShape, n_points: int, params, seed: int = 0,
+                  progress: Optional[ProgressCallback] = None) -> RingResult:
+    """FPS feature points of the shape and their rings."""
+    centers = shape.interactive.feature_points(int(n_points), seed=seed)
+    return compute_ring_set(shape, centers, params, progress)
+
+
+# ------------------------------------------------------------- correspondence
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    """The parameters a match result depends on (part of its cache key)."""
+
+    descriptor: str = "SI-RF"
+    method: str = "raw"
+    n_samples: int = 1000
+    seed: int = 0
+    dictionary: str = ""     # path of the dictionary file, or "" for the shipped default / none
+
+    def key(self) -> tuple:
+        return (self.descriptor, self.method, self.n_samples, self.seed, self.dictionary)
+
+
+def default_dictionary_path() -> Optional[str]:
+    """``assets/default_dictionary.npz`` when it exists."""
+    path = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+    return str(path) if path.is_file() else None
+
+
+def load_dictionary(path: str):
+    """Read a dictionary file through the engine's ``dictionary_io``."""
+    from sirf_viewer.engine import dictionary_io
+
+    for name in ("load_dictionary", "read_dictionary", "load"):
+        if hasattr(dictionary_io, name):
+            return getattr(dictionary_io, name)(path)
+    raise ValueError("engine/dictionary_io.py has no load function")
+
+
+def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
+              progress: Optional[ProgressCallback] = None):
+    """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
+    try:
+        from sirf_viewer.engine.pipeline import match_shapes
+    except ImportError as exc:
+        raise ValueError(f"matching is not available in this build ({exc})") from exc
+    if dictionary is None and settings.descriptor == "SI-RF":
+        path = settings.dictionary or default_dictionary_path()
+        if path:
+            report(progress, "dictionary", 0.0)
+            dictionary = load_dictionary(path)
+    return match_shapes(a.analysis, b.analysis, dictionary=dictionary, descriptor=settings.descriptor,
+                        method=settings.method, n_samples=settings.n_samples, seed=settings.seed,
+                        progress=progress)
+
+
+def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, progress: Optional[ProgressCallback] = None):
+    """Learn an SISC dictionary from the two shapes through ``engine.pipeline``."""
+    try:
+        from sirf_viewer.engine import pipeline
+    except ImportError as exc:
+        raise ValueError(f"dictionary learning is not available in this build ({exc})") from exc
+    for name in ("learn_dictionary_from_shapes", "learn_shapes_dictionary", "learn_dictionary"):
+        fn = getattr(pipeline, name, None)
+        if fn is not None:
+            return fn([a.analysis, b.analysis], seed=seed, progress=progress)
+    raise ValueError("engine/pipeline.py offers no dictionary learning function")
+
+
+# ---------------------------------------------------------------- ground truth
+
+
+@dataclass
+class GroundTruth:
+    """Ground-truth pairs in cleaned ids, and where they came from."""
+
+    source: np.ndarray       # (k,) int64 cleaned ids on A
+    target: np.ndarray       # (k,) int64 cleaned ids on B
+    label: str
+
+
+def ground_truth_from_map(path: str, mesh_a, mesh_b) -> GroundTruth:
+    """A map file: one ``a b`` pair of 0-based file vertex ids per line ('#' comments allowed)."""
+    try:
+        pairs = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+    except Exception as exc:
+        raise ValueError(f"{path}: cannot read as a map file of 'source target' lines ({exc})") from exc
+    if pairs.ndim != 2 or pairs.shape[1] < 2 or pairs.shape[0] == 0:
+        raise ValueError(f"{path}: expected lines of two vertex ids 'source target'")
+    pairs = pairs[:, :2]
+    if (pairs != np.round(pairs)).any() or (pairs < 0).any():
+        raise ValueError(f"{path}: vertex ids must be non-negative integers")
+    src, tgt = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+    if src.max() >= mesh_a.n_original or tgt.max() >= mesh_b.n_original:
+        raise ValueError(f"{path}: a vertex id is out of range (A has {mesh_a.n_original}, "
+                         f"B has {mesh_b.n_original} vertices)")
+    cs, ct = mesh_a.original_to_clean()[src], mesh_b.original_to_clean()[tgt]
+    keep = (cs >= 0) & (ct >= 0)
+    return GroundTruth(cs[keep], ct[keep], os.path.basename(path))
+
+
+def ground_truth_from_vts(path_a: str, path_b: str, mesh_a, mesh_b) -> GroundTruth:
+    """Two ``.vts`` files (TOSCA layout): line i of A's file corresponds to line i of B's."""
+    from sirf_viewer.engine.datasets import load_vts, vts_pairs_to_clean
+
+    src, tgt = vts_pairs_to_clean(load_vts(path_a), load_vts(path_b), mesh_a, mesh_b, f"{path_a} / {path_b}")
+    return GroundTruth(src, tgt, f"{os.path.basename(path_a)} / {os.path.basename(path_b)}")
+
+
+def find_ground_truth(path_a: str, path_b: str, mesh_a, mesh_b,
+                      demo: Optional[tuple[str, str, str]] = None) -> Optional[GroundTruth]:
+    """Ground truth found next to the files: the demo map, or ``corres/NAME.vts`` of a TOSCA folder."""
+    if demo is not None and os.path.isfile(demo[2]):
+        same = lambda p, q: os.path.abspath(p) == os.path.abspath(q)  # noqa: E731
+        if same(path_a, demo[0]) and same(path_b, demo[1]):
+            return ground_truth_from_map(demo[2], mesh_a, mesh_b)
+    vts = [Path(p).parent / "corres" / (Path(p).stem + ".vts") for p in (path_a, path_b)]
+    if all(v.is_file() for v in vts):
+        return ground_truth_from_vts(str(vts[0]), str(vts[1]), mesh_a, mesh_b)
+    return None
+
+
+def match_errors(b: LoadedShape, gt: GroundTruth, source_vertices: np.ndarray, target_vertices: np.ndarray,
+                 mesh_a, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_matches,) float64 geodesic error of each match, fraction of B's geodesic diameter."""
+    from sirf_viewer.engine.evaluation import geodesic_errors
+    from sirf_viewer.engine.datasets import ground_truth_map
+
+    true = ground_truth_map(gt.source, gt.target, np.asarray(source_vertices), mesh_a.vertices)
+    return geodesic_errors(b.analysis.solver, np.asarray(target_vertices), true, b.analysis.diameter,
+                           progress=progress)
