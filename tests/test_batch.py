@@ -139,3 +139,16 @@ def test_cli_batch_exit_status_and_outputs(dataset, tmp_path, monkeypatch, capsy
     manifest = json.loads((cache / "manifest.json").read_text())
     assert manifest["params"]["n_points"] == 9
     assert sum(s["status"] == "done" for s in manifest["shapes"]) == 3
+
+
+def test_run_on_an_existing_scheduler(dataset, tmp_path):
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, memory_limit="1GB") as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        files = [dataset / "ball0.off", dataset / "sub" / "egg0.off"]
+        summary = run_batch(dataset, tmp_path / "cache", BatchParams(n_points=3), summary_compute,
+                            scheduler=cluster.scheduler_address, files=files)
+        assert [r.status for r in summary.results] == ["done", "done"]
+        assert len(cluster.workers) == 1  # the cluster is the caller's: left running

@@ -28,6 +28,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--dictionary", metavar="D", default=None,
                         help=f"SISC dictionary file (default {DEFAULT_DICTIONARY.name} from assets/)")
+    parser.add_argument("--code-iterations", type=int, default=60,
+                        help="ADMM iterations of the sparse coding (default 60)")
     parser.add_argument("--no-dictionary", action="store_true",
                         help="skip SI-RF (only SI-HKS and geometry are cached)")
     parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
@@ -47,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         if not Path(dictionary).is_file():
             raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
     try:
-        params = batch.make_params(args.points, args.seed, dictionary)
+        params = batch.make_params(args.points, args.seed, dictionary, args.code_iterations)
         files = batch.find_meshes(args.dataset)
     except batch.BatchError as exc:
         raise CliError(str(exc)) from exc

@@ -63,6 +63,8 @@ class BatchParams:
         Path of the SISC dictionary file (``None``: no SI-RF).
     dictionary_hash : str
         SHA-256 prefix of the dictionary file's bytes (filled by :func:`make_params`).
+    code_iterations : int
+        ADMM iterations of the sparse coding (``engine.sisc.encode``'s ``n_iter``).
     extra : tuple of (str, str)
         Further settings of a custom :data:`MeshFunction` that must enter the key.
     """
@@ -71,6 +73,7 @@ class BatchParams:
     seed: int = 0
     dictionary: Optional[str] = None
     dictionary_hash: str = ""
+    code_iterations: int = 60
     extra: tuple = ()
 
     def key(self) -> str:
@@ -79,15 +82,18 @@ class BatchParams:
         The dictionary enters by content, not path; ``PIPELINE_VERSION`` is part of the key.
         """
         fields = {"version": PIPELINE_VERSION, "n_points": self.n_points, "seed": self.seed,
-                  "dictionary": self.dictionary_hash, "extra": [list(x) for x in self.extra]}
+                  "dictionary": self.dictionary_hash,
+                  "code_iterations": self.code_iterations, "extra": [list(x) for x in self.extra]}
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def make_params(n_points: int = 1500, seed: int = 0, dictionary: Optional[str | os.PathLike] = None,
-                extra: Iterable[tuple[str, str]] = ()) -> BatchParams:
+                code_iterations: int = 60, extra: Iterable[tuple[str, str]] = ()) -> BatchParams:
     """:class:`BatchParams` with the dictionary file hashed; a :class:`BatchError` on bad values."""
     if int(n_points) < 2:
         raise BatchError(f"--points must be at least 2, got {n_points}")
+    if int(code_iterations) < 1:
+        raise BatchError(f"--code-iterations must be at least 1, got {code_iterations}")
     digest = ""
     path = None
     if dictionary is not None:
@@ -96,7 +102,8 @@ def make_params(n_points: int = 1500, seed: int = 0, dictionary: Optional[str | 
             raise BatchError(f"{path}: no such dictionary file")
         with open(path, "rb") as handle:
             digest = hashlib.sha256(handle.read()).hexdigest()[:16]
-    return BatchParams(int(n_points), int(seed), path, digest, tuple((str(a), str(b)) for a, b in extra))
+    return BatchParams(int(n_points), int(seed), path, digest, int(code_iterations),
+                       tuple((str(a), str(b)) for a, b in extra))
 
 
 MeshFunction = Callable[[Mesh, BatchParams], dict]
@@ -402,7 +409,7 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         dictionary = load_dictionary(params.dictionary)
         ring_descriptors = shape.ring_descriptors(points)
         ok = shape.rings(points).ok
-        codes = encode(dictionary, np.nan_to_num(ring_descriptors))
+        codes = encode(dictionary, np.nan_to_num(ring_descriptors), n_iter=params.code_iterations)
         out["ring_ok"] = np.asarray(ok, dtype=bool)
         out["code_words"] = pooled_codes(codes, valid=ok).astype(np.float32)
         out["sirf"] = np.asarray(sirf_features(codes), dtype=np.float16)
