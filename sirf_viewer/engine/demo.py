@@ -262,6 +262,9 @@ def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, spacing: float) 
     """
     f = np.where(values == 0.0, 1e-12, values)  # no sample exactly on the surface
     nx, ny, nz = f.shape
+    border = np.concatenate([f[[0, -1]].ravel(), f[:, [0, -1]].ravel(), f[:, :, [0, -1]].ravel()])
+    if (border < 0).any():
+        raise DemoError("marching_tetrahedra: the field is negative on the grid border (surface not enclosed)")
     flat = f.reshape(-1)
     idx = np.arange(nx * ny * nz).reshape(nx, ny, nz)[:-1, :-1, :-1]
     cube_min = np.full(idx.shape, np.inf)
@@ -277,7 +280,10 @@ def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, spacing: float) 
     keys, inverse = np.unique(lo * flat.size + hi, return_inverse=True)
     p, q = keys // flat.size, keys % flat.size
     t = np.clip(flat[p] / (flat[p] - flat[q]), 0.01, 0.99)
-    grid = lambda ids: origin + spacing * np.stack([ids // (ny * nz), (ids // nz) % ny, ids % nz], axis=1)
+
+    def grid(ids: np.ndarray) -> np.ndarray:
+        return origin + spacing * np.stack([ids // (ny * nz), (ids // nz) % ny, ids % nz], axis=1)
+
     P, Q = grid(p), grid(q)
     V = P + t[:, None] * (Q - P)
     F = inverse.reshape(-1, 3).astype(np.int64)
@@ -333,7 +339,7 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
     ----------
     fig : Figure
     target_vertices : int
-        Wanted vertex count; the result is within about 10% of it.
+        Wanted vertex count; the result is usually within 8% of it (up to three remeshings).
     grid_step : float, optional
         Marching-tetrahedra grid step, mesh units (default: the thinnest radius / 1.5, so
         every capsule holds grid samples; the result is projected onto the exact surface).
@@ -346,6 +352,7 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
     """
     import pymeshlab
 
+    absolute = getattr(pymeshlab, "PureValue", None) or getattr(pymeshlab, "AbsoluteValue")
     step = grid_step or float(fig.radii.min()) / 1.5
     low = np.minimum(fig.starts - fig.radii[:, :1], fig.ends - fig.radii[:, 1:]).min(axis=0) - 3 * step
     high = np.maximum(fig.starts + fig.radii[:, :1], fig.ends + fig.radii[:, 1:]).max(axis=0) + 3 * step
@@ -362,7 +369,7 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
         ms.add_mesh(pymeshlab.Mesh(V, F))
         if F.shape[0] > 4 * 2 * target_vertices:  # coarsen first: remeshing a fine mesh is slow
             ms.meshing_decimation_quadric_edge_collapse(targetfacenum=4 * 2 * target_vertices)
-        ms.meshing_isotropic_explicit_remeshing(iterations=12, targetlen=pymeshlab.PureValue(length),
+        ms.meshing_isotropic_explicit_remeshing(iterations=12, targetlen=absolute(length),
                                                 featuredeg=180.0)
         n = ms.current_mesh().vertex_number()
         if abs(n - target_vertices) <= 0.08 * target_vertices:
@@ -394,6 +401,16 @@ def check_closed_manifold(V: np.ndarray, F: np.ndarray, name: str) -> None:
         raise DemoError(f"{name}: {n_comp} component(s), Euler characteristic {euler} (want 1 and 2)")
     if signed_volume(V, F) <= 0:
         raise DemoError(f"{name}: faces point inwards (negative signed volume)")
+
+
+def count_self_intersections(V: np.ndarray, F: np.ndarray) -> int:
+    """Number of faces that cross another face of the same mesh (pymeshlab)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return int(ms.current_mesh().selected_face_number())
 
 
 def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
@@ -517,6 +534,10 @@ def make_demo_pair(seed: int = DEMO_SEED, progress: Optional[ProgressCallback] =
     A = pose_vertices(V, w, bone_transforms(fig, DEMO_POSE_A, pivots))
     B = pose_vertices(V, w, bone_transforms(fig, DEMO_POSE_B, pivots))
     A, B = np.round(A, _COORD_DECIMALS), np.round(B, _COORD_DECIMALS)
+    for name, P in (("pose A", A), ("pose B", B)):
+        check_closed_manifold(P, F, f"demo {name}")
+        if count_self_intersections(P, F):
+            raise DemoError(f"demo {name}: the posed surface intersects itself; soften DEMO_POSE_*")
     order = np.random.default_rng(seed).permutation(V.shape[0])  # B's vertex j is rest vertex order[j]
     a_to_b = np.argsort(order).astype(np.int64)
     return DemoPair(A, F.copy(), B[order], a_to_b[F], a_to_b)
@@ -624,7 +645,8 @@ def make_training_shapes(n_shapes: int = 6, seed: int = 0, target_vertices: int 
                          progress: Optional[ProgressCallback] = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Random articulated figures (quadrupeds and humanoids) in random poses, made in memory.
 
-    Every third shape is a humanoid. Each is closed, manifold, genus 0 and outward
+    Shapes 1, 4, 7, ... are humanoids, the others quadrupeds; a pose whose limbs pass
+    through each other is redrawn gentler (after 4 tries the rest pose is used). Each is closed, manifold, genus 0 and outward
     oriented, with about ``target_vertices`` vertices; none is the demo figure.
 
     Returns
@@ -637,11 +659,17 @@ def make_training_shapes(n_shapes: int = 6, seed: int = 0, target_vertices: int 
     shapes = []
     for k in range(n_shapes):
         report(progress, "training shapes", k / max(n_shapes, 1))
-        fig = _random_figure(rng, "humanoid" if k % 3 == 2 else "quadruped")
+        fig = _random_figure(rng, "humanoid" if k % 3 == 1 else "quadruped")
         V, F = rest_mesh(fig, target_vertices)
         w = skinning_weights(V, F, fig)
-        pose = bone_transforms(fig, _random_pose(rng, fig), skin_pivots(V, w, fig))
-        posed = pose_vertices(V, w, pose)
+        pivots = skin_pivots(V, w, fig)
+        for attempt in range(4):  # redraw a gentler pose if limbs pass through each other
+            pose = _random_pose(rng, fig, max_angle=0.5 * 0.7 ** attempt)
+            posed = pose_vertices(V, w, bone_transforms(fig, pose, pivots))
+            if count_self_intersections(posed, F) == 0:
+                break
+        else:
+            posed = V
         shapes.append((posed, F))
     report(progress, "training shapes", 1.0)
     return shapes
