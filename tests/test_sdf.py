@@ -93,9 +93,10 @@ def test_inward_oriented_mesh_gives_the_same_result(sphere):
 
 
 def test_rays_leaving_through_a_wrongly_oriented_face_are_dropped():
-    """Two nested spheres, the inner one oriented inwards: rays from the outer shell first hit the
-    inner sphere's faces from the outside (normals against the ray); those rays must be dropped, and
-    vertices with no valid ray get their neighbours' values, so the result has no NaN."""
+    """Two nested spheres, both oriented outwards (wrong for a cavity): rays from the outer shell
+    hit the inner sphere's faces from outside (normal against the ray); those rays must be dropped
+    (the inner sphere blocks all rays but those at 14.5-15 degrees, which are kept), and vertices
+    with no valid ray get their neighbours' values, so the result has no NaN."""
     Vo, Fo = icosphere(3, radius=2.0)
     Vi, Fi = icosphere(3, radius=0.5)
     V = np.vstack([Vo, Vi])
