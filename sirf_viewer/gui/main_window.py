@@ -71,10 +71,14 @@ class MainWindow(QMainWindow):
         Where the recent-files list lives (tests pass a temporary INI file).
     cache_dir : str or None
         Disk cache of results; default: the user's cache location. ``""`` keeps the cache in memory.
+    auto_shading : bool
+        Compute the per-vertex descriptors of each loaded shape in the background (SDF shading).
     """
 
-    def __init__(self, settings: Optional[QSettings] = None, cache_dir: Optional[str] = None) -> None:
+    def __init__(self, settings: Optional[QSettings] = None, cache_dir: Optional[str] = None,
+                 auto_shading: bool = True) -> None:
         super().__init__()
+        self.auto_shading = auto_shading
         self.setWindowTitle("sirf-viewer")
         self.resize(1400, 820)
         self.settings = settings or QSettings("sirf-viewer", "sirf-viewer")
@@ -193,7 +197,14 @@ class MainWindow(QMainWindow):
         p.cancel.clicked.connect(self.cancel)
         p.threshold.valueChanged.connect(lambda *_: self.redraw_correspondence(keep_camera=True))
         p.n_lines.valueChanged.connect(lambda *_: self.redraw_correspondence(keep_camera=True))
+        p.match_descriptor.currentIndexChanged.connect(lambda *_: self._rematch())
+        p.method.currentIndexChanged.connect(lambda *_: self._rematch())
         self.compute.job_ended.connect(self._on_compute_ended)
+
+    def _rematch(self) -> None:
+        """A different feature or method while a match is shown: show that one (cached or computed)."""
+        if self.match_view is not None and not self.compute_jobs:
+            self.match()
 
     # ------------------------------------------------------------- errors
 
@@ -253,7 +264,9 @@ class MainWindow(QMainWindow):
         self._update_ground_truth()
         self._update_status()
         cached = self.cache.get(cache_key("values", shape.mesh.content_hash))
-        if cached is not None:
+        if not self.auto_shading:
+            pass
+        elif cached is not None:
             self._on_values(key, shape, cached)
         else:
             self._track(self.compute.submit(lambda progress: bridge.shading_values(shape, progress),
