@@ -1,0 +1,428 @@
+"""Iso-geodesic rings around feature points (paper section 2.1).
+
+For a centre vertex and an outer radius ``r`` the rings are the level sets of the geodesic
+distance from the centre at ``d_i = i r / Nr`` (``i = 1..Nr``), each resampled to ``Ns`` points
+equally spaced along its arc length.
+
+How a ring is made (all distances are local, see :mod:`sirf_viewer.engine.patch`):
+
+* Distances: fast marching (potpourri3d, the paper's method) on a sub-mesh inside a Dijkstra
+  ball around the centre, checked to equal a whole-mesh run wherever a ring is drawn; never a
+  whole-mesh pass per point.
+* Level sets: marching triangles on that sub-mesh (distance linear on each face; a vertex
+  exactly at a level counts as above it). Each face crossing a level gives one segment,
+  directed so that the side nearer the centre is on its left seen from outside (the mesh's
+  face orientation is taken as outward). Segments are chained through shared edges into
+  closed loops, or open chains that end on a mesh boundary.
+* Which piece (several pieces are common on TOSCA): the sub-level set ``{d < d_i}`` is connected
+  and holds the centre; the ring is the closed loop separating it from the rest of the surface,
+  i.e. whose far side ``{d >= d_i}`` reaches the sub-mesh's cut or a mesh boundary. Other
+  closed pieces only enclose islands of larger distance (bumps, regions behind a crease). This
+  is the loop that winds once around the centre; it is decided topologically because polar
+  angles (log map) are unreliable exactly where level sets split (near the cut locus).
+* Status per point (:class:`RingStatus`, the worst over its rings): ``OK`` every level set is
+  one closed loop; ``MULTI_PIECE_OK`` some level set had other pieces, the loop around the
+  centre was kept; ``BOUNDARY`` a level set has no such loop and meets a mesh boundary;
+  ``FAILED`` otherwise: the level set wraps around a thin part (two or more loops lead to the
+  rest of the surface, none goes around the centre), the level set is empty, or the
+  neighbourhood is degenerate. Failed rings hold NaN positions and weights and face -1; the
+  other rings of the point are kept. Nothing raises for a bad neighbourhood.
+* Orientation: every ring runs counter-clockwise about the normal at its centre seen from
+  outside (the centre side on the left), the same for every ring of every point.
+* Start point and alignment: let ``n`` be the area-weighted normal at the centre, ``e1`` the
+  direction towards the centre's neighbour with the smallest vertex id, projected onto the
+  tangent plane, and ``e2 = n x e1``. A geodesic is traced (potpourri3d ``GeodesicTracer``, on
+  the whole mesh but only along the path) from the centre in the direction
+  ``cos(start_angle) e1 + sin(start_angle) e2``; ring ``i`` starts at its point nearest to the
+  point at distance ``d_i`` along that geodesic. All rings of a point thus start on one
+  geodesic ray (aligned in angle); ``start_angle`` (radians, counter-clockwise about ``n``)
+  rotates the start. Sample ``k`` lies at arc-length fraction ``k / Ns`` from the start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Optional, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .mesh import Mesh
+from .patch import LocalPatch, PatchError, PatchIndex, center_frame, local_patch, patch_index
+from .progress import ProgressCallback, report
+
+class RingStatus(IntEnum):
+    """Outcome of ring extraction at one point (larger is worse)."""
+
+    OK = 0
+    MULTI_PIECE_OK = 1
+    BOUNDARY = 2
+    FAILED = 3
+
+
+@dataclass(frozen=True)
+class RingParams:
+    """Ring sampling parameters (paper: Nr = 4, Ns = 80, r = 0.08 of the geodesic diameter).
+
+    Attributes
+    ----------
+    n_rings : int
+        Number of rings ``Nr`` (>= 1).
+    n_samples : int
+        Samples per ring ``Ns`` (>= 3).
+    radius_fraction : float
+        Outer ring radius divided by the shape's geodesic diameter (> 0).
+    """
+
+    n_rings: int = 4
+    n_samples: int = 80
+    radius_fraction: float = 0.08
+
+    def __post_init__(self) -> None:
+        if int(self.n_rings) != self.n_rings or self.n_rings < 1:
+            raise ValueError(f"RingParams.n_rings must be an integer >= 1, got {self.n_rings!r}")
+        if int(self.n_samples) != self.n_samples or self.n_samples < 3:
+            raise ValueError(f"RingParams.n_samples must be an integer >= 3, got {self.n_samples!r}")
+        if not (np.isfinite(self.radius_fraction) and self.radius_fraction > 0):
+            raise ValueError(f"RingParams.radius_fraction must be > 0, got {self.radius_fraction!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class RingSet:
+    """Iso-geodesic rings of several points.
+
+    Attributes
+    ----------
+    centers : (n_points,) int64
+        Cleaned vertex ids of the centres.
+    radii : (n_rings,) float64
+        Target distances ``d_i = i r / Nr`` (mesh units).
+    positions : (n_points, n_rings, n_samples, 3) float64
+        Sample positions; NaN on rings that failed.
+    faces : (n_points, n_rings, n_samples) int64
+        Mesh face holding each sample; -1 on rings that failed.
+    barycentric : (n_points, n_rings, n_samples, 3) float64
+        Weights of the sample on that face's three corners (sum 1); NaN on failed rings.
+    status : (n_points,) int8
+        :class:`RingStatus` of each point (the worst over its rings).
+    """
+
+    centers: np.ndarray
+    radii: np.ndarray
+    positions: np.ndarray
+    faces: np.ndarray
+    barycentric: np.ndarray
+    status: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(n_points,) bool: every ring of the point is valid (status OK or MULTI_PIECE_OK)."""
+        return self.status <= RingStatus.MULTI_PIECE_OK
+
+    def interpolate(self, mesh_faces: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Linear interpolation of per-vertex values at the ring samples.
+
+        Parameters
+        ----------
+        mesh_faces : (n_faces, 3) int64
+            ``Mesh.faces`` of the mesh the rings were computed on.
+        values : (n_vertices, k) or (n_vertices,) float
+            Per-vertex values.
+
+        Returns
+        -------
+        (n_points, n_rings, n_samples, k) float64, or (n_points, n_rings, n_samples) for 1-D
+        ``values``; NaN on failed rings.
+        """
+        values = np.asarray(values, dtype=np.float64)
+        squeeze = values.ndim == 1
+        if squeeze:
+            values = values[:, None]
+        if values.ndim != 2:
+            raise ValueError(f"values must be (n_vertices,) or (n_vertices, k), got shape {values.shape}")
+        mesh_faces = np.asarray(mesh_faces)
+        if mesh_faces.ndim != 2 or mesh_faces.shape[1] != 3:
+            raise ValueError(f"mesh_faces must be (n_faces, 3), got shape {mesh_faces.shape}")
+        if mesh_faces.size and int(mesh_faces.max()) >= values.shape[0]:
+            raise ValueError(f"values has {values.shape[0]} rows but the faces refer to vertex "
+                             f"{int(mesh_faces.max())}")
+        if self.faces.size and int(self.faces.max()) >= mesh_faces.shape[0]:
+            raise ValueError("mesh_faces does not belong to these rings (face id out of range)")
+        corners = mesh_faces[np.maximum(self.faces, 0)]                  # (n, Nr, Ns, 3)
+        out = np.einsum("...c,...ck->...k", self.barycentric, values[corners])
+        return out[..., 0] if squeeze else out
+
+
+def ring_radius(mesh: Mesh, params: RingParams = RingParams(), solver=None) -> float:
+    """Outer ring radius ``params.radius_fraction * geodesic diameter`` in mesh units."""
+    from .geodesic import GeodesicSolver, geodesic_diameter
+
+    solver = solver if solver is not None else GeodesicSolver(mesh)
+    return float(params.radius_fraction * geodesic_diameter(solver))
+
+
+def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
+                  params: RingParams = RingParams(), graph: Optional[sp.csr_matrix] = None,
+                  start_angle: float = 0.0, progress: Optional[ProgressCallback] = None) -> RingSet:
+    """Iso-geodesic rings around each centre.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    centers : int or (n_points,) array_like of int
+        Cleaned vertex ids.
+    radius : float
+        Outer ring radius ``r`` in mesh units (see :func:`ring_radius`).
+    params : RingParams
+        ``n_rings`` and ``n_samples`` are used here (``radius_fraction`` only by :func:`ring_radius`).
+    graph : (n_vertices, n_vertices) csr_matrix, optional
+        Edge-length graph (``GeodesicSolver.edge_graph``); per-mesh structures are cached per mesh.
+    start_angle : float
+        Polar angle (radians, counter-clockwise about the normal) where every ring starts.
+    progress : ProgressCallback, optional
+        Called as ``progress("rings", fraction)``.
+
+    Returns
+    -------
+    RingSet
+
+    Raises
+    ------
+    ValueError
+        Bad centre ids, radius or angle.
+    """
+    centers = np.atleast_1d(np.asarray(centers)).reshape(-1)
+    if centers.size and not np.issubdtype(centers.dtype, np.integer):
+        raise ValueError(f"centers must be integer vertex ids, got dtype {centers.dtype}")
+    centers = centers.astype(np.int64)
+    bad = centers[(centers < 0) | (centers >= mesh.n_vertices)]
+    if bad.size:
+        raise ValueError(f"{mesh.source}: centre vertex {int(bad[0])} is out of range 0..{mesh.n_vertices - 1}")
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a positive number of mesh units, got {radius!r}")
+    if not np.isfinite(start_angle):
+        raise ValueError(f"start_angle must be a finite number of radians, got {start_angle!r}")
+    n_rings, n_samples = int(params.n_rings), int(params.n_samples)
+    radii = float(radius) * np.arange(1, n_rings + 1) / n_rings
+    index = patch_index(mesh, graph)
+    n = centers.size
+    positions = np.full((n, n_rings, n_samples, 3), np.nan)
+    faces = np.full((n, n_rings, n_samples), -1, dtype=np.int64)
+    bary = np.full((n, n_rings, n_samples, 3), np.nan)
+    status = np.zeros(n, dtype=np.int8)
+    step = max(1, n // 100)
+    for k, center in enumerate(centers.tolist()):
+        if k % step == 0:
+            report(progress, "rings", k / max(n, 1))
+        status[k] = _rings_of_point(mesh, index, center, radii, n_samples, start_angle,
+                                    positions[k], faces[k], bary[k])
+    report(progress, "rings", 1.0)
+    return RingSet(centers, radii, positions, faces, bary, status)
+
+
+# --------------------------------------------------------------------------- one point
+
+
+def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray, n_samples: int,
+                    start_angle: float, out_pos: np.ndarray, out_face: np.ndarray,
+                    out_bary: np.ndarray) -> int:
+    """Fill the (Nr, Ns, ...) outputs of one point in place; return its RingStatus."""
+    try:
+        patch = local_patch(mesh, center, float(radii[-1]), index)
+        if patch.trusted <= radii[-1]:
+            return RingStatus.FAILED
+        starts = _start_targets(mesh, index, center, radii, start_angle)
+    except (PatchError, RuntimeError, ValueError):
+        return RingStatus.FAILED
+    seg = _level_segments(patch, radii)
+    chains = _chain(seg)
+    worst = RingStatus.OK
+    for level in range(radii.size):
+        mine = [c for c in chains if seg.level[c.idx[0]] == level]
+        loop, ring_status = _choose_loop(mine, seg, patch, float(radii[level]))
+        worst = max(worst, ring_status)
+        if loop is None:
+            continue
+        f, b = _resample(loop, seg, starts[level], n_samples)
+        out_face[level] = patch.face_ids[f]
+        out_bary[level] = b
+        out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices[patch.faces[f]])
+    return int(worst)
+
+
+def _start_targets(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray,
+                   start_angle: float) -> np.ndarray:
+    """(Nr, 3) points at distance d_i along the geodesic ray from the centre in the start direction."""
+    e1, e2, _ = center_frame(mesh, index, center)
+    direction = np.cos(start_angle) * e1 + np.sin(start_angle) * e2
+    origin = mesh.vertices[center]
+    try:
+        path = np.asarray(index.tracer(mesh).trace_geodesic_from_vertex(int(center), direction * radii[-1]),
+                          dtype=np.float64).reshape(-1, 3)
+    except (RuntimeError, ValueError):
+        path = np.zeros((0, 3))
+    if path.shape[0] < 2 or not np.isfinite(path).all():
+        return origin + radii[:, None] * direction
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    return np.stack([np.interp(radii, along, path[:, k]) for k in range(3)], axis=1)
+
+
+@dataclass
+class _Segments:
+    """Directed level-set segments, one per crossed face and level (S segments)."""
+
+    level: np.ndarray        # (S,) int64
+    face: np.ndarray         # (S,) int64 patch face
+    start_key: np.ndarray    # (S,) int64 edge key (with level) of the start point
+    end_key: np.ndarray      # (S,) int64
+    start_bary: np.ndarray   # (S, 3) float64 weights on the face's corners
+    end_bary: np.ndarray     # (S, 3)
+    start: np.ndarray        # (S, 3) positions
+    end: np.ndarray          # (S, 3)
+
+
+def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
+    """Marching triangles for all levels at once (a vertex exactly at a level counts as above)."""
+    F, d = patch.faces, patch.distance
+    nv = patch.vertices.shape[0]
+    dF = d[F]                                                  # (m, 3)
+    above = dF[None, :, :] >= levels[:, None, None]           # (L, m, 3)
+    count = above.sum(axis=2)
+    lev, face = np.nonzero((count == 1) | (count == 2))
+    ab = above[lev, face]                                      # (S, 3)
+    odd_above = count[lev, face] == 1
+    # the corner that differs from the other two
+    odd = np.where(odd_above, np.argmax(ab, axis=1), np.argmin(ab, axis=1))
+    rows = np.arange(lev.size)
+    k0, k1, k2 = odd, (odd + 1) % 3, (odd + 2) % 3
+    corners = F[face]
+    o, p, q = corners[rows, k0], corners[rows, k1], corners[rows, k2]
+    L = levels[lev]
+    do, dp, dq = d[o], d[p], d[q]
+    t_op = (L - do) / (dp - do)           # point on edge o->p
+    t_qo = (L - dq) / (do - dq)           # point on edge q->o
+    b_op = np.zeros((lev.size, 3))
+    b_qo = np.zeros((lev.size, 3))
+    b_op[rows, k0], b_op[rows, k1] = 1.0 - t_op, t_op
+    b_qo[rows, k2], b_qo[rows, k0] = 1.0 - t_qo, t_qo
+    key_op = lev * nv * nv + np.minimum(o, p) * nv + np.maximum(o, p)
+    key_qo = lev * nv * nv + np.minimum(q, o) * nv + np.maximum(q, o)
+    # odd corner below: from edge op to edge qo keeps the centre side on the left
+    forward = ~odd_above
+    start_b = np.where(forward[:, None], b_op, b_qo)
+    end_b = np.where(forward[:, None], b_qo, b_op)
+    V = patch.vertices
+    tri = V[corners]
+    return _Segments(lev, face, np.where(forward, key_op, key_qo), np.where(forward, key_qo, key_op),
+                     start_b, end_b, np.einsum("sc,scx->sx", start_b, tri),
+                     np.einsum("sc,scx->sx", end_b, tri))
+
+
+@dataclass
+class _Chain:
+    idx: np.ndarray   # (k,) int64 segment indices in order
+    closed: bool
+
+
+def _chain(seg: _Segments) -> list[_Chain]:
+    """Link segments whose end edge is the next one's start edge."""
+    S = seg.level.size
+    if S == 0:
+        return []
+    order = np.argsort(seg.start_key, kind="stable")
+    sorted_keys = seg.start_key[order]
+    pos = np.minimum(np.searchsorted(sorted_keys, seg.end_key), S - 1)
+    found = sorted_keys[pos] == seg.end_key
+    nxt = np.where(found, order[pos], -1)
+    has_prev = np.zeros(S, dtype=bool)
+    has_prev[nxt[found]] = True
+    nxt_list = nxt.tolist()
+    visited = bytearray(S)
+    chains: list[_Chain] = []
+    starts = np.flatnonzero(~has_prev).tolist() + list(range(S))
+    for s in starts:
+        if visited[s]:
+            continue
+        path = []
+        cur = s
+        while cur >= 0 and not visited[cur]:
+            visited[cur] = 1
+            path.append(cur)
+            cur = nxt_list[cur]
+        chains.append(_Chain(np.asarray(path, dtype=np.int64), cur == s))
+    return chains
+
+
+def _choose_loop(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
+                 level: float) -> tuple[Optional[_Chain], int]:
+    """The piece of one level set that goes around the centre, and the ring's status.
+
+    The sub-level set {d < level} is connected and holds the centre; the level set is its
+    boundary. The piece wanted is the one between it and the rest of the surface: the closed
+    loop whose far side ({d >= level}) reaches the patch's cut or a mesh boundary (when
+    nothing does, the biggest far-side region counts). Other closed pieces enclose islands
+    of larger distance. Two or more such loops mean the level set wraps around a thin part
+    (no single piece goes around the centre): FAILED.
+    """
+    if not chains:
+        return None, RingStatus.FAILED
+    closed = [c for c in chains if c.closed and c.idx.size >= 3]
+    if len(chains) == 1:
+        return (closed[0], RingStatus.OK) if closed else (None, RingStatus.BOUNDARY)
+    if not closed:
+        return None, RingStatus.BOUNDARY
+    reaches = _far_side_reaches_outside(closed, seg, patch, level)
+    outer = [c for c, r in zip(closed, reaches) if r]
+    if len(outer) == 1:
+        return outer[0], RingStatus.MULTI_PIECE_OK
+    if not outer and any(not c.closed for c in chains):
+        return None, RingStatus.BOUNDARY
+    return None, RingStatus.FAILED
+
+
+def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
+                              level: float) -> list[bool]:
+    """For each closed chain: does its {d >= level} side connect to the patch's outside?"""
+    F, d = patch.faces, patch.distance
+    nv = d.size
+    far = d >= level
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    edges = edges[far[edges[:, 0]] & far[edges[:, 1]]]
+    graph = sp.coo_matrix((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
+    n_comp, label = connected_components(graph, directed=False)
+    outside = np.zeros(n_comp, dtype=bool)
+    outside[label[far & patch.outside]] = True
+    if not outside.any():
+        sizes = np.bincount(label[far], minlength=n_comp)
+        outside[int(np.argmax(sizes))] = True
+    result = []
+    for chain in chains:
+        corners = F[seg.face[chain.idx[0]]]
+        result.append(bool(outside[label[corners[far[corners]][0]]]))
+    return result
+
+
+def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
+              n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ns samples equally spaced in arc length from the loop point nearest ``target``.
+
+    Returns faces (Ns,) int64 (patch faces) and barycentric weights (Ns, 3) float64.
+    """
+    idx = loop.idx
+    a, b = seg.start[idx], seg.end[idx]
+    ab = b - a
+    seg_len = np.linalg.norm(ab, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    total = cum[-1]
+    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / np.maximum(seg_len ** 2, 1e-300), 0.0, 1.0)
+    gap = np.linalg.norm(a + t[:, None] * ab - target, axis=1)
+    j0 = int(np.argmin(gap))
+    s0 = cum[j0] + t[j0] * seg_len[j0]
+    s = np.mod(s0 + total * np.arange(n_samples) / n_samples, total)
+    j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, idx.size - 1)
+    w = np.where(seg_len[j] > 0, (s - cum[j]) / np.where(seg_len[j] > 0, seg_len[j], 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0)[:, None]
+    weights = (1.0 - w) * seg.start_bary[idx[j]] + w * seg.end_bary[idx[j]]
+    return seg.face[idx[j]], weights
