@@ -366,8 +366,10 @@ def _choose_loop(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
     of larger distance. Two or more such loops mean the level set wraps around a thin part
     (no single piece goes around the centre): FAILED.
     """
-    if not chains:
-        return None, RingStatus.FAILED
+    if not chains:  # the whole reachable surface is closer than the level
+        touches = bool((patch.distance < level)[patch.outside & ~np.isinf(patch.distance)].any()) \
+            if not np.isfinite(patch.trusted) or patch.trusted > level else False
+        return None, (RingStatus.BOUNDARY if touches else RingStatus.FAILED)
     closed = [c for c in chains if c.closed and c.idx.size >= 3]
     if len(chains) == 1:
         return (closed[0], RingStatus.OK) if closed else (None, RingStatus.BOUNDARY)
@@ -426,3 +428,33 @@ def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
     w = np.clip(w, 0.0, 1.0)[:, None]
     weights = (1.0 - w) * seg.start_bary[idx[j]] + w * seg.end_bary[idx[j]]
     return seg.face[idx[j]], weights
+
+
+def explain_rings(mesh: Mesh, center: int, radius: float, params: RingParams = RingParams(),
+                  graph: Optional[sp.csr_matrix] = None) -> list[str]:
+    """One line per ring of ``center`` saying how its level set looked and why it got its status.
+
+    Meant for messages (CLI, GUI tool tips, test reports); :func:`compute_rings` applies the
+    same rules.
+    """
+    index = patch_index(mesh, graph)
+    radii = float(radius) * np.arange(1, params.n_rings + 1) / params.n_rings
+    try:
+        patch = local_patch(mesh, int(center), float(radii[-1]), index)
+    except (PatchError, RuntimeError, ValueError) as exc:
+        return [f"vertex {center}: no local patch ({exc})"]
+    if patch.trusted <= radii[-1]:
+        return [f"vertex {center}: the local patch stayed too small (distances trusted up to "
+                f"{patch.trusted:.4g} < r = {radii[-1]:.4g})"]
+    seg = _level_segments(patch, radii)
+    chains = _chain(seg)
+    lines = []
+    for level, d in enumerate(radii):
+        mine = [c for c in chains if seg.level[c.idx[0]] == level]
+        _, status = _choose_loop(mine, seg, patch, float(d))
+        closed = [c for c in mine if c.closed and c.idx.size >= 3]
+        n_outer = sum(_far_side_reaches_outside(closed, seg, patch, float(d))) if len(mine) > 1 and closed else len(closed)
+        lines.append(f"vertex {center} ring {level + 1} (d = {d:.4g}): {len(mine)} piece(s), "
+                     f"{len(closed)} closed, {n_outer} leading to the rest of the surface -> "
+                     f"{RingStatus(status).name}")
+    return lines
