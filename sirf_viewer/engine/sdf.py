@@ -94,15 +94,23 @@ def _tangent_frames(vertices: np.ndarray, faces: np.ndarray, axis: np.ndarray) -
     return u, np.cross(axis, u)
 
 
-def _cast(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray,
-          directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
+class _RayCaster:
+    """An embree scene of one mesh (float32), built once and queried in batches."""
 
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, vertices.astype(np.float32), faces.astype(np.int32))
-    hit = scene.run(origins.astype(np.float32), directions.astype(np.float32), output=1)
-    return np.asarray(hit["tfar"], dtype=np.float64), np.asarray(hit["primID"], dtype=np.int64)
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self._vertices = np.ascontiguousarray(vertices, dtype=np.float32)  # kept alive with the scene
+        self._faces = np.ascontiguousarray(faces, dtype=np.int32)
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self._scene, self._vertices, self._faces)
+
+    def first_hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tfar (m,) float64, primID (m,) int64, -1 for a miss) of the first hit along each ray."""
+        hit = self._scene.run(np.ascontiguousarray(origins, dtype=np.float32),
+                              np.ascontiguousarray(directions, dtype=np.float32), output=1)
+        return np.asarray(hit["tfar"], dtype=np.float64), np.asarray(hit["primID"], dtype=np.int64)
 
 
 def _robust_weighted_mean(lengths: np.ndarray, valid: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -147,7 +155,7 @@ def _fill_missing(values: np.ndarray, faces: np.ndarray, source: str) -> np.ndar
 
 
 def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, seed: int = 0,
-                   progress: Optional[ProgressCallback] = None, chunk_vertices: int = 20000) -> np.ndarray:
+                   progress: Optional[ProgressCallback] = None, chunk_vertices: int = 4000) -> np.ndarray:
     """Shape diameter function at every vertex, in mesh units.
 
     Parameters
@@ -196,6 +204,7 @@ def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, see
     hit_normals = face_normals(V, F)
     edge = np.linalg.norm(V[F[:, 1]] - V[F[:, 0]], axis=1)
     offset = 1e-4 * float(np.median(edge))
+    caster = _RayCaster(V, F)
     result = np.empty(mesh.n_vertices)
     for start in range(0, mesh.n_vertices, chunk_vertices):
         idx = np.arange(start, min(mesh.n_vertices, start + chunk_vertices))
@@ -204,7 +213,7 @@ def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, see
         dirs = (local[None, :, 0, None] * eu[:, None] + local[None, :, 1, None] * ev[:, None]
                 + local[None, :, 2, None] * inward[idx][:, None])  # (m, n_rays, 3)
         origins = V[idx][:, None, :] + offset * dirs
-        tfar, prim = _cast(V, F, origins.reshape(-1, 3), dirs.reshape(-1, 3))
+        tfar, prim = caster.first_hits(origins.reshape(-1, 3), dirs.reshape(-1, 3))
         hit = prim >= 0
         facing = np.zeros_like(hit)
         facing[hit] = np.einsum("ij,ij->i", hit_normals[prim[hit]], dirs.reshape(-1, 3)[hit]) > 0
