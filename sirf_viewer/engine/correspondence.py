@@ -1,0 +1,458 @@
+"""Point correspondence from per-point features: raw, spectral and refined (dense).
+
+* :func:`match_raw` -- nearest neighbour in feature space (paper: "raw correspondence").
+* :func:`match_spectral` -- Leordeanu & Hebert (2005) spectral matching on sparse
+  candidates: each source point keeps its ``k`` nearest target features; two
+  assignments agree when the geodesic distance between the two source points is
+  close to that between the two target points (and, optionally, when the local
+  turning sense agrees, which separates a shape from its mirror image). The leading
+  eigenvector of the sparse affinity is discretised greedily, one-to-one.
+* :func:`refine_dense` -- a dense vertex-to-vertex map seeded by sparse matches:
+  a functional map fitted to the matches in a small Laplace-Beltrami basis, grown by
+  ZoomOut (Melzi et al. 2019) with KD-tree nearest neighbours in the spectral embedding.
+
+The functions take plain arrays (any per-point features, any distance matrices), so
+SI-HKS and SI-RF go through the same code. All vertex ids are cleaned ids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+from scipy.spatial import cKDTree
+
+from .progress import ProgressCallback, report
+
+BRUTE_FORCE_MIN_DIM = 16  # above this many feature dimensions, BLAS brute force beats a KD-tree
+
+
+class CorrespondenceError(ValueError):
+    """Inputs to a matching function do not fit together."""
+
+
+# ----------------------------------------------------------------------------- raw
+
+
+def _check_features(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    source = np.asarray(source)
+    target = np.asarray(target)
+    if source.ndim != 2 or target.ndim != 2 or source.shape[1] != target.shape[1]:
+        raise CorrespondenceError(f"features must be (n, D) arrays of one D; got {source.shape} and {target.shape}")
+    if source.shape[0] == 0 or target.shape[0] == 0:
+        raise CorrespondenceError("no source or no target features")
+    if not (np.isfinite(source).all() and np.isfinite(target).all()):
+        raise CorrespondenceError("features contain NaN or infinite values")
+    dtype = np.float32 if source.dtype == np.float32 and target.dtype == np.float32 else np.float64
+    return source.astype(dtype, copy=False), target.astype(dtype, copy=False)
+
+
+def nearest_features(source: np.ndarray, target: np.ndarray, k: int = 1,
+                     chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest target features of each source feature (Euclidean).
+
+    Parameters
+    ----------
+    source : (n_source, D) float
+    target : (n_target, D) float
+    k : int
+        Neighbours per source point (clipped to ``n_target``).
+
+    Returns
+    -------
+    index : (n_source, k) int64
+        Rows of ``target``, nearest first.
+    distance : (n_source, k) float64
+    """
+    source, target = _check_features(source, target)
+    k = int(min(max(1, k), target.shape[0]))
+    if source.shape[1] < BRUTE_FORCE_MIN_DIM:
+        dist, index = cKDTree(target).query(source, k=k, workers=-1)
+        return index.reshape(-1, k).astype(np.int64), dist.reshape(-1, k).astype(np.float64)
+    target_sq = np.einsum("ij,ij->i", target, target)
+    index = np.empty((source.shape[0], k), dtype=np.int64)
+    dist = np.empty((source.shape[0], k))
+    for start in range(0, source.shape[0], chunk):
+        block = source[start:start + chunk]
+        d2 = target_sq[None, :] - 2.0 * (block @ target.T)
+        if k == 1:
+            part = np.argmin(d2, axis=1)[:, None]
+        else:
+            part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < target.shape[0] else \
+                np.tile(np.arange(target.shape[0]), (block.shape[0], 1))
+        vals = np.take_along_axis(d2, part, axis=1)
+        order = np.argsort(vals, axis=1)
+        index[start:start + chunk] = np.take_along_axis(part, order, axis=1)
+        block_sq = np.einsum("ij,ij->i", block, block)[:, None]
+        dist[start:start + chunk] = np.sqrt(np.maximum(np.take_along_axis(vals, order, axis=1) + block_sq, 0.0))
+    return index, dist
+
+
+def match_raw(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(n_source,) int64: row of ``target`` nearest to each row of ``source`` in feature space."""
+    return nearest_features(source, target, k=1)[0][:, 0]
+
+
+# ------------------------------------------------------------------------ spectral
+
+
+@dataclass(frozen=True)
+class SpectralParams:
+    """Parameters of :func:`match_spectral`.
+
+    Attributes
+    ----------
+    n_candidates : int
+        Target candidates per source point (its nearest features).
+    n_neighbors : int
+        Each source point is paired with its ``n_neighbors`` geodesically nearest
+        source points ...
+    n_random : int
+        ... and with this many random others (for global consistency).
+    sigma : float
+        Tolerance on the difference of geodesic distances, as a fraction of the
+        source diameter (largest entry of the source distance matrix).
+    orientation_weight : float
+        Weight of the turning-sense term (0 disables it).
+    orientation_radius : float
+        Pairs closer than this fraction of the diameter carry the orientation term.
+    """
+
+    n_candidates: int = 6
+    n_neighbors: int = 24
+    n_random: int = 16
+    sigma: float = 0.03
+    orientation_weight: float = 1.0
+    orientation_radius: float = 0.12
+
+
+@dataclass(frozen=True)
+class SpectralResult:
+    """Outcome of :func:`match_spectral`.
+
+    Attributes
+    ----------
+    target : (n_source,) int64
+        Matched target row of each source point.
+    confidence : (n_source,) float64
+        Entry of the leading eigenvector for the chosen assignment, scaled to max 1
+        (0 for points filled in by their nearest feature after the greedy pass).
+    """
+
+    target: np.ndarray
+    confidence: np.ndarray
+
+
+def _source_pairs(source_dist: np.ndarray, n_neighbors: int, n_random: int, seed: int) -> np.ndarray:
+    """(n_pairs, 2) int64 unordered source point pairs (i < i') to score."""
+    n = source_dist.shape[0]
+    m = min(n_neighbors, n - 1)
+    rows = [np.zeros((0, 2), dtype=np.int64)]
+    if m > 0:
+        near = np.argpartition(source_dist, m, axis=1)[:, :m + 1]
+        rows.append(np.column_stack([np.repeat(np.arange(n), m + 1), near.reshape(-1)]))
+    if n_random > 0 and n > 1:
+        rng = np.random.default_rng(seed)
+        rows.append(np.column_stack([np.repeat(np.arange(n), n_random), rng.integers(0, n, n * n_random)]))
+    pairs = np.concatenate(rows)
+    pairs = np.sort(pairs, axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    return np.unique(pairs, axis=0)
+
+
+def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
+                   source_dist: np.ndarray, target_dist: np.ndarray,
+                   params: SpectralParams = SpectralParams(),
+                   source_turn: Optional[np.ndarray] = None, target_turn: Optional[np.ndarray] = None,
+                   seed: int = 0, progress: Optional[ProgressCallback] = None) -> SpectralResult:
+    """Spectral matching (Leordeanu & Hebert 2005) with sparse candidates.
+
+    Parameters
+    ----------
+    source_features : (n_source, D) float
+    target_features : (n_target, D) float
+    source_dist : (n_source, n_source) float
+        Geodesic distances among the source points, mesh units.
+    target_dist : (n_target, n_target) float
+        Geodesic distances among the target points, mesh units (same scale as the
+        source up to the ratio of diameters; both are normalised by their maximum).
+    params : SpectralParams
+    source_turn, target_turn : (n, n) float in [-1, 1], optional
+        Turning sense of point b seen from point a (see :func:`turning_sense`); with
+        both given, assignments whose local turning senses disagree lose affinity,
+        which keeps the left/right orientation.
+    seed : int
+        For the random long-range pairs.
+
+    Returns
+    -------
+    SpectralResult
+    """
+    source_features, target_features = _check_features(source_features, target_features)
+    n_s, n_t = source_features.shape[0], target_features.shape[0]
+    source_dist = np.asarray(source_dist, dtype=np.float64)
+    target_dist = np.asarray(target_dist, dtype=np.float64)
+    if source_dist.shape != (n_s, n_s) or target_dist.shape != (n_t, n_t):
+        raise CorrespondenceError(f"distance matrices must be ({n_s}, {n_s}) and ({n_t}, {n_t}); "
+                                  f"got {source_dist.shape} and {target_dist.shape}")
+    report(progress, "matching", 0.0)
+    k = int(min(params.n_candidates, n_t))
+    cand, feat_dist = nearest_features(source_features, target_features, k=k)
+    ds = source_dist / max(source_dist.max(), 1e-300)
+    dt = target_dist / max(target_dist.max(), 1e-300)
+    pairs = _source_pairs(ds, params.n_neighbors, params.n_random, seed)
+    report(progress, "matching", 0.2)
+    # every candidate combination of every pair: (n_pairs, k, k)
+    i, ip = pairs[:, 0], pairs[:, 1]
+    j = cand[i][:, :, None]
+    jp = cand[ip][:, None, :]
+    diff = ds[i, ip][:, None, None] - dt[j, jp]
+    weight = np.exp(-0.5 * (diff / params.sigma) ** 2)
+    weight[j == jp] = 0.0
+    use_turn = source_turn is not None and target_turn is not None and params.orientation_weight > 0
+    if use_turn:
+        near = ds[i, ip] < params.orientation_radius
+        agree = np.asarray(source_turn)[i, ip][:, None, None] * np.asarray(target_turn)[j, jp]
+        agree += np.asarray(source_turn)[ip, i][:, None, None] * np.asarray(target_turn)[jp, j]
+        factor = np.exp(params.orientation_weight * np.clip(agree, -2.0, 2.0) - 2.0 * params.orientation_weight)
+        weight = np.where(near[:, None, None], weight * factor, weight)
+    a = (i[:, None, None] * k + np.arange(k)[None, :, None]) * np.ones((1, 1, k), dtype=np.int64)
+    b = (ip[:, None, None] * k + np.arange(k)[None, None, :]) * np.ones((1, k, 1), dtype=np.int64)
+    keep = weight.reshape(-1) > 1e-4
+    rows, cols, vals = a.reshape(-1)[keep], b.reshape(-1)[keep], weight.reshape(-1)[keep]
+    size = n_s * k
+    scale = np.median(feat_dist[:, 0]) + 1e-12
+    unary = np.exp(-0.5 * (feat_dist / (2.0 * scale)) ** 2).reshape(-1)
+    affinity = sp.coo_matrix((np.r_[vals, vals, unary], (np.r_[rows, cols, np.arange(size)],
+                                                         np.r_[cols, rows, np.arange(size)])),
+                             shape=(size, size)).tocsr()
+    report(progress, "matching", 0.5)
+    x = _leading_eigenvector(affinity, seed)
+    report(progress, "matching", 0.8)
+    target, confidence = _greedy_discretise(x.reshape(n_s, k), cand)
+    report(progress, "matching", 1.0)
+    return SpectralResult(target, confidence)
+
+
+def _leading_eigenvector(affinity: sp.csr_matrix, seed: int) -> np.ndarray:
+    size = affinity.shape[0]
+    if size <= 2:
+        return np.ones(size)
+    v0 = np.random.default_rng(seed).random(size) + 0.5
+    _, vec = sla.eigsh(affinity, k=1, which="LA", v0=v0, tol=1e-6, maxiter=5000)
+    vec = vec[:, 0]
+    return np.abs(vec)  # the Perron vector of a non-negative matrix has one sign
+
+
+def _greedy_discretise(scores: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one greedy choice by decreasing score; leftovers take their best candidate."""
+    n_s, k = scores.shape
+    order = np.argsort(-scores.reshape(-1), kind="stable")
+    target = np.full(n_s, -1, dtype=np.int64)
+    confidence = np.zeros(n_s)
+    used: set[int] = set()
+    top = max(float(scores.max()), 1e-300)
+    for flat in order:
+        s, c = divmod(int(flat), k)
+        if target[s] >= 0:
+            continue
+        t = int(cand[s, c])
+        if t in used:
+            continue
+        target[s] = t
+        confidence[s] = scores[s, c] / top
+        used.add(t)
+    missing = target < 0
+    if missing.any():
+        target[missing] = cand[missing, np.argmax(scores[missing], axis=1)]
+    return target, confidence
+
+
+# --------------------------------------------------------------- orientation term
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n_vertices, 3) float64 unit area-weighted normals, oriented outwards (positive volume)."""
+    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    normals = np.zeros_like(V)
+    for corner in range(3):
+        np.add.at(normals, F[:, corner], cross)
+    volume = np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0
+    if volume < 0:
+        normals = -normals
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+
+
+def vertex_gradients(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray) -> np.ndarray:
+    """(n_vertices, 3) float64 area-weighted mean of the per-face gradients of ``scalar`` (n_vertices,)."""
+    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    f = np.asarray(scalar, dtype=np.float64)
+    e0, e1, e2 = V[F[:, 2]] - V[F[:, 1]], V[F[:, 0]] - V[F[:, 2]], V[F[:, 1]] - V[F[:, 0]]
+    n = np.cross(e2, -e1)
+    double_area = np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    unit = n / double_area
+    grad = (f[F[:, 0], None] * np.cross(unit, e0) + f[F[:, 1], None] * np.cross(unit, e1)
+            + f[F[:, 2], None] * np.cross(unit, e2)) / double_area
+    out = np.zeros_like(V)
+    for corner in range(3):
+        np.add.at(out, F[:, corner], grad * double_area)
+    return out
+
+
+def turning_sense(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray,
+                  points: np.ndarray) -> np.ndarray:
+    """Which side of the local 'uphill' direction each point lies on, seen from each point.
+
+    ``turn[a, b] = n_a . (g_a x (x_b - x_a)) / (|g_a| |x_b - x_a|)`` where ``n_a`` is the
+    outward normal and ``g_a`` the tangential gradient of an intrinsic scalar (e.g. the AGD)
+    at point ``a``. For nearby points an orientation-preserving isometry keeps it, a
+    mirror flips its sign.
+
+    Parameters
+    ----------
+    vertices : (n_vertices, 3) float64
+    faces : (n_faces, 3) int64
+    scalar : (n_vertices,) float64
+        An isometry-invariant function (the same one on both shapes).
+    points : (n_points,) int64
+
+    Returns
+    -------
+    (n_points, n_points) float64 in [-1, 1]
+    """
+    points = np.asarray(points, dtype=np.int64)
+    V = np.asarray(vertices, dtype=np.float64)
+    normals = vertex_normals(V, faces)[points]
+    grad = vertex_gradients(V, faces, scalar)[points]
+    grad -= np.einsum("ij,ij->i", grad, normals)[:, None] * normals
+    grad /= np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-300)
+    side = np.cross(normals, grad)  # n x g: 90 degrees to the left of uphill
+    X = V[points]
+    delta = X[None, :, :] - X[:, None, :]
+    length = np.maximum(np.linalg.norm(delta, axis=2), 1e-300)
+    return np.einsum("ajk,ak->aj", delta, side) / length
+
+
+# ----------------------------------------------------------------------- refined
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    """Parameters of :func:`refine_dense` (ZoomOut from a sparse-seeded functional map).
+
+    Attributes
+    ----------
+    k_init : int
+        Basis size of the functional map fitted to the seeds.
+    k_final : int
+        Basis size at the end of ZoomOut.
+    step : int
+        Basis growth per ZoomOut iteration.
+    ridge : float
+        Tikhonov weight of the seed fit (relative).
+    max_samples : int
+        ZoomOut iterations map at most this many (random) source vertices; only the final
+        map is computed for every vertex, so the cost grows linearly in the target size.
+    seed : int
+        For that random subset.
+    """
+
+    k_init: int = 20
+    k_final: int = 80
+    step: int = 4
+    ridge: float = 1e-3
+    max_samples: int = 3000
+    seed: int = 0
+
+
+def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source: np.ndarray,
+                 seed_target: np.ndarray, params: RefineParams = RefineParams(),
+                 source_mass: Optional[np.ndarray] = None,
+                 progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """Dense map from sparse matches by functional-map fitting and ZoomOut.
+
+    Parameters
+    ----------
+    source_basis : (n_source_vertices, K) float64
+        Laplace-Beltrami eigenvectors of the source (ascending eigenvalues).
+    target_basis : (n_target_vertices, K) float64
+        Same for the target (``K >= params.k_final``).
+    seed_source, seed_target : (n_seeds,) int64
+        Matched vertex pairs (cleaned ids) that fix the initial functional map.
+    params : RefineParams
+    source_mass : (n_source_vertices,) float64, optional
+        Lumped vertex areas; with it the map update is the M-weighted projection,
+        otherwise an unweighted least-squares fit.
+
+    Returns
+    -------
+    (n_source_vertices,) int64
+        Target vertex of every source vertex.
+    """
+    seed_source = np.asarray(seed_source, dtype=np.int64)
+    seed_target = np.asarray(seed_target, dtype=np.int64)
+    k_max = min(params.k_final, source_basis.shape[1], target_basis.shape[1])
+    k0 = min(params.k_init, k_max)
+    if seed_source.size < 3 or seed_source.shape != seed_target.shape:
+        raise CorrespondenceError("refinement needs at least 3 seed matches of matching length")
+    report(progress, "refining", 0.0)
+    A = source_basis[seed_source, :k0]
+    B = target_basis[seed_target, :k0]
+    gram = A.T @ A
+    gram += params.ridge * np.trace(gram) / k0 * np.eye(k0)
+    C = np.linalg.solve(gram, A.T @ B)  # (k0, k0): source coefficients -> target embedding
+    sizes = list(range(k0, k_max + 1, max(1, params.step)))
+    if sizes[-1] != k_max:
+        sizes.append(k_max)
+    n_source = source_basis.shape[0]
+    sample = np.arange(n_source)
+    if n_source > params.max_samples:
+        sample = np.sort(np.random.default_rng(params.seed).choice(n_source, params.max_samples, replace=False))
+    sub_basis = source_basis[sample]
+    sub_mass = None if source_mass is None else np.asarray(source_mass)[sample]
+    for it, k in enumerate(sizes):
+        mapping = _nearest_embedding(sub_basis[:, :C.shape[0]] @ C, target_basis[:, :C.shape[1]])
+        report(progress, "refining", (it + 1) / (len(sizes) + 2))
+        k_next = sizes[min(it + 1, len(sizes) - 1)]
+        C = _fit_map(sub_basis[:, :k_next], target_basis[mapping, :k_next], sub_mass)
+    mapping = _nearest_embedding(source_basis[:, :C.shape[0]] @ C, target_basis[:, :C.shape[1]])
+    report(progress, "refining", 1.0)
+    return mapping
+
+
+def _fit_map(source: np.ndarray, mapped_target: np.ndarray, mass: Optional[np.ndarray]) -> np.ndarray:
+    """(k, k) C minimising || source C - mapped_target || (M-weighted when ``mass`` is given)."""
+    if mass is not None:
+        weighted = source * mass[:, None]
+        return np.linalg.solve(source.T @ weighted, weighted.T @ mapped_target)
+    return np.linalg.lstsq(source, mapped_target, rcond=None)[0]
+
+
+def _nearest_embedding(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(n_query,) int64 nearest row of ``reference`` for each row of ``query``.
+
+    float32 BLAS brute force (faster than a KD-tree in more than ~16 dimensions).
+    """
+    chunk = max(64, int(2e7 // max(1, reference.shape[0])))
+    return nearest_features(query.astype(np.float32), reference.astype(np.float32), k=1, chunk=chunk)[0][:, 0]
+
+
+def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fallback Laplace-Beltrami eigenpairs (robust_laplacian + shift-invert eigsh).
+
+    Returns
+    -------
+    evals : (k,) float64, evecs : (n_vertices, k) float64 (M-orthonormal), mass : (n_vertices,) float64
+    """
+    import robust_laplacian
+
+    L, M = robust_laplacian.mesh_laplacian(np.asarray(vertices, dtype=np.float64), np.asarray(faces))
+    k = int(min(k, vertices.shape[0] - 2))
+    evals, evecs = sla.eigsh(L, k=k, M=M, sigma=-0.01)
+    order = np.argsort(evals)
+    return evals[order], evecs[:, order], np.asarray(M.diagonal()).reshape(-1)

@@ -1,0 +1,352 @@
+"""Shape matching end to end: the one orchestration shared by the GUI, the CLI and benchmarks.
+
+``match_shapes(source, target, ...)`` takes two :class:`~.analysis.ShapeAnalysis`
+(cached per mesh), computes per-point features (SI-RF or SI-HKS), matches them
+(raw / spectral / refined, :mod:`.correspondence`) and returns a :class:`MatchResult`
+in cleaned vertex ids with the time spent in each stage.
+
+Progress stages: ``"descriptors"``, ``"coding"``, ``"matching"``, ``"refining"``;
+a client cancels by raising :class:`~.progress.Cancelled` from the callback.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+
+from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
+                             match_raw, match_spectral, refine_dense, turning_sense)
+from .progress import ProgressCallback, report, substage
+
+DESCRIPTORS = ("sirf", "sihks")
+METHODS = ("raw", "spectral", "refined")
+AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
+SIHKS_COLUMNS = slice(1, 7)
+REFINE_EIGENPAIRS = 60
+
+
+class MatchError(ValueError):
+    """Inputs of :func:`match_shapes` do not fit (names the parameter and the problem)."""
+
+
+@dataclass
+class MatchResult:
+    """Correspondence from a source shape to a target shape (cleaned vertex ids).
+
+    Attributes
+    ----------
+    source_vertices : (n,) int64
+        Matched source vertices (all vertices for ``method="refined"`` unless
+        ``source_vertices`` were given).
+    target_vertices : (n,) int64
+        Target vertex of each.
+    descriptor, method : str
+    timings : dict[str, float]
+        Wall-clock seconds per stage (``descriptors``, ``coding``, ``matching``, ``refining``).
+    sparse_source, sparse_target : (m,) int64
+        The sparse matches the result was built from (equal to the result for raw/spectral).
+    confidence : (m,) float64 or None
+        Spectral confidence of the sparse matches (None for raw).
+    """
+
+    source_vertices: np.ndarray
+    target_vertices: np.ndarray
+    descriptor: str
+    method: str
+    timings: dict[str, float] = field(default_factory=dict)
+    sparse_source: Optional[np.ndarray] = None
+    sparse_target: Optional[np.ndarray] = None
+    confidence: Optional[np.ndarray] = None
+
+
+def normalise_descriptor(name: str) -> str:
+    """``"SI-RF"``, ``"sirf"``, ``"si_rf"`` -> ``"sirf"``; ``"SI-HKS"`` -> ``"sihks"``."""
+    key = str(name).lower().replace("-", "").replace("_", "").replace(" ", "")
+    if key not in DESCRIPTORS:
+        raise MatchError(f"unknown descriptor {name!r} (use 'sirf' or 'sihks')")
+    return key
+
+
+def normalise_method(name: str) -> str:
+    key = str(name).lower().strip()
+    if key not in METHODS:
+        raise MatchError(f"unknown method {name!r} (use {', '.join(METHODS)})")
+    return key
+
+
+# ------------------------------------------------------------------ features
+
+
+def feature_points(analysis: Any, n_points: int, seed: int = 0,
+                   progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_points,) int64 farthest-point samples of one shape (the facade's, or a local fallback)."""
+    n = analysis.mesh.n_vertices
+    if n_points > n:
+        raise MatchError(f"{analysis.mesh.source}: {n_points} samples requested but the mesh has {n} vertices")
+    try:
+        return np.asarray(analysis.feature_points(int(n_points), seed=int(seed), progress=progress), dtype=np.int64)
+    except ModuleNotFoundError:
+        return _fps_fallback(analysis, int(n_points), int(seed))
+
+
+def _fps_fallback(analysis: Any, n_points: int, seed: int) -> np.ndarray:
+    from scipy.sparse.csgraph import dijkstra
+
+    graph = analysis.solver.edge_graph
+    start = int(np.random.default_rng(seed).integers(analysis.mesh.n_vertices))
+    points = [start]
+    dist = dijkstra(graph, indices=start)
+    for _ in range(n_points - 1):
+        nxt = int(np.argmax(dist))
+        points.append(nxt)
+        dist = np.minimum(dist, dijkstra(graph, indices=nxt))
+    return np.asarray(points, dtype=np.int64)
+
+
+def sihks_features(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_points, 6) float64 SI-HKS (columns 1-6 of the per-vertex descriptors) at ``points``."""
+    return np.asarray(analysis.vertex_descriptors(progress=progress))[np.asarray(points), SIHKS_COLUMNS]
+
+
+def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None,
+                     progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_points, D) float32 SI-RF at ``points``.
+
+    With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` (or |FFT| of
+    the codes along the shift axis when engine/sirf.py is absent). Without one: |FFT| of the
+    raw ring descriptors along the ring (a dictionary-free stand-in, said so in the report).
+    Rows of points whose rings failed are NaN.
+    """
+    rings_params = None
+    if dictionary is not None:
+        from .rings import RingParams
+
+        rings_params = RingParams(n_rings=int(dictionary.n_rings), n_samples=int(dictionary.n_samples))
+    report(progress, "descriptors", 0.0)
+    rd = analysis.ring_descriptors(np.asarray(points), params=rings_params,
+                                   progress=substage(progress, 0.0, 0.5) if progress else None)
+    if dictionary is None:
+        spectrum = np.abs(np.fft.rfft(rd, axis=2))      # (n, Nr, Ns/2+1, 8)
+        return spectrum.reshape(rd.shape[0], -1).astype(np.float32)
+    from .sisc import encode
+
+    bad = ~np.isfinite(rd).all(axis=(1, 2, 3))
+    rd_filled = np.where(bad[:, None, None, None], 0.0, rd)
+    codes = encode(dictionary, rd_filled, progress=_rename(progress, "coding"))
+    try:
+        from .sirf import sirf_features
+        feats = np.asarray(sirf_features(codes), dtype=np.float32)
+    except ModuleNotFoundError:
+        feats = np.abs(np.fft.rfft(codes, axis=-1)).reshape(codes.shape[0], -1).astype(np.float32)
+    feats[bad] = np.nan
+    return feats
+
+
+def _rename(progress: Optional[ProgressCallback], stage: str) -> Optional[ProgressCallback]:
+    if progress is None:
+        return None
+    return lambda _stage, fraction: progress(stage, fraction)
+
+
+def _fill_nan_rows(features: np.ndarray) -> np.ndarray:
+    """Replace non-finite rows by the column means (failed rings), so every point gets a match."""
+    features = np.array(features, dtype=np.float64 if features.dtype != np.float32 else np.float32)
+    bad = ~np.isfinite(features).all(axis=1)
+    if bad.all():
+        raise MatchError("no point has a usable descriptor (every ring failed)")
+    if bad.any():
+        features[bad] = np.nanmean(features[~bad], axis=0)
+    return features
+
+
+def _standardise(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scale every feature column by its pooled standard deviation (SI-HKS columns differ a lot)."""
+    pooled = np.concatenate([source, target])
+    scale = pooled.std(axis=0)
+    scale[scale <= 0] = 1.0
+    return source / scale, target / scale
+
+
+# ------------------------------------------------------------------- matching
+
+
+def point_distances(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback] = None,
+                    stage: str = "matching", method: str = "graph") -> np.ndarray:
+    """(n, n) float64 symmetric geodesic distances among ``points``, mesh units.
+
+    ``method="graph"``: Dijkstra on the edge graph (scipy, ~1 ms per point at 5k vertices;
+    it overestimates by a few percent, alike on both shapes, which spectral matching
+    tolerates since it compares normalised distances). ``"heat"``: one heat-method field per
+    point (more accurate, ~3-5x slower).
+    """
+    points = np.asarray(points, dtype=np.int64)
+    out = np.empty((points.size, points.size))
+    block = 64
+    for start in range(0, points.size, block):
+        report(progress, stage, start / points.size)
+        chunk = points[start:start + block]
+        if method == "graph":
+            from scipy.sparse.csgraph import dijkstra
+
+            out[start:start + block] = dijkstra(analysis.solver.edge_graph, indices=chunk)[:, points]
+        else:
+            out[start:start + block] = [analysis.solver.distance(int(p), "heat")[points] for p in chunk]
+    report(progress, stage, 1.0)
+    return 0.5 * (out + out.T)
+
+
+def _orientation_scalar(analysis: Any) -> Optional[np.ndarray]:
+    try:
+        return np.asarray(analysis.vertex_descriptors())[:, AGD_COLUMN]
+    except Exception:  # noqa: BLE001 - the orientation term is optional
+        return None
+
+
+def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(evecs (n, k), lumped mass (n,)) of one shape."""
+    mesh = analysis.mesh
+    try:
+        from .hks import laplacian
+
+        _, evecs = analysis.eigenpairs(k)
+        _, M = laplacian(mesh)
+        return evecs, np.asarray(M.diagonal()).reshape(-1)
+    except ModuleNotFoundError:
+        _, evecs, mass = laplacian_eigenpairs(mesh.vertices, mesh.faces, k)
+        return evecs, mass
+
+
+def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray,
+                            source_dist: np.ndarray, radius: float = 0.1) -> np.ndarray:
+    """(n,) float64: how well each match keeps the turning sense of its matched neighbours.
+
+    Positive for matches in an orientation-preserving neighbourhood, negative where the
+    neighbourhood is matched to its mirror image.
+    """
+    near = (source_dist < radius * source_dist.max()) & (source_dist > 0)
+    agree = near * source_turn * target_turn[np.ix_(matched, matched)]
+    return agree.sum(axis=1) / np.maximum(near.sum(axis=1), 1)
+
+
+def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: str = "sirf",
+                 method: str = "raw", n_samples: int = 1000, source_vertices: Optional[np.ndarray] = None,
+                 seed: int = 0, progress: Optional[ProgressCallback] = None,
+                 n_target_samples: Optional[int] = None,
+                 spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
+                 refine_params: RefineParams = RefineParams(k_final=40)) -> MatchResult:
+    """Match ``source`` to ``target``.
+
+    Parameters
+    ----------
+    source, target : ShapeAnalysis
+        Cached per-mesh analyses (``.mesh``, ``.solver``, ``.vertex_descriptors()``, ...).
+    dictionary : sisc.Dictionary, optional
+        For ``descriptor="sirf"``; without it SI-RF falls back to |FFT| of raw ring descriptors.
+    descriptor : "sirf" or "sihks" (also "SI-RF", "SI-HKS")
+    method : "raw", "spectral" or "refined"
+    n_samples : int
+        FPS points on the source (unless ``source_vertices``) and target candidates.
+    source_vertices : (n,) int64, optional
+        Cleaned source vertex ids to match exactly (refined: the dense map is reported there).
+    seed : int
+    progress : ProgressCallback, optional
+    n_target_samples : int, optional
+        Target candidates (default ``n_samples``).
+
+    Returns
+    -------
+    MatchResult
+    """
+    descriptor, method = normalise_descriptor(descriptor), normalise_method(method)
+    n_samples = int(n_samples)
+    if n_samples < 3:
+        raise MatchError(f"n_samples must be at least 3, got {n_samples}")
+    n_target = int(n_target_samples or n_samples)
+    if target.mesh.n_vertices < n_target:
+        raise MatchError(f"{target.mesh.source}: the target has {target.mesh.n_vertices} vertices, "
+                         f"fewer than the {n_target} samples requested")
+    explicit = source_vertices is not None
+    if explicit:
+        source_vertices = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
+        if source_vertices.size == 0:
+            raise MatchError("source_vertices is empty")
+        bad = source_vertices[(source_vertices < 0) | (source_vertices >= source.mesh.n_vertices)]
+        if bad.size:
+            raise MatchError(f"source vertex {int(bad[0])} is out of range 0..{source.mesh.n_vertices - 1}")
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    report(progress, "descriptors", 0.0)
+    if method == "refined" or not explicit:
+        sparse_src = feature_points(source, min(n_samples, source.mesh.n_vertices), seed)
+    else:
+        sparse_src = source_vertices
+    tgt_points = feature_points(target, n_target, seed)
+    f_src, f_tgt = _features(source, target, sparse_src, tgt_points, descriptor, dictionary, progress)
+    timings["descriptors"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    report(progress, "matching", 0.0)
+    confidence = None
+    if method == "raw":
+        matched = match_raw(f_src, f_tgt)
+    else:
+        d_src = point_distances(source, sparse_src, substage(progress, 0.0, 0.3))
+        d_tgt = point_distances(target, tgt_points, substage(progress, 0.3, 0.6))
+        turn_src = turn_tgt = None
+        agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
+        if agd_s is not None and agd_t is not None:
+            turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
+            turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
+        result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
+                                progress=substage(progress, 0.6, 1.0))
+        matched, confidence = result.target, result.confidence
+    timings["matching"] = time.perf_counter() - clock
+    report(progress, "matching", 1.0)
+    sparse_tgt = tgt_points[matched]
+    out_src, out_tgt = sparse_src, sparse_tgt
+    if method == "refined":
+        clock = time.perf_counter()
+        seeds = _refine_seeds(turn_src, turn_tgt, matched, d_src, confidence)
+        report(progress, "refining", 0.0)
+        basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
+        basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
+        dense = refine_dense(basis_s, basis_t, sparse_src[seeds], sparse_tgt[seeds], refine_params,
+                             source_mass=mass_s, progress=progress)
+        out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
+        out_tgt = dense[out_src]
+        timings["refining"] = time.perf_counter() - clock
+    return MatchResult(np.asarray(out_src, dtype=np.int64), np.asarray(out_tgt, dtype=np.int64),
+                       descriptor, method, timings, sparse_src, sparse_tgt, confidence)
+
+
+def _refine_seeds(turn_src: Optional[np.ndarray], turn_tgt: Optional[np.ndarray], matched: np.ndarray,
+                  d_src: np.ndarray, confidence: Optional[np.ndarray], min_seeds: int = 30) -> np.ndarray:
+    """Indices of the sparse matches used as seeds: orientation-consistent and confident."""
+    n = matched.size
+    score = np.zeros(n) if confidence is None else np.asarray(confidence, dtype=np.float64)
+    if turn_src is not None and turn_tgt is not None:
+        consistency = orientation_consistency(turn_src, turn_tgt, matched, d_src)
+        chosen = np.flatnonzero(consistency > 0.1)
+        if chosen.size >= min_seeds:
+            return chosen
+        score = consistency
+    keep = min(n, max(min_seeds, n // 2))
+    return np.argsort(-score, kind="stable")[:keep]
+
+
+def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
+              dictionary: Any, progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
+    if descriptor == "sihks":
+        f_src = sihks_features(source, src_points, substage(progress, 0.0, 0.5))
+        f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
+        f_src, f_tgt = _standardise(f_src, f_tgt)
+    else:
+        f_src = sirf_features_at(source, src_points, dictionary, substage(progress, 0.0, 0.5))
+        f_tgt = sirf_features_at(target, tgt_points, dictionary, substage(progress, 0.5, 1.0))
+    report(progress, "descriptors", 1.0)
+    try:
+        return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)
+    except CorrespondenceError as exc:
+        raise MatchError(str(exc)) from exc
