@@ -364,21 +364,34 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
     report(progress, "figure surface", 0.4)
     area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()
     length = np.sqrt(2.0 * area / (np.sqrt(3.0) * target_vertices))
-    for attempt in range(3):
+    if F.shape[0] > 4 * 2 * target_vertices:  # coarsen first: remeshing a fine mesh is slow
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(V, F))
-        if F.shape[0] > 4 * 2 * target_vertices:  # coarsen first: remeshing a fine mesh is slow
-            ms.meshing_decimation_quadric_edge_collapse(targetfacenum=4 * 2 * target_vertices)
-        ms.meshing_isotropic_explicit_remeshing(iterations=12, targetlen=absolute(length),
-                                                featuredeg=180.0)
-        n = ms.current_mesh().vertex_number()
-        if abs(n - target_vertices) <= 0.08 * target_vertices:
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=4 * 2 * target_vertices,
+                                                    preservetopology=True, preservenormal=True)
+        V, F = ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix()
+    best: tuple[np.ndarray, np.ndarray] | None = None
+    problem = ""
+    for attempt in range(4):
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(V, F))
+        ms.meshing_isotropic_explicit_remeshing(iterations=12, targetlen=absolute(length), featuredeg=180.0)
+        mesh = ms.current_mesh()
+        RV, RF = mesh.vertex_matrix().astype(np.float64), mesh.face_matrix().astype(np.int64)
+        report(progress, "figure surface", 0.5 + 0.12 * attempt)
+        try:
+            check_closed_manifold(RV, RF, "remeshed figure")
+        except DemoError as exc:  # rare: retry with a slightly different edge length
+            problem = str(exc)
+            length *= 1.03
+            continue
+        best = (RV, RF)
+        if abs(RV.shape[0] - target_vertices) <= 0.08 * target_vertices:
             break
-        length *= np.sqrt(n / target_vertices)
-        report(progress, "figure surface", 0.5 + 0.15 * attempt)
-    mesh = ms.current_mesh()
-    RV, RF = mesh.vertex_matrix().astype(np.float64), mesh.face_matrix().astype(np.int64)
-    RV = _project_to_surface(RV, fig)
+        length *= np.sqrt(RV.shape[0] / target_vertices)
+    if best is None:
+        raise DemoError(f"could not remesh the figure into a closed manifold ({problem})")
+    RV, RF = _project_to_surface(best[0], fig), best[1]
     check_closed_manifold(RV, RF, "generated figure")
     report(progress, "figure surface", 1.0)
     return RV, RF
