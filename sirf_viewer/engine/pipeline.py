@@ -111,22 +111,23 @@ def sihks_features(analysis: Any, points: np.ndarray, progress: Optional[Progres
     return np.asarray(analysis.vertex_descriptors(progress=progress))[np.asarray(points), SIHKS_COLUMNS]
 
 
-def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None,
+def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, ring_params: Any = None,
                      progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_points, D) float32 SI-RF at ``points``.
 
     With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` (or |FFT| of
     the codes along the shift axis when engine/sirf.py is absent). Without one: |FFT| of the
     raw ring descriptors along the ring (a dictionary-free stand-in, said so in the report).
-    Rows of points whose rings failed are NaN.
+    Rows of points whose rings failed are NaN. ``ring_params`` (default ``RingParams()``, the
+    paper's Nr=4, Ns=80, r=0.08) must fit the dictionary (a ``DictionaryError`` otherwise).
     """
-    rings_params = None
-    if dictionary is not None:
-        from .rings import RingParams
+    from .rings import RingParams
 
-        rings_params = RingParams(n_rings=int(dictionary.n_rings), n_samples=int(dictionary.n_samples))
+    ring_params = ring_params or RingParams()
+    if dictionary is not None:
+        check_dictionary(dictionary, ring_params)
     report(progress, "descriptors", 0.0)
-    rd = analysis.ring_descriptors(np.asarray(points), params=rings_params,
+    rd = analysis.ring_descriptors(np.asarray(points), params=ring_params,
                                    progress=substage(progress, 0.0, 0.5) if progress else None)
     if dictionary is None:
         spectrum = np.abs(np.fft.rfft(rd, axis=2))      # (n, Nr, Ns/2+1, 8)
@@ -143,6 +144,13 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None,
         feats = np.abs(np.fft.rfft(codes, axis=-1)).reshape(codes.shape[0], -1).astype(np.float32)
     feats[bad] = np.nan
     return feats
+
+
+def check_dictionary(dictionary: Any, ring_params: Any) -> None:
+    """Raise ``DictionaryError`` unless the dictionary codes descriptors of ``ring_params`` (8 channels)."""
+    from .dictionary_io import check_compatible
+
+    check_compatible(dictionary, ring_params.n_rings, ring_params.n_samples, 8)
 
 
 def _rename(progress: Optional[ProgressCallback], stage: str) -> Optional[ProgressCallback]:
@@ -236,7 +244,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                  seed: int = 0, progress: Optional[ProgressCallback] = None,
                  n_target_samples: Optional[int] = None,
                  spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
-                 refine_params: RefineParams = RefineParams(k_final=40)) -> MatchResult:
+                 refine_params: RefineParams = RefineParams(k_final=40),
+                 ring_params: Any = None) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
@@ -255,6 +264,9 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     progress : ProgressCallback, optional
     n_target_samples : int, optional
         Target candidates (default ``n_samples``).
+    spectral_params, refine_params : see :mod:`.correspondence`
+    ring_params : rings.RingParams, optional
+        Rings for SI-RF (default: the paper's); a dictionary must fit them.
 
     Returns
     -------
@@ -269,6 +281,10 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         raise MatchError(f"{target.mesh.source}: the target has {target.mesh.n_vertices} vertices, "
                          f"fewer than the {n_target} samples requested")
     explicit = source_vertices is not None
+    if descriptor == "sirf" and dictionary is not None:
+        from .rings import RingParams
+
+        check_dictionary(dictionary, ring_params or RingParams())
     if explicit:
         source_vertices = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
         if source_vertices.size == 0:
@@ -284,7 +300,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     else:
         sparse_src = source_vertices
     tgt_points = feature_points(target, n_target, seed)
-    f_src, f_tgt = _features(source, target, sparse_src, tgt_points, descriptor, dictionary, progress)
+    f_src, f_tgt = _features(source, target, sparse_src, tgt_points, descriptor, dictionary, ring_params,
+                             progress)
     timings["descriptors"] = time.perf_counter() - clock
     clock = time.perf_counter()
     report(progress, "matching", 0.0)
@@ -337,14 +354,15 @@ def _refine_seeds(turn_src: Optional[np.ndarray], turn_tgt: Optional[np.ndarray]
 
 
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
-              dictionary: Any, progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
+              dictionary: Any, ring_params: Any,
+              progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
     if descriptor == "sihks":
         f_src = sihks_features(source, src_points, substage(progress, 0.0, 0.5))
         f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
         f_src, f_tgt = _standardise(f_src, f_tgt)
     else:
-        f_src = sirf_features_at(source, src_points, dictionary, substage(progress, 0.0, 0.5))
-        f_tgt = sirf_features_at(target, tgt_points, dictionary, substage(progress, 0.5, 1.0))
+        f_src = sirf_features_at(source, src_points, dictionary, ring_params, substage(progress, 0.0, 0.5))
+        f_tgt = sirf_features_at(target, tgt_points, dictionary, ring_params, substage(progress, 0.5, 1.0))
     report(progress, "descriptors", 1.0)
     try:
         return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)

@@ -1,0 +1,115 @@
+"""``sirf match``: point correspondence between two meshes.
+
+Writes MAP.txt: one line ``src_vertex tgt_vertex`` per matched source point, 0-based
+vertex ids of the files as given (before cleaning).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from . import CliError
+from ._io import atomic_path
+
+DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "match", help="correspondence between two meshes (SI-RF or SI-HKS; raw, spectral or refined)",
+        description="Match feature points of SRC to vertices of TGT. Writes one 'src_vertex tgt_vertex' "
+                    "line per matched source point, 0-based vertex ids of the files as given. With "
+                    "--method refined every source vertex gets a line (unless --source-vertices).")
+    parser.add_argument("source", metavar="SRC", help="source mesh (OFF, OBJ, PLY, STL)")
+    parser.add_argument("target", metavar="TGT", help="target mesh")
+    parser.add_argument("-o", "--output", required=True, metavar="MAP.txt", help="output map file")
+    parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
+                        help="SISC dictionary for SI-RF (default: assets/default_dictionary.npz)")
+    parser.add_argument("--descriptor", choices=("sirf", "sihks"), default="sirf",
+                        help="per-point feature (default sirf)")
+    parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
+                        help="raw nearest neighbour, spectral matching, or a refined dense map (default raw)")
+    parser.add_argument("--samples", type=int, default=1000,
+                        help="FPS feature points on each shape (default 1000)")
+    parser.add_argument("--source-vertices", default=None, metavar="FILE",
+                        help="match exactly these source vertices (one 0-based file id per line)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    return parser
+
+
+def read_vertex_ids(path: str, n_original: int) -> np.ndarray:
+    """(n,) int64 0-based file vertex ids, one per line ('#' comments allowed); CliError when bad."""
+    if not os.path.isfile(path):
+        raise CliError(f"{path}: no such file")
+    ids: list[int] = []
+    with open(path, "r", encoding="utf-8", errors="replace") as handle:
+        for number, line in enumerate(handle, start=1):
+            text = line.split("#", 1)[0].strip()
+            if not text:
+                continue
+            try:
+                value = int(text.split()[0])
+            except ValueError:
+                raise CliError(f"{path}: line {number} is not a vertex id ({text[:30]!r})") from None
+            if not 0 <= value < n_original:
+                raise CliError(f"{path}: line {number}: vertex id {value} is out of range 0..{n_original - 1}")
+            ids.append(value)
+    if not ids:
+        raise CliError(f"{path}: the file holds no vertex ids")
+    return np.asarray(ids, dtype=np.int64)
+
+
+def resolve_dictionary(path: Optional[str], descriptor: str):
+    """The dictionary to use (loaded), or None for SI-HKS; CliError when none can be found."""
+    if descriptor != "sirf":
+        return None
+    from sirf_viewer.engine.dictionary_io import load_dictionary
+
+    if path is None:
+        if not DEFAULT_DICTIONARY.is_file():
+            raise CliError(f"no --dictionary given and the default {DEFAULT_DICTIONARY} is missing")
+        path = str(DEFAULT_DICTIONARY)
+    return load_dictionary(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.mesh import MeshError
+    from sirf_viewer.engine.pipeline import match_shapes
+
+    if args.samples < 3:
+        raise CliError(f"--samples must be at least 3 (got {args.samples})")
+    dictionary = resolve_dictionary(args.dictionary, args.descriptor)
+    source = ShapeAnalysis.from_file(args.source, seed=args.seed)
+    target = ShapeAnalysis.from_file(args.target, seed=args.seed)
+    clean_ids = None
+    if args.source_vertices is not None:
+        file_ids = read_vertex_ids(args.source_vertices, source.mesh.n_original)
+        clean_ids = source.mesh.clean_ids(file_ids)
+    if target.mesh.n_vertices < args.samples:
+        raise CliError(f"{args.target}: the target has {target.mesh.n_vertices} vertices, "
+                       f"fewer than --samples {args.samples}")
+    if clean_ids is None and source.mesh.n_vertices < args.samples:
+        raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
+                       f"fewer than --samples {args.samples}")
+    try:
+        result = match_shapes(source, target, dictionary=dictionary, descriptor=args.descriptor,
+                              method=args.method, n_samples=args.samples, source_vertices=clean_ids,
+                              seed=args.seed)
+    except MeshError:
+        raise
+    except ValueError as exc:  # engine input errors (dictionary, samples, rings)
+        raise CliError(str(exc)) from exc
+    src_file = source.mesh.original_ids[result.source_vertices]
+    tgt_file = target.mesh.original_ids[result.target_vertices]
+    with atomic_path(args.output) as tmp:
+        np.savetxt(tmp, np.column_stack([src_file, tgt_file]), fmt="%d")
+    timing = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
+    print(f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
+          f"{timing}) -> {args.output}")
+    return 0
