@@ -127,3 +127,15 @@ def test_tosca_si_hks_is_scale_invariant(tosca_dir):
     scaled = mesh_from_arrays(mesh.vertices * 2.0, mesh.faces)
     evals2, evecs2 = hks.eigenpairs(scaled, k=100)
     assert relative_error(hks.si_hks(evals, evecs), hks.si_hks(evals2, evecs2)) < 1e-6
+
+
+def test_margin_trades_end_height_for_large_shift_robustness(shape):
+    _, (evals, evecs) = shape
+    t_plain, t_margin = hks.spectral_t0(evals, evecs), hks.spectral_t0(evals, evecs, margin=2.0)
+    errors = []
+    for t0 in (t_plain, t_margin):
+        original = hks.si_hks(evals, evecs, t0=t0)
+        errors.append(relative_error(original, hks.si_hks(evals / 4.0, evecs / 2.0, t0=t0)))
+    assert errors[1] < errors[0]
+    with pytest.raises(ValueError, match="margin"):
+        hks.spectral_t0(evals, evecs, margin=10.0)

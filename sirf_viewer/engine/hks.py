@@ -168,7 +168,7 @@ def log_derivative(evals: np.ndarray, weights: np.ndarray, times: np.ndarray,
 
 def spectral_t0(evals: np.ndarray, evecs: Optional[np.ndarray] = None, tau_start: float = TAU_START,
                 tau_stop: float = TAU_STOP, log_base: float = LOG_BASE, quantile: float = 99.0,
-                max_vertices: int = 2000) -> float:
+                max_vertices: int = 2000, margin: float = 0.0) -> float:
     """Base time t0 that puts the SI-HKS window on the support of d log HKS / d tau.
 
     The window is ``t in [t_min, t_min * base**(tau_stop - tau_start)]`` with
@@ -199,6 +199,21 @@ def spectral_t0(evals: np.ndarray, evecs: Optional[np.ndarray] = None, tau_start
         Percentile of ``|g|`` over vertices compared at the two ends.
     max_vertices : int
         At most this many vertices (every m-th one) are used.
+    margin : float
+        Octaves kept in reserve at each end: the heights are balanced at
+        ``s + margin`` and ``s + span - margin``. 0 (default) makes the derivative
+        smallest at the window ends; a margin trades that for robustness to
+        large spectral shifts with a *fixed* t0. Measured on TOSCA cat0 / david0
+        (error relative to the spread between vertices, t0 kept fixed while the
+        spectrum is scaled by f**-2, i.e. the shape by f):
+
+        ======  ==========  =============  ===========  ===========
+        margin  ends/peak   f = 1.1, 1/1.1  f = 2        f = 1/2
+        ======  ==========  =============  ===========  ===========
+        0       0.2-0.3%    0.05-0.07%     9-21%        1.0-1.1%
+        1       0.4-0.5%    0.11-0.15%     1.2-4.3%     1.8-1.9%
+        2       0.7-0.9%    0.19-0.25%     0.7%         2.9-3.3%
+        ======  ==========  =============  ===========  ===========
 
     Returns
     -------
@@ -223,17 +238,20 @@ def spectral_t0(evals: np.ndarray, evecs: Optional[np.ndarray] = None, tau_start
 
     grid = np.arange(-60.0, 40.0, 0.05)
     u_peak = grid[int(np.argmax(height(grid)))]
-    lo, hi = u_peak - span, u_peak  # windows [s, s + span] containing the peak
+    inner = span - 2.0 * margin
+    if inner <= 0:
+        raise SpectrumError(f"spectral_t0: margin={margin} leaves no window (span {span} octaves)")
+    lo, hi = u_peak - inner, u_peak  # inner windows [s + margin, s + span - margin] containing the peak
     if not height(np.array([u_peak]))[0] > 0:
         raise SpectrumError("spectral_t0: the heat kernel signature does not vary with time")
     for _ in range(80):  # start height rises with s, end height falls: bisection on their log ratio
         mid = 0.5 * (lo + hi)
-        start, end = height(np.array([mid, mid + span]))
+        start, end = height(np.array([mid, mid + inner]))
         if start < end:
             lo = mid
         else:
             hi = mid
-    s = 0.5 * (lo + hi)
+    s = 0.5 * (lo + hi) - margin
     return float(reference * log_base ** s / log_base ** tau_start)
 
 
