@@ -56,6 +56,7 @@ class MatchView:
     errors: Optional[np.ndarray]
     highlight: Optional[int] = None
     distance_b: Optional[np.ndarray] = None
+    memo: dict = field(default_factory=dict)     # B's candidate features, kept between clicks
 
 
 def _nearest_vertex(vertices: np.ndarray, point) -> int:
@@ -654,7 +655,12 @@ class MainWindow(QMainWindow):
             a, b, mv.result.source_vertices, mv.result.target_vertices, errors=mv.errors,
             threshold=self.panel.threshold.value(), n_lines=self.panel.n_lines.value(),
             title=label if title else None, highlight=mv.highlight, scalars_b=mv.distance_b,
-            scalars_b_title="feature distance" if mv.distance_b is not None else None)
+            scalars_b_title="feature distance" if mv.distance_b is not None else None,
+            aspect=self._corr_aspect())
+
+    def _corr_aspect(self) -> float:
+        w, h = (int(v) for v in self.corr_plotter.window_size)
+        return w / h if w > 10 and h > 10 else 1.6
 
     def redraw_correspondence(self, keep_camera: bool = True) -> None:
         if self.match_view is None or self.slots["A"].shape is None or self.slots["B"].shape is None:
@@ -676,11 +682,12 @@ class MainWindow(QMainWindow):
         if mv is None or point is None:
             return
         a, b = self.slots["A"].shape.mesh, self.slots["B"].shape.mesh
-        offset = scene.side_by_side_offset(a.vertices, b.vertices)
+        offset = scene.side_by_side_offset(a.vertices, b.vertices, aspect=self._corr_aspect())
         point = np.asarray(point, dtype=float)
-        if point[0] > a.vertices[:, 0].max() + 0.5 * (offset[0] + b.vertices[:, 0].min() - a.vertices[:, 0].max()):
+        on_a, on_b = _nearest_vertex(a.vertices, point), _nearest_vertex(b.vertices + offset, point)
+        if np.linalg.norm(a.vertices[on_a] - point) > np.linalg.norm(b.vertices[on_b] + offset - point):
             return  # a click on B
-        self.highlight_source_vertex(_nearest_vertex(a.vertices, point))
+        self.highlight_source_vertex(on_a)
 
     def highlight_source_vertex(self, vertex: int) -> None:
         """Highlight the match of the matched A point nearest to ``vertex`` and shade B by feature distance."""
@@ -690,8 +697,20 @@ class MainWindow(QMainWindow):
         d = np.linalg.norm(a.vertices[src] - a.vertices[vertex], axis=1)
         k = int(np.argmin(d))
         mv.highlight = k
-        mv.distance_b = feature_distance_on_target(mv.result, k, self.slots["B"].shape.mesh.vertices)
         self.redraw_correspondence(keep_camera=True)
+        a_shape, b_shape, vertex_a = self.slots["A"].shape, self.slots["B"].shape, int(src[k])
+        dictionary = self.dictionary
+
+        def done(distance) -> None:
+            if self.match_view is mv and mv.highlight == k:
+                mv.distance_b = distance
+                self.redraw_correspondence(keep_camera=True)
+
+        self._track(self.compute.submit(
+            lambda progress: bridge.feature_distance_field(a_shape, b_shape, mv.settings, vertex_a, dictionary,
+                                                           mv.memo, progress),
+            done=done, progress=self._on_progress, cancelled=self._on_cancelled,
+            error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000)))
 
     # ----------------------------------------------------- ground truth
 
@@ -825,27 +844,3 @@ class MainWindow(QMainWindow):
         for plotter in [s.plotter for s in self.slots.values()] + [self.corr_plotter]:
             plotter.close()
         super().closeEvent(event)
-
-
-def feature_distance_on_target(result, k: int, target_vertices: np.ndarray) -> Optional[np.ndarray]:
-    """(n_vertices_b,) float64 feature distance of B to matched point ``k`` of A, or None.
-
-    Uses per-vertex target features when the match result has them (``target_vertex_features``);
-    otherwise the features of B's sampled points (``target_features`` at ``target_samples``),
-    spread to every vertex from its nearest sample.
-    """
-    src_feat = getattr(result, "source_features", None)
-    if src_feat is None:
-        return None
-    query = np.asarray(src_feat)[k]
-    dense = getattr(result, "target_vertex_features", None)
-    if dense is not None:
-        return np.linalg.norm(np.asarray(dense) - query, axis=1)
-    feats, samples = getattr(result, "target_features", None), getattr(result, "target_samples", None)
-    if feats is None or samples is None:
-        return None
-    dist = np.linalg.norm(np.asarray(feats, dtype=np.float64) - query, axis=1)
-    from scipy.spatial import cKDTree
-
-    _, nearest = cKDTree(np.asarray(target_vertices)[np.asarray(samples)]).query(np.asarray(target_vertices))
-    return dist[nearest]

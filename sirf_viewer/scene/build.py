@@ -94,16 +94,30 @@ def correspondence_colors(errors: Optional[np.ndarray], threshold: float, n_line
     return out
 
 
-def side_by_side_offset(vertices_a: np.ndarray, vertices_b: np.ndarray, gap: float = 0.25) -> np.ndarray:
-    """(3,) float64 translation placing shape B to the right (+x) of shape A with a gap.
+def side_by_side_offset(vertices_a: np.ndarray, vertices_b: np.ndarray, gap: float = 0.25,
+                        aspect: Optional[float] = None) -> np.ndarray:
+    """(3,) float64 translation of shape B placing it beside shape A, seen along -z with +y up.
 
-    The gap is ``gap`` times the larger bounding-box diagonal.
+    B goes to the right of A (+x), or below it (-y) when that makes the pair's outline closer
+    to ``aspect`` (viewport width / height; None: always to the right). A long animal in a wide
+    window is stacked; a standing figure goes side by side. The gap is ``gap`` times the larger
+    bounding-box diagonal; B is centred on A along the other axes.
     """
     A, B = np.asarray(vertices_a), np.asarray(vertices_b)
     space = gap * max(bbox_diagonal(A), bbox_diagonal(B))
-    dx = A[:, 0].max() - B[:, 0].min() + space
-    centre_a, centre_b = (A.max(0) + A.min(0)) / 2, (B.max(0) + B.min(0)) / 2
-    return np.array([dx, centre_a[1] - centre_b[1], centre_a[2] - centre_b[2]])
+    lo_a, hi_a, lo_b, hi_b = A.min(0), A.max(0), B.min(0), B.max(0)
+    centre_a, centre_b = (hi_a + lo_a) / 2, (hi_b + lo_b) / 2
+    offset = centre_a - centre_b
+    right = np.array([hi_a[0] - lo_b[0] + space, offset[1], offset[2]])
+    if aspect is None:
+        return right
+    below = np.array([offset[0], lo_a[1] - hi_b[1] - space, offset[2]])
+
+    def outline(shift: np.ndarray) -> float:
+        lo, hi = np.minimum(lo_a, lo_b + shift), np.maximum(hi_a, hi_b + shift)
+        return abs(np.log(max(hi[0] - lo[0], 1e-12) / max(hi[1] - lo[1], 1e-12) / aspect))
+
+    return right if outline(right) <= outline(below) else below
 
 
 def choose_lines(n_matches: int, n_lines: int, seed: int = 0) -> np.ndarray:
@@ -123,7 +137,7 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
                         errors: Optional[np.ndarray] = None, threshold: float = 0.15, n_lines: int = 200,
                         title: Optional[str] = None, seed: int = 0, width_px: float = 1.5,
                         scalars_b: Optional[np.ndarray] = None, scalars_b_title: Optional[str] = None,
-                        highlight: Optional[int] = None) -> ViewSpec:
+                        highlight: Optional[int] = None, aspect: Optional[float] = 1.6) -> ViewSpec:
     """Both shapes in one renderer, B offset to the right, with lines between matched vertices.
 
     Parameters
@@ -141,12 +155,15 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
         Optional shading of B (e.g. feature distance to a clicked point of A).
     highlight : int or None
         Index into the matches to highlight (its two ends drawn as red spheres, its line thick).
+    aspect : float or None
+        Width / height of the viewport: B goes right of A or below it, whichever fits better
+        (see :func:`side_by_side_offset`); None: always to the right.
     """
     src = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
     tgt = np.asarray(target_vertices, dtype=np.int64).reshape(-1)
     if src.shape != tgt.shape:
         raise ValueError(f"{src.size} source vertices but {tgt.size} target vertices")
-    offset = side_by_side_offset(mesh_a.vertices, mesh_b.vertices)
+    offset = side_by_side_offset(mesh_a.vertices, mesh_b.vertices, aspect=aspect)
     view = ViewSpec(default_view="xy")
     view.put(shape_layer(mesh_a, name="shape/a"))
     view.put(shape_layer(mesh_b, scalars=scalars_b, title=scalars_b_title, cmap="magma_r", name="shape/b",
@@ -164,7 +181,8 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
                            ends=(mesh_b.vertices[tgt[k]] + offset)[None],
                            colors=np.array([[255, 0, 0]], dtype=np.uint8), width_px=4 * width_px))
     if title:
-        view.put(TextLayer(name="title", text=title, position="upper_edge", font_px=12))
+        view.put(TextLayer(name="title", text=title, position="upper_edge", font_px=10))
+    view.offset_b = offset
     return view
 
 

@@ -36,8 +36,8 @@ def _draw_shape(plotter: pv.Plotter, layer: ShapeLayer, scale: float):
     bar_args = {}
     if bar:
         font = max(6, int(round(layer.font_px * scale)))
-        bar_args = dict(title=layer.scalar_bar_title, vertical=True, position_x=0.78, position_y=0.10,
-                        width=0.06, height=0.60, title_font_size=font, label_font_size=font,
+        bar_args = dict(title=layer.scalar_bar_title, vertical=True, position_x=0.87, position_y=0.10,
+                        width=0.05, height=0.60, title_font_size=font, label_font_size=font,
                         n_labels=4, fmt="%.3g", color="black", bold=False)
     return plotter.add_mesh(poly, scalars="values", cmap=layer.cmap, clim=_clim(layer),
                             show_scalar_bar=bar, scalar_bar_args=bar_args, nan_color="lightgray", **kwargs)

@@ -152,6 +152,57 @@ def load_dictionary(path: str):
     raise ValueError("engine/dictionary_io.py has no load function")
 
 
+def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
+                       progress: Optional[ProgressCallback] = None) -> Any:
+    """The dictionary an SI-RF match uses: the given one, else ``settings.dictionary``, else the shipped default."""
+    if dictionary is not None or settings.descriptor != "SI-RF":
+        return dictionary
+    path = settings.dictionary if settings.dictionary and not settings.dictionary.startswith("learned:") \
+        else default_dictionary_path()
+    if path:
+        report(progress, "dictionary", 0.0)
+        dictionary = load_dictionary(path)
+        report(progress, "dictionary", 1.0)
+    return dictionary
+
+
+def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings, source_vertex: int,
+                           dictionary: Any = None, memo: Optional[dict] = None,
+                           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_vertices_b,) float64: feature distance from A's vertex ``source_vertex`` to B.
+
+    Features are those of the match (``settings.descriptor``) at B's FPS candidates (the points
+    ``match_shapes`` matches against); every vertex of B takes the value of its nearest candidate.
+    ``memo`` (a dict the caller keeps per match) holds B's candidate features between clicks.
+    """
+    from scipy.spatial import cKDTree
+
+    from sirf_viewer.engine.pipeline import feature_points, sihks_features, sirf_features_at
+
+    memo = {} if memo is None else memo
+    dictionary = resolve_dictionary(settings, dictionary, progress)
+    if "target" not in memo:
+        candidates = feature_points(b.analysis, min(settings.n_samples, b.mesh.n_vertices), settings.seed)
+        if settings.descriptor == "SI-HKS":
+            feats = sihks_features(b.analysis, candidates, progress)
+        else:
+            feats = sirf_features_at(b.analysis, candidates, dictionary, progress=progress)
+        feats = np.asarray(feats, dtype=np.float64)
+        scale = np.nanstd(feats, axis=0)
+        scale[~(scale > 0)] = 1.0
+        _, nearest = cKDTree(b.mesh.vertices[candidates]).query(b.mesh.vertices)
+        memo["target"] = (feats / scale, scale, nearest)
+    feats, scale, nearest = memo["target"]
+    point = np.array([int(source_vertex)])
+    if settings.descriptor == "SI-HKS":
+        query = sihks_features(a.analysis, point)
+    else:
+        query = sirf_features_at(a.analysis, point, dictionary)
+    query = np.asarray(query, dtype=np.float64)[0] / scale
+    distance = np.linalg.norm(feats - query, axis=1)
+    return distance[nearest]
+
+
 def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
               progress: Optional[ProgressCallback] = None):
     """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
@@ -159,27 +210,45 @@ def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionar
         from sirf_viewer.engine.pipeline import match_shapes
     except ImportError as exc:
         raise ValueError(f"matching is not available in this build ({exc})") from exc
-    if dictionary is None and settings.descriptor == "SI-RF":
-        path = settings.dictionary or default_dictionary_path()
-        if path:
-            report(progress, "dictionary", 0.0)
-            dictionary = load_dictionary(path)
+    dictionary = resolve_dictionary(settings, dictionary, progress)
     return match_shapes(a.analysis, b.analysis, dictionary=dictionary, descriptor=settings.descriptor,
                         method=settings.method, n_samples=settings.n_samples, seed=settings.seed,
                         progress=progress)
 
 
-def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, progress: Optional[ProgressCallback] = None):
-    """Learn an SISC dictionary from the two shapes through ``engine.pipeline``."""
-    try:
-        from sirf_viewer.engine import pipeline
-    except ImportError as exc:
-        raise ValueError(f"dictionary learning is not available in this build ({exc})") from exc
-    for name in ("learn_dictionary_from_shapes", "learn_shapes_dictionary", "learn_dictionary"):
-        fn = getattr(pipeline, name, None)
-        if fn is not None:
-            return fn([a.analysis, b.analysis], seed=seed, progress=progress)
-    raise ValueError("engine/pipeline.py offers no dictionary learning function")
+def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300, ring_params=None,
+              progress: Optional[ProgressCallback] = None):
+    """Learn an SISC dictionary (engine ``sisc.learn_dictionary``) from ring descriptors of both shapes.
+
+    ``n_points`` FPS points per shape (engine ``pipeline.feature_points``); points whose rings
+    failed are left out. Stages reported: "descriptors" (ring descriptors), then the engine's
+    "dictionary l=..." iterations.
+    """
+    from sirf_viewer.engine.pipeline import feature_points
+    from sirf_viewer.engine.progress import substage
+    from sirf_viewer.engine.rings import RingParams
+    from sirf_viewer.engine.sisc import learn_dictionary
+
+    params = ring_params or RingParams()
+    parts = []
+    for k, shape in enumerate((a, b)):
+        span = substage(progress, 0.5 * k, 0.5 * (k + 1))
+        points = feature_points(shape.analysis, min(n_points, shape.mesh.n_vertices), seed)
+        rd = shape.analysis.ring_descriptors(points, params, progress=_as_stage(span, "descriptors"))
+        parts.append(rd[np.isfinite(rd).all(axis=(1, 2, 3))])
+    training = np.concatenate(parts)
+    if training.shape[0] < 10:
+        raise ValueError(f"only {training.shape[0]} usable training rings on the two shapes; "
+                         "try a smaller ring radius")
+    report(progress, "descriptors", 1.0)
+    return learn_dictionary(training, seed=seed, progress=progress)
+
+
+def _as_stage(progress: Optional[ProgressCallback], stage: str) -> Optional[ProgressCallback]:
+    """A callback reporting every sub-step under one stage name."""
+    if progress is None:
+        return None
+    return lambda _stage, fraction: progress(stage, fraction)
 
 
 # ---------------------------------------------------------------- ground truth

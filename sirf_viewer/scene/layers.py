@@ -139,6 +139,7 @@ class ViewSpec:
     parallel_scale: Optional[float] = None
     background: RGB = (1.0, 1.0, 1.0)
     default_view: str = "fit"   # "fit": keep the direction, fit the contents; "xy": look down -z
+    offset_b: Optional[np.ndarray] = None   # correspondence views: the translation of shape B
 
     def layer(self, name: str):
         """The layer called ``name``, or None."""
