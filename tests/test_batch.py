@@ -152,3 +152,30 @@ def test_run_on_an_existing_scheduler(dataset, tmp_path):
                             scheduler=cluster.scheduler_address, files=files)
         assert [r.status for r in summary.results] == ["done", "done"]
         assert len(cluster.workers) == 1  # the cluster is the caller's: left running
+
+
+def test_describe_for_retrieval_on_a_small_sphere(tmp_path):
+    from sirf_viewer.engine import sisc
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.dictionary_io import save_dictionary
+    from sirf_viewer.engine.mesh import mesh_from_arrays
+
+    mesh = mesh_from_arrays(*icosphere(3))
+    out = batch.describe_for_retrieval(mesh, BatchParams(n_points=12))
+    n = 12
+    assert out["points"].shape == (n,) and len(set(out["points"].tolist())) == n
+    assert out["vertex_descriptors"].shape == (mesh.n_vertices, 8)
+    assert np.allclose(out["sihks"], out["vertex_descriptors"][out["points"], 1:7], rtol=1e-5, atol=1e-6)
+    D = out["point_distances"].astype(float)
+    assert np.allclose(D, D.T) and np.allclose(np.diag(D), 0, atol=1e-2)
+    assert 0.05 < D[D > 0].min() and D.max() <= 1.02  # FPS points spread, distances / diameter
+    assert "code_words" not in out
+    # with a (tiny) dictionary: pooled codes per point
+    shape = ShapeAnalysis(mesh)
+    train = shape.ring_descriptors(shape.feature_points(10, seed=1))
+    dictionary = sisc.learn_dictionary(train, n_bases=3, q=8, lam=0.1, n_iter=2, seed=0)
+    save_dictionary(tmp_path / "d.npz", dictionary)
+    params = batch.make_params(n_points=n, dictionary=tmp_path / "d.npz", code_iterations=10)
+    out = batch.describe_for_retrieval(mesh, params)
+    assert out["code_words"].shape == (n, 8 * 3)
+    assert np.allclose(out["code_words"][out["ring_ok"]].sum(axis=1), 1.0, atol=1e-5)

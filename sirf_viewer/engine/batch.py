@@ -403,7 +403,6 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
     }
     if params.dictionary is not None:
         from .dictionary_io import load_dictionary
-        from .sirf import sirf_features
         from .sisc import encode
 
         dictionary = load_dictionary(params.dictionary)
@@ -412,5 +411,10 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         codes = encode(dictionary, np.nan_to_num(ring_descriptors), n_iter=params.code_iterations)
         out["ring_ok"] = np.asarray(ok, dtype=bool)
         out["code_words"] = pooled_codes(codes, valid=ok).astype(np.float32)
-        out["sirf"] = np.asarray(sirf_features(codes), dtype=np.float16)
+        try:
+            from .sirf import sirf_features
+        except ImportError:  # pragma: no cover - engine/sirf.py not there yet
+            sirf_features = None
+        if sirf_features is not None:
+            out["sirf"] = np.asarray(sirf_features(codes), dtype=np.float16)
     return out
