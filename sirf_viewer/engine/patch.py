@@ -1,23 +1,24 @@
-"""Local geodesic patches: distances and polar angles near one vertex, never on the whole mesh.
+"""Local geodesic patches: fast-marching distances near one vertex, never on the whole mesh.
 
 Iso-geodesic rings (:mod:`sirf_viewer.engine.rings`) need geodesic distances only within the
 outer ring radius ``r`` of their centre. :func:`local_patch` therefore
 
 1. runs Dijkstra on the mesh's edge graph from the centre with ``limit = ball_factor * r``
    (the edge graph over-estimates geodesic distance, so this ball contains the geodesic ball),
-2. keeps the faces whose three corners lie in that ball (removing faces at "bow-tie" vertices,
-   which the geometry-central solvers refuse),
+2. keeps the faces with a corner in that ball or one edge beyond it (so long edges leaving the
+   ball are whole), removing faces at "bow-tie" vertices, which geometry-central refuses,
 3. runs fast marching (potpourri3d, the paper's method) from the centre on that sub-mesh, and
 4. checks that the sub-mesh is big enough: every vertex of a face that meets the level ``r`` must
    be closer to the centre than every vertex on the cut (the sub-mesh boundary that is not a mesh
    boundary). Fast marching is causal, so distances below that bound (``trusted``) are the ones a
    whole-mesh run would give. If the check fails, the ball grows by 1.25x and the steps repeat.
 
-:func:`start_direction` and :meth:`PatchIndex.tracer` give the geodesic ray along which the
+:func:`center_frame` and :meth:`PatchIndex.tracer` give the geodesic ray along which the
 rings of one point start (see :mod:`sirf_viewer.engine.rings`).
 
-The per-mesh structures (edge graph, number of faces at each vertex) live in a
-:class:`PatchIndex`; :func:`patch_index` builds it once and caches it per :class:`Mesh` object.
+The per-mesh structures (edge graph, edge/face tables, the geodesic tracer) live in a
+:class:`PatchIndex`; :func:`patch_index` builds it once and caches it per :class:`Mesh` object
+(a weak-key cache: it goes away with the mesh).
 """
 
 from __future__ import annotations

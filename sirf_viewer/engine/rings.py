@@ -366,9 +366,9 @@ def _choose_loop(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
     of larger distance. Two or more such loops mean the level set wraps around a thin part
     (no single piece goes around the centre): FAILED.
     """
-    if not chains:  # the whole reachable surface is closer than the level
-        touches = bool((patch.distance < level)[patch.outside & ~np.isinf(patch.distance)].any()) \
-            if not np.isfinite(patch.trusted) or patch.trusted > level else False
+    if not chains:  # everything reachable is closer than the level: a boundary, or a tiny surface
+        # (the patch is trusted beyond the level, so "outside" vertices closer than it are on a boundary)
+        touches = bool((patch.distance < level)[patch.outside].any())
         return None, (RingStatus.BOUNDARY if touches else RingStatus.FAILED)
     closed = [c for c in chains if c.closed and c.idx.size >= 3]
     if len(chains) == 1:
