@@ -143,3 +143,52 @@ def summarize(errors: np.ndarray, threshold: float = 0.15) -> dict[str, float]:
     errors = np.asarray(errors, dtype=np.float64)
     return {"within": float(accuracy_curve(errors, [threshold])[0]),
             "mean_error": float(np.nanmean(errors)) if errors.size else float("nan")}
+
+
+def score_matches(fields: DistanceSource, diameter: float, source_vertices: np.ndarray,
+                  target_vertices: np.ndarray, ground_truth: tuple[np.ndarray, np.ndarray],
+                  ground_truth_sym: Optional[tuple[np.ndarray, np.ndarray]] = None,
+                  source_positions: Optional[np.ndarray] = None,
+                  thresholds: np.ndarray = DEFAULT_THRESHOLDS) -> dict:
+    """Errors, accuracy curves and summaries of one set of matches.
+
+    Parameters
+    ----------
+    fields : target distances (see :func:`geodesic_errors`; pass one :class:`DistanceFields`
+        per target to reuse fields across methods)
+    diameter : float
+        Target geodesic diameter, mesh units.
+    source_vertices, target_vertices : (n,) int64
+        The matches (cleaned ids).
+    ground_truth, ground_truth_sym : ((k,), (k,)) int64
+        Direct and mirrored ground-truth pairs (cleaned ids), e.g. from
+        :meth:`~.datasets.TOSCADataset.ground_truth`.
+    source_positions : (n_source_vertices, 3) float64, optional
+        For source vertices without ground truth (see :func:`~.datasets.ground_truth_map`).
+
+    Returns
+    -------
+    dict
+        ``errors`` (n,), ``curve`` (m,), ``within``, ``mean_error`` and, with the mirrored
+        truth, ``errors_mirror``, ``curve_mirror``, ``within_mirror``, ``mean_error_mirror``.
+    """
+    from .datasets import ground_truth_map
+
+    fields = _as_fields(fields)
+    true = ground_truth_map(ground_truth[0], ground_truth[1], source_vertices, source_positions)
+    known = true >= 0
+    errors = np.full(true.size, np.nan)
+    errors[known] = geodesic_errors(fields, np.asarray(target_vertices)[known], true[known], diameter)
+    out = {"errors": errors, "curve": accuracy_curve(errors[known], thresholds)}
+    out.update(summarize(errors[known]))
+    if ground_truth_sym is not None:
+        sym = ground_truth_map(ground_truth_sym[0], ground_truth_sym[1], source_vertices, source_positions)
+        both = known & (sym >= 0)
+        mirror = np.full(true.size, np.nan)
+        mirror[both] = np.minimum(errors[both], geodesic_errors(
+            fields, np.asarray(target_vertices)[both], sym[both], diameter))
+        out["errors_mirror"] = mirror
+        out["curve_mirror"] = accuracy_curve(mirror[both], thresholds)
+        summary = summarize(mirror[both])
+        out["within_mirror"], out["mean_error_mirror"] = summary["within"], summary["mean_error"]
+    return out

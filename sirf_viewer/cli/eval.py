@@ -1,0 +1,264 @@
+"""``sirf eval``: correspondence accuracy on a TOSCA-layout data set (paper Fig. 6).
+
+For every pair, descriptor (SI-RF, SI-HKS) and method (raw, spectral, refined): the
+fraction of source points whose geodesic error is at most t of the target's geodesic
+diameter, t = 0, 0.01, ..., 0.25; directly and with left/right mirror matches forgiven.
+
+Outputs in REPORT_DIR: ``pairs.csv`` (one row per pair x descriptor x method),
+``curves.csv`` (accuracy per threshold, per pair and overall), ``summary.json`` and
+``accuracy.png`` (Fig. 6 style).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from collections import OrderedDict
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from . import CliError
+from ._io import atomic_path
+
+THRESHOLD_SUMMARY = 0.15
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "eval", help="correspondence accuracy on a TOSCA-layout data set (Fig. 6)",
+        description="Match every pair of a TOSCA-layout data set (vtx_5k/*.off, vtx_5k/corres/*.vts, "
+                    "test_pairs.txt) and report the fraction of matches within t of the target's "
+                    "geodesic diameter (t = 0..0.25) as CSV, JSON and a PNG plot.")
+    add_common_arguments(parser)
+    parser.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="output folder")
+    parser.add_argument("--descriptors", default="sirf,sihks", help="comma list of sirf,sihks (default both)")
+    parser.add_argument("--methods", default="raw,spectral,refined",
+                        help="comma list of raw,spectral,refined (default all)")
+    return parser
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments shared with ``sirf sweep``."""
+    parser.add_argument("dataset", metavar="DATASET_DIR", help="folder with vtx_5k/ (TOSCA layout)")
+    parser.add_argument("--pairs", default=None, metavar="PAIRS.txt",
+                        help="pairs file (default DATASET_DIR/test_pairs.txt)")
+    parser.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th pair (default 1)")
+    parser.add_argument("--limit", type=int, default=None, metavar="N", help="use at most N pairs")
+    parser.add_argument("--samples", type=int, default=1000, help="FPS points per shape (default 1000)")
+    parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
+                        help="SISC dictionary for SI-RF (default: assets/default_dictionary.npz)")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+
+
+def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Optional[int]) -> list[tuple[str, str]]:
+    if every < 1:
+        raise CliError(f"--every must be at least 1 (got {every})")
+    if limit is not None and limit < 1:
+        raise CliError(f"--limit must be at least 1 (got {limit})")
+    pairs = dataset.pairs(pairs_file)[::every]
+    if limit is not None:
+        pairs = pairs[:limit]
+    names = set(dataset.names())
+    for a, b in pairs:
+        for name in (a, b):
+            if name not in names:
+                raise CliError(f"{dataset.mesh_dir}: the pairs file names shape {name!r}, which has no mesh")
+    return pairs
+
+
+def parse_list(text: str, allowed: Sequence[str], option: str) -> list[str]:
+    items = [t.strip().lower() for t in text.split(",") if t.strip()]
+    bad = [t for t in items if t not in allowed]
+    if bad or not items:
+        raise CliError(f"{option}: {', '.join(bad) or '(empty)'} not among {', '.join(allowed)}")
+    return items
+
+
+class ShapeCache:
+    """The last few loaded shapes of a data set (ShapeAnalysis, ground truth files), by name."""
+
+    def __init__(self, dataset: Any, seed: int, size: int = 6) -> None:
+        self.dataset, self.seed, self.size = dataset, seed, size
+        self._items: OrderedDict[str, Any] = OrderedDict()
+
+    def get(self, name: str):
+        from sirf_viewer.engine.analysis import ShapeAnalysis
+
+        if name in self._items:
+            self._items.move_to_end(name)
+            return self._items[name]
+        shape = ShapeAnalysis.from_file(self.dataset.mesh_path(name), seed=self.seed)
+        self._items[name] = shape
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return shape
+
+
+def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name: str,
+                  runs: Sequence[tuple[str, str]], samples: int, dictionary: Any, seed: int,
+                  match_kwargs: Optional[dict] = None) -> list[dict]:
+    """Match one pair for each ``(descriptor, method)`` of ``runs`` and score it.
+
+    Returns one record per run: names, ``n``, ``within``, ``mean_error``, ``within_mirror``,
+    ``mean_error_mirror``, ``curve``, ``curve_mirror`` (lists) and ``seconds``.
+    """
+    from sirf_viewer.engine.evaluation import DistanceFields, score_matches
+    from sirf_viewer.engine.pipeline import match_shapes
+
+    source, target = cache.get(source_name), cache.get(target_name)
+    gt = dataset.ground_truth(source_name, target_name, source.mesh, target.mesh)
+    gt_sym = dataset.ground_truth(source_name, target_name, source.mesh, target.mesh, symmetric=True)
+    fields = DistanceFields(target.solver)
+    records = []
+    for descriptor, method in runs:
+        clock = time.perf_counter()
+        result = match_shapes(source, target, dictionary=dictionary if descriptor == "sirf" else None,
+                              descriptor=descriptor, method=method, n_samples=samples, seed=seed,
+                              **(match_kwargs or {}))
+        seconds = time.perf_counter() - clock
+        score = score_matches(fields, target.diameter, result.source_vertices, result.target_vertices,
+                              gt, gt_sym, source.mesh.vertices)
+        records.append({"source": source_name, "target": target_name, "descriptor": descriptor,
+                        "method": method, "n": int(result.source_vertices.size),
+                        "within": score["within"], "mean_error": score["mean_error"],
+                        "within_mirror": score["within_mirror"], "mean_error_mirror": score["mean_error_mirror"],
+                        "curve": score["curve"].tolist(), "curve_mirror": score["curve_mirror"].tolist(),
+                        "seconds": seconds, "timings": result.timings})
+    return records
+
+
+def summarise(records: Sequence[dict]) -> dict:
+    """``{descriptor: {method: {...means over pairs...}}}``, fractions of the diameter."""
+    out: dict = {}
+    for rec in records:
+        out.setdefault(rec["descriptor"], {}).setdefault(rec["method"], []).append(rec)
+    summary: dict = {}
+    for descriptor, methods in out.items():
+        for method, recs in methods.items():
+            summary.setdefault(descriptor, {})[method] = {
+                "n_pairs": len(recs),
+                "within_0.15": float(np.mean([r["within"] for r in recs])),
+                "mean_error": float(np.mean([r["mean_error"] for r in recs])),
+                "within_0.15_mirror_forgiven": float(np.mean([r["within_mirror"] for r in recs])),
+                "mean_error_mirror_forgiven": float(np.mean([r["mean_error_mirror"] for r in recs])),
+                "mean_seconds_per_pair": float(np.mean([r["seconds"] for r in recs])),
+                "curve": np.mean([r["curve"] for r in recs], axis=0).tolist(),
+                "curve_mirror_forgiven": np.mean([r["curve_mirror"] for r in recs], axis=0).tolist(),
+            }
+    return summary
+
+
+def write_reports(folder: str, records: Sequence[dict], summary: dict, meta: dict) -> None:
+    """pairs.csv, curves.csv, summary.json and accuracy.png in ``folder`` (each written atomically)."""
+    from sirf_viewer.engine.evaluation import DEFAULT_THRESHOLDS
+
+    os.makedirs(folder, exist_ok=True)
+    with atomic_path(os.path.join(folder, "pairs.csv")) as tmp:
+        with open(tmp, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["source", "target", "descriptor", "method", "n_points", "within_0.15",
+                             "mean_error", "within_0.15_mirror_forgiven", "mean_error_mirror_forgiven", "seconds"])
+            for r in records:
+                writer.writerow([r["source"], r["target"], r["descriptor"], r["method"], r["n"],
+                                 f"{r['within']:.6f}", f"{r['mean_error']:.6f}", f"{r['within_mirror']:.6f}",
+                                 f"{r['mean_error_mirror']:.6f}", f"{r['seconds']:.3f}"])
+    with atomic_path(os.path.join(folder, "curves.csv")) as tmp:
+        with open(tmp, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["source", "target", "descriptor", "method", "mirror_forgiven"]
+                            + [f"{t:.2f}" for t in DEFAULT_THRESHOLDS])
+            for r in records:
+                for mirror, key in ((0, "curve"), (1, "curve_mirror")):
+                    writer.writerow([r["source"], r["target"], r["descriptor"], r["method"], mirror]
+                                    + [f"{v:.6f}" for v in r[key]])
+            for descriptor, methods in summary.items():
+                for method, s in methods.items():
+                    for mirror, key in ((0, "curve"), (1, "curve_mirror_forgiven")):
+                        writer.writerow(["ALL", "ALL", descriptor, method, mirror] + [f"{v:.6f}" for v in s[key]])
+    with atomic_path(os.path.join(folder, "summary.json")) as tmp:
+        with open(tmp, "w") as handle:
+            json.dump({"meta": meta, "thresholds": DEFAULT_THRESHOLDS.tolist(), "results": summary}, handle, indent=2)
+    with atomic_path(os.path.join(folder, "accuracy.png")) as tmp:
+        plot_curves(summary, tmp)
+
+
+LABELS = {"sirf": "SI-RF", "sihks": "SI-HKS"}
+STYLES = {"raw": "--", "spectral": "-", "refined": ":"}
+COLOURS = {"sirf": "tab:red", "sihks": "tab:blue"}
+
+
+def plot_curves(summary: dict, path: str, mirror: bool = False) -> None:
+    """Fig. 6 style: ratio of correct matches vs geodesic error, one line per descriptor x method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sirf_viewer.engine.evaluation import DEFAULT_THRESHOLDS
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
+    for ax, key, title in ((axes[0], "curve", "direct"), (axes[1], "curve_mirror_forgiven", "mirror forgiven")):
+        for descriptor, methods in summary.items():
+            for method, s in methods.items():
+                ax.plot(DEFAULT_THRESHOLDS, s[key], STYLES.get(method, "-"), color=COLOURS.get(descriptor),
+                        label=f"{LABELS.get(descriptor, descriptor)} {method} ({s['within_0.15' if key == 'curve' else 'within_0.15_mirror_forgiven']:.2f})")
+        ax.axvline(THRESHOLD_SUMMARY, color="0.7", lw=0.8)
+        ax.set_xlabel("geodesic error / geodesic diameter")
+        ax.set_title(title)
+        ax.set_xlim(0, DEFAULT_THRESHOLDS[-1])
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    axes[0].set_ylabel("ratio of correct matches")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
+    if "sirf" not in descriptors:
+        return None
+    from .match import resolve_dictionary
+
+    return resolve_dictionary(path, "sirf")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine.datasets import TOSCADataset
+
+    descriptors = parse_list(args.descriptors, ("sirf", "sihks"), "--descriptors")
+    methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
+    try:
+        dataset = TOSCADataset.open(args.dataset)
+        pairs = select_pairs(dataset, args.pairs, args.every, args.limit)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    dictionary = load_optional_dictionary(args.dictionary, descriptors)
+    runs = [(d, m) for d in descriptors for m in methods]
+    cache = ShapeCache(dataset, args.seed)
+    records: list[dict] = []
+    for k, (a, b) in enumerate(pairs):
+        try:
+            recs = evaluate_pair(dataset, cache, a, b, runs, args.samples, dictionary, args.seed)
+        except ValueError as exc:
+            raise CliError(f"pair {a}-{b}: {exc}") from exc
+        records.extend(recs)
+        line = "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f} ({r['within_mirror']:.3f})" for r in recs)
+        print(f"[{k + 1}/{len(pairs)}] {a}-{b}: {line}", file=sys.stderr, flush=True)
+    summary = summarise(records)
+    meta = {"dataset": os.path.abspath(args.dataset), "pairs": [list(p) for p in pairs], "samples": args.samples,
+            "seed": args.seed, "dictionary": args.dictionary, "threshold": THRESHOLD_SUMMARY,
+            "errors": "geodesic error / target geodesic diameter"}
+    write_reports(args.output, records, summary, meta)
+    for descriptor, methods_summary in summary.items():
+        for method, s in methods_summary.items():
+            print(f"{LABELS.get(descriptor, descriptor)} {method}: within 0.15 {s['within_0.15']:.3f}, "
+                  f"mean error {s['mean_error']:.4f} (mirror forgiven {s['within_0.15_mirror_forgiven']:.3f}, "
+                  f"{s['mean_error_mirror_forgiven']:.4f}); {s['mean_seconds_per_pair']:.1f} s/pair")
+    print(f"-> {args.output}")
+    return 0
