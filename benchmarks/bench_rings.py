@@ -40,6 +40,22 @@ def timed(label: str, fn, *args, **kwargs):
     return out
 
 
+def alignment(mesh, rings) -> str:
+    """Median and 95th percentile over valid points and samples of the angle, in the centre's
+    tangent plane, between sample k of the first and of the last ring."""
+    from sirf_viewer.engine.patch import center_frame
+
+    index = patch_index(mesh)
+    gaps = []
+    for k in np.flatnonzero(rings.ok):
+        e1, e2, _ = center_frame(mesh, index, int(rings.centers[k]))
+        rel = rings.positions[k, [0, -1]] - mesh.vertices[rings.centers[k]]
+        angle = np.arctan2(rel @ e2, rel @ e1)
+        gaps.append(np.abs(np.angle(np.exp(1j * (angle[0] - angle[1])))))
+    gaps = np.degrees(np.concatenate(gaps))
+    return f"ring 1 vs ring {rings.radii.size} angle gap: median {np.median(gaps):.1f} deg, 95% {np.quantile(gaps, 0.95):.1f} deg"
+
+
 def status_counts(rings) -> str:
     return ", ".join(f"{s.name} {int((rings.status == s).sum())}" for s in RingStatus)
 
@@ -57,6 +73,7 @@ def rings_block(name: str, mesh, values: bool = True) -> None:
         per_vertex = rng.normal(size=(mesh.n_vertices, 8))
         timed("interpolate 8 per-vertex values", rings.interpolate, mesh.faces, per_vertex)
     print(f"  status: {status_counts(rings)}", flush=True)
+    print(f"  alignment ({alignment(mesh, rings)}; tangent-plane projection)", flush=True)
 
 
 def click_block(mesh) -> None:

@@ -24,7 +24,7 @@ The per-mesh structures (edge graph, edge/face tables, the geodesic tracer) live
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
@@ -104,6 +104,10 @@ def patch_index(mesh: Mesh, graph: Optional[sp.csr_matrix] = None) -> PatchIndex
         raise PatchError(f"{mesh.source}: graph has shape {graph.shape}, expected ({n}, {n})")
     if not (sp.isspmatrix_csr(graph) and graph.dtype == np.float64):
         graph = sp.csr_matrix(graph, dtype=np.float64)
+    if cached is not None:  # another graph object for the same mesh: keep the tables and tracer
+        index = replace(cached, graph=graph)
+        _INDEX_CACHE[mesh] = index
+        return index
     face_count = np.bincount(mesh.faces.reshape(-1), minlength=n).astype(np.int64)
     sides = face_edges(mesh.faces)                                   # (3m, 2), rows k, m+k, 2m+k
     keys = sides[:, 0] * n + sides[:, 1]
