@@ -3,20 +3,27 @@
 The GUI, the CLI and the benchmarks all go through this class, so every costly
 per-mesh quantity (geodesic solvers, diameter, eigenpairs, per-vertex
 descriptors, FPS points) is computed once and shared. Every method is a call
-of a pure engine function; the facade only caches. It is not thread-safe:
-use one instance per worker thread, or guard it.
+of a pure engine function; the facade only caches.
+
+Thread safety: each cached quantity is filled under its own lock, so one
+instance can be shared by a compute thread and an interactive thread: a click
+that needs only the diameter and rings does not wait for the descriptors being
+computed elsewhere, and nothing is ever computed twice.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Optional
+import threading
+from typing import Callable, Hashable, Optional, TypeVar
 
 import numpy as np
 
 from .geodesic import GeodesicSolver, geodesic_diameter
 from .mesh import Mesh, load_mesh
 from .progress import ProgressCallback, report, substage
+
+T = TypeVar("T")
 
 
 class ShapeAnalysis:
@@ -35,6 +42,22 @@ class ShapeAnalysis:
         self.seed = int(seed)
         self.solver = GeodesicSolver(mesh)
         self._cache: dict = {}
+        self._locks: dict[Hashable, threading.Lock] = {}
+        self._locks_guard = threading.Lock()
+        self._last_rings: Optional[tuple] = None
+
+    def _lock_for(self, key: Hashable) -> threading.Lock:
+        with self._locks_guard:
+            return self._locks.setdefault(key, threading.Lock())
+
+    def _cached(self, key: Hashable, compute: Callable[[], T]) -> T:
+        """Return ``self._cache[key]``, computing it once (under a per-key lock)."""
+        if key in self._cache:
+            return self._cache[key]
+        with self._lock_for(key):
+            if key not in self._cache:
+                self._cache[key] = compute()
+        return self._cache[key]
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":
@@ -46,9 +69,12 @@ class ShapeAnalysis:
     @property
     def diameter(self) -> float:
         """Geodesic diameter (double sweep, heat method), mesh units."""
-        if "diameter" not in self._cache:
-            self._cache["diameter"] = geodesic_diameter(self.solver)
-        return self._cache["diameter"]
+        return self._cached("diameter", lambda: geodesic_diameter(self.solver))
+
+    @property
+    def edge_graph(self):
+        """(n_vertices, n_vertices) CSR edge-length graph, built once (also held by ``solver``)."""
+        return self._cached("edge_graph", lambda: self.solver.edge_graph)
 
     @property
     def area(self) -> float:
@@ -63,36 +89,35 @@ class ShapeAnalysis:
         """
         from .hks import eigenpairs
 
-        cached = self._cache.get("eig")
-        if cached is None or cached[0].size < k:
-            report(progress, "eigenpairs", 0.0)
-            cached = eigenpairs(self.mesh, k=k)
-            self._cache["eig"] = cached
-            report(progress, "eigenpairs", 1.0)
+        with self._lock_for("eig"):
+            cached = self._cache.get("eig")
+            if cached is None or cached[0].size < k:
+                report(progress, "eigenpairs", 0.0)
+                cached = eigenpairs(self.mesh, k=k, seed=self.seed)
+                self._cache["eig"] = cached
+        report(progress, "eigenpairs", 1.0)
         return cached[0][:k], cached[1][:, :k]
 
     # ---------------------------------------------------------- descriptors
 
     def vertex_descriptors(self, progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_vertices, 8) float64: SDF, SI-HKS 1-6, AGD (paper eq. 1). Cached."""
-        if "descriptors" not in self._cache:
-            from .descriptors import vertex_descriptors
+        from .descriptors import vertex_descriptors
 
+        def compute() -> np.ndarray:
             eig = self.eigenpairs(100, progress=substage(progress, 0.0, 0.4))
-            self._cache["descriptors"] = vertex_descriptors(
-                self.mesh, solver=self.solver, eig=eig, seed=self.seed, progress=substage(progress, 0.4, 1.0))
-        return self._cache["descriptors"]
+            return vertex_descriptors(self.mesh, solver=self.solver, eig=eig, seed=self.seed,
+                                      progress=substage(progress, 0.4, 1.0))
+
+        return self._cached("descriptors", compute)
 
     def feature_points(self, n_points: int, seed: int = 0,
                        progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_points,) int64 farthest-point samples (cleaned vertex ids). Cached per (n, seed)."""
         from .sampling import farthest_point_sampling
 
-        key = ("fps", int(n_points), int(seed))
-        if key not in self._cache:
-            self._cache[key] = farthest_point_sampling(self.mesh, int(n_points), seed=int(seed),
-                                                       graph=self.solver.edge_graph, progress=progress)
-        return self._cache[key]
+        return self._cached(("fps", int(n_points), int(seed)), lambda: farthest_point_sampling(
+            self.mesh, int(n_points), seed=int(seed), graph=self.edge_graph, progress=progress))
 
     # ---------------------------------------------------------------- rings
 
@@ -115,12 +140,12 @@ class ShapeAnalysis:
         params = params or RingParams()
         centers = np.atleast_1d(np.asarray(centers, dtype=np.int64))
         key = (centers.tobytes(), params, float(start_angle))
-        last = self._cache.get("rings")
+        last = self._last_rings
         if last is not None and last[0] == key:
             return last[1]
         rings = compute_rings(self.mesh, centers, self.ring_radius(params), params=params,
-                              graph=self.solver.edge_graph, start_angle=start_angle, progress=progress)
-        self._cache["rings"] = (key, rings)
+                              graph=self.edge_graph, start_angle=start_angle, progress=progress)
+        self._last_rings = (key, rings)
         return rings
 
     def ring_descriptors(self, centers, params=None, start_angle: float = 0.0,
