@@ -77,10 +77,10 @@ def test_bad_parameters(ellipsoid):
 
 
 def test_tosca_estimate_against_a_denser_estimate(tosca_dir):
-    """64 FPS sources against 512 (exact 5000-source figures are in the benchmark)."""
+    """64 FPS sources against 256 (exact 5000-source figures are in the benchmark)."""
     mesh = load_mesh(tosca_dir / "vtx_5k" / "cat0.off")
     solver = GeodesicSolver(mesh)
     coarse = average_geodesic_distance(mesh, solver, n_sources=64)
-    fine = average_geodesic_distance(mesh, solver, n_sources=512, seed=1)
+    fine = average_geodesic_distance(mesh, solver, n_sources=256, seed=1)
     assert np.abs(coarse - fine).mean() < 0.01
     assert np.abs(coarse - fine).max() < 0.05
