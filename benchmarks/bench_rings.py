@@ -41,19 +41,30 @@ def timed(label: str, fn, *args, **kwargs):
 
 
 def alignment(mesh, rings) -> str:
-    """Median and 95th percentile over valid points and samples of the angle, in the centre's
-    tangent plane, between sample k of the first and of the last ring."""
+    """Angle between sample k of the first and of the last ring, in the centre's tangent plane.
+
+    Only points whose rings all project to loops around the centre count (elsewhere the
+    surface is too curved for a projected angle to mean anything); median and 95th percentile
+    over those points and all samples.
+    """
     from sirf_viewer.engine.patch import center_frame
 
     index = patch_index(mesh)
-    gaps = []
+    gaps, first, used = [], [], 0
     for k in np.flatnonzero(rings.ok):
         e1, e2, _ = center_frame(mesh, index, int(rings.centers[k]))
-        rel = rings.positions[k, [0, -1]] - mesh.vertices[rings.centers[k]]
-        angle = np.arctan2(rel @ e2, rel @ e1)
-        gaps.append(np.abs(np.angle(np.exp(1j * (angle[0] - angle[1])))))
-    gaps = np.degrees(np.concatenate(gaps))
-    return f"ring 1 vs ring {rings.radii.size} angle gap: median {np.median(gaps):.1f} deg, 95% {np.quantile(gaps, 0.95):.1f} deg"
+        rel = rings.positions[k] - mesh.vertices[rings.centers[k]]
+        angle = np.arctan2(rel @ e2, rel @ e1)                               # (Nr, Ns)
+        turns = np.angle(np.exp(1j * (np.roll(angle, -1, axis=1) - angle))).sum(axis=1) / (2 * np.pi)
+        if not np.allclose(turns, 1.0):
+            continue
+        used += 1
+        gaps.append(np.abs(np.angle(np.exp(1j * (angle[0] - angle[-1])))))
+        first.append(gaps[-1][0])
+    gaps, first = np.degrees(np.concatenate(gaps)), np.degrees(first)
+    return (f"ring 1 vs ring {rings.radii.size}, {used} of {int(rings.ok.sum())} valid points: "
+            f"start sample median {np.median(first):.1f} deg, 95% {np.quantile(first, 0.95):.1f} deg; "
+            f"all samples median {np.median(gaps):.1f} deg, 95% {np.quantile(gaps, 0.95):.1f} deg")
 
 
 def status_counts(rings) -> str:
@@ -73,7 +84,7 @@ def rings_block(name: str, mesh, values: bool = True) -> None:
         per_vertex = rng.normal(size=(mesh.n_vertices, 8))
         timed("interpolate 8 per-vertex values", rings.interpolate, mesh.faces, per_vertex)
     print(f"  status: {status_counts(rings)}", flush=True)
-    print(f"  alignment ({alignment(mesh, rings)}; tangent-plane projection)", flush=True)
+    print(f"  alignment, tangent-plane angle gap {alignment(mesh, rings)}", flush=True)
 
 
 def click_block(mesh) -> None:

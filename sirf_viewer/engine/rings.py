@@ -36,7 +36,10 @@ How a ring is made (all distances are local, see :mod:`sirf_viewer.engine.patch`
   ``cos(start_angle) e1 + sin(start_angle) e2``; ring ``i`` starts at its point nearest to the
   point at distance ``d_i`` along that geodesic. All rings of a point thus start on one
   geodesic ray (aligned in angle); ``start_angle`` (radians, counter-clockwise about ``n``)
-  rotates the start. Sample ``k`` lies at arc-length fraction ``k / Ns`` from the start.
+  rotates the start. Where the ray stops being a shortest path before ``d_i`` (its point is
+  farther than ``d_1 / 4`` from ring ``i``; this happens on thin or strongly curved parts),
+  ring ``i`` starts at its point nearest to the start of ring ``i - 1`` instead. Sample ``k``
+  lies at arc-length fraction ``k / Ns`` from the start.
 """
 
 from __future__ import annotations
@@ -52,6 +55,8 @@ from scipy.sparse.csgraph import connected_components
 from .mesh import Mesh
 from .patch import LocalPatch, PatchError, PatchIndex, center_frame, local_patch, patch_index
 from .progress import ProgressCallback, report
+
+RAY_TOLERANCE = 0.25  # the ray point must be this close to its ring, in units of d_1
 
 class RingStatus(IntEnum):
     """Outcome of ring extraction at one point (larger is worse)."""
@@ -239,16 +244,21 @@ def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarra
     seg = _level_segments(patch, radii)
     chains = _chain(seg)
     worst = RingStatus.OK
+    previous = None                     # start point of the last ring made
+    on_ray = RAY_TOLERANCE * float(radii[0])
     for level in range(radii.size):
         mine = [c for c in chains if seg.level[c.idx[0]] == level]
         loop, ring_status = _choose_loop(mine, seg, patch, float(radii[level]))
         worst = max(worst, ring_status)
         if loop is None:
             continue
-        f, b = _resample(loop, seg, starts[level], n_samples)
+        f, b, gap = _resample(loop, seg, starts[level], n_samples)
+        if gap > on_ray and previous is not None:   # the ray stopped being shortest before d_i
+            f, b, _ = _resample(loop, seg, previous, n_samples)
         out_face[level] = patch.face_ids[f]
         out_bary[level] = b
         out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices[patch.faces[f]])
+        previous = out_pos[level, 0]
     return int(worst)
 
 
@@ -407,10 +417,11 @@ def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: Local
 
 
 def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
-              n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+              n_samples: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Ns samples equally spaced in arc length from the loop point nearest ``target``.
 
-    Returns faces (Ns,) int64 (patch faces) and barycentric weights (Ns, 3) float64.
+    Returns faces (Ns,) int64 (patch faces), barycentric weights (Ns, 3) float64 and the
+    distance from ``target`` to the start point (mesh units).
     """
     idx = loop.idx
     a, b = seg.start[idx], seg.end[idx]
@@ -427,7 +438,7 @@ def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
     w = np.where(seg_len[j] > 0, (s - cum[j]) / np.where(seg_len[j] > 0, seg_len[j], 1.0), 0.0)
     w = np.clip(w, 0.0, 1.0)[:, None]
     weights = (1.0 - w) * seg.start_bary[idx[j]] + w * seg.end_bary[idx[j]]
-    return seg.face[idx[j]], weights
+    return seg.face[idx[j]], weights, float(gap[j0])
 
 
 def explain_rings(mesh: Mesh, center: int, radius: float, params: RingParams = RingParams(),
