@@ -37,7 +37,7 @@ _COORD_DECIMALS = 5  # OFF coordinates are written with this many decimals
 
 
 class DemoError(ValueError):
-    """The demo assets cannot be found or made; the message says where it looked."""
+    """The demo assets cannot be found, or a figure cannot be made; the message says why."""
 
 
 # ------------------------------------------------------------------ skeletons
@@ -183,8 +183,9 @@ def humanoid(height: float = 1.8, shoulder_width: float = 0.2, limb_radius: floa
                                        base + 2 * arm * down, base + 2.3 * arm * down],
                      [limb_radius * 1.2, limb_radius * 0.95, limb_radius * 0.75, limb_radius * 0.8])
     hip = np.array([0.0, 0.9 * s, 0.1 * s])
-    b.mirrored_chain("leg", "spine0", [hip, hip - (0, 0.42 * s, 0), hip - (0.02 * s, 0.82 * s, 0),
-                                       hip + (0.15 * s, -0.85 * s, 0)],
+    splay = 0.035 * s  # legs part downwards, so the thighs cannot close a loop below the crotch
+    b.mirrored_chain("leg", "spine0", [hip, hip + (0, -0.42 * s, splay), hip + (-0.02 * s, -0.82 * s, 1.3 * splay),
+                                       hip + (0.15 * s, -0.85 * s, 1.4 * splay)],
                      [limb_radius * 1.75, limb_radius * 1.2, limb_radius * 0.9, limb_radius * 0.8])
     return b.build()
 
@@ -659,7 +660,8 @@ def make_training_shapes(n_shapes: int = 6, seed: int = 0, target_vertices: int 
     """Random articulated figures (quadrupeds and humanoids) in random poses, made in memory.
 
     Shapes 1, 4, 7, ... are humanoids, the others quadrupeds; a pose whose limbs pass
-    through each other is redrawn gentler (after 4 tries the rest pose is used). Each is closed, manifold, genus 0 and outward
+    through each other is redrawn gentler (after 4 tries the rest pose is used), and a
+    figure whose surface is not a genus-0 manifold is drawn again (up to 3 times). Each is closed, manifold, genus 0 and outward
     oriented, with about ``target_vertices`` vertices; none is the demo figure.
 
     Returns
@@ -672,8 +674,14 @@ def make_training_shapes(n_shapes: int = 6, seed: int = 0, target_vertices: int 
     shapes = []
     for k in range(n_shapes):
         report(progress, "training shapes", k / max(n_shapes, 1))
-        fig = _random_figure(rng, "humanoid" if k % 3 == 1 else "quadruped")
-        V, F = rest_mesh(fig, target_vertices)
+        for redraw in range(3):  # an unlucky draw may close a loop (genus > 0): draw again
+            fig = _random_figure(rng, "humanoid" if k % 3 == 1 else "quadruped")
+            try:
+                V, F = rest_mesh(fig, target_vertices)
+                break
+            except DemoError:
+                if redraw == 2:
+                    raise
         w = skinning_weights(V, F, fig)
         pivots = skin_pivots(V, w, fig)
         for attempt in range(4):  # redraw a gentler pose if limbs pass through each other
