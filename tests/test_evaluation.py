@@ -1,0 +1,89 @@
+"""Geodesic errors, accuracy curves and mirror-forgiven scoring."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sirf_viewer.engine.evaluation import (DEFAULT_THRESHOLDS, DistanceFields, accuracy_curve, geodesic_errors,
+                                           mirror_forgiven_errors, score_matches, summarize)
+from sirf_viewer.engine.geodesic import GeodesicSolver
+from sirf_viewer.engine.mesh import mesh_from_arrays
+
+from conftest import icosphere
+
+
+@pytest.fixture(scope="module")
+def sphere_solver():
+    V, F = icosphere(3)
+    return GeodesicSolver(mesh_from_arrays(V, F))
+
+
+def test_errors_from_a_distance_matrix_by_hand():
+    D = np.array([[0.0, 1.0, 4.0], [1.0, 0.0, 2.0], [4.0, 2.0, 0.0]])
+    err = geodesic_errors(D, predicted_tgt=[1, 2, 2], true_tgt=[0, 0, 2], diameter=4.0)
+    np.testing.assert_allclose(err, [0.25, 1.0, 0.0])
+
+
+def test_errors_from_solver_match_fields(sphere_solver):
+    rng = np.random.default_rng(1)
+    n = sphere_solver.mesh.n_vertices
+    true = rng.integers(0, n, 40)
+    true[:10] = true[0]                               # repeated true vertices share one field
+    pred = rng.integers(0, n, 40)
+    err = geodesic_errors(sphere_solver, pred, true, diameter=np.pi)
+    expected = [sphere_solver.distance(int(t), "heat")[p] / np.pi for p, t in zip(pred, true)]
+    np.testing.assert_allclose(err, expected, rtol=1e-5)
+    assert np.all(geodesic_errors(sphere_solver, true, true, np.pi) < 1e-6)
+    # on the unit sphere the heat-method distance is close to the great-circle angle
+    X = sphere_solver.mesh.vertices
+    angle = np.arccos(np.clip(np.einsum("ij,ij->i", X[pred], X[true]), -1, 1)) / np.pi
+    assert np.max(np.abs(err - angle)) < 0.02
+
+
+def test_distance_fields_cache_and_callable_agree(sphere_solver):
+    fields = DistanceFields(sphere_solver)
+    pred, true = np.array([3, 4, 5]), np.array([10, 10, 11])
+    a = geodesic_errors(fields, pred, true, 2.0)
+    b = geodesic_errors(lambda v: sphere_solver.distance(v, "heat"), pred, true, 2.0)
+    np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert len(fields._rows) == 2
+
+
+def test_bad_inputs():
+    D = np.zeros((3, 3))
+    with pytest.raises(ValueError, match="differ in length"):
+        geodesic_errors(D, [0, 1], [0], 1.0)
+    with pytest.raises(ValueError, match="diameter"):
+        geodesic_errors(D, [0], [0], 0.0)
+
+
+def test_accuracy_curve_by_hand():
+    errors = np.array([0.0, 0.05, 0.1, 0.2, np.nan])
+    curve = accuracy_curve(errors, [0.0, 0.05, 0.15, 0.25])
+    np.testing.assert_allclose(curve, [0.2, 0.4, 0.6, 0.8])
+    full = accuracy_curve(np.random.default_rng(0).random(100) * 0.3)
+    assert full.shape == DEFAULT_THRESHOLDS.shape and np.all(np.diff(full) >= 0)
+    assert summarize(np.array([0.1, 0.3]))["within"] == 0.5
+
+
+def test_mirror_forgiven_is_the_smaller_error():
+    D = np.array([[0.0, 1.0, 3.0], [1.0, 0.0, 2.0], [3.0, 2.0, 0.0]])
+    direct = [0, 0]
+    mirror = [2, 1]
+    pred = [2, 1]
+    err = mirror_forgiven_errors(D, pred, direct, mirror, diameter=3.0)
+    np.testing.assert_allclose(err, [0.0, 0.0])
+    err = mirror_forgiven_errors(D, [1, 0], direct, mirror, diameter=3.0)
+    np.testing.assert_allclose(err, [1 / 3, 0.0])
+
+
+def test_score_matches_with_ground_truth_pairs():
+    D = np.array([[0.0, 1.0, 3.0], [1.0, 0.0, 2.0], [3.0, 2.0, 0.0]])
+    gt = (np.array([0, 1, 2]), np.array([0, 1, 2]))
+    gt_sym = (np.array([0, 1, 2]), np.array([2, 1, 0]))
+    out = score_matches(D, 3.0, np.array([0, 1, 2]), np.array([2, 1, 1]), gt, gt_sym)
+    np.testing.assert_allclose(out["errors"], [1.0, 0.0, 2 / 3])
+    np.testing.assert_allclose(out["errors_mirror"], [0.0, 0.0, 1 / 3])
+    assert out["within"] == pytest.approx(1 / 3)
+    assert out["mean_error_mirror"] == pytest.approx(1 / 9)
