@@ -1,0 +1,122 @@
+"""Correspondence on synthetic cases whose answer is known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sirf_viewer.engine.correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
+                                               match_raw, match_spectral, nearest_features, refine_dense,
+                                               turning_sense)
+
+from conftest import icosphere
+
+
+def _bumpy(subdivisions: int = 3):
+    """An asymmetric closed surface: an icosphere stretched and bumped (no intrinsic symmetry)."""
+    V, F = icosphere(subdivisions)
+    V = V * np.array([1.4, 1.0, 0.7])
+    V = V * (1.0 + 0.25 * np.exp(-8 * np.sum((V - [1.0, 0.5, 0.2]) ** 2, axis=1)))[:, None]
+    V = V * (1.0 + 0.15 * np.exp(-6 * np.sum((V - [-0.3, -0.8, 0.4]) ** 2, axis=1)))[:, None]
+    return V, F
+
+
+def _permuted(V, F, seed=0):
+    perm = np.random.default_rng(seed).permutation(len(V))   # new vertex k is old vertex perm[k]
+    inverse = np.argsort(perm)
+    return V[perm], inverse[F], perm
+
+
+@pytest.mark.parametrize("dim", [5, 40])
+def test_raw_recovers_a_permutation(dim):
+    rng = np.random.default_rng(dim)
+    features = rng.standard_normal((300, dim))
+    perm = rng.permutation(300)
+    matched = match_raw(features, features[perm])
+    assert np.array_equal(perm[matched], np.arange(300))
+
+
+def test_nearest_features_kdtree_and_brute_force_agree():
+    rng = np.random.default_rng(3)
+    src, tgt = rng.standard_normal((50, 20)), rng.standard_normal((80, 20))
+    idx, dist = nearest_features(src, tgt, k=4)                     # brute force (D >= 16)
+    full = np.linalg.norm(src[:, None] - tgt[None], axis=2)
+    np.testing.assert_array_equal(idx, np.argsort(full, axis=1)[:, :4])
+    np.testing.assert_allclose(dist, np.sort(full, axis=1)[:, :4], rtol=1e-6)
+    idx2, _ = nearest_features(src[:, :5], tgt[:, :5], k=4)         # KD-tree
+    np.testing.assert_array_equal(idx2, np.argsort(np.linalg.norm(src[:, None, :5] - tgt[None, :, :5], axis=2),
+                                                   axis=1)[:, :4])
+
+
+def test_features_must_fit():
+    with pytest.raises(CorrespondenceError):
+        match_raw(np.zeros((3, 2)), np.zeros((3, 4)))
+    with pytest.raises(CorrespondenceError):
+        match_raw(np.full((3, 2), np.nan), np.zeros((3, 2)))
+
+
+def test_spectral_repairs_corrupted_candidates():
+    rng = np.random.default_rng(7)
+    n = 120
+    X = rng.random((n, 3)) * [3.0, 2.0, 1.0]
+    perm = rng.permutation(n)
+    D = np.linalg.norm(X[:, None] - X[None], axis=2)
+    D_t = D[np.ix_(perm, perm)]
+    truth = np.argsort(perm)                                        # source i -> target truth[i]
+    features = rng.standard_normal((n, 4))
+    noisy = features + 0.6 * rng.standard_normal((n, 4))            # raw nearest neighbour often wrong
+    raw = match_raw(noisy, features[perm])
+    result = match_spectral(noisy, features[perm], D, D_t, SpectralParams(n_candidates=8, sigma=0.02))
+    candidates, _ = nearest_features(noisy, features[perm], k=8)
+    reachable = (candidates == truth[:, None]).any(axis=1)          # truth among the candidates
+    raw_ok = np.mean(raw == truth)
+    assert raw_ok < 0.5 and reachable.mean() > 0.7
+    assert np.mean(result.target[reachable] == truth[reachable]) > 0.97
+    assert np.mean(result.target == truth) > raw_ok + 0.3
+    assert len(set(result.target.tolist())) == n                  # one-to-one
+
+
+def test_turning_sense_flips_under_a_mirror():
+    V, F = _bumpy(2)
+    scalar = V[:, 0] + 0.3 * V[:, 1] ** 2
+    points = np.arange(0, len(V), 7)
+    turn = turning_sense(V, F, scalar, points)
+    mirrored = turning_sense(V * [1, 1, -1], F[:, ::-1], scalar, points)
+    np.testing.assert_allclose(mirrored, -turn, atol=1e-9)
+    assert np.abs(turn).max() <= 1 + 1e-12
+
+
+@pytest.fixture(scope="module")
+def permuted_pair():
+    V, F = _bumpy(3)
+    V2, F2, perm = _permuted(V, F)
+    _, basis_s, mass_s = laplacian_eigenpairs(V, F, 40)
+    _, basis_t, _ = laplacian_eigenpairs(V2, F2, 40)
+    return V, basis_s, mass_s, basis_t, np.argsort(perm)
+
+
+def test_refined_recovers_the_dense_permuted_map(permuted_pair):
+    V, basis_s, mass_s, basis_t, truth = permuted_pair
+    rng = np.random.default_rng(0)
+    seeds = rng.choice(len(V), 60, replace=False)
+    dense = refine_dense(basis_s, basis_t, seeds, truth[seeds], RefineParams(k_init=10, k_final=40),
+                         source_mass=mass_s)
+    assert dense.shape == (len(V),)
+    assert np.mean(dense == truth) > 0.95
+
+
+def test_refined_tolerates_wrong_seeds(permuted_pair):
+    V, basis_s, mass_s, basis_t, truth = permuted_pair
+    rng = np.random.default_rng(1)
+    seeds = rng.choice(len(V), 150, replace=False)
+    targets = truth[seeds].copy()
+    wrong = rng.random(150) < 0.2
+    targets[wrong] = rng.integers(0, len(V), int(wrong.sum()))
+    dense = refine_dense(basis_s, basis_t, seeds, targets, RefineParams(k_init=8, k_final=40), source_mass=mass_s)
+    assert np.mean(dense == truth) > 0.9
+
+
+def test_refine_needs_seeds(permuted_pair):
+    _, basis_s, _, basis_t, _ = permuted_pair
+    with pytest.raises(CorrespondenceError):
+        refine_dense(basis_s, basis_t, np.array([0, 1]), np.array([0, 1]))
