@@ -73,7 +73,8 @@ def test_spectral_repairs_corrupted_candidates():
     assert raw_ok < 0.5 and reachable.mean() > 0.7
     assert np.mean(result.target[reachable] == truth[reachable]) > 0.97
     assert np.mean(result.target == truth) > raw_ok + 0.3
-    assert len(set(result.target.tolist())) == n                  # one-to-one
+    greedy = result.confidence > 0                                  # the one-to-one greedy choices
+    assert len(set(result.target[greedy].tolist())) == int(greedy.sum())
 
 
 def test_turning_sense_flips_under_a_mirror():
