@@ -340,6 +340,18 @@ def test_tosca_cat0_rings_at_1000_fps_points(tosca_dir):
     assert not unexplained, f"status counts {counts}; failures that are not wraps:\n" + "\n".join(unexplained)
     assert counts["BOUNDARY"] == 0                      # cat0 is closed
     assert (rings.status == RingStatus.FAILED).mean() < 0.1, counts
+    # the start samples of ring 1 and ring 4 point the same way (where the surface is flat enough
+    # for a tangent-plane angle to mean something: all rings project to loops around the centre)
+    index = patch_index(mesh)
+    gaps = []
+    for k in np.flatnonzero(rings.ok):
+        e1, e2, _ = center_frame(mesh, index, int(points[k]))
+        rel = rings.positions[k] - mesh.vertices[points[k]]
+        angle = np.arctan2(rel @ e2, rel @ e1)
+        if np.allclose(wrap(np.roll(angle, -1, axis=1) - angle).sum(axis=1), 2 * np.pi):
+            gaps.append(abs(wrap(angle[0, 0] - angle[-1, 0])))
+    assert len(gaps) > 500
+    assert np.degrees(np.median(gaps)) < 5.0
     # valid rings sit exactly on the whole-mesh fast-marching levels
     for k in np.flatnonzero(rings.ok)[:5]:
         values = rings.interpolate(mesh.faces, solver.distance(int(points[k]), "fmm"))[k]
