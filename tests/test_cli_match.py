@@ -1,0 +1,146 @@
+"""The ``sirf match`` contract on small meshes: file ids as given, bad inputs, nothing partial."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.filterwarnings("ignore::sirf_viewer.engine.mesh.MeshWarning")
+
+from sirf_viewer.cli import main
+
+from conftest import icosphere
+
+
+def _write_off(path, V, F):
+    with open(path, "w") as handle:
+        handle.write(f"OFF\n{len(V)} {len(F)} 0\n")
+        np.savetxt(handle, V, fmt="%.9f")
+        np.savetxt(handle, np.column_stack([np.full(len(F), 3), F]), fmt="%d")
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    """Source with an unreferenced vertex at file id 0 and a vertex-permuted target."""
+    folder = tmp_path_factory.mktemp("meshes")
+    V, F = icosphere(2)
+    V = V * np.array([1.4, 1.0, 0.7])
+    V = V * (1.0 + 0.3 * np.exp(-6 * np.sum((V - [1.0, 0.5, 0.2]) ** 2, axis=1)))[:, None]
+    src = folder / "src.off"
+    _write_off(src, np.vstack([[5.0, 5.0, 5.0], V]), F + 1)
+    perm = np.random.default_rng(0).permutation(len(V))
+    tgt = folder / "tgt.off"
+    _write_off(tgt, V[perm], np.argsort(perm)[F])
+    tiny = folder / "tiny.off"
+    _write_off(tiny, V[:4] * 0 + np.eye(4, 3), np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]]))
+    return {"src": str(src), "tgt": str(tgt), "tiny": str(tiny), "n": len(V), "perm": perm, "folder": folder}
+
+
+def _read_map(path):
+    return np.loadtxt(path, dtype=np.int64, ndmin=2)
+
+
+def test_match_writes_file_ids(meshes, tmp_path):
+    out = tmp_path / "map.txt"
+    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
+                 "--samples", "20"]) == 0
+    pairs = _read_map(out)
+    assert pairs.shape == (20, 2)
+    assert pairs[:, 0].min() >= 1 and pairs[:, 0].max() <= meshes["n"]   # never the unreferenced file vertex 0
+    assert len(set(pairs[:, 0].tolist())) == 20
+    assert pairs[:, 1].min() >= 0 and pairs[:, 1].max() < meshes["n"]
+
+
+def test_source_vertices_are_matched_exactly(meshes, tmp_path):
+    ids = tmp_path / "ids.txt"
+    ids.write_text("5\n17\n# a comment\n3\n")
+    out = tmp_path / "map.txt"
+    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
+                 "--samples", "10", "--source-vertices", str(ids)]) == 0
+    assert _read_map(out)[:, 0].tolist() == [5, 17, 3]
+
+
+def test_refined_gives_every_source_vertex(meshes, tmp_path):
+    out = tmp_path / "map.txt"
+    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
+                 "--method", "refined", "--samples", "100"]) == 0
+    pairs = _read_map(out)
+    assert sorted(pairs[:, 0].tolist()) == list(range(1, meshes["n"] + 1))
+    # the target is an exact permuted copy: the refined map should find most vertices exactly
+    truth = np.argsort(meshes["perm"])[pairs[:, 0] - 1]
+    assert np.mean(pairs[:, 1] == truth) > 0.9
+
+
+def _fails(args, capsys, out, needle):
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_bad_mesh(meshes, tmp_path, capsys):
+    bad = tmp_path / "bad.off"
+    bad.write_text("OFF\n3 1 0\n0 0 0\n")
+    out = tmp_path / "map.txt"
+    _fails(["match", str(bad), meshes["tgt"], "-o", str(out), "--descriptor", "sihks"], capsys, out, "bad.off")
+
+
+def test_empty_and_out_of_range_source_vertices(meshes, tmp_path, capsys):
+    out = tmp_path / "map.txt"
+    empty = tmp_path / "empty.txt"
+    empty.write_text("\n")
+    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "10",
+            "--source-vertices", str(empty)], capsys, out, "empty.txt")
+    far = tmp_path / "far.txt"
+    far.write_text("3\n100000\n")
+    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "10",
+            "--source-vertices", str(far)], capsys, out, "out of range")
+    removed = tmp_path / "removed.txt"
+    removed.write_text("0\n")                                  # the unreferenced vertex of the file
+    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "10",
+            "--source-vertices", str(removed)], capsys, out, "removed")
+
+
+def test_target_smaller_than_samples(meshes, tmp_path, capsys):
+    out = tmp_path / "map.txt"
+    _fails(["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"],
+           capsys, out, "fewer than")
+
+
+def test_dictionary_that_does_not_fit(meshes, tmp_path, capsys):
+    from sirf_viewer.engine.dictionary_io import save_dictionary
+    from sirf_viewer.engine.sisc import Dictionary
+
+    rng = np.random.default_rng(0)
+    atoms = rng.standard_normal((8, 3, 16, 3))                 # Nr = 3 rings: the paper's rings are 4
+    atoms /= np.linalg.norm(atoms, axis=(2, 3), keepdims=True)
+    path = tmp_path / "dict.npz"
+    save_dictionary(path, Dictionary(atoms=atoms, lam=0.1, n_samples=80, mean=np.zeros(8), scale=np.ones(8),
+                                     rho=2.0, history=np.zeros((8, 1))))
+    out = tmp_path / "map.txt"
+    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--dictionary", str(path), "--samples", "10"],
+           capsys, out, "n_rings")
+
+
+def test_existing_output_survives_a_failure(meshes, tmp_path, capsys):
+    out = tmp_path / "map.txt"
+    out.write_text("keep me\n")
+    assert main(["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks",
+                 "--samples", "20"]) == 2
+    assert out.read_text() == "keep me\n"
+
+
+def test_tosca_pair_refined_beats_raw(tosca_dir):
+    from sirf_viewer.cli.eval import ShapeCache, evaluate_pair
+    from sirf_viewer.engine.datasets import TOSCADataset
+
+    ds = TOSCADataset.open(tosca_dir)
+    a, b = ds.pairs()[0]
+    records = evaluate_pair(ds, ShapeCache(ds, 0), a, b, [("sihks", "raw"), ("sihks", "refined")], 300, None, 0)
+    raw, refined = records
+    assert raw["n"] == 300 and refined["n"] > 4000
+    for rec in records:
+        assert 0 <= rec["within"] <= rec["within_mirror"] <= 1
+        assert rec["mean_error_mirror"] <= rec["mean_error"]
+    assert refined["within"] > raw["within"]
