@@ -469,3 +469,35 @@ def explain_rings(mesh: Mesh, center: int, radius: float, params: RingParams = R
                      f"{len(closed)} closed, {n_outer} leading to the rest of the surface -> "
                      f"{RingStatus(status).name}")
     return lines
+
+
+def fill_failed_rings(ring_descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Give every point a usable ring descriptor by repeating its last valid inner ring.
+
+    A FAILED ring is nearly always an outer ring that wraps around a limb (see the module
+    docstring): the same happens at the corresponding point of another pose, so repeating
+    the point's largest valid ring in its place keeps the descriptor comparable instead of
+    dropping a quarter of the points of a human shape. Points whose first ring failed
+    keep NaN.
+
+    Parameters
+    ----------
+    ring_descriptors : (n_points, n_rings, n_samples, k) float64
+        From :meth:`RingSet.interpolate`; NaN on failed rings.
+
+    Returns
+    -------
+    filled : (n_points, n_rings, n_samples, k) float64
+        A copy with each failed ring replaced by the nearest valid ring inside it.
+    n_filled : (n_points,) int64
+        How many rings of each point were filled.
+    """
+    filled = np.array(ring_descriptors, dtype=np.float64, copy=True)
+    valid = np.isfinite(filled).all(axis=(2, 3))                      # (n_points, n_rings)
+    n_filled = np.zeros(filled.shape[0], dtype=np.int64)
+    for ring in range(1, filled.shape[1]):
+        take = ~valid[:, ring] & valid[:, ring - 1]
+        filled[take, ring] = filled[take, ring - 1]
+        valid[take, ring] = True
+        n_filled += take
+    return filled, n_filled
