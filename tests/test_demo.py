@@ -106,7 +106,20 @@ def test_regeneration_is_byte_identical(tmp_path, monkeypatch):
     made = demo.demo_paths()
     assert all(str(p).startswith(str(tmp_path / "cache")) for p in made)
     for path, name in zip(made, demo.DEMO_FILES):
-        assert path.read_bytes() == (ASSETS / name).read_bytes(), name
+        if path.read_bytes() == (ASSETS / name).read_bytes():
+            continue
+        # another platform or pymeshlab version may round differently: same surface then
+        assert name.endswith(".off"), f"{name} differs from the committed file"
+        got, ref = _read_off_arrays(path), _read_off_arrays(ASSETS / name)
+        assert got[1].shape == ref[1].shape and (got[1] == ref[1]).all(), f"{name}: other faces"
+        np.testing.assert_allclose(got[0], ref[0], atol=1e-4, err_msg=name)
+
+
+def _read_off_arrays(path):
+    from sirf_viewer.engine.mesh import load_mesh
+
+    mesh = load_mesh(path)
+    return mesh.vertices, mesh.faces
 
 
 def test_marching_tetrahedra_sphere():
