@@ -179,3 +179,19 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path):
     out = batch.describe_for_retrieval(mesh, params)
     assert out["code_words"].shape == (n, 8 * 3)
     assert np.allclose(out["code_words"][out["ring_ok"]].sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_a_cache_without_manifest_is_scanned(dataset, tmp_path):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    params = BatchParams(n_points=4)
+    for name in ("ball1.off", "ball0.off"):
+        assert process_mesh(str(dataset / name), name, str(cache), params, summary_compute).status == "done"
+    (cache / ".tmp-x-123.npz").write_bytes(b"half")
+    (cache / "junk.npz").write_bytes(b"not a zip")
+    manifest = read_manifest(cache)
+    assert [s["file"] for s in manifest["shapes"]] == ["ball0.off", "ball1.off"]
+    assert manifest["params"]["n_points"] == 4 and manifest["complete"] is False
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BatchError, match="no manifest"):
+        read_manifest(tmp_path / "empty")

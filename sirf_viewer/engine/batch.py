@@ -43,6 +43,7 @@ PIPELINE_VERSION = "retrieval-cache-1"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 TEMP_PREFIX = ".tmp-"
+MANIFEST_INTERVAL = 5.0  # s between rewrites of the manifest during a run
 
 
 class BatchError(ValueError):
@@ -292,6 +293,7 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
         cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
                                memory_limit=memory_limit, dashboard_address=None)
     results: dict[int, MeshResult] = {}
+    last_write = time.perf_counter()
     try:
         with Client(cluster if cluster is not None else scheduler) as client:
             futures = {}
@@ -307,6 +309,10 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
                     result = MeshResult(file=relative[index], status="failed", error=_one_line(exc))
                 results[index] = result
                 future.release()
+                if time.perf_counter() - last_write > MANIFEST_INTERVAL:  # a killed run keeps a manifest
+                    partial = BatchSummary([results[i] for i in sorted(results)], time.perf_counter() - started)
+                    write_manifest(cache, root, params, partial, complete=False)
+                    last_write = time.perf_counter()
                 if on_result is not None:
                     on_result(result, len(files))
     finally:
@@ -317,9 +323,15 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     return summary
 
 
-def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchSummary) -> None:
-    """Write ``manifest.json`` and ``failures.csv`` of a run into the cache folder (atomically)."""
+def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchSummary,
+                   complete: bool = True) -> None:
+    """Write ``manifest.json`` and ``failures.csv`` of a run into the cache folder (atomically).
+
+    During a run (``complete=False``) the manifest lists the meshes finished so far, so the
+    cache of a killed or unfinished run can already be used by ``sirf retrieve``.
+    """
     manifest = {"dataset": str(root), "params": asdict(params), "params_key": params.key(),
+                "complete": bool(complete), "wall_seconds": summary.wall_seconds,
                 "shapes": [asdict(r) for r in summary.results]}
     _write_text_atomic(cache / MANIFEST_NAME, json.dumps(manifest, indent=1))
     rows = [["file", "error"]] + [[r.file, r.error] for r in summary.failed]
@@ -330,14 +342,46 @@ def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchS
 
 
 def read_manifest(cache_dir: str | os.PathLike) -> dict:
-    """The ``manifest.json`` of the last run in ``cache_dir``; a :class:`BatchError` when absent."""
+    """The ``manifest.json`` of the last run in ``cache_dir``.
+
+    Without a manifest (a run killed early), the cache files are scanned instead
+    (:func:`scan_cache`); a :class:`BatchError` when there is neither.
+    """
     path = Path(cache_dir) / MANIFEST_NAME
     if not path.is_file():
-        raise BatchError(f"{path}: no manifest; run 'sirf batch DATASET -o {cache_dir}' first")
+        scanned = scan_cache(cache_dir)
+        if not scanned["shapes"]:
+            raise BatchError(f"{path}: no manifest and no cache files; run 'sirf batch DATASET -o {cache_dir}' first")
+        return scanned
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise BatchError(f"{path}: unreadable manifest ({exc})") from exc
+
+
+def scan_cache(cache_dir: str | os.PathLike) -> dict:
+    """A manifest rebuilt from the cache files themselves (their ``source_file`` and ``params_json``).
+
+    When files of several parameter sets are present, those of the most frequent set are
+    listed (ties: the first in name order). Temporary files are ignored.
+    """
+    entries: dict[str, list] = {}
+    for path in sorted(Path(cache_dir).glob("*.npz")):
+        if path.name.startswith(TEMP_PREFIX):
+            continue
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                source, params_json = str(data["source_file"]), str(data["params_json"])
+        except Exception:  # unreadable or foreign file: not a cache entry
+            continue
+        key = path.stem.rsplit("-", 1)[-1]
+        entries.setdefault(key, []).append((source, path.name, params_json))
+    if not entries:
+        return {"shapes": [], "params": {}, "complete": False}
+    key = max(sorted(entries), key=lambda k: len(entries[k]))
+    rows = sorted(entries[key])
+    return {"dataset": "", "params": json.loads(rows[0][2]), "params_key": key, "complete": False,
+            "shapes": [asdict(MeshResult(file=f, status="cached", cache=c)) for f, c, _ in rows]}
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
