@@ -225,9 +225,17 @@ def test_correspondence_lines_coloured_by_ground_truth(qtbot, pair_window, monke
     assert float(window.panel.accuracy.text()) == pytest.approx(green.mean(), abs=1e-3)
     window.panel.n_lines.setValue(10)
     assert window.corr_plotter.actors["lines"].mapper.dataset.n_cells == 10
-    # a click on A highlights its match on B
+    # a click on A highlights its match on B and shades B by feature distance (engine call faked: fast)
+    asked = []
+    monkeypatch.setattr(bridge, "feature_distance_field",
+                        lambda a, b, settings, vertex, *rest, **kw: asked.append(vertex) or
+                        np.linalg.norm(b.mesh.vertices - b.mesh.vertices[vertex], axis=1))
     window.highlight_source_vertex(int(src[4]))
     assert window.match_view.highlight == 4 and {"pick/a", "pick/b"} <= set(window.corr_plotter.actors)
+    qtbot.waitUntil(lambda: window.match_view.distance_b is not None, timeout=WAIT)
+    assert asked == [int(src[4])]
+    shaded = window.corr_plotter.actors["shape/b"].mapper.dataset
+    assert np.allclose(shaded.point_data["values"], window.match_view.distance_b)
     # no ground truth: one neutral colour
     window.set_ground_truth(None)
     window.match("SI-RF", "raw")

@@ -259,8 +259,7 @@ class MainWindow(QMainWindow):
         self._add_recent(shape.path)
         self.settings.setValue("last_dir", os.path.dirname(shape.path))
         slot.view = scene.shape_view(shape.mesh)
-        scene.draw_view(slot.plotter, slot.view, camera=False)
-        slot.plotter.reset_camera()
+        scene.draw_view(slot.plotter, slot.view, camera=True)
         slot.plotter.render()
         self._update_ground_truth()
         self._update_status()
@@ -370,10 +369,14 @@ class MainWindow(QMainWindow):
         return self.slots["A"].plotter.renderer.camera is self.slots["B"].plotter.renderer.camera
 
     def reset_cameras(self) -> None:
+        from sirf_viewer.scene.draw import apply_camera
+
         for slot in self.slots.values():
-            slot.plotter.reset_camera()
+            if slot.shape is not None:
+                apply_camera(slot.plotter, scene.shape_view(slot.shape.mesh))
             slot.plotter.render()
-        self.corr_plotter.view_xy()
+        if self.match_view is not None:
+            apply_camera(self.corr_plotter, self.correspondence_spec())
         self.corr_plotter.render()
 
     # ------------------------------------------------------------ shading
@@ -635,8 +638,8 @@ class MainWindow(QMainWindow):
     def show_match(self, view: MatchView) -> None:
         self.match_view = view
         self.panel.stage_label.setText(f"matched: {view.settings.descriptor} {view.settings.method}")
-        self.redraw_correspondence(keep_camera=False)
         self.tabs.setCurrentIndex(1)
+        self.redraw_correspondence(keep_camera=False)
 
     def accuracy(self) -> Optional[float]:
         """Fraction of all matches with geodesic error <= threshold (None without ground truth)."""
@@ -659,7 +662,9 @@ class MainWindow(QMainWindow):
             aspect=self._corr_aspect())
 
     def _corr_aspect(self) -> float:
-        w, h = (int(v) for v in self.corr_plotter.window_size)
+        """Width / height of the correspondence view (the tab pages share one size, shown or not)."""
+        page = self.tabs.currentWidget()
+        w, h = page.width(), page.height()
         return w / h if w > 10 and h > 10 else 1.6
 
     def redraw_correspondence(self, keep_camera: bool = True) -> None:
@@ -682,7 +687,7 @@ class MainWindow(QMainWindow):
         if mv is None or point is None:
             return
         a, b = self.slots["A"].shape.mesh, self.slots["B"].shape.mesh
-        offset = scene.side_by_side_offset(a.vertices, b.vertices, aspect=self._corr_aspect())
+        offset = self.correspondence_spec().offset_b
         point = np.asarray(point, dtype=float)
         on_a, on_b = _nearest_vertex(a.vertices, point), _nearest_vertex(b.vertices + offset, point)
         if np.linalg.norm(a.vertices[on_a] - point) > np.linalg.norm(b.vertices[on_b] + offset - point):

@@ -11,7 +11,7 @@ from .layers import (CORRECT_COLOR, NEUTRAL_COLOR, PICK_COLOR, WRONG_COLOR, Line
                      RingLayer, ShapeLayer, TextLayer, ViewSpec)
 
 __all__ = ["shape_layer", "rings_layers", "point_layer", "correspondence_colors", "side_by_side_offset",
-           "correspondence_view", "shape_view", "mesh_polydata", "bbox_diagonal"]
+           "correspondence_view", "shape_view", "mesh_polydata", "bbox_diagonal", "natural_axes"]
 
 
 def bbox_diagonal(vertices: np.ndarray) -> float:
@@ -94,30 +94,49 @@ def correspondence_colors(errors: Optional[np.ndarray], threshold: float, n_line
     return out
 
 
-def side_by_side_offset(vertices_a: np.ndarray, vertices_b: np.ndarray, gap: float = 0.25,
-                        aspect: Optional[float] = None) -> np.ndarray:
-    """(3,) float64 translation of shape B placing it beside shape A, seen along -z with +y up.
+def natural_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(toward_camera, view_up)`` unit (3,) vectors showing a shape's side silhouette.
 
-    B goes to the right of A (+x), or below it (-y) when that makes the pair's outline closer
-    to ``aspect`` (viewport width / height; None: always to the right). A long animal in a wide
-    window is stacked; a standing figure goes side by side. The gap is ``gap`` times the larger
-    bounding-box diagonal; B is centred on A along the other axes.
+    The camera looks along the thinnest bounding-box axis; of the two others the shorter is "up"
+    (a quadruped or a standing figure is then upright in most files; nothing in a mesh file says
+    which way is up, so this is a guess the user can change by rotating).
     """
-    A, B = np.asarray(vertices_a), np.asarray(vertices_b)
+    extent = np.ptp(np.asarray(vertices, dtype=np.float64), axis=0)
+    order = np.argsort(extent, kind="stable")
+    toward, up = np.zeros(3), np.zeros(3)
+    toward[order[0]] = 1.0
+    up[order[1]] = 1.0
+    return toward, up
+
+
+def side_by_side_offset(vertices_a: np.ndarray, vertices_b: np.ndarray, gap: float = 0.25,
+                        aspect: Optional[float] = None, toward: Optional[np.ndarray] = None,
+                        up: Optional[np.ndarray] = None) -> np.ndarray:
+    """(3,) float64 translation of shape B placing it beside shape A on screen.
+
+    The screen is seen from ``toward`` (unit vector from the scene to the camera, default +z)
+    with ``up`` upwards (default +y). B goes to the right of A, or below it when that makes the
+    pair's outline closer to ``aspect`` (viewport width / height; None: always to the right).
+    The gap is ``gap`` times the larger bounding-box diagonal; B is centred on A otherwise.
+    """
+    A, B = np.asarray(vertices_a, dtype=np.float64), np.asarray(vertices_b, dtype=np.float64)
+    toward = np.array([0.0, 0.0, 1.0]) if toward is None else np.asarray(toward, dtype=np.float64)
+    up = np.array([0.0, 1.0, 0.0]) if up is None else np.asarray(up, dtype=np.float64)
+    right = np.cross(up, toward)
     space = gap * max(bbox_diagonal(A), bbox_diagonal(B))
-    lo_a, hi_a, lo_b, hi_b = A.min(0), A.max(0), B.min(0), B.max(0)
-    centre_a, centre_b = (hi_a + lo_a) / 2, (hi_b + lo_b) / 2
-    offset = centre_a - centre_b
-    right = np.array([hi_a[0] - lo_b[0] + space, offset[1], offset[2]])
+    centre = ((A.max(0) + A.min(0)) - (B.max(0) + B.min(0))) / 2   # B's centre onto A's
+    Bc = B + centre
+    shift_right = centre + right * (float((A @ right).max() - (Bc @ right).min()) + space)
     if aspect is None:
-        return right
-    below = np.array([offset[0], lo_a[1] - hi_b[1] - space, offset[2]])
+        return shift_right
+    shift_below = centre - up * (float((Bc @ up).max() - (A @ up).min()) + space)
 
-    def outline(shift: np.ndarray) -> float:
-        lo, hi = np.minimum(lo_a, lo_b + shift), np.maximum(hi_a, hi_b + shift)
-        return abs(np.log(max(hi[0] - lo[0], 1e-12) / max(hi[1] - lo[1], 1e-12) / aspect))
+    def mismatch(shift: np.ndarray) -> float:
+        both = np.vstack([A, B + shift])
+        width, height = np.ptp(both @ right), np.ptp(both @ up)
+        return abs(np.log(max(width, 1e-12) / max(height, 1e-12) / aspect))
 
-    return right if outline(right) <= outline(below) else below
+    return shift_right if mismatch(shift_right) <= mismatch(shift_below) else shift_below
 
 
 def choose_lines(n_matches: int, n_lines: int, seed: int = 0) -> np.ndarray:
@@ -163,8 +182,9 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
     tgt = np.asarray(target_vertices, dtype=np.int64).reshape(-1)
     if src.shape != tgt.shape:
         raise ValueError(f"{src.size} source vertices but {tgt.size} target vertices")
-    offset = side_by_side_offset(mesh_a.vertices, mesh_b.vertices, aspect=aspect)
-    view = ViewSpec(default_view="xy")
+    toward, up = natural_axes(mesh_a.vertices)
+    offset = side_by_side_offset(mesh_a.vertices, mesh_b.vertices, aspect=aspect, toward=toward, up=up)
+    view = ViewSpec(default_view="axes", toward=toward, view_up=up)
     view.put(shape_layer(mesh_a, name="shape/a"))
     view.put(shape_layer(mesh_b, scalars=scalars_b, title=scalars_b_title, cmap="magma_r", name="shape/b",
                          offset=offset))
@@ -189,6 +209,7 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
 def shape_view(mesh, scalars: Optional[np.ndarray] = None, title: Optional[str] = None,
                cmap: str = "viridis") -> ViewSpec:
     """A one-shape view (a :class:`ViewSpec` with the layer ``"shape"``)."""
-    view = ViewSpec()
+    toward, up = natural_axes(mesh.vertices)
+    view = ViewSpec(default_view="axes", toward=toward + 0.6 * np.cross(up, toward) + 0.3 * up, view_up=up)
     view.put(shape_layer(mesh, scalars=scalars, title=title, cmap=cmap))
     return view

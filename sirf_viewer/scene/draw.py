@@ -124,6 +124,9 @@ def apply_camera(plotter: pv.Plotter, view: ViewSpec) -> None:
     if view.camera is None:
         if view.default_view == "xy":
             plotter.view_xy(render=False)
+        elif view.default_view == "axes" and view.toward is not None:
+            plotter.view_vector(tuple(map(float, view.toward)), viewup=tuple(map(float, view.view_up)),
+                                render=False)
         else:
             plotter.reset_camera(render=False)
         return

@@ -138,7 +138,9 @@ class ViewSpec:
     view_angle: Optional[float] = None
     parallel_scale: Optional[float] = None
     background: RGB = (1.0, 1.0, 1.0)
-    default_view: str = "fit"   # "fit": keep the direction, fit the contents; "xy": look down -z
+    default_view: str = "fit"   # "fit": keep the direction; "xy": look down -z; "axes": from toward, view_up
+    toward: Optional[np.ndarray] = None     # "axes": direction from the scene to the camera
+    view_up: Optional[np.ndarray] = None    # "axes": screen up
     offset_b: Optional[np.ndarray] = None   # correspondence views: the translation of shape B
 
     def layer(self, name: str):
