@@ -262,7 +262,8 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
         Address of a running Dask scheduler (``tcp://host:port``); default: a
         LocalCluster of ``n_workers`` processes with one thread each.
     n_workers : int
-        Workers of the LocalCluster (ignored with ``scheduler``).
+        Workers of the LocalCluster (ignored with ``scheduler``). The LocalCluster listens on
+        127.0.0.1 only (its HTTP endpoints on a free local port).
     memory_limit : str
         Memory limit per LocalCluster worker (Dask syntax, "4GB"); a worker going over it
         is restarted and its mesh recorded as failed.
@@ -274,7 +275,8 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     Returns
     -------
     BatchSummary
-        Results in the order of the file list.
+        Results in the order of the file list (the meshes are *computed* in the seeded
+        order of :func:`submission_order`).
     """
     from distributed import Client, LocalCluster, as_completed
 
@@ -291,15 +293,18 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     cluster = None
     if scheduler is None:
         cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
-                               memory_limit=memory_limit, dashboard_address=None)
+                               memory_limit=memory_limit, host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                               worker_dashboard_address=None)
     results: dict[int, MeshResult] = {}
     last_write = time.perf_counter()
     try:
         with Client(cluster if cluster is not None else scheduler) as client:
             futures = {}
-            for index, (path, rel) in enumerate(zip(files, relative)):
-                future = client.submit(process_mesh, str(path), rel, str(cache), params, compute,
-                                       key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}", pure=False, retries=0)
+            order = submission_order(len(files), params.seed)
+            for rank, index in enumerate(order):
+                future = client.submit(process_mesh, str(files[index]), relative[index], str(cache), params,
+                                       compute, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}", pure=False,
+                                       retries=0, priority=len(files) - rank)
                 futures[future] = index
             for future in as_completed(futures):
                 index = futures[future]
@@ -321,6 +326,16 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     summary = BatchSummary([results[i] for i in range(len(files))], time.perf_counter() - started)
     write_manifest(cache, root, params, summary)
     return summary
+
+
+def submission_order(n_files: int, seed: int) -> np.ndarray:
+    """(n_files,) int64 order in which meshes are handed to Dask: a seeded permutation.
+
+    Files are sorted by name, so in name order the meshes of one class come together;
+    a shuffled order makes the cache of a partial (killed or still running) run a
+    roughly even sample of the classes. Results are still reported in file order.
+    """
+    return np.random.default_rng(seed).permutation(n_files).astype(np.int64)
 
 
 def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchSummary,
