@@ -282,3 +282,17 @@ def test_drop_a_file_on_view_b(qtbot, pair_window, sphere_files):
     window.drop_files([sphere_files[0]], plotter_b.mapToGlobal(plotter_b.rect().center()))
     qtbot.waitUntil(lambda: window.slots["B"].shape is not old, timeout=WAIT)
     assert window.slots["B"].shape.path == sphere_files[0]
+
+
+def test_feature_points_toggle_shows_fps_rings(qtbot, pair_window):
+    pytest.importorskip("sirf_viewer.engine.sampling")
+    window = pair_window
+    slot = window.slots["A"]
+    window.panel.n_features.setValue(6)
+    window.panel.show_features.setChecked(True)
+    qtbot.waitUntil(lambda: "rings/fps/3" in slot.plotter.actors and "fps" in slot.plotter.actors, timeout=WAIT)
+    counts = [int(slot.plotter.actors[f"rings/fps/{i}"].mapper.dataset.field_data["ring_count"][0])
+              for i in range(4)]
+    assert counts == [6] * 4            # every FPS point of a sphere has its 4 rings
+    window.panel.show_features.setChecked(False)
+    assert not any(n.startswith("rings/fps/") or n == "fps" for n in slot.plotter.actors)

@@ -273,6 +273,8 @@ class MainWindow(QMainWindow):
                                             done=lambda values: self._on_values(key, shape, values),
                                             error=lambda msg: self._on_values_failed(key, msg),
                                             progress=self._on_progress, cancelled=self._on_cancelled))
+        self.ring_runner.submit(lambda progress: bridge.warm_up_rings(shape),
+                                error=lambda msg: None)  # a failure here shows again on the first click
         self.refresh_feature_rings(only=key)
 
     def _on_values(self, key: str, shape, values: np.ndarray) -> None:

@@ -112,6 +112,17 @@ def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params,
                       np.asarray(rings.radii), float(analysis.diameter))
 
 
+def warm_up_rings(shape: LoadedShape, params=None, progress: Optional[ProgressCallback] = None) -> None:
+    """Compute the geodesic diameter and the ring search structures once, so the first click is fast."""
+    from sirf_viewer.engine.rings import RingParams
+
+    analysis = shape.interactive
+    report(progress, "diameter", 0.0)
+    analysis.diameter
+    analysis.rings(np.array([0]), params or RingParams())
+    report(progress, "diameter", 1.0)
+
+
 def feature_rings(shape: LoadedShape, n_points: int, params, seed: int = 0,
                   progress: Optional[ProgressCallback] = None) -> RingResult:
     """FPS feature points of the shape and their rings."""
