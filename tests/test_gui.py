@@ -296,3 +296,29 @@ def test_feature_points_toggle_shows_fps_rings(qtbot, pair_window):
     assert counts == [6] * 4            # every FPS point of a sphere has its 4 rings
     window.panel.show_features.setChecked(False)
     assert not any(n.startswith("rings/fps/") or n == "fps" for n in slot.plotter.actors)
+
+
+def test_real_engine_match_completes_in_the_worker(qtbot, tmp_path, errors_dialogs):
+    """No fakes: the engine's pipeline matches two small shapes, errors come from engine.evaluation."""
+    pytest.importorskip("sirf_viewer.engine.pipeline")
+    V, F = icosphere(3)
+    squash = V * [1.0, 0.8, 0.6]                       # an ellipsoid: SI-HKS is not constant on it
+    write_off(tmp_path / "e1.off", squash, F)
+    write_off(tmp_path / "e2.off", squash * 1.3, F)    # scaled copy: SI-HKS is scale invariant
+    window = _window(qtbot, tmp_path, auto_shading=False)
+    window.open_pair(str(tmp_path / "e1.off"), str(tmp_path / "e2.off"))
+    _wait_loaded(qtbot, window, "A", "B")
+    n = window.slots["A"].shape.mesh.n_vertices
+    window.set_ground_truth(bridge.GroundTruth(np.arange(n), np.arange(n), "identity"))
+    window.panel.n_match_samples.setValue(60)
+    window.panel.n_lines.setValue(1000)
+    window.match("SI-HKS", "raw")
+    qtbot.waitUntil(lambda: window.match_view is not None, timeout=120_000)
+    assert not errors_dialogs
+    mv = window.match_view
+    assert mv.result.source_vertices.size == 60 and mv.errors.shape == (60,)
+    colors = np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
+    green = (colors == np.round(np.array(CORRECT_COLOR) * 255).astype(np.uint8)).all(axis=1)
+    assert (green == (mv.errors <= 0.15)).all()
+    assert float(window.panel.accuracy.text()) == pytest.approx(green.mean(), abs=1e-3)
+    window.close()
