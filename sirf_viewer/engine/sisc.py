@@ -38,7 +38,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Optional
+from contextlib import contextmanager
+from typing import Callable, Iterator, Optional
 
 import numpy as np
 import scipy.fft as sfft
@@ -51,6 +52,49 @@ CHUNK = 64
 ALPHA = 1.8
 
 IterationCallback = Callable[[int, int, float], None]
+
+
+def _openblas_handles() -> list:
+    """(get, set) thread-count functions of every OpenBLAS loaded in this process (Linux)."""
+    import ctypes
+
+    handles = []
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = {line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line}
+    except OSError:
+        return handles
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix in ("scipy_openblas", "openblas"):
+            for suffix in ("64_", ""):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    handles.append((get, put))
+    return handles
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the block with OpenBLAS on one thread.
+
+    The per-frequency products here are small; a multi-threaded OpenBLAS spins its
+    threads on them and costs 4-5x the CPU time (measured). Our own chunk threads give
+    the parallelism instead.
+    """
+    handles = _openblas_handles()
+    before = [get() for get, _ in handles]
+    for _, put in handles:
+        put(1)
+    try:
+        yield
+    finally:
+        for (_, put), n in zip(handles, before):
+            put(n)
 
 
 class SiscError(ValueError):
@@ -235,16 +279,21 @@ class _CodeSolver:
         """
         thr = self.lam / self.rho
         ns = self.n_samples
+        beta = 1.0 - ALPHA
+        v = z - u
+        w = np.empty_like(z)
         for _ in range(n_iter):
-            vf = sfft.rfft(z - u, axis=0)                    # (F, B, n)
-            r = bf - self.D @ vf
-            xf = vf + self.DH @ (self.M @ r)
+            vf = sfft.rfft(v, axis=0)                        # (F, B, n)
+            xf = self.DH @ (self.M @ (bf - self.D @ vf))
+            xf += vf                                         # x = v + D^H M (b - D v)
             x = sfft.irfft(xf, n=ns, axis=0)
-            w = ALPHA * x
-            w += (1.0 - ALPHA) * z
+            np.multiply(z, beta, out=w)                      # w = alpha x + (1 - alpha) z + u
             w += u
-            z = w - np.clip(w, -thr, thr)
-            u = w - z
+            x *= ALPHA
+            w += x
+            np.clip(w, -thr, thr, out=u)                     # u' = w - shrink(w)
+            np.subtract(w, u, out=z)                         # z' = shrink(w)
+            np.subtract(z, u, out=v)
         return z, u
 
 
@@ -281,8 +330,17 @@ def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = 6
     n_threads = default_threads() if n_threads is None else int(n_threads)
     n_points, ns = x.shape[0], dictionary.n_samples
     codes = np.empty((n_points, dictionary.n_dims, dictionary.n_bases, ns), np.float32)
-    starts = list(range(0, n_points, CHUNK))
     report(progress, "coding", 0.0)
+    with single_threaded_blas():
+        _encode_dims(dictionary, x, codes, n_iter, dtype, n_threads, progress)
+    return codes
+
+
+def _encode_dims(dictionary: Dictionary, x: np.ndarray, codes: np.ndarray, n_iter: int, dtype,
+                 n_threads: int, progress: Optional[ProgressCallback]) -> None:
+    """Fill ``codes`` (n_points, n_dims, n_bases, Ns) from normalised descriptors ``x``."""
+    n_points, ns = x.shape[0], dictionary.n_samples
+    starts = list(range(0, n_points, CHUNK))
     for l in range(dictionary.n_dims):
         solver = _CodeSolver(atom_spectra(dictionary.atoms[l], ns), dictionary.lam, dictionary.rho, ns, dtype)
 
@@ -294,7 +352,6 @@ def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = 6
 
         _map_chunks(code_chunk, len(starts), n_threads)
         report(progress, "coding", (l + 1) / dictionary.n_dims)
-    return codes
 
 
 def check_shape(dictionary: Dictionary, n_rings: int, n_samples: int, n_dims: int) -> None:
@@ -454,8 +511,9 @@ def learn_dictionary(ring_descriptors: np.ndarray, n_bases: int = 80, q: int = 1
             report(progress, stage, (it + 1) / n_iter)
 
         dim_rng = np.random.default_rng(rng.integers(2 ** 63))
-        atoms[l], history[l] = _learn_one(np.ascontiguousarray(xn[..., l]), n_bases, q, lam, rho, n_iter,
-                                          dim_rng, code_steps, dict_steps, n_threads, on_step)
+        with single_threaded_blas():
+            atoms[l], history[l] = _learn_one(np.ascontiguousarray(xn[..., l]), n_bases, q, lam, rho, n_iter,
+                                              dim_rng, code_steps, dict_steps, n_threads, on_step)
     params = dict(n_bases=n_bases, q=q, lam=float(lam), n_iter=n_iter, seed=seed, n_train=n_points,
                   code_steps=code_steps, dict_steps=dict_steps, rho=rho)
     return Dictionary(atoms=atoms, lam=float(lam), n_samples=ns, mean=mean, scale=scale, rho=rho,
