@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     for method, X in vectors.items():
         D = retrieval.l2_distance_matrix(X)
         scores = evaluate_retrieval(D, labels)
-        metrics[method] = {k: round(100.0 * v, 2) for k, v in scores.mean().items()}
+        metrics[method] = {k: (round(100.0 * v, 2) if np.isfinite(v) else None) for k, v in scores.mean().items()}
         per_class[method] = scores.per_class()
         curves[method] = (scores.recall, scores.precision)
         write_distances(report_dir / f"distances_{method}.csv", files, D)
@@ -148,7 +148,8 @@ def table_text(metrics: dict, settings: dict) -> str:
              f"(sigma = {settings['sigma']:g} of the geodesic diameter; values in %)", "",
              "| Method | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for method, row in metrics.items():
-        lines.append(f"| {METHOD_TITLES.get(method, method)} | " + " | ".join(f"{row[n]:.1f}" for n in names) + " |")
+        cells = ("-" if row[n] is None else f"{row[n]:.1f}" for n in names)
+        lines.append(f"| {METHOD_TITLES.get(method, method)} | " + " | ".join(cells) + " |")
     for title, row in PAPER_MCGILL.items():
         lines.append(f"| *{title}* | " + " | ".join(f"{row[n]:.1f}" for n in names) + " |")
     lines += ["", "The paper's rows are on the McGill benchmark, not on this collection: reference only."]
@@ -177,7 +178,7 @@ def write_per_class(path: Path, per_class: dict) -> None:
 
 def write_json(path: Path, data: dict) -> None:
     with atomic_path(path) as tmp:
-        Path(tmp).write_text(json.dumps(data, indent=2, allow_nan=True) + "\n")
+        Path(tmp).write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def plot_precision_recall(path: Path, curves: dict) -> None:
