@@ -127,7 +127,8 @@ def orientation_features(signals: np.ndarray, n_freqs: int = 2) -> np.ndarray:
     (n_points, n_pairs * n_freqs) float32
         ``Im(A_a(w) conj(A_b(w)))`` for channel pairs a < b, averaged over rings, each
         channel's spectrum first divided by its RMS at that point (so the values are
-        scale-free, at most 1 in magnitude, and depend on phase relations). Invariant to a circular
+        invariant to an affine change of each channel's scale, of order 1, and depend on
+        phase relations). Invariant to a circular
         shift of all channels together; negated when the ring is traversed backwards.
     """
     x = np.asarray(signals, dtype=np.float64)
