@@ -36,6 +36,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     app.setApplicationName("sirf-viewer")
     app.setOrganizationName("sirf-viewer")
     window = make_window(args.shape_a, args.shape_b)
+    app.aboutToQuit.connect(window.shutdown)
     if args.ground_truth:
         window.pending_ground_truth = args.ground_truth  # applied once both shapes are loaded
         _apply_ground_truth_when_loaded(window, args.ground_truth)

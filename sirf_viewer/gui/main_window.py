@@ -845,9 +845,16 @@ class MainWindow(QMainWindow):
 
     # ------------------------------------------------------------- close
 
-    def closeEvent(self, event) -> None:  # noqa: N802
+    def shutdown(self) -> None:
+        """Stop the worker threads and close the plotters (idempotent; on close and on app quit)."""
+        if getattr(self, "_shut", False):
+            return
+        self._shut = True
         self.compute.shutdown()
         self.ring_runner.shutdown()
         for plotter in [s.plotter for s in self.slots.values()] + [self.corr_plotter]:
             plotter.close()
+
+    def closeEvent(self, event) -> None:  # noqa: N802
+        self.shutdown()
         super().closeEvent(event)

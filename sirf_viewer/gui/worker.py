@@ -130,11 +130,18 @@ class TaskRunner(QObject):
         """Ids of the jobs queued or running."""
         return sorted(self._callbacks)
 
-    def shutdown(self, wait_ms: int = 5000) -> None:
-        """Cancel everything, stop the thread and wait for it (call on window close)."""
+    def shutdown(self, wait_ms: int = 10000) -> None:
+        """Cancel everything, stop the thread and wait for it (call on window close / app quit).
+
+        A job stops at its next progress report; one stuck in a single long library call for
+        more than ``wait_ms`` is terminated so the application can exit.
+        """
         self.cancel()
+        self._callbacks.clear()   # nothing may call back into a closing window
         self._thread.quit()
-        self._thread.wait(wait_ms)
+        if not self._thread.wait(wait_ms):
+            self._thread.terminate()
+            self._thread.wait(1000)
 
     # -------------------------------------------------------------- signals
 
