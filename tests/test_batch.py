@@ -179,6 +179,7 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path):
     out = batch.describe_for_retrieval(mesh, params)
     assert out["code_words"].shape == (n, 8 * 3)
     assert np.allclose(out["code_words"][out["ring_ok"]].sum(axis=1), 1.0, atol=1e-5)
+    assert out["sirf"].shape[0] == n and out["sirf"].dtype == np.float16
 
 
 def test_a_cache_without_manifest_is_scanned(dataset, tmp_path):

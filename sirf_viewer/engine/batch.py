@@ -39,7 +39,7 @@ import numpy as np
 
 from .mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
-PIPELINE_VERSION = "retrieval-cache-1"
+PIPELINE_VERSION = "retrieval-cache-2"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 TEMP_PREFIX = ".tmp-"
@@ -443,7 +443,11 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         ``diameter`` () float64 geodesic diameter, mesh units;
         with a dictionary also ``ring_ok`` (n_points,) bool, ``code_words``
         (n_points, n_dims * n_bases) float32 the sparse codes pooled over shifts
-        (:func:`retrieval.pooled_codes`) and ``sirf`` (n_points, D) float16 SI-RF.
+        (:func:`retrieval.pooled_codes`), ``sirf`` (n_points, D) float16 SI-RF with
+        ``engine.sirf.RECOMMENDED`` options (D = 5176 for 8 x 80 atoms; the paper-literal
+        26,240 values per point would make 78 MB per mesh at 1500 points) and
+        ``sirf_options`` (JSON of those options). Points whose rings failed keep their
+        (meaningless) SI-RF row; use ``ring_ok``.
     """
     from .analysis import ShapeAnalysis
     from .retrieval import point_distances, pooled_codes
@@ -467,13 +471,12 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         dictionary = load_dictionary(params.dictionary)
         ring_descriptors = shape.ring_descriptors(points)
         ok = shape.rings(points).ok
-        codes = encode(dictionary, np.nan_to_num(ring_descriptors), n_iter=params.code_iterations)
+        # one coding thread: the Dask workers are the parallelism
+        codes = encode(dictionary, np.nan_to_num(ring_descriptors), n_iter=params.code_iterations, n_threads=1)
         out["ring_ok"] = np.asarray(ok, dtype=bool)
         out["code_words"] = pooled_codes(codes, valid=ok).astype(np.float32)
-        try:
-            from .sirf import sirf_features
-        except ImportError:  # pragma: no cover - engine/sirf.py not there yet
-            sirf_features = None
-        if sirf_features is not None:
-            out["sirf"] = np.asarray(sirf_features(codes), dtype=np.float16)
+        from .sirf import RECOMMENDED, sirf_features
+
+        out["sirf"] = np.asarray(sirf_features(codes, RECOMMENDED, dictionary=dictionary), dtype=np.float16)
+        out["sirf_options"] = np.array(json.dumps(asdict(RECOMMENDED), sort_keys=True))
     return out
