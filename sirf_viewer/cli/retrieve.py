@@ -49,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     except batch.BatchError as exc:
         raise CliError(str(exc)) from exc
     files, caches = usable_shapes(manifest, Path(args.cache))
+    if not manifest.get("complete", True):
+        print(f"note: the batch run in {args.cache} is unfinished (running or killed): "
+              f"{len(files)} shape(s) available so far")
     labels = read_labels(args.labels, files) if args.labels else retrieval.class_labels_from_names(files)
     keep = [k for k, label in enumerate(labels) if label is not None]
     if len(keep) < len(files):
@@ -70,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     write_json(report_dir / "metrics.json", metrics)
     write_per_class(report_dir / "per_class.csv", per_class)
     settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
-                "seed": args.seed, "params": manifest.get("params", {})}
+                "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
+                "params": manifest.get("params", {}), "files": files, "labels": labels}
     write_json(report_dir / "settings.json", settings)
     table = table_text(metrics, settings)
     with atomic_path(report_dir / "table.md") as tmp:
