@@ -51,6 +51,12 @@ CHUNK = 64
 #: ADMM over-relaxation
 ALPHA = 1.8
 
+#: defaults (chosen by benchmarks/sweep_sisc.py on TOSCA; see the module docstring of that script)
+DEFAULT_Q = 16
+DEFAULT_LAM = 0.1
+DEFAULT_N_ITER = 25
+DEFAULT_CODE_ITER = 40
+
 IterationCallback = Callable[[int, int, float], None]
 
 
@@ -297,7 +303,7 @@ class _CodeSolver:
         return z, u
 
 
-def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = 60,
+def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = DEFAULT_CODE_ITER,
            precision: str = "single", n_threads: Optional[int] = None,
            progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """Sparse codes of ring descriptors (ADMM, fixed iteration count).
@@ -446,8 +452,9 @@ def _learn_one(signals: np.ndarray, n_bases: int, q: int, lam: float, rho: float
     return np.ascontiguousarray(g[:q].transpose(2, 0, 1)), history
 
 
-def learn_dictionary(ring_descriptors: np.ndarray, n_bases: int = 80, q: int = 16, lam: float = 0.1,
-                     n_iter: int = 25, seed: int = 0, progress: Optional[ProgressCallback] = None,
+def learn_dictionary(ring_descriptors: np.ndarray, n_bases: int = 80, q: int = DEFAULT_Q,
+                     lam: float = DEFAULT_LAM, n_iter: int = DEFAULT_N_ITER, seed: int = 0,
+                     progress: Optional[ProgressCallback] = None,
                      on_iteration: Optional[IterationCallback] = None, code_steps: int = 3,
                      dict_steps: int = 10, rho: Optional[float] = None,
                      n_threads: Optional[int] = None) -> Dictionary:

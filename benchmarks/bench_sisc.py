@@ -1,0 +1,124 @@
+"""Speed (and correctness) of SISC learning and coding, optionally against sporco.
+
+Prints, for ring descriptors of shape (n, 4, 80, 8) (real TOSCA ones from the sweep cache
+when present, else smooth synthetic rings):
+
+1. dictionary learning: 8 dimensions, 80 atoms, 1500 training rings (default parameters);
+2. coding 1000 points, all 8 dimensions (default iterations);
+3. sporco (if importable; ``pip install sporco``) on the same one-dimension problem:
+   ``cbpdn.ConvBPDN`` coding of 200 signals with our learned atoms, and with
+   ``--sporco-learn`` a small ``ConvBPDNDictLearn``; time and objective beside ours
+   (same objective: 0.5 ||sum_j a_j * s_j - F||^2 + lam ||s||_1, circular).
+
+Times: wall (perf_counter) and CPU (process_time, summed over threads). The machine is
+shared, so wall times are noisy; CPU is the steadier figure.
+
+Usage::
+
+    python benchmarks/bench_sisc.py [--threads N] [--sporco-learn] [--cache DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import time
+
+import numpy as np
+
+from sirf_viewer.engine import sisc
+
+
+def rings(n: int, seed: int, cache: str) -> tuple[np.ndarray, str]:
+    files = sorted(glob.glob(f"{cache}/*.npz"))
+    if files:
+        parts = []
+        for f in files:
+            with np.load(f) as d:
+                rd = d["rd"]
+            parts.append(rd[np.all(np.isfinite(rd), axis=(1, 2, 3))])
+        x = np.concatenate(parts)
+        return x[np.random.default_rng(seed).choice(len(x), n, replace=len(x) < n)], f"TOSCA rings ({len(files)} shapes)"
+    rng = np.random.default_rng(seed)
+    k = np.arange(80)
+    x = rng.standard_normal((n, 1, 1, 8))
+    for h in range(1, 5):
+        x = x + rng.standard_normal((n, 4, 1, 8)) / h * np.cos(
+            2 * np.pi * h * k[None, None, :, None] / 80 + rng.uniform(0, 6.3, (n, 4, 1, 8)))
+    return x + 0.05 * rng.standard_normal(x.shape), "synthetic smooth rings"
+
+
+def timed(fn, *a, **kw):
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn(*a, **kw)
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def sporco_code(atoms: np.ndarray, signals: np.ndarray, lam: float, n_iter: int):
+    """sporco ConvBPDN on one dimension. atoms (B, q, R), signals (n, R, Ns) normalised."""
+    from sporco.admm import cbpdn
+
+    D = atoms.transpose(1, 2, 0)                   # (q, R, B)
+    S = signals.transpose(2, 1, 0)                 # (Ns, R, n)
+    opt = cbpdn.ConvBPDN.Options({"Verbose": False, "MaxMainIter": n_iter, "RelStopTol": 0.0,
+                                  "AuxVarObj": True})
+    solver = cbpdn.ConvBPDN(D, S, lam, opt, dimK=1, dimN=1)
+    solver.solve()
+    return solver.getitstat().ObjFun[-1]
+
+
+def sporco_learn(signals: np.ndarray, n_bases: int, q: int, lam: float, n_iter: int, seed: int):
+    from sporco.dictlrn import cbpdndl
+
+    rng = np.random.default_rng(seed)
+    D0 = rng.standard_normal((q, signals.shape[1], n_bases))
+    S = signals.transpose(2, 1, 0)
+    opt = cbpdndl.ConvBPDNDictLearn.Options({"Verbose": False, "MaxMainIter": n_iter}, dmethod="cns")
+    solver = cbpdndl.ConvBPDNDictLearn(D0, S, lam, opt, dimK=1, dimN=1)
+    solver.solve()
+    return solver.getitstat().ObjFun[-1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--sporco-learn", action="store_true")
+    parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
+    args = parser.parse_args()
+    train, source = rings(1500, 0, args.cache)
+    test, _ = rings(1000, 1, args.cache)
+    print(f"data: {source}; threads {args.threads or sisc.default_threads()}")
+    d, wall, cpu = timed(sisc.learn_dictionary, train, n_threads=args.threads)
+    print(f"learn 8 dims x 80 atoms (q={d.q}, lam={d.lam}, {d.params['n_iter']} iterations), 1500 rings: "
+          f"{wall:6.1f} s wall {cpu:6.1f} s cpu   objective first -> last (mean over dims): "
+          f"{d.history[:, 0].mean():.3f} -> {d.history[:, -1].mean():.3f}")
+    codes, wall, cpu = timed(sisc.encode, d, test, n_threads=args.threads)
+    print(f"encode 1000 points x 8 dims ({sisc.DEFAULT_CODE_ITER} ADMM iterations): {wall:6.2f} s wall {cpu:6.2f} s cpu"
+          f"   nonzeros per (point, dim): {(codes != 0).sum(axis=(2, 3)).mean():.0f} of {80 * 80}")
+    # one dimension, 200 signals: ours vs sporco, objective after n iterations
+    sig = sisc.normalise(d, test[:200])[..., 0]
+    print("one dimension, 200 signals, same atoms and lam (objective = total over signals):")
+    for n_iter in (40, 100, 300):
+        c, wall, cpu = timed(sisc.encode, d, test[:200], n_iter=n_iter, n_threads=args.threads)
+        ours = sisc.objective(d.atoms[0], c[:, 0].astype(np.float64), sig, d.lam)
+        line = f"  {n_iter:4d} iterations  ours {cpu / 8:6.2f} s cpu (per dim)  objective {ours:10.3f}"
+        try:
+            obj, wall, cpu = timed(sporco_code, d.atoms[0], sig, d.lam, n_iter)
+            line += f"   sporco ConvBPDN {cpu:6.2f} s cpu  objective {obj:10.3f}"
+        except ImportError:
+            line += "   sporco: not installed"
+        print(line, flush=True)
+    if args.sporco_learn:
+        small = sisc.normalise(d, train[:300])[..., :1]
+        dd, wall, cpu = timed(sisc.learn_dictionary, small, n_bases=80, n_iter=20, n_threads=args.threads)
+        line = f"learn 1 dim, 300 rings, 20 iterations: ours {cpu:6.1f} s cpu objective/ring {dd.history[0, -1]:.3f}"
+        try:
+            obj, wall, cpu = timed(sporco_learn, small[..., 0], 80, d.q, d.lam, 20, 0)
+            line += f"   sporco ConvBPDNDictLearn {cpu:6.1f} s cpu objective/ring {obj / 300:.3f}"
+        except ImportError:
+            line += "   sporco: not installed"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Sweep of the SISC parameters (q, lam) and of the SI-RF variants on TOSCA pairs.
+
+For every setting: learn the 8 dictionaries on ring descriptors of *other* poses
+(``--train`` shapes, 1500 rings in all), code 1000 FPS points of each test shape, build
+SI-RF variants and match every source point to its nearest target point in feature space
+(raw correspondence). Score: fraction of source points whose geodesic error (on the target,
+divided by the target's geodesic diameter) is <= 0.15, against the .vts ground truth; also
+with mirror matches forgiven (A.sym.vts), to show how many errors are left/right flips.
+
+Ring descriptors are computed once per shape with the ShapeAnalysis facade and cached in
+``--cache`` (default /tmp/sirf_sweep_cache). Points whose rings failed (NaN) keep their
+finite samples; NaN samples are filled with that point's channel mean.
+
+Usage::
+
+    python benchmarks/sweep_sisc.py [--pairs cat0:cat1 david0:david11 horse0:horse6]
+        [--train cat2 david1 horse5] [--grid 16:0.1 8:0.1 24:0.1 16:0.05 16:0.2] [--iterations 15]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sirf_viewer.engine import sisc
+from sirf_viewer.engine.sirf import SirfOptions, feature_dimension, sirf_features
+
+REPO = Path(__file__).resolve().parents[1]
+TOSCA = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared")) / "data" / "tosca_isometric_5k"
+
+VARIANTS = {
+    "paper |FFT| (41 freq)": SirfOptions(),
+    "|FFT| 8 freq": SirfOptions(n_freq=8),
+    "|FFT| 8 freq sqrt+block": SirfOptions(n_freq=8, power=0.5, block_normalise=True),
+    "|FFT| 4 freq sqrt+block": SirfOptions(n_freq=4, power=0.5, block_normalise=True),
+    "|FFT| 41 sqrt+block": SirfOptions(power=0.5, block_normalise=True),
+    "8 freq sqrt+block + orient 0.5": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.5),
+    "8 freq sqrt+block + orient 1": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=1.0),
+    "8 freq sqrt+block + orient 2": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=2.0),
+}
+
+
+def shape_data(name: str, cache: Path) -> dict:
+    path = cache / f"{name}.npz"
+    if not path.exists():
+        from sirf_viewer.engine.analysis import ShapeAnalysis
+
+        shape = ShapeAnalysis.from_file(TOSCA / "vtx_5k" / f"{name}.off")
+        centers = shape.feature_points(1000, seed=0)
+        rd = shape.ring_descriptors(centers)
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez(path, centers=centers, rd=rd, diameter=shape.diameter)
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def fill_nan(rd: np.ndarray) -> np.ndarray:
+    rd = rd.copy()
+    mean = np.nanmean(rd, axis=(1, 2), keepdims=True)
+    mean = np.where(np.isfinite(mean), mean, np.nanmean(rd, axis=(0, 1, 2), keepdims=True))
+    return np.where(np.isfinite(rd), rd, np.broadcast_to(mean, rd.shape))
+
+
+class PairScorer:
+    """Ground truth and target distance fields of one (source, target) pair."""
+
+    def __init__(self, src: str, tgt: str, src_data: dict, tgt_data: dict):
+        from sirf_viewer.engine.datasets import TOSCADataset
+        from sirf_viewer.engine.evaluation import DistanceFields
+        from sirf_viewer.engine.geodesic import GeodesicSolver
+        from sirf_viewer.engine.mesh import load_mesh
+
+        ds = TOSCADataset.open(TOSCA)
+        self.src_mesh, self.tgt_mesh = load_mesh(ds.mesh_path(src)), load_mesh(ds.mesh_path(tgt))
+        self.gt = ds.ground_truth(src, tgt, self.src_mesh, self.tgt_mesh)
+        self.gt_sym = ds.ground_truth(src, tgt, self.src_mesh, self.tgt_mesh, symmetric=True)
+        self.fields = DistanceFields(GeodesicSolver(self.tgt_mesh))
+        self.diameter = float(tgt_data["diameter"])
+        self.src_points, self.tgt_points = src_data["centers"], tgt_data["centers"]
+
+    def score(self, f_src: np.ndarray, f_tgt: np.ndarray) -> tuple[float, float]:
+        from sirf_viewer.engine.evaluation import score_matches
+
+        sq = (f_src.astype(np.float64) ** 2).sum(1)[:, None] + (f_tgt.astype(np.float64) ** 2).sum(1)[None]
+        nearest = np.argmin(sq - 2.0 * f_src.astype(np.float64) @ f_tgt.T.astype(np.float64), axis=1)
+        out = score_matches(self.fields, self.diameter, self.src_points, self.tgt_points[nearest], self.gt,
+                            self.gt_sym, source_positions=self.src_mesh.vertices)
+        return out["within"], out["within_mirror"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--pairs", nargs="+", default=["cat0:cat1", "david0:david11", "horse0:horse6"])
+    parser.add_argument("--train", nargs="+", default=["cat2", "david1", "horse5"])
+    parser.add_argument("--grid", nargs="+", default=["16:0.1", "8:0.1", "24:0.1", "16:0.05", "16:0.2"])
+    parser.add_argument("--iterations", type=int, default=15)
+    parser.add_argument("--code-iterations", type=int, default=sisc.DEFAULT_CODE_ITER)
+    parser.add_argument("--n-train", type=int, default=1500)
+    parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
+    args = parser.parse_args()
+    if not (TOSCA / "vtx_5k").is_dir():
+        sys.exit(f"TOSCA data not found at {TOSCA}")
+    cache = Path(args.cache)
+    pairs = [tuple(p.split(":")) for p in args.pairs]
+    names = sorted({n for p in pairs for n in p} | set(args.train))
+    data = {n: shape_data(n, cache) for n in names}
+    train = np.concatenate([data[n]["rd"][np.all(np.isfinite(data[n]["rd"]), axis=(1, 2, 3))] for n in args.train])
+    train = train[np.random.default_rng(0).choice(len(train), min(args.n_train, len(train)), replace=False)]
+    scorers = {p: PairScorer(p[0], p[1], data[p[0]], data[p[1]]) for p in pairs}
+    print(f"training rings: {train.shape} from {args.train}; pairs: {args.pairs}", flush=True)
+    for item in args.grid:
+        q, lam = int(item.split(":")[0]), float(item.split(":")[1])
+        cpu = time.process_time()
+        d = sisc.learn_dictionary(train, n_bases=80, q=q, lam=lam, n_iter=args.iterations, seed=0)
+        learn_cpu = time.process_time() - cpu
+        codes, code_cpu = {}, 0.0
+        for n in {n for p in pairs for n in p}:
+            cpu = time.process_time()
+            codes[n] = sisc.encode(d, fill_nan(data[n]["rd"]), n_iter=args.code_iterations)
+            code_cpu += time.process_time() - cpu
+        nnz = np.mean([(c != 0).sum(axis=(2, 3)).mean() for c in codes.values()])
+        print(f"\nq={q} lam={lam}: learn {learn_cpu:.0f} s cpu, coding {code_cpu / len(codes):.1f} s cpu per 1000 "
+              f"points, {nnz:.0f} nonzeros per (point, dim), final objective {d.history[:, -1].mean():.3f}")
+        for label, opts in VARIANTS.items():
+            dim = feature_dimension(8, 80, 80, opts)
+            res = []
+            for (s, t), scorer in scorers.items():
+                fs = sirf_features(codes[s], opts, dictionary=d)
+                ft = sirf_features(codes[t], opts, dictionary=d)
+                res.append(scorer.score(fs, ft))
+            res = np.array(res)
+            per = " ".join(f"{a:.3f}/{b:.3f}" for a, b in res)
+            print(f"  {label:<34s} D={dim:6d}  mean {res[:, 0].mean():.3f} (mirror forgiven {res[:, 1].mean():.3f})"
+                  f"  per pair {per}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
