@@ -322,3 +322,24 @@ def test_real_engine_match_completes_in_the_worker(qtbot, tmp_path, errors_dialo
     assert (green == (mv.errors <= 0.15)).all()
     assert float(window.panel.accuracy.text()) == pytest.approx(green.mean(), abs=1e-3)
     window.close()
+
+
+def test_learned_dictionary_is_used_by_match(qtbot, pair_window, monkeypatch):
+    window = pair_window
+    learned = object()
+    monkeypatch.setattr(bridge, "run_learn", lambda a, b, seed=0, progress=None: (
+        [report(progress, "dictionary l=1", k / 5) for k in range(6)], learned)[1])
+    used = []
+
+    def run_match(a, b, settings, dictionary=None, progress=None):
+        used.append((dictionary, settings.dictionary))
+        src = np.arange(0, a.mesh.n_vertices, 200)
+        return FakeMatch(src, src)
+
+    monkeypatch.setattr(bridge, "run_match", run_match)
+    qtbot.mouseClick(window.panel.learn, Qt.LeftButton)
+    qtbot.waitUntil(lambda: window.dictionary is learned, timeout=WAIT)
+    assert window.panel.bars["dictionary"].value() == 1000 and "learned" in window.panel.dictionary_label.text()
+    window.match("SI-RF", "raw")
+    qtbot.waitUntil(lambda: window.match_view is not None, timeout=WAIT)
+    assert used[0][0] is learned and used[0][1].startswith("learned:")   # part of the cache key

@@ -91,7 +91,7 @@ class MainWindow(QMainWindow):
         self.demo = bridge.demo_files()
         self.ground_truth: Optional[bridge.GroundTruth] = None
         self.dictionary: Any = None
-        self.dictionary_name = ""
+        self.dictionary_name = ""              # "" = the shipped default (if any); else a path or "learned:..."
         self.match_view: Optional[MatchView] = None
         self.compute_jobs: list[int] = []
         self.errors_shown: list[str] = []       # every error message shown (for tests and the log)
@@ -130,6 +130,8 @@ class MainWindow(QMainWindow):
         self.tabs.addTab(self.corr_plotter, "Correspondence")
         self.setCentralWidget(self.tabs)
         self.panel = ControlPanel(bridge.descriptor_names())
+        if bridge.default_dictionary_path():
+            self.panel.dictionary_label.setText("dictionary: shipped default (assets/default_dictionary.npz)")
         scroll = QScrollArea()
         scroll.setWidget(self.panel)
         scroll.setWidgetResizable(True)
@@ -549,7 +551,8 @@ class MainWindow(QMainWindow):
         p = self.panel
         return bridge.MatchSettings(descriptor=descriptor or p.match_descriptor.currentText(),
                                     method=method or p.method.currentText(),
-                                    n_samples=p.n_match_samples.value(), seed=0, dictionary=self.dictionary_name)
+                                    n_samples=p.n_match_samples.value(), seed=0,
+                                    dictionary=self.dictionary_name or bridge.default_dictionary_tag())
 
     def learn_dictionary(self) -> None:
         """Learn an SISC dictionary from shapes A and B in the background."""
@@ -608,6 +611,8 @@ class MainWindow(QMainWindow):
             self.cache.put(key, result)
             if errors is not None:
                 self.cache.put(err_key, errors)
+            if self.slots["A"].shape is not a or self.slots["B"].shape is not b:
+                return  # a shape was replaced while matching: the result is cached but no longer shown
             view = MatchView(settings, result, errors)
             if show:
                 self.show_match(view)

@@ -153,6 +153,15 @@ def default_dictionary_path() -> Optional[str]:
     return str(path) if path.is_file() else None
 
 
+def default_dictionary_tag() -> str:
+    """``"default:<size>:<mtime>"`` of the shipped dictionary (a cache key part), or "" when there is none."""
+    path = default_dictionary_path()
+    if not path:
+        return ""
+    stat = os.stat(path)
+    return f"default:{stat.st_size}:{int(stat.st_mtime)}"
+
+
 def load_dictionary(path: str):
     """Read a dictionary file through the engine's ``dictionary_io``."""
     from sirf_viewer.engine import dictionary_io
@@ -168,8 +177,8 @@ def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
     """The dictionary an SI-RF match uses: the given one, else ``settings.dictionary``, else the shipped default."""
     if dictionary is not None or settings.descriptor != "SI-RF":
         return dictionary
-    path = settings.dictionary if settings.dictionary and not settings.dictionary.startswith("learned:") \
-        else default_dictionary_path()
+    tag = settings.dictionary
+    path = tag if tag and not tag.startswith(("learned:", "default:")) else default_dictionary_path()
     if path:
         report(progress, "dictionary", 0.0)
         dictionary = load_dictionary(path)
