@@ -359,6 +359,8 @@ class RefineParams:
         map is computed for every vertex, so the cost grows linearly in the target size.
     seed : int
         For that random subset.
+    adjoint : bool
+        Recover the pointwise map by the adjoint (transposed) query, see ``_map_from_functional``.
     """
 
     k_init: int = 20
@@ -367,6 +369,7 @@ class RefineParams:
     ridge: float = 1e-3
     max_samples: int = 3000
     seed: int = 0
+    adjoint: bool = True
 
 
 def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source: np.ndarray,
@@ -415,13 +418,26 @@ def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source
     sub_basis = source_basis[sample]
     sub_mass = None if source_mass is None else np.asarray(source_mass)[sample]
     for it, k in enumerate(sizes):
-        mapping = _nearest_embedding(sub_basis[:, :C.shape[0]] @ C, target_basis[:, :C.shape[1]])
+        mapping = _map_from_functional(C, sub_basis, target_basis, params.adjoint)
         report(progress, "refining", (it + 1) / (len(sizes) + 2))
         k_next = sizes[min(it + 1, len(sizes) - 1)]
         C = _fit_map(sub_basis[:, :k_next], target_basis[mapping, :k_next], sub_mass)
-    mapping = _nearest_embedding(source_basis[:, :C.shape[0]] @ C, target_basis[:, :C.shape[1]])
+    mapping = _map_from_functional(C, source_basis, target_basis, params.adjoint)
     report(progress, "refining", 1.0)
     return mapping
+
+
+def _map_from_functional(C: np.ndarray, source_basis: np.ndarray, target_basis: np.ndarray,
+                         adjoint: bool) -> np.ndarray:
+    """Pointwise map source -> target from C (``source_basis @ C ~ target_basis[map]``).
+
+    ``adjoint``: compare ``source_basis`` with ``target_basis @ C.T`` (exact for orthogonal C,
+    and less prone to shrinkage of the least-squares C, as in pyFM's ``FM_to_p2p``).
+    """
+    ks, kt = C.shape
+    if adjoint:
+        return _nearest_embedding(source_basis[:, :ks], target_basis[:, :kt] @ C.T)
+    return _nearest_embedding(source_basis[:, :ks] @ C, target_basis[:, :kt])
 
 
 def _fit_map(source: np.ndarray, mapped_target: np.ndarray, mass: Optional[np.ndarray]) -> np.ndarray:
@@ -456,3 +472,56 @@ def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
     evals, evecs = sla.eigsh(L, k=k, M=M, sigma=-0.01)
     order = np.argsort(evals)
     return evals[order], evecs[:, order], np.asarray(M.diagonal()).reshape(-1)
+
+
+def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
+                    target_faces: np.ndarray, mapping: np.ndarray, smoothing: int = 3) -> np.ndarray:
+    """Local orientation of a dense map: +1 where it keeps the turning sense, -1 where it mirrors.
+
+    Each source face is mapped through ``mapping``; the sign of its image's normal against the
+    target's outward vertex normals is averaged (area-weighted) on the source vertices and
+    smoothed ``smoothing`` times over the 1-ring.
+
+    Parameters
+    ----------
+    source_vertices : (n_s, 3) float64, source_faces : (m_s, 3) int64
+    target_vertices : (n_t, 3) float64, target_faces : (m_t, 3) int64
+    mapping : (n_s,) int64
+        Target vertex of every source vertex.
+
+    Returns
+    -------
+    (n_s,) float64 in [-1, 1]
+    """
+    Vs, Fs = np.asarray(source_vertices, dtype=np.float64), np.asarray(source_faces, dtype=np.int64)
+    Vt = np.asarray(target_vertices, dtype=np.float64)
+    source_sign = 1.0 if _signed_volume(Vs, Fs) >= 0 else -1.0
+    normals_t = vertex_normals(Vt, target_faces)
+    mapped = np.asarray(mapping, dtype=np.int64)[Fs]                          # (m_s, 3)
+    Y = Vt[mapped]
+    image_normal = np.cross(Y[:, 1] - Y[:, 0], Y[:, 2] - Y[:, 0]) * source_sign
+    reference = normals_t[mapped].sum(axis=1)
+    face_sign = np.sign(np.einsum("ij,ij->i", image_normal, reference))
+    area = 0.5 * np.linalg.norm(np.cross(Vs[Fs[:, 1]] - Vs[Fs[:, 0]], Vs[Fs[:, 2]] - Vs[Fs[:, 0]]), axis=1)
+    n = Vs.shape[0]
+    total = np.zeros(n)
+    weight = np.zeros(n)
+    for corner in range(3):
+        np.add.at(total, Fs[:, corner], face_sign * area)
+        np.add.at(weight, Fs[:, corner], area)
+    value = total / np.maximum(weight, 1e-300)
+    if smoothing > 0:
+        rows = np.concatenate([Fs[:, 0], Fs[:, 1], Fs[:, 2], np.arange(n)])
+        cols = np.concatenate([Fs[:, 1], Fs[:, 2], Fs[:, 0], np.arange(n)])
+        adjacency = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)).tocsr()
+        adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64)
+        degree = np.asarray(adjacency.sum(axis=1)).reshape(-1)
+        average = sp.diags(1.0 / degree) @ adjacency
+        for _ in range(smoothing):
+            value = average @ value
+    return value
+
+
+def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    return float(np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0)

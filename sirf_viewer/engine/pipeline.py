@@ -18,7 +18,7 @@ from typing import Any, Optional
 import numpy as np
 
 from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
-                             match_raw, match_spectral, refine_dense, turning_sense)
+                             map_orientation, match_raw, match_spectral, refine_dense, turning_sense)
 from .progress import ProgressCallback, report, substage
 
 DESCRIPTORS = ("sirf", "sihks")
@@ -26,6 +26,7 @@ METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
 SIHKS_COLUMNS = slice(1, 7)
 REFINE_EIGENPAIRS = 60
+ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of the refined map
 
 
 class MatchError(ValueError):
@@ -244,7 +245,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                  seed: int = 0, progress: Optional[ProgressCallback] = None,
                  n_target_samples: Optional[int] = None,
                  spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
-                 refine_params: RefineParams = RefineParams(k_final=40),
+                 refine_params: RefineParams = RefineParams(k_final=60),
                  ring_params: Any = None) -> MatchResult:
     """Match ``source`` to ``target``.
 
@@ -330,7 +331,16 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
         basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
         dense = refine_dense(basis_s, basis_t, sparse_src[seeds], sparse_tgt[seeds], refine_params,
-                             source_mass=mass_s, progress=progress)
+                             source_mass=mass_s, progress=substage(progress, 0.0, 0.5))
+        for _ in range(ORIENTATION_ROUNDS):
+            # re-seed from the parts of the dense map that keep the orientation (drops mirrored parts)
+            orientation = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices,
+                                          target.mesh.faces, dense)
+            keep = sparse_src[orientation[sparse_src] > 0.5]
+            if keep.size < 3:
+                break
+            dense = refine_dense(basis_s, basis_t, keep, dense[keep], refine_params, source_mass=mass_s,
+                                 progress=substage(progress, 0.5, 1.0))
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
         out_tgt = dense[out_src]
         timings["refining"] = time.perf_counter() - clock
