@@ -151,7 +151,8 @@ def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
     if errors is not None:
         title += f"  {float((errors <= args.threshold).mean()):.1%} correct"
     view = scene.correspondence_view(a.mesh, b.mesh, result.source_vertices, result.target_vertices, errors=errors,
-                                     threshold=args.threshold, n_lines=args.lines, title=title, seed=args.seed)
+                                     threshold=args.threshold, n_lines=args.lines, title=title, seed=args.seed,
+                                     aspect=args.size[0] / args.size[1])   # 2x2 panels keep the figure's aspect
     return view, errors
 
 
