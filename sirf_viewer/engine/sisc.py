@@ -28,6 +28,11 @@ the batch. Dictionary: alternating (a few warm-started code iterations, then an
 ADMM dictionary update with the support and norm constraint, as in the CCMOD
 method of Wohlberg 2016) for ``n_iter`` outer iterations.
 
+Measured (TOSCA 5k rings, 2-core machine under heavy contention, CPU time): learning 8 x 80
+atoms from 1500 rings, 25 iterations: 67 s CPU (279 s wall at load 12); coding 1000 points x 8
+dims, 40 iterations: 17 s CPU. sporco 0.2.2 ConvBPDN on the same 200 signals and atoms: 7.05 s
+CPU per dimension vs 0.42 s here, objective 870.1 vs 872.6 (ours within 0.3%).
+
 Input descriptors are standardised per channel (mean and standard deviation of
 that channel over all training ring samples) before coding: the 8 descriptors have
 very different scales and a common ``lam`` would otherwise mean different things.
@@ -51,7 +56,10 @@ CHUNK = 64
 #: ADMM over-relaxation
 ALPHA = 1.8
 
-#: defaults (chosen by benchmarks/sweep_sisc.py on TOSCA; see the module docstring of that script)
+#: Defaults. q=16, lam=0.1 gave raw-NN 0.73 (paper |FFT|) / 0.80 (sirf.RECOMMENDED) within 0.15
+#: on cat0-cat1, david0-david11, horse0-horse6 (benchmarks/sweep_sisc.py); the rest of the
+#: (q, lam) grid was not finished on the shared machine. 40 code iterations: objective within
+#: ~1% of the 400-iteration value on TOSCA rings.
 DEFAULT_Q = 16
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
