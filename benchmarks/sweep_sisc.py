@@ -42,7 +42,17 @@ VARIANTS = {
     "8 freq sqrt+block + orient 0.5": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.5),
     "8 freq sqrt+block + orient 1": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=1.0),
     "8 freq sqrt+block + orient 2": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=2.0),
+    "8 freq sqrt+block + orient 0.25": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.25),
+    "8 freq sqrt+block + orient 0.5 w<=3": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
+                                                       orientation_weight=0.5, orientation_freqs=3),
+    "8 freq sqrt+block + orient 0.5 w=1": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
+                                                      orientation_weight=0.5, orientation_freqs=1),
 }
+#: variants whose orientation terms use the raw ring descriptors instead of the reconstruction
+RAW_RINGS = {"raw rings: 8 freq sqrt+block + orient 0.5": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
+                                                                     orientation_weight=0.5),
+             "raw rings: 8 freq sqrt+block + orient 0.25": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
+                                                                      orientation_weight=0.25)}
 
 
 def shape_data(name: str, cache: Path) -> dict:
@@ -102,6 +112,7 @@ def main() -> None:
     parser.add_argument("--code-iterations", type=int, default=sisc.DEFAULT_CODE_ITER)
     parser.add_argument("--n-train", type=int, default=1500)
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
+    parser.add_argument("--only-new", action="store_true", help="skip the first 8 variants")
     args = parser.parse_args()
     if not (TOSCA / "vtx_5k").is_dir():
         sys.exit(f"TOSCA data not found at {TOSCA}")
@@ -119,19 +130,25 @@ def main() -> None:
         d = sisc.learn_dictionary(train, n_bases=80, q=q, lam=lam, n_iter=args.iterations, seed=0)
         learn_cpu = time.process_time() - cpu
         codes, code_cpu = {}, 0.0
-        for n in {n for p in pairs for n in p}:
+        for n in sorted({n for p in pairs for n in p}):
             cpu = time.process_time()
             codes[n] = sisc.encode(d, fill_nan(data[n]["rd"]), n_iter=args.code_iterations)
             code_cpu += time.process_time() - cpu
+            np.save(cache / f"codes_q{q}_lam{lam}_{n}.npy", codes[n])
         nnz = np.mean([(c != 0).sum(axis=(2, 3)).mean() for c in codes.values()])
         print(f"\nq={q} lam={lam}: learn {learn_cpu:.0f} s cpu, coding {code_cpu / len(codes):.1f} s cpu per 1000 "
               f"points, {nnz:.0f} nonzeros per (point, dim), final objective {d.history[:, -1].mean():.3f}")
-        for label, opts in VARIANTS.items():
+        variants = [(k, v, False) for k, v in VARIANTS.items()] + [(k, v, True) for k, v in RAW_RINGS.items()]
+        if args.only_new:
+            variants = variants[8:]
+        for label, opts, raw in variants:
             dim = feature_dimension(8, 80, 80, opts)
             res = []
             for (s, t), scorer in scorers.items():
-                fs = sirf_features(codes[s], opts, dictionary=d)
-                ft = sirf_features(codes[t], opts, dictionary=d)
+                fs = sirf_features(codes[s], opts, dictionary=d,
+                                   ring_descriptors=fill_nan(data[s]["rd"]) if raw else None)
+                ft = sirf_features(codes[t], opts, dictionary=d,
+                                   ring_descriptors=fill_nan(data[t]["rd"]) if raw else None)
                 res.append(scorer.score(fs, ft))
             res = np.array(res)
             per = " ".join(f"{a:.3f}/{b:.3f}" for a, b in res)
