@@ -287,9 +287,10 @@ class _CodeSolver:
         return np.fft.rfft(signals, axis=-1).transpose(2, 1, 0).astype(self.D.dtype)
 
     def iterate(self, bf: np.ndarray, z: np.ndarray, u: np.ndarray, n_iter: int) -> tuple[np.ndarray, np.ndarray]:
-        """``n_iter`` ADMM iterations on one chunk, in place-ish.
+        """``n_iter`` over-relaxed ADMM iterations on one chunk.
 
-        bf : (F, R, n) complex signal spectra; z, u : (Ns, B, n) float codes and scaled dual.
+        bf : (F, R, n) complex signal spectra; z, u : (Ns, B, n) float sparse codes and scaled
+        dual, updated in place and returned (warm start: pass the previous ones back in).
         """
         thr = self.lam / self.rho
         ns = self.n_samples
