@@ -145,7 +145,7 @@ def test_kernel_rejects_bad_sigma():
         ss_bof(np.ones((3, 2)), np.zeros((2, 2)))
 
 
-def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=6):
+def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16):
     """A batch cache whose shapes favour words (and SI-HKS values) by class name."""
     from sirf_viewer.engine.batch import BatchParams, BatchSummary, MeshResult, write_manifest, write_npz_atomic
 
@@ -218,3 +218,27 @@ def test_class_labels_from_names():
     assert class_labels_from_names(["cat0.off", "cat10.off", "horse_3.ply", "7.off"]) == ["cat", "cat", "horse", "7"]
     assert class_labels_from_names(["dogs/a1.off", "cats/b.off"]) == ["dogs", "cats"]
     assert class_labels_from_names(["vtx/cat0.off", "vtx/dog2.off"]) == ["cat", "dog"]
+
+
+def test_balance_dimensions_and_power():
+    from sirf_viewer.engine.retrieval import balance_dimensions
+
+    rng = np.random.default_rng(8)
+    theta = random_theta(rng, 5, 6)
+    theta[2, :3] = 0.0  # dimension 0 silent at point 2
+    balanced = balance_dimensions(theta, 2)
+    blocks = balanced.reshape(5, 2, 3).sum(axis=2)
+    assert np.allclose(blocks[[0, 1, 3, 4]], 0.5) and np.allclose(blocks[2], [0.0, 0.5])
+    assert np.allclose(balanced.reshape(5, 2, 3)[0, 1] / balanced.reshape(5, 2, 3)[0, 1].sum(),
+                       theta[0, 3:] / theta[0, 3:].sum())  # proportions inside a block kept
+    with pytest.raises(RetrievalInputError):
+        balance_dimensions(theta, 4)
+    D = random_distances(rng, 5)
+    plain, damped = ss_bof(theta, D, 0.3), ss_bof(theta, D, 0.3, power=0.5)
+    assert np.linalg.norm(damped) == pytest.approx(1.0)
+    F = ss_bof(theta, D, 0.3, normalise="sum")
+    expected = np.sqrt(F)  # entries are >= 0
+    rows, cols = np.triu_indices(6)
+    diag = rows == cols
+    assert np.allclose(damped[diag] / damped[diag].max(), expected[diag] / expected[diag].max())
+    assert not np.allclose(plain, damped)

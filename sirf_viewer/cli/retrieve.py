@@ -12,6 +12,7 @@ import numpy as np
 from . import CliError
 from ._io import atomic_path
 
+DESCRIPTOR_COUNT = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
 PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only
     "SI-HKS (paper, McGill)": {"NN": 89.1, "FT": 57.4, "ST": 71.2, "E": 50.7, "DCG": 85.1},
@@ -32,6 +33,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("-o", "--output", metavar="REPORT_DIR", required=True, help="report folder")
     parser.add_argument("--sigma", type=float, default=None,
                         help="spatial kernel width, fraction of the geodesic diameter (default 0.1)")
+    parser.add_argument("--power", type=float, default=1.0,
+                        help="power applied to the normalised SS-BoF entries, both methods (default 1; 0.5: Hellinger)")
+    parser.add_argument("--no-balance", action="store_true",
+                        help="do not give the 8 descriptor dimensions equal weight in the SI-RF words")
     parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the k-means vocabulary (default 0)")
     return parser
@@ -59,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
     files, caches, labels = [files[k] for k in keep], [caches[k] for k in keep], [labels[k] for k in keep]
     if len(files) < 2:
         raise CliError(f"{args.cache}: {len(files)} usable shape(s); retrieval needs at least 2")
-    vectors = global_descriptors(caches, sigma, args.words, args.seed)
+    if not args.power > 0:
+        raise CliError(f"--power must be positive (got {args.power})")
+    vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance)
     report_dir = Path(args.output)
     report_dir.mkdir(parents=True, exist_ok=True)
     metrics, per_class, curves = {}, {}, {}
@@ -73,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(report_dir / "metrics.json", metrics)
     write_per_class(report_dir / "per_class.csv", per_class)
     settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
+                "power": args.power, "balance_dimensions": not args.no_balance,
                 "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
                 "params": manifest.get("params", {}), "files": files, "labels": labels}
     write_json(report_dir / "settings.json", settings)
@@ -122,7 +130,8 @@ def read_labels(path: str, files: list[str]) -> list:
     return out
 
 
-def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int) -> dict[str, np.ndarray]:
+def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int, power: float = 1.0,
+                       balance: bool = True) -> dict[str, np.ndarray]:
     """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}."""
     from sirf_viewer.engine import retrieval
 
@@ -137,11 +146,16 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
     distances = [e["point_distances"].astype(np.float64) for e in entries]
     out = {}
     if all("code_words" in e for e in entries):
-        out["sirf"] = retrieval.sirf_descriptors([e["code_words"] for e in entries], distances, sigma)
+        n_dims = len(DESCRIPTOR_COUNT) if balance else None
+        try:
+            out["sirf"] = retrieval.sirf_descriptors([e["code_words"] for e in entries], distances, sigma,
+                                                     n_dims=n_dims, power=power)
+        except retrieval.RetrievalInputError as exc:
+            raise CliError(f"{caches[0].parent}: {exc} (use --no-balance)") from exc
     else:
         print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
     out["sihks"], _ = retrieval.sihks_descriptors([e["sihks"] for e in entries], distances,
-                                                  n_words=n_words, sigma=sigma, seed=seed)
+                                                  n_words=n_words, sigma=sigma, seed=seed, power=power)
     return out
 
 

@@ -155,6 +155,30 @@ def pooled_codes(codes: np.ndarray, valid: Optional[np.ndarray] = None) -> np.nd
     return np.divide(weights, total, out=np.zeros_like(weights), where=total > 0)
 
 
+def balance_dimensions(theta: np.ndarray, n_dims: int) -> np.ndarray:
+    """Give every descriptor dimension the same weight in pooled codes.
+
+    Each of the ``n_dims`` dictionaries (one per low-level descriptor) has its own code
+    magnitudes, so a plain per-point normalisation lets the dimensions with the largest
+    codes dominate. Here each dimension's block of words (columns ``l * n_bases ...``)
+    is renormalised to sum ``1 / n_dims`` (a block that is all zero stays zero).
+
+    Parameters
+    ----------
+    theta : (n_points, n_dims * n_bases) float
+        Pooled codes (:func:`pooled_codes`).
+    n_dims : int
+        Number of descriptor dimensions (8 for SDF, SI-HKS 1-6, AGD).
+    """
+    T = np.asarray(theta, dtype=np.float64)
+    if T.ndim != 2 or n_dims < 1 or T.shape[1] % n_dims:
+        raise RetrievalInputError(f"cannot split {T.shape} pooled codes into {n_dims} descriptor dimensions")
+    W = T.reshape(T.shape[0], n_dims, -1)
+    total = W.sum(axis=2, keepdims=True)
+    W = np.divide(W, total * n_dims, out=np.zeros_like(W), where=total > 0)
+    return W.reshape(T.shape)
+
+
 def spatial_kernel(distances: np.ndarray, sigma: float = DEFAULT_SIGMA) -> np.ndarray:
     """(n_points, n_points) float64 ``exp(-d^2 / sigma^2)``; same units for ``d`` and ``sigma``."""
     if not sigma > 0:
@@ -164,7 +188,7 @@ def spatial_kernel(distances: np.ndarray, sigma: float = DEFAULT_SIGMA) -> np.nd
 
 
 def ss_bof(theta: np.ndarray, distances: np.ndarray, sigma: float = DEFAULT_SIGMA,
-           normalise: Normalisation = "l2") -> np.ndarray:
+           normalise: Normalisation = "l2", power: float = 1.0) -> np.ndarray:
     """Spatially-sensitive bag of features of one shape.
 
     Parameters
@@ -177,6 +201,10 @@ def ss_bof(theta: np.ndarray, distances: np.ndarray, sigma: float = DEFAULT_SIGM
         Spatial kernel width, fraction of the geodesic diameter.
     normalise : "l2" or "sum"
         ``"sum"``: ``F`` divided by its total; ``"l2"``: then scaled to unit L2 norm.
+    power : float
+        Entries of ``F / total`` are raised to this power before the L2 scaling
+        (1: Shape Google; 0.5: the Hellinger / power normalisation common for bags of
+        words, which damps the few dominant word pairs).
 
     Returns
     -------
@@ -189,7 +217,7 @@ def ss_bof(theta: np.ndarray, distances: np.ndarray, sigma: float = DEFAULT_SIGM
         raise RetrievalInputError(f"theta {T.shape} and distances {D.shape} do not match "
                                   "(expected (n_points, n_words) and (n_points, n_points))")
     F = T.T @ spatial_kernel(0.5 * (D + D.T), sigma) @ T
-    return _vectorise(F, normalise)
+    return _vectorise(F, normalise, power)
 
 
 def bag_of_features(theta: np.ndarray) -> np.ndarray:
@@ -235,12 +263,16 @@ def point_distances(solver, points: np.ndarray, diameter: float, method: str = "
     return 0.5 * (D + D.T) / float(diameter)
 
 
-def _vectorise(F: np.ndarray, normalise: Normalisation) -> np.ndarray:
+def _vectorise(F: np.ndarray, normalise: Normalisation, power: float = 1.0) -> np.ndarray:
     if normalise not in ("l2", "sum"):
         raise RetrievalInputError(f"unknown normalisation {normalise!r} (use 'l2' or 'sum')")
+    if not power > 0:
+        raise RetrievalInputError(f"power must be positive, got {power}")
     total = F.sum()
     if total > 0:
         F = F / total
+    if power != 1.0:
+        F = np.sign(F) * np.abs(F) ** power
     rows, cols = np.triu_indices(F.shape[0])
     vec = F[rows, cols] * np.where(rows == cols, 1.0, np.sqrt(2.0))
     if normalise == "l2":
@@ -280,6 +312,7 @@ def class_labels_from_names(files: list[str]) -> list[str]:
 
 def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndarray],
                      sigma: float = DEFAULT_SIGMA, normalise: Normalisation = "l2",
+                     n_dims: Optional[int] = 8, power: float = 1.0,
                      progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_shapes, n_words (n_words + 1) / 2) float64 SS-BoF of each shape from its pooled sparse codes.
 
@@ -289,18 +322,24 @@ def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndar
         :func:`pooled_codes` of each shape (the words must be the same dictionary).
     point_distances : list of (n_points_s, n_points_s) float
         Distances between each shape's points / its geodesic diameter.
+    n_dims : int or None
+        Descriptor dimensions to balance (:func:`balance_dimensions`); None: no balancing.
+    power : float
+        See :func:`ss_bof`.
     """
     out = []
     for k, (theta, dist) in enumerate(zip(code_words, point_distances)):
         report(progress, "SI-RF SS-BoF", k / max(1, len(code_words)))
-        out.append(ss_bof(theta, dist, sigma, normalise))
+        if n_dims:
+            theta = balance_dimensions(theta, n_dims)
+        out.append(ss_bof(theta, dist, sigma, normalise, power))
     report(progress, "SI-RF SS-BoF", 1.0)
     return np.array(out)
 
 
 def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
                       n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
-                      samples_per_shape: int = 300, normalise: Normalisation = "l2",
+                      samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
                       progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, Vocabulary]:
     """The original SS-BoF baseline: k-means vocabulary on SI-HKS, soft assignment, spatial pairs.
 
@@ -328,6 +367,6 @@ def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarr
     out = []
     for k, (X, dist) in enumerate(zip(features, point_distances)):
         report(progress, "SI-HKS SS-BoF", k / max(1, len(features)))
-        out.append(ss_bof(soft_assignment(X, vocabulary), dist, sigma, normalise))
+        out.append(ss_bof(soft_assignment(X, vocabulary), dist, sigma, normalise, power))
     report(progress, "SI-HKS SS-BoF", 1.0)
     return np.array(out), vocabulary
