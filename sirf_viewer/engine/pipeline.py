@@ -113,7 +113,7 @@ def sihks_features(analysis: Any, points: np.ndarray, progress: Optional[Progres
 
 
 def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, ring_params: Any = None,
-                     progress: Optional[ProgressCallback] = None) -> np.ndarray:
+                     progress: Optional[ProgressCallback] = None, sirf_options: Any = None) -> np.ndarray:
     """(n_points, D) float32 SI-RF at ``points``.
 
     With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` (or |FFT| of
@@ -139,8 +139,9 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     rd_filled = np.where(bad[:, None, None, None], 0.0, rd)
     codes = encode(dictionary, rd_filled, progress=_rename(progress, "coding"))
     try:
-        from .sirf import sirf_features
-        feats = np.asarray(sirf_features(codes), dtype=np.float32)
+        from .sirf import SirfOptions, sirf_features
+        feats = np.asarray(sirf_features(codes, sirf_options or SirfOptions(), dictionary=dictionary,
+                                         ring_descriptors=rd_filled), dtype=np.float32)
     except ModuleNotFoundError:
         feats = np.abs(np.fft.rfft(codes, axis=-1)).reshape(codes.shape[0], -1).astype(np.float32)
     feats[bad] = np.nan
@@ -246,7 +247,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                  n_target_samples: Optional[int] = None,
                  spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
                  refine_params: RefineParams = RefineParams(k_final=60),
-                 ring_params: Any = None) -> MatchResult:
+                 ring_params: Any = None, sirf_options: Any = None) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
@@ -268,6 +269,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     spectral_params, refine_params : see :mod:`.correspondence`
     ring_params : rings.RingParams, optional
         Rings for SI-RF (default: the paper's); a dictionary must fit them.
+    sirf_options : sirf.SirfOptions, optional
+        SI-RF variant (default: the paper's |FFT| feature; ``sirf.RECOMMENDED`` adds orientation terms).
 
     Returns
     -------
@@ -302,7 +305,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         sparse_src = source_vertices
     tgt_points = feature_points(target, n_target, seed)
     f_src, f_tgt = _features(source, target, sparse_src, tgt_points, descriptor, dictionary, ring_params,
-                             progress)
+                             progress, sirf_options)
     timings["descriptors"] = time.perf_counter() - clock
     clock = time.perf_counter()
     report(progress, "matching", 0.0)
@@ -364,15 +367,17 @@ def _refine_seeds(turn_src: Optional[np.ndarray], turn_tgt: Optional[np.ndarray]
 
 
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
-              dictionary: Any, ring_params: Any,
-              progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
+              dictionary: Any, ring_params: Any, progress: Optional[ProgressCallback],
+              sirf_options: Any = None) -> tuple[np.ndarray, np.ndarray]:
     if descriptor == "sihks":
         f_src = sihks_features(source, src_points, substage(progress, 0.0, 0.5))
         f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
         f_src, f_tgt = _standardise(f_src, f_tgt)
     else:
-        f_src = sirf_features_at(source, src_points, dictionary, ring_params, substage(progress, 0.0, 0.5))
-        f_tgt = sirf_features_at(target, tgt_points, dictionary, ring_params, substage(progress, 0.5, 1.0))
+        f_src = sirf_features_at(source, src_points, dictionary, ring_params, substage(progress, 0.0, 0.5),
+                                 sirf_options)
+        f_tgt = sirf_features_at(target, tgt_points, dictionary, ring_params, substage(progress, 0.5, 1.0),
+                                 sirf_options)
     report(progress, "descriptors", 1.0)
     try:
         return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)
