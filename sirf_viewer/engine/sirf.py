@@ -75,9 +75,11 @@ class SirfOptions:
 
 #: Options chosen by the TOSCA sweep (benchmarks/sweep_sisc.py, q=16, lam=0.1, 3 pairs, raw NN,
 #: fraction within 0.15): paper |FFT| (D=26,240) 0.731; 8 frequencies, sqrt, per-dimension
-#: L2 blocks (D=5,120) 0.757; 4 frequencies (D=2,560) 0.758; + orientation weight 0.5
-#: (D=5,176) 0.796; weight 1.0: 0.753. Mirror matches forgiven, |FFT| alone reaches 0.97.
-RECOMMENDED = SirfOptions(n_freq=8, pool=1, power=0.5, block_normalise=True, orientation_weight=0.5)
+#: L2 blocks (D=5,120) 0.757; 4 frequencies (D=2,560) 0.758; + orientation terms (D=5,176,
+#: w = 1, 2) with weight 0.25: 0.802, 0.5: 0.796, 1.0: 0.753, 2.0: 0.702; w = 1 only: 0.793;
+#: w <= 3: 0.777; raw rings instead of the reconstruction: 0.800. Mirror matches forgiven,
+#: |FFT| alone reaches 0.97 (so left/right flips are the main remaining error).
+RECOMMENDED = SirfOptions(n_freq=8, pool=1, power=0.5, block_normalise=True, orientation_weight=0.25)
 
 
 def _check_codes(codes: np.ndarray) -> np.ndarray:

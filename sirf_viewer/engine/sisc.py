@@ -56,7 +56,7 @@ CHUNK = 64
 #: ADMM over-relaxation
 ALPHA = 1.8
 
-#: Defaults. q=16, lam=0.1 gave raw-NN 0.73 (paper |FFT|) / 0.80 (sirf.RECOMMENDED) within 0.15
+#: Defaults. q=16, lam=0.1 gave raw-NN 0.731 (paper |FFT|) / 0.802 (sirf.RECOMMENDED) within 0.15
 #: on cat0-cat1, david0-david11, horse0-horse6 (benchmarks/sweep_sisc.py); the rest of the
 #: (q, lam) grid was not finished on the shared machine. 40 code iterations: objective within
 #: ~1% of the 400-iteration value on TOSCA rings.
