@@ -459,19 +459,21 @@ def _nearest_embedding(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
 
 def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fallback Laplace-Beltrami eigenpairs (robust_laplacian + shift-invert eigsh).
+    """Laplace-Beltrami eigenpairs of raw arrays, with the lumped mass (for tests and scripts).
+
+    A thin wrapper of :func:`sirf_viewer.engine.hks.eigenpairs` and :func:`~.hks.laplacian`.
 
     Returns
     -------
     evals : (k,) float64, evecs : (n_vertices, k) float64 (M-orthonormal), mass : (n_vertices,) float64
     """
-    import robust_laplacian
+    from .hks import eigenpairs, laplacian
+    from .mesh import mesh_from_arrays
 
-    L, M = robust_laplacian.mesh_laplacian(np.asarray(vertices, dtype=np.float64), np.asarray(faces))
-    k = int(min(k, vertices.shape[0] - 2))
-    evals, evecs = sla.eigsh(L, k=k, M=M, sigma=-0.01)
-    order = np.argsort(evals)
-    return evals[order], evecs[:, order], np.asarray(M.diagonal()).reshape(-1)
+    mesh = mesh_from_arrays(vertices, faces)
+    evals, evecs = eigenpairs(mesh, k=int(min(k, mesh.n_vertices - 2)))
+    _, M = laplacian(mesh)
+    return evals, evecs, np.asarray(M.diagonal()).reshape(-1)
 
 
 def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,

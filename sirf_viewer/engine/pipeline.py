@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
+from .correspondence import (CorrespondenceError, RefineParams, SpectralParams,
                              map_orientation, match_raw, match_spectral, refine_dense, turning_sense)
 from .progress import ProgressCallback, report, substage
 
@@ -83,28 +83,11 @@ def normalise_method(name: str) -> str:
 
 def feature_points(analysis: Any, n_points: int, seed: int = 0,
                    progress: Optional[ProgressCallback] = None) -> np.ndarray:
-    """(n_points,) int64 farthest-point samples of one shape (the facade's, or a local fallback)."""
+    """(n_points,) int64 farthest-point samples of one shape (cached by the facade)."""
     n = analysis.mesh.n_vertices
     if n_points > n:
         raise MatchError(f"{analysis.mesh.source}: {n_points} samples requested but the mesh has {n} vertices")
-    try:
-        return np.asarray(analysis.feature_points(int(n_points), seed=int(seed), progress=progress), dtype=np.int64)
-    except ModuleNotFoundError:
-        return _fps_fallback(analysis, int(n_points), int(seed))
-
-
-def _fps_fallback(analysis: Any, n_points: int, seed: int) -> np.ndarray:
-    from scipy.sparse.csgraph import dijkstra
-
-    graph = analysis.solver.edge_graph
-    start = int(np.random.default_rng(seed).integers(analysis.mesh.n_vertices))
-    points = [start]
-    dist = dijkstra(graph, indices=start)
-    for _ in range(n_points - 1):
-        nxt = int(np.argmax(dist))
-        points.append(nxt)
-        dist = np.minimum(dist, dijkstra(graph, indices=nxt))
-    return np.asarray(points, dtype=np.int64)
+    return np.asarray(analysis.feature_points(int(n_points), seed=int(seed), progress=progress), dtype=np.int64)
 
 
 def sihks_features(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback] = None) -> np.ndarray:
@@ -116,13 +99,18 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
                      progress: Optional[ProgressCallback] = None, sirf_options: Any = None) -> np.ndarray:
     """(n_points, D) float32 SI-RF at ``points``.
 
-    With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` (or |FFT| of
-    the codes along the shift axis when engine/sirf.py is absent). Without one: |FFT| of the
-    raw ring descriptors along the ring (a dictionary-free stand-in, said so in the report).
-    Rows of points whose rings failed are NaN. ``ring_params`` (default ``RingParams()``, the
-    paper's Nr=4, Ns=80, r=0.08) must fit the dictionary (a ``DictionaryError`` otherwise).
+    With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` with
+    ``sirf_options`` (default :data:`~.sirf.RECOMMENDED`: 8 frequencies, square root,
+    per-dimension blocks and the orientation-sensitive cross-spectra; ``SirfOptions()`` is
+    the paper's literal |FFT|). Without one: |FFT| of the raw ring descriptors along the
+    ring (a dictionary-free stand-in). Outer rings that wrapped a limb repeat the point's
+    last valid ring (:func:`~.rings.fill_failed_rings`); rows of points whose first ring
+    failed are NaN. ``ring_params`` (default ``RingParams()``, the paper's Nr=4, Ns=80,
+    r=0.08) must fit the dictionary (a ``DictionaryError`` otherwise).
     """
-    from .rings import RingParams
+    from .rings import RingParams, fill_failed_rings
+    from .sirf import RECOMMENDED, sirf_features
+    from .sisc import encode
 
     ring_params = ring_params or RingParams()
     if dictionary is not None:
@@ -130,20 +118,16 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     report(progress, "descriptors", 0.0)
     rd = analysis.ring_descriptors(np.asarray(points), params=ring_params,
                                    progress=substage(progress, 0.0, 0.5) if progress else None)
+    rd, _ = fill_failed_rings(rd)
+    bad = ~np.isfinite(rd).all(axis=(1, 2, 3))
     if dictionary is None:
         spectrum = np.abs(np.fft.rfft(rd, axis=2))      # (n, Nr, Ns/2+1, 8)
-        return spectrum.reshape(rd.shape[0], -1).astype(np.float32)
-    from .sisc import encode
-
-    bad = ~np.isfinite(rd).all(axis=(1, 2, 3))
-    rd_filled = np.where(bad[:, None, None, None], 0.0, rd)
-    codes = encode(dictionary, rd_filled, progress=_rename(progress, "coding"))
-    try:
-        from .sirf import SirfOptions, sirf_features
-        feats = np.asarray(sirf_features(codes, sirf_options or SirfOptions(), dictionary=dictionary,
-                                         ring_descriptors=rd_filled), dtype=np.float32)
-    except ModuleNotFoundError:
-        feats = np.abs(np.fft.rfft(codes, axis=-1)).reshape(codes.shape[0], -1).astype(np.float32)
+        feats = spectrum.reshape(rd.shape[0], -1).astype(np.float32)
+    else:
+        rd = np.where(bad[:, None, None, None], 0.0, rd)
+        codes = encode(dictionary, rd, progress=_rename(progress, "coding"))
+        feats = np.asarray(sirf_features(codes, sirf_options or RECOMMENDED, dictionary=dictionary,
+                                         ring_descriptors=rd), dtype=np.float32)
     feats[bad] = np.nan
     return feats
 
@@ -217,16 +201,11 @@ def _orientation_scalar(analysis: Any) -> Optional[np.ndarray]:
 
 def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(evecs (n, k), lumped mass (n,)) of one shape."""
-    mesh = analysis.mesh
-    try:
-        from .hks import laplacian
+    from .hks import laplacian
 
-        _, evecs = analysis.eigenpairs(k)
-        _, M = laplacian(mesh)
-        return evecs, np.asarray(M.diagonal()).reshape(-1)
-    except ModuleNotFoundError:
-        _, evecs, mass = laplacian_eigenpairs(mesh.vertices, mesh.faces, k)
-        return evecs, mass
+    _, evecs = analysis.eigenpairs(k)
+    _, M = laplacian(analysis.mesh)
+    return evecs, np.asarray(M.diagonal()).reshape(-1)
 
 
 def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray,
