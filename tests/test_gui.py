@@ -26,7 +26,7 @@ from PySide6.QtWidgets import QMessageBox  # noqa: E402
 from conftest import icosphere  # noqa: E402
 from sirf_viewer.engine.demo import write_off  # noqa: E402
 from sirf_viewer.engine.progress import report  # noqa: E402
-from sirf_viewer.gui import bridge  # noqa: E402
+from sirf_viewer.engine import session as bridge  # noqa: E402
 from sirf_viewer.gui.main_window import MainWindow  # noqa: E402
 from sirf_viewer.scene.layers import CORRECT_COLOR, NEUTRAL_COLOR, WRONG_COLOR  # noqa: E402
 

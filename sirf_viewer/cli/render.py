@@ -84,7 +84,7 @@ def _shapes_views(args, a, b):
     import numpy as np
 
     from sirf_viewer import scene
-    from sirf_viewer.scene import engine_calls as calls
+    from sirf_viewer.engine import session as calls
     from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 
     names = calls.descriptor_names()
@@ -127,7 +127,7 @@ def _shapes_views(args, a, b):
 
 
 def _ground_truth(args, a, b):
-    from sirf_viewer.scene import engine_calls as calls
+    from sirf_viewer.engine import session as calls
 
     if args.ground_truth:
         if "," in args.ground_truth:
@@ -139,7 +139,7 @@ def _ground_truth(args, a, b):
 
 def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
     from sirf_viewer import scene
-    from sirf_viewer.scene import engine_calls as calls
+    from sirf_viewer.engine import session as calls
 
     settings = calls.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
                                    dictionary=args.dictionary or "")
@@ -172,7 +172,7 @@ def _run(args: argparse.Namespace) -> int:
     from sirf_viewer.scene.export import use_egl_if_headless
 
     use_egl_if_headless()
-    from sirf_viewer.scene import engine_calls as calls
+    from sirf_viewer.engine import session as calls
     from sirf_viewer.scene.export import export_png
 
     a = calls.load_shape(args.shape_a)

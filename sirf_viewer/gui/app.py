@@ -47,7 +47,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def _apply_ground_truth_when_loaded(window, path: str) -> None:
     from PySide6.QtCore import QTimer
 
-    from . import bridge
+    from sirf_viewer.engine import session as bridge
 
     def check() -> None:
         a, b = window.slots["A"].shape, window.slots["B"].shape

@@ -22,7 +22,7 @@ from pyvistaqt import QtInteractor
 from sirf_viewer import scene
 from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 
-from . import bridge
+from sirf_viewer.engine import session as bridge
 from .cache import ResultCache, cache_key
 from .panel import STAGES, ControlPanel, stage_bar
 from .worker import TaskRunner

@@ -1,42 +1,39 @@
-"""Engine calls shared by the viewer (run in its worker threads) and ``sirf render``.
+"""A viewing session's engine calls, shared by the Qt viewer (in its worker threads) and ``sirf render``.
 
-No Qt and no plotter here: plain functions over ``ShapeAnalysis``. Each takes the
-caller's ``progress(stage, fraction)`` callback where the engine step is long. Engine
-modules that are optional (descriptors, the matching pipeline) are imported on use,
-so a missing one becomes an error message instead of a crash.
+No Qt and no plotter here: plain functions over :class:`~.analysis.ShapeAnalysis` that
+package what a viewer needs (shading values, rings, matches, ground truth, errors). Each
+takes the caller's ``progress(stage, fraction)`` callback where the step is long.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
-from sirf_viewer.engine.mesh import MeshError
-from sirf_viewer.engine.progress import ProgressCallback, report
+from .progress import ProgressCallback, report
 
-FALLBACK_DESCRIPTOR_NAMES = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
 MATCH_DESCRIPTORS = ("SI-RF", "SI-HKS")
 MATCH_METHODS = ("raw", "spectral", "refined")
 
 
 def descriptor_names() -> tuple[str, ...]:
-    """``DESCRIPTOR_NAMES`` of engine/descriptors.py (the paper's 8-vector), or the agreed fallback."""
-    try:
-        from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES
-    except ImportError:
-        return FALLBACK_DESCRIPTOR_NAMES
+    """``DESCRIPTOR_NAMES`` of engine/descriptors.py (the paper's 8-vector)."""
+    from .descriptors import DESCRIPTOR_NAMES
+
     return tuple(DESCRIPTOR_NAMES)
 
 
 @dataclass
 class LoadedShape:
-    """A loaded shape: the analysis for compute jobs and a second one for interactive ring jobs.
+    """A loaded shape. ``analysis`` serves compute jobs, ``interactive`` ring jobs.
 
-    ``ShapeAnalysis`` is not thread-safe, so the two worker threads each get their own instance.
+    Both are the same :class:`ShapeAnalysis`: its caches are filled under per-key locks, so
+    the ring thread and the compute thread share the diameter, FPS points and descriptors
+    instead of computing them twice.
     """
 
     path: str
@@ -53,23 +50,18 @@ def load_shape(path: str | os.PathLike) -> LoadedShape:
 
     Raises ``MeshError`` (a ValueError naming the file) on bad input.
     """
-    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from .analysis import ShapeAnalysis
 
     path = os.fspath(path)
     compute = ShapeAnalysis.from_file(path)
-    return LoadedShape(path=path, analysis=compute, interactive=ShapeAnalysis(compute.mesh, seed=compute.seed))
+    return LoadedShape(path=path, analysis=compute, interactive=compute)
 
 
-def demo_files() -> Optional[tuple[str, str, str]]:
-    """``(demo_a.off, demo_b.off, demo_map.txt)`` from the engine's demo module, or None."""
-    try:
-        from sirf_viewer.engine.demo import demo_paths
+def demo_files() -> tuple[str, str, str]:
+    """``(demo_a.off, demo_b.off, demo_map.txt)`` of the bundled demo pair (made if missing)."""
+    from .demo import demo_paths
 
-        return tuple(str(p) for p in demo_paths(generate_if_missing=True))  # type: ignore[return-value]
-    except Exception:
-        here = Path(__file__).resolve().parents[2] / "assets"
-        paths = tuple(str(here / n) for n in ("demo_a.off", "demo_b.off", "demo_map.txt"))
-        return paths if all(os.path.isfile(p) for p in paths[:2]) else None
+    return tuple(str(p) for p in demo_paths(generate_if_missing=True))  # type: ignore[return-value]
 
 
 def shading_values(shape: LoadedShape, progress: Optional[ProgressCallback] = None) -> np.ndarray:
@@ -81,7 +73,7 @@ def shading_values(shape: LoadedShape, progress: Optional[ProgressCallback] = No
 
 def ring_params(n_rings: int, n_samples: int, radius_fraction: float):
     """An engine ``RingParams`` (raises a ValueError naming the bad parameter)."""
-    from sirf_viewer.engine.rings import RingParams
+    from .rings import RingParams
 
     if n_rings < 1:
         raise ValueError(f"Nr must be at least 1, got {n_rings}")
@@ -114,7 +106,7 @@ def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params,
 
 def warm_up_rings(shape: LoadedShape, params=None, progress: Optional[ProgressCallback] = None) -> None:
     """Compute the geodesic diameter and the ring search structures once, so the first click is fast."""
-    from sirf_viewer.engine.rings import RingParams
+    from .rings import RingParams
 
     analysis = shape.interactive
     report(progress, "diameter", 0.0)
@@ -149,7 +141,7 @@ class MatchSettings:
 
 def default_dictionary_path() -> Optional[str]:
     """``assets/default_dictionary.npz`` when it exists."""
-    path = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+    path = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"  # repository assets/
     return str(path) if path.is_file() else None
 
 
@@ -163,13 +155,10 @@ def default_dictionary_tag() -> str:
 
 
 def load_dictionary(path: str):
-    """Read a dictionary file through the engine's ``dictionary_io``."""
-    from sirf_viewer.engine import dictionary_io
+    """Read a dictionary file (:func:`~.dictionary_io.load_dictionary`)."""
+    from .dictionary_io import load_dictionary as load
 
-    for name in ("load_dictionary", "read_dictionary", "load"):
-        if hasattr(dictionary_io, name):
-            return getattr(dictionary_io, name)(path)
-    raise ValueError("engine/dictionary_io.py has no load function")
+    return load(path)
 
 
 def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
@@ -197,7 +186,7 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
     """
     from scipy.spatial import cKDTree
 
-    from sirf_viewer.engine.pipeline import feature_points, sihks_features, sirf_features_at
+    from .pipeline import feature_points, sihks_features, sirf_features_at
 
     memo = {} if memo is None else memo
     dictionary = resolve_dictionary(settings, dictionary, progress)
@@ -226,10 +215,8 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
 def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
               progress: Optional[ProgressCallback] = None):
     """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
-    try:
-        from sirf_viewer.engine.pipeline import match_shapes
-    except ImportError as exc:
-        raise ValueError(f"matching is not available in this build ({exc})") from exc
+    from .pipeline import match_shapes
+
     dictionary = resolve_dictionary(settings, dictionary, progress)
     return match_shapes(a.analysis, b.analysis, dictionary=dictionary, descriptor=settings.descriptor,
                         method=settings.method, n_samples=settings.n_samples, seed=settings.seed,
@@ -244,10 +231,10 @@ def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300
     failed are left out. Stages reported: "descriptors" (ring descriptors), then the engine's
     "dictionary l=..." iterations.
     """
-    from sirf_viewer.engine.pipeline import feature_points
-    from sirf_viewer.engine.progress import substage
-    from sirf_viewer.engine.rings import RingParams
-    from sirf_viewer.engine.sisc import learn_dictionary
+    from .pipeline import feature_points
+    from .progress import substage
+    from .rings import RingParams
+    from .sisc import learn_dictionary
 
     params = ring_params or RingParams()
     parts = []
@@ -305,7 +292,7 @@ def ground_truth_from_map(path: str, mesh_a, mesh_b) -> GroundTruth:
 
 def ground_truth_from_vts(path_a: str, path_b: str, mesh_a, mesh_b) -> GroundTruth:
     """Two ``.vts`` files (TOSCA layout): line i of A's file corresponds to line i of B's."""
-    from sirf_viewer.engine.datasets import load_vts, vts_pairs_to_clean
+    from .datasets import load_vts, vts_pairs_to_clean
 
     src, tgt = vts_pairs_to_clean(load_vts(path_a), load_vts(path_b), mesh_a, mesh_b, f"{path_a} / {path_b}")
     return GroundTruth(src, tgt, f"{os.path.basename(path_a)} / {os.path.basename(path_b)}")
@@ -327,8 +314,8 @@ def find_ground_truth(path_a: str, path_b: str, mesh_a, mesh_b,
 def match_errors(b: LoadedShape, gt: GroundTruth, source_vertices: np.ndarray, target_vertices: np.ndarray,
                  mesh_a, progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_matches,) float64 geodesic error of each match, fraction of B's geodesic diameter."""
-    from sirf_viewer.engine.evaluation import geodesic_errors
-    from sirf_viewer.engine.datasets import ground_truth_map
+    from .evaluation import geodesic_errors
+    from .datasets import ground_truth_map
 
     true = ground_truth_map(gt.source, gt.target, np.asarray(source_vertices), mesh_a.vertices)
     return geodesic_errors(b.analysis.solver, np.asarray(target_vertices), true, b.analysis.diameter,
