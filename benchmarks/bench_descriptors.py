@@ -80,7 +80,7 @@ def bench_agd(mesh: Mesh) -> None:
         est, cpu, _ = timed(average_geodesic_distance, mesh, solver, n)
         sources, fields = geodesic_fps_fields(solver, n, seed=0)
         plain = fields.mean(axis=0)
-        plain /= plain.mean()  # geodesic.average_geodesic with the same sources, then normalised
+        plain /= plain.mean()  # plain mean over the same sources (no Voronoi weights), normalised
         err = np.abs(est - exact)
         print(f"{n:>8} {err.mean():>9.4f} {err.max():>9.4f} {np.abs(plain - exact).mean():>20.4f} {cpu:>6.2f}")
     print("(errors in units of the mean AGD, which is 1)")

@@ -14,7 +14,6 @@ import potpourri3d as pp3d
 import scipy.sparse as sp
 
 from .mesh import Mesh, face_edges
-from .progress import ProgressCallback, report
 
 Method = Literal["fmm", "heat"]
 
@@ -78,18 +77,3 @@ def geodesic_diameter(solver: GeodesicSolver, start: int = 0, sweeps: int = 3,
             break
         best, source = float(dist[far]), far
     return best
-
-
-def average_geodesic(solver: GeodesicSolver, sources: np.ndarray, method: Method = "heat",
-                     progress: Optional[ProgressCallback] = None) -> np.ndarray:
-    """(n_vertices,) float64 mean geodesic distance from each vertex to the ``sources``.
-
-    With sources spread over the surface (farthest point samples), this estimates
-    the average geodesic distance (AGD) of Hilaga et al.
-    """
-    total = np.zeros(solver.mesh.n_vertices)
-    for k, source in enumerate(np.asarray(sources).reshape(-1)):
-        report(progress, "average geodesic", k / len(sources))
-        total += solver.distance(int(source), method)
-    report(progress, "average geodesic", 1.0)
-    return total / max(1, len(sources))
