@@ -5,7 +5,10 @@ when present, else smooth synthetic rings):
 
 1. dictionary learning: 8 dimensions, 80 atoms, 1500 training rings (default parameters);
 2. coding 1000 points, all 8 dimensions (default iterations);
-3. sporco (if importable; ``pip install sporco``) on the same one-dimension problem:
+3. objective reached vs ADMM iterations on real rings (``--real``: cat0 of TOSCA 5k coded with
+   assets/default_dictionary.npz), relative to a 1000-iteration float64 solution;
+4. with ``--chunks``: coding time per chunk size (``sisc.CHUNK``), one thread;
+5. sporco (if importable; ``pip install sporco``) on the same one-dimension problem:
    ``cbpdn.ConvBPDN`` coding of 200 signals with our learned atoms, and with
    ``--sporco-learn`` a small ``ConvBPDNDictLearn``; time and objective beside ours
    (same objective: 0.5 ||sum_j a_j * s_j - F||^2 + lam ||s||_1, circular).
@@ -15,14 +18,17 @@ shared, so wall times are noisy; CPU is the steadier figure.
 
 Usage::
 
-    python benchmarks/bench_sisc.py [--threads N] [--sporco-learn] [--cache DIR]
+    python benchmarks/bench_sisc.py [--threads N] [--sporco-learn] [--cache DIR] [--real] [--chunks]
+        [--skip-learn]
 """
 
 from __future__ import annotations
 
 import argparse
 import glob
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -46,6 +52,52 @@ def rings(n: int, seed: int, cache: str) -> tuple[np.ndarray, str]:
         x = x + rng.standard_normal((n, 4, 1, 8)) / h * np.cos(
             2 * np.pi * h * k[None, None, :, None] / 80 + rng.uniform(0, 6.3, (n, 4, 1, 8)))
     return x + 0.05 * rng.standard_normal(x.shape), "synthetic smooth rings"
+
+
+REPO = Path(__file__).resolve().parents[1]
+TOSCA = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared")) / "data" / "tosca_isometric_5k"
+
+
+def real_rings(name: str, n_points: int = 1000) -> np.ndarray:
+    """Ring descriptors of FPS points of one TOSCA 5k shape; failed rings filled, NaN rows dropped."""
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.rings import fill_failed_rings
+
+    shape = ShapeAnalysis.from_file(TOSCA / "vtx_5k" / f"{name}.off")
+    rd, _ = fill_failed_rings(shape.ring_descriptors(shape.feature_points(n_points)))
+    return rd[np.all(np.isfinite(rd), axis=(1, 2, 3))]
+
+
+def objective_vs_iterations(d: sisc.Dictionary, rd: np.ndarray, iterations=(10, 20, 30, 40, 60, 100, 200),
+                            n_threads=None) -> None:
+    """Print the mean objective per (point, dim) after n iterations and its excess over a reference."""
+    xn = sisc.normalise(d, rd)
+
+    def mean_objective(codes: np.ndarray) -> float:
+        return sum(sisc.objective(d.atoms[l], codes[:, l].astype(np.float64), xn[..., l], d.lam)
+                   for l in range(d.n_dims)) / (len(rd) * d.n_dims)
+
+    ref = mean_objective(sisc.encode(d, rd, n_iter=1000, precision="double", n_threads=n_threads))
+    zero = mean_objective(np.zeros((len(rd), d.n_dims, d.n_bases, d.n_samples), np.float32))
+    print(f"objective per (point, dim), {len(rd)} points: codes 0 -> {zero:.4f}, 1000 iterations (float64) -> {ref:.4f}")
+    for n_iter in iterations:
+        codes, wall, cpu = timed(sisc.encode, d, rd, n_iter=n_iter, n_threads=n_threads)
+        value = mean_objective(codes)
+        print(f"  {n_iter:4d} iterations: {value:.4f} (+{100 * (value / ref - 1):5.2f}% over the reference)  "
+              f"nonzeros {(codes != 0).sum(axis=(2, 3)).mean():4.0f}  {cpu:5.2f} s cpu {wall:5.2f} s wall", flush=True)
+
+
+def chunk_sizes(d: sisc.Dictionary, rd: np.ndarray, sizes=(8, 16, 32, 64)) -> None:
+    """Coding time (one thread, 40 iterations) per chunk size."""
+    saved = sisc.CHUNK
+    try:
+        for size in sizes:
+            sisc.CHUNK = size
+            _, wall, cpu = timed(sisc.encode, d, rd, n_threads=1)
+            print(f"  chunk {size:3d}: {cpu:6.2f} s cpu {wall:6.2f} s wall ({len(rd)} points x {d.n_dims} dims)",
+                  flush=True)
+    finally:
+        sisc.CHUNK = saved
 
 
 def timed(fn, *a, **kw):
@@ -84,7 +136,22 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--sporco-learn", action="store_true")
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
+    parser.add_argument("--real", action="store_true", help="objective vs iterations on cat0 rings")
+    parser.add_argument("--chunks", action="store_true", help="coding time per chunk size")
+    parser.add_argument("--skip-learn", action="store_true", help="only the --real / --chunks parts")
     args = parser.parse_args()
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    if args.real or args.chunks:
+        from sirf_viewer.engine.dictionary_io import load_dictionary
+
+        d = load_dictionary(REPO / "assets" / "default_dictionary.npz")
+        rd = real_rings("cat0")
+        if args.real:
+            objective_vs_iterations(d, rd[:200], n_threads=args.threads)
+        if args.chunks:
+            chunk_sizes(d, rd)
+        if args.skip_learn:
+            return
     train, source = rings(1500, 0, args.cache)
     test, _ = rings(1000, 1, args.cache)
     print(f"data: {source}; threads {args.threads or sisc.default_threads()}")

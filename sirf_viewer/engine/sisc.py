@@ -51,8 +51,11 @@ import scipy.fft as sfft
 
 from sirf_viewer.engine.progress import ProgressCallback, report
 
-#: signals per chunk in the code step (keeps the working set in cache)
-CHUNK = 64
+#: signals per chunk in the code step: the working set of one chunk (~5 arrays of
+#: 80 x 80 x CHUNK float32, ~2 MB at 16) stays in the L2 cache. Measured on TOSCA rings,
+#: one dimension, 952 signals, 40 iterations, one thread: 2.27 s CPU at 64, 1.50 s at 32,
+#: 1.21-1.33 s at 16, 1.60 s at 8 (benchmarks/bench_sisc.py --chunks).
+CHUNK = 16
 #: ADMM over-relaxation
 ALPHA = 1.8
 
@@ -413,10 +416,25 @@ def _map_chunks(fn: Callable[[int], object], n_chunks: int, n_threads: int) -> l
         return list(pool.map(fn, range(n_chunks)))
 
 
-def _gram(xf: np.ndarray, bf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per frequency X X^H (F, B, B) and B X^H (F, R, B) for xf (F, B, n), bf (F, R, n)."""
-    xc = xf.conj()
-    return xf @ xc.transpose(0, 2, 1), bf @ xc.transpose(0, 2, 1)
+def _gram(xf: np.ndarray, bf: np.ndarray, n_threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per frequency X X^H (F, B, B) and B X^H (F, R, B) for xf (F, B, n), bf (F, R, n).
+
+    The frequencies are split over ``n_threads`` threads; every frequency is computed by
+    the same call whatever the split, so the result does not depend on ``n_threads``.
+    """
+    n_freq = xf.shape[0]
+    xxh = np.empty((n_freq, xf.shape[1], xf.shape[1]), xf.dtype)
+    bxh = np.empty((n_freq, bf.shape[1], xf.shape[1]), xf.dtype)
+    bounds = np.linspace(0, n_freq, max(1, min(n_threads, n_freq)) + 1).astype(int)
+
+    def part(k: int) -> None:
+        f = slice(bounds[k], bounds[k + 1])
+        xc = xf[f].conj().transpose(0, 2, 1)
+        np.matmul(xf[f], xc, out=xxh[f])
+        np.matmul(bf[f], xc, out=bxh[f])
+
+    _map_chunks(part, len(bounds) - 1, n_threads)
+    return xxh, bxh
 
 
 def _learn_one(signals: np.ndarray, n_bases: int, q: int, lam: float, rho: float, n_iter: int,
@@ -444,7 +462,7 @@ def _learn_one(signals: np.ndarray, n_bases: int, q: int, lam: float, rho: float
 
         xf = np.concatenate(_map_chunks(code_chunk, len(chunks), n_threads), axis=2)
         # dictionary update, per frequency: D (X X^H + sigma I) = B X^H + sigma (G - H)
-        xxh, bxh = _gram(xf, bf)
+        xxh, bxh = _gram(xf, bf, n_threads)
         xxh, bxh = xxh.astype(np.complex128), bxh.astype(np.complex128)
         sigma = max(float(np.mean(np.einsum("fbb->fb", xxh).real)), 1e-6)
         inv = np.linalg.inv(xxh + sigma * eye)
