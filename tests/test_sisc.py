@@ -187,3 +187,16 @@ def test_bad_input_is_refused():
     d = tiny_dictionary()
     with pytest.raises(sisc.SiscError, match="n_samples"):
         sisc.encode(d, np.zeros((2, 2, 16, 1)))
+
+
+def test_dictionary_gram_does_not_depend_on_threads():
+    rng = np.random.default_rng(2)
+    xf = (rng.standard_normal((9, 6, 40)) + 1j * rng.standard_normal((9, 6, 40))).astype(np.complex64)
+    bf = (rng.standard_normal((9, 3, 40)) + 1j * rng.standard_normal((9, 3, 40))).astype(np.complex64)
+    one = sisc._gram(xf, bf, 1)
+    for n_threads in (2, 4, 20):
+        many = sisc._gram(xf, bf, n_threads)
+        np.testing.assert_array_equal(many[0], one[0])
+        np.testing.assert_array_equal(many[1], one[1])
+    np.testing.assert_allclose(one[0], xf @ xf.conj().transpose(0, 2, 1), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(one[1], bf @ xf.conj().transpose(0, 2, 1), rtol=1e-5, atol=1e-4)

@@ -28,10 +28,27 @@ the batch. Dictionary: alternating (a few warm-started code iterations, then an
 ADMM dictionary update with the support and norm constraint, as in the CCMOD
 method of Wohlberg 2016) for ``n_iter`` outer iterations.
 
-Measured (TOSCA 5k rings, 2-core machine under heavy contention, CPU time): learning 8 x 80
-atoms from 1500 rings, 25 iterations: 67 s CPU (279 s wall at load 12); coding 1000 points x 8
-dims, 40 iterations: 17 s CPU. sporco 0.2.2 ConvBPDN on the same 200 signals and atoms: 7.05 s
+Measured (TOSCA 5k rings, 2 cores, load ~1.5-2, benchmarks/bench_sisc.py): coding 952 points
+x 8 dims, 40 iterations: 11 s CPU, 5.4-6.0 s wall on 2 threads (before chunks of 16: 13 s CPU,
+6.9 s wall); 30 iterations (the default): ~25% less. Learning 8 x 80 atoms from 1500 rings, 25
+iterations: 68 s CPU, 43 s wall. sporco 0.2.2 ConvBPDN on the same 200 signals and atoms: 7.05 s
 CPU per dimension vs 0.42 s here, objective 870.1 vs 872.6 (ours within 0.3%).
+
+Iterations vs quality (cat0 rings, assets/default_dictionary.npz, 200 points; objective per
+point and dimension, excess over a 1000-iteration float64 solution): 10 it +16%, 20 it +3.4%,
+30 it +1.8%, 40 it +1.2%, 60 it +0.7%, 100 it +0.4%, 200 it +0.14%. Raw nearest-neighbour
+SI-RF matching cat0 -> cat1 (fraction within 0.15) did not change with the iterations:
+paper |FFT| 0.675 / 0.683 / 0.679 / 0.672 at 20 / 30 / 40 / 60 iterations, sirf.RECOMMENDED
+0.774 / 0.763 / 0.762 / 0.766.
+
+Tried and rejected by measurement (objective after 20-40 iterations on the same rings): FISTA
+(+20-50% at 40 iterations: the per-frequency Lipschitz bound is far from the average),
+fast ADMM with restart (Goldstein et al. 2014; +3-5%), decreasing-rho schedules (worse than a
+fixed rho = 2), other (rho, alpha) pairs (within +-0.3%), warm starts from the thresholded
+correlation A^T b (-0.1%). Per iteration 60% of the time is the two length-80 real FFTs of
+the 80 atom channels, 20% the per-frequency products, 17% element-wise updates; pyFFTW
+(contiguous or strided plans) and DFTs as matrix products were not faster than scipy.fft
+at 16 signals per chunk.
 
 Input descriptors are standardised per channel (mean and standard deviation of
 that channel over all training ring samples) before coding: the 8 descriptors have
@@ -60,13 +77,14 @@ CHUNK = 16
 ALPHA = 1.8
 
 #: Defaults. q=16, lam=0.1 gave raw-NN 0.731 (paper |FFT|) / 0.802 (sirf.RECOMMENDED) within 0.15
-#: on cat0-cat1, david0-david11, horse0-horse6 (benchmarks/sweep_sisc.py); the rest of the
-#: (q, lam) grid was not finished on the shared machine. 40 code iterations: objective within
-#: ~1% of the 400-iteration value on TOSCA rings.
+#: on cat0-cat1, david0-david11, horse0-horse6 (benchmarks/sweep_sisc.py, 40 code iterations);
+#: the rest of the (q, lam) grid was not finished on the shared machine. 30 code iterations:
+#: objective 1.8% above the converged value on TOSCA rings (40: 1.2%), same matching quality
+#: (module docstring), 25% faster.
 DEFAULT_Q = 16
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
-DEFAULT_CODE_ITER = 40
+DEFAULT_CODE_ITER = 30
 
 IterationCallback = Callable[[int, int, float], None]
 
