@@ -28,10 +28,12 @@ the batch. Dictionary: alternating (a few warm-started code iterations, then an
 ADMM dictionary update with the support and norm constraint, as in the CCMOD
 method of Wohlberg 2016) for ``n_iter`` outer iterations.
 
-Measured (TOSCA 5k rings, 2 cores, load ~1.5-2, benchmarks/bench_sisc.py): coding 952 points
-x 8 dims, 40 iterations: 11 s CPU, 5.4-6.0 s wall on 2 threads (before chunks of 16: 13 s CPU,
-6.9 s wall); 30 iterations (the default): ~25% less. Learning 8 x 80 atoms from 1500 rings, 25
-iterations: 68 s CPU, 43 s wall. sporco 0.2.2 ConvBPDN on the same 200 signals and atoms: 7.05 s
+Measured (TOSCA 5k rings, 2 cores, load 1.3-1.5, 2 threads): coding 952 points x 8 dims,
+30 iterations (the default): 8.3-10.0 s CPU, 4.5-5.3 s wall; 40 iterations: 12.5-13.1 s CPU,
+6.7-7.0 s wall (chunks of 64, as before: 12.5-16.1 s CPU, 6.5-8.4 s wall, i.e. the chunk size
+is within the noise when the machine is shared). Learning 8 x 80 atoms from 1500 rings, 25
+iterations: 68 s CPU, 43 s wall at load 1.4-1.6 (before the threaded Gram: 72 s CPU, 62 s wall
+at load 1.6-2.7). sporco 0.2.2 ConvBPDN on the same 200 signals and atoms: 7.05 s
 CPU per dimension vs 0.42 s here, objective 870.1 vs 872.6 (ours within 0.3%).
 
 Iterations vs quality (cat0 rings, assets/default_dictionary.npz, 200 points; objective per
@@ -70,8 +72,9 @@ from sirf_viewer.engine.progress import ProgressCallback, report
 
 #: signals per chunk in the code step: the working set of one chunk (~5 arrays of
 #: 80 x 80 x CHUNK float32, ~2 MB at 16) stays in the L2 cache. Measured on TOSCA rings,
-#: one dimension, 952 signals, 40 iterations, one thread: 2.27 s CPU at 64, 1.50 s at 32,
-#: 1.21-1.33 s at 16, 1.60 s at 8 (benchmarks/bench_sisc.py --chunks).
+#: one dimension, 952 signals, 40 iterations, one thread, load ~2: 2.27 s CPU at 64, 1.50 s at
+#: 32, 1.21-1.33 s at 16, 1.60 s at 8; with other processes sharing the caches (load 5) all
+#: sizes took 12-14 s for 8 dimensions (benchmarks/bench_sisc.py --chunks).
 CHUNK = 16
 #: ADMM over-relaxation
 ALPHA = 1.8
