@@ -6,9 +6,9 @@ ring descriptors (interpolation), and the rings of one clicked vertex (cold = fi
 click, including the per-mesh edge graph; warm = later clicks).
 
 Each mesh size runs in its own process so that the peak resident memory
-(``ru_maxrss``) belongs to that size alone; ``tracemalloc`` gives the peak of
-Python/numpy allocations per stage (native allocations of potpourri3d/embree are
-not seen by it, the process peak includes them).
+(``ru_maxrss``, native allocations of potpourri3d/embree included) belongs to that
+size alone. Per-stage ``tracemalloc`` was dropped: tracing every numpy allocation
+doubled the time of the ring stage.
 
 Usage::
 
@@ -24,7 +24,6 @@ import resource
 import subprocess
 import sys
 import time
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -35,19 +34,15 @@ DEFAULT_MESH = HERE.parents[1] / "shared" / "data" / "tosca_isometric_5k" / "vtx
 
 
 class Stages:
-    """Collects (stage, seconds, tracemalloc peak MB) rows."""
+    """Collects (stage, wall seconds, CPU seconds) rows."""
 
     def __init__(self) -> None:
         self.rows: list[tuple[str, float, float]] = []
 
     def run(self, name, fn, *args, **kwargs):
-        tracemalloc.start()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn(*args, **kwargs)
-        dt = time.perf_counter() - t0
-        peak = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
-        self.rows.append((name, dt, peak))
+        self.rows.append((name, time.perf_counter() - t0, time.process_time() - c0))
         return out
 
 
@@ -87,10 +82,11 @@ def measure(mesh_path: str, size: str) -> dict:
     st.run("click: rings of 1 vertex (first)", compute_rings, mesh, centers[:1], radius, graph=cold.edge_graph)
     clicks = []
     for c in centers[1:21]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         compute_rings(mesh, np.array([c]), radius, graph=cold.edge_graph)
-        clicks.append(time.perf_counter() - t0)
-    st.rows.append(("click: rings of 1 vertex (median of 20)", float(np.median(clicks)), float("nan")))
+        clicks.append((time.perf_counter() - t0, time.process_time() - c0))
+    wall, cpu = np.median(np.array(clicks), axis=0)
+    st.rows.append(("click: rings of 1 vertex (median of 20)", float(wall), float(cpu)))
     status = {int(s): int((rings.status == s).sum()) for s in np.unique(rings.status)}
     return {"size": size, "n_vertices": mesh.n_vertices, "rows": st.rows,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "ring_status": status}
@@ -113,11 +109,12 @@ def main() -> None:
                              check=True, capture_output=True, text=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
     names = [row[0] for row in results[0]["rows"]]
+    print("wall-clock seconds (CPU seconds of the process in brackets)")
     header = "| stage | " + " | ".join(f"{r['size']} ({r['n_vertices']} v)" for r in results) + " |"
     print(header)
     print("|---" * (len(results) + 1) + "|")
     for k, name in enumerate(names):
-        cells = [f"{r['rows'][k][1]:.3f} s" for r in results]
+        cells = [f"{r['rows'][k][1]:.3f} s ({r['rows'][k][2]:.3f} s CPU)" for r in results]
         print(f"| {name} | " + " | ".join(cells) + " |")
     print("| peak memory (process RSS) | " + " | ".join(f"{r['peak_rss_mb']:.0f} MB" for r in results) + " |")
     print("| ring status counts (0=OK,1=multi-piece kept,2=boundary,3=failed) | "
