@@ -65,7 +65,7 @@ def main(argv=None) -> int:
         summary = batch.run_batch(args.data, cache, params, batch.describe_for_retrieval,
                                   n_workers=n_workers, memory_limit=args.memory_limit, files=files)
         walls[n_workers] = summary.wall_seconds
-        describe(n_workers, summary)
+        describe(n_workers, summary, cache)
         last_cache = cache
     if 1 in walls:
         for n_workers, wall in walls.items():
@@ -82,23 +82,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def describe(n_workers: int, summary) -> None:
-    done = [r for r in summary.results if r.status == "done"]
-    print(f"\n== {n_workers} worker(s): {len(summary.results)} shapes in {summary.wall_seconds:.1f} s wall "
-          f"({len(done)} computed, {len(summary.failed)} failed)")
-    if done:
-        wall = np.array([r.seconds for r in done])
-        cpu = np.array([r.cpu_seconds for r in done])
-        print(f"per shape: wall {wall.mean():.1f} s mean (min {wall.min():.1f}, max {wall.max():.1f}); "
-              f"cpu {cpu.mean():.1f} s mean; throughput {len(done) / summary.wall_seconds * 60:.1f} shapes/min")
-    peak = defaultdict(float)
-    count = defaultdict(int)
-    for r in summary.results:
-        if r.worker:
-            peak[r.worker] = max(peak[r.worker], r.peak_rss_mb)
-            count[r.worker] += 1
-    for worker in sorted(peak):
-        print(f"  worker {worker}: {count[worker]} shapes, peak memory {peak[worker]:.0f} MiB")
+def describe(n_workers: int, summary, cache_dir) -> None:
+    """The CLI's summary (per-shape time, peak memory per worker) plus throughput."""
+    from sirf_viewer.cli.batch import print_summary
+
+    print(f"\n== {n_workers} worker(s)")
+    print_summary(summary, cache_dir)
+    n_done = sum(r.status == "done" for r in summary.results)
+    print(f"throughput {n_done / summary.wall_seconds * 60:.1f} shapes/min")
     for r in summary.failed:
         print(f"  FAILED {r.file}: {r.error}")
 
