@@ -18,7 +18,7 @@ import os
 import sys
 import time
 from collections import OrderedDict
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 

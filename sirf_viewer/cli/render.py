@@ -11,7 +11,6 @@ Views:
 from __future__ import annotations
 
 import argparse
-import os
 
 from . import CliError
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
 import numpy as np
-from PySide6.QtCore import QSettings, QStandardPaths, Qt, QTimer
+from PySide6.QtCore import QSettings, QStandardPaths, Qt
 from PySide6.QtGui import QAction, QKeySequence
 from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBox, QScrollArea, QSplitter,
                                QTabWidget, QWidget, QVBoxLayout, QLabel)
@@ -24,7 +24,7 @@ from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 
 from sirf_viewer.engine import session as bridge
 from .cache import ResultCache, cache_key
-from .panel import STAGES, ControlPanel, stage_bar
+from .panel import ControlPanel, stage_bar
 from .worker import TaskRunner
 
 MESH_FILTER = "Meshes (*.off *.obj *.ply *.stl);;All files (*)"

@@ -10,7 +10,7 @@ first plotter is made (see :func:`use_egl_if_headless`).
 from __future__ import annotations
 
 import os
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 
