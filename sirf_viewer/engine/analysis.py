@@ -82,6 +82,17 @@ class ShapeAnalysis:
         V, F = self.mesh.vertices, self.mesh.faces
         return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
 
+    def laplacian(self):
+        """``(L, M)``: cotan Laplacian and lumped mass (:func:`~.hks.laplacian`), built once."""
+        from .hks import laplacian
+
+        return self._cached("laplacian", lambda: laplacian(self.mesh))
+
+    @property
+    def vertex_areas(self) -> np.ndarray:
+        """(n_vertices,) float64 lumped vertex areas (the diagonal of ``M``), squared mesh units."""
+        return self._cached("vertex_areas", lambda: np.asarray(self.laplacian()[1].diagonal()).reshape(-1))
+
     def eigenpairs(self, k: int = 100, progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
         """Laplace-Beltrami eigenpairs: ``(evals (k,) float64, evecs (n_vertices, k) float64)``.
 
@@ -93,7 +104,7 @@ class ShapeAnalysis:
             cached = self._cache.get("eig")
             if cached is None or cached[0].size < k:
                 report(progress, "eigenpairs", 0.0)
-                cached = eigenpairs(self.mesh, k=k, seed=self.seed)
+                cached = eigenpairs(self.mesh, k=k, seed=self.seed, operators=self.laplacian())
                 self._cache["eig"] = cached
         report(progress, "eigenpairs", 1.0)
         return cached[0][:k], cached[1][:, :k]

@@ -82,7 +82,8 @@ def laplacian(mesh: Mesh) -> tuple[sp.csr_matrix, sp.csr_matrix]:
 
 
 def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = None,
-               seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+               seed: int = 0, operators: Optional[tuple[sp.csr_matrix, sp.csr_matrix]] = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest Laplace-Beltrami eigenpairs, ``L phi = lambda M phi``.
 
     Solved by shift-invert Lanczos (``scipy.sparse.linalg.eigsh``, sigma slightly
@@ -100,6 +101,8 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
     seed : int
         Seeds the Lanczos start vector (results do not depend on it beyond
         solver tolerance; it makes runs bit-reproducible).
+    operators : (L, M), optional
+        :func:`laplacian` of ``mesh`` when the caller already has it.
 
     Returns
     -------
@@ -114,7 +117,7 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
                             f"{n} vertices (need 1 <= k <= {n})")
     k = int(k)
     report(progress, "eigenpairs", 0.0)
-    L, M = laplacian(mesh)
+    L, M = operators if operators is not None else laplacian(mesh)
     area = float(M.sum())
     if not area > 0:
         raise SpectrumError(f"{mesh.source}: the mesh has zero area")

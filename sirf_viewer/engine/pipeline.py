@@ -192,20 +192,15 @@ def point_distances(analysis: Any, points: np.ndarray, progress: Optional[Progre
     return 0.5 * (out + out.T)
 
 
-def _orientation_scalar(analysis: Any) -> Optional[np.ndarray]:
-    try:
-        return np.asarray(analysis.vertex_descriptors())[:, AGD_COLUMN]
-    except Exception:  # noqa: BLE001 - the orientation term is optional
-        return None
+def _orientation_scalar(analysis: Any) -> np.ndarray:
+    """(n_vertices,) float64 AGD: the intrinsic scalar whose gradient orients the spectral term."""
+    return np.asarray(analysis.vertex_descriptors())[:, AGD_COLUMN]
 
 
 def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(evecs (n, k), lumped mass (n,)) of one shape."""
-    from .hks import laplacian
-
+    """(evecs (n, k), lumped mass (n,)) of one shape, both cached by the facade."""
     _, evecs = analysis.eigenpairs(k)
-    _, M = laplacian(analysis.mesh)
-    return evecs, np.asarray(M.diagonal()).reshape(-1)
+    return evecs, analysis.vertex_areas
 
 
 def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray,
@@ -294,11 +289,9 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     else:
         d_src = point_distances(source, sparse_src, substage(progress, 0.0, 0.3))
         d_tgt = point_distances(target, tgt_points, substage(progress, 0.3, 0.6))
-        turn_src = turn_tgt = None
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
-        if agd_s is not None and agd_t is not None:
-            turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
-            turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
+        turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
+        turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
         result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
                                 progress=substage(progress, 0.6, 1.0))
         matched, confidence = result.target, result.confidence
