@@ -77,3 +77,21 @@ def geodesic_diameter(solver: GeodesicSolver, start: int = 0, sweeps: int = 3,
             break
         best, source = float(dist[far]), far
     return best
+
+
+def checked_graph(mesh: Mesh, graph: Optional[sp.spmatrix] = None) -> sp.csr_matrix:
+    """``graph`` as a float64 CSR edge graph of ``mesh`` (built when None).
+
+    Raises
+    ------
+    ValueError
+        The graph's shape does not match the mesh.
+    """
+    n = mesh.n_vertices
+    if graph is None:
+        return edge_graph(mesh)
+    if graph.shape != (n, n):
+        raise ValueError(f"{mesh.source}: graph has shape {graph.shape}, expected ({n}, {n})")
+    if not (sp.isspmatrix_csr(graph) and graph.dtype == np.float64):
+        graph = sp.csr_matrix(graph, dtype=np.float64)
+    return graph

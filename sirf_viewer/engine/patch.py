@@ -32,7 +32,7 @@ import potpourri3d as pp3d
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from .geodesic import edge_graph
+from .geodesic import checked_graph
 from .mesh import Mesh, face_edges
 
 DEFAULT_BALL_FACTOR = 1.6
@@ -98,12 +98,10 @@ def patch_index(mesh: Mesh, graph: Optional[sp.csr_matrix] = None) -> PatchIndex
     if cached is not None and (graph is None or cached.graph is graph):
         return cached
     n, m = mesh.n_vertices, mesh.n_faces
-    if graph is None:
-        graph = edge_graph(mesh)
-    elif graph.shape != (n, n):
-        raise PatchError(f"{mesh.source}: graph has shape {graph.shape}, expected ({n}, {n})")
-    if not (sp.isspmatrix_csr(graph) and graph.dtype == np.float64):
-        graph = sp.csr_matrix(graph, dtype=np.float64)
+    try:
+        graph = checked_graph(mesh, graph)
+    except ValueError as exc:
+        raise PatchError(str(exc)) from exc
     if cached is not None:  # another graph object for the same mesh: keep the tables and tracer
         index = replace(cached, graph=graph)
         _INDEX_CACHE[mesh] = index

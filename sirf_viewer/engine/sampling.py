@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from .geodesic import edge_graph
+from .geodesic import checked_graph
 from .mesh import Mesh
 from .progress import ProgressCallback, report
 
@@ -55,12 +55,7 @@ def farthest_point_sampling(mesh: Mesh, n_points: int, seed: int = 0,
     n_points = int(n_points)
     if n_points > n:
         raise ValueError(f"{mesh.source}: cannot sample {n_points} points from a mesh with {n} vertices")
-    if graph is None:
-        graph = edge_graph(mesh)
-    elif graph.shape != (n, n):
-        raise ValueError(f"{mesh.source}: graph has shape {graph.shape}, expected ({n}, {n})")
-    if not (sp.isspmatrix_csr(graph) and graph.dtype == np.float64):
-        graph = sp.csr_matrix(graph, dtype=np.float64)
+    graph = checked_graph(mesh, graph)
     chosen = np.empty(n_points, dtype=np.int64)
     chosen[0] = int(np.random.default_rng(seed).integers(n))
     nearest = dijkstra(graph, directed=True, indices=int(chosen[0]))
