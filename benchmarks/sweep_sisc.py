@@ -11,10 +11,23 @@ Ring descriptors are computed once per shape with the ShapeAnalysis facade and c
 ``--cache`` (default /tmp/sirf_sweep_cache). Points whose rings failed (NaN) keep their
 finite samples; NaN samples are filled with that point's channel mean.
 
+At the end a table: q, lam, learning time (8 dictionaries, 1500 rings), coding time per
+1000 points (8 dimensions), nonzeros per (point, dimension), and per variant the mean over
+the pairs of the raw fraction within 0.15 (direct / mirror forgiven). Times are CPU
+(process_time, all threads) and wall; pin the run to one core and one thread for steady
+figures (benchmarks/results/sweep_q_lambda.txt was made so)::
+
+    SIRF_THREADS=1 taskset -c 1 env OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \
+        python benchmarks/sweep_sisc.py | tee benchmarks/results/sweep_q_lambda.txt
+
+``lam`` is ours (objective 0.5 ||.||^2 + lam ||.||_1 on standardised channels): the paper's
+lambda is 2 lam.
+
 Usage::
 
     python benchmarks/sweep_sisc.py [--pairs cat0:cat1 david0:david11 horse0:horse6]
-        [--train cat2 david1 horse5] [--grid 16:0.1 8:0.1 24:0.1 16:0.05 16:0.2] [--iterations 15]
+        [--train cat2 david1 horse5] [--grid 8:0.03 16:0.1 ...] [--iterations 25]
+        [--code-iterations 20] [--variants paper recommended | all]
 """
 
 from __future__ import annotations
@@ -28,10 +41,18 @@ from pathlib import Path
 import numpy as np
 
 from sirf_viewer.engine import sisc
-from sirf_viewer.engine.sirf import SirfOptions, feature_dimension, sirf_features
+from sirf_viewer.engine.sirf import RECOMMENDED, SirfOptions, feature_dimension, sirf_features
 
 REPO = Path(__file__).resolve().parents[1]
 TOSCA = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared")) / "data" / "tosca_isometric_5k"
+
+#: the variants of the (q, lam) table (--variants): short name -> (label, options)
+TABLE_VARIANTS = {
+    "paper": ("paper |FFT| (41 freq)", SirfOptions()),
+    "block": ("|FFT| 8 freq sqrt+block", SirfOptions(n_freq=8, power=0.5, block_normalise=True)),
+    "recommended": ("sirf.RECOMMENDED", RECOMMENDED),
+}
+DEFAULT_GRID = [f"{q}:{lam}" for q in (8, 16, 24, 32) for lam in (0.03, 0.1, 0.3)]
 
 VARIANTS = {
     "paper |FFT| (41 freq)": SirfOptions(),
@@ -103,17 +124,33 @@ class PairScorer:
         return out["within"], out["within_mirror"]
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--pairs", nargs="+", default=["cat0:cat1", "david0:david11", "horse0:horse6"])
     parser.add_argument("--train", nargs="+", default=["cat2", "david1", "horse5"])
-    parser.add_argument("--grid", nargs="+", default=["16:0.1", "8:0.1", "24:0.1", "16:0.05", "16:0.2"])
-    parser.add_argument("--iterations", type=int, default=15)
+    parser.add_argument("--grid", nargs="+", default=DEFAULT_GRID, help="q:lam items")
+    parser.add_argument("--iterations", type=int, default=sisc.DEFAULT_N_ITER, help="outer learning iterations")
     parser.add_argument("--code-iterations", type=int, default=sisc.DEFAULT_CODE_ITER)
     parser.add_argument("--n-train", type=int, default=1500)
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
-    parser.add_argument("--only-new", action="store_true", help="skip the first 8 variants")
-    args = parser.parse_args()
+    parser.add_argument("--variants", nargs="+", default=["paper", "block", "recommended"],
+                        help=f"any of {sorted(TABLE_VARIANTS)}, or 'all' for every variant of VARIANTS")
+    parser.add_argument("--save-codes", action="store_true", help="keep the codes in the cache folder")
+    return parser.parse_args()
+
+
+def chosen_variants(names: list[str]) -> list[tuple[str, SirfOptions, bool]]:
+    """(label, options, orientation terms from the raw rings) of the variants to score."""
+    if names == ["all"]:
+        return [(k, v, False) for k, v in VARIANTS.items()] + [(k, v, True) for k, v in RAW_RINGS.items()]
+    unknown = [n for n in names if n not in TABLE_VARIANTS]
+    if unknown:
+        sys.exit(f"--variants: unknown {unknown}; choose from {sorted(TABLE_VARIANTS)} or 'all'")
+    return [(*TABLE_VARIANTS[n], False) for n in names]
+
+
+def main() -> None:
+    args = parse_args()
     if not (TOSCA / "vtx_5k").is_dir():
         sys.exit(f"TOSCA data not found at {TOSCA}")
     cache = Path(args.cache)
@@ -123,24 +160,31 @@ def main() -> None:
     train = np.concatenate([data[n]["rd"][np.all(np.isfinite(data[n]["rd"]), axis=(1, 2, 3))] for n in args.train])
     train = train[np.random.default_rng(0).choice(len(train), min(args.n_train, len(train)), replace=False)]
     scorers = {p: PairScorer(p[0], p[1], data[p[0]], data[p[1]]) for p in pairs}
-    print(f"training rings: {train.shape} from {args.train}; pairs: {args.pairs}", flush=True)
+    variants = chosen_variants(args.variants)
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average {os.getloadavg()[0]:.1f}; "
+          f"cpu affinity {sorted(os.sched_getaffinity(0))}; sisc threads {sisc.default_threads()}")
+    print(f"training rings: {train.shape} from {args.train}; pairs: {args.pairs}; {args.iterations} learning "
+          f"iterations, {args.code_iterations} code iterations, 80 atoms, seed 0", flush=True)
+    rows = []
     for item in args.grid:
         q, lam = int(item.split(":")[0]), float(item.split(":")[1])
-        cpu = time.process_time()
+        wall, cpu = time.perf_counter(), time.process_time()
         d = sisc.learn_dictionary(train, n_bases=80, q=q, lam=lam, n_iter=args.iterations, seed=0)
-        learn_cpu = time.process_time() - cpu
-        codes, code_cpu = {}, 0.0
+        learn = (time.process_time() - cpu, time.perf_counter() - wall)
+        codes, code_cpu, code_wall = {}, 0.0, 0.0
         for n in sorted({n for p in pairs for n in p}):
-            cpu = time.process_time()
-            codes[n] = sisc.encode(d, fill_nan(data[n]["rd"]), n_iter=args.code_iterations)
-            code_cpu += time.process_time() - cpu
-            np.save(cache / f"codes_q{q}_lam{lam}_{n}.npy", codes[n])
+            rd = fill_nan(data[n]["rd"])
+            wall, cpu = time.perf_counter(), time.process_time()
+            codes[n] = sisc.encode(d, rd, n_iter=args.code_iterations)
+            code_cpu += (time.process_time() - cpu) * 1000 / len(rd)
+            code_wall += (time.perf_counter() - wall) * 1000 / len(rd)
+            if args.save_codes:
+                np.save(cache / f"codes_q{q}_lam{lam}_{n}.npy", codes[n])
         nnz = np.mean([(c != 0).sum(axis=(2, 3)).mean() for c in codes.values()])
-        print(f"\nq={q} lam={lam}: learn {learn_cpu:.0f} s cpu, coding {code_cpu / len(codes):.1f} s cpu per 1000 "
-              f"points, {nnz:.0f} nonzeros per (point, dim), final objective {d.history[:, -1].mean():.3f}")
-        variants = [(k, v, False) for k, v in VARIANTS.items()] + [(k, v, True) for k, v in RAW_RINGS.items()]
-        if args.only_new:
-            variants = variants[8:]
+        print(f"\nq={q} lam={lam}: learn {learn[0]:.0f} s cpu {learn[1]:.0f} s wall, coding {code_cpu / len(codes):.1f} s "
+              f"cpu {code_wall / len(codes):.1f} s wall per 1000 points, {nnz:.0f} nonzeros per (point, dim), "
+              f"final objective {d.history[:, -1].mean():.3f}")
+        scores = []
         for label, opts, raw in variants:
             dim = feature_dimension(8, 80, 80, opts)
             res = []
@@ -151,9 +195,28 @@ def main() -> None:
                                    ring_descriptors=fill_nan(data[t]["rd"]) if raw else None)
                 res.append(scorer.score(fs, ft))
             res = np.array(res)
+            scores.append((res[:, 0].mean(), res[:, 1].mean()))
             per = " ".join(f"{a:.3f}/{b:.3f}" for a, b in res)
             print(f"  {label:<34s} D={dim:6d}  mean {res[:, 0].mean():.3f} (mirror forgiven {res[:, 1].mean():.3f})"
                   f"  per pair {per}", flush=True)
+        rows.append((q, lam, learn, code_cpu / len(codes), code_wall / len(codes), nnz, scores))
+    print_table(rows, [label for label, _, _ in variants])
+
+
+def print_table(rows: list, labels: list[str]) -> None:
+    """The (q, lam) table: times, nonzeros, raw within 0.15 (direct / mirror forgiven) per variant."""
+    print("\nraw nearest-neighbour matching, mean over the pairs of the fraction within 0.15 of the "
+          "diameter: direct / mirror forgiven")
+    for k, label in enumerate(labels):
+        print(f"  [{k + 1}] {label}")
+    head = (f"{'q':>3s} {'lam':>5s} | {'learn cpu':>9s} {'wall':>5s} | {'code cpu':>8s} {'wall':>5s} | "
+            f"{'nnz':>5s} | " + " | ".join(f"{f'[{k + 1}]':^13s}" for k in range(len(labels))))
+    print(head)
+    print("-" * len(head))
+    for q, lam, learn, code_cpu, code_wall, nnz, scores in rows:
+        cells = " | ".join(f"{a:.3f} / {b:.3f}" for a, b in scores)
+        print(f"{q:3d} {lam:5.2f} | {learn[0]:8.0f}s {learn[1]:4.0f}s | {code_cpu:7.1f}s {code_wall:4.1f}s | "
+              f"{nnz:5.0f} | {cells}")
 
 
 if __name__ == "__main__":
