@@ -154,7 +154,7 @@ def test_run_on_an_existing_scheduler(dataset, tmp_path):
         assert len(cluster.workers) == 1  # the cluster is the caller's: left running
 
 
-def test_describe_for_retrieval_on_a_small_sphere(tmp_path):
+def test_describe_for_retrieval_on_a_small_sphere(tmp_path, monkeypatch):
     from sirf_viewer.engine import sisc
     from sirf_viewer.engine.analysis import ShapeAnalysis
     from sirf_viewer.engine.dictionary_io import save_dictionary
@@ -168,7 +168,10 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path):
     assert np.allclose(out["sihks"], out["vertex_descriptors"][out["points"], 1:7], rtol=1e-5, atol=1e-6)
     D = out["point_distances"].astype(float)
     assert np.allclose(D, D.T) and np.allclose(np.diag(D), 0, atol=1e-2)
-    assert 0.05 < D[D > 0].min() and D.max() <= 1.02  # FPS points spread, distances / diameter
+    # FPS points spread; distances / diameter (edge-graph paths are up to ~5% longer than geodesics)
+    assert 0.05 < D[D > 0].min() and D.max() <= 1.06
+    steps = json.loads(str(out["step_cpu_json"]))
+    assert {"FPS + diameter", "point distances"} <= set(steps) and min(steps.values()) >= 0
     assert "code_words" not in out
     # with a (tiny) dictionary: pooled codes per point
     shape = ShapeAnalysis(mesh)
@@ -180,6 +183,12 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path):
     assert out["code_words"].shape == (n, 8 * 3)
     assert np.allclose(out["code_words"][out["ring_ok"]].sum(axis=1), 1.0, atol=1e-5)
     assert out["sirf"].shape[0] == n and out["sirf"].dtype == np.float16
+    assert "sparse coding" in json.loads(str(out["step_cpu_json"]))
+    # coding in chunks gives the codes of one pass over all points (codes are per point)
+    monkeypatch.setattr(batch, "CODE_CHUNK", 5)
+    chunked = batch.describe_for_retrieval(mesh, params)
+    assert np.allclose(chunked["code_words"], out["code_words"], atol=1e-6)
+    assert np.allclose(chunked["sirf"].astype(float), out["sirf"].astype(float), atol=1e-3)
 
 
 def test_a_cache_without_manifest_is_scanned(dataset, tmp_path):

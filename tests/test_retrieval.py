@@ -125,17 +125,20 @@ def test_retrieval_separates_two_synthetic_classes():
     assert dist[same].max() < dist[~same & ~np.eye(6, dtype=bool)].min()
 
 
-def test_point_distances_on_a_sphere(sphere_arrays):
+@pytest.mark.parametrize("method, tolerance", [("heat", 0.02), ("fmm", 0.02), ("dijkstra", 0.06)])
+def test_point_distances_on_a_sphere(sphere_arrays, method, tolerance):
     from sirf_viewer.engine.geodesic import GeodesicSolver
     from sirf_viewer.engine.mesh import mesh_from_arrays
 
     mesh = mesh_from_arrays(*sphere_arrays)
     points = np.array([0, 5, 100, 2000])
-    D = point_distances(GeodesicSolver(mesh), points, diameter=np.pi)
+    D = point_distances(GeodesicSolver(mesh), points, diameter=np.pi, method=method)
     V = mesh.vertices[points]
     exact = np.arccos(np.clip(V @ V.T, -1, 1)) / np.pi  # great circle / diameter
     assert np.allclose(D, D.T) and np.allclose(np.diag(D), 0, atol=1e-2)
-    assert np.abs(D - exact).max() < 0.02
+    assert np.abs(D - exact).max() < tolerance
+    with pytest.raises(RetrievalInputError, match="distance method"):
+        point_distances(GeodesicSolver(mesh), points, diameter=np.pi, method="euclid")
 
 
 def test_kernel_rejects_bad_sigma():

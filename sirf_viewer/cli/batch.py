@@ -28,8 +28,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--dictionary", metavar="D", default=None,
                         help=f"SISC dictionary file (default {DEFAULT_DICTIONARY.name} from assets/)")
-    parser.add_argument("--code-iterations", type=int, default=60,
-                        help="ADMM iterations of the sparse coding (default 60)")
+    parser.add_argument("--code-iterations", type=int, default=20,
+                        help="ADMM iterations of the sparse coding (default 20)")
+    parser.add_argument("--distances", choices=("dijkstra", "heat", "fmm"), default="dijkstra",
+                        help="geodesic distances between the points: mesh-edge Dijkstra (default), "
+                             "heat method or fast marching")
     parser.add_argument("--no-dictionary", action="store_true",
                         help="skip SI-RF (only SI-HKS and geometry are cached)")
     parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         if not Path(dictionary).is_file():
             raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
     try:
-        params = batch.make_params(args.points, args.seed, dictionary, args.code_iterations)
+        params = batch.make_params(args.points, args.seed, dictionary, args.code_iterations,
+                                   distance_method=args.distances)
         files = batch.find_meshes(args.dataset)
     except batch.BatchError as exc:
         raise CliError(str(exc)) from exc

@@ -39,11 +39,12 @@ import numpy as np
 
 from .mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
-PIPELINE_VERSION = "retrieval-cache-2"
+PIPELINE_VERSION = "retrieval-cache-3"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 TEMP_PREFIX = ".tmp-"
 MANIFEST_INTERVAL = 5.0  # s between rewrites of the manifest during a run
+DISTANCE_METHODS = ("dijkstra", "heat", "fmm")
 
 
 class BatchError(ValueError):
@@ -65,7 +66,12 @@ class BatchParams:
     dictionary_hash : str
         SHA-256 prefix of the dictionary file's bytes (filled by :func:`make_params`).
     code_iterations : int
-        ADMM iterations of the sparse coding (``engine.sisc.encode``'s ``n_iter``).
+        ADMM iterations of the sparse coding (``engine.sisc.encode``'s ``n_iter``). Default 20
+        (the engine's default is 30): objective +3.4% over converged instead of +1.8%, the same
+        raw matching accuracy cat0 -> cat1 (engine/sisc.py), a third less coding time.
+    distance_method : str
+        How :func:`retrieval.point_distances` measures the distances between the points:
+        ``"dijkstra"`` (edge graph, default), ``"heat"`` or ``"fmm"``.
     extra : tuple of (str, str)
         Further settings of a custom :data:`MeshFunction` that must enter the key.
     """
@@ -74,7 +80,8 @@ class BatchParams:
     seed: int = 0
     dictionary: Optional[str] = None
     dictionary_hash: str = ""
-    code_iterations: int = 60
+    code_iterations: int = 20
+    distance_method: str = "dijkstra"
     extra: tuple = ()
 
     def key(self) -> str:
@@ -84,17 +91,20 @@ class BatchParams:
         """
         fields = {"version": PIPELINE_VERSION, "n_points": self.n_points, "seed": self.seed,
                   "dictionary": self.dictionary_hash,
-                  "code_iterations": self.code_iterations, "extra": [list(x) for x in self.extra]}
+                  "code_iterations": self.code_iterations, "distances": self.distance_method, "extra": [list(x) for x in self.extra]}
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def make_params(n_points: int = 1500, seed: int = 0, dictionary: Optional[str | os.PathLike] = None,
-                code_iterations: int = 60, extra: Iterable[tuple[str, str]] = ()) -> BatchParams:
+                code_iterations: int = 20, extra: Iterable[tuple[str, str]] = (),
+                distance_method: str = "dijkstra") -> BatchParams:
     """:class:`BatchParams` with the dictionary file hashed; a :class:`BatchError` on bad values."""
     if int(n_points) < 2:
         raise BatchError(f"--points must be at least 2, got {n_points}")
     if int(code_iterations) < 1:
         raise BatchError(f"--code-iterations must be at least 1, got {code_iterations}")
+    if distance_method not in DISTANCE_METHODS:
+        raise BatchError(f"--distances must be one of {', '.join(DISTANCE_METHODS)}, got {distance_method!r}")
     digest = ""
     path = None
     if dictionary is not None:
@@ -103,7 +113,7 @@ def make_params(n_points: int = 1500, seed: int = 0, dictionary: Optional[str | 
             raise BatchError(f"{path}: no such dictionary file")
         with open(path, "rb") as handle:
             digest = hashlib.sha256(handle.read()).hexdigest()[:16]
-    return BatchParams(int(n_points), int(seed), path, digest, int(code_iterations),
+    return BatchParams(int(n_points), int(seed), path, digest, int(code_iterations), str(distance_method),
                        tuple((str(a), str(b)) for a, b in extra))
 
 
@@ -427,9 +437,36 @@ def _where(exc: BaseException) -> str:
 
 # ------------------------------------------------------------------ the retrieval descriptors
 
+#: points coded at a time in :func:`describe_for_retrieval`: the codes of a chunk (256 x 8 x 80 x 80
+#: float32, 52 MB) instead of all 1500 points (310 MB) are alive at once. Codes of a point do not
+#: depend on the other points (engine.sisc.encode), so the chunk size does not change the results.
+CODE_CHUNK = 256
+
+
+class _StepClock:
+    """Process CPU time per named step (s), accumulated; stored in the cache as ``step_cpu_json``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._last = time.process_time()
+
+    def done(self, step: str) -> None:
+        now = time.process_time()
+        self.seconds[step] = self.seconds.get(step, 0.0) + now - self._last
+        self._last = now
+
+    def json(self) -> np.ndarray:
+        return np.array(json.dumps({k: round(v, 3) for k, v in self.seconds.items()}))
+
 
 def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
     """The default per-mesh step of ``sirf batch``: everything retrieval needs, per sampled point.
+
+    Steps: FPS points; the 8 per-vertex descriptors (eigenpairs, SI-HKS, SDF, AGD; all
+    through one :class:`~.analysis.ShapeAnalysis`, so nothing is computed twice); geodesic
+    distances between the points; and with a dictionary the rings and ring descriptors,
+    the sparse codes (in chunks of :data:`CODE_CHUNK` points, one thread: the Dask workers
+    are the parallelism), the pooled codes and SI-RF.
 
     Returns
     -------
@@ -439,8 +476,10 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         ``vertex_descriptors`` (n_vertices, 8) float32 SDF, SI-HKS 1-6, AGD;
         ``sihks`` (n_points, 6) float64 SI-HKS at the points;
         ``point_distances`` (n_points, n_points) float16 geodesic distance between points
-        divided by the geodesic diameter (heat method, symmetrised);
+        divided by the geodesic diameter (:func:`retrieval.point_distances`, edge-graph
+        Dijkstra by default, symmetrised);
         ``diameter`` () float64 geodesic diameter, mesh units;
+        ``step_cpu_json`` () str: process CPU seconds per step (JSON);
         with a dictionary also ``ring_ok`` (n_points,) bool, ``code_words``
         (n_points, n_dims * n_bases) float32 the sparse codes pooled over shifts
         (:func:`retrieval.pooled_codes`), ``sirf`` (n_points, D) float16 SI-RF with
@@ -450,33 +489,53 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         (meaningless) SI-RF row; use ``ring_ok``.
     """
     from .analysis import ShapeAnalysis
-    from .retrieval import point_distances, pooled_codes
+    from .retrieval import point_distances
 
+    clock = _StepClock()
     shape = ShapeAnalysis(mesh, seed=params.seed)
     n_points = min(params.n_points, mesh.n_vertices)
     points = shape.feature_points(n_points, seed=params.seed)
+    diameter = shape.diameter
+    clock.done("FPS + diameter")
+    shape.eigenpairs(100)
+    clock.done("eigenpairs")
     values = shape.vertex_descriptors()
+    clock.done("SI-HKS + SDF + AGD")
+    distances = point_distances(shape.solver, points, diameter, method=params.distance_method,
+                                graph=shape.edge_graph)
+    clock.done("point distances")
     out = {
         "points": points.astype(np.int64),
         "points_original": mesh.original_ids[points].astype(np.int64),
         "vertex_descriptors": values.astype(np.float32),
         "sihks": values[points, 1:7].astype(np.float64),
-        "diameter": np.array(shape.diameter, dtype=np.float64),
-        "point_distances": point_distances(shape.solver, points, shape.diameter).astype(np.float16),
+        "diameter": np.array(diameter, dtype=np.float64),
+        "point_distances": distances.astype(np.float16),
     }
     if params.dictionary is not None:
-        from .dictionary_io import load_dictionary
-        from .sisc import encode
-
-        dictionary = load_dictionary(params.dictionary)
-        ring_descriptors = shape.ring_descriptors(points)
-        ok = shape.rings(points).ok
-        # one coding thread: the Dask workers are the parallelism
-        codes = encode(dictionary, np.nan_to_num(ring_descriptors), n_iter=params.code_iterations, n_threads=1)
-        out["ring_ok"] = np.asarray(ok, dtype=bool)
-        out["code_words"] = pooled_codes(codes, valid=ok).astype(np.float32)
-        from .sirf import RECOMMENDED, sirf_features
-
-        out["sirf"] = np.asarray(sirf_features(codes, RECOMMENDED, dictionary=dictionary), dtype=np.float16)
-        out["sirf_options"] = np.array(json.dumps(asdict(RECOMMENDED), sort_keys=True))
+        out.update(_sparse_code_features(shape, points, params, clock))
+    out["step_cpu_json"] = clock.json()
     return out
+
+
+def _sparse_code_features(shape, points: np.ndarray, params: BatchParams, clock: _StepClock) -> dict:
+    """``ring_ok``, ``code_words``, ``sirf``, ``sirf_options`` of :func:`describe_for_retrieval`."""
+    from .dictionary_io import load_dictionary
+    from .retrieval import pooled_codes
+    from .sirf import RECOMMENDED, sirf_features
+    from .sisc import encode
+
+    dictionary = load_dictionary(params.dictionary)
+    ring_descriptors = np.nan_to_num(shape.ring_descriptors(points))
+    ok = np.asarray(shape.rings(points).ok, dtype=bool)
+    clock.done("rings + ring descriptors")
+    words, features = [], []
+    for start in range(0, points.size, CODE_CHUNK):
+        part = slice(start, start + CODE_CHUNK)
+        codes = encode(dictionary, ring_descriptors[part], n_iter=params.code_iterations, n_threads=1)
+        clock.done("sparse coding")
+        words.append(pooled_codes(codes, valid=ok[part]).astype(np.float32))
+        features.append(np.asarray(sirf_features(codes, RECOMMENDED, dictionary=dictionary), dtype=np.float16))
+        clock.done("pooled codes + SI-RF")
+    return {"ring_ok": ok, "code_words": np.concatenate(words), "sirf": np.concatenate(features),
+            "sirf_options": np.array(json.dumps(asdict(RECOMMENDED), sort_keys=True))}

@@ -49,30 +49,45 @@ class RetrievalInputError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class Vocabulary:
-    """A bag-of-features vocabulary learned by k-means on standardised features.
+    """A bag-of-features vocabulary learned by k-means on standardised (optionally projected) features.
 
     Attributes
     ----------
-    words : (n_words, n_features) float64
-        Cluster centres, in standardised units.
+    words : (n_words, n_components) float64
+        Cluster centres, in the units of :meth:`transform`.
     mean, scale : (n_features,) float64
-        Standardisation ``(features - mean) / scale`` applied before assignment.
+        Standardisation ``(features - mean) / scale`` applied before assignment
+        (``scale`` all ones when the vocabulary was learned with ``standardise=False``).
     sigma : float
-        Width of the Gaussian soft assignment, standardised units.
+        Width of the Gaussian soft assignment, in the units of :meth:`transform`.
+    projection : (n_features, n_components) float64 or None
+        Principal axes of the standardised training features (None: no projection,
+        ``n_components = n_features``).
     """
 
     words: np.ndarray
     mean: np.ndarray
     scale: np.ndarray
     sigma: float
+    projection: Optional[np.ndarray] = None
 
     @property
     def n_words(self) -> int:
         return int(self.words.shape[0])
 
+    @property
+    def n_features(self) -> int:
+        return int(self.mean.shape[0])
+
+    def transform(self, features: np.ndarray) -> np.ndarray:
+        """(n, n_components) float64 standardised (and projected) features (n, n_features)."""
+        Z = (np.asarray(features, dtype=np.float64) - self.mean) / self.scale
+        return Z if self.projection is None else Z @ self.projection
+
 
 def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
-                     sigma: Optional[float] = None, n_iter: int = 50) -> Vocabulary:
+                     sigma: Optional[float] = None, n_iter: int = 50, standardise: bool = True,
+                     n_components: Optional[int] = None) -> Vocabulary:
     """Seeded k-means (k-means++ start) on per-point features.
 
     Parameters
@@ -84,10 +99,17 @@ def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
     seed : int
         Seed of the k-means++ initialisation.
     sigma : float, optional
-        Soft-assignment width in standardised units; by default the median distance
-        from a training sample to its nearest word.
+        Soft-assignment width in the units of :meth:`Vocabulary.transform`; by default the
+        median distance from a training sample to its nearest word.
     n_iter : int
         k-means iterations.
+    standardise : bool
+        Scale every feature to unit variance before clustering (True: Shape Google's
+        SI-HKS; False keeps the features' own relative scales and only centres them,
+        better for long feature vectors whose many small entries are mostly noise).
+    n_components : int, optional
+        Project the (centred, standardised) features on their first ``n_components``
+        principal axes before clustering (None: no projection).
     """
     X = np.asarray(features, dtype=np.float64)
     if X.ndim != 2:
@@ -96,30 +118,47 @@ def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
     if X.shape[0] < n_words:
         raise RetrievalInputError(f"{X.shape[0]} finite training samples for {n_words} words")
     mean = X.mean(axis=0)
-    scale = X.std(axis=0)
+    scale = X.std(axis=0) if standardise else np.ones(X.shape[1])
     scale[scale <= 0] = 1.0
     Z = (X - mean) / scale
+    projection = None
+    if n_components is not None:
+        if not 1 <= int(n_components) <= min(Z.shape):
+            raise RetrievalInputError(f"n_components must be in [1, {min(Z.shape)}], got {n_components}")
+        projection = principal_axes(Z, int(n_components))
+        Z = Z @ projection
     words, _ = kmeans2(Z, int(n_words), iter=int(n_iter), minit="++", seed=np.random.default_rng(seed))
     if sigma is None:
         sigma = float(np.median(np.sqrt(_squared_distances(Z, words).min(axis=1))))
         sigma = sigma if sigma > 0 else 1.0
-    return Vocabulary(words, mean, scale, float(sigma))
+    return Vocabulary(words, mean, scale, float(sigma), projection)
+
+
+def principal_axes(Z: np.ndarray, n_components: int) -> np.ndarray:
+    """(n_features, n_components) float64 leading principal axes of centred data ``Z`` (n, n_features).
+
+    Signs are fixed (largest entry of each axis positive) so the result is deterministic.
+    """
+    _, _, Vt = np.linalg.svd(np.asarray(Z, dtype=np.float64), full_matrices=False)
+    axes = Vt[:n_components].T
+    signs = np.sign(axes[np.abs(axes).argmax(axis=0), np.arange(axes.shape[1])])
+    return axes * np.where(signs == 0, 1.0, signs)
 
 
 def soft_assignment(features: np.ndarray, vocabulary: Vocabulary) -> np.ndarray:
     """(n_points, n_words) float64 Gaussian soft assignment, each row summing to 1.
 
-    ``theta_k(x) = c(x) exp(-||p(x) - w_k||^2 / (2 sigma^2))`` on standardised features;
-    a row of NaN features gives a row of zeros (the point votes for nothing).
+    ``theta_k(x) = c(x) exp(-||p(x) - w_k||^2 / (2 sigma^2))`` on standardised (projected)
+    features; a row of NaN features gives a row of zeros (the point votes for nothing).
     """
     X = np.asarray(features, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != vocabulary.words.shape[1]:
+    if X.ndim != 2 or X.shape[1] != vocabulary.n_features:
         raise RetrievalInputError(f"features of shape {X.shape} for a vocabulary of "
-                                  f"{vocabulary.words.shape[1]}-dimensional words")
+                                  f"{vocabulary.n_features}-dimensional features")
     good = np.isfinite(X).all(axis=1)
     theta = np.zeros((X.shape[0], vocabulary.n_words))
     if good.any():
-        sq = _squared_distances((X[good] - vocabulary.mean) / vocabulary.scale, vocabulary.words)
+        sq = _squared_distances(vocabulary.transform(X[good]), vocabulary.words)
         logits = -sq / (2.0 * vocabulary.sigma ** 2)
         logits -= logits.max(axis=1, keepdims=True)  # stable: the nearest word has weight 1
         weights = np.exp(logits)
@@ -143,10 +182,12 @@ def pooled_codes(codes: np.ndarray, valid: Optional[np.ndarray] = None) -> np.nd
     ``|code|`` is summed over the shifts, which makes the word weights invariant to
     the starting point of the rings. Word index = ``dim * n_bases + basis``.
     """
-    C = np.asarray(codes, dtype=np.float64)
+    C = np.asarray(codes)
     if C.ndim != 4:
         raise RetrievalInputError(f"codes must be (n_points, n_dims, n_bases, n_shifts), got shape {C.shape}")
-    weights = np.abs(C).sum(axis=3).reshape(C.shape[0], -1)
+    # sum in the codes' own precision (float32 from encode): a float64 copy of all codes was
+    # 1.6 s and 600 MB at 1500 points
+    weights = np.abs(C).sum(axis=3, dtype=np.float64).reshape(C.shape[0], -1)
     keep = np.isfinite(weights).all(axis=1)
     if valid is not None:
         keep &= np.asarray(valid, dtype=bool).reshape(-1)
@@ -237,8 +278,8 @@ def l2_distance_matrix(vectors: np.ndarray) -> np.ndarray:
     return D
 
 
-def point_distances(solver, points: np.ndarray, diameter: float, method: str = "heat",
-                    progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def point_distances(solver, points: np.ndarray, diameter: float, method: str = "dijkstra",
+                    graph=None, progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_points, n_points) float64 geodesic distances between sampled points / diameter, symmetrised.
 
     Parameters
@@ -249,16 +290,29 @@ def point_distances(solver, points: np.ndarray, diameter: float, method: str = "
         Cleaned vertex ids.
     diameter : float
         Geodesic diameter, mesh units.
-    method : "heat" or "fmm"
-        The heat method (default) is ~3x faster; its error (~0.2% of the diameter) is far
-        below the kernel width.
+    method : "dijkstra", "heat" or "fmm"
+        ``"dijkstra"`` (default): shortest paths along the mesh edges (scipy), all points at
+        once, ~0.7 ms per point on a 5k mesh against ~1.2 ms for the heat method and ~3 ms
+        for fast marching. Edge paths are a few % longer than geodesics (2.4% mean error,
+        /work/shared/NOTES.md), far below the spatial kernel width (0.1 of the diameter).
+    graph : sparse matrix, optional
+        The mesh's edge-length graph (``solver.edge_graph`` by default), for ``"dijkstra"``.
     """
     points = np.asarray(points, dtype=np.int64).reshape(-1)
-    D = np.empty((points.size, points.size))
-    for k, source in enumerate(points):
-        if k % 50 == 0:
-            report(progress, "point distances", k / points.size)
-        D[k] = solver.distance(int(source), method)[points]
+    if method == "dijkstra":
+        from scipy.sparse.csgraph import dijkstra
+
+        report(progress, "point distances", 0.0)
+        graph = solver.edge_graph if graph is None else graph
+        D = dijkstra(graph, directed=False, indices=points)[:, points]
+    elif method in ("heat", "fmm"):
+        D = np.empty((points.size, points.size))
+        for k, source in enumerate(points):
+            if k % 50 == 0:
+                report(progress, "point distances", k / points.size)
+            D[k] = solver.distance(int(source), method)[points]
+    else:
+        raise RetrievalInputError(f"unknown distance method {method!r} (use 'dijkstra', 'heat' or 'fmm')")
     report(progress, "point distances", 1.0)
     return 0.5 * (D + D.T) / float(diameter)
 
@@ -337,21 +391,27 @@ def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndar
     return np.array(out)
 
 
-def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
-                      n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
-                      samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
-                      progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, Vocabulary]:
-    """The original SS-BoF baseline: k-means vocabulary on SI-HKS, soft assignment, spatial pairs.
+def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
+                           n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
+                           samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
+                           standardise: bool = True, n_components: Optional[int] = None,
+                           stage: str = "SS-BoF", progress: Optional[ProgressCallback] = None,
+                           ) -> tuple[np.ndarray, Vocabulary]:
+    """SS-BoF with a learned vocabulary (Shape Google): k-means words, soft assignment, spatial pairs.
 
-    The vocabulary is learned without labels from ``samples_per_shape`` points drawn
-    (seeded) from every shape of the collection.
+    The vocabulary is learned without labels from ``samples_per_shape`` finite points
+    drawn (seeded) from every shape of the collection.
 
     Parameters
     ----------
     features : list of (n_points_s, n_features) float
-        SI-HKS (or any per-point feature) of each shape's points.
+        Per-point features of each shape; rows with a NaN vote for no word.
     point_distances : list of (n_points_s, n_points_s) float
-        As in :func:`sirf_descriptors`.
+        Distances between each shape's points / its geodesic diameter.
+    n_words, seed, standardise, n_components
+        See :func:`learn_vocabulary`.
+    sigma, normalise, power
+        See :func:`ss_bof`.
 
     Returns
     -------
@@ -361,12 +421,32 @@ def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarr
     rng = np.random.default_rng(seed)
     training = []
     for X in features:
-        take = rng.choice(X.shape[0], size=min(samples_per_shape, X.shape[0]), replace=False)
-        training.append(np.asarray(X)[np.sort(take)])
-    vocabulary = learn_vocabulary(np.concatenate(training), n_words=n_words, seed=seed)
+        rows = np.flatnonzero(np.isfinite(np.asarray(X, dtype=np.float64)).all(axis=1))
+        take = rng.choice(rows, size=min(samples_per_shape, rows.size), replace=False)
+        training.append(np.asarray(X, dtype=np.float64)[np.sort(take)])
+    vocabulary = learn_vocabulary(np.concatenate(training), n_words=n_words, seed=seed,
+                                  standardise=standardise, n_components=n_components)
     out = []
     for k, (X, dist) in enumerate(zip(features, point_distances)):
-        report(progress, "SI-HKS SS-BoF", k / max(1, len(features)))
+        report(progress, stage, k / max(1, len(features)))
         out.append(ss_bof(soft_assignment(X, vocabulary), dist, sigma, normalise, power))
-    report(progress, "SI-HKS SS-BoF", 1.0)
+    report(progress, stage, 1.0)
     return np.array(out), vocabulary
+
+
+def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
+                      n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
+                      samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
+                      progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, Vocabulary]:
+    """The original SS-BoF baseline: k-means vocabulary on standardised SI-HKS (:func:`vocabulary_descriptors`).
+
+    Parameters
+    ----------
+    features : list of (n_points_s, n_features) float
+        SI-HKS (or any per-point feature) of each shape's points.
+    point_distances : list of (n_points_s, n_points_s) float
+        As in :func:`sirf_descriptors`.
+    """
+    return vocabulary_descriptors(features, point_distances, n_words=n_words, sigma=sigma, seed=seed,
+                                  samples_per_shape=samples_per_shape, normalise=normalise, power=power,
+                                  stage="SI-HKS SS-BoF", progress=progress)
