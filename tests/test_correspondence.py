@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sirf_viewer.engine.correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
+                                                reassign_by_anchors,
                                                match_raw, match_spectral, nearest_features, refine_dense,
                                                turning_sense)
 
@@ -66,7 +67,8 @@ def test_spectral_repairs_corrupted_candidates():
     features = rng.standard_normal((n, 4))
     noisy = features + 0.6 * rng.standard_normal((n, 4))            # raw nearest neighbour often wrong
     raw = match_raw(noisy, features[perm])
-    result = match_spectral(noisy, features[perm], D, D_t, SpectralParams(n_candidates=8, sigma=0.02))
+    result = match_spectral(noisy, features[perm], D, D_t, SpectralParams(n_candidates=8, sigma=0.02,
+                                                                          reassign_rounds=0))
     candidates, _ = nearest_features(noisy, features[perm], k=8)
     reachable = (candidates == truth[:, None]).any(axis=1)          # truth among the candidates
     raw_ok = np.mean(raw == truth)
@@ -75,6 +77,44 @@ def test_spectral_repairs_corrupted_candidates():
     assert np.mean(result.target == truth) > raw_ok + 0.3
     greedy = result.confidence > 0                                  # the one-to-one greedy choices
     assert len(set(result.target[greedy].tolist())) == int(greedy.sum())
+
+
+def test_reassignment_settles_a_mirror_from_anchors():
+    """A left/right symmetric point set: candidates are each point and its mirror image, in a
+    random order; anchors on both sides (correct) pick the true one for every off-plane point."""
+    rng = np.random.default_rng(3)
+    half = rng.random((60, 3)) * [1.0, 2.0, 1.5] + [0.2, 0.0, 0.0]
+    X = np.concatenate([half, half * [-1.0, 1.0, 1.0]])                 # i and i + 60 mirror each other
+    D = np.linalg.norm(X[:, None] - X[None], axis=2)
+    D /= D.max()
+    n = X.shape[0]
+    mirror = np.r_[np.arange(60, 120), np.arange(60)]
+    cand = np.column_stack([np.arange(n), mirror])
+    swap = rng.random(n) < 0.5
+    cand[swap] = cand[swap][:, ::-1]
+    anchors = rng.choice(n, 20, replace=False)
+    chosen = reassign_by_anchors(cand, D, D, anchors, anchors, sigma=0.02)
+    assert np.array_equal(chosen, np.arange(n))
+    flipped = reassign_by_anchors(cand, D, D, anchors, mirror[anchors], sigma=0.02)
+    assert np.array_equal(flipped, mirror)                               # it follows the anchors
+
+
+def test_spectral_reassignment_beats_plain_lh05():
+    rng = np.random.default_rng(11)
+    n = 150
+    X = rng.random((n, 3)) * [3.0, 2.0, 1.0]
+    perm = rng.permutation(n)
+    D = np.linalg.norm(X[:, None] - X[None], axis=2)
+    truth = np.argsort(perm)
+    features = rng.standard_normal((n, 4))
+    noisy = features + 0.7 * rng.standard_normal((n, 4))
+    args = (noisy, features[perm], D, D[np.ix_(perm, perm)])
+    plain = match_spectral(*args, SpectralParams(n_candidates=8, sigma=0.02, reassign_rounds=0)).target
+    again = match_spectral(*args, SpectralParams(n_candidates=8, sigma=0.02, reassign_candidates=20)).target
+    assert np.mean(again == truth) > np.mean(plain == truth)
+    candidates, _ = nearest_features(noisy, features[perm], k=20)
+    reachable = (candidates == truth[:, None]).any(axis=1)
+    assert np.mean(again[reachable] == truth[reachable]) > 0.97
 
 
 def test_turning_sense_flips_under_a_mirror():

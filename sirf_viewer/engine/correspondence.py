@@ -119,6 +119,13 @@ class SpectralParams:
         Weight of the turning-sense term (0 disables it).
     orientation_radius : float
         Pairs closer than this fraction of the diameter carry the orientation term.
+    reassign_rounds : int
+        Rounds of anchor reassignment after the greedy discretisation (0: plain LH05), see
+        :func:`reassign_by_anchors`.
+    reassign_candidates : int
+        Nearest target features each source point may be reassigned to.
+    reassign_sigma : float
+        Tolerance on distance differences to the anchors, fraction of the diameter.
     """
 
     n_candidates: int = 6
@@ -127,6 +134,9 @@ class SpectralParams:
     sigma: float = 0.03
     orientation_weight: float = 1.0
     orientation_radius: float = 0.12
+    reassign_rounds: int = 2
+    reassign_candidates: int = 20
+    reassign_sigma: float = 0.03
 
 
 @dataclass(frozen=True)
@@ -139,7 +149,9 @@ class SpectralResult:
         Matched target row of each source point.
     confidence : (n_source,) float64
         Entry of the leading eigenvector for the chosen assignment, scaled to max 1
-        (0 for points filled in by their nearest feature after the greedy pass).
+        (0 for points filled in by their nearest feature after the greedy pass, and for
+        points the anchor reassignment moved). The greedy choices are one-to-one; the
+        reassignment may map two source points to one target point.
     """
 
     target: np.ndarray
@@ -233,8 +245,111 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
     x = _leading_eigenvector(affinity, seed)
     report(progress, "matching", 0.8)
     target, confidence = _greedy_discretise(x.reshape(n_s, k), cand)
+    if params.reassign_rounds > 0:
+        wide = cand
+        if params.reassign_candidates > k:
+            wide = nearest_features(source_features, target_features, k=int(params.reassign_candidates))[0]
+        greedy = target
+        target = _reassign_rounds(target, confidence, wide, ds, dt, params, source_turn if use_turn else None,
+                                  target_turn if use_turn else None)
+        confidence = np.where(target == greedy, confidence, 0.0)
     report(progress, "matching", 1.0)
     return SpectralResult(target, confidence)
+
+
+def _reassign_rounds(target: np.ndarray, confidence: np.ndarray, cand: np.ndarray, ds: np.ndarray,
+                     dt: np.ndarray, params: SpectralParams, source_turn: Optional[np.ndarray],
+                     target_turn: Optional[np.ndarray]) -> np.ndarray:
+    """Rounds of :func:`reassign_by_anchors`; anchors are the orientation-consistent matches."""
+    for _ in range(int(params.reassign_rounds)):
+        anchors = consistent_matches(target, ds, confidence, source_turn, target_turn)
+        if anchors.size < 3:
+            break
+        target = reassign_by_anchors(cand, ds, dt, anchors, target[anchors], params.reassign_sigma)
+    return target
+
+
+def consistent_matches(target: np.ndarray, source_dist: np.ndarray, confidence: Optional[np.ndarray] = None,
+                       source_turn: Optional[np.ndarray] = None, target_turn: Optional[np.ndarray] = None,
+                       min_count: int = 30) -> np.ndarray:
+    """Indices of trustworthy matches: those that keep the turning sense of their neighbours.
+
+    Without turning senses (or when fewer than ``min_count`` pass), the ``max(min_count, n/2)``
+    matches of highest ``confidence``.
+
+    Parameters
+    ----------
+    target : (n,) int64
+        Matched target row of each source point.
+    source_dist : (n, n) float
+        Geodesic distances among the source points (any unit).
+    confidence : (n,) float, optional
+    source_turn, target_turn : see :func:`turning_sense`
+
+    Returns
+    -------
+    (m,) int64 source rows
+    """
+    n = target.size
+    score = np.zeros(n) if confidence is None else np.asarray(confidence, dtype=np.float64)
+    if source_turn is not None and target_turn is not None:
+        consistency = orientation_consistency(source_turn, target_turn, target, source_dist)
+        chosen = np.flatnonzero(consistency > 0.1)
+        if chosen.size >= min_count:
+            return chosen
+        score = consistency
+    keep = min(n, max(min_count, n // 2))
+    return np.argsort(-score, kind="stable")[:keep]
+
+
+def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray,
+                            source_dist: np.ndarray, radius: float = 0.1) -> np.ndarray:
+    """(n,) float64: how well each match keeps the turning sense of its matched neighbours.
+
+    Positive for matches in an orientation-preserving neighbourhood, negative where the
+    neighbourhood is matched to its mirror image. Neighbours: source points closer than
+    ``radius`` times the largest source distance.
+    """
+    near = (source_dist < radius * source_dist.max()) & (source_dist > 0)
+    agree = near * source_turn * target_turn[np.ix_(matched, matched)]
+    return agree.sum(axis=1) / np.maximum(near.sum(axis=1), 1)
+
+
+def reassign_by_anchors(cand: np.ndarray, source_dist: np.ndarray, target_dist: np.ndarray,
+                        anchors: np.ndarray, anchor_targets: np.ndarray, sigma: float = 0.03,
+                        chunk: int = 256) -> np.ndarray:
+    """Re-choose every source point's match among its candidates by agreement with anchors.
+
+    Candidate ``j`` of source point ``i`` scores ``sum_a exp(-(ds[i, a] - dt[j, t_a])^2 / 2 sigma^2)``
+    over the anchor matches ``a -> t_a``: the target point whose geodesic distances to the
+    anchors' targets best reproduce the source point's distances to the anchors. With anchors
+    spread over both sides of a symmetric shape this also settles left against right.
+
+    Parameters
+    ----------
+    cand : (n_source, k) int64
+        Candidate target rows of each source point.
+    source_dist : (n_source, n_source) float, target_dist : (n_target, n_target) float
+        Geodesic distances among the points, each divided by its shape's diameter.
+    anchors : (m,) int64 source rows; anchor_targets : (m,) int64 their matched target rows
+    sigma : float
+        Tolerance, same unit as the distances.
+
+    Returns
+    -------
+    (n_source,) int64 chosen target row of each source point.
+    """
+    cand = np.asarray(cand, dtype=np.int64)
+    d_src = np.asarray(source_dist, dtype=np.float32)[:, anchors]                # (n, m)
+    d_tgt = np.asarray(target_dist, dtype=np.float32)[:, anchor_targets]         # (n_t, m)
+    out = np.empty(cand.shape[0], dtype=np.int64)
+    scale = np.float32(-0.5 / sigma ** 2)
+    for start in range(0, cand.shape[0], chunk):
+        c = cand[start:start + chunk]
+        diff = d_src[start:start + chunk, None, :] - d_tgt[c]                   # (b, k, m)
+        score = np.exp(scale * diff * diff).sum(axis=2)
+        out[start:start + chunk] = c[np.arange(c.shape[0]), np.argmax(score, axis=1)]
+    return out
 
 
 def _leading_eigenvector(affinity: sp.csr_matrix, seed: int) -> np.ndarray:

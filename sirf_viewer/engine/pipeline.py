@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .correspondence import (CorrespondenceError, RefineParams, SpectralParams,
+from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, consistent_matches,
                              map_orientation, match_raw, match_spectral, refine_dense, turning_sense)
 from .progress import ProgressCallback, report, substage
 
@@ -203,18 +203,6 @@ def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
     return evecs, analysis.vertex_areas
 
 
-def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray,
-                            source_dist: np.ndarray, radius: float = 0.1) -> np.ndarray:
-    """(n,) float64: how well each match keeps the turning sense of its matched neighbours.
-
-    Positive for matches in an orientation-preserving neighbourhood, negative where the
-    neighbourhood is matched to its mirror image.
-    """
-    near = (source_dist < radius * source_dist.max()) & (source_dist > 0)
-    agree = near * source_turn * target_turn[np.ix_(matched, matched)]
-    return agree.sum(axis=1) / np.maximum(near.sum(axis=1), 1)
-
-
 def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: str = "sirf",
                  method: str = "raw", n_samples: int = 1000, source_vertices: Optional[np.ndarray] = None,
                  seed: int = 0, progress: Optional[ProgressCallback] = None,
@@ -301,7 +289,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     out_src, out_tgt = sparse_src, sparse_tgt
     if method == "refined":
         clock = time.perf_counter()
-        seeds = _refine_seeds(turn_src, turn_tgt, matched, d_src, confidence)
+        seeds = consistent_matches(matched, d_src, confidence, turn_src, turn_tgt)
         report(progress, "refining", 0.0)
         basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
         basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
@@ -321,21 +309,6 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         timings["refining"] = time.perf_counter() - clock
     return MatchResult(np.asarray(out_src, dtype=np.int64), np.asarray(out_tgt, dtype=np.int64),
                        descriptor, method, timings, sparse_src, sparse_tgt, confidence)
-
-
-def _refine_seeds(turn_src: Optional[np.ndarray], turn_tgt: Optional[np.ndarray], matched: np.ndarray,
-                  d_src: np.ndarray, confidence: Optional[np.ndarray], min_seeds: int = 30) -> np.ndarray:
-    """Indices of the sparse matches used as seeds: orientation-consistent and confident."""
-    n = matched.size
-    score = np.zeros(n) if confidence is None else np.asarray(confidence, dtype=np.float64)
-    if turn_src is not None and turn_tgt is not None:
-        consistency = orientation_consistency(turn_src, turn_tgt, matched, d_src)
-        chosen = np.flatnonzero(consistency > 0.1)
-        if chosen.size >= min_seeds:
-            return chosen
-        score = consistency
-    keep = min(n, max(min_seeds, n // 2))
-    return np.argsort(-score, kind="stable")[:keep]
 
 
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
