@@ -1,21 +1,27 @@
 """Benchmark of ``sirf batch`` (Dask LocalCluster) and ``sirf retrieve`` on TOSCA 5k.
 
 Prints, for each worker count, the wall time of the whole run, the per-shape wall
-and CPU time (measured inside the workers), the peak resident memory of each
-worker process, and the speed-up of N workers over 1. Then (``--retrieve``) runs
-``sirf retrieve`` on the cache of the largest run and prints its table.
+and CPU time (measured inside the workers), the mean CPU time of each step of the
+per-shape computation (from the cache files), the peak resident memory of each
+worker process, and the speed-up of N workers over 1. Then runs ``sirf retrieve``
+on the cache of the last run (largest worker count) and prints its Table 1-style
+result and the total time batch + retrieve of that run (the issue's target: the 76
+TOSCA shapes in under 15 minutes with 2 workers).
 
-The machine may be shared: wall times include contention; CPU times do not.
+The machine may be shared: wall times include contention; CPU times less so (but
+memory-bound steps such as the sparse coding also take more CPU time when another
+process shares the caches).
 
 Examples
 --------
-    python benchmarks/bench_batch.py --subset 8 --workers 1 2          # 1 vs 2 workers on 8 shapes
-    python benchmarks/bench_batch.py --workers 2 --retrieve            # the whole folder, then retrieval
+    python benchmarks/bench_batch.py                                   # all shapes, 1 then 2 workers
+    python benchmarks/bench_batch.py --subset 8 --workers 1 2          # a quick check on 8 shapes
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -23,6 +29,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO.parent / "shared" / "data" / "tosca_isometric_5k" / "vtx_5k"
@@ -40,7 +47,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-root", type=Path, default=None,
                         help="where the caches go (default: a temporary folder, removed at the end)")
     parser.add_argument("--keep", action="store_true", help="keep the caches")
-    parser.add_argument("--retrieve", action="store_true", help="run sirf retrieve on the last cache")
+    parser.add_argument("--no-retrieve", action="store_true", help="do not run sirf retrieve on the last cache")
     args = parser.parse_args(argv)
 
     from sirf_viewer.engine import batch
@@ -54,7 +61,8 @@ def main(argv=None) -> int:
         print(f"no dictionary at {args.dictionary}: SI-RF is skipped", file=sys.stderr)
     params = batch.make_params(args.points, 0, dictionary)
     root = args.cache_root or Path(tempfile.mkdtemp(prefix="bench-batch-"))
-    print(f"{len(files)} shapes from {args.data}, {args.points} points, dictionary {dictionary}")
+    print(f"{len(files)} shapes from {args.data}, {args.points} points, dictionary {dictionary}, "
+          f"{params.code_iterations} code iterations, {params.distance_method} point distances")
     walls = {}
     last_cache = None
     for n_workers in args.workers:
@@ -70,27 +78,48 @@ def main(argv=None) -> int:
         for n_workers, wall in walls.items():
             if n_workers != 1:
                 print(f"speed-up of {n_workers} workers over 1: {walls[1] / wall:.2f}x (wall time)")
-    if args.retrieve and last_cache is not None:
+    if not args.no_retrieve and last_cache is not None:
         from sirf_viewer.cli import main as sirf
 
         start = time.perf_counter()
         sirf(["retrieve", str(last_cache), "-o", str(root / "report")])
-        print(f"sirf retrieve: {time.perf_counter() - start:.1f} s wall; report in {root / 'report'}")
+        retrieve_wall = time.perf_counter() - start
+        print(f"sirf retrieve: {retrieve_wall:.1f} s wall; report in {root / 'report'}")
+        n_last = args.workers[-1]
+        print(f"total batch ({n_last} worker(s)) + retrieve: {walls[n_last] + retrieve_wall:.1f} s "
+              f"= {(walls[n_last] + retrieve_wall) / 60:.1f} min for {len(files)} shapes")
     if args.cache_root is None and not args.keep:
         shutil.rmtree(root, ignore_errors=True)
     return 0
 
 
 def describe(n_workers: int, summary, cache_dir) -> None:
-    """The CLI's summary (per-shape time, peak memory per worker) plus throughput."""
+    """The CLI's summary (per-shape time, peak memory per worker), per-step CPU and throughput."""
     from sirf_viewer.cli.batch import print_summary
 
     print(f"\n== {n_workers} worker(s)")
     print_summary(summary, cache_dir)
     n_done = sum(r.status == "done" for r in summary.results)
     print(f"throughput {n_done / summary.wall_seconds * 60:.1f} shapes/min")
+    steps = step_cpu(summary, cache_dir)
+    if steps:
+        print("mean CPU per shape and step: " + ", ".join(f"{k} {v:.2f} s" for k, v in steps.items()))
     for r in summary.failed:
         print(f"  FAILED {r.file}: {r.error}")
+
+
+def step_cpu(summary, cache_dir) -> dict:
+    """Mean CPU seconds per step of the shapes computed in this run (``step_cpu_json`` of the cache)."""
+    totals: dict = defaultdict(list)
+    for r in summary.results:
+        if r.status != "done":
+            continue
+        with np.load(Path(cache_dir) / r.cache, allow_pickle=False) as data:
+            if "step_cpu_json" not in data.files:
+                continue
+            for step, seconds in json.loads(str(data["step_cpu_json"])).items():
+                totals[step].append(seconds)
+    return {step: float(np.mean(v)) for step, v in totals.items()}
 
 
 def spread_subset(files: list[Path], labels: list[str], n: int) -> list[Path]:
