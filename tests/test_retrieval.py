@@ -245,3 +245,57 @@ def test_balance_dimensions_and_power():
     diag = rows == cols
     assert np.allclose(damped[diag] / damped[diag].max(), expected[diag] / expected[diag].max())
     assert not np.allclose(plain, damped)
+
+
+def test_vocabulary_projection_and_unstandardised_features():
+    from sirf_viewer.engine.retrieval import principal_axes
+
+    rng = np.random.default_rng(9)
+    # three blobs in a 2-D plane embedded in 20 dimensions, plus small isotropic noise
+    plane = np.linalg.qr(rng.normal(size=(20, 2)))[0]
+    centres = np.array([[0, 0], [8, 0], [0, 8]], float)
+    blob = np.repeat(np.arange(3), 60)
+    X = (centres[blob] + rng.normal(size=(180, 2))) @ plane.T + 0.05 * rng.normal(size=(180, 20)) + 3.0
+    axes = principal_axes(X - X.mean(axis=0), 2)
+    assert np.allclose(axes.T @ axes, np.eye(2), atol=1e-10)           # orthonormal
+    assert np.allclose(np.linalg.svd(plane.T @ axes)[1], 1.0, atol=1e-2)  # spans the blobs' plane
+    assert np.array_equal(axes, principal_axes(X - X.mean(axis=0), 2))  # deterministic signs
+    vocab = learn_vocabulary(X, n_words=3, seed=1, standardise=False, n_components=2)
+    assert vocab.projection.shape == (20, 2) and vocab.words.shape == (3, 2)
+    assert np.allclose(vocab.scale, 1.0) and np.allclose(vocab.mean, X.mean(axis=0))
+    theta = soft_assignment(X, vocab)
+    assert np.allclose(theta.sum(axis=1), 1.0)
+    strongest = np.argmax(theta, axis=1)
+    assert all(len(set(strongest[blob == b])) == 1 for b in range(3))  # one word per blob
+    assert len(set(strongest)) == 3
+    with pytest.raises(RetrievalInputError, match="n_components"):
+        learn_vocabulary(X, n_words=3, n_components=21)
+
+
+def test_vocabulary_descriptors_separate_classes_and_skip_nan_points():
+    from sirf_viewer.engine.retrieval import vocabulary_descriptors
+
+    rng = np.random.default_rng(10)
+    features, distances = [], []
+    for shape in range(6):
+        X = rng.normal(size=(30, 12))
+        X[:, shape % 2] += 6.0           # the two classes differ in where their features lie
+        X[:3] = np.nan                   # points without a feature (failed rings)
+        features.append(X)
+        distances.append(random_distances(rng, 30))
+    vectors, vocab = vocabulary_descriptors(features, distances, n_words=4, sigma=0.5, seed=0,
+                                            samples_per_shape=20, standardise=False, n_components=3)
+    assert vectors.shape == (6, 4 * 5 // 2) and np.allclose(np.linalg.norm(vectors, axis=1), 1.0)
+    assert vocab.projection.shape == (12, 3)
+    again, _ = vocabulary_descriptors(features, distances, n_words=4, sigma=0.5, seed=0,
+                                      samples_per_shape=20, standardise=False, n_components=3)
+    assert np.array_equal(vectors, again)  # seeded
+    dist = l2_distance_matrix(vectors)
+    same = np.equal.outer(np.arange(6) % 2, np.arange(6) % 2) & ~np.eye(6, dtype=bool)
+    assert dist[same].max() < dist[~same & ~np.eye(6, dtype=bool)].min()
+    # a NaN point votes for no word: the shape's SS-BoF equals that of its finite points alone
+    kept = [X[3:] for X in features]
+    kept_d = [D[3:, 3:] for D in distances]
+    theta_all = soft_assignment(features[0], vocab)
+    assert np.allclose(theta_all[:3], 0.0)
+    assert np.allclose(ss_bof(theta_all, distances[0], 0.1), ss_bof(soft_assignment(kept[0], vocab), kept_d[0], 0.1))
