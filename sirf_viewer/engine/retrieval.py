@@ -41,6 +41,7 @@ from .progress import ProgressCallback, report
 
 Normalisation = Literal["l2", "sum"]
 DEFAULT_SIGMA = 0.1  # spatial kernel width, fraction of the geodesic diameter
+PCA_MAX_SAMPLES = 4000  # training rows (seeded subset) used to find a vocabulary's principal axes
 
 
 class RetrievalInputError(ValueError):
@@ -109,7 +110,9 @@ def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
         better for long feature vectors whose many small entries are mostly noise).
     n_components : int, optional
         Project the (centred, standardised) features on their first ``n_components``
-        principal axes before clustering (None: no projection).
+        principal axes before clustering (None: no projection). The axes are found on at
+        most :data:`PCA_MAX_SAMPLES` training rows (a seeded subset: the SVD of all rows of
+        5120-dimensional SI-RF would take minutes).
     """
     X = np.asarray(features, dtype=np.float64)
     if X.ndim != 2:
@@ -125,7 +128,8 @@ def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
     if n_components is not None:
         if not 1 <= int(n_components) <= min(Z.shape):
             raise RetrievalInputError(f"n_components must be in [1, {min(Z.shape)}], got {n_components}")
-        projection = principal_axes(Z, int(n_components))
+        rows = np.random.default_rng(seed).permutation(Z.shape[0])[:PCA_MAX_SAMPLES]
+        projection = principal_axes(Z[np.sort(rows)], int(n_components))
         Z = Z @ projection
     words, _ = kmeans2(Z, int(n_words), iter=int(n_iter), minit="++", seed=np.random.default_rng(seed))
     if sigma is None:
@@ -421,9 +425,10 @@ def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.
     rng = np.random.default_rng(seed)
     training = []
     for X in features:
-        rows = np.flatnonzero(np.isfinite(np.asarray(X, dtype=np.float64)).all(axis=1))
+        X = np.asarray(X)
+        rows = np.flatnonzero(np.isfinite(X).all(axis=1))
         take = rng.choice(rows, size=min(samples_per_shape, rows.size), replace=False)
-        training.append(np.asarray(X, dtype=np.float64)[np.sort(take)])
+        training.append(X[np.sort(take)].astype(np.float64))
     vocabulary = learn_vocabulary(np.concatenate(training), n_words=n_words, seed=seed,
                                   standardise=standardise, n_components=n_components)
     out = []
