@@ -4,7 +4,10 @@ Prints, for ring descriptors of shape (n, 4, 80, 8) (real TOSCA ones from the sw
 when present, else smooth synthetic rings):
 
 1. dictionary learning: 8 dimensions, 80 atoms, 1500 training rings (default parameters);
-2. coding 1000 points, all 8 dimensions (default iterations);
+2. coding 1000 points, all 8 dimensions: time, objective and nonzeros per iteration count
+   (``--iterations``, default 10 15 20 30 40) with the dual warm start (the default) and from a
+   zero dual (the coding before it, like ``n_iter=30`` then), and the relative objective gap
+   over a converged solution (1000 float64 iterations) on the first ``--ref-points`` points;
 3. objective reached vs ADMM iterations on real rings (``--real``: cat0 of TOSCA 5k coded with
    assets/default_dictionary.npz), relative to a 1000-iteration float64 solution;
 4. with ``--chunks``: coding time per chunk size (``sisc.CHUNK``), one thread;
@@ -19,7 +22,7 @@ shared, so wall times are noisy; CPU is the steadier figure.
 Usage::
 
     python benchmarks/bench_sisc.py [--threads N] [--sporco-learn] [--cache DIR] [--real] [--chunks]
-        [--skip-learn]
+        [--skip-learn] [--iterations 10 20 30] [--ref-points 96] [--no-sporco]
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import argparse
 import glob
 import os
 import time
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +104,44 @@ def chunk_sizes(d: sisc.Dictionary, rd: np.ndarray, sizes=(8, 16, 32, 64)) -> No
         sisc.CHUNK = saved
 
 
+@contextmanager
+def zero_dual():
+    """Code from a zero dual (the coding before the dual warm start)."""
+    saved = sisc._CodeSolver.initial_dual
+    sisc._CodeSolver.initial_dual = lambda self, bf: np.zeros(
+        (self.n_samples, self.D.shape[2], bf.shape[2]), self.dtype)
+    try:
+        yield
+    finally:
+        sisc._CodeSolver.initial_dual = saved
+
+
+def mean_objective(d: sisc.Dictionary, rd: np.ndarray, codes: np.ndarray) -> float:
+    """Objective per (point, dimension) of codes of raw rings rd."""
+    xn = sisc.normalise(d, rd)
+    return sum(sisc.objective(d.atoms[l], codes[:, l].astype(np.float64), xn[..., l], d.lam)
+               for l in range(d.n_dims)) / (len(rd) * d.n_dims)
+
+
+def coding_table(d: sisc.Dictionary, rd: np.ndarray, iterations, n_ref: int, n_threads=None) -> None:
+    """Coding time, objective gap over a converged solution and nonzeros per iteration count."""
+    sub = rd[:n_ref]
+    _, wall, cpu = timed(sisc.encode, d, sub, n_iter=1000, precision="double", n_threads=n_threads)
+    ref = mean_objective(d, sub, _)
+    print(f"reference: {n_ref} points coded with 1000 float64 iterations ({cpu:.0f} s cpu), objective per "
+          f"(point, dim) {ref:.4f}; codes 0: {mean_objective(d, sub, np.zeros_like(_)):.4f}")
+    print(f"coding {len(rd)} points x {d.n_dims} dims, float32, threads {n_threads or sisc.default_threads()} "
+          f"(default n_iter={sisc.DEFAULT_CODE_ITER}, dual warm start):")
+    print(f"  {'n_iter':>6s} {'start':>9s} {'cpu s':>7s} {'wall s':>7s} {'objective':>9s} {'gap':>7s} {'nonzeros':>8s}")
+    for n_iter in iterations:
+        for start in ("dual", "zero dual"):
+            with (zero_dual() if start == "zero dual" else nullcontext()):
+                codes, wall, cpu = timed(sisc.encode, d, rd, n_iter=n_iter, n_threads=n_threads)
+            value = mean_objective(d, sub, codes[:n_ref])
+            print(f"  {n_iter:6d} {start:>9s} {cpu:7.2f} {wall:7.2f} {value:9.4f} {100 * (value / ref - 1):+6.2f}% "
+                  f"{(codes != 0).sum(axis=(2, 3)).mean():8.0f}", flush=True)
+
+
 def timed(fn, *a, **kw):
     wall, cpu = time.perf_counter(), time.process_time()
     out = fn(*a, **kw)
@@ -139,6 +181,10 @@ def main() -> None:
     parser.add_argument("--real", action="store_true", help="objective vs iterations on cat0 rings")
     parser.add_argument("--chunks", action="store_true", help="coding time per chunk size")
     parser.add_argument("--skip-learn", action="store_true", help="only the --real / --chunks parts")
+    parser.add_argument("--iterations", type=int, nargs="+", default=[10, 15, 20, 30, 40],
+                        help="code iteration counts of the coding table")
+    parser.add_argument("--ref-points", type=int, default=96, help="points of the converged reference")
+    parser.add_argument("--no-sporco", action="store_true", help="skip the comparison with sporco")
     args = parser.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if args.real or args.chunks:
@@ -160,8 +206,12 @@ def main() -> None:
           f"{wall:6.1f} s wall {cpu:6.1f} s cpu   objective first -> last (mean over dims): "
           f"{d.history[:, 0].mean():.3f} -> {d.history[:, -1].mean():.3f}")
     codes, wall, cpu = timed(sisc.encode, d, test, n_threads=args.threads)
-    print(f"encode 1000 points x 8 dims ({sisc.DEFAULT_CODE_ITER} ADMM iterations): {wall:6.2f} s wall {cpu:6.2f} s cpu"
-          f"   nonzeros per (point, dim): {(codes != 0).sum(axis=(2, 3)).mean():.0f} of {80 * 80}")
+    print(f"encode 1000 points x 8 dims (default: {sisc.DEFAULT_CODE_ITER} ADMM iterations): {wall:6.2f} s wall "
+          f"{cpu:6.2f} s cpu   nonzeros per (point, dim): {(codes != 0).sum(axis=(2, 3)).mean():.0f} of {80 * 80}",
+          flush=True)
+    coding_table(d, test, args.iterations, args.ref_points, args.threads)
+    if args.no_sporco:
+        return
     # one dimension, 200 signals: ours vs sporco, objective after n iterations
     sig = sisc.normalise(d, test[:200])[..., 0]
     print("one dimension, 200 signals, same atoms and lam (objective = total over signals):")

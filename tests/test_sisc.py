@@ -200,3 +200,45 @@ def test_dictionary_gram_does_not_depend_on_threads():
         np.testing.assert_array_equal(many[1], one[1])
     np.testing.assert_allclose(one[0], xf @ xf.conj().transpose(0, 2, 1), rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(one[1], bf @ xf.conj().transpose(0, 2, 1), rtol=1e-5, atol=1e-4)
+
+
+def test_initial_dual_is_the_clipped_correlation():
+    d = tiny_dictionary()
+    rng = np.random.default_rng(7)
+    x = rng.standard_normal((3, 2, 12, 1))
+    solver = sisc._CodeSolver(sisc.atom_spectra(d.atoms[0], 12), d.lam, d.rho, 12, np.float64)
+    u = solver.initial_dual(solver.signal_spectra(x[..., 0]))              # (Ns, B, n)
+    A = conv_matrix(d.atoms[0], 12)                                         # rows (r, n), columns (j, k)
+    thr = d.lam / d.rho
+    for i in range(3):
+        expected = np.clip(A.T @ x[i, :, :, 0].ravel() / d.rho, -thr, thr).reshape(3, 12)
+        np.testing.assert_allclose(u[:, :, i].T, expected, atol=1e-12)
+    assert np.abs(u).max() <= thr + 1e-15
+    assert np.any(np.abs(u) == thr) and np.any(np.abs(u) < thr)            # the box is active, not all of it
+
+
+def test_objective_decreases_with_iterations_on_learned_atoms(learned):
+    x, d = learned
+    xn = sisc.normalise(d, x[:30])
+    values = []
+    for n_iter in (2, 5, 10, sisc.DEFAULT_CODE_ITER, 300):
+        codes = sisc.encode(d, x[:30], n_iter=n_iter, precision="double")
+        values.append(sum(sisc.objective(d.atoms[l], codes[:, l], xn[..., l], d.lam) for l in range(2)))
+    assert all(a > b for a, b in zip(values, values[1:])), values
+    # the default iteration count is close to converged (TOSCA rings: +3.4%, module docstring)
+    assert values[3] < 1.15 * values[4]
+
+
+def test_encode_refuses_bad_parameters():
+    d = tiny_dictionary()
+    x = np.zeros((2, 2, 12, 1))
+    for kwargs, word in (({"n_iter": 0}, "n_iter"), ({"n_iter": 2.5}, "n_iter"), ({"n_threads": 0}, "n_threads"),
+                         ({"precision": "half"}, "precision")):
+        with pytest.raises(sisc.SiscError, match=word):
+            sisc.encode(d, x, **kwargs)
+    with pytest.raises(sisc.SiscError, match="n_dims"):
+        sisc.encode(d, np.zeros((2, 2, 12, 3)))
+    with pytest.raises(sisc.SiscError, match="NaN"):
+        sisc.encode(d, np.full((2, 2, 12, 1), np.inf))
+    with pytest.raises(sisc.SiscError, match="no points"):
+        sisc.encode(d, np.zeros((0, 2, 12, 1)))

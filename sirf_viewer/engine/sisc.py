@@ -87,7 +87,7 @@ ALPHA = 1.8
 DEFAULT_Q = 16
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
-DEFAULT_CODE_ITER = 30
+DEFAULT_CODE_ITER = 20
 
 IterationCallback = Callable[[int, int, float], None]
 
@@ -302,13 +302,28 @@ class _CodeSolver:
         n_rings = spectra.shape[1]
         gram = spectra @ spectra.conj().transpose(0, 2, 1)                        # (F, R, R)
         M = np.linalg.inv(rho * np.eye(n_rings) + gram)
-        self.D = spectra.astype(ctype)
-        self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)
-        self.M = M.astype(ctype)
+        self.D = spectra.astype(ctype)                                            # (F, R, B)
+        self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)                 # (F, B, R)
+        self.M = M.astype(ctype)                                                  # (F, R, R)
+        self.MD = (M @ spectra).astype(ctype)                                     # (F, R, B)
 
     def signal_spectra(self, signals: np.ndarray) -> np.ndarray:
         """(n, R, Ns) float -> (F, R, n) complex."""
         return np.fft.rfft(signals, axis=-1).transpose(2, 1, 0).astype(self.D.dtype)
+
+    def initial_dual(self, bf: np.ndarray) -> np.ndarray:
+        """Scaled dual at codes 0: ``clip(A^T b / rho, +-lam / rho)``, (Ns, B, n) float.
+
+        ``A^T b`` (the correlation of the signal with every shifted atom) is minus the gradient
+        of the data term at 0, so this is the dual of the zero start projected onto the dual's
+        feasible box. Measured on TOSCA rings (q=16, lam=0.1): objective after 20 iterations
+        +3.4% over the converged value instead of +3.6% from a zero dual, after 10 iterations
+        +10% instead of +18%. Shift-equivariant, and per signal.
+        """
+        thr = self.lam / self.rho
+        corr = sfft.irfft(self.DH @ bf, n=self.n_samples, axis=0)
+        corr *= 1.0 / self.rho
+        return np.clip(corr, -thr, thr, out=corr).astype(self.dtype, copy=False)
 
     def iterate(self, bf: np.ndarray, z: np.ndarray, u: np.ndarray, n_iter: int) -> tuple[np.ndarray, np.ndarray]:
         """``n_iter`` over-relaxed ADMM iterations on one chunk.
@@ -319,17 +334,17 @@ class _CodeSolver:
         thr = self.lam / self.rho
         ns = self.n_samples
         beta = 1.0 - ALPHA
+        mb = self.M @ bf                                     # (F, R, n), fixed over the iterations
         v = z - u
-        w = np.empty_like(z)
         for _ in range(n_iter):
             vf = sfft.rfft(v, axis=0)                        # (F, B, n)
-            xf = self.DH @ (self.M @ (bf - self.D @ vf))
+            xf = self.DH @ (mb - self.MD @ vf)
             xf += vf                                         # x = v + D^H M (b - D v)
-            x = sfft.irfft(xf, n=ns, axis=0)
-            np.multiply(z, beta, out=w)                      # w = alpha x + (1 - alpha) z + u
+            w = sfft.irfft(xf, n=ns, axis=0, overwrite_x=True)
+            w *= ALPHA                                       # w = alpha x + (1 - alpha) z + u
             w += u
-            x *= ALPHA
-            w += x
+            z *= beta
+            w += z
             np.clip(w, -thr, thr, out=u)                     # u' = w - shrink(w)
             np.subtract(w, u, out=z)                         # z' = shrink(w)
             np.subtract(z, u, out=v)
@@ -364,6 +379,10 @@ def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = D
     check_shape(dictionary, x.shape[1], x.shape[2], x.shape[3])
     if precision not in ("single", "double"):
         raise SiscError(f"precision must be 'single' or 'double', got {precision!r}")
+    if not (isinstance(n_iter, (int, np.integer)) and n_iter >= 1):
+        raise SiscError(f"n_iter must be an integer >= 1, got {n_iter!r}")
+    if n_threads is not None and not (isinstance(n_threads, (int, np.integer)) and n_threads >= 1):
+        raise SiscError(f"n_threads must be an integer >= 1 or None, got {n_threads!r}")
     dtype = np.float32 if precision == "single" else np.float64
     x = normalise(dictionary, x)
     n_threads = default_threads() if n_threads is None else int(n_threads)
@@ -385,8 +404,9 @@ def _encode_dims(dictionary: Dictionary, x: np.ndarray, codes: np.ndarray, n_ite
 
         def code_chunk(c: int, l: int = l, solver: _CodeSolver = solver) -> None:
             sig = x[starts[c]:starts[c] + CHUNK, :, :, l]                      # (n, R, Ns)
+            bf = solver.signal_spectra(sig)
             z = np.zeros((ns, dictionary.n_bases, sig.shape[0]), dtype)
-            z, _ = solver.iterate(solver.signal_spectra(sig), z, np.zeros_like(z), n_iter)
+            z, _ = solver.iterate(bf, z, solver.initial_dual(bf), n_iter)
             codes[starts[c]:starts[c] + CHUNK, l] = z.transpose(2, 1, 0)
 
         _map_chunks(code_chunk, len(starts), n_threads)
