@@ -161,3 +161,12 @@ def test_refine_needs_seeds(permuted_pair):
     _, basis_s, _, basis_t, _ = permuted_pair
     with pytest.raises(CorrespondenceError):
         refine_dense(basis_s, basis_t, np.array([0, 1]), np.array([0, 1]))
+
+
+def test_map_coverage_counts_distinct_targets():
+    from sirf_viewer.engine.correspondence import map_coverage
+
+    assert map_coverage(np.array([0, 1, 2, 3]), 4) == 1.0
+    assert map_coverage(np.array([0, 0, 2, 2]), 4) == 0.5           # a fold halves it
+    with pytest.raises(CorrespondenceError):
+        map_coverage(np.array([0]), 0)

@@ -639,6 +639,14 @@ def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, targe
     return value
 
 
+def map_coverage(mapping: np.ndarray, n_target: int) -> float:
+    """Fraction of the ``n_target`` target vertices that ``mapping`` (n_source,) int64 reaches."""
+    mapping = np.asarray(mapping, dtype=np.int64).reshape(-1)
+    if n_target <= 0:
+        raise CorrespondenceError(f"n_target must be positive, got {n_target}")
+    return float(np.unique(mapping).size) / float(n_target)
+
+
 def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
     cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     return float(np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0)

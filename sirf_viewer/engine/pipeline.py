@@ -18,7 +18,8 @@ from typing import Any, Optional
 import numpy as np
 
 from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, consistent_matches,
-                             map_orientation, match_raw, match_spectral, refine_dense, turning_sense)
+                             map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
+                             turning_sense)
 from .progress import ProgressCallback, report, substage
 
 DESCRIPTORS = ("sirf", "sihks")
@@ -290,25 +291,48 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     if method == "refined":
         clock = time.perf_counter()
         seeds = consistent_matches(matched, d_src, confidence, turn_src, turn_tgt)
-        report(progress, "refining", 0.0)
-        basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
-        basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
-        dense = refine_dense(basis_s, basis_t, sparse_src[seeds], sparse_tgt[seeds], refine_params,
-                             source_mass=mass_s, progress=substage(progress, 0.0, 0.5))
-        for _ in range(ORIENTATION_ROUNDS):
-            # re-seed from the parts of the dense map that keep the orientation (drops mirrored parts)
-            orientation = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices,
-                                          target.mesh.faces, dense)
-            keep = sparse_src[orientation[sparse_src] > 0.5]
-            if keep.size < 3:
-                break
-            dense = refine_dense(basis_s, basis_t, keep, dense[keep], refine_params, source_mass=mass_s,
-                                 progress=substage(progress, 0.5, 1.0))
+        dense = refine_from_seeds(source, target, sparse_src[seeds], sparse_tgt[seeds], sparse_src,
+                                  refine_params, progress)
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
         out_tgt = dense[out_src]
         timings["refining"] = time.perf_counter() - clock
     return MatchResult(np.asarray(out_src, dtype=np.int64), np.asarray(out_tgt, dtype=np.int64),
                        descriptor, method, timings, sparse_src, sparse_tgt, confidence)
+
+
+def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: np.ndarray,
+                      probe_src: np.ndarray, refine_params: RefineParams = RefineParams(k_final=60),
+                      progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """(n_source_vertices,) int64 dense map from seed matches (cleaned ids).
+
+    ZoomOut from the seeds (:func:`~.correspondence.refine_dense`), then
+    ``ORIENTATION_ROUNDS`` re-seedings from the ``probe_src`` vertices where that map keeps
+    the orientation (:func:`~.correspondence.map_orientation`), which drops mirrored parts.
+    Of the maps so made, the one that covers the most target vertices is returned: ZoomOut
+    can settle in a folded local optimum, and a fold (two parts sent to one) leaves target
+    vertices unmatched. Measured on 12 TOSCA pairs, this picks the better map where the
+    rounds disagree.
+    """
+    report(progress, "refining", 0.0)
+    basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
+    basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
+    rounds = 1 + ORIENTATION_ROUNDS
+    dense = refine_dense(basis_s, basis_t, seed_src, seed_tgt, refine_params, source_mass=mass_s,
+                         progress=substage(progress, 0.0, 1.0 / rounds))
+    best, best_cover = dense, map_coverage(dense, target.mesh.n_vertices)
+    for round_ in range(1, rounds):
+        orientation = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices,
+                                      target.mesh.faces, dense)
+        keep = probe_src[orientation[probe_src] > 0.5]
+        if keep.size < 3:
+            break
+        dense = refine_dense(basis_s, basis_t, keep, dense[keep], refine_params, source_mass=mass_s,
+                             progress=substage(progress, round_ / rounds, (round_ + 1) / rounds))
+        cover = map_coverage(dense, target.mesh.n_vertices)
+        if cover > best_cover:
+            best, best_cover = dense, cover
+    report(progress, "refining", 1.0)
+    return best
 
 
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
