@@ -27,7 +27,7 @@ Usage::
 
     python benchmarks/sweep_sisc.py [--pairs cat0:cat1 david0:david11 horse0:horse6]
         [--train cat2 david1 horse5] [--grid 8:0.03 16:0.1 ...] [--iterations 25]
-        [--code-iterations 20] [--variants paper recommended | all]
+        [--code-iterations 10 20 30] [--variants paper recommended | all]
 """
 
 from __future__ import annotations
@@ -130,12 +130,15 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--train", nargs="+", default=["cat2", "david1", "horse5"])
     parser.add_argument("--grid", nargs="+", default=DEFAULT_GRID, help="q:lam items")
     parser.add_argument("--iterations", type=int, default=sisc.DEFAULT_N_ITER, help="outer learning iterations")
-    parser.add_argument("--code-iterations", type=int, default=sisc.DEFAULT_CODE_ITER)
+    parser.add_argument("--code-iterations", type=int, nargs="+", default=[sisc.DEFAULT_CODE_ITER],
+                        help="ADMM iterations of the coding; several values: one table row each")
     parser.add_argument("--n-train", type=int, default=1500)
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
     parser.add_argument("--variants", nargs="+", default=["paper", "block", "recommended"],
                         help=f"any of {sorted(TABLE_VARIANTS)}, or 'all' for every variant of VARIANTS")
     parser.add_argument("--save-codes", action="store_true", help="keep the codes in the cache folder")
+    parser.add_argument("--dictionary", default=None,
+                        help="score this dictionary file instead of learning the --grid (e.g. assets/default_dictionary.npz)")
     return parser.parse_args()
 
 
@@ -147,6 +150,38 @@ def chosen_variants(names: list[str]) -> list[tuple[str, SirfOptions, bool]]:
     if unknown:
         sys.exit(f"--variants: unknown {unknown}; choose from {sorted(TABLE_VARIANTS)} or 'all'")
     return [(*TABLE_VARIANTS[n], False) for n in names]
+
+
+def score_setting(d: sisc.Dictionary, q: int, lam: float, learn: tuple, code_iter: int, data: dict, pairs: list,
+                  scorers: dict, variants: list, cache: Path, save_codes: bool) -> tuple:
+    """Code the pair shapes with ``code_iter`` iterations, print and return one table row."""
+    codes, code_cpu, code_wall = {}, 0.0, 0.0
+    for n in sorted({n for p in pairs for n in p}):
+        rd = fill_nan(data[n]["rd"])
+        wall, cpu = time.perf_counter(), time.process_time()
+        codes[n] = sisc.encode(d, rd, n_iter=code_iter)
+        code_cpu += (time.process_time() - cpu) * 1000 / len(rd)
+        code_wall += (time.perf_counter() - wall) * 1000 / len(rd)
+        if save_codes:
+            np.save(cache / f"codes_q{q}_lam{lam}_it{code_iter}_{n}.npy", codes[n])
+    nnz = np.mean([(c != 0).sum(axis=(2, 3)).mean() for c in codes.values()])
+    print(f"\nq={q} lam={lam}: learn {learn[0]:.0f} s cpu {learn[1]:.0f} s wall; {code_iter} code iterations: "
+          f"{code_cpu / len(codes):.1f} s cpu {code_wall / len(codes):.1f} s wall per 1000 points, {nnz:.0f} nonzeros "
+          f"per (point, dim), final learning objective {d.history[:, -1].mean():.3f}")
+    scores = []
+    for label, opts, raw in variants:
+        dim = feature_dimension(8, 80, 80, opts)
+        res = []
+        for (s, t), scorer in scorers.items():
+            fs = sirf_features(codes[s], opts, dictionary=d, ring_descriptors=fill_nan(data[s]["rd"]) if raw else None)
+            ft = sirf_features(codes[t], opts, dictionary=d, ring_descriptors=fill_nan(data[t]["rd"]) if raw else None)
+            res.append(scorer.score(fs, ft))
+        res = np.array(res)
+        scores.append((res[:, 0].mean(), res[:, 1].mean()))
+        per = " ".join(f"{a:.3f}/{b:.3f}" for a, b in res)
+        print(f"  {label:<34s} D={dim:6d}  mean {res[:, 0].mean():.3f} (mirror forgiven {res[:, 1].mean():.3f})"
+              f"  per pair {per}", flush=True)
+    return q, lam, code_iter, learn, code_cpu / len(codes), code_wall / len(codes), nnz, scores
 
 
 def main() -> None:
@@ -166,40 +201,23 @@ def main() -> None:
     print(f"training rings: {train.shape} from {args.train}; pairs: {args.pairs}; {args.iterations} learning "
           f"iterations, {args.code_iterations} code iterations, 80 atoms, seed 0", flush=True)
     rows = []
+    if args.dictionary:
+        from sirf_viewer.engine.dictionary_io import load_dictionary
+
+        d = load_dictionary(args.dictionary)
+        print(f"dictionary {args.dictionary}: q={d.q} lam={d.lam} (not learned here: learn times 0)")
+        for code_iter in args.code_iterations:
+            rows.append(score_setting(d, d.q, d.lam, (0.0, 0.0), code_iter, data, pairs, scorers, variants, cache,
+                                      args.save_codes))
+        args.grid = []
     for item in args.grid:
         q, lam = int(item.split(":")[0]), float(item.split(":")[1])
         wall, cpu = time.perf_counter(), time.process_time()
         d = sisc.learn_dictionary(train, n_bases=80, q=q, lam=lam, n_iter=args.iterations, seed=0)
         learn = (time.process_time() - cpu, time.perf_counter() - wall)
-        codes, code_cpu, code_wall = {}, 0.0, 0.0
-        for n in sorted({n for p in pairs for n in p}):
-            rd = fill_nan(data[n]["rd"])
-            wall, cpu = time.perf_counter(), time.process_time()
-            codes[n] = sisc.encode(d, rd, n_iter=args.code_iterations)
-            code_cpu += (time.process_time() - cpu) * 1000 / len(rd)
-            code_wall += (time.perf_counter() - wall) * 1000 / len(rd)
-            if args.save_codes:
-                np.save(cache / f"codes_q{q}_lam{lam}_{n}.npy", codes[n])
-        nnz = np.mean([(c != 0).sum(axis=(2, 3)).mean() for c in codes.values()])
-        print(f"\nq={q} lam={lam}: learn {learn[0]:.0f} s cpu {learn[1]:.0f} s wall, coding {code_cpu / len(codes):.1f} s "
-              f"cpu {code_wall / len(codes):.1f} s wall per 1000 points, {nnz:.0f} nonzeros per (point, dim), "
-              f"final objective {d.history[:, -1].mean():.3f}")
-        scores = []
-        for label, opts, raw in variants:
-            dim = feature_dimension(8, 80, 80, opts)
-            res = []
-            for (s, t), scorer in scorers.items():
-                fs = sirf_features(codes[s], opts, dictionary=d,
-                                   ring_descriptors=fill_nan(data[s]["rd"]) if raw else None)
-                ft = sirf_features(codes[t], opts, dictionary=d,
-                                   ring_descriptors=fill_nan(data[t]["rd"]) if raw else None)
-                res.append(scorer.score(fs, ft))
-            res = np.array(res)
-            scores.append((res[:, 0].mean(), res[:, 1].mean()))
-            per = " ".join(f"{a:.3f}/{b:.3f}" for a, b in res)
-            print(f"  {label:<34s} D={dim:6d}  mean {res[:, 0].mean():.3f} (mirror forgiven {res[:, 1].mean():.3f})"
-                  f"  per pair {per}", flush=True)
-        rows.append((q, lam, learn, code_cpu / len(codes), code_wall / len(codes), nnz, scores))
+        for code_iter in args.code_iterations:
+            rows.append(score_setting(d, q, lam, learn, code_iter, data, pairs, scorers, variants, cache,
+                                      args.save_codes))
     print_table(rows, [label for label, _, _ in variants])
 
 
@@ -209,13 +227,13 @@ def print_table(rows: list, labels: list[str]) -> None:
           "diameter: direct / mirror forgiven")
     for k, label in enumerate(labels):
         print(f"  [{k + 1}] {label}")
-    head = (f"{'q':>3s} {'lam':>5s} | {'learn cpu':>9s} {'wall':>5s} | {'code cpu':>8s} {'wall':>5s} | "
+    head = (f"{'q':>3s} {'lam':>5s} {'it':>3s} | {'learn cpu':>9s} {'wall':>5s} | {'code cpu':>8s} {'wall':>5s} | "
             f"{'nnz':>5s} | " + " | ".join(f"{f'[{k + 1}]':^13s}" for k in range(len(labels))))
     print(head)
     print("-" * len(head))
-    for q, lam, learn, code_cpu, code_wall, nnz, scores in rows:
+    for q, lam, code_iter, learn, code_cpu, code_wall, nnz, scores in rows:
         cells = " | ".join(f"{a:.3f} / {b:.3f}" for a, b in scores)
-        print(f"{q:3d} {lam:5.2f} | {learn[0]:8.0f}s {learn[1]:4.0f}s | {code_cpu:7.1f}s {code_wall:4.1f}s | "
+        print(f"{q:3d} {lam:5.2f} {code_iter:3d} | {learn[0]:8.0f}s {learn[1]:4.0f}s | {code_cpu:7.1f}s {code_wall:4.1f}s | "
               f"{nnz:5.0f} | {cells}")
 
 
