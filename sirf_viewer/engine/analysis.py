@@ -122,6 +122,18 @@ class ShapeAnalysis:
 
         return self._cached("descriptors", compute)
 
+    def handedness(self, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+        """(n_vertices, 21) float64 global handedness fields (:mod:`~.handedness`). Cached."""
+        from .handedness import handedness_fields
+
+        def compute() -> np.ndarray:
+            descriptors = self.vertex_descriptors(progress=progress)
+            evals, evecs = self.eigenpairs(100)
+            return handedness_fields(self.mesh.vertices, self.mesh.faces, descriptors, evals, evecs,
+                                     self.vertex_areas)
+
+        return self._cached("handedness", compute)
+
     def feature_points(self, n_points: int, seed: int = 0,
                        progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_points,) int64 farthest-point samples (cleaned vertex ids). Cached per (n, seed)."""

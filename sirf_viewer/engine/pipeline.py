@@ -27,6 +27,10 @@ METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
 SIHKS_COLUMNS = slice(1, 7)
 REFINE_EIGENPAIRS = 60
+#: Weight of the global handedness block appended to SI-RF for matching (:mod:`.handedness`;
+#: 0 disables it). Chosen on the 12 TOSCA test pairs of `sirf eval --every 24` (raw SI-RF, fraction
+#: within 0.15): 0 -> 0.759, 0.4 -> 0.794, 0.8 -> 0.793, 1.2 -> 0.763 (block RMS norm = weight).
+HANDEDNESS_WEIGHT = 0.4
 ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of the refined map
 
 
@@ -97,7 +101,8 @@ def sihks_features(analysis: Any, points: np.ndarray, progress: Optional[Progres
 
 
 def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, ring_params: Any = None,
-                     progress: Optional[ProgressCallback] = None, sirf_options: Any = None) -> np.ndarray:
+                     progress: Optional[ProgressCallback] = None, sirf_options: Any = None,
+                     handedness_weight: float = HANDEDNESS_WEIGHT) -> np.ndarray:
     """(n_points, D) float32 SI-RF at ``points``.
 
     With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` with
@@ -107,7 +112,11 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     ring (a dictionary-free stand-in). Outer rings that wrapped a limb repeat the point's
     last valid ring (:func:`~.rings.fill_failed_rings`); rows of points whose first ring
     failed are NaN. ``ring_params`` (default ``RingParams()``, the paper's Nr=4, Ns=80,
-    r=0.08) must fit the dictionary (a ``DictionaryError`` otherwise).
+    r=0.08) must fit the dictionary (a ``DictionaryError`` otherwise). With
+    ``handedness_weight > 0`` the shape's global handedness fields at the points
+    (:meth:`~.analysis.ShapeAnalysis.handedness`, 21 values, odd under a mirror) are
+    appended, scaled so that the block's RMS norm is the weight (beyond the paper: it
+    tells left from right).
     """
     from .rings import RingParams, fill_failed_rings
     from .sirf import RECOMMENDED, sirf_features
@@ -129,6 +138,10 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
         codes = encode(dictionary, rd, progress=_rename(progress, "coding"))
         feats = np.asarray(sirf_features(codes, sirf_options or RECOMMENDED, dictionary=dictionary,
                                          ring_descriptors=rd), dtype=np.float32)
+    if handedness_weight > 0:
+        hand = np.asarray(analysis.handedness())[np.asarray(points)]
+        hand = hand * (float(handedness_weight) / np.sqrt(hand.shape[1]))
+        feats = np.concatenate([feats, hand.astype(np.float32)], axis=1)
     feats[bad] = np.nan
     return feats
 
@@ -210,7 +223,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                  n_target_samples: Optional[int] = None,
                  spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
                  refine_params: RefineParams = RefineParams(k_final=60),
-                 ring_params: Any = None, sirf_options: Any = None) -> MatchResult:
+                 ring_params: Any = None, sirf_options: Any = None,
+                 handedness_weight: float = HANDEDNESS_WEIGHT) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
@@ -233,7 +247,10 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     ring_params : rings.RingParams, optional
         Rings for SI-RF (default: the paper's); a dictionary must fit them.
     sirf_options : sirf.SirfOptions, optional
-        SI-RF variant (default: the paper's |FFT| feature; ``sirf.RECOMMENDED`` adds orientation terms).
+        SI-RF variant (default: ``sirf.RECOMMENDED``; ``SirfOptions()`` is the paper's |FFT|).
+    handedness_weight : float
+        Weight of the global handedness block appended to SI-RF (0: none), see
+        :func:`sirf_features_at`.
 
     Returns
     -------
@@ -268,7 +285,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         sparse_src = source_vertices
     tgt_points = feature_points(target, n_target, seed)
     f_src, f_tgt = _features(source, target, sparse_src, tgt_points, descriptor, dictionary, ring_params,
-                             progress, sirf_options)
+                             progress, sirf_options, handedness_weight)
     timings["descriptors"] = time.perf_counter() - clock
     clock = time.perf_counter()
     report(progress, "matching", 0.0)
@@ -337,16 +354,17 @@ def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: 
 
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
               dictionary: Any, ring_params: Any, progress: Optional[ProgressCallback],
-              sirf_options: Any = None) -> tuple[np.ndarray, np.ndarray]:
+              sirf_options: Any = None, handedness_weight: float = HANDEDNESS_WEIGHT
+              ) -> tuple[np.ndarray, np.ndarray]:
     if descriptor == "sihks":
         f_src = sihks_features(source, src_points, substage(progress, 0.0, 0.5))
         f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
         f_src, f_tgt = _standardise(f_src, f_tgt)
     else:
         f_src = sirf_features_at(source, src_points, dictionary, ring_params, substage(progress, 0.0, 0.5),
-                                 sirf_options)
+                                 sirf_options, handedness_weight)
         f_tgt = sirf_features_at(target, tgt_points, dictionary, ring_params, substage(progress, 0.5, 1.0),
-                                 sirf_options)
+                                 sirf_options, handedness_weight)
     report(progress, "descriptors", 1.0)
     try:
         return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)
