@@ -271,8 +271,10 @@ def _reassign_rounds(target: np.ndarray, confidence: np.ndarray, cand: np.ndarra
 
 def consistent_matches(target: np.ndarray, source_dist: np.ndarray, confidence: Optional[np.ndarray] = None,
                        source_turn: Optional[np.ndarray] = None, target_turn: Optional[np.ndarray] = None,
-                       min_count: int = 30) -> np.ndarray:
+                       min_count: int = 30, threshold: float = 0.1) -> np.ndarray:
     """Indices of trustworthy matches: those that keep the turning sense of their neighbours.
+
+    A match is kept when its :func:`orientation_consistency` exceeds ``threshold``.
 
     Without turning senses (or when fewer than ``min_count`` pass), the ``max(min_count, n/2)``
     matches of highest ``confidence``.
@@ -294,7 +296,7 @@ def consistent_matches(target: np.ndarray, source_dist: np.ndarray, confidence: 
     score = np.zeros(n) if confidence is None else np.asarray(confidence, dtype=np.float64)
     if source_turn is not None and target_turn is not None:
         consistency = orientation_consistency(source_turn, target_turn, target, source_dist)
-        chosen = np.flatnonzero(consistency > 0.1)
+        chosen = np.flatnonzero(consistency > threshold)
         if chosen.size >= min_count:
             return chosen
         score = consistency

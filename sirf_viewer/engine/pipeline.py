@@ -11,9 +11,10 @@ a client cancels by raising :class:`~.progress.Cancelled` from the callback.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -352,6 +353,40 @@ def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: 
     return best
 
 
+def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]], np.ndarray],
+                 first: tuple[Any, np.ndarray], second: tuple[Any, np.ndarray],
+                 progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
+    """``compute(analysis, points, progress)`` for two shapes at once, in two threads.
+
+    The per-shape work (eigenpairs, SDF, AGD, rings, coding) is numpy/scipy/C code that
+    releases the GIL, so on two cores the pair takes about the time of one shape. The
+    progress reported is the mean of the two shapes' fractions, per stage; a ``Cancelled``
+    (or any error) raised in either thread reaches the caller.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    if first[0] is second[0]:
+        return compute(*first, progress), compute(*second, progress)
+    lock = threading.Lock()
+    fractions: dict[str, list[float]] = {}
+
+    def reporter(slot: int) -> Optional[ProgressCallback]:
+        if progress is None:
+            return None
+
+        def callback(stage: str, fraction: float) -> None:
+            with lock:
+                pair = fractions.setdefault(stage, [0.0, 0.0])
+                pair[slot] = float(fraction)
+                mean = 0.5 * (pair[0] + pair[1])
+            progress(stage, mean)
+        return callback
+
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
+        futures = [pool.submit(compute, *first, reporter(0)), pool.submit(compute, *second, reporter(1))]
+        return futures[0].result(), futures[1].result()
+
+
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
               dictionary: Any, ring_params: Any, progress: Optional[ProgressCallback],
               sirf_options: Any = None, handedness_weight: float = HANDEDNESS_WEIGHT
@@ -361,10 +396,11 @@ def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.n
         f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
         f_src, f_tgt = _standardise(f_src, f_tgt)
     else:
-        f_src = sirf_features_at(source, src_points, dictionary, ring_params, substage(progress, 0.0, 0.5),
-                                 sirf_options, handedness_weight)
-        f_tgt = sirf_features_at(target, tgt_points, dictionary, ring_params, substage(progress, 0.5, 1.0),
-                                 sirf_options, handedness_weight)
+        def one(analysis: Any, points: np.ndarray, callback: Optional[ProgressCallback]) -> np.ndarray:
+            return sirf_features_at(analysis, points, dictionary, ring_params, callback, sirf_options,
+                                    handedness_weight)
+
+        f_src, f_tgt = _both_shapes(one, (source, src_points), (target, tgt_points), progress)
     report(progress, "descriptors", 1.0)
     try:
         return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)
