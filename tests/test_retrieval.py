@@ -299,3 +299,56 @@ def test_vocabulary_descriptors_separate_classes_and_skip_nan_points():
     theta_all = soft_assignment(features[0], vocab)
     assert np.allclose(theta_all[:3], 0.0)
     assert np.allclose(ss_bof(theta_all, distances[0], 0.1), ss_bof(soft_assignment(kept[0], vocab), kept_d[0], 0.1))
+
+
+def test_code_sums_keep_the_mass_that_pooled_codes_normalise_away():
+    from sirf_viewer.engine.retrieval import code_sums
+
+    rng = np.random.default_rng(11)
+    codes = (rng.normal(size=(5, 2, 3, 10)) * (rng.random((5, 2, 3, 10)) < 0.4)).astype(np.float32)
+    sums = code_sums(codes)
+    assert sums.shape == (5, 6) and sums.dtype == np.float64 and (sums >= 0).all()
+    assert np.allclose(sums, np.abs(codes.astype(np.float64)).sum(axis=3).reshape(5, 6), rtol=1e-6)
+    assert np.allclose(code_sums(np.roll(codes, 3, axis=3)), sums, rtol=1e-6)  # shift invariant
+    assert np.allclose(code_sums(3.0 * codes), 3.0 * sums, rtol=1e-6)          # mass kept ...
+    assert np.allclose(pooled_codes(3.0 * codes), pooled_codes(codes))         # ... unlike pooled codes
+    assert np.allclose(pooled_codes(codes), sums / sums.sum(axis=1, keepdims=True))
+
+
+def test_dimension_weights_equalise_mean_mass_per_dimension():
+    from sirf_viewer.engine.retrieval import dimension_weights
+
+    rng = np.random.default_rng(12)
+    sums = [rng.random((8, 6)) * [1, 1, 1, 50, 50, 50] for _ in range(3)]  # dimension 1 is 50x louder
+    valid = [np.ones(8, bool) for _ in range(3)]
+    valid[0][0] = False
+    sums[0][0] = 1e6                                                      # an invalid point: ignored
+    w = dimension_weights(sums, 2, valid)
+    assert w.shape == (6,) and np.allclose(w[:3], w[0]) and np.allclose(w[3:], w[3])
+    kept = np.concatenate([S[v] for S, v in zip(sums, valid)]) * w
+    assert np.allclose(kept.reshape(-1, 2, 3).sum(axis=2).mean(axis=0), 0.5)
+    with pytest.raises(RetrievalInputError):
+        dimension_weights(sums, 4)
+
+
+def test_sirf_mass_descriptors_see_code_mass():
+    from sirf_viewer.engine.retrieval import sirf_mass_descriptors, sirf_descriptors
+
+    rng = np.random.default_rng(13)
+    D = random_distances(rng, 20)
+    base = rng.random((20, 6))
+    loud = base.copy()
+    loud[:10] *= 4.0  # same word proportions at every point, more code mass on half the points
+    per_point = sirf_descriptors([base, loud], [D, D], n_dims=2)
+    assert np.allclose(per_point[0], per_point[1])  # per-point normalisation cannot tell them apart
+    vectors, w = sirf_mass_descriptors([base, loud], [D, D], n_dims=2)
+    assert np.allclose(np.linalg.norm(vectors, axis=1), 1.0) and w.shape == (6,)
+    assert np.linalg.norm(vectors[0] - vectors[1]) > 0.01
+    # a global scale of all codes changes nothing (F is normalised per shape)
+    again, _ = sirf_mass_descriptors([base * 7.0, loud], [D, D], n_dims=2, weights=w)
+    assert np.allclose(again[0], vectors[0])
+    # invalid points take no part
+    valid = [np.arange(20) >= 5, np.ones(20, bool)]
+    masked, _ = sirf_mass_descriptors([base, loud], [D, D], valid=valid, n_dims=2, weights=w)
+    alone, _ = sirf_mass_descriptors([base[5:]], [D[5:, 5:]], n_dims=2, weights=w)
+    assert np.allclose(masked[0], alone[0])

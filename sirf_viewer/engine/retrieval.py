@@ -170,6 +170,28 @@ def soft_assignment(features: np.ndarray, vocabulary: Vocabulary) -> np.ndarray:
     return theta
 
 
+def code_sums(codes: np.ndarray) -> np.ndarray:
+    """(n_points, n_dims * n_bases) float64 ``|code|`` summed over the circular shifts, not normalised.
+
+    Parameters
+    ----------
+    codes : (n_points, n_dims, n_bases, n_shifts) float
+        Shift-invariant sparse codes (``engine.sisc.encode``). Word index = ``dim * n_bases + basis``.
+
+    Notes
+    -----
+    Unlike :func:`pooled_codes` the total code mass of a point is kept: it grows with how
+    far the point's ring descriptors are from the dictionary's mean (for example the high
+    AGD of an extremity), information a per-point normalisation throws away.
+    """
+    C = np.asarray(codes)
+    if C.ndim != 4:
+        raise RetrievalInputError(f"codes must be (n_points, n_dims, n_bases, n_shifts), got shape {C.shape}")
+    # summed in the codes' own precision (float32 from encode): a float64 copy of all codes
+    # was 1.6 s and 600 MB at 1500 points
+    return np.abs(C).sum(axis=3, dtype=np.float64).reshape(C.shape[0], -1)
+
+
 def pooled_codes(codes: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
     """Sparse codes as soft word assignments: (n_points, n_dims * n_bases) float64, rows sum to 1.
 
@@ -186,12 +208,7 @@ def pooled_codes(codes: np.ndarray, valid: Optional[np.ndarray] = None) -> np.nd
     ``|code|`` is summed over the shifts, which makes the word weights invariant to
     the starting point of the rings. Word index = ``dim * n_bases + basis``.
     """
-    C = np.asarray(codes)
-    if C.ndim != 4:
-        raise RetrievalInputError(f"codes must be (n_points, n_dims, n_bases, n_shifts), got shape {C.shape}")
-    # sum in the codes' own precision (float32 from encode): a float64 copy of all codes was
-    # 1.6 s and 600 MB at 1500 points
-    weights = np.abs(C).sum(axis=3, dtype=np.float64).reshape(C.shape[0], -1)
+    weights = code_sums(codes)
     keep = np.isfinite(weights).all(axis=1)
     if valid is not None:
         keep &= np.asarray(valid, dtype=bool).reshape(-1)
@@ -393,6 +410,75 @@ def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndar
         out.append(ss_bof(theta, dist, sigma, normalise, power))
     report(progress, "SI-RF SS-BoF", 1.0)
     return np.array(out)
+
+
+def dimension_weights(code_sums_list: list[np.ndarray], n_dims: int,
+                      valid: Optional[list[np.ndarray]] = None) -> np.ndarray:
+    """(n_words,) float64 weights giving every descriptor dimension the same mean code mass.
+
+    The weight of each word of dimension ``l`` is ``1 / (n_dims * m_l)``, with ``m_l`` the
+    mean over all valid points of the collection of the point's total code mass in that
+    dimension. Unlike :func:`balance_dimensions` this is one weight per dimension for the
+    whole collection: how the mass of a point is spread over the dimensions, and how large
+    it is, stays in the descriptor. Learned without labels, like a vocabulary.
+
+    Parameters
+    ----------
+    code_sums_list : list of (n_points_s, n_dims * n_bases) float
+        :func:`code_sums` of each shape.
+    n_dims : int
+        Number of descriptor dimensions.
+    valid : list of (n_points_s,) bool, optional
+        Points to use (others ignored, for example failed rings).
+    """
+    totals, count = None, 0
+    for k, S in enumerate(code_sums_list):
+        S = np.asarray(S, dtype=np.float64)
+        if S.ndim != 2 or n_dims < 1 or S.shape[1] % n_dims:
+            raise RetrievalInputError(f"cannot split code sums of shape {S.shape} into {n_dims} descriptor dimensions")
+        if valid is not None:
+            S = S[np.asarray(valid[k], dtype=bool)]
+        S = S[np.isfinite(S).all(axis=1)]
+        block = S.reshape(S.shape[0], n_dims, -1).sum(axis=(0, 2))
+        totals = block if totals is None else totals + block
+        count += S.shape[0]
+    if totals is None or count == 0:
+        raise RetrievalInputError("no valid points to weight the descriptor dimensions")
+    mean = totals / count
+    per_dim = np.divide(1.0, n_dims * mean, out=np.zeros_like(mean), where=mean > 0)
+    n_bases = np.asarray(code_sums_list[0]).shape[1] // n_dims
+    return np.repeat(per_dim, n_bases)
+
+
+def sirf_mass_descriptors(code_sums_list: list[np.ndarray], point_distances: list[np.ndarray],
+                          valid: Optional[list[np.ndarray]] = None, sigma: float = DEFAULT_SIGMA,
+                          n_dims: int = 8, power: float = 1.0, normalise: Normalisation = "l2",
+                          weights: Optional[np.ndarray] = None,
+                          progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+    """SS-BoF of each shape with its sparse codes as word weights, code mass kept.
+
+    ``theta(x) = w * code_sums(x)`` (word weights :func:`dimension_weights`, not normalised
+    per point), then :func:`ss_bof` (which normalises each shape's ``F`` by its total).
+    Invalid points get a zero row.
+
+    Returns
+    -------
+    vectors : (n_shapes, n_words (n_words + 1) / 2) float64
+    weights : (n_words,) float64 the word weights used
+    """
+    if weights is None:
+        weights = dimension_weights(code_sums_list, n_dims, valid)
+    out = []
+    for k, (S, dist) in enumerate(zip(code_sums_list, point_distances)):
+        report(progress, "SI-RF SS-BoF", k / max(1, len(code_sums_list)))
+        theta = np.asarray(S, dtype=np.float64) * weights
+        keep = np.isfinite(theta).all(axis=1)
+        if valid is not None:
+            keep &= np.asarray(valid[k], dtype=bool)
+        theta[~keep] = 0.0
+        out.append(ss_bof(theta, dist, sigma, normalise, power))
+    report(progress, "SI-RF SS-BoF", 1.0)
+    return np.array(out), weights
 
 
 def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
