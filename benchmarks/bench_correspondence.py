@@ -10,7 +10,7 @@ Usage::
 
     python benchmarks/bench_correspondence.py --every 12 --descriptors sihks
     python benchmarks/bench_correspondence.py --every 48 --descriptors sirf --dictionary D.npz
-    python benchmarks/bench_correspondence.py --scaling --levels 0,1,2
+    python benchmarks/bench_correspondence.py --scaling --levels 0,1,2 --descriptors sirf
 
 Numbers depend on machine load: report them with the load.
 """
@@ -81,12 +81,32 @@ def subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scaling(args: argparse.Namespace) -> dict:
+    """Refined map on cat0 -> cat1 subdivided ``level`` times; time, memory and accuracy.
+
+    Midpoint subdivision keeps the original vertices first (ids 0..4999), so the 5k ground
+    truth still holds there: the dense map is scored at 1000 seeded original source
+    vertices, each predicted target vertex replaced by the nearest original target vertex
+    and measured with geodesics on the 5k target (same surface).
+    """
+    import resource
+
+    from sirf_viewer.cli.match import resolve_dictionary
     from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.evaluation import score_matches
     from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
     from sirf_viewer.engine.pipeline import match_shapes
+    from scipy.spatial import cKDTree
 
+    descriptor = args.descriptors.split(",")[0]
+    dictionary = resolve_dictionary(args.dictionary, descriptor)
+    ds = TOSCADataset.open(args.dataset)
+    base = [load_mesh(ds.mesh_path(name)) for name in ("cat0", "cat1")]
+    gt = ds.ground_truth("cat0", "cat1", base[0], base[1])
+    base_target = ShapeAnalysis(base[1])
+    probe = np.sort(np.random.default_rng(0).choice(base[0].n_vertices, 1000, replace=False))
+    tree = cKDTree(base[1].vertices)
     out = {}
-    base = [load_mesh(TOSCA / "vtx_5k" / f"{name}.off") for name in ("cat0", "cat1")]
     for level in [int(x) for x in args.levels.split(",")]:
         shapes = []
         for mesh in base:
@@ -95,11 +115,20 @@ def scaling(args: argparse.Namespace) -> dict:
                 V, F = subdivide(V, F)
             shapes.append(ShapeAnalysis(mesh_from_arrays(V, F, source=f"{Path(mesh.source).stem}x{4 ** level}")))
         clock, cpu = time.perf_counter(), time.process_time()
-        result = match_shapes(shapes[0], shapes[1], descriptor="sihks", method="refined", n_samples=args.samples)
+        result = match_shapes(shapes[0], shapes[1], dictionary=dictionary, descriptor=descriptor,
+                              method="refined", n_samples=args.samples)
         wall, cpu = time.perf_counter() - clock, time.process_time() - cpu
+        dense = np.empty(shapes[0].mesh.n_vertices, dtype=np.int64)
+        dense[result.source_vertices] = result.target_vertices
+        predicted = tree.query(shapes[1].mesh.vertices[dense[probe]])[1]
+        scored = score_matches(base_target.solver, base_target.diameter, probe, predicted, gt)
         n = shapes[0].mesh.n_vertices
-        out[n] = {"wall": wall, "cpu": cpu, **{k: round(v, 2) for k, v in result.timings.items()}}
-        print(f"{n:6d} vertices: refined SI-HKS {wall:.1f} s wall, {cpu:.1f} s cpu, stages {out[n]}", flush=True)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        out[n] = {"wall": wall, "cpu": cpu, "within_0.15": scored["within"], "mean_error": scored["mean_error"],
+                  "peak_rss_mb_so_far": peak, **{k: round(v, 2) for k, v in result.timings.items()}}
+        print(f"{n:6d} vertices: refined {descriptor} {wall:.1f} s wall, {cpu:.1f} s cpu; within 0.15 "
+              f"{scored['within']:.3f}, mean error {scored['mean_error']:.4f}; peak RSS so far {peak:.0f} MB; "
+              f"stages {result.timings}", flush=True)
     return out
 
 
@@ -109,7 +138,8 @@ def main() -> int:
     parser.add_argument("--every", type=int, default=12)
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--samples", type=int, default=1000)
-    parser.add_argument("--descriptors", default="sihks,sirf")
+    parser.add_argument("--descriptors", default="sihks,sirf",
+                        help="comma list; --scaling uses the first (e.g. --descriptors sirf)")
     parser.add_argument("--methods", default="raw,spectral,refined")
     parser.add_argument("--dictionary", default=None)
     parser.add_argument("--scaling", action="store_true", help="time refined at 5k/20k/80k instead")
