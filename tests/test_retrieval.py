@@ -148,7 +148,7 @@ def test_kernel_rejects_bad_sigma():
         ss_bof(np.ones((3, 2)), np.zeros((2, 2)))
 
 
-def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16):
+def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16, with_sums=True):
     """A batch cache whose shapes favour words (and SI-HKS values) by class name."""
     from sirf_viewer.engine.batch import BatchParams, BatchSummary, MeshResult, write_manifest, write_npz_atomic
 
@@ -164,6 +164,9 @@ def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16):
         sihks = rng.normal(size=(n_points, 6)) * 0.1 + c
         entry = {"point_distances": cdist(X, X).astype(np.float16), "sihks": sihks,
                  "code_words": (theta / theta.sum(axis=1, keepdims=True)).astype(np.float32)}
+        if with_sums:  # unnormalised sums: a random mass per point
+            entry["code_sums"] = (theta * rng.uniform(0.5, 2.0, size=(n_points, 1))).astype(np.float32)
+            entry["ring_ok"] = np.ones(n_points, bool)
         write_npz_atomic(cache / f"h{k}.npz", entry)
         results.append(MeshResult(file=name, status="done", cache=f"h{k}.npz"))
     results.append(MeshResult(file="broken.off", status="failed", error="MeshError: bad"))
@@ -352,3 +355,17 @@ def test_sirf_mass_descriptors_see_code_mass():
     masked, _ = sirf_mass_descriptors([base, loud], [D, D], valid=valid, n_dims=2, weights=w)
     alone, _ = sirf_mass_descriptors([base[5:]], [D[5:, 5:]], n_dims=2, weights=w)
     assert np.allclose(masked[0], alone[0])
+
+
+def test_cli_retrieve_sirf_word_choices(tmp_path, capsys):
+    from sirf_viewer.cli import main
+
+    names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
+    cache = synthetic_cache(tmp_path, names, np.random.default_rng(14), with_sums=False)
+    # an older cache without code_sums: the default (mass) says what to do; pooled works
+    assert main(["retrieve", str(cache), "-o", str(tmp_path / "r1"), "--words", "4"]) == 2
+    assert "--sirf-words pooled" in capsys.readouterr().err
+    assert main(["retrieve", str(cache), "-o", str(tmp_path / "r2"), "--words", "4", "--sirf-words", "pooled"]) == 0
+    settings = json.loads((tmp_path / "r2" / "settings.json").read_text())
+    assert settings["sirf_words"] == "pooled"
+    assert json.loads((tmp_path / "r2" / "metrics.json").read_text())["sirf"]["NN"] == 100.0
