@@ -180,13 +180,15 @@ def main() -> None:
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
     parser.add_argument("--real", action="store_true", help="objective vs iterations on cat0 rings")
     parser.add_argument("--chunks", action="store_true", help="coding time per chunk size")
-    parser.add_argument("--skip-learn", action="store_true", help="only the --real / --chunks parts")
+    parser.add_argument("--skip-learn", action="store_true",
+                        help="do not learn: code with assets/default_dictionary.npz")
     parser.add_argument("--iterations", type=int, nargs="+", default=[10, 15, 20, 30, 40],
                         help="code iteration counts of the coding table")
     parser.add_argument("--ref-points", type=int, default=96, help="points of the converged reference")
     parser.add_argument("--no-sporco", action="store_true", help="skip the comparison with sporco")
     args = parser.parse_args()
-    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, cpu affinity "
+          f"{sorted(os.sched_getaffinity(0))}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     if args.real or args.chunks:
         from sirf_viewer.engine.dictionary_io import load_dictionary
 
@@ -196,15 +198,19 @@ def main() -> None:
             objective_vs_iterations(d, rd[:200], n_threads=args.threads)
         if args.chunks:
             chunk_sizes(d, rd)
-        if args.skip_learn:
-            return
     train, source = rings(1500, 0, args.cache)
     test, _ = rings(1000, 1, args.cache)
     print(f"data: {source}; threads {args.threads or sisc.default_threads()}")
-    d, wall, cpu = timed(sisc.learn_dictionary, train, n_threads=args.threads)
-    print(f"learn 8 dims x 80 atoms (q={d.q}, lam={d.lam}, {d.params['n_iter']} iterations), 1500 rings: "
-          f"{wall:6.1f} s wall {cpu:6.1f} s cpu   objective first -> last (mean over dims): "
-          f"{d.history[:, 0].mean():.3f} -> {d.history[:, -1].mean():.3f}")
+    if args.skip_learn:
+        from sirf_viewer.engine.dictionary_io import load_dictionary
+
+        d = load_dictionary(REPO / "assets" / "default_dictionary.npz")
+        print(f"dictionary: assets/default_dictionary.npz (q={d.q}, lam={d.lam}), not learned here")
+    else:
+        d, wall, cpu = timed(sisc.learn_dictionary, train, n_threads=args.threads)
+        print(f"learn 8 dims x 80 atoms (q={d.q}, lam={d.lam}, {d.params['n_iter']} iterations), 1500 rings: "
+              f"{wall:6.1f} s wall {cpu:6.1f} s cpu   objective first -> last (mean over dims): "
+              f"{d.history[:, 0].mean():.3f} -> {d.history[:, -1].mean():.3f}", flush=True)
     codes, wall, cpu = timed(sisc.encode, d, test, n_threads=args.threads)
     print(f"encode 1000 points x 8 dims (default: {sisc.DEFAULT_CODE_ITER} ADMM iterations): {wall:6.2f} s wall "
           f"{cpu:6.2f} s cpu   nonzeros per (point, dim): {(codes != 0).sum(axis=(2, 3)).mean():.0f} of {80 * 80}",

@@ -23,34 +23,45 @@ with one ``n_rings x n_rings`` matrix per frequency, shared by all signals:
     x = v + D^H M (b - D v),   M = (rho I + D D^H)^-1.
 
 Codes: ADMM (Boyd et al. 2011, over-relaxed) with a fixed penalty and a fixed
-iteration count, so that the codes of a point never depend on the other points of
-the batch. Dictionary: alternating (a few warm-started code iterations, then an
+iteration count, started from codes 0 and the dual of that start projected onto the dual's
+box (``clip(A^T b / rho, +-lam / rho)``), so that the codes of a point never depend on the
+other points of the batch. Dictionary: alternating (a few warm-started code iterations, then an
 ADMM dictionary update with the support and norm constraint, as in the CCMOD
 method of Wohlberg 2016) for ``n_iter`` outer iterations.
 
-Measured (TOSCA 5k rings, 2 cores, load 1.3-1.5, 2 threads): coding 952 points x 8 dims,
-30 iterations (the default): 8.3-10.0 s CPU, 4.5-5.3 s wall; 40 iterations: 12.5-13.1 s CPU,
-6.7-7.0 s wall (chunks of 64, as before: 12.5-16.1 s CPU, 6.5-8.4 s wall, i.e. the chunk size
-is within the noise when the machine is shared). Learning 8 x 80 atoms from 1500 rings, 25
-iterations: 68 s CPU, 43 s wall at load 1.4-1.6 (before the threaded Gram: 72 s CPU, 62 s wall
-at load 1.6-2.7). sporco 0.2.2 ConvBPDN on the same 200 signals and atoms: 7.05 s
-CPU per dimension vs 0.42 s here, objective 870.1 vs 872.6 (ours within 0.3%).
+Coding speed (1000 TOSCA points x 8 dims, float32). Before: 30 iterations from a zero dual,
+5.1 s wall on the quiet machine with 2 threads. Now 15 iterations from the dual start, with
+``M b`` and ``M D`` precomputed (3-5% less per iteration). Measured side by side, one thread
+pinned to one core, load ~8 (benchmarks/results/bench_sisc_coding.txt and the old module run
+beside the new one): before 9.1-9.3 s CPU; now 4.8 s CPU at 15 iterations (6.2-6.5 s at 20,
+3.6 s at 10), i.e. 0.52 of before: about 2.7 s wall on the quiet 2-core machine (not measured
+quiet: the machine was shared all session).
 
-Iterations vs quality (cat0 rings, assets/default_dictionary.npz, 200 points; objective per
-point and dimension, excess over a 1000-iteration float64 solution): 10 it +16%, 20 it +3.4%,
-30 it +1.8%, 40 it +1.2%, 60 it +0.7%, 100 it +0.4%, 200 it +0.14%. Raw nearest-neighbour
-SI-RF matching cat0 -> cat1 (fraction within 0.15) did not change with the iterations:
-paper |FFT| 0.675 / 0.683 / 0.679 / 0.672 at 20 / 30 / 40 / 60 iterations, sirf.RECOMMENDED
-0.774 / 0.763 / 0.762 / 0.766.
+Iterations vs quality. Objective per point and dimension, excess over a 1000-iteration float64
+solution (96 TOSCA points, a dictionary learned on 1500 other TOSCA rings; bench_sisc.py),
+dual start / zero dual: 10 it +8.3% / +22.8%, 15 it +4.0% / +6.6%, 20 it +2.3% / +3.1%,
+30 it +1.2% / +1.4%. Raw nearest-neighbour SI-RF matching (cat0-cat1, david0-david11,
+horse0-horse6, mean fraction within 0.15, assets/default_dictionary.npz;
+benchmarks/results/sweep_code_iterations.txt) does not follow the objective, it gets slightly
+worse with more iterations (sparser codes): sirf.RECOMMENDED 0.801 / 0.796 / 0.792 / 0.791 at
+10 / 15 / 20 / 30 iterations, paper |FFT| 0.733 / 0.730 / 0.730 / 0.726. Hence 15.
 
 Tried and rejected by measurement (objective after 20-40 iterations on the same rings): FISTA
 (+20-50% at 40 iterations: the per-frequency Lipschitz bound is far from the average),
 fast ADMM with restart (Goldstein et al. 2014; +3-5%), decreasing-rho schedules (worse than a
-fixed rho = 2), other (rho, alpha) pairs (within +-0.3%), warm starts from the thresholded
-correlation A^T b (-0.1%). Per iteration 60% of the time is the two length-80 real FFTs of
-the 80 atom channels, 20% the per-frequency products, 17% element-wise updates; pyFFTW
-(contiguous or strided plans) and DFTs as matrix products were not faster than scipy.fft
-at 16 signals per chunk.
+fixed rho = 2), other (rho, alpha) pairs (rho 1.5-3, alpha 1.6-1.95 at 20 iterations: +3.3% to
++5.7%, rho = 2, alpha = 1.8 among the best), warm starts of the codes from the thresholded
+correlation A^T b (-0.1%). Per iteration (16 signals, one thread) about 55% of the time is the
+two length-80 real FFTs of the 80 atom channels (~140 us each), 20% the per-frequency products,
+17% element-wise updates; pyFFTW (contiguous or strided plans), numpy.fft (float64 only, 7x
+slower) and DFTs as matrix products (+30%) were not faster than scipy.fft at 16 signals per
+chunk; a contiguous last FFT axis makes the FFT alone ~10% faster but the per-frequency
+products would then need transposes (not tried in full). An early
+stop on the residuals was not used: it would make a point's codes depend on its chunk.
+
+Learning 8 x 80 atoms from 1500 rings, 25 iterations: 36 s wall on the quiet machine; 68 s
+CPU, 43 s wall at load 1.4-1.6. sporco 0.2.2 ConvBPDN on the same 200 signals and atoms:
+7.05 s CPU per dimension vs 0.42 s here, objective 870.1 vs 872.6 (ours within 0.3%).
 
 Input descriptors are standardised per channel (mean and standard deviation of
 that channel over all training ring samples) before coding: the 8 descriptors have
@@ -79,15 +90,21 @@ CHUNK = 16
 #: ADMM over-relaxation
 ALPHA = 1.8
 
-#: Defaults. q=16, lam=0.1 gave raw-NN 0.731 (paper |FFT|) / 0.802 (sirf.RECOMMENDED) within 0.15
-#: on cat0-cat1, david0-david11, horse0-horse6 (benchmarks/sweep_sisc.py, 40 code iterations);
-#: the rest of the (q, lam) grid was not finished on the shared machine. 30 code iterations:
-#: objective 1.8% above the converged value on TOSCA rings (40: 1.2%), same matching quality
-#: (module docstring), 25% faster.
+#: Defaults, chosen by the (q, lam) sweep in benchmarks/results/sweep_q_lambda.txt
+#: (benchmarks/sweep_sisc.py; q in 8-32, lam in 0.03-0.3, learned on other TOSCA poses, raw
+#: matching on 3 pairs): q=16, lam=0.1 is kept; sirf.RECOMMENDED varies by only 0.79-0.80 over
+#: the grid, the paper |FFT| variant is best at q=16.
+#: 15 code iterations from the dual start: objective 4% above the converged value on TOSCA
+#: rings (20: 2.3%, 30: 1.2%), raw matching as good as at 20 or 30 (module docstring), half the
+#: coding time of the former 30.
 DEFAULT_Q = 16
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
-DEFAULT_CODE_ITER = 20
+DEFAULT_CODE_ITER = 15
+
+#: Bumped whenever :func:`encode` gives other codes for the same input and parameters (caches of
+#: codes should include it in their key). 2: dual warm start (before: zero dual).
+CODING_VERSION = 2
 
 IterationCallback = Callable[[int, int, float], None]
 
@@ -316,9 +333,9 @@ class _CodeSolver:
 
         ``A^T b`` (the correlation of the signal with every shifted atom) is minus the gradient
         of the data term at 0, so this is the dual of the zero start projected onto the dual's
-        feasible box. Measured on TOSCA rings (q=16, lam=0.1): objective after 20 iterations
-        +3.4% over the converged value instead of +3.6% from a zero dual, after 10 iterations
-        +10% instead of +18%. Shift-equivariant, and per signal.
+        feasible box. Measured on TOSCA rings (q=16, lam=0.1): objective after 15 iterations
+        +4.0% over the converged value instead of +6.6% from a zero dual, after 10 iterations
+        +8.3% instead of +22.8% (benchmarks/bench_sisc.py). Shift-equivariant, and per signal.
         """
         thr = self.lam / self.rho
         corr = sfft.irfft(self.DH @ bf, n=self.n_samples, axis=0)
