@@ -183,8 +183,9 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path, monkeypatch):
     assert out["code_words"].shape == (n, 8 * 3)
     assert np.allclose(out["code_words"][out["ring_ok"]].sum(axis=1), 1.0, atol=1e-5)
     assert out["sirf"].shape[0] == n and out["sirf"].dtype == np.float16
-    sums = out["code_sums"].astype(float)[out["ring_ok"]]
-    assert sums.shape == (out["ring_ok"].sum(), 8 * 3) and (sums >= 0).all()
+    signed = out["signed_code_sums"].astype(float)[out["ring_ok"]]
+    assert signed.shape == (out["ring_ok"].sum(), 2 * 8 * 3) and (signed >= 0).all()
+    sums = signed[:, :24] + signed[:, 24:]
     assert np.allclose(sums / sums.sum(axis=1, keepdims=True), out["code_words"][out["ring_ok"]], atol=1e-5)
     assert "sparse coding" in json.loads(str(out["step_cpu_json"]))
     # coding in chunks gives the codes of one pass over all points (codes are per point)

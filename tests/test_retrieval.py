@@ -164,8 +164,9 @@ def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16, with_sums=Tru
         sihks = rng.normal(size=(n_points, 6)) * 0.1 + c
         entry = {"point_distances": cdist(X, X).astype(np.float16), "sihks": sihks,
                  "code_words": (theta / theta.sum(axis=1, keepdims=True)).astype(np.float32)}
-        if with_sums:  # unnormalised sums: a random mass per point
-            entry["code_sums"] = (theta * rng.uniform(0.5, 2.0, size=(n_points, 1))).astype(np.float32)
+        if with_sums:  # unnormalised sums, positive and negative parts: a random mass per point
+            mass = theta * rng.uniform(0.5, 2.0, size=(n_points, 1))
+            entry["signed_code_sums"] = np.hstack([0.7 * mass, 0.3 * mass]).astype(np.float32)
             entry["ring_ok"] = np.ones(n_points, bool)
         write_npz_atomic(cache / f"h{k}.npz", entry)
         results.append(MeshResult(file=name, status="done", cache=f"h{k}.npz"))
@@ -362,10 +363,31 @@ def test_cli_retrieve_sirf_word_choices(tmp_path, capsys):
 
     names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
     cache = synthetic_cache(tmp_path, names, np.random.default_rng(14), with_sums=False)
-    # an older cache without code_sums: the default (mass) says what to do; pooled works
+    # an older cache without signed_code_sums: the default (signed) says what to do; pooled works
     assert main(["retrieve", str(cache), "-o", str(tmp_path / "r1"), "--words", "4"]) == 2
     assert "--sirf-words pooled" in capsys.readouterr().err
     assert main(["retrieve", str(cache), "-o", str(tmp_path / "r2"), "--words", "4", "--sirf-words", "pooled"]) == 0
     settings = json.loads((tmp_path / "r2" / "settings.json").read_text())
     assert settings["sirf_words"] == "pooled"
     assert json.loads((tmp_path / "r2" / "metrics.json").read_text())["sirf"]["NN"] == 100.0
+    (tmp_path / "full").mkdir()
+    cache = synthetic_cache(tmp_path / "full", names, np.random.default_rng(14))
+    for words in ("signed", "mass"):
+        out = tmp_path / f"r-{words}"
+        assert main(["retrieve", str(cache), "-o", str(out), "--words", "4", "--sirf-words", words]) == 0
+        assert json.loads((out / "metrics.json").read_text())["sirf"]["FT"] == 100.0
+
+
+def test_signed_code_sums_split_the_absolute_sums_by_sign():
+    from sirf_viewer.engine.retrieval import code_sums, signed_code_sums
+
+    rng = np.random.default_rng(15)
+    codes = rng.normal(size=(4, 2, 3, 10)) * (rng.random((4, 2, 3, 10)) < 0.5)
+    signed = signed_code_sums(codes)
+    assert signed.shape == (4, 12) and (signed >= 0).all()
+    assert np.allclose(signed[:, :6] + signed[:, 6:], code_sums(codes))
+    assert np.allclose(signed_code_sums(-codes), np.hstack([signed[:, 6:], signed[:, :6]]))  # sign swaps halves
+    assert np.allclose(signed_code_sums(np.roll(codes, 7, axis=3)), signed)                   # shift invariant
+    one = np.zeros((1, 2, 3, 10))
+    one[0, 1, 0, 4] = -2.5  # a subtracted atom: word (dim 1, basis 0) in the negative half
+    assert np.flatnonzero(signed_code_sums(one)[0]).tolist() == [6 + 1 * 3 + 0]

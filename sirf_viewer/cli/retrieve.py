@@ -14,8 +14,9 @@ from ._io import atomic_path
 
 DESCRIPTOR_COUNT = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
-SIRF_WORDS = ("mass", "pooled")
-DEFAULT_SIRF_WORDS = "mass"
+SIRF_WORDS = ("signed", "mass", "pooled")
+DEFAULT_SIRF_WORDS = "signed"
+DEFAULT_SIRF_POWER = 0.5
 PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only
     "SI-HKS (paper, McGill)": {"NN": 89.1, "FT": 57.4, "ST": 71.2, "E": 50.7, "DCG": 85.1},
     "SI-RF (paper, McGill)": {"NN": 93.5, "FT": 72.7, "ST": 90.3, "E": 64.3, "DCG": 92.3},
@@ -36,12 +37,16 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--sigma", type=float, default=None,
                         help="spatial kernel width, fraction of the geodesic diameter (default 0.1)")
     parser.add_argument("--power", type=float, default=1.0,
-                        help="power applied to the normalised SS-BoF entries, both methods (default 1; 0.5: Hellinger)")
+                        help="SI-HKS: power applied to the normalised SS-BoF entries (default 1, Shape Google; "
+                             "0.5: Hellinger)")
+    parser.add_argument("--sirf-power", type=float, default=DEFAULT_SIRF_POWER,
+                        help=f"SI-RF: the same power (default {DEFAULT_SIRF_POWER:g})")
     parser.add_argument("--sirf-words", choices=SIRF_WORDS, default=DEFAULT_SIRF_WORDS,
-                        help="SI-RF word weights of a point: 'mass' (default): |code| summed over the shifts, "
-                             "one weight per descriptor dimension for the whole collection, so the code mass "
-                             "of a point counts; 'pooled': the same sums normalised per point and dimension "
-                             "(each point a distribution over the words)")
+                        help="SI-RF word weights of a point: 'signed' (default): positive and negative code "
+                             "parts summed over the shifts (2 x 640 words), one weight per descriptor dimension and "
+                             "sign for the whole collection, so the code mass and sign of a point count; 'mass': "
+                             "|code| summed over the shifts, the same weighting; 'pooled': |code| sums normalised "
+                             "per point and dimension (each point a distribution over the words; the paper's reading)")
     parser.add_argument("--no-balance", action="store_true",
                         help="do not give the 8 descriptor dimensions equal weight in the SI-RF words")
     parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
@@ -71,10 +76,11 @@ def run(args: argparse.Namespace) -> int:
     files, caches, labels = [files[k] for k in keep], [caches[k] for k in keep], [labels[k] for k in keep]
     if len(files) < 2:
         raise CliError(f"{args.cache}: {len(files)} usable shape(s); retrieval needs at least 2")
-    if not args.power > 0:
-        raise CliError(f"--power must be positive (got {args.power})")
+    for name, value in (("--power", args.power), ("--sirf-power", args.sirf_power)):
+        if not value > 0:
+            raise CliError(f"{name} must be positive (got {value})")
     vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance,
-                                 args.sirf_words)
+                                 args.sirf_words, args.sirf_power)
     report_dir = Path(args.output)
     report_dir.mkdir(parents=True, exist_ok=True)
     metrics, per_class, curves = {}, {}, {}
@@ -88,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
     write_json(report_dir / "metrics.json", metrics)
     write_per_class(report_dir / "per_class.csv", per_class)
     settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
-                "power": args.power, "sirf_words": args.sirf_words, "balance_dimensions": not args.no_balance,
+                "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
+                "balance_dimensions": not args.no_balance,
                 "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
                 "params": manifest.get("params", {}), "files": files, "labels": labels}
     write_json(report_dir / "settings.json", settings)
@@ -139,15 +146,18 @@ def read_labels(path: str, files: list[str]) -> list:
 
 
 def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int, power: float = 1.0,
-                       balance: bool = True, sirf_words: str = DEFAULT_SIRF_WORDS) -> dict[str, np.ndarray]:
+                       balance: bool = True, sirf_words: str = DEFAULT_SIRF_WORDS,
+                       sirf_power: float = DEFAULT_SIRF_POWER) -> dict[str, np.ndarray]:
     """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}.
 
-    ``sirf_words``: ``"mass"`` (:func:`retrieval.sirf_mass_descriptors` on ``code_sums``) or
-    ``"pooled"`` (:func:`retrieval.sirf_descriptors` on ``code_words``).
+    ``sirf_words``: ``"signed"`` or ``"mass"`` (:func:`retrieval.sirf_mass_descriptors` on
+    ``signed_code_sums``, split by sign or added up) or ``"pooled"``
+    (:func:`retrieval.sirf_descriptors` on ``code_words``). ``power`` is SI-HKS's,
+    ``sirf_power`` SI-RF's (:func:`retrieval.ss_bof`).
     """
     from sirf_viewer.engine import retrieval
 
-    wanted = ("sihks", "point_distances", "code_words", "code_sums", "ring_ok")
+    wanted = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
     entries = []
     for path in caches:
         with np.load(path, allow_pickle=False) as data:
@@ -158,20 +168,24 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
     distances = [e["point_distances"].astype(np.float64) for e in entries]
     out = {}
     n_dims = len(DESCRIPTOR_COUNT)
-    if sirf_words == "mass" and all("code_sums" in e and "ring_ok" in e for e in entries):
+    has_codes = all("code_words" in e for e in entries)
+    if sirf_words in ("signed", "mass") and all("signed_code_sums" in e and "ring_ok" in e for e in entries):
+        sums = [e["signed_code_sums"].astype(np.float64) for e in entries]
+        if sirf_words == "mass":
+            sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
         try:
             out["sirf"], _ = retrieval.sirf_mass_descriptors(
-                [e["code_sums"] for e in entries], distances, [e["ring_ok"] for e in entries], sigma,
-                n_dims=n_dims, power=power)
+                sums, distances, [e["ring_ok"] for e in entries], sigma,
+                n_dims=2 * n_dims if sirf_words == "signed" else n_dims, power=sirf_power)
         except retrieval.RetrievalInputError as exc:
             raise CliError(f"{caches[0].parent}: {exc}") from exc
-    elif sirf_words == "mass" and any("code_words" in e for e in entries):
-        raise CliError(f"{caches[0].parent}: the cache has no code_sums (written by an older 'sirf batch'): "
+    elif sirf_words in ("signed", "mass") and has_codes:
+        raise CliError(f"{caches[0].parent}: the cache has no signed_code_sums (written by an older 'sirf batch'): "
                        "run 'sirf batch' again, or use --sirf-words pooled")
-    elif all("code_words" in e for e in entries):
+    elif has_codes:
         try:
             out["sirf"] = retrieval.sirf_descriptors([e["code_words"] for e in entries], distances, sigma,
-                                                     n_dims=n_dims if balance else None, power=power)
+                                                     n_dims=n_dims if balance else None, power=sirf_power)
         except retrieval.RetrievalInputError as exc:
             raise CliError(f"{caches[0].parent}: {exc} (use --no-balance)") from exc
     if "sirf" not in out:

@@ -39,7 +39,7 @@ import numpy as np
 
 from .mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
-PIPELINE_VERSION = "retrieval-cache-4"
+PIPELINE_VERSION = "retrieval-cache-5"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 TEMP_PREFIX = ".tmp-"
@@ -482,9 +482,9 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         ``step_cpu_json`` () str: process CPU seconds per step (JSON);
         with a dictionary also ``ring_ok`` (n_points,) bool, ``code_words``
         (n_points, n_dims * n_bases) float32 the sparse codes pooled over shifts
-        (:func:`retrieval.pooled_codes`), ``code_sums`` (n_points, n_dims * n_bases) float32
-        the same sums before normalisation (:func:`retrieval.code_sums`; all points, use
-        ``ring_ok``), ``sirf`` (n_points, D) float16 SI-RF with
+        (:func:`retrieval.pooled_codes`), ``signed_code_sums`` (n_points, 2 * n_dims * n_bases)
+        float32 the positive and negative code parts summed over the shifts, not normalised
+        (:func:`retrieval.signed_code_sums`; all points, use ``ring_ok``), ``sirf`` (n_points, D) float16 SI-RF with
         ``engine.sirf.RECOMMENDED`` options (D = 5176 for 8 x 80 atoms; the paper-literal
         26,240 values per point would make 78 MB per mesh at 1500 points) and
         ``sirf_options`` (JSON of those options). Points whose rings failed keep their
@@ -523,7 +523,7 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
 def _sparse_code_features(shape, points: np.ndarray, params: BatchParams, clock: _StepClock) -> dict:
     """``ring_ok``, ``code_words``, ``sirf``, ``sirf_options`` of :func:`describe_for_retrieval`."""
     from .dictionary_io import load_dictionary
-    from .retrieval import code_sums, pooled_codes
+    from .retrieval import pooled_codes, signed_code_sums
     from .sirf import RECOMMENDED, sirf_features
     from .sisc import encode
 
@@ -537,9 +537,9 @@ def _sparse_code_features(shape, points: np.ndarray, params: BatchParams, clock:
         codes = encode(dictionary, ring_descriptors[part], n_iter=params.code_iterations, n_threads=1)
         clock.done("sparse coding")
         words.append(pooled_codes(codes, valid=ok[part]).astype(np.float32))
-        sums.append(code_sums(codes).astype(np.float32))
+        sums.append(signed_code_sums(codes).astype(np.float32))
         features.append(np.asarray(sirf_features(codes, RECOMMENDED, dictionary=dictionary), dtype=np.float16))
         clock.done("pooled codes + SI-RF")
-    return {"ring_ok": ok, "code_words": np.concatenate(words), "code_sums": np.concatenate(sums),
+    return {"ring_ok": ok, "code_words": np.concatenate(words), "signed_code_sums": np.concatenate(sums),
             "sirf": np.concatenate(features),
             "sirf_options": np.array(json.dumps(asdict(RECOMMENDED), sort_keys=True))}

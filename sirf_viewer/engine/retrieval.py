@@ -192,6 +192,25 @@ def code_sums(codes: np.ndarray) -> np.ndarray:
     return np.abs(C).sum(axis=3, dtype=np.float64).reshape(C.shape[0], -1)
 
 
+def signed_code_sums(codes: np.ndarray) -> np.ndarray:
+    """(n_points, 2 * n_dims * n_bases) float64 positive and negative code parts summed over the shifts.
+
+    Columns ``[0, W)`` hold ``sum_k max(s[k], 0)`` and ``[W, 2W)`` hold ``sum_k max(-s[k], 0)``
+    for every (dimension, basis) word, ``W = n_dims * n_bases`` (word index
+    ``sign * W + dim * n_bases + basis``); their sum is :func:`code_sums`. Shift invariant
+    like ``|code|``, but keeps whether an atom was added or subtracted: the ring
+    descriptors are standardised by the dictionary's mean before coding, so the sign tells
+    a ring above the mean (say, the high AGD of an extremity) from one below it, which
+    ``|code|`` cannot. Use with ``n_dims = 2 * n_dims`` in :func:`dimension_weights`.
+    """
+    C = np.asarray(codes)
+    if C.ndim != 4:
+        raise RetrievalInputError(f"codes must be (n_points, n_dims, n_bases, n_shifts), got shape {C.shape}")
+    positive = np.maximum(C, 0).sum(axis=3, dtype=np.float64).reshape(C.shape[0], -1)
+    negative = np.maximum(-C, 0).sum(axis=3, dtype=np.float64).reshape(C.shape[0], -1)
+    return np.concatenate([positive, negative], axis=1)
+
+
 def pooled_codes(codes: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
     """Sparse codes as soft word assignments: (n_points, n_dims * n_bases) float64, rows sum to 1.
 
