@@ -31,6 +31,7 @@ import numpy as np
 
 DEFAULT_PAIRS: tuple[tuple[int, int], ...] = tuple((k, 7) for k in range(7))  # (SDF | SI-HKS_k, AGD)
 DEFAULT_TIMES: tuple[float, ...] = (0.1, 0.5, 2.0)
+N_FIELDS = len(DEFAULT_PAIRS) * len(DEFAULT_TIMES)  # columns of the default fields (21)
 
 
 class HandednessError(ValueError):

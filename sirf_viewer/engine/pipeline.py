@@ -33,6 +33,9 @@ REFINE_EIGENPAIRS = 60
 #: within 0.15): 0 -> 0.759, 0.4 -> 0.794, 0.8 -> 0.793, 1.2 -> 0.763 (block RMS norm = weight).
 HANDEDNESS_WEIGHT = 0.4
 ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of the refined map
+#: ZoomOut used only to decide between a match and its mirror image (cheaper than the final one)
+FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
+FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
 
 
 class MatchError(ValueError):
@@ -300,8 +303,11 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
         result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
-                                progress=substage(progress, 0.6, 1.0))
+                                progress=substage(progress, 0.6, 0.9))
         matched, confidence = result.target, result.confidence
+        n_hand = _handedness_columns(descriptor, handedness_weight)
+        matched = mirror_test(source, target, matched, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
+                              sparse_src, tgt_points, spectral_params, seed, substage(progress, 0.9, 1.0))
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
@@ -316,6 +322,64 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         timings["refining"] = time.perf_counter() - clock
     return MatchResult(np.asarray(out_src, dtype=np.int64), np.asarray(out_tgt, dtype=np.int64),
                        descriptor, method, timings, sparse_src, sparse_tgt, confidence)
+
+
+def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
+    from .handedness import N_FIELDS
+
+    return N_FIELDS if descriptor == "sirf" and handedness_weight > 0 else 0
+
+
+def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: np.ndarray, n_handedness: int,
+                d_src: np.ndarray, d_tgt: np.ndarray, turn_src: np.ndarray, turn_tgt: np.ndarray,
+                sparse_src: np.ndarray, tgt_points: np.ndarray, spectral_params: SpectralParams, seed: int = 0,
+                progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """``matched`` or its image under the target's intrinsic mirror symmetry, whichever is better.
+
+    Spectral matching can settle on the mirror image of the right answer for a whole shape
+    (measured: victoria12 -> victoria7, with SI-RF and SI-HKS alike), and no local cue
+    decides it reliably. So the target's own left/right symmetry ``sym`` is found by matching
+    the target to itself with its handedness block and turning sense negated (which makes
+    the identity the worst answer and the mirror the best), and the map ``sym o matched`` is
+    tried against ``matched``: a quick dense map is grown from each (ZoomOut with
+    :data:`FLIP_TEST_REFINE`) and the one that reaches more target vertices wins (a map that
+    is wrong in orientation folds). When ``sym`` moves fewer than
+    :data:`FLIP_TEST_MIN_CHANGE` of the matches (a target with no such symmetry) or fewer
+    than 30 points are matched, ``matched`` is returned unchanged.
+
+    Parameters
+    ----------
+    matched : (n_source_points,) int64 rows of ``tgt_points``
+    target_features : (n_target_points, D) float; the last ``n_handedness`` columns odd under a mirror
+    d_src, d_tgt, turn_src, turn_tgt : point distances and turning senses (see :func:`match_shapes`)
+    sparse_src, tgt_points : (n,) int64 cleaned vertex ids of the matched points
+
+    Returns
+    -------
+    (n_source_points,) int64 rows of ``tgt_points``
+    """
+    if matched.size < 30:
+        return matched
+    report(progress, "matching", 0.0)
+    mirrored = np.array(target_features, copy=True)
+    if n_handedness:
+        mirrored[:, -n_handedness:] *= -1.0
+    sym = match_spectral(mirrored, target_features, d_tgt, d_tgt, spectral_params, -turn_tgt, turn_tgt,
+                         seed=seed).target
+    flipped = sym[matched]
+    if np.mean(flipped != matched) < FLIP_TEST_MIN_CHANGE:
+        return matched
+    report(progress, "matching", 0.5)
+    basis_s, mass_s = _eigenbasis(source, FLIP_TEST_REFINE.k_final)
+    basis_t, _ = _eigenbasis(target, FLIP_TEST_REFINE.k_final)
+    coverage = []
+    for candidate in (matched, flipped):
+        seeds = consistent_matches(candidate, d_src, None, turn_src, turn_tgt)
+        dense = refine_dense(basis_s, basis_t, sparse_src[seeds], tgt_points[candidate][seeds], FLIP_TEST_REFINE,
+                             source_mass=mass_s)
+        coverage.append(map_coverage(dense, target.mesh.n_vertices))
+    report(progress, "matching", 1.0)
+    return flipped if coverage[1] > coverage[0] else matched
 
 
 def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: np.ndarray,
