@@ -91,13 +91,18 @@ CHUNK = 16
 ALPHA = 1.8
 
 #: Defaults, chosen by the (q, lam) sweep in benchmarks/results/sweep_q_lambda.txt
-#: (benchmarks/sweep_sisc.py; q in 8-32, lam in 0.03-0.3, learned on other TOSCA poses, raw
-#: matching on 3 pairs): q=16, lam=0.1 is kept; sirf.RECOMMENDED varies by only 0.79-0.80 over
-#: the grid, the paper |FFT| variant is best at q=16.
+#: (benchmarks/sweep_sisc.py: q in 8-32, lam in 0.03-0.3, learned on cat2, david1, horse5, raw
+#: nearest-neighbour matching of cat0-cat1, david0-david11, horse0-horse6, fraction within 0.15).
+#: At lam = 0.1, q = 32 against the former q = 16: sirf.RECOMMENDED 0.812 vs 0.802, paper |FFT|
+#: 0.748 vs 0.735, |FFT| 8 freq sqrt+block 0.785 vs 0.767, better on each of the 3 pairs for each
+#: variant (small: +0.003 to +0.023). lam barely matters for RECOMMENDED (0.79-0.81 over the
+#: grid); lam = 0.03 suits the paper variant (0.756 at q = 32) but doubles the nonzeros at small q.
+#: Learning and coding times do not depend on q or lam (learn 54-75 s CPU on one thread, coding
+#: per 1000 points 5.8-7.6 s CPU at 20 iterations, both under load).
 #: 15 code iterations from the dual start: objective 4% above the converged value on TOSCA
 #: rings (20: 2.3%, 30: 1.2%), raw matching as good as at 20 or 30 (module docstring), half the
 #: coding time of the former 30.
-DEFAULT_Q = 16
+DEFAULT_Q = 32
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
 DEFAULT_CODE_ITER = 15
