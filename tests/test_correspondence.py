@@ -170,3 +170,21 @@ def test_map_coverage_counts_distinct_targets():
     assert map_coverage(np.array([0, 0, 2, 2]), 4) == 0.5           # a fold halves it
     with pytest.raises(CorrespondenceError):
         map_coverage(np.array([0]), 0)
+
+
+def test_self_match_with_excluded_neighbourhood_finds_the_mirror():
+    """Matching a symmetric point set to itself: with each point's own neighbourhood excluded,
+    symmetric features lead to the mirror image instead of the identity."""
+    rng = np.random.default_rng(4)
+    half = rng.random((50, 3)) * [1.0, 2.0, 1.5] + [0.3, 0.0, 0.0]
+    X = np.concatenate([half, half * [-1.0, 1.0, 1.0]])
+    D = np.linalg.norm(X[:, None] - X[None], axis=2)
+    features = np.column_stack([np.abs(X[:, 0]), X[:, 1], X[:, 2]])      # the same on both sides
+    mirror = np.r_[np.arange(50, 100), np.arange(50)]
+    plain = match_spectral(features, features, D, D, SpectralParams(n_candidates=6, sigma=0.02)).target
+    assert np.mean(plain == np.arange(100)) > 0.9
+    found = match_spectral(features, features, D, D, SpectralParams(n_candidates=6, sigma=0.02,
+                                                                    exclude_radius=0.05)).target
+    assert np.mean(found == mirror) > 0.9
+    with pytest.raises(CorrespondenceError, match="same points"):
+        match_spectral(features, features[:90], D, D[:90, :90], SpectralParams(exclude_radius=0.05))

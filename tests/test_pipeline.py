@@ -55,3 +55,45 @@ def test_names_are_normalised_and_unknown_ones_refused():
         normalise_descriptor("wks")
     with pytest.raises(MatchError, match="unknown method"):
         normalise_method("icp")
+
+
+def test_mirror_test_undoes_a_whole_shape_mirror_match():
+    """Matches sent to the mirror image of the truth (demo quadruped, A is symmetric about z)
+    come back to the right side; right matches stay."""
+    from pathlib import Path
+
+    from scipy.spatial import cKDTree
+
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.correspondence import SpectralParams, turning_sense
+    from sirf_viewer.engine.dictionary_io import load_dictionary
+    from sirf_viewer.engine.pipeline import (_features, _orientation_scalar, feature_points, mirror_test,
+                                             point_distances)
+
+    assets = Path(__file__).resolve().parents[1] / "assets"
+    A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
+    truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)          # file ids: A vertex -> B vertex
+    gt = np.full(A.mesh.n_vertices, -1)
+    gt[A.mesh.original_to_clean()[truth[:, 0]]] = B.mesh.original_to_clean()[truth[:, 1]]
+    V = A.mesh.vertices
+    reflected = V * [1.0, 1.0, -1.0] + [0.0, 0.0, 2.0 * V[:, 2].mean()]
+    sym_a = cKDTree(V).query(reflected)[1]                              # A's mirror symmetry
+    src, tgt = feature_points(A, 150), feature_points(B, 150)
+    f_src, f_tgt = _features(A, B, src, tgt, "sirf", load_dictionary(assets / "default_dictionary.npz"),
+                             None, None)
+    d_src, d_tgt = point_distances(A, src), point_distances(B, tgt)
+    turn_src = turning_sense(V, A.mesh.faces, _orientation_scalar(A), src)
+    turn_tgt = turning_sense(B.mesh.vertices, B.mesh.faces, _orientation_scalar(B), tgt)
+    rows = cKDTree(B.mesh.vertices[tgt])
+    right = rows.query(B.mesh.vertices[gt[src]])[1]
+    mirrored = rows.query(B.mesh.vertices[gt[sym_a[src]]])[1]
+    assert np.mean(right != mirrored) > 0.5
+    args = (f_tgt, 21, d_src, d_tgt, turn_src, turn_tgt, src, tgt, SpectralParams(n_candidates=10, sigma=0.05))
+
+    def near_truth(rows_found):
+        error = np.linalg.norm(B.mesh.vertices[tgt[rows_found]] - B.mesh.vertices[gt[src]], axis=1)
+        return np.mean(error < 0.1 * np.ptp(B.mesh.vertices, axis=0).max())
+
+    assert near_truth(mirrored) < 0.5
+    assert near_truth(mirror_test(A, B, mirrored, *args)) > 0.7                 # B is posed: its symmetry is rough
+    assert near_truth(mirror_test(A, B, right, *args)) > 0.8

@@ -126,6 +126,9 @@ class SpectralParams:
         Nearest target features each source point may be reassigned to.
     reassign_sigma : float
         Tolerance on distance differences to the anchors, fraction of the diameter.
+    exclude_radius : float
+        Only for matching a point set to itself (a self-symmetry): candidates closer than
+        this fraction of the diameter to the point itself are dropped (0: none).
     """
 
     n_candidates: int = 6
@@ -137,6 +140,7 @@ class SpectralParams:
     reassign_rounds: int = 2
     reassign_candidates: int = 20
     reassign_sigma: float = 0.03
+    exclude_radius: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -212,9 +216,13 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
                                   f"got {source_dist.shape} and {target_dist.shape}")
     report(progress, "matching", 0.0)
     k = int(min(params.n_candidates, n_t))
-    cand, feat_dist = nearest_features(source_features, target_features, k=k)
     ds = source_dist / max(source_dist.max(), 1e-300)
     dt = target_dist / max(target_dist.max(), 1e-300)
+    self_match = params.exclude_radius > 0
+    if self_match and n_s != n_t:
+        raise CorrespondenceError("exclude_radius needs the same points as source and target")
+    cand, feat_dist = _candidates(source_features, target_features, k, dt if self_match else None,
+                                  params.exclude_radius)
     pairs = _source_pairs(ds, params.n_neighbors, params.n_random, seed)
     report(progress, "matching", 0.2)
     # every candidate combination of every pair: (n_pairs, k, k)
@@ -248,13 +256,27 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
     if params.reassign_rounds > 0:
         wide = cand
         if params.reassign_candidates > k:
-            wide = nearest_features(source_features, target_features, k=int(params.reassign_candidates))[0]
+            wide = _candidates(source_features, target_features, int(min(params.reassign_candidates, n_t)),
+                               dt if self_match else None, params.exclude_radius)[0]
         greedy = target
         target = _reassign_rounds(target, confidence, wide, ds, dt, params, source_turn if use_turn else None,
                                   target_turn if use_turn else None)
         confidence = np.where(target == greedy, confidence, 0.0)
     report(progress, "matching", 1.0)
     return SpectralResult(target, confidence)
+
+
+def _candidates(source: np.ndarray, target: np.ndarray, k: int, self_dist: Optional[np.ndarray],
+                radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest target features of each source point, without those within ``radius``
+    of the point itself when ``self_dist`` (the distances of a self-match) is given."""
+    if self_dist is None:
+        return nearest_features(source, target, k=k)
+    index, dist = nearest_features(source, target, k=min(target.shape[0], 4 * k + 16))
+    far = self_dist[np.arange(index.shape[0])[:, None], index] >= radius
+    order = np.argsort(~far, axis=1, kind="stable")[:, :k]       # far ones first, in feature order
+    rows = np.arange(index.shape[0])[:, None]
+    return index[rows, order], dist[rows, order]
 
 
 def _reassign_rounds(target: np.ndarray, confidence: np.ndarray, cand: np.ndarray, ds: np.ndarray,

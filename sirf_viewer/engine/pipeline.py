@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -35,6 +35,7 @@ HANDEDNESS_WEIGHT = 0.4
 ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of the refined map
 #: ZoomOut used only to decide between a match and its mirror image (cheaper than the final one)
 FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
+SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
 
 
@@ -339,8 +340,9 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: 
     Spectral matching can settle on the mirror image of the right answer for a whole shape
     (measured: victoria12 -> victoria7, with SI-RF and SI-HKS alike), and no local cue
     decides it reliably. So the target's own left/right symmetry ``sym`` is found by matching
-    the target to itself with its handedness block and turning sense negated (which makes
-    the identity the worst answer and the mirror the best), and the map ``sym o matched`` is
+    the target to itself with its handedness block and turning sense negated and with the
+    candidates near each point itself left out (so the identity cannot win and the mirror
+    is the best answer), and the map ``sym o matched`` is
     tried against ``matched``: a quick dense map is grown from each (ZoomOut with
     :data:`FLIP_TEST_REFINE`) and the one that reaches more target vertices wins (a map that
     is wrong in orientation folds). When ``sym`` moves fewer than
@@ -364,8 +366,8 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: 
     mirrored = np.array(target_features, copy=True)
     if n_handedness:
         mirrored[:, -n_handedness:] *= -1.0
-    sym = match_spectral(mirrored, target_features, d_tgt, d_tgt, spectral_params, -turn_tgt, turn_tgt,
-                         seed=seed).target
+    params = replace(spectral_params, exclude_radius=SYMMETRY_EXCLUDE_RADIUS)
+    sym = match_spectral(mirrored, target_features, d_tgt, d_tgt, params, -turn_tgt, turn_tgt, seed=seed).target
     flipped = sym[matched]
     if np.mean(flipped != matched) < FLIP_TEST_MIN_CHANGE:
         return matched
