@@ -97,3 +97,13 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     assert near_truth(mirrored) < 0.5
     assert near_truth(mirror_test(A, B, mirrored, *args)) > 0.7                 # B is posed: its symmetry is rough
     assert near_truth(mirror_test(A, B, right, *args)) > 0.8
+
+
+def test_result_cache_keys_change_with_the_engine_version(monkeypatch):
+    import sirf_viewer.engine.pipeline as pipeline
+    from sirf_viewer.gui.cache import cache_key
+
+    before = cache_key("hash-a", "hash-b", ("sirf", "refined"))
+    assert cache_key("hash-a", "hash-b", ("sirf", "refined")) == before
+    monkeypatch.setattr(pipeline, "PIPELINE_VERSION", pipeline.PIPELINE_VERSION + 1)
+    assert cache_key("hash-a", "hash-b", ("sirf", "refined")) != before

@@ -23,6 +23,8 @@ from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, 
                              turning_sense)
 from .progress import ProgressCallback, report, substage
 
+#: Bump when the same inputs give different matches (caches of results key on it).
+PIPELINE_VERSION = 2
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)

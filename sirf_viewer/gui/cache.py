@@ -14,8 +14,16 @@ from typing import Any, Optional
 
 
 def cache_key(*parts: Any) -> str:
-    """A 32-character hex key from ``repr`` of the parts (hashes, parameter tuples, names)."""
-    return hashlib.sha256(repr(parts).encode("utf-8")).hexdigest()[:32]
+    """A 32-character hex key from ``repr`` of the parts (hashes, parameter tuples, names).
+
+    The engine's pipeline and coding versions are part of every key, so results made by an
+    older engine are never served after an upgrade.
+    """
+    from sirf_viewer.engine.pipeline import PIPELINE_VERSION
+    from sirf_viewer.engine.sisc import CODING_VERSION
+
+    versioned = (("pipeline", PIPELINE_VERSION), ("coding", CODING_VERSION)) + parts
+    return hashlib.sha256(repr(versioned).encode("utf-8")).hexdigest()[:32]
 
 
 class ResultCache:
