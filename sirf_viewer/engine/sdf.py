@@ -22,7 +22,6 @@ round-off (coordinates are centred and scaled to unit size before casting).
 
 from __future__ import annotations
 
-import warnings
 from typing import Literal, Optional
 
 import numpy as np
@@ -116,10 +115,11 @@ class _RayCaster:
 def _robust_weighted_mean(lengths: np.ndarray, valid: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Per row: drop rays farther than one std from the median, then the weighted mean (NaN if none)."""
     data = np.where(valid, lengths, np.nan)
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # rows with no valid ray give NaN, filled later
-        median = np.nanmedian(data, axis=1)
-        std = np.nanstd(data, axis=1)
+    median = np.full(data.shape[0], np.nan)
+    std = np.full(data.shape[0], np.nan)
+    some = valid.any(axis=1)  # rows with no valid ray stay NaN (filled later); no warning filter
+    median[some] = np.nanmedian(data[some], axis=1)  # (not thread-safe) is needed this way
+    std[some] = np.nanstd(data[some], axis=1)
     keep = valid & (np.abs(lengths - median[:, None]) <= std[:, None] * (1 + 1e-9) + 1e-12)
     w = np.where(keep, weights[None, :], 0.0)
     total = w.sum(axis=1)
