@@ -14,9 +14,14 @@ L2 distance between their normalised SS-BoF vectors.
 Two ways to get ``theta`` (paper section 4.2):
 
 * **SI-RF**: the sparse codes of the sampled points act as soft vocabulary
-  assignments (:func:`pooled_codes`): ``|code|`` summed over the circular shifts
-  (shift invariant), one word per (descriptor dimension, basis), each point's
-  vector normalised to sum 1.
+  assignments, one word per (descriptor dimension, basis), summed over the circular
+  shifts (shift invariant). Read literally (:func:`pooled_codes`, the paper's
+  reading), ``|code|`` normalised per point to sum 1; the default of ``sirf retrieve``
+  (:func:`signed_code_sums` + :func:`sirf_mass_descriptors`) keeps the sign of the codes
+  (positive and negative parts are separate words) and their mass (no per-point
+  normalisation; one weight per descriptor dimension and sign for the collection),
+  with a square-root (Hellinger) power on ``F``. Measured on TOSCA (76 shapes, first
+  400 FPS points): FT 73.7 (paper reading) -> 86.5 (signed, mass, power 0.5).
 * **SI-HKS baseline**: the original SS-BoF, with a vocabulary learned by seeded
   k-means (:func:`learn_vocabulary`) and a Gaussian soft assignment
   (:func:`soft_assignment`).
