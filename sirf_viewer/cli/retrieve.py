@@ -203,7 +203,10 @@ def table_text(metrics: dict, settings: dict) -> str:
              "| Method | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for method, row in metrics.items():
         cells = ("-" if row[n] is None else f"{row[n]:.1f}" for n in names)
-        lines.append(f"| {METHOD_TITLES.get(method, method)} | " + " | ".join(cells) + " |")
+        title = METHOD_TITLES.get(method, method)
+        if method == "sirf" and "sirf_words" in settings:
+            title = f"SI-RF (SS-BoF of sparse codes: {settings['sirf_words']} words, power {settings['sirf_power']:g})"
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
     for title, row in PAPER_MCGILL.items():
         lines.append(f"| *{title}* | " + " | ".join(f"{row[n]:.1f}" for n in names) + " |")
     lines += ["", "The paper's rows are on the McGill benchmark, not on this collection: reference only."]

@@ -21,7 +21,8 @@ Two ways to get ``theta`` (paper section 4.2):
   (positive and negative parts are separate words) and their mass (no per-point
   normalisation; one weight per descriptor dimension and sign for the collection),
   with a square-root (Hellinger) power on ``F``. Measured on TOSCA (76 shapes, first
-  400 FPS points): FT 73.7 (paper reading) -> 86.5 (signed, mass, power 0.5).
+  400 FPS points, sigma 0.1): FT 75.7 (paper reading) -> 81.0 (|code| mass) -> 85.5
+  (+ power 0.5) -> 87.2 (signed + power 0.5); SI-HKS baseline 92.8 at 1500 points.
 * **SI-HKS baseline**: the original SS-BoF, with a vocabulary learned by seeded
   k-means (:func:`learn_vocabulary`) and a Gaussian soft assignment
   (:func:`soft_assignment`).
