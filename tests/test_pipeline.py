@@ -107,3 +107,22 @@ def test_result_cache_keys_change_with_the_engine_version(monkeypatch):
     assert cache_key("hash-a", "hash-b", ("sirf", "refined")) == before
     monkeypatch.setattr(pipeline, "PIPELINE_VERSION", pipeline.PIPELINE_VERSION + 1)
     assert cache_key("hash-a", "hash-b", ("sirf", "refined")) != before
+
+
+def test_coding_in_blocks_gives_the_same_features():
+    from pathlib import Path
+
+    from sirf_viewer.engine.dictionary_io import load_dictionary
+    from sirf_viewer.engine.pipeline import _coded_features
+    from sirf_viewer.engine.sirf import RECOMMENDED
+
+    dictionary = load_dictionary(Path(__file__).resolve().parents[1] / "assets" / "default_dictionary.npz")
+    rng = np.random.default_rng(2)
+    t = np.linspace(0, 2 * np.pi, dictionary.n_samples, endpoint=False)
+    rings = (np.sin(t[None, None, :, None] * rng.integers(1, 4, (9, 1, 1, 8)) + rng.random((9, 4, 1, 8)) * 6)
+             + 0.1 * rng.standard_normal((9, 4, dictionary.n_samples, 8)))
+    reports = []
+    whole = _coded_features(dictionary, rings, RECOMMENDED, None, chunk=64)
+    blocks = _coded_features(dictionary, rings, RECOMMENDED, lambda s, f: reports.append(f), chunk=4)
+    np.testing.assert_allclose(blocks, whole, rtol=1e-4, atol=1e-5)     # float32 sums in another order
+    assert reports == sorted(reports) and reports[-1] == 1.0

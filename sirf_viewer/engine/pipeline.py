@@ -38,6 +38,7 @@ ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of 
 #: ZoomOut used only to decide between a match and its mirror image (cheaper than the final one)
 FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
 SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
+CODING_CHUNK = 256  # points coded at once (memory: ~52 MB of codes per block)
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
 
 
@@ -126,8 +127,7 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     tells left from right).
     """
     from .rings import RingParams, fill_failed_rings
-    from .sirf import RECOMMENDED, sirf_features
-    from .sisc import encode
+    from .sirf import RECOMMENDED
 
     ring_params = ring_params or RingParams()
     if dictionary is not None:
@@ -142,15 +142,38 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
         feats = spectrum.reshape(rd.shape[0], -1).astype(np.float32)
     else:
         rd = np.where(bad[:, None, None, None], 0.0, rd)
-        codes = encode(dictionary, rd, progress=_rename(progress, "coding"))
-        feats = np.asarray(sirf_features(codes, sirf_options or RECOMMENDED, dictionary=dictionary,
-                                         ring_descriptors=rd), dtype=np.float32)
+        feats = _coded_features(dictionary, rd, sirf_options or RECOMMENDED, progress)
     if handedness_weight > 0:
         hand = np.asarray(analysis.handedness())[np.asarray(points)]
         hand = hand * (float(handedness_weight) / np.sqrt(hand.shape[1]))
         feats = np.concatenate([feats, hand.astype(np.float32)], axis=1)
     feats[bad] = np.nan
     return feats
+
+
+def _coded_features(dictionary: Any, ring_descriptors: np.ndarray, options: Any,
+                    progress: Optional[ProgressCallback], chunk: int = CODING_CHUNK) -> np.ndarray:
+    """(n_points, D) float32 SI-RF, coded ``chunk`` points at a time.
+
+    Codes are ``n_dims * n_bases * n_samples`` floats per point (205 MB for 1000 points), and
+    the feature step makes complex copies of them; in blocks the peak memory and the page
+    faults stay small. A point's code depends on that point only, so the result is the same.
+    """
+    from .sirf import sirf_features
+    from .sisc import encode
+
+    n = ring_descriptors.shape[0]
+    blocks = []
+    for start in range(0, n, chunk):
+        part = ring_descriptors[start:start + chunk]
+        done, size = start / max(n, 1), part.shape[0] / max(n, 1)
+        callback = None if progress is None else (
+            lambda _stage, fraction, done=done, size=size: progress("coding", done + size * fraction))
+        codes = encode(dictionary, part, progress=callback)
+        blocks.append(np.asarray(sirf_features(codes, options, dictionary=dictionary, ring_descriptors=part),
+                                 dtype=np.float32))
+    report(progress, "coding", 1.0)
+    return np.concatenate(blocks, axis=0)
 
 
 def check_dictionary(dictionary: Any, ring_params: Any) -> None:
