@@ -38,6 +38,7 @@ ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of 
 #: ZoomOut used only to decide between a match and its mirror image (cheaper than the final one)
 FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
 SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
+FLIP_TEST_VERTICES = 6000  # the mirror test's dense maps use at most this many vertices per shape
 CODING_CHUNK = 256  # points coded at once (memory: ~52 MB of codes per block)
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
 
@@ -369,8 +370,8 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: 
     candidates near each point itself left out (so the identity cannot win and the mirror
     is the best answer), and the map ``sym o matched`` is
     tried against ``matched``: a quick dense map is grown from each (ZoomOut with
-    :data:`FLIP_TEST_REFINE`) and the one that reaches more target vertices wins (a map that
-    is wrong in orientation folds). When ``sym`` moves fewer than
+    :data:`FLIP_TEST_REFINE`, on at most :data:`FLIP_TEST_VERTICES` vertices per shape) and the
+    one that reaches more target vertices wins (a map that is wrong in orientation folds). When ``sym`` moves fewer than
     :data:`FLIP_TEST_MIN_CHANGE` of the matches (a target with no such symmetry) or fewer
     than 30 points are matched, ``matched`` is returned unchanged.
 
@@ -399,14 +400,28 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: 
     report(progress, "matching", 0.5)
     basis_s, mass_s = _eigenbasis(source, FLIP_TEST_REFINE.k_final)
     basis_t, _ = _eigenbasis(target, FLIP_TEST_REFINE.k_final)
+    sub_s = _vertex_subset(source.mesh.n_vertices, sparse_src, seed)
+    sub_t = _vertex_subset(target.mesh.n_vertices, tgt_points, seed + 1)
+    local_src = np.searchsorted(sub_s, sparse_src)
+    local_tgt = np.searchsorted(sub_t, tgt_points)
     coverage = []
     for candidate in (matched, flipped):
         seeds = consistent_matches(candidate, d_src, None, turn_src, turn_tgt)
-        dense = refine_dense(basis_s, basis_t, sparse_src[seeds], tgt_points[candidate][seeds], FLIP_TEST_REFINE,
-                             source_mass=mass_s)
-        coverage.append(map_coverage(dense, target.mesh.n_vertices))
+        dense = refine_dense(basis_s[sub_s], basis_t[sub_t], local_src[seeds], local_tgt[candidate][seeds],
+                             FLIP_TEST_REFINE, source_mass=mass_s[sub_s])
+        coverage.append(map_coverage(dense, sub_t.size))
     report(progress, "matching", 1.0)
     return flipped if coverage[1] > coverage[0] else matched
+
+
+def _vertex_subset(n_vertices: int, keep: np.ndarray, seed: int) -> np.ndarray:
+    """(m,) int64 sorted vertex ids: all of them up to ``FLIP_TEST_VERTICES``, else a seeded
+    random subset of that size plus ``keep``. The mirror test runs at this resolution, so its
+    cost does not grow with the mesh."""
+    if n_vertices <= FLIP_TEST_VERTICES:
+        return np.arange(n_vertices, dtype=np.int64)
+    chosen = np.random.default_rng(seed).choice(n_vertices, FLIP_TEST_VERTICES, replace=False)
+    return np.union1d(chosen, np.asarray(keep, dtype=np.int64))
 
 
 def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: np.ndarray,
