@@ -186,6 +186,11 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
                    seed: int = 0, progress: Optional[ProgressCallback] = None) -> SpectralResult:
     """Spectral matching (Leordeanu & Hebert 2005) with sparse candidates.
 
+    The leading eigenvector of the pairwise affinity is discretised greedily (one-to-one);
+    then ``params.reassign_rounds`` rounds of :func:`reassign_by_anchors` let every point
+    re-choose among its ``params.reassign_candidates`` nearest features by geodesic
+    agreement with the orientation-consistent matches (:func:`consistent_matches`).
+
     Parameters
     ----------
     source_features : (n_source, D) float
