@@ -67,8 +67,8 @@ class BatchParams:
         SHA-256 prefix of the dictionary file's bytes (filled by :func:`make_params`).
     code_iterations : int
         ADMM iterations of the sparse coding (``engine.sisc.encode``'s ``n_iter``). Default 20
-        (the engine's default is 30): objective +3.4% over converged instead of +1.8%, the same
-        raw matching accuracy cat0 -> cat1 (engine/sisc.py), a third less coding time.
+        (the engine's matching default is 15): objective +3.5% over converged (15: +6.6%); the
+        retrieval ablation in the README was measured with 20.
     distance_method : str
         How :func:`retrieval.point_distances` measures the distances between the points:
         ``"dijkstra"`` (edge graph, default), ``"heat"`` or ``"fmm"``.
