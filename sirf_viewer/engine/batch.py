@@ -302,9 +302,12 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     started = time.perf_counter()
     cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
-                               memory_limit=memory_limit, host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                               worker_dashboard_address=None)
+        import dask
+
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
+            cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
+                                   memory_limit=memory_limit, host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                   worker_dashboard_address=None)
     results: dict[int, MeshResult] = {}
     last_write = time.perf_counter()
     try:
@@ -441,6 +444,11 @@ def _where(exc: BaseException) -> str:
 #: float32, 52 MB) instead of all 1500 points (310 MB) are alive at once. Codes of a point do not
 #: depend on the other points (engine.sisc.encode), so the chunk size does not change the results.
 CODE_CHUNK = 256
+#: glibc trim threshold in LocalCluster workers. Dask's nanny sets 65536 (return freed memory to the
+#: OS at once), which makes the sparse coding's large temporaries page-fault on every allocation:
+#: coding 1000 points (20 iterations, one thread) took 13.6 s CPU with it and 5.4 s without.
+#: 256 MiB keeps the worker's peak within ~0.6 GB.
+WORKER_MALLOC_TRIM = 256 * 2 ** 20
 
 
 class _StepClock:
