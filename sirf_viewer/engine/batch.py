@@ -304,7 +304,8 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     if scheduler is None:
         import dask
 
-        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
+                              "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_TRIM}):
             cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
                                    memory_limit=memory_limit, host="127.0.0.1", dashboard_address="127.0.0.1:0",
                                    worker_dashboard_address=None)
@@ -444,10 +445,12 @@ def _where(exc: BaseException) -> str:
 #: float32, 52 MB) instead of all 1500 points (310 MB) are alive at once. Codes of a point do not
 #: depend on the other points (engine.sisc.encode), so the chunk size does not change the results.
 CODE_CHUNK = 256
-#: glibc trim threshold in LocalCluster workers. Dask's nanny sets 65536 (return freed memory to the
-#: OS at once), which makes the sparse coding's large temporaries page-fault on every allocation:
-#: coding 1000 points (20 iterations, one thread) took 13.6 s CPU with it and 5.4 s without.
-#: 256 MiB keeps the worker's peak within ~0.6 GB.
+#: glibc trim and mmap thresholds in LocalCluster workers. Dask's nanny sets
+#: MALLOC_TRIM_THRESHOLD_=65536, and setting any threshold also stops glibc from raising its mmap
+#: threshold, so every temporary array of the sparse coding is mmapped and page-faulted afresh:
+#: coding 1000 points (20 iterations, one thread) took 13.6 s CPU with Dask's setting and 5.4 s
+#: without; with only the trim threshold raised it stayed slow (17.7 vs 9.4 s under load, with the
+#: mmap threshold raised too). 256 MiB for both keeps a worker's peak near 0.6 GB.
 WORKER_MALLOC_TRIM = 256 * 2 ** 20
 
 
