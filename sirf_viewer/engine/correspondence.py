@@ -432,18 +432,16 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_gradients(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray) -> np.ndarray:
-    """(n_vertices, 3) float64 area-weighted mean of the per-face gradients of ``scalar`` (n_vertices,)."""
-    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
-    f = np.asarray(scalar, dtype=np.float64)
-    e0, e1, e2 = V[F[:, 2]] - V[F[:, 1]], V[F[:, 0]] - V[F[:, 2]], V[F[:, 1]] - V[F[:, 0]]
-    n = np.cross(e2, -e1)
-    double_area = np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    unit = n / double_area
-    grad = (f[F[:, 0], None] * np.cross(unit, e0) + f[F[:, 1], None] * np.cross(unit, e1)
-            + f[F[:, 2], None] * np.cross(unit, e2)) / double_area
-    out = np.zeros_like(V)
+    """(n_vertices, 3) float64 area-weighted sum of the per-face gradients of ``scalar`` (n_vertices,)
+    around each vertex (:func:`~.handedness.face_gradients`; only its direction is used here)."""
+    from .handedness import face_gradients
+
+    F = np.asarray(faces, dtype=np.int64)
+    grads, _, area = face_gradients(vertices, F, np.asarray(scalar, dtype=np.float64)[:, None])
+    weighted = grads[:, 0, :] * (2.0 * area)[:, None]
+    out = np.zeros((np.asarray(vertices).shape[0], 3))
     for corner in range(3):
-        np.add.at(out, F[:, corner], grad * double_area)
+        np.add.at(out, F[:, corner], weighted)
     return out
 
 
