@@ -56,20 +56,24 @@ def test_features_must_fit():
         match_raw(np.full((3, 2), np.nan), np.zeros((3, 2)))
 
 
-def test_spectral_repairs_corrupted_candidates():
-    rng = np.random.default_rng(7)
-    n = 120
+def _shuffled_pair(seed: int, n: int, noise: float):
+    """Random points in a box and a shuffled copy: (noisy source features, target features,
+    source distances, target distances, truth) with source i -> target truth[i]."""
+    rng = np.random.default_rng(seed)
     X = rng.random((n, 3)) * [3.0, 2.0, 1.0]
     perm = rng.permutation(n)
     D = np.linalg.norm(X[:, None] - X[None], axis=2)
-    D_t = D[np.ix_(perm, perm)]
-    truth = np.argsort(perm)                                        # source i -> target truth[i]
     features = rng.standard_normal((n, 4))
-    noisy = features + 0.6 * rng.standard_normal((n, 4))            # raw nearest neighbour often wrong
-    raw = match_raw(noisy, features[perm])
-    result = match_spectral(noisy, features[perm], D, D_t, SpectralParams(n_candidates=8, sigma=0.02,
+    noisy = features + noise * rng.standard_normal((n, 4))          # raw nearest neighbour often wrong
+    return noisy, features[perm], D, D[np.ix_(perm, perm)], np.argsort(perm)
+
+
+def test_spectral_repairs_corrupted_candidates():
+    noisy, target, D, D_t, truth = _shuffled_pair(7, 120, 0.6)
+    raw = match_raw(noisy, target)
+    result = match_spectral(noisy, target, D, D_t, SpectralParams(n_candidates=8, sigma=0.02,
                                                                           reassign_rounds=0))
-    candidates, _ = nearest_features(noisy, features[perm], k=8)
+    candidates, _ = nearest_features(noisy, target, k=8)
     reachable = (candidates == truth[:, None]).any(axis=1)          # truth among the candidates
     raw_ok = np.mean(raw == truth)
     assert raw_ok < 0.5 and reachable.mean() > 0.7
@@ -100,19 +104,12 @@ def test_reassignment_settles_a_mirror_from_anchors():
 
 
 def test_spectral_reassignment_beats_plain_lh05():
-    rng = np.random.default_rng(11)
-    n = 150
-    X = rng.random((n, 3)) * [3.0, 2.0, 1.0]
-    perm = rng.permutation(n)
-    D = np.linalg.norm(X[:, None] - X[None], axis=2)
-    truth = np.argsort(perm)
-    features = rng.standard_normal((n, 4))
-    noisy = features + 0.7 * rng.standard_normal((n, 4))
-    args = (noisy, features[perm], D, D[np.ix_(perm, perm)])
+    noisy, target, D, D_t, truth = _shuffled_pair(11, 150, 0.7)
+    args = (noisy, target, D, D_t)
     plain = match_spectral(*args, SpectralParams(n_candidates=8, sigma=0.02, reassign_rounds=0)).target
     again = match_spectral(*args, SpectralParams(n_candidates=8, sigma=0.02, reassign_candidates=20)).target
     assert np.mean(again == truth) > np.mean(plain == truth)
-    candidates, _ = nearest_features(noisy, features[perm], k=20)
+    candidates, _ = nearest_features(noisy, target, k=20)
     reachable = (candidates == truth[:, None]).any(axis=1)
     assert np.mean(again[reachable] == truth[reachable]) > 0.97
 
