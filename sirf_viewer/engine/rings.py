@@ -170,7 +170,8 @@ def ring_radius(mesh: Mesh, params: RingParams = RingParams(), solver=None) -> f
 
 def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
                   params: RingParams = RingParams(), graph: Optional[sp.csr_matrix] = None,
-                  start_angle: float = 0.0, progress: Optional[ProgressCallback] = None) -> RingSet:
+                  start_angle: float = 0.0, progress: Optional[ProgressCallback] = None,
+                  processes: Optional[int] = None) -> RingSet:
     """Iso-geodesic rings around each centre.
 
     Parameters
@@ -188,10 +189,45 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
         Polar angle (radians, counter-clockwise about the normal) where every ring starts.
     progress : ProgressCallback, optional
         Called as ``progress("rings", fraction)``.
+    processes : int, optional
+        Worker processes for the centres (:mod:`~sirf_viewer.engine.ring_pool`): 1 computes
+        here, serially; None takes ``SIRF_RING_PROCESSES`` or all cores. Processes are used
+        only for at least ``ring_pool.MIN_PARALLEL_CENTERS`` centres and never inside a
+        daemonic process (a Dask worker); the result is bit-identical either way.
 
     Returns
     -------
     RingSet
+
+    Raises
+    ------
+    ValueError
+        Bad centre ids, radius or angle.
+    ring_pool.RingPoolError
+        A worker process failed or died (the message names the mesh and the centres).
+    """
+    centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
+    index = patch_index(mesh, graph)
+    from . import ring_pool
+
+    workers = ring_pool.processes_for(centers.size, processes)
+    if workers > 1:
+        return ring_pool.rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle,
+                                          progress, workers)
+    arrays = rings_of_points(mesh, index, centers, radii, int(params.n_samples), start_angle, progress)
+    report(progress, "rings", 1.0)
+    return RingSet(centers, radii, *arrays)
+
+
+def checked_ring_inputs(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
+                        params: RingParams, start_angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """Validate the arguments of :func:`compute_rings`.
+
+    Returns
+    -------
+    centers : (n_points,) int64
+    radii : (n_rings,) float64
+        ``d_i = i r / Nr``, mesh units.
 
     Raises
     ------
@@ -209,22 +245,53 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
         raise ValueError(f"radius must be a positive number of mesh units, got {radius!r}")
     if not np.isfinite(start_angle):
         raise ValueError(f"start_angle must be a finite number of radians, got {start_angle!r}")
-    n_rings, n_samples = int(params.n_rings), int(params.n_samples)
-    radii = float(radius) * np.arange(1, n_rings + 1) / n_rings
-    index = patch_index(mesh, graph)
-    n = centers.size
-    positions = np.full((n, n_rings, n_samples, 3), np.nan)
-    faces = np.full((n, n_rings, n_samples), -1, dtype=np.int64)
-    bary = np.full((n, n_rings, n_samples, 3), np.nan)
-    status = np.zeros(n, dtype=np.int8)
+    n_rings = int(params.n_rings)
+    return centers, float(radius) * np.arange(1, n_rings + 1) / n_rings
+
+
+def empty_ring_arrays(n_points: int, n_rings: int, n_samples: int
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(positions, faces, barycentric, status)`` of ``n_points`` points, all rings failed (see :class:`RingSet`)."""
+    return (np.full((n_points, n_rings, n_samples, 3), np.nan),
+            np.full((n_points, n_rings, n_samples), -1, dtype=np.int64),
+            np.full((n_points, n_rings, n_samples, 3), np.nan),
+            np.zeros(n_points, dtype=np.int8))
+
+
+def rings_of_points(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: np.ndarray, n_samples: int,
+                    start_angle: float, progress: Optional[ProgressCallback] = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The serial loop of :func:`compute_rings` over validated centres (also run by the ring workers).
+
+    Parameters
+    ----------
+    mesh : Mesh
+    index : PatchIndex
+        ``patch_index(mesh, graph)``.
+    centers : (n_points,) int64
+        Valid cleaned vertex ids.
+    radii : (n_rings,) float64
+        Ring distances ``d_i``, mesh units.
+    n_samples : int
+    start_angle : float
+        Radians.
+    progress : ProgressCallback, optional
+        Called as ``progress("rings", fraction)`` about 100 times, never with 1.0.
+
+    Returns
+    -------
+    positions, faces, barycentric, status
+        The arrays of a :class:`RingSet` (shapes and dtypes as there).
+    """
+    n = int(centers.size)
+    positions, faces, bary, status = empty_ring_arrays(n, radii.size, n_samples)
     step = max(1, n // 100)
     for k, center in enumerate(centers.tolist()):
         if k % step == 0:
             report(progress, "rings", k / max(n, 1))
         status[k] = _rings_of_point(mesh, index, center, radii, n_samples, start_angle,
                                     positions[k], faces[k], bary[k])
-    report(progress, "rings", 1.0)
-    return RingSet(centers, radii, positions, faces, bary, status)
+    return positions, faces, bary, status
 
 
 # --------------------------------------------------------------------------- one point

@@ -1,0 +1,395 @@
+"""Iso-geodesic rings of many centres in worker processes (potpourri3d holds the GIL).
+
+:func:`~sirf_viewer.engine.rings.compute_rings` loops in Python over the centres, and the fast
+marching it calls (potpourri3d) does not release the GIL, so threads do not overlap it. This
+module runs that loop in a persistent pool of worker processes instead:
+
+* The pool is started on first use and kept (module level, shared by every thread; shut down
+  at exit). Its processes come from a ``forkserver`` (Linux; a fresh interpreter that forks
+  the workers, so it is safe to start from a threaded process such as the Qt app), or from
+  ``spawn`` where there is no forkserver. Size: the number of usable cores, at most
+  :data:`MAX_PROCESSES`.
+* Each call splits the centres into contiguous chunks (about :data:`CHUNKS_PER_PROCESS` per
+  process, at least :data:`MIN_CHUNK` centres each) and sends every chunk with the cleaned
+  mesh's arrays and edge graph. A worker rebuilds the :class:`~.mesh.Mesh` as it is (no second
+  cleaning: same vertices, faces and ids) and its :class:`~.patch.PatchIndex` once per mesh
+  content (keyed by :attr:`Mesh.content_hash` and a hash of the graph; the last
+  :data:`WORKER_CACHE_SIZE` meshes are kept), then runs the same serial loop
+  (:func:`~.rings.rings_of_points`). The chunks are put together in order, so the
+  :class:`~.rings.RingSet` is bit-identical to the serial one.
+* At most ``processes`` chunks of a call are in flight at once; progress is reported as chunks
+  finish (and every :data:`POLL_SECONDS` while waiting, so a ``Cancelled`` raised by the
+  callback is seen quickly). On ``Cancelled`` the call's queued chunks are cancelled (running
+  ones finish in the background, their results dropped) and the exception propagates; the
+  pool stays usable.
+
+When processes are used (:func:`processes_for`): an explicit ``processes`` argument, else the
+environment variable ``SIRF_RING_PROCESSES`` (``1`` = serial, ``0``/``auto``/unset = all usable
+cores up to :data:`MAX_PROCESSES`), and only for at least :data:`MIN_PARALLEL_CENTERS` centres
+(a click computes the rings of one point, serially and at once). Never inside a daemonic
+process (Dask nanny workers, which cannot have children) nor inside a Dask worker task (the
+Dask workers are the parallelism there): serial.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import multiprocessing
+import os
+import sys
+import threading
+from collections import OrderedDict
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Optional, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+from .mesh import Mesh
+from .patch import PatchIndex, patch_index
+from .progress import ProgressCallback, report
+
+#: largest pool, whatever the number of cores
+MAX_PROCESSES = 8
+#: environment variable overriding the number of processes (1 = serial, 0 or "auto" = all cores)
+ENV_VAR = "SIRF_RING_PROCESSES"
+#: fewest centres for which processes pay off (measured, benchmarks/bench_rings.py --processes:
+#: with a warm pool on 2 cores, 100 centres of a 5k mesh took about the serial time and 300 were
+#: faster; the first call also starts the pool, about 1 s)
+MIN_PARALLEL_CENTERS = 200
+#: chunks per process in one call (progress granularity and load balance)
+CHUNKS_PER_PROCESS = 4
+#: fewest centres in a chunk (a chunk carries the mesh arrays)
+MIN_CHUNK = 16
+#: meshes (with their patch index and tracer) each worker keeps
+WORKER_CACHE_SIZE = 4
+#: seconds between progress calls while waiting for chunks
+POLL_SECONDS = 0.25
+
+
+class RingPoolError(RuntimeError):
+    """A ring worker process failed or died; the message names the mesh and the centres."""
+
+
+# --------------------------------------------------------------------------- settings
+
+
+def default_processes() -> int:
+    """Processes to use when none is given: ``SIRF_RING_PROCESSES``, else the usable cores (<= MAX_PROCESSES).
+
+    Raises
+    ------
+    ValueError
+        ``SIRF_RING_PROCESSES`` is not a non-negative integer or "auto".
+    """
+    raw = os.environ.get(ENV_VAR, "").strip().lower()
+    if raw in ("", "0", "auto"):
+        return _usable_cores()
+    try:
+        value = int(raw)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise ValueError(f"{ENV_VAR}={raw!r}: expected a number of processes >= 1 (1 = serial) or 0/auto")
+    return value
+
+
+def processes_for(n_centers: int, processes: Optional[int] = None) -> int:
+    """Worker processes to use for ``n_centers`` centres; 1 means serial, in this process.
+
+    Parameters
+    ----------
+    n_centers : int
+    processes : int, optional
+        Wanted processes (>= 1); None: :func:`default_processes`.
+
+    Raises
+    ------
+    ValueError
+        ``processes`` < 1, or a bad ``SIRF_RING_PROCESSES``.
+    """
+    if processes is not None and (int(processes) != processes or processes < 1):
+        raise ValueError(f"processes must be an integer >= 1 (1 = serial), got {processes!r}")
+    wanted = min(default_processes() if processes is None else int(processes), MAX_PROCESSES)
+    if wanted <= 1 or n_centers < max(MIN_PARALLEL_CENTERS, 2) or not may_start_processes():
+        return 1
+    return wanted
+
+
+def may_start_processes() -> bool:
+    """False in a daemonic process (which cannot have children), a ring worker or a Dask worker task."""
+    if _IN_WORKER or multiprocessing.current_process().daemon:
+        return False
+    distributed = sys.modules.get("distributed")   # only if already imported: a Dask process
+    if distributed is not None:
+        try:
+            distributed.get_worker()
+        except Exception:  # ValueError "No worker found" outside a Dask task
+            return True
+        return False
+    return True
+
+
+def _usable_cores() -> int:
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_PROCESSES))
+
+
+# --------------------------------------------------------------------------- the pool
+
+_POOL: Optional[ProcessPoolExecutor] = None
+_POOL_SIZE = 0
+_POOL_LOCK = threading.Lock()
+_IN_WORKER = False
+
+
+def _context() -> multiprocessing.context.BaseContext:
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        # the forkserver imports the engine once; every worker forked from it has it loaded
+        # (ignored when this process's forkserver already runs)
+        context.set_forkserver_preload(["__main__", __name__])
+        return context
+    return multiprocessing.get_context("spawn")
+
+
+def _get_pool(processes: int) -> ProcessPoolExecutor:
+    """The shared pool, started (or grown to ``processes``) on demand."""
+    global _POOL, _POOL_SIZE
+    with _POOL_LOCK:
+        if _POOL is not None and _POOL_SIZE < processes:
+            _POOL.shutdown(wait=False)          # its running chunks finish; new ones go to the bigger pool
+            _POOL = None
+        if _POOL is None:
+            _POOL = ProcessPoolExecutor(max_workers=processes, mp_context=_context(),
+                                        initializer=_mark_worker)
+            _POOL_SIZE = processes
+        return _POOL
+
+
+def _discard_pool(pool: ProcessPoolExecutor) -> None:
+    """Forget a broken pool so the next call starts a fresh one."""
+    global _POOL, _POOL_SIZE
+    with _POOL_LOCK:
+        if _POOL is pool:
+            _POOL, _POOL_SIZE = None, 0
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _discard_broken_pool() -> None:
+    """Forget the shared pool if it is broken (a worker died)."""
+    with _POOL_LOCK:
+        pool = _POOL
+    if pool is not None and getattr(pool, "_broken", False):
+        _discard_pool(pool)
+
+
+def shutdown_pool() -> None:
+    """Stop the worker processes (queued chunks are cancelled); the next parallel call starts a new pool."""
+    global _POOL, _POOL_SIZE
+    with _POOL_LOCK:
+        pool, _POOL, _POOL_SIZE = _POOL, None, 0
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def pool_size() -> int:
+    """Processes of the running pool (0 when none runs)."""
+    return _POOL_SIZE
+
+
+atexit.register(shutdown_pool)
+
+
+# --------------------------------------------------------------------------- parent side
+
+
+def compute_rings_parallel(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
+                           params=None, graph: Optional[sp.csr_matrix] = None, start_angle: float = 0.0,
+                           progress: Optional[ProgressCallback] = None,
+                           processes: Optional[int] = None):
+    """:func:`~.rings.compute_rings` in worker processes, whatever the number of centres.
+
+    Parameters are those of :func:`~.rings.compute_rings`; ``processes`` (>= 1, default
+    :func:`default_processes`) is the number of workers used (even 1: one worker process).
+    Use ``compute_rings`` itself to choose between serial and parallel automatically.
+
+    Returns
+    -------
+    RingSet
+        Bit-identical to the serial result.
+
+    Raises
+    ------
+    ValueError
+        Bad centre ids, radius, angle or ``processes``.
+    RingPoolError
+        A worker failed or died.
+    """
+    from .rings import RingParams, checked_ring_inputs
+
+    params = params if params is not None else RingParams()
+    if processes is not None and (int(processes) != processes or processes < 1):
+        raise ValueError(f"processes must be an integer >= 1, got {processes!r}")
+    centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
+    index = patch_index(mesh, graph)
+    workers = min(default_processes() if processes is None else int(processes), MAX_PROCESSES)
+    return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle, progress,
+                            max(1, workers))
+
+
+def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: np.ndarray, n_samples: int,
+                     start_angle: float, progress: Optional[ProgressCallback], processes: int):
+    """The rings of validated centres, computed in ``processes`` worker processes.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    index : PatchIndex
+        ``patch_index(mesh, graph)``; its graph is sent to the workers.
+    centers : (n_points,) int64
+        Valid cleaned vertex ids.
+    radii : (n_rings,) float64
+        Ring distances, mesh units.
+    n_samples : int
+    start_angle : float
+        Radians.
+    progress : ProgressCallback, optional
+        ``progress("rings", fraction)``; may raise ``Cancelled``.
+    processes : int
+        Chunks in flight at once (the pool has at least this many processes).
+
+    Returns
+    -------
+    RingSet
+    """
+    from .rings import RingSet, empty_ring_arrays
+
+    n = int(centers.size)
+    positions, faces, bary, status = empty_ring_arrays(n, radii.size, n_samples)
+    report(progress, "rings", 0.0)
+    if n:
+        chunks = _chunks(n, processes)
+        key, payload = _mesh_key(mesh, index.graph), _mesh_payload(mesh, index.graph)
+        _run_chunks(mesh, centers, chunks, (key, payload, radii, n_samples, start_angle),
+                    (positions, faces, bary, status), progress, processes)
+    report(progress, "rings", 1.0)
+    return RingSet(centers, radii, positions, faces, bary, status)
+
+
+def _chunks(n: int, processes: int) -> list[tuple[int, int]]:
+    """Contiguous ``(start, stop)`` ranges of the centres."""
+    count = max(1, min(processes * CHUNKS_PER_PROCESS, -(-n // MIN_CHUNK)))
+    bounds = np.linspace(0, n, count + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], shared: tuple,
+                outputs: tuple, progress: Optional[ProgressCallback], in_flight: int) -> None:
+    """Submit the chunks (at most ``in_flight`` at once), copy each result into ``outputs`` in place."""
+    running: dict[Future, tuple[int, int]] = {}
+    waiting = list(reversed(chunks))
+    done_centres = 0
+    try:
+        while waiting or running:
+            while waiting and len(running) < in_flight:
+                start, stop = waiting.pop()
+                running[_submit(mesh, in_flight, centers[start:stop], shared)] = (start, stop)
+            finished, _ = wait(list(running), timeout=POLL_SECONDS, return_when=FIRST_COMPLETED)
+            for future in finished:
+                start, stop = running.pop(future)
+                result = _chunk_result(future, mesh, centers[start:stop])
+                for out, part in zip(outputs, result):
+                    out[start:stop] = part
+                done_centres += stop - start
+            report(progress, "rings", done_centres / centers.size)
+    except BaseException:
+        for future in running:   # queued chunks go; running ones finish in the background
+            future.cancel()
+        raise
+
+
+def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple) -> Future:
+    """One chunk to the shared pool (fetched anew: another thread may have grown it meanwhile)."""
+    for attempt in range(2):
+        pool = _get_pool(processes)
+        try:
+            return pool.submit(_worker_rings, shared[0], shared[1], centers, *shared[2:])
+        except BrokenProcessPool as exc:
+            _discard_pool(pool)
+            raise RingPoolError(f"{mesh.source}: the ring worker pool is broken ({exc}); the next call "
+                                f"starts a new one ({ENV_VAR}=1 computes rings serially)") from exc
+        except RuntimeError:    # shut down by another thread (grown, or at exit): once more
+            if attempt:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray) -> tuple:
+    """The four arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
+    where = f"{mesh.source}: rings of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
+    try:
+        return future.result()
+    except BrokenProcessPool as exc:
+        _discard_broken_pool()
+        raise RingPoolError(f"{where}: a worker process died ({exc}). If this runs from a script, "
+                            "its top-level code must be under `if __name__ == \"__main__\":`; "
+                            f"{ENV_VAR}=1 computes rings serially") from exc
+    except Exception as exc:
+        raise RingPoolError(f"{where}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
+
+
+def _mesh_key(mesh: Mesh, graph: sp.csr_matrix) -> str:
+    """Content hash of the mesh and of the exact edge graph the rings use."""
+    digest = hashlib.sha256(mesh.content_hash.encode())
+    for part in (graph.data, graph.indices, graph.indptr):
+        digest.update(np.ascontiguousarray(part).tobytes())
+    return digest.hexdigest()[:24]
+
+
+def _mesh_payload(mesh: Mesh, graph: sp.csr_matrix) -> dict:
+    """What a worker needs to rebuild ``mesh`` and its patch index exactly."""
+    return {"vertices": mesh.vertices, "faces": mesh.faces, "original_ids": mesh.original_ids,
+            "n_original": mesh.n_original, "source": mesh.source, "repairs": mesh.repairs,
+            "graph": (graph.data, graph.indices, graph.indptr, graph.shape)}
+
+
+# --------------------------------------------------------------------------- worker side
+
+_WORKER_MESHES: "OrderedDict[str, tuple[Mesh, PatchIndex]]" = OrderedDict()
+
+
+def _mark_worker() -> None:
+    global _IN_WORKER
+    _IN_WORKER = True
+
+
+def _worker_mesh(key: str, payload: dict) -> tuple[Mesh, PatchIndex]:
+    """The mesh and patch index of ``key``, rebuilt from ``payload`` on first use in this worker."""
+    cached = _WORKER_MESHES.get(key)
+    if cached is not None:
+        _WORKER_MESHES.move_to_end(key)
+        return cached
+    mesh = Mesh(payload["vertices"], payload["faces"], payload["original_ids"], int(payload["n_original"]),
+                payload["source"], tuple(payload["repairs"]))    # already cleaned: rebuilt as it is
+    data, indices, indptr, shape = payload["graph"]
+    graph = sp.csr_matrix((data, indices, indptr), shape=shape)
+    entry = (mesh, patch_index(mesh, graph))
+    _WORKER_MESHES[key] = entry
+    while len(_WORKER_MESHES) > WORKER_CACHE_SIZE:
+        _WORKER_MESHES.popitem(last=False)
+    return entry
+
+
+def _worker_rings(key: str, payload: dict, centers: np.ndarray, radii: np.ndarray, n_samples: int,
+                  start_angle: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rings of one chunk of centres (runs in a worker process)."""
+    from .rings import rings_of_points
+
+    mesh, index = _worker_mesh(key, payload)
+    return rings_of_points(mesh, index, centers, radii, n_samples, start_angle)
