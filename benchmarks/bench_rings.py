@@ -6,9 +6,17 @@ rings of one clicked vertex on an ~80k mesh, cold (per-mesh structures built fir
 separately) and warm. Times are wall clock (perf_counter) and CPU (process_time); on a shared
 machine the CPU column is the more reliable one.
 
+With ``--processes`` it prints instead serial against worker processes
+(:mod:`sirf_viewer.engine.ring_pool`): the pool's start-up; the rings of a few centres with a
+warm pool (where processes start to pay off); rings at 1000 FPS points on 5k and 20k; and two
+shapes at once in two threads, as ``engine.pipeline._both_shapes`` runs a pair. Each figure is
+the median of ``--repeats`` runs; CPU is the parent's ``process_time`` plus the workers'
+(``ring_pool.worker_cpu_seconds``). Parallel results are checked bit-identical to serial.
+
 Usage::
 
     python benchmarks/bench_rings.py [--shapes cat0 david0 ...] [--skip-20k]
+    python benchmarks/bench_rings.py --processes [N] [--repeats 3] [--skip-20k]
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from _meshes import subdivided_mesh, tosca_path  # noqa: E402
 
 from sirf_viewer.engine.geodesic import GeodesicSolver, geodesic_diameter  # noqa: E402
 from sirf_viewer.engine.mesh import load_mesh  # noqa: E402
+from sirf_viewer.engine import ring_pool  # noqa: E402
 from sirf_viewer.engine.patch import patch_index  # noqa: E402
 from sirf_viewer.engine.rings import RingParams, RingStatus, compute_rings  # noqa: E402
 from sirf_viewer.engine.sampling import farthest_point_sampling  # noqa: E402
@@ -107,11 +116,103 @@ def click_block(mesh) -> None:
           f"{np.median(cpu):8.3f} s cpu (max {max(wall):.3f} s wall)", flush=True)
 
 
+# ------------------------------------------------------------------ --processes
+
+
+def _clock():
+    """(wall, parent CPU + workers' CPU) now."""
+    return time.perf_counter(), time.process_time() + ring_pool.worker_cpu_seconds()
+
+
+def _median_run(fn, repeats: int):
+    """(result of the last run, median wall s, median CPU s) over ``repeats`` runs of ``fn()``."""
+    walls, cpus, out = [], [], None
+    for _ in range(repeats):
+        w, c = _clock()
+        out = fn()
+        w2, c2 = _clock()
+        walls.append(w2 - w)
+        cpus.append(c2 - c)
+    return out, float(np.median(walls)), float(np.median(cpus))
+
+
+def _same(a, b) -> bool:
+    return all(getattr(a, k).dtype == getattr(b, k).dtype and getattr(a, k).shape == getattr(b, k).shape
+               and getattr(a, k).tobytes() == getattr(b, k).tobytes()
+               for k in ("centers", "radii", "positions", "faces", "barycentric", "status"))
+
+
+def _prepared(mesh):
+    solver = GeodesicSolver(mesh)
+    graph = solver.edge_graph
+    radius = PARAMS.radius_fraction * geodesic_diameter(solver)
+    points = farthest_point_sampling(mesh, 1000, graph=graph)
+    patch_index(mesh, graph).tracer(mesh)
+    return mesh, graph, radius, points
+
+
+def _line(label: str, serial: tuple, parallel: tuple, same: bool) -> None:
+    print(f"  {label:<34s} serial {serial[0]:7.3f} s wall {serial[1]:7.3f} s cpu | parallel "
+          f"{parallel[0]:7.3f} s wall {parallel[1]:7.3f} s cpu | x{serial[0] / parallel[0]:4.2f} wall"
+          f"{'' if same else '  RESULTS DIFFER'}", flush=True)
+
+
+def processes_block(processes: int, repeats: int, skip_20k: bool) -> None:
+    print(f"rings in {processes} worker processes vs serial, median of {repeats} "
+          f"(machine shared with other jobs: wall times are under contention)", flush=True)
+    cat0, cat1 = _prepared(load_mesh(tosca_path("cat0"))), _prepared(load_mesh(tosca_path("cat1")))
+    ring_pool.shutdown_pool()
+    w, c = _clock()
+    ring_pool.compute_rings_parallel(cat0[0], cat0[3][:processes], cat0[2], PARAMS, graph=cat0[1],
+                                     processes=processes)
+    w2, c2 = _clock()
+    print(f"  {'pool start-up + first call (2 pts)':<34s} {w2 - w:7.3f} s wall", flush=True)
+    mesh, graph, radius, points = cat0
+    for n in (10, 50, 100, 200, 400):
+        serial = _median_run(lambda: compute_rings(mesh, points[:n], radius, PARAMS, graph=graph, processes=1), repeats)
+        par = _median_run(lambda: ring_pool.compute_rings_parallel(mesh, points[:n], radius, PARAMS, graph=graph,
+                                                                   processes=processes), repeats)
+        _line(f"5k, {n} centres (warm pool)", serial[1:], par[1:], _same(serial[0], par[0]))
+    pairs = [("5k", cat0, cat1)]
+    if not skip_20k:
+        pairs.append(("20k", _prepared(subdivided_mesh(tosca_path("cat0"), 20000)),
+                      _prepared(subdivided_mesh(tosca_path("cat1"), 20000))))
+    for size, first, second in pairs:
+        mesh, graph, radius, points = first
+        serial = _median_run(lambda: compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=1), repeats)
+        par = _median_run(lambda: compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=processes),
+                          repeats)
+        _line(f"{size}, 1000 centres, one shape", serial[1:], par[1:], _same(serial[0], par[0]))
+        serial = _median_run(lambda: _two_shapes(first, second, 1), repeats)
+        par = _median_run(lambda: _two_shapes(first, second, processes), repeats)
+        same = _same(serial[0][0], par[0][0]) and _same(serial[0][1], par[0][1])
+        _line(f"{size}, 1000 centres, 2 shapes 2 threads", serial[1:], par[1:], same)
+
+
+def _two_shapes(first, second, processes: int):
+    """Rings of two shapes at once in two threads, as ``engine.pipeline._both_shapes`` runs a pair."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(shape):
+        mesh, graph, radius, points = shape
+        return compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=processes)
+
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
+        futures = [pool.submit(one, first), pool.submit(one, second)]
+        return futures[0].result(), futures[1].result()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="*", default=["cat0", "david0", "horse0", "michael0", "wolf0", "centaur0"])
     parser.add_argument("--skip-20k", action="store_true")
+    parser.add_argument("--processes", nargs="?", type=int, const=0, default=None,
+                        help="compare serial with N worker processes (default: all cores)")
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
+    if args.processes is not None:
+        processes_block(args.processes or ring_pool.default_processes(), args.repeats, args.skip_20k)
+        return
     base = tosca_path("cat0")
     rings_block("cat0 (5k)", load_mesh(base))
     if not args.skip_20k:

@@ -393,3 +393,22 @@ def _worker_rings(key: str, payload: dict, centers: np.ndarray, radii: np.ndarra
 
     mesh, index = _worker_mesh(key, payload)
     return rings_of_points(mesh, index, centers, radii, n_samples, start_angle)
+
+
+def worker_cpu_seconds() -> float:
+    """CPU seconds (user + system) used so far by the running pool's processes (Linux ``/proc``; NaN elsewhere).
+
+    For benchmarks: ``time.process_time()`` of the parent does not include its workers.
+    """
+    pool = _POOL
+    processes = dict(getattr(pool, "_processes", None) or {}) if pool is not None else {}
+    total = 0.0
+    try:
+        ticks = os.sysconf("SC_CLK_TCK")
+        for pid in processes:
+            with open(f"/proc/{pid}/stat") as handle:
+                fields = handle.read().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / ticks
+    except (OSError, ValueError, AttributeError):
+        return float("nan")
+    return total

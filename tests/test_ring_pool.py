@@ -1,0 +1,159 @@
+"""Rings in worker processes: bit-identical to serial, progress, cancellation, errors, when serial."""
+
+from __future__ import annotations
+
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from conftest import icosphere
+from sirf_viewer.engine import ring_pool
+from sirf_viewer.engine.geodesic import GeodesicSolver, geodesic_diameter
+from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.patch import patch_index
+from sirf_viewer.engine.progress import Cancelled
+from sirf_viewer.engine.rings import RingParams, RingStatus, compute_rings
+from sirf_viewer.engine.sampling import farthest_point_sampling
+
+FIELDS = ("centers", "radii", "positions", "faces", "barycentric", "status")
+CENTERS = np.arange(0, 2562, 40)          # 65 centres of the icosphere
+
+
+def assert_bitwise_equal(a, b) -> None:
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        assert x.tobytes() == y.tobytes(), f"{name} differs"
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return mesh_from_arrays(*icosphere(4))   # 2562 vertices
+
+
+@pytest.fixture(scope="module")
+def serial_rings(sphere):
+    return compute_rings(sphere, CENTERS, 0.6, processes=1)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def stop_pool_afterwards():
+    yield
+    ring_pool.shutdown_pool()
+
+
+@pytest.fixture
+def small_chunks(monkeypatch):
+    monkeypatch.setattr(ring_pool, "MIN_CHUNK", 4)   # chunking happens in this process
+
+
+def test_parallel_equals_serial_bitwise(sphere, serial_rings, small_chunks):
+    parallel = ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)
+    assert_bitwise_equal(serial_rings, parallel)
+    assert ring_pool.pool_size() >= 2
+    again = ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)   # workers' cached mesh
+    assert_bitwise_equal(serial_rings, again)
+
+
+def test_start_angle_and_params_reach_the_workers(sphere):
+    params = RingParams(n_rings=3, n_samples=17)
+    serial = compute_rings(sphere, CENTERS[:20], 0.5, params, start_angle=1.1, processes=1)
+    parallel = ring_pool.compute_rings_parallel(sphere, CENTERS[:20], 0.5, params, start_angle=1.1, processes=2)
+    assert parallel.positions.shape == (20, 3, 17, 3)
+    assert_bitwise_equal(serial, parallel)
+
+
+def test_two_threads_two_meshes_share_the_pool(sphere, serial_rings):
+    """As the pair pipeline runs: two shapes' rings at once from two threads."""
+    big = mesh_from_arrays(*icosphere(4, radius=2.0))
+    expected_big = compute_rings(big, CENTERS, 1.2, processes=1)
+    results = {}
+
+    def run(name, mesh, radius):
+        results[name] = ring_pool.compute_rings_parallel(mesh, CENTERS, radius, processes=2)
+
+    threads = [threading.Thread(target=run, args=("unit", sphere, 0.6)),
+               threading.Thread(target=run, args=("big", big, 1.2))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert_bitwise_equal(serial_rings, results["unit"])
+    assert_bitwise_equal(expected_big, results["big"])
+
+
+def test_progress_reaches_one_in_steps(sphere, small_chunks):
+    calls = []
+    ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2,
+                                     progress=lambda stage, f: calls.append((stage, f)))
+    fractions = [f for _, f in calls]
+    assert {stage for stage, _ in calls} == {"rings"}
+    assert fractions[0] == 0.0 and fractions[-1] == 1.0
+    assert np.all(np.diff(fractions) >= 0)
+    assert len(set(fractions)) >= 4            # chunks report as they finish
+
+
+def test_cancel_propagates_and_pool_still_works(sphere, serial_rings, small_chunks):
+    def cancel(stage, fraction):
+        if fraction > 0:
+            raise Cancelled()
+
+    with pytest.raises(Cancelled):
+        ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2, progress=cancel)
+    assert_bitwise_equal(serial_rings, ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2))
+
+
+def test_worker_error_reraises_with_a_message(sphere, serial_rings):
+    index = patch_index(sphere)
+    with pytest.raises(ring_pool.RingPoolError, match=r"centres 0\.\.80 .*worker process: IndexError"):
+        ring_pool.rings_in_workers(sphere, index, CENTERS[:3], np.zeros(0), 8, 0.0, None, 2)  # no radii
+    assert_bitwise_equal(serial_rings, ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2))
+
+
+def test_compute_rings_uses_processes_only_above_the_threshold(sphere, serial_rings, monkeypatch):
+    ring_pool.shutdown_pool()
+    monkeypatch.delenv(ring_pool.ENV_VAR, raising=False)
+    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", CENTERS.size + 1)
+    assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6, processes=2))
+    assert ring_pool.pool_size() == 0                       # too few centres: serial
+    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", CENTERS.size)
+    assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6, processes=1))
+    assert ring_pool.pool_size() == 0                       # processes=1: serial
+    monkeypatch.setenv(ring_pool.ENV_VAR, "1")
+    assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6))
+    assert ring_pool.pool_size() == 0                       # SIRF_RING_PROCESSES=1: serial
+    monkeypatch.setenv(ring_pool.ENV_VAR, "2")
+    assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6))
+    assert ring_pool.pool_size() == 2                       # enough centres: the pool
+
+
+def test_serial_in_daemonic_processes(monkeypatch):
+    monkeypatch.setenv(ring_pool.ENV_VAR, "2")
+    assert ring_pool.processes_for(10 ** 6) == 2
+    assert ring_pool.processes_for(1) == 1                  # a click stays serial
+    monkeypatch.setattr(ring_pool.multiprocessing, "current_process", lambda: SimpleNamespace(daemon=True))
+    assert not ring_pool.may_start_processes()
+    assert ring_pool.processes_for(10 ** 6) == 1
+
+
+@pytest.mark.parametrize("value", ["two", "-1", "1.5"])
+def test_bad_settings_name_the_setting(sphere, monkeypatch, value):
+    monkeypatch.setenv(ring_pool.ENV_VAR, value)
+    with pytest.raises(ValueError, match=ring_pool.ENV_VAR):
+        ring_pool.default_processes()
+    with pytest.raises(ValueError, match="processes"):
+        compute_rings(sphere, [0], 0.6, processes=0)
+
+
+def test_tosca_parallel_equals_serial(tosca_dir):
+    """A real shape, whose rings include several pieces and failures (NaN outputs)."""
+    mesh = load_mesh(tosca_dir / "vtx_5k" / "david0.off")
+    solver = GeodesicSolver(mesh)
+    radius = 0.08 * geodesic_diameter(solver)
+    points = farthest_point_sampling(mesh, 120, graph=solver.edge_graph)
+    serial = compute_rings(mesh, points, radius, graph=solver.edge_graph, processes=1)
+    parallel = ring_pool.compute_rings_parallel(mesh, points, radius, graph=solver.edge_graph, processes=2)
+    assert (serial.status != RingStatus.OK).any()
+    assert_bitwise_equal(serial, parallel)
