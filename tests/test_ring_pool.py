@@ -157,3 +157,13 @@ def test_tosca_parallel_equals_serial(tosca_dir):
     parallel = ring_pool.compute_rings_parallel(mesh, points, radius, graph=solver.edge_graph, processes=2)
     assert (serial.status != RingStatus.OK).any()
     assert_bitwise_equal(serial, parallel)
+
+
+def test_shape_analysis_passes_processes(sphere, monkeypatch):
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+
+    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", 2)
+    serial = ShapeAnalysis(sphere).rings(CENTERS, processes=1)
+    parallel = ShapeAnalysis(sphere).rings(CENTERS, processes=2)
+    assert ring_pool.pool_size() >= 2
+    assert_bitwise_equal(serial, parallel)

@@ -152,11 +152,13 @@ class ShapeAnalysis:
         return float(params.radius_fraction * self.diameter)
 
     def rings(self, centers, params=None, start_angle: float = 0.0,
-              progress: Optional[ProgressCallback] = None):
+              progress: Optional[ProgressCallback] = None, processes: Optional[int] = None):
         """Iso-geodesic rings (:class:`~sirf_viewer.engine.rings.RingSet`) at cleaned vertex ids ``centers``.
 
         The last result is cached, so ``ring_descriptors`` followed by ``rings`` on the
-        same centres computes the rings once.
+        same centres computes the rings once. ``processes`` as in
+        :func:`~sirf_viewer.engine.rings.compute_rings` (None: worker processes for many
+        centres, see :mod:`~sirf_viewer.engine.ring_pool`; the result does not depend on it).
         """
         from .rings import RingParams, compute_rings
 
@@ -167,7 +169,8 @@ class ShapeAnalysis:
         if last is not None and last[0] == key:
             return last[1]
         rings = compute_rings(self.mesh, centers, self.ring_radius(params), params=params,
-                              graph=self.edge_graph, start_angle=start_angle, progress=progress)
+                              graph=self.edge_graph, start_angle=start_angle, progress=progress,
+                              processes=processes)
         self._last_rings = (key, rings)
         return rings
 
