@@ -153,7 +153,7 @@ def _context() -> multiprocessing.context.BaseContext:
         context = multiprocessing.get_context("forkserver")
         # the forkserver imports the engine once; every worker forked from it has it loaded
         # (ignored when this process's forkserver already runs)
-        context.set_forkserver_preload(["__main__", __name__])
+        context.set_forkserver_preload(["__main__", __name__, f"{__package__}.rings"])
         return context
     return multiprocessing.get_context("spawn")
 

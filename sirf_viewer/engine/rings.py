@@ -52,6 +52,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from . import ring_pool
 from .mesh import Mesh
 from .patch import LocalPatch, PatchError, PatchIndex, center_frame, local_patch, patch_index
 from .progress import ProgressCallback, report
@@ -208,8 +209,6 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
     """
     centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
     index = patch_index(mesh, graph)
-    from . import ring_pool
-
     workers = ring_pool.processes_for(centers.size, processes)
     if workers > 1:
         return ring_pool.rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle,
