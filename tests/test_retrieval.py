@@ -391,3 +391,128 @@ def test_signed_code_sums_split_the_absolute_sums_by_sign():
     one = np.zeros((1, 2, 3, 10))
     one[0, 1, 0, 4] = -2.5  # a subtracted atom: word (dim 1, basis 0) in the negative half
     assert np.flatnonzero(signed_code_sums(one)[0]).tolist() == [6 + 1 * 3 + 0]
+
+
+def test_fill_failed_points_takes_the_nearest_valid_point():
+    from sirf_viewer.engine.retrieval import fill_failed_points
+
+    # points on a line at 0, 1, 2, 3.5, 10; points 1 and 3 failed (3 has a NaN row too)
+    x = np.array([0.0, 1.0, 2.0, 3.5, 10.0])
+    D = np.abs(x[:, None] - x[None, :])
+    values = np.arange(10.0).reshape(5, 2)
+    values[3] = np.nan
+    valid = np.array([True, False, True, True, True])
+    filled = fill_failed_points(values, D, valid)
+    # point 1 is at distance 1 from both 0 and 2: the tie goes to the first (0); point 3's NaN row
+    # makes it invalid, and its nearest valid point is 2 (1.5 away, against 6.5 for point 4)
+    assert np.array_equal(filled, values[[0, 0, 2, 2, 4]])
+    assert np.isnan(values[3]).all()  # the input is not modified
+    assert np.array_equal(fill_failed_points(values[[0, 2, 4]], D[np.ix_([0, 2, 4], [0, 2, 4])],
+                                             np.ones(3, bool)), values[[0, 2, 4]])  # all valid: unchanged
+    with pytest.raises(RetrievalInputError, match="no valid point"):
+        fill_failed_points(values, D, np.zeros(5, bool))
+    with pytest.raises(RetrievalInputError, match="do not match"):
+        fill_failed_points(values, D[:4, :4], valid)
+
+
+def test_sign_blocks_by_dimension_groups_each_dimension_words():
+    from sirf_viewer.engine.retrieval import sign_blocks_by_dimension
+
+    n_dims, n_bases = 3, 2
+    # column names 'sign dim basis' in the sign-major order of signed_code_sums
+    names = [(s, d, b) for s in range(2) for d in range(n_dims) for b in range(n_bases)]
+    S = np.array([[100 * s + 10 * d + b for s, d, b in names]], dtype=float)
+    out = sign_blocks_by_dimension(S, n_dims)
+    expected = [100 * s + 10 * d + b for d in range(n_dims) for s in range(2) for b in range(n_bases)]
+    assert out[0].tolist() == expected
+    with pytest.raises(RetrievalInputError):
+        sign_blocks_by_dimension(np.ones((2, 10)), 3)
+
+
+def test_block_ss_bof_is_the_concatenation_of_normalised_block_ss_bofs():
+    from sirf_viewer.engine.retrieval import block_ss_bof
+
+    rng = np.random.default_rng(21)
+    T, D = rng.random((30, 12)), random_distances(rng, 30)
+    vec = block_ss_bof(T, D, 3, sigma=0.3, power=0.5)
+    parts = [ss_bof(T[:, 4 * b:4 * (b + 1)], D, 0.3, power=0.5) for b in range(3)]
+    assert vec.shape == (3 * 10,)
+    assert np.allclose(vec, np.concatenate(parts) / np.sqrt(3))
+    assert np.isclose(np.linalg.norm(vec), 1.0)
+    # each block is normalised on its own: scaling one block's words changes nothing
+    scaled = T.copy()
+    scaled[:, 4:8] *= 50.0
+    assert np.allclose(block_ss_bof(scaled, D, 3, 0.3, 0.5), vec)
+    # one block is the plain SS-BoF
+    assert np.allclose(block_ss_bof(T, D, 1, 0.3, 0.5), ss_bof(T, D, 0.3, power=0.5))
+    with pytest.raises(RetrievalInputError, match="equal blocks"):
+        block_ss_bof(T, D, 5)
+
+
+def test_sirf_block_descriptors_fill_failed_rings_and_keep_shift_and_order_invariance():
+    from sirf_viewer.engine.retrieval import sirf_block_descriptors, signed_code_sums
+
+    rng = np.random.default_rng(22)
+    n_points, n_dims, n_bases, n_shifts = 25, 2, 3, 8
+    codes = rng.normal(size=(n_points, n_dims, n_bases, n_shifts)) * (rng.random((n_points, n_dims, n_bases, n_shifts)) < 0.3)
+    D = random_distances(rng, n_points)
+    S = signed_code_sums(codes)
+    ok = np.ones(n_points, bool)
+    ok[[3, 7]] = False
+    broken = S.copy()
+    broken[[3, 7]] = rng.random((2, S.shape[1])) * 100.0  # garbage where the rings failed
+    (vec,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims)
+    assert vec.shape == (2 * n_dims * n_bases * (n_bases + 1) // 2,)  # 2 n_dims blocks of n_bases words
+    assert np.isclose(np.linalg.norm(vec), 1.0)
+    (per_dim,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, blocks="dimension")
+    assert per_dim.shape == (n_dims * (2 * n_bases) * (2 * n_bases + 1) // 2,)
+    with pytest.raises(RetrievalInputError, match="unknown SI-RF blocks"):
+        sirf_block_descriptors([broken], [D], [ok], blocks="atom")
+    # the failed points' garbage is ignored: they carry their nearest valid point's sums
+    nearest = [min(np.flatnonzero(ok), key=lambda j: D[i, j]) for i in (3, 7)]
+    repaired = S.copy()
+    repaired[[3, 7]] = S[nearest]
+    (clean,) = sirf_block_descriptors([repaired], [D], None, sigma=0.3, n_dims=n_dims)
+    assert np.allclose(vec, clean)
+    # dropping them instead is a different descriptor (their points leave the histogram)
+    (dropped,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, fill_failed=False)
+    assert not np.allclose(dropped, vec)
+    # ring start point (circular shift of the codes) and point order do not matter
+    order = rng.permutation(n_points)
+    shifted = signed_code_sums(np.roll(codes, 3, axis=3))
+    for blocks in ("dimension-sign", "dimension"):
+        (again,) = sirf_block_descriptors([shifted[order]], [D[np.ix_(order, order)]], None, 0.3, n_dims=n_dims,
+                                          blocks=blocks)
+        (plain,) = sirf_block_descriptors([S], [D], None, 0.3, n_dims=n_dims, blocks=blocks)
+        assert np.allclose(again, plain)
+
+
+def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
+    from sirf_viewer.cli import main
+    from sirf_viewer.cli.retrieve import global_descriptors
+    from sirf_viewer.engine.retrieval import sirf_mass_descriptors
+
+    names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
+    cache = synthetic_cache(tmp_path, names, np.random.default_rng(23))
+    out = tmp_path / "r-default"
+    assert main(["retrieve", str(cache), "-o", str(out), "--words", "4"]) == 0
+    settings = json.loads((out / "settings.json").read_text())
+    assert (settings["sirf_blocks"], settings["failed_rings"]) == ("dimension-sign", "nearest")
+    assert "one block per dimension and sign" in (out / "table.md").read_text()
+    paths = sorted(cache.glob("h*.npz"), key=lambda p: int(p.stem[1:]))
+    # --sirf-blocks none --failed-rings drop is the previous default: one SS-BoF with dimension weights
+    old = global_descriptors(paths, 0.1, 4, 0, sirf_blocks="none", failed_rings="drop")["sirf"]
+    entries = [np.load(p) for p in paths]
+    expected, _ = sirf_mass_descriptors([e["signed_code_sums"] for e in entries],
+                                        [e["point_distances"].astype(float) for e in entries],
+                                        [e["ring_ok"] for e in entries], 0.1, n_dims=16, power=0.5)
+    assert np.allclose(old, expected)
+    for words in ("signed", "mass"):
+        blocks = global_descriptors(paths, 0.1, 4, 0, sirf_words=words)["sirf"]
+        assert blocks.shape[0] == len(names) and np.allclose(np.linalg.norm(blocks, axis=1), 1.0)
+        assert not np.allclose(blocks[:, :old.shape[1]], old[:, :blocks.shape[1]])
+    for choice in (["--sirf-blocks", "none"], ["--sirf-blocks", "dimension"], ["--failed-rings", "drop"],
+                   ["--sirf-words", "mass"]):
+        report = tmp_path / ("r" + "".join(choice))
+        assert main(["retrieve", str(cache), "-o", str(report), "--words", "4", *choice]) == 0
+        assert json.loads((report / "metrics.json").read_text())["sirf"]["FT"] == 100.0

@@ -17,6 +17,10 @@ METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-
 SIRF_WORDS = ("signed", "mass", "pooled")
 DEFAULT_SIRF_WORDS = "signed"
 DEFAULT_SIRF_POWER = 0.5
+SIRF_BLOCKS = ("dimension-sign", "dimension", "none")
+DEFAULT_SIRF_BLOCKS = "dimension-sign"
+FAILED_RINGS = ("nearest", "drop")
+DEFAULT_FAILED_RINGS = "nearest"
 PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only
     "SI-HKS (paper, McGill)": {"NN": 89.1, "FT": 57.4, "ST": 71.2, "E": 50.7, "DCG": 85.1},
     "SI-RF (paper, McGill)": {"NN": 93.5, "FT": 72.7, "ST": 90.3, "E": 64.3, "DCG": 92.3},
@@ -43,12 +47,21 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help=f"SI-RF: the same power (default {DEFAULT_SIRF_POWER:g})")
     parser.add_argument("--sirf-words", choices=SIRF_WORDS, default=DEFAULT_SIRF_WORDS,
                         help="SI-RF word weights of a point: 'signed' (default): positive and negative code "
-                             "parts summed over the shifts (2 x 640 words), one weight per descriptor dimension and "
-                             "sign for the whole collection, so the code mass and sign of a point count; 'mass': "
-                             "|code| summed over the shifts, the same weighting; 'pooled': |code| sums normalised "
+                             "parts summed over the shifts (2 x 640 words), not normalised per point, so the code "
+                             "mass and sign of a point count (see --sirf-blocks); 'mass': |code| summed over the "
+                             "shifts, the same way; 'pooled': |code| sums normalised "
                              "per point and dimension (each point a distribution over the words; the paper's reading)")
+    parser.add_argument("--sirf-blocks", choices=SIRF_BLOCKS, default=DEFAULT_SIRF_BLOCKS,
+                        help="signed/mass words: 'dimension-sign' (default): one SS-BoF per descriptor dimension "
+                             "and code sign (16 blocks of 80 words), each normalised on its own, concatenated (no "
+                             "co-occurrence across blocks); 'dimension': one per dimension, both signs together "
+                             "(mass words: always one per dimension); 'none': one SS-BoF over all words with "
+                             "per-dimension weights (the previous default)")
+    parser.add_argument("--failed-rings", choices=FAILED_RINGS, default=DEFAULT_FAILED_RINGS,
+                        help="signed/mass words of points whose rings failed: 'nearest' (default): those of the "
+                             "geodesically nearest point with valid rings; 'drop': the point takes no part")
     parser.add_argument("--no-balance", action="store_true",
-                        help="do not give the 8 descriptor dimensions equal weight in the SI-RF words")
+                        help="pooled words: do not give the 8 descriptor dimensions equal weight")
     parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the k-means vocabulary (default 0)")
     return parser
@@ -80,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         if not value > 0:
             raise CliError(f"{name} must be positive (got {value})")
     vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance,
-                                 args.sirf_words, args.sirf_power)
+                                 args.sirf_words, args.sirf_power, args.sirf_blocks, args.failed_rings)
     report_dir = Path(args.output)
     report_dir.mkdir(parents=True, exist_ok=True)
     metrics, per_class, curves = {}, {}, {}
@@ -95,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
     write_per_class(report_dir / "per_class.csv", per_class)
     settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
                 "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
+                "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
                 "balance_dimensions": not args.no_balance,
                 "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
                 "params": manifest.get("params", {}), "files": files, "labels": labels}
@@ -147,13 +161,18 @@ def read_labels(path: str, files: list[str]) -> list:
 
 def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int, power: float = 1.0,
                        balance: bool = True, sirf_words: str = DEFAULT_SIRF_WORDS,
-                       sirf_power: float = DEFAULT_SIRF_POWER) -> dict[str, np.ndarray]:
+                       sirf_power: float = DEFAULT_SIRF_POWER, sirf_blocks: str = DEFAULT_SIRF_BLOCKS,
+                       failed_rings: str = DEFAULT_FAILED_RINGS) -> dict[str, np.ndarray]:
     """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}.
 
-    ``sirf_words``: ``"signed"`` or ``"mass"`` (:func:`retrieval.sirf_mass_descriptors` on
-    ``signed_code_sums``, split by sign or added up) or ``"pooled"``
-    (:func:`retrieval.sirf_descriptors` on ``code_words``). ``power`` is SI-HKS's,
-    ``sirf_power`` SI-RF's (:func:`retrieval.ss_bof`).
+    ``sirf_words``: ``"signed"`` or ``"mass"`` (``signed_code_sums``, split by sign or added
+    up) or ``"pooled"`` (:func:`retrieval.sirf_descriptors` on ``code_words``). Signed and
+    mass words: ``failed_rings="nearest"`` gives points whose rings failed the sums of their
+    nearest valid point (:func:`retrieval.fill_failed_points`; ``"drop"``: a zero row), and
+    ``sirf_blocks="dimension-sign"`` makes one SS-BoF per descriptor dimension and sign
+    (``"dimension"``: per dimension; :func:`retrieval.sirf_block_descriptors`), ``"none"``
+    one SS-BoF with per-dimension weights (:func:`retrieval.sirf_mass_descriptors`). ``power`` is SI-HKS's, ``sirf_power`` SI-RF's
+    (:func:`retrieval.ss_bof`).
     """
     from sirf_viewer.engine import retrieval
 
@@ -171,12 +190,10 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
     has_codes = all("code_words" in e for e in entries)
     if sirf_words in ("signed", "mass") and all("signed_code_sums" in e and "ring_ok" in e for e in entries):
         sums = [e["signed_code_sums"].astype(np.float64) for e in entries]
-        if sirf_words == "mass":
-            sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
+        valid = [e["ring_ok"] for e in entries]
         try:
-            out["sirf"], _ = retrieval.sirf_mass_descriptors(
-                sums, distances, [e["ring_ok"] for e in entries], sigma,
-                n_dims=2 * n_dims if sirf_words == "signed" else n_dims, power=sirf_power)
+            out["sirf"] = _signed_word_descriptors(sums, distances, valid, sigma, n_dims, sirf_words, sirf_power,
+                                                   sirf_blocks, failed_rings)
         except retrieval.RetrievalInputError as exc:
             raise CliError(f"{caches[0].parent}: {exc}") from exc
     elif sirf_words in ("signed", "mass") and has_codes:
@@ -195,6 +212,27 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
     return out
 
 
+def _signed_word_descriptors(sums: list, distances: list, valid: list, sigma: float, n_dims: int, words: str,
+                             power: float, blocks: str, failed_rings: str) -> np.ndarray:
+    """SI-RF SS-BoF of signed or mass words (see :func:`global_descriptors`)."""
+    from sirf_viewer.engine import retrieval
+
+    if blocks != "none" and words == "signed":
+        return retrieval.sirf_block_descriptors(sums, distances, valid, sigma, n_dims=n_dims, power=power,
+                                                blocks=blocks, fill_failed=failed_rings == "nearest")
+    if failed_rings == "nearest":
+        sums = [retrieval.fill_failed_points(S, D, ok) for S, D, ok in zip(sums, distances, valid)]
+        valid = [np.ones(S.shape[0], bool) for S in sums]
+    if words == "mass":
+        sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
+    if blocks != "none":  # mass words, one block per dimension
+        thetas = [np.where(np.asarray(ok, bool)[:, None], S, 0.0) for S, ok in zip(sums, valid)]
+        return np.array([retrieval.block_ss_bof(T, D, n_dims, sigma, power) for T, D in zip(thetas, distances)])
+    vectors, _ = retrieval.sirf_mass_descriptors(sums, distances, valid, sigma,
+                                                 n_dims=2 * n_dims if words == "signed" else n_dims, power=power)
+    return vectors
+
+
 def table_text(metrics: dict, settings: dict) -> str:
     """Markdown table like the paper's Table 1 (percentages), with the paper's McGill rows for reference."""
     names = ("NN", "FT", "ST", "E", "DCG")
@@ -205,7 +243,12 @@ def table_text(metrics: dict, settings: dict) -> str:
         cells = ("-" if row[n] is None else f"{row[n]:.1f}" for n in names)
         title = METHOD_TITLES.get(method, method)
         if method == "sirf" and "sirf_words" in settings:
-            title = f"SI-RF (SS-BoF of sparse codes: {settings['sirf_words']} words, power {settings['sirf_power']:g})"
+            title = f"SI-RF (SS-BoF of sparse codes: {settings['sirf_words']} words, power {settings['sirf_power']:g}"
+            if settings["sirf_words"] != "pooled" and "sirf_blocks" in settings:
+                title += {"dimension-sign": ", one block per dimension and sign",
+                          "dimension": ", one block per dimension"}.get(settings["sirf_blocks"], "") + \
+                    (", failed rings from the nearest point" if settings.get("failed_rings") == "nearest" else "")
+            title += ")"
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
     for title, row in PAPER_MCGILL.items():
         lines.append(f"| *{title}* | " + " | ".join(f"{row[n]:.1f}" for n in names) + " |")

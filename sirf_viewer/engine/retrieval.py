@@ -506,6 +506,165 @@ def sirf_mass_descriptors(code_sums_list: list[np.ndarray], point_distances: lis
     return np.array(out), weights
 
 
+def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per-point values with every invalid point given the values of its nearest valid point.
+
+    SI-RF is undefined where a point's rings failed (a level set in several pieces
+    around a limb junction, ...): about 20% of the FPS points of TOSCA's human shapes,
+    at places that move with the pose. Leaving those points out punches pose-dependent
+    holes in the spatial histogram (:func:`ss_bof`); filling them with the
+    geodesically nearest valid point's values (nearest-neighbour interpolation of the
+    per-point field) keeps the point set, and so the spatial kernel, what it was.
+
+    Parameters
+    ----------
+    values : (n_points, n_values) float
+        Per-point values (for example :func:`signed_code_sums`).
+    point_distances : (n_points, n_points) float
+        Distances between the points (any units).
+    valid : (n_points,) bool
+        Points whose values are trustworthy (``ring_ok``); rows with non-finite values
+        count as invalid too.
+
+    Returns
+    -------
+    (n_points, n_values) float64
+        A copy; valid rows unchanged. Ties go to the valid point listed first.
+    """
+    V = np.asarray(values, dtype=np.float64)
+    D = np.asarray(point_distances, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool).reshape(-1)
+    if V.ndim != 2 or ok.shape != (V.shape[0],) or D.shape != (V.shape[0], V.shape[0]):
+        raise RetrievalInputError(f"values {V.shape}, distances {D.shape} and valid {ok.shape} do not match "
+                                  "(expected (n_points, n_values), (n_points, n_points), (n_points,))")
+    ok = ok & np.isfinite(V).all(axis=1)
+    if not ok.any():
+        raise RetrievalInputError("no valid point to take the values from")
+    good = np.flatnonzero(ok)
+    source = good[np.argmin(D[:, good], axis=1)]
+    source[good] = good
+    return V[source]
+
+
+def sign_blocks_by_dimension(signed_sums: np.ndarray, n_dims: int) -> np.ndarray:
+    """Reorder :func:`signed_code_sums` columns from sign-major to dimension-major.
+
+    Input columns ``sign * n_dims * n_bases + dim * n_bases + basis``; output columns
+    ``dim * 2 * n_bases + sign * n_bases + basis``, so that each descriptor dimension's
+    positive and negative words are one contiguous block of ``2 * n_bases`` columns.
+
+    Parameters
+    ----------
+    signed_sums : (n_points, 2 * n_dims * n_bases) float
+    n_dims : int
+
+    Returns
+    -------
+    (n_points, 2 * n_dims * n_bases) float64
+    """
+    S = np.asarray(signed_sums, dtype=np.float64)
+    if S.ndim != 2 or n_dims < 1 or S.shape[1] % (2 * n_dims):
+        raise RetrievalInputError(f"cannot split signed code sums of shape {S.shape} into 2 signs x {n_dims} dimensions")
+    return S.reshape(S.shape[0], 2, n_dims, -1).transpose(0, 2, 1, 3).reshape(S.shape)
+
+
+def block_ss_bof(theta: np.ndarray, distances: np.ndarray, n_blocks: int, sigma: float = DEFAULT_SIGMA,
+                 power: float = 1.0) -> np.ndarray:
+    """SS-BoF of each block of words on its own, concatenated (a block-diagonal ``F``).
+
+    The words (columns of ``theta``) are cut into ``n_blocks`` equal contiguous blocks
+    (for SI-RF: one per descriptor dimension). Each block gets its own
+    ``F_b = theta_b^T K theta_b`` (:func:`ss_bof`: divided by its total, raised to
+    ``power``, upper triangle, unit L2 norm); the blocks are concatenated and divided by
+    ``sqrt(n_blocks)``, so the vector has unit norm and every block the same weight. The
+    words of different blocks do not co-occur in the descriptor: their relative scales
+    (one dictionary per descriptor dimension) no longer matter, and a block with a few
+    large codes cannot drown the others (intra-normalisation).
+
+    Parameters
+    ----------
+    theta : (n_points, n_words) float
+        Word weights of each point, ``n_words`` a multiple of ``n_blocks``.
+    distances : (n_points, n_points) float
+        Distances between the points / the geodesic diameter.
+    n_blocks : int
+    sigma, power
+        See :func:`ss_bof`.
+
+    Returns
+    -------
+    (n_blocks * b (b + 1) / 2,) float64 with ``b = n_words / n_blocks``; unit L2 norm unless all zero.
+    """
+    T = np.asarray(theta, dtype=np.float64)
+    D = np.asarray(distances, dtype=np.float64)
+    if T.ndim != 2 or D.shape != (T.shape[0], T.shape[0]):
+        raise RetrievalInputError(f"theta {T.shape} and distances {D.shape} do not match "
+                                  "(expected (n_points, n_words) and (n_points, n_points))")
+    if n_blocks < 1 or T.shape[1] % n_blocks:
+        raise RetrievalInputError(f"cannot cut {T.shape[1]} words into {n_blocks} equal blocks")
+    KT = spatial_kernel(0.5 * (D + D.T), sigma) @ T  # the n^2 part once for all blocks
+    width = T.shape[1] // n_blocks
+    parts = [_vectorise(T[:, b * width:(b + 1) * width].T @ KT[:, b * width:(b + 1) * width], "l2", power)
+             for b in range(n_blocks)]
+    return np.concatenate(parts) / np.sqrt(n_blocks)
+
+
+SirfBlocks = Literal["dimension-sign", "dimension"]
+
+
+def sirf_block_descriptors(signed_sums_list: list[np.ndarray], point_distances: list[np.ndarray],
+                           valid: Optional[list[np.ndarray]] = None, sigma: float = DEFAULT_SIGMA,
+                           n_dims: int = 8, power: float = 0.5, blocks: SirfBlocks = "dimension-sign",
+                           fill_failed: bool = True, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    """SI-RF SS-BoF: signed code sums as words, one SS-BoF block per group of words.
+
+    For each shape: points whose rings failed take the code sums of their nearest valid
+    point (:func:`fill_failed_points`; ``fill_failed=False`` gives them a zero row
+    instead), then :func:`block_ss_bof` with one block per (descriptor dimension, sign)
+    (``blocks="dimension-sign"``, ``2 * n_dims`` blocks of ``n_bases`` words: the
+    columns of :func:`signed_code_sums` as they are) or per descriptor dimension
+    (``"dimension"``, ``n_dims`` blocks of ``2 * n_bases`` words, after
+    :func:`sign_blocks_by_dimension`).
+
+    Parameters
+    ----------
+    signed_sums_list : list of (n_points_s, 2 * n_dims * n_bases) float
+        :func:`signed_code_sums` of each shape (same dictionary).
+    point_distances : list of (n_points_s, n_points_s) float
+        Distances between each shape's points / its geodesic diameter.
+    valid : list of (n_points_s,) bool, optional
+        ``ring_ok`` of each shape (None: every finite row is valid).
+    sigma, power
+        See :func:`ss_bof`.
+    n_dims : int
+        Descriptor dimensions (8: SDF, SI-HKS 1-6, AGD).
+
+    Returns
+    -------
+    (n_shapes, n_blocks * b (b + 1) / 2) float64, unit rows
+        ``b`` the words per block (``n_bases`` or ``2 * n_bases``).
+    """
+    if blocks not in ("dimension-sign", "dimension"):
+        raise RetrievalInputError(f"unknown SI-RF blocks {blocks!r} (use 'dimension-sign' or 'dimension')")
+    out = []
+    for k, (S, dist) in enumerate(zip(signed_sums_list, point_distances)):
+        report(progress, "SI-RF SS-BoF", k / max(1, len(signed_sums_list)))
+        S = np.asarray(S, dtype=np.float64)
+        if S.ndim != 2 or n_dims < 1 or S.shape[1] % (2 * n_dims):
+            raise RetrievalInputError(f"shape {k}: signed code sums of shape {S.shape} for {n_dims} dimensions")
+        ok = np.ones(S.shape[0], bool) if valid is None else np.asarray(valid[k], dtype=bool).reshape(-1)
+        if ok.shape != (S.shape[0],):
+            raise RetrievalInputError(f"shape {k}: {S.shape[0]} points but {ok.size} validity flags")
+        ok = ok & np.isfinite(S).all(axis=1)
+        S = fill_failed_points(S, dist, ok) if fill_failed else np.where(ok[:, None], S, 0.0)
+        if blocks == "dimension":
+            out.append(block_ss_bof(sign_blocks_by_dimension(S, n_dims), dist, n_dims, sigma, power))
+        else:
+            out.append(block_ss_bof(S, dist, 2 * n_dims, sigma, power))
+    report(progress, "SI-RF SS-BoF", 1.0)
+    return np.array(out)
+
+
 def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
                            n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
                            samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
