@@ -115,10 +115,11 @@ def test_worker_error_reraises_with_a_message(sphere, serial_rings):
 def test_compute_rings_uses_processes_only_above_the_threshold(sphere, serial_rings, monkeypatch):
     ring_pool.shutdown_pool()
     monkeypatch.delenv(ring_pool.ENV_VAR, raising=False)
-    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", CENTERS.size + 1)
+    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", 2)
+    monkeypatch.setattr(ring_pool, "MIN_CENTERS_TO_START", CENTERS.size + 1)
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6, processes=2))
-    assert ring_pool.pool_size() == 0                       # too few centres: serial
-    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", CENTERS.size)
+    assert ring_pool.pool_size() == 0                       # too few centres to start a pool: serial
+    monkeypatch.setattr(ring_pool, "MIN_CENTERS_TO_START", CENTERS.size)
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6, processes=1))
     assert ring_pool.pool_size() == 0                       # processes=1: serial
     monkeypatch.setenv(ring_pool.ENV_VAR, "1")
@@ -126,11 +127,16 @@ def test_compute_rings_uses_processes_only_above_the_threshold(sphere, serial_ri
     assert ring_pool.pool_size() == 0                       # SIRF_RING_PROCESSES=1: serial
     monkeypatch.setenv(ring_pool.ENV_VAR, "2")
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6))
-    assert ring_pool.pool_size() == 2                       # enough centres: the pool
+    assert ring_pool.pool_size() == 2                       # enough centres: the pool starts
+    assert ring_pool.processes_for(CENTERS.size - 1) == 2   # it runs: fewer centres use it too
+    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", 10)
+    assert ring_pool.processes_for(9) == 1
+    assert ring_pool.processes_for(1) == 1
 
 
 def test_serial_in_daemonic_processes(monkeypatch):
     monkeypatch.setenv(ring_pool.ENV_VAR, "2")
+    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", 64)
     assert ring_pool.processes_for(10 ** 6) == 2
     assert ring_pool.processes_for(1) == 1                  # a click stays serial
     monkeypatch.setattr(ring_pool.multiprocessing, "current_process", lambda: SimpleNamespace(daemon=True))
@@ -162,7 +168,7 @@ def test_tosca_parallel_equals_serial(tosca_dir):
 def test_shape_analysis_passes_processes(sphere, monkeypatch):
     from sirf_viewer.engine.analysis import ShapeAnalysis
 
-    monkeypatch.setattr(ring_pool, "MIN_PARALLEL_CENTERS", 2)
+    monkeypatch.setattr(ring_pool, "MIN_CENTERS_TO_START", 2)
     serial = ShapeAnalysis(sphere).rings(CENTERS, processes=1)
     parallel = ShapeAnalysis(sphere).rings(CENTERS, processes=2)
     assert ring_pool.pool_size() >= 2

@@ -25,8 +25,9 @@ module runs that loop in a persistent pool of worker processes instead:
 
 When processes are used (:func:`processes_for`): an explicit ``processes`` argument, else the
 environment variable ``SIRF_RING_PROCESSES`` (``1`` = serial, ``0``/``auto``/unset = all usable
-cores up to :data:`MAX_PROCESSES`), and only for at least :data:`MIN_PARALLEL_CENTERS` centres
-(a click computes the rings of one point, serially and at once). Never inside a daemonic
+cores up to :data:`MAX_PROCESSES`), and only for enough centres to pay off: at least
+:data:`MIN_CENTERS_TO_START` to start the pool, :data:`MIN_PARALLEL_CENTERS` once it runs (a
+click computes the rings of one point, serially and at once). Never inside a daemonic
 process (Dask nanny workers, which cannot have children) nor inside a Dask worker task (the
 Dask workers are the parallelism there): serial.
 """
@@ -55,10 +56,12 @@ from .progress import ProgressCallback, report
 MAX_PROCESSES = 8
 #: environment variable overriding the number of processes (1 = serial, 0 or "auto" = all cores)
 ENV_VAR = "SIRF_RING_PROCESSES"
-#: fewest centres for which processes pay off (measured, benchmarks/bench_rings.py --processes:
-#: with a warm pool on 2 cores, 100 centres of a 5k mesh took about the serial time and 300 were
-#: faster; the first call also starts the pool, about 1 s)
-MIN_PARALLEL_CENTERS = 200
+#: fewest centres sent to a running pool. Measured (benchmarks/bench_rings.py --processes, 2 idle
+#: cores, TOSCA cat0 5k, warm pool): 10 centres 0.82x the serial speed, 50 1.35x, 100 1.71x
+MIN_PARALLEL_CENTERS = 64
+#: fewest centres for which a pool is started: start-up took 0.48 s (forkserver and a worker),
+#: what 2 processes save on about 300 centres of a 5k mesh (3.2 ms each serially)
+MIN_CENTERS_TO_START = 300
 #: chunks per process in one call (progress granularity and load balance)
 CHUNKS_PER_PROCESS = 4
 #: fewest centres in a chunk (a chunk carries the mesh arrays)
@@ -113,7 +116,9 @@ def processes_for(n_centers: int, processes: Optional[int] = None) -> int:
     if processes is not None and (int(processes) != processes or processes < 1):
         raise ValueError(f"processes must be an integer >= 1 (1 = serial), got {processes!r}")
     wanted = min(default_processes() if processes is None else int(processes), MAX_PROCESSES)
-    if wanted <= 1 or n_centers < max(MIN_PARALLEL_CENTERS, 2) or not may_start_processes():
+    running = _POOL is not None and _POOL_SIZE >= wanted
+    fewest = MIN_PARALLEL_CENTERS if running else MIN_CENTERS_TO_START
+    if wanted <= 1 or n_centers < max(fewest, 2) or not may_start_processes():
         return 1
     return wanted
 

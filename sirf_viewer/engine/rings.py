@@ -193,8 +193,9 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
     processes : int, optional
         Worker processes for the centres (:mod:`~sirf_viewer.engine.ring_pool`): 1 computes
         here, serially; None takes ``SIRF_RING_PROCESSES`` or all cores. Processes are used
-        only for at least ``ring_pool.MIN_PARALLEL_CENTERS`` centres and never inside a
-        daemonic process (a Dask worker); the result is bit-identical either way.
+        only for enough centres to pay off (``ring_pool.MIN_CENTERS_TO_START`` to start the
+        pool, ``ring_pool.MIN_PARALLEL_CENTERS`` once it runs) and never inside a daemonic
+        process or a Dask worker; the result is bit-identical either way.
 
     Returns
     -------
