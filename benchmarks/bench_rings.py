@@ -16,7 +16,7 @@ the median of ``--repeats`` runs; CPU is the parent's ``process_time`` plus the 
 Usage::
 
     python benchmarks/bench_rings.py [--shapes cat0 david0 ...] [--skip-20k]
-    python benchmarks/bench_rings.py --processes [N] [--repeats 3] [--skip-20k]
+    python benchmarks/bench_rings.py --processes [N] [--repeats 3] [--skip-20k] [--skip-scan]
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def _line(label: str, serial: tuple, parallel: tuple, same: bool) -> None:
           f"{'' if same else '  RESULTS DIFFER'}", flush=True)
 
 
-def processes_block(processes: int, repeats: int, skip_20k: bool) -> None:
+def processes_block(processes: int, repeats: int, skip_20k: bool, scan: bool = True) -> None:
     print(f"rings in {processes} worker processes vs serial, median of {repeats} "
           f"(machine shared with other jobs: wall times are under contention)", flush=True)
     cat0, cat1 = _prepared(load_mesh(tosca_path("cat0"))), _prepared(load_mesh(tosca_path("cat1")))
@@ -168,7 +168,7 @@ def processes_block(processes: int, repeats: int, skip_20k: bool) -> None:
     w2, c2 = _clock()
     print(f"  {'pool start-up + first call (2 pts)':<34s} {w2 - w:7.3f} s wall", flush=True)
     mesh, graph, radius, points = cat0
-    for n in (10, 50, 100, 200, 400):
+    for n in (10, 50, 100, 200, 400) if scan else ():
         serial = _median_run(lambda: compute_rings(mesh, points[:n], radius, PARAMS, graph=graph, processes=1), repeats)
         par = _median_run(lambda: ring_pool.compute_rings_parallel(mesh, points[:n], radius, PARAMS, graph=graph,
                                                                    processes=processes), repeats)
@@ -209,9 +209,11 @@ def main() -> None:
     parser.add_argument("--processes", nargs="?", type=int, const=0, default=None,
                         help="compare serial with N worker processes (default: all cores)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-scan", action="store_true", help="with --processes: only the 1000-point runs")
     args = parser.parse_args()
     if args.processes is not None:
-        processes_block(args.processes or ring_pool.default_processes(), args.repeats, args.skip_20k)
+        processes_block(args.processes or ring_pool.default_processes(), args.repeats, args.skip_20k,
+                        scan=not args.skip_scan)
         return
     base = tosca_path("cat0")
     rings_block("cat0 (5k)", load_mesh(base))
