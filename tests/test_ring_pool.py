@@ -173,3 +173,22 @@ def test_shape_analysis_passes_processes(sphere, monkeypatch):
     parallel = ShapeAnalysis(sphere).rings(CENTERS, processes=2)
     assert ring_pool.pool_size() >= 2
     assert_bitwise_equal(serial, parallel)
+
+
+def test_workers_that_cannot_start_fall_back_to_serial(sphere, serial_rings, monkeypatch):
+    """E.g. a script without a main guard: its workers die on start; warn once, then serial."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    broken = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=os._exit, initargs=(3,))
+    monkeypatch.setattr(ring_pool, "_EVER_WORKED", False)
+    monkeypatch.setattr(ring_pool, "_DISABLED", None)
+    monkeypatch.setattr(ring_pool, "_get_pool", lambda processes: broken)
+    with pytest.warns(ring_pool.RingPoolWarning, match="serially"):
+        rings = ring_pool.compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)
+    assert_bitwise_equal(serial_rings, rings)
+    assert not ring_pool.may_start_processes()
+    assert ring_pool.processes_for(10 ** 6, processes=2) == 1
+    broken.shutdown(wait=False)

@@ -40,6 +40,7 @@ import multiprocessing
 import os
 import sys
 import threading
+import warnings
 from collections import OrderedDict
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -74,6 +75,14 @@ POLL_SECONDS = 0.25
 
 class RingPoolError(RuntimeError):
     """A ring worker process failed or died; the message names the mesh and the centres."""
+
+
+class RingPoolWarning(UserWarning):
+    """The worker processes could not start: rings are computed serially from then on."""
+
+
+class _StartFailed(Exception):
+    """The pool broke before any chunk ever came back (internal)."""
 
 
 # --------------------------------------------------------------------------- settings
@@ -125,7 +134,7 @@ def processes_for(n_centers: int, processes: Optional[int] = None) -> int:
 
 def may_start_processes() -> bool:
     """False in a daemonic process (which cannot have children), a ring worker or a Dask worker task."""
-    if _IN_WORKER or multiprocessing.current_process().daemon:
+    if _IN_WORKER or _DISABLED or multiprocessing.current_process().daemon:
         return False
     distributed = sys.modules.get("distributed")   # only if already imported: a Dask process
     if distributed is not None:
@@ -151,6 +160,8 @@ _POOL: Optional[ProcessPoolExecutor] = None
 _POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 _IN_WORKER = False
+_EVER_WORKED = False            # a chunk came back from a worker in this process
+_DISABLED: Optional[str] = None  # why the workers cannot start here (then always serial)
 
 
 def _context() -> multiprocessing.context.BaseContext:
@@ -192,6 +203,16 @@ def _discard_broken_pool() -> None:
         pool = _POOL
     if pool is not None and getattr(pool, "_broken", False):
         _discard_pool(pool)
+
+
+def _disable(reason: str) -> None:
+    """No worker processes in this process from now on (they broke before doing any work)."""
+    global _DISABLED
+    _DISABLED = reason
+    warnings.warn(RingPoolWarning(
+        f"the ring worker processes could not start ({reason}); rings are computed serially from now "
+        "on. A script that computes rings must keep its top-level code under "
+        f"`if __name__ == \"__main__\":` (the workers import it); {ENV_VAR}=1 skips the workers"), stacklevel=4)
 
 
 def shutdown_pool() -> None:
@@ -273,7 +294,7 @@ def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: 
     -------
     RingSet
     """
-    from .rings import RingSet, empty_ring_arrays
+    from .rings import RingSet, empty_ring_arrays, rings_of_points
 
     n = int(centers.size)
     positions, faces, bary, status = empty_ring_arrays(n, radii.size, n_samples)
@@ -281,8 +302,13 @@ def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: 
     if n:
         chunks = _chunks(n, processes)
         key, payload = _mesh_key(mesh, index.graph), _mesh_payload(mesh, index.graph)
-        _run_chunks(mesh, centers, chunks, (key, payload, radii, n_samples, start_angle),
-                    (positions, faces, bary, status), progress, processes)
+        try:
+            _run_chunks(mesh, centers, chunks, (key, payload, radii, n_samples, start_angle),
+                        (positions, faces, bary, status), progress, processes)
+        except _StartFailed as exc:
+            _disable(str(exc))
+            positions, faces, bary, status = rings_of_points(mesh, index, centers, radii, n_samples,
+                                                             start_angle, progress)
     report(progress, "rings", 1.0)
     return RingSet(centers, radii, positions, faces, bary, status)
 
@@ -327,6 +353,8 @@ def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple) -> F
             return pool.submit(_worker_rings, shared[0], shared[1], centers, *shared[2:])
         except BrokenProcessPool as exc:
             _discard_pool(pool)
+            if not _EVER_WORKED:
+                raise _StartFailed(str(exc)) from exc
             raise RingPoolError(f"{mesh.source}: the ring worker pool is broken ({exc}); the next call "
                                 f"starts a new one ({ENV_VAR}=1 computes rings serially)") from exc
         except RuntimeError:    # shut down by another thread (grown, or at exit): once more
@@ -338,10 +366,15 @@ def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple) -> F
 def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray) -> tuple:
     """The four arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
     where = f"{mesh.source}: rings of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
+    global _EVER_WORKED
     try:
-        return future.result()
+        result = future.result()
+        _EVER_WORKED = True
+        return result
     except BrokenProcessPool as exc:
         _discard_broken_pool()
+        if not _EVER_WORKED:
+            raise _StartFailed(str(exc)) from exc
         raise RingPoolError(f"{where}: a worker process died ({exc}). If this runs from a script, "
                             "its top-level code must be under `if __name__ == \"__main__\":`; "
                             f"{ENV_VAR}=1 computes rings serially") from exc
