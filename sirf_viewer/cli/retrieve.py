@@ -21,6 +21,7 @@ SIRF_BLOCKS = ("dimension-sign", "dimension", "none")
 DEFAULT_SIRF_BLOCKS = "dimension-sign"
 FAILED_RINGS = ("nearest", "drop")
 DEFAULT_FAILED_RINGS = "nearest"
+BLOCK_TITLES = {"dimension-sign": ", one block per dimension and sign", "dimension": ", one block per dimension"}
 PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only
     "SI-HKS (paper, McGill)": {"NN": 89.1, "FT": 57.4, "ST": 71.2, "E": 50.7, "DCG": 85.1},
     "SI-RF (paper, McGill)": {"NN": 93.5, "FT": 72.7, "ST": 90.3, "E": 64.3, "DCG": 92.3},
@@ -244,10 +245,10 @@ def table_text(metrics: dict, settings: dict) -> str:
         title = METHOD_TITLES.get(method, method)
         if method == "sirf" and "sirf_words" in settings:
             title = f"SI-RF (SS-BoF of sparse codes: {settings['sirf_words']} words, power {settings['sirf_power']:g}"
-            if settings["sirf_words"] != "pooled" and "sirf_blocks" in settings:
-                title += {"dimension-sign": ", one block per dimension and sign",
-                          "dimension": ", one block per dimension"}.get(settings["sirf_blocks"], "") + \
-                    (", failed rings from the nearest point" if settings.get("failed_rings") == "nearest" else "")
+            if settings["sirf_words"] != "pooled":
+                title += BLOCK_TITLES.get(settings.get("sirf_blocks"), "")
+                if settings.get("failed_rings") == "nearest":
+                    title += ", failed rings from the nearest point"
             title += ")"
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
     for title, row in PAPER_MCGILL.items():

@@ -16,13 +16,17 @@ Two ways to get ``theta`` (paper section 4.2):
 * **SI-RF**: the sparse codes of the sampled points act as soft vocabulary
   assignments, one word per (descriptor dimension, basis), summed over the circular
   shifts (shift invariant). Read literally (:func:`pooled_codes`, the paper's
-  reading), ``|code|`` normalised per point to sum 1; the default of ``sirf retrieve``
-  (:func:`signed_code_sums` + :func:`sirf_mass_descriptors`) keeps the sign of the codes
-  (positive and negative parts are separate words) and their mass (no per-point
-  normalisation; one weight per descriptor dimension and sign for the collection),
-  with a square-root (Hellinger) power on ``F``. Measured on TOSCA (76 shapes, first
-  400 FPS points, sigma 0.1): FT 75.7 (paper reading) -> 81.0 (|code| mass) -> 85.5
-  (+ power 0.5) -> 87.2 (signed + power 0.5); SI-HKS baseline 92.8 at 1500 points.
+  reading), ``|code|`` normalised per point to sum 1. The default of ``sirf retrieve``
+  (:func:`sirf_block_descriptors`) keeps the sign of the codes (positive and negative
+  parts are separate words, :func:`signed_code_sums`) and their mass (no per-point
+  normalisation); points whose rings failed take the words of their nearest valid
+  point (:func:`fill_failed_points`) instead of leaving a hole; and each (dimension,
+  sign) block of 80 words gets its own SS-BoF, square-rooted and L2-normalised, the 16
+  blocks concatenated (:func:`block_ss_bof`). Measured on TOSCA (76 shapes, 1500 FPS
+  points, sigma 0.1), first tier: 76.7 (paper reading) -> 89.3 (signed words, square
+  root, one SS-BoF with per-dimension weights: :func:`sirf_mass_descriptors`) -> 90.5
+  (+ failed rings filled) -> 91.7 (+ one block per dimension and sign); SI-HKS
+  baseline 92.8.
 * **SI-HKS baseline**: the original SS-BoF, with a vocabulary learned by seeded
   k-means (:func:`learn_vocabulary`) and a Gaussian soft assignment
   (:func:`soft_assignment`).
