@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -22,9 +22,10 @@ from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, 
                              map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
                              turning_sense)
 from .progress import ProgressCallback, report, substage
+from .symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 2
+PIPELINE_VERSION = 3
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
@@ -255,7 +256,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                  spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
                  refine_params: RefineParams = RefineParams(k_final=60),
                  ring_params: Any = None, sirf_options: Any = None,
-                 handedness_weight: float = HANDEDNESS_WEIGHT) -> MatchResult:
+                 handedness_weight: float = HANDEDNESS_WEIGHT,
+                 side_params: SideParams = SideParams()) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
@@ -282,6 +284,10 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     handedness_weight : float
         Weight of the global handedness block appended to SI-RF (0: none), see
         :func:`sirf_features_at`.
+    side_params : symmetry.SideParams
+        Side functions for raw SI-RF matching from FPS samples (:mod:`.symmetry`;
+        ``SideParams(n_functions=0)`` gives the plain nearest neighbour, as do SI-HKS and
+        explicit ``source_vertices``).
 
     Returns
     -------
@@ -321,7 +327,9 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     clock = time.perf_counter()
     report(progress, "matching", 0.0)
     confidence = None
-    if method == "raw":
+    n_hand = _handedness_columns(descriptor, handedness_weight)
+    with_sides = descriptor == "sirf" and not explicit and side_params.n_functions > 0
+    if method == "raw" and not with_sides:
         matched = match_raw(f_src, f_tgt)
     else:
         d_src = point_distances(source, sparse_src, substage(progress, 0.0, 0.3))
@@ -329,10 +337,13 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
+    if method == "raw" and with_sides:
+        matched = raw_with_sides(source, target, f_src, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
+                                 sparse_src, tgt_points, spectral_params, side_params, seed)
+    elif method != "raw":
         result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
                                 progress=substage(progress, 0.6, 0.9))
         matched, confidence = result.target, result.confidence
-        n_hand = _handedness_columns(descriptor, handedness_weight)
         matched = mirror_test(source, target, matched, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
                               sparse_src, tgt_points, spectral_params, seed, substage(progress, 0.9, 1.0))
     timings["matching"] = time.perf_counter() - clock
@@ -355,6 +366,27 @@ def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
     from .handedness import N_FIELDS
 
     return N_FIELDS if descriptor == "sirf" and handedness_weight > 0 else 0
+
+
+def raw_with_sides(source: Any, target: Any, f_src: np.ndarray, f_tgt: np.ndarray, n_handedness: int,
+                   d_src: np.ndarray, d_tgt: np.ndarray, turn_src: np.ndarray, turn_tgt: np.ndarray,
+                   sparse_src: np.ndarray, tgt_points: np.ndarray, spectral_params: SpectralParams,
+                   side_params: SideParams, seed: int = 0) -> np.ndarray:
+    """(n_source_points,) int64 rows of ``tgt_points``: raw matches with side functions.
+
+    Each shape's mirror symmetry on its own points (:func:`~.symmetry.self_symmetry`) gives
+    it ``side_params.n_functions`` odd functions (:func:`~.symmetry.odd_functions`), which
+    :func:`~.symmetry.match_raw_with_sides` aligns and appends to the features.
+    """
+    sides = []
+    for shape, feats, dist, turn, points in ((source, f_src, d_src, turn_src, sparse_src),
+                                             (target, f_tgt, d_tgt, turn_tgt, tgt_points)):
+        mirror = self_symmetry(feats, n_handedness, dist, turn, spectral_params, side_params.exclude_radius, seed)
+        evals, evecs = shape.eigenpairs(REFINE_EIGENPAIRS)
+        side = odd_functions(evals, evecs, shape.vertex_areas, points, mirror, side_params.n_functions,
+                             side_params.n_basis, side_params.smoothness)
+        sides.append(side[points])
+    return match_raw_with_sides(f_src, f_tgt, sides[0], sides[1], side_params)[0]
 
 
 def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: np.ndarray, n_handedness: int,
@@ -389,11 +421,8 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: 
     if matched.size < 30:
         return matched
     report(progress, "matching", 0.0)
-    mirrored = np.array(target_features, copy=True)
-    if n_handedness:
-        mirrored[:, -n_handedness:] *= -1.0
-    params = replace(spectral_params, exclude_radius=SYMMETRY_EXCLUDE_RADIUS)
-    sym = match_spectral(mirrored, target_features, d_tgt, d_tgt, params, -turn_tgt, turn_tgt, seed=seed).target
+    sym = self_symmetry(target_features, n_handedness, d_tgt, turn_tgt, spectral_params,
+                        SYMMETRY_EXCLUDE_RADIUS, seed)
     flipped = sym[matched]
     if np.mean(flipped != matched) < FLIP_TEST_MIN_CHANGE:
         return matched
