@@ -144,3 +144,19 @@ def test_tosca_pair_refined_beats_raw(tosca_dir):
         assert 0 <= rec["within"] <= rec["within_mirror"] <= 1
         assert rec["mean_error_mirror"] <= rec["mean_error"]
     assert refined["within"] > raw["within"]
+
+
+def test_eval_pair_selection_offset_and_bad_values(tosca_dir):
+    from sirf_viewer.cli import CliError
+    from sirf_viewer.cli.eval import select_pairs, side_arguments
+    from sirf_viewer.engine.datasets import TOSCADataset
+
+    ds = TOSCADataset.open(tosca_dir)
+    everything = ds.pairs()
+    assert select_pairs(ds, None, 24, None, 12) == everything[12::24]
+    assert not set(select_pairs(ds, None, 24, None, 12)) & set(select_pairs(ds, None, 24, None))
+    with pytest.raises(CliError, match="--offset"):
+        select_pairs(ds, None, 1, None, -1)
+    with pytest.raises(CliError, match="--side-functions"):
+        side_arguments(-2)
+    assert side_arguments(0)["side_params"].n_functions == 0 and side_arguments(None) == {}

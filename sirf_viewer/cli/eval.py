@@ -39,6 +39,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--descriptors", default="sirf,sihks", help="comma list of sirf,sihks (default both)")
     parser.add_argument("--methods", default="raw,spectral,refined",
                         help="comma list of raw,spectral,refined (default all)")
+    parser.add_argument("--side-functions", type=int, default=None, metavar="K",
+                        help="side functions for raw SI-RF (default 6; 0: the plain nearest neighbour)")
     return parser
 
 
@@ -48,6 +50,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pairs", default=None, metavar="PAIRS.txt",
                         help="pairs file (default DATASET_DIR/test_pairs.txt)")
     parser.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th pair (default 1)")
+    parser.add_argument("--offset", type=int, default=0, metavar="N",
+                        help="start at the N-th pair, 0-based (default 0; with --every 24 --offset 12: other pairs)")
     parser.add_argument("--limit", type=int, default=None, metavar="N", help="use at most N pairs")
     parser.add_argument("--samples", type=int, default=1000, help="FPS points per shape (default 1000)")
     parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
@@ -55,12 +59,15 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
 
 
-def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Optional[int]) -> list[tuple[str, str]]:
+def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Optional[int],
+                 offset: int = 0) -> list[tuple[str, str]]:
     if every < 1:
         raise CliError(f"--every must be at least 1 (got {every})")
+    if offset < 0:
+        raise CliError(f"--offset must not be negative (got {offset})")
     if limit is not None and limit < 1:
         raise CliError(f"--limit must be at least 1 (got {limit})")
-    pairs = dataset.pairs(pairs_file)[::every]
+    pairs = dataset.pairs(pairs_file)[offset::every]
     if limit is not None:
         pairs = pairs[:limit]
     names = set(dataset.names())
@@ -130,6 +137,17 @@ def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name
                         "curve": score["curve"].tolist(), "curve_mirror": score["curve_mirror"].tolist(),
                         "seconds": seconds, "timings": result.timings})
     return records
+
+
+def side_arguments(n_functions: Optional[int]) -> dict:
+    """``match_shapes`` keyword arguments for ``--side-functions`` (empty: the default)."""
+    from sirf_viewer.engine.symmetry import SideParams
+
+    if n_functions is None:
+        return {}
+    if n_functions < 0:
+        raise CliError(f"--side-functions must not be negative (got {n_functions})")
+    return {"side_params": SideParams(n_functions=int(n_functions))}
 
 
 def summarise(records: Sequence[dict]) -> dict:
@@ -235,16 +253,17 @@ def run(args: argparse.Namespace) -> int:
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
     try:
         dataset = TOSCADataset.open(args.dataset)
-        pairs = select_pairs(dataset, args.pairs, args.every, args.limit)
+        pairs = select_pairs(dataset, args.pairs, args.every, args.limit, args.offset)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     dictionary = load_optional_dictionary(args.dictionary, descriptors)
+    match_kwargs = side_arguments(args.side_functions)
     runs = [(d, m) for d in descriptors for m in methods]
     cache = ShapeCache(dataset, args.seed)
     records: list[dict] = []
     for k, (a, b) in enumerate(pairs):
         try:
-            recs = evaluate_pair(dataset, cache, a, b, runs, args.samples, dictionary, args.seed)
+            recs = evaluate_pair(dataset, cache, a, b, runs, args.samples, dictionary, args.seed, match_kwargs)
         except ValueError as exc:
             raise CliError(f"pair {a}-{b}: {exc}") from exc
         records.extend(recs)
@@ -252,6 +271,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"[{k + 1}/{len(pairs)}] {a}-{b}: {line}", file=sys.stderr, flush=True)
     summary = summarise(records)
     meta = {"dataset": os.path.abspath(args.dataset), "pairs": [list(p) for p in pairs], "samples": args.samples,
+            "side_functions": args.side_functions,
             "seed": args.seed, "dictionary": args.dictionary, "threshold": THRESHOLD_SUMMARY,
             "errors": "geodesic error / target geodesic diameter"}
     write_reports(args.output, records, summary, meta)

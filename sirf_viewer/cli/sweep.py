@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--bases must be positive")
     try:
         dataset = TOSCADataset.open(args.dataset)
-        pairs = select_pairs(dataset, args.pairs, args.every, args.limit)
+        pairs = select_pairs(dataset, args.pairs, args.every, args.limit, args.offset)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     train = sorted({a for a, _ in pairs})
