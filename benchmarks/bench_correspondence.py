@@ -133,6 +133,9 @@ def scaling(args: argparse.Namespace) -> dict:
 
 
 def main() -> int:
+    from sirf_viewer.engine import ring_pool
+
+    ring_pool.use_processes_by_default()   # rings in worker processes, as the sirf command
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(TOSCA))
     parser.add_argument("--every", type=int, default=12)

@@ -192,3 +192,27 @@ def test_workers_that_cannot_start_fall_back_to_serial(sphere, serial_rings, mon
     assert not ring_pool.may_start_processes()
     assert ring_pool.processes_for(10 ** 6, processes=2) == 1
     broken.shutdown(wait=False)
+
+
+def test_library_default_is_serial_until_an_entry_point_enables_processes(monkeypatch):
+    """Workers import the caller's __main__, so plain library use never starts them on its own."""
+    monkeypatch.delenv(ring_pool.ENV_VAR, raising=False)
+    monkeypatch.setattr(ring_pool, "_DEFAULT_ON", False)
+    monkeypatch.setattr(ring_pool, "_usable_cores", lambda: 2)
+    assert ring_pool.default_processes() == 1
+    assert ring_pool.processes_for(10_000) == 1
+    ring_pool.use_processes_by_default()
+    assert ring_pool.default_processes() == 2
+    monkeypatch.setenv(ring_pool.ENV_VAR, "1")
+    assert ring_pool.default_processes() == 1                # the environment still wins
+    ring_pool.use_processes_by_default(False)
+    monkeypatch.setenv(ring_pool.ENV_VAR, "auto")
+    assert ring_pool.default_processes() == 2
+
+
+def test_the_sirf_command_enables_processes(monkeypatch, tmp_path):
+    from sirf_viewer.cli import main
+
+    monkeypatch.setattr(ring_pool, "_DEFAULT_ON", False)
+    assert main(["describe", str(tmp_path / "missing.off"), "-o", str(tmp_path / "out.npz")]) != 0
+    assert ring_pool._DEFAULT_ON

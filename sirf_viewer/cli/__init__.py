@@ -39,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from sirf_viewer.engine import ring_pool
     from sirf_viewer.engine.mesh import MeshError
+
+    ring_pool.use_processes_by_default()   # the console script's main module is import-safe
 
     user_errors: tuple[type[BaseException], ...] = (CliError, MeshError, FileNotFoundError)
     try:

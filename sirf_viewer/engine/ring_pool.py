@@ -24,8 +24,10 @@ module runs that loop in a persistent pool of worker processes instead:
   pool stays usable.
 
 When processes are used (:func:`processes_for`): an explicit ``processes`` argument, else the
-environment variable ``SIRF_RING_PROCESSES`` (``1`` = serial, ``0``/``auto``/unset = all usable
-cores up to :data:`MAX_PROCESSES`), and only for enough centres to pay off: at least
+environment variable ``SIRF_RING_PROCESSES`` (``1`` = serial, ``0``/``auto`` = all usable cores up
+to :data:`MAX_PROCESSES`), else all usable cores if :func:`use_processes_by_default` was called
+(the ``sirf`` command and the app do; plain library use stays serial, since worker processes
+import the caller's main script), and only for enough centres to pay off: at least
 :data:`MIN_CENTERS_TO_START` to start the pool, :data:`MIN_PARALLEL_CENTERS` once it runs (a
 click computes the rings of one point, serially and at once). Never inside a daemonic
 process (Dask nanny workers, which cannot have children) nor inside a Dask worker task (the
@@ -73,6 +75,9 @@ WORKER_CACHE_SIZE = 4
 POLL_SECONDS = 0.25
 
 
+_DEFAULT_ON = False  # see use_processes_by_default
+
+
 class RingPoolError(RuntimeError):
     """A ring worker process failed or died; the message names the mesh and the centres."""
 
@@ -88,8 +93,22 @@ class _StartFailed(Exception):
 # --------------------------------------------------------------------------- settings
 
 
+def use_processes_by_default(enabled: bool = True) -> None:
+    """Let ``processes=None`` mean worker processes (all usable cores) in this process.
+
+    Worker processes start from a fresh interpreter that imports the caller's ``__main__``
+    module, so a script without an ``if __name__ == "__main__":`` guard would run its top-level
+    code again there. So library use stays serial by default, and the entry points whose main
+    module is safe to import (the ``sirf`` command, the app, the benchmarks) call this.
+    ``SIRF_RING_PROCESSES`` or an explicit ``processes`` argument override it either way.
+    """
+    global _DEFAULT_ON
+    _DEFAULT_ON = bool(enabled)
+
+
 def default_processes() -> int:
-    """Processes to use when none is given: ``SIRF_RING_PROCESSES``, else the usable cores (<= MAX_PROCESSES).
+    """Processes to use when none is given: ``SIRF_RING_PROCESSES``, else the usable cores
+    (<= MAX_PROCESSES) after :func:`use_processes_by_default`, else 1 (serial).
 
     Raises
     ------
@@ -97,7 +116,9 @@ def default_processes() -> int:
         ``SIRF_RING_PROCESSES`` is not a non-negative integer or "auto".
     """
     raw = os.environ.get(ENV_VAR, "").strip().lower()
-    if raw in ("", "0", "auto"):
+    if raw == "":
+        return _usable_cores() if _DEFAULT_ON else 1
+    if raw in ("0", "auto"):
         return _usable_cores()
     try:
         value = int(raw)

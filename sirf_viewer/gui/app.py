@@ -32,6 +32,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     from PySide6.QtWidgets import QApplication
 
+    from sirf_viewer.engine import ring_pool
+
+    ring_pool.use_processes_by_default()   # rings of many points in worker processes
+
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("sirf-viewer")
     app.setOrganizationName("sirf-viewer")
