@@ -216,3 +216,16 @@ def test_the_sirf_command_enables_processes(monkeypatch, tmp_path):
     monkeypatch.setattr(ring_pool, "_DEFAULT_ON", False)
     assert main(["describe", str(tmp_path / "missing.off"), "-o", str(tmp_path / "out.npz")]) != 0
     assert ring_pool._DEFAULT_ON
+
+
+def test_graph_distances_in_workers_equal_dijkstra(sphere):
+    from scipy.sparse.csgraph import dijkstra
+
+    from sirf_viewer.engine.geodesic import GeodesicSolver
+
+    graph = GeodesicSolver(sphere).edge_graph
+    points = np.arange(0, sphere.n_vertices, 7)
+    pooled = ring_pool.graph_distances_in_workers(sphere, graph, points, processes=2)
+    assert pooled is not None
+    assert np.array_equal(pooled, dijkstra(graph, indices=points)[:, points])
+    assert ring_pool.graph_distances_in_workers(sphere, graph, points, processes=1) is None

@@ -219,10 +219,19 @@ def point_distances(analysis: Any, points: np.ndarray, progress: Optional[Progre
 
     ``method="graph"``: Dijkstra on the edge graph (scipy, ~1 ms per point at 5k vertices;
     it overestimates by a few percent, alike on both shapes, which spectral matching
-    tolerates since it compares normalised distances). ``"heat"``: one heat-method field per
+    tolerates since it compares normalised distances); in the ring worker processes when
+    those are in use (the same values). ``"heat"``: one heat-method field per
     point (more accurate, ~3-5x slower).
     """
     points = np.asarray(points, dtype=np.int64)
+    if method == "graph":
+        from .ring_pool import graph_distances_in_workers
+
+        pooled = graph_distances_in_workers(analysis.mesh, analysis.solver.edge_graph, points,
+                                            progress, stage=stage)
+        if pooled is not None:        # worker processes (see ring_pool.processes_for)
+            report(progress, stage, 1.0)
+            return 0.5 * (pooled + pooled.T)
     out = np.empty((points.size, points.size))
     block = 64
     for start in range(0, points.size, block):

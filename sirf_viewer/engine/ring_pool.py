@@ -334,6 +334,31 @@ def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: 
     return RingSet(centers, radii, positions, faces, bary, status)
 
 
+def graph_distances_in_workers(mesh: Mesh, graph: sp.csr_matrix, points: np.ndarray,
+                               progress: Optional[ProgressCallback] = None, processes: Optional[int] = None,
+                               stage: str = "matching") -> Optional[np.ndarray]:
+    """(n, n) float64 edge-graph (Dijkstra) distances among ``points``, computed in the pool.
+
+    scipy's Dijkstra holds the GIL, so the two shapes of a pair do not overlap in threads; here
+    the sources are split over the worker processes (the same pool and mesh cache as the
+    rings). Returns None when processes are not to be used (:func:`processes_for`), so the
+    caller runs it in-process; the rows are exactly ``dijkstra(graph, indices=points)[:, points]``.
+    """
+    points = np.asarray(points, dtype=np.int64)
+    wanted = processes_for(int(points.size), processes)
+    if wanted <= 1:
+        return None
+    out = np.empty((points.size, points.size))
+    key, payload = _mesh_key(mesh, graph), _mesh_payload(mesh, graph)
+    try:
+        _run_chunks(mesh, points, _chunks(int(points.size), wanted), (key, payload, points), (out,),
+                    progress, wanted, worker=_worker_graph_distances, stage=stage)
+    except _StartFailed as exc:
+        _disable(str(exc))
+        return None
+    return out
+
+
 def _chunks(n: int, processes: int) -> list[tuple[int, int]]:
     """Contiguous ``(start, stop)`` ranges of the centres."""
     count = max(1, min(processes * CHUNKS_PER_PROCESS, -(-n // MIN_CHUNK)))
@@ -342,8 +367,13 @@ def _chunks(n: int, processes: int) -> list[tuple[int, int]]:
 
 
 def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], shared: tuple,
-                outputs: tuple, progress: Optional[ProgressCallback], in_flight: int) -> None:
-    """Submit the chunks (at most ``in_flight`` at once), copy each result into ``outputs`` in place."""
+                outputs: tuple, progress: Optional[ProgressCallback], in_flight: int,
+                worker=None, stage: str = "rings") -> None:
+    """Submit the chunks (at most ``in_flight`` at once), copy each result into ``outputs`` in place.
+
+    ``worker(key, payload, centers_chunk, *rest)`` runs in the pool (default: the rings of a
+    chunk) and returns one array per output."""
+    worker = worker or _worker_rings
     running: dict[Future, tuple[int, int]] = {}
     waiting = list(reversed(chunks))
     done_centres = 0
@@ -351,7 +381,7 @@ def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], 
         while waiting or running:
             while waiting and len(running) < in_flight:
                 start, stop = waiting.pop()
-                running[_submit(mesh, in_flight, centers[start:stop], shared)] = (start, stop)
+                running[_submit(mesh, in_flight, centers[start:stop], shared, worker)] = (start, stop)
             finished, _ = wait(list(running), timeout=POLL_SECONDS, return_when=FIRST_COMPLETED)
             for future in finished:
                 start, stop = running.pop(future)
@@ -359,19 +389,19 @@ def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], 
                 for out, part in zip(outputs, result):
                     out[start:stop] = part
                 done_centres += stop - start
-            report(progress, "rings", done_centres / centers.size)
+            report(progress, stage, done_centres / centers.size)
     except BaseException:
         for future in running:   # queued chunks go; running ones finish in the background
             future.cancel()
         raise
 
 
-def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple) -> Future:
+def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple, worker=None) -> Future:
     """One chunk to the shared pool (fetched anew: another thread may have grown it meanwhile)."""
     for attempt in range(2):
         pool = _get_pool(processes)
         try:
-            return pool.submit(_worker_rings, shared[0], shared[1], centers, *shared[2:])
+            return pool.submit(worker or _worker_rings, shared[0], shared[1], centers, *shared[2:])
         except BrokenProcessPool as exc:
             _discard_pool(pool)
             if not _EVER_WORKED:
@@ -452,6 +482,15 @@ def _worker_rings(key: str, payload: dict, centers: np.ndarray, radii: np.ndarra
 
     mesh, index = _worker_mesh(key, payload)
     return rings_of_points(mesh, index, centers, radii, n_samples, start_angle)
+
+
+def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray,
+                            targets: np.ndarray) -> tuple[np.ndarray]:
+    """Dijkstra rows of one chunk of sources at ``targets`` (runs in a worker process)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    _, index = _worker_mesh(key, payload)
+    return (dijkstra(index.graph, indices=sources)[:, targets],)
 
 
 def worker_cpu_seconds() -> float:
