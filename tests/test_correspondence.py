@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -152,6 +154,21 @@ def test_refined_tolerates_wrong_seeds(permuted_pair):
     targets[wrong] = rng.integers(0, len(V), int(wrong.sum()))
     dense = refine_dense(basis_s, basis_t, seeds, targets, RefineParams(k_init=8, k_final=40), source_mass=mass_s)
     assert np.mean(dense == truth) > 0.9
+
+
+def test_refined_with_subsampled_targets(permuted_pair):
+    """ZoomOut iterating onto a random third of the target still recovers the map (the final
+    map searches all target vertices), and a limit above the mesh size changes nothing."""
+    V, basis_s, mass_s, basis_t, truth = permuted_pair
+    seeds = np.random.default_rng(0).choice(len(V), 60, replace=False)
+    params = RefineParams(k_init=10, k_final=40)
+    full = refine_dense(basis_s, basis_t, seeds, truth[seeds], params, source_mass=mass_s)
+    sub = refine_dense(basis_s, basis_t, seeds, truth[seeds], replace(params, max_target_samples=len(V) // 3),
+                       source_mass=mass_s)
+    same = refine_dense(basis_s, basis_t, seeds, truth[seeds], replace(params, max_target_samples=len(V)),
+                        source_mass=mass_s)
+    assert np.mean(sub == truth) > 0.95
+    assert np.array_equal(same, full)
 
 
 def test_refine_needs_seeds(permuted_pair):

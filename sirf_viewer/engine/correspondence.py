@@ -499,6 +499,10 @@ class RefineParams:
     max_samples : int
         ZoomOut iterations map at most this many (random) source vertices; only the final
         map is computed for every vertex, so the cost grows linearly in the target size.
+    max_target_samples : int
+        ... onto at most this many (random) target vertices (subsampled ZoomOut, as in its
+        paper); the final map searches every target vertex. Meshes up to this size are not
+        subsampled, so results on them do not depend on it.
     seed : int
         For that random subset.
     adjoint : bool
@@ -510,6 +514,7 @@ class RefineParams:
     step: int = 4
     ridge: float = 1e-3
     max_samples: int = 3000
+    max_target_samples: int = 6000
     seed: int = 0
     adjoint: bool = True
 
@@ -559,8 +564,14 @@ def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source
         sample = np.sort(np.random.default_rng(params.seed).choice(n_source, params.max_samples, replace=False))
     sub_basis = source_basis[sample]
     sub_mass = None if source_mass is None else np.asarray(source_mass)[sample]
+    n_target = target_basis.shape[0]
+    targets = np.arange(n_target)
+    if n_target > params.max_target_samples:
+        targets = np.sort(np.random.default_rng(params.seed + 1).choice(n_target, params.max_target_samples,
+                                                                         replace=False))
+    sub_target = target_basis[targets]
     for it, k in enumerate(sizes):
-        mapping = _map_from_functional(C, sub_basis, target_basis, params.adjoint)
+        mapping = targets[_map_from_functional(C, sub_basis, sub_target, params.adjoint)]
         report(progress, "refining", (it + 1) / (len(sizes) + 2))
         k_next = sizes[min(it + 1, len(sizes) - 1)]
         C = _fit_map(sub_basis[:, :k_next], target_basis[mapping, :k_next], sub_mass)
