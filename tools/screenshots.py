@@ -96,6 +96,10 @@ def main() -> int:
     from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
 
+    from sirf_viewer.engine import ring_pool
+
+    ring_pool.use_processes_by_default()   # as the app does
+
     app = QApplication.instance() or QApplication(sys.argv[:1])
     from sirf_viewer.gui.app import make_window
 
