@@ -346,15 +346,15 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
-    if method == "raw" and with_sides:
-        matched = raw_with_sides(source, target, f_src, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
-                                 sparse_src, tgt_points, spectral_params, side_params, seed)
-    elif method != "raw":
-        result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
-                                progress=substage(progress, 0.6, 0.9))
-        matched, confidence = result.target, result.confidence
-        matched = mirror_test(source, target, matched, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
-                              sparse_src, tgt_points, spectral_params, seed, substage(progress, 0.9, 1.0))
+        if method == "raw":
+            matched = raw_with_sides(source, target, f_src, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
+                                     sparse_src, tgt_points, spectral_params, side_params, seed)
+        else:
+            result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
+                                    progress=substage(progress, 0.6, 0.9))
+            matched, confidence = result.target, result.confidence
+            matched = mirror_test(source, target, matched, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
+                                  sparse_src, tgt_points, spectral_params, seed, substage(progress, 0.9, 1.0))
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
