@@ -77,3 +77,33 @@ def test_without_side_functions_it_is_the_plain_nearest_neighbour():
     a, b = rng.normal(size=(50, 6)).astype(np.float32), rng.normal(size=(40, 6)).astype(np.float32)
     matched, align = match_raw_with_sides(a, b, np.zeros((50, 0)), np.zeros((40, 0)))
     assert align is None and np.array_equal(matched, match_raw(a, b))
+
+
+def test_raw_sirf_with_side_functions_on_the_demo_pair():
+    """The demo quadrupeds (A symmetric, B posed): side functions remove most left/right swaps
+    of raw SI-RF matching (measured 0.913 -> 0.993 of 300 points near the truth)."""
+    from pathlib import Path
+
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.dictionary_io import load_dictionary
+    from sirf_viewer.engine.pipeline import match_shapes
+
+    assets = Path(__file__).resolve().parents[1] / "assets"
+    A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
+    truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)
+    gt = np.full(A.mesh.n_vertices, -1)
+    gt[A.mesh.original_to_clean()[truth[:, 0]]] = B.mesh.original_to_clean()[truth[:, 1]]
+    dictionary = load_dictionary(assets / "default_dictionary.npz")
+    scale = np.ptp(B.mesh.vertices, axis=0).max()
+
+    def near_truth(n_functions):
+        result = match_shapes(A, B, dictionary=dictionary, method="raw", n_samples=300,
+                              side_params=SideParams(n_functions=n_functions))
+        known = gt[result.source_vertices] >= 0
+        error = np.linalg.norm(B.mesh.vertices[result.target_vertices] - B.mesh.vertices[gt[result.source_vertices]],
+                               axis=1)[known]
+        return np.mean(error < 0.1 * scale)
+
+    plain, with_sides = near_truth(0), near_truth(6)
+    assert with_sides > 0.96
+    assert with_sides > plain + 0.03
