@@ -69,6 +69,7 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     from sirf_viewer.engine.dictionary_io import load_dictionary
     from sirf_viewer.engine.pipeline import (_features, _orientation_scalar, feature_points, mirror_test,
                                              point_distances)
+    from sirf_viewer.engine.symmetry import self_symmetry
 
     assets = Path(__file__).resolve().parents[1] / "assets"
     A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
@@ -88,7 +89,8 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     right = rows.query(B.mesh.vertices[gt[src]])[1]
     mirrored = rows.query(B.mesh.vertices[gt[sym_a[src]]])[1]
     assert np.mean(right != mirrored) > 0.5
-    args = (f_tgt, 21, d_src, d_tgt, turn_src, turn_tgt, src, tgt, SpectralParams(n_candidates=10, sigma=0.05))
+    sym = self_symmetry(f_tgt, 21, d_tgt, turn_tgt, SpectralParams(n_candidates=10, sigma=0.05))
+    args = (sym, d_src, turn_src, turn_tgt, src, tgt)
 
     def near_truth(rows_found):
         error = np.linalg.norm(B.mesh.vertices[tgt[rows_found]] - B.mesh.vertices[gt[src]], axis=1)
@@ -97,6 +99,11 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     assert near_truth(mirrored) < 0.5
     assert near_truth(mirror_test(A, B, mirrored, *args)) > 0.7                 # B is posed: its symmetry is rough
     assert near_truth(mirror_test(A, B, right, *args)) > 0.8
+    # with reference matches (right on most points) the vote decides, either way round
+    reference = right.copy()
+    reference[::4] = mirrored[::4]
+    assert np.array_equal(mirror_test(A, B, mirrored, *args, reference=reference, d_tgt=d_tgt), sym[mirrored])
+    assert np.array_equal(mirror_test(A, B, right, *args, reference=reference, d_tgt=d_tgt), right)
 
 
 def test_result_cache_keys_change_with_the_engine_version(monkeypatch):

@@ -42,6 +42,8 @@ SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this frac
 FLIP_TEST_VERTICES = 6000  # the mirror test's dense maps use at most this many vertices per shape
 CODING_CHUNK = 256  # points coded at once (memory: ~52 MB of codes per block)
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
+MIRROR_VOTE_RADIUS = 0.1   # mirror test with reference matches: "agrees" within this fraction of the diameter
+MIRROR_VOTE_MARGIN = 0.2   # ... and decides when one candidate agrees on this many more points
 
 
 class MatchError(ValueError):
@@ -346,15 +348,20 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
+        sym_tgt = self_symmetry(f_tgt, n_hand, d_tgt, turn_tgt, spectral_params, SYMMETRY_EXCLUDE_RADIUS, seed)
+        reference = None
+        if with_sides:
+            sym_src = self_symmetry(f_src, n_hand, d_src, turn_src, spectral_params, SYMMETRY_EXCLUDE_RADIUS, seed)
+            reference = raw_with_sides(source, target, f_src, f_tgt, sym_src, sym_tgt, sparse_src, tgt_points,
+                                       side_params)
         if method == "raw":
-            matched = raw_with_sides(source, target, f_src, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
-                                     sparse_src, tgt_points, spectral_params, side_params, seed)
+            matched = reference
         else:
             result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
                                     progress=substage(progress, 0.6, 0.9))
             matched, confidence = result.target, result.confidence
-            matched = mirror_test(source, target, matched, f_tgt, n_hand, d_src, d_tgt, turn_src, turn_tgt,
-                                  sparse_src, tgt_points, spectral_params, seed, substage(progress, 0.9, 1.0))
+            matched = mirror_test(source, target, matched, sym_tgt, d_src, turn_src, turn_tgt, sparse_src,
+                                  tgt_points, seed, substage(progress, 0.9, 1.0), reference, d_tgt)
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
@@ -377,20 +384,18 @@ def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
     return N_FIELDS if descriptor == "sirf" and handedness_weight > 0 else 0
 
 
-def raw_with_sides(source: Any, target: Any, f_src: np.ndarray, f_tgt: np.ndarray, n_handedness: int,
-                   d_src: np.ndarray, d_tgt: np.ndarray, turn_src: np.ndarray, turn_tgt: np.ndarray,
-                   sparse_src: np.ndarray, tgt_points: np.ndarray, spectral_params: SpectralParams,
-                   side_params: SideParams, seed: int = 0) -> np.ndarray:
+def raw_with_sides(source: Any, target: Any, f_src: np.ndarray, f_tgt: np.ndarray, sym_src: np.ndarray,
+                   sym_tgt: np.ndarray, sparse_src: np.ndarray, tgt_points: np.ndarray,
+                   side_params: SideParams) -> np.ndarray:
     """(n_source_points,) int64 rows of ``tgt_points``: raw matches with side functions.
 
-    Each shape's mirror symmetry on its own points (:func:`~.symmetry.self_symmetry`) gives
-    it ``side_params.n_functions`` odd functions (:func:`~.symmetry.odd_functions`), which
-    :func:`~.symmetry.match_raw_with_sides` aligns and appends to the features.
+    Each shape's mirror symmetry on its own points (``sym_src``, ``sym_tgt``:
+    :func:`~.symmetry.self_symmetry`) gives it ``side_params.n_functions`` odd functions
+    (:func:`~.symmetry.odd_functions`), which :func:`~.symmetry.match_raw_with_sides` aligns
+    and appends to the features.
     """
     sides = []
-    for shape, feats, dist, turn, points in ((source, f_src, d_src, turn_src, sparse_src),
-                                             (target, f_tgt, d_tgt, turn_tgt, tgt_points)):
-        mirror = self_symmetry(feats, n_handedness, dist, turn, spectral_params, side_params.exclude_radius, seed)
+    for shape, mirror, points in ((source, sym_src, sparse_src), (target, sym_tgt, tgt_points)):
         evals, evecs = shape.eigenpairs(REFINE_EIGENPAIRS)
         side = odd_functions(evals, evecs, shape.vertex_areas, points, mirror, side_params.n_functions,
                              side_params.n_basis, side_params.smoothness)
@@ -398,30 +403,37 @@ def raw_with_sides(source: Any, target: Any, f_src: np.ndarray, f_tgt: np.ndarra
     return match_raw_with_sides(f_src, f_tgt, sides[0], sides[1], side_params)[0]
 
 
-def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: np.ndarray, n_handedness: int,
-                d_src: np.ndarray, d_tgt: np.ndarray, turn_src: np.ndarray, turn_tgt: np.ndarray,
-                sparse_src: np.ndarray, tgt_points: np.ndarray, spectral_params: SpectralParams, seed: int = 0,
-                progress: Optional[ProgressCallback] = None) -> np.ndarray:
-    """``matched`` or its image under the target's intrinsic mirror symmetry, whichever is better.
+def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, d_src: np.ndarray,
+                turn_src: np.ndarray, turn_tgt: np.ndarray, sparse_src: np.ndarray, tgt_points: np.ndarray,
+                seed: int = 0, progress: Optional[ProgressCallback] = None,
+                reference: Optional[np.ndarray] = None, d_tgt: Optional[np.ndarray] = None) -> np.ndarray:
+    """``matched`` or its image under the target's intrinsic mirror symmetry ``sym``, whichever is better.
 
     Spectral matching can settle on the mirror image of the right answer for a whole shape
     (measured: victoria12 -> victoria7, with SI-RF and SI-HKS alike), and no local cue
-    decides it reliably. So the target's own left/right symmetry ``sym`` is found by matching
-    the target to itself with its handedness block and turning sense negated and with the
-    candidates near each point itself left out (so the identity cannot win and the mirror
-    is the best answer), and the map ``sym o matched`` is
-    tried against ``matched``: a quick dense map is grown from each (ZoomOut with
-    :data:`FLIP_TEST_REFINE`, on at most :data:`FLIP_TEST_VERTICES` vertices per shape) and the
-    one that reaches more target vertices wins (a map that is wrong in orientation folds). When ``sym`` moves fewer than
-    :data:`FLIP_TEST_MIN_CHANGE` of the matches (a target with no such symmetry) or fewer
-    than 30 points are matched, ``matched`` is returned unchanged.
+    decides it reliably. ``sym`` is the target's own left/right symmetry on its points
+    (:func:`~.symmetry.self_symmetry`), and ``sym o matched`` is tried against ``matched``:
+
+    * with ``reference`` (matches made independently, e.g. raw SI-RF with side functions,
+      whose orientation is settled per shape), the candidate whose targets lie within
+      :data:`MIRROR_VOTE_RADIUS` of the diameter of the reference's on more points wins, if
+      it leads by :data:`MIRROR_VOTE_MARGIN` (measured: michael13 -> michael2, where the
+      coverage test below picks the mirror);
+    * otherwise a quick dense map is grown from each (ZoomOut with :data:`FLIP_TEST_REFINE`,
+      on at most :data:`FLIP_TEST_VERTICES` vertices per shape) and the one that reaches more
+      target vertices wins (a map that is wrong in orientation folds).
+
+    When ``sym`` moves fewer than :data:`FLIP_TEST_MIN_CHANGE` of the matches (a target with
+    no such symmetry) or fewer than 30 points are matched, ``matched`` is returned unchanged.
 
     Parameters
     ----------
     matched : (n_source_points,) int64 rows of ``tgt_points``
-    target_features : (n_target_points, D) float; the last ``n_handedness`` columns odd under a mirror
-    d_src, d_tgt, turn_src, turn_tgt : point distances and turning senses (see :func:`match_shapes`)
+    sym : (n_target_points,) int64 rows of ``tgt_points``
+    d_src, turn_src, turn_tgt : point distances and turning senses (see :func:`match_shapes`)
     sparse_src, tgt_points : (n,) int64 cleaned vertex ids of the matched points
+    reference : (n_source_points,) int64 rows of ``tgt_points``, optional
+    d_tgt : (n_target_points, n_target_points) float64, needed with ``reference``
 
     Returns
     -------
@@ -430,11 +442,14 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, target_features: 
     if matched.size < 30:
         return matched
     report(progress, "matching", 0.0)
-    sym = self_symmetry(target_features, n_handedness, d_tgt, turn_tgt, spectral_params,
-                        SYMMETRY_EXCLUDE_RADIUS, seed)
     flipped = sym[matched]
     if np.mean(flipped != matched) < FLIP_TEST_MIN_CHANGE:
         return matched
+    if reference is not None and d_tgt is not None:
+        near = MIRROR_VOTE_RADIUS * float(d_tgt.max())
+        votes = [float(np.mean(d_tgt[candidate, reference] <= near)) for candidate in (matched, flipped)]
+        if abs(votes[1] - votes[0]) >= MIRROR_VOTE_MARGIN:
+            return flipped if votes[1] > votes[0] else matched
     report(progress, "matching", 0.5)
     basis_s, mass_s = _eigenbasis(source, FLIP_TEST_REFINE.k_final)
     basis_t, _ = _eigenbasis(target, FLIP_TEST_REFINE.k_final)

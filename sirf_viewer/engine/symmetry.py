@@ -55,8 +55,6 @@ class SideParams:
         The first start aligns on this fraction of matches with the best distance ratio.
     min_correlation, full_correlation : float
         A function pair that correlates below the first gets weight 0, above the second 1.
-    exclude_radius : float
-        Self-symmetry candidates within this fraction of the diameter of a point are left out.
 
     The defaults were chosen on the 12 TOSCA pairs of ``sirf eval --every 24`` (README).
     """
@@ -69,7 +67,6 @@ class SideParams:
     confident_fraction: float = 0.3
     min_correlation: float = 0.1
     full_correlation: float = 0.4
-    exclude_radius: float = 0.05
 
 
 def self_symmetry(features: np.ndarray, n_handedness: int, point_dist: np.ndarray, turning: np.ndarray,
