@@ -385,7 +385,7 @@ def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], 
             finished, _ = wait(list(running), timeout=POLL_SECONDS, return_when=FIRST_COMPLETED)
             for future in finished:
                 start, stop = running.pop(future)
-                result = _chunk_result(future, mesh, centers[start:stop])
+                result = _chunk_result(future, mesh, centers[start:stop], stage)
                 for out, part in zip(outputs, result):
                     out[start:stop] = part
                 done_centres += stop - start
@@ -414,9 +414,10 @@ def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple, work
     raise AssertionError("unreachable")
 
 
-def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray) -> tuple:
-    """The four arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
-    where = f"{mesh.source}: rings of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
+def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray, stage: str = "rings") -> tuple:
+    """The arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
+    what = "rings" if stage == "rings" else "point distances"
+    where = f"{mesh.source}: {what} of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
     global _EVER_WORKED
     try:
         result = future.result()
