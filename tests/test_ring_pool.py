@@ -229,3 +229,36 @@ def test_graph_distances_in_workers_equal_dijkstra(sphere):
     assert pooled is not None
     assert np.array_equal(pooled, dijkstra(graph, indices=points)[:, points])
     assert ring_pool.graph_distances_in_workers(sphere, graph, points, processes=1) is None
+
+
+def test_agd_in_a_worker_equals_in_process(sphere):
+    from sirf_viewer.engine.agd import average_geodesic_distance
+
+    solver = GeodesicSolver(sphere)
+    future = ring_pool.start_agd_in_worker(sphere, solver.edge_graph, 16, 3, "fmm", "vertex", processes=2)
+    assert future is not None
+    pooled = ring_pool.agd_result(future, sphere)
+    expected = average_geodesic_distance(sphere, GeodesicSolver(sphere), 16, 3)
+    assert pooled.tobytes() == expected.tobytes()
+    assert ring_pool.start_agd_in_worker(sphere, solver.edge_graph, 16, 3, "fmm", "vertex", processes=1) is None
+
+
+def test_vertex_descriptors_equal_with_and_without_workers(sphere, monkeypatch):
+    from sirf_viewer.engine.descriptors import vertex_descriptors
+
+    monkeypatch.setenv(ring_pool.ENV_VAR, "1")
+    serial = vertex_descriptors(sphere, seed=1)
+    started = []
+    start = ring_pool.start_agd_in_worker
+
+    def spy(*args, **kwargs):
+        future = start(*args, **kwargs)
+        started.append(future)
+        return future
+
+    monkeypatch.setenv(ring_pool.ENV_VAR, "2")
+    monkeypatch.setattr(ring_pool, "MIN_AGD_VERTICES", 100)
+    monkeypatch.setattr(ring_pool, "start_agd_in_worker", spy)
+    pooled = vertex_descriptors(sphere, seed=1)
+    assert len(started) == 1 and started[0] is not None      # the AGD went to a worker
+    assert pooled.tobytes() == serial.tobytes()

@@ -64,6 +64,9 @@ class PatchIndex:
         Vertices on a mesh boundary edge.
     edge_keys : (n_edges,) int64
         ``lo * n_vertices + hi`` of each edge, increasing (for look-ups by end vertices).
+    vertex_face_ptr : (n_vertices + 1,) int64 and vertex_faces : (3 n_faces,) int64
+        The faces at vertex ``v`` are ``vertex_faces[vertex_face_ptr[v]:vertex_face_ptr[v + 1]]``
+        (increasing), so a patch gathers its faces without a pass over the whole mesh.
     """
 
     graph: sp.csr_matrix
@@ -73,6 +76,8 @@ class PatchIndex:
     edge_vertices: np.ndarray
     boundary_vertex: np.ndarray
     edge_keys: np.ndarray
+    vertex_face_ptr: np.ndarray
+    vertex_faces: np.ndarray
     _tracer: list = field(default_factory=list, repr=False)
 
     def tracer(self, mesh: Mesh) -> "pp3d.GeodesicTracer":
@@ -121,8 +126,10 @@ def patch_index(mesh: Mesh, graph: Optional[sp.csr_matrix] = None) -> PatchIndex
     face_edge_ids = inverse.reshape(3, m).T.astype(np.int64)
     boundary_vertex = np.zeros(n, dtype=bool)
     boundary_vertex[edge_vertices[edge_faces[:, 1] < 0].reshape(-1)] = True
+    corner_order = np.argsort(mesh.faces.reshape(-1), kind="stable")
+    vertex_face_ptr = np.r_[0, np.cumsum(face_count)].astype(np.int64)
     index = PatchIndex(graph, face_count, face_edge_ids, edge_faces, edge_vertices, boundary_vertex,
-                       unique.astype(np.int64))
+                       unique.astype(np.int64), vertex_face_ptr, (corner_order // 3).astype(np.int64))
     _INDEX_CACHE[mesh] = index
     return index
 
@@ -210,9 +217,9 @@ def local_patch(mesh: Mesh, center: int, radius: float, index: Optional[PatchInd
 def _patch_in_ball(mesh: Mesh, index: PatchIndex, center: int, ball: float) -> LocalPatch:
     """Faces with a corner within one edge of the Dijkstra ball, then fast marching on them."""
     reach = dijkstra(index.graph, directed=True, indices=center, limit=ball)
-    in_ball = np.isfinite(reach)
-    near = in_ball | (index.graph @ in_ball.astype(np.float64) > 0)
-    face_ids = np.flatnonzero(near[mesh.faces].any(axis=1))
+    in_ball = np.flatnonzero(np.isfinite(reach))
+    near = _as_set(np.r_[in_ball, _neighbours(index.graph, in_ball)], mesh.n_vertices)
+    face_ids = _as_set(_gather(index.vertex_face_ptr, index.vertex_faces, near), mesh.n_faces)
     face_ids = _drop_bow_ties(index, mesh.faces, face_ids)
     if face_ids.size == 0:
         raise PatchError(f"{mesh.source}: vertex {center} has no faces around it")
@@ -250,35 +257,56 @@ def _big_enough(patch: LocalPatch, radius: float) -> bool:
     return float(face_distance[meets].max()) < patch.trusted
 
 
+def _gather(ptr: np.ndarray, values: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Concatenation of ``values[ptr[r]:ptr[r + 1]]`` over ``rows`` (a CSR row gather)."""
+    starts, stops = ptr[rows], ptr[rows + 1]
+    lengths = stops - starts
+    if lengths.sum() == 0:
+        return np.zeros(0, dtype=values.dtype)
+    offsets = np.repeat(starts - np.r_[0, np.cumsum(lengths)[:-1]], lengths)
+    return values[np.arange(int(lengths.sum())) + offsets]
+
+
+def _neighbours(graph: sp.csr_matrix, vertices: np.ndarray) -> np.ndarray:
+    """Vertices joined to any of ``vertices`` by an edge of positive length (with repeats)."""
+    ids = _gather(graph.indptr, graph.indices, vertices)
+    return ids[_gather(graph.indptr, graph.data, vertices) > 0]
+
+
+def _as_set(ids: np.ndarray, size: int) -> np.ndarray:
+    """(k,) int64 the distinct values of ``ids`` (in 0..size-1), increasing (a mask, no sort)."""
+    mask = np.zeros(size, dtype=bool)
+    mask[ids] = True
+    return np.flatnonzero(mask)
+
+
 def _bow_tie_vertices(index: PatchIndex, face_ids: np.ndarray) -> np.ndarray:
-    """(n_vertices,) bool: vertices where the faces ``face_ids`` meet in more than one fan."""
-    n_faces = index.face_edges.shape[0]
-    chosen = np.zeros(n_faces + 1, dtype=bool)   # last slot stands for "no face" (-1)
+    """(k,) int64 vertices where the faces ``face_ids`` meet in more than one fan."""
+    chosen = np.zeros(index.face_edges.shape[0] + 1, dtype=bool)   # last slot: "no face" (-1)
     chosen[face_ids] = True
     edges = index.face_edges[face_ids].reshape(-1)
     pair = index.edge_faces[edges]
-    border = edges[~(chosen[pair[:, 0]] & chosen[pair[:, 1]])]
-    count = np.bincount(index.edge_vertices[border].reshape(-1), minlength=index.face_count.size)
-    return count > 2
+    border = edges[~(chosen[pair[:, 0]] & chosen[pair[:, 1]])]     # the patch's rim (few edges)
+    ends, count = np.unique(index.edge_vertices[border].reshape(-1), return_counts=True)
+    return ends[count > 2]
 
 
 def _drop_bow_ties(index: PatchIndex, faces: np.ndarray, face_ids: np.ndarray) -> np.ndarray:
     """Remove the faces at vertices where the chosen faces touch only at the vertex."""
     for _ in range(8):
         bad = _bow_tie_vertices(index, face_ids)
-        if not bad.any():
+        if bad.size == 0:
             break
-        face_ids = face_ids[~bad[faces[face_ids]].any(axis=1)]
+        face_ids = face_ids[~np.isin(faces[face_ids], bad).any(axis=1)]
     return face_ids
 
 
 def _compact(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """(used vertex ids (k,) int64 increasing, faces renumbered to 0..k-1)."""
-    used = np.zeros(n_vertices, dtype=bool)
-    used[faces.reshape(-1)] = True
-    vertex_ids = np.flatnonzero(used).astype(np.int64)
-    remap = np.cumsum(used) - 1
-    return vertex_ids, remap[faces].astype(np.int64)
+    vertex_ids = _as_set(faces.reshape(-1), n_vertices)
+    remap = np.empty(n_vertices, dtype=np.int64)
+    remap[vertex_ids] = np.arange(vertex_ids.size)
+    return vertex_ids, remap[faces]
 
 
 def center_frame(mesh: Mesh, index: PatchIndex, center: int) -> np.ndarray:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
@@ -348,20 +349,26 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
-        sym_tgt = self_symmetry(f_tgt, n_hand, d_tgt, turn_tgt, spectral_params, SYMMETRY_EXCLUDE_RADIUS, seed)
-        reference = None
-        if with_sides:
-            sym_src = self_symmetry(f_src, n_hand, d_src, turn_src, spectral_params, SYMMETRY_EXCLUDE_RADIUS, seed)
-            reference = raw_with_sides(source, target, f_src, f_tgt, sym_src, sym_tgt, sparse_src, tgt_points,
-                                       side_params)
-        if method == "raw":
-            matched = reference
-        else:
-            result = match_spectral(f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
-                                    progress=substage(progress, 0.6, 0.9))
-            matched, confidence = result.target, result.confidence
-            matched = mirror_test(source, target, matched, sym_tgt, d_src, turn_src, turn_tgt, sparse_src,
-                                  tgt_points, seed, substage(progress, 0.9, 1.0), reference, d_tgt)
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-match") as pool:
+            # independent steps, two at a time (numpy and scipy release the GIL in them)
+            sym_tgt = pool.submit(self_symmetry, f_tgt, n_hand, d_tgt, turn_tgt, spectral_params,
+                                  SYMMETRY_EXCLUDE_RADIUS, seed)
+            sym_src = pool.submit(self_symmetry, f_src, n_hand, d_src, turn_src, spectral_params,
+                                  SYMMETRY_EXCLUDE_RADIUS, seed) if with_sides else None
+            spectral = None if method == "raw" else pool.submit(
+                match_spectral, f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
+                progress=substage(progress, 0.6, 0.9))
+            reference = None
+            if with_sides:
+                reference = raw_with_sides(source, target, f_src, f_tgt, sym_src.result(), sym_tgt.result(),
+                                           sparse_src, tgt_points, side_params)
+            if method == "raw":
+                matched = reference
+            else:
+                result = spectral.result()
+                matched, confidence = result.target, result.confidence
+                matched = mirror_test(source, target, matched, sym_tgt.result(), d_src, turn_src, turn_tgt,
+                                      sparse_src, tgt_points, seed, substage(progress, 0.9, 1.0), reference, d_tgt)
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
@@ -520,10 +527,10 @@ def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]]
     The per-shape work (eigenpairs, SDF, AGD, rings, coding) is numpy/scipy/C code that
     releases the GIL, so on two cores the pair takes about the time of one shape. The
     progress reported is the mean of the two shapes' fractions, per stage; a ``Cancelled``
-    (or any error) raised in either thread reaches the caller.
+    (or any error) raised in either thread reaches the caller. OpenBLAS runs on one thread
+    meanwhile: two Lanczos solves with two BLAS threads each oversubscribe two cores (20k
+    vertices: 4.5 s against 3.5 s for both shapes' eigenpairs).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     if first[0] is second[0]:
         return compute(*first, progress), compute(*second, progress)
     lock = threading.Lock()
@@ -541,7 +548,9 @@ def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]]
             progress(stage, mean)
         return callback
 
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
+    from .sisc import single_threaded_blas
+
+    with single_threaded_blas(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
         futures = [pool.submit(compute, *first, reporter(0)), pool.submit(compute, *second, reporter(1))]
         return futures[0].result(), futures[1].result()
 

@@ -65,6 +65,9 @@ MIN_PARALLEL_CENTERS = 64
 #: fewest centres for which a pool is started: start-up took 0.48 s (forkserver and a worker),
 #: what 2 processes save on about 300 centres of a 5k mesh (3.2 ms each serially)
 MIN_CENTERS_TO_START = 300
+#: fewest mesh vertices for which the AGD is computed in a worker (:func:`start_agd_in_worker`):
+#: below, its ~0.1 s of fast marching is not worth the trip
+MIN_AGD_VERTICES = 2000
 #: chunks per process in one call (progress granularity and load balance)
 CHUNKS_PER_PROCESS = 4
 #: fewest centres in a chunk (a chunk carries the mesh arrays)
@@ -359,6 +362,53 @@ def graph_distances_in_workers(mesh: Mesh, graph: sp.csr_matrix, points: np.ndar
     return out
 
 
+def start_agd_in_worker(mesh: Mesh, graph: sp.csr_matrix, n_sources: int, seed: int, method: str,
+                        weighting: str, processes: Optional[int] = None) -> Optional[Future]:
+    """Start :func:`~.agd.average_geodesic_distance` of ``mesh`` in a worker process.
+
+    potpourri3d's fast marching holds the GIL, so the AGD of one shape (64 whole-mesh fields)
+    stalls every other Python thread: the other shape of a pair, and this shape's SDF. Run in a
+    worker it overlaps them (measured on a 20k-vertex pair: the per-vertex descriptors of both
+    shapes 3.3 s -> see benchmarks/results/). The worker builds the mesh from the same arrays,
+    so the result is bit-identical to the in-process one.
+
+    Returns None when processes are not to be used (:func:`processes_for` for a mesh of
+    fewer than :data:`MIN_AGD_VERTICES` vertices counts as too small) or the pool cannot start;
+    the caller then computes it in-process. Collect the result with :func:`agd_result`.
+    """
+    size = MIN_CENTERS_TO_START if mesh.n_vertices >= MIN_AGD_VERTICES else 0
+    wanted = processes_for(size, processes)
+    if wanted <= 1:
+        return None
+    key, payload = _mesh_key(mesh, graph), _mesh_payload(mesh, graph)
+    try:
+        return _submit(mesh, wanted, np.zeros(0, dtype=np.int64),
+                       (key, payload, int(n_sources), int(seed), str(method), str(weighting)), _worker_agd)
+    except _StartFailed as exc:
+        _disable(str(exc))
+        return None
+
+
+def agd_result(future: Future, mesh: Mesh, progress: Optional[ProgressCallback] = None) -> Optional[np.ndarray]:
+    """(n_vertices,) float64 AGD from :func:`start_agd_in_worker`; None if the pool failed to start.
+
+    Waits, calling ``progress("AGD", 0.0)`` every :data:`POLL_SECONDS` so that a ``Cancelled``
+    raised by the callback is seen (the job is then cancelled or left to finish unread).
+    """
+    try:
+        while True:
+            finished, _ = wait([future], timeout=POLL_SECONDS)
+            if finished:
+                return _chunk_result(future, mesh, np.zeros(1, dtype=np.int64), stage="AGD")[0]
+            report(progress, "AGD", 0.0)
+    except _StartFailed as exc:
+        _disable(str(exc))
+        return None
+    except BaseException:
+        future.cancel()
+        raise
+
+
 def _chunks(n: int, processes: int) -> list[tuple[int, int]]:
     """Contiguous ``(start, stop)`` ranges of the centres."""
     count = max(1, min(processes * CHUNKS_PER_PROCESS, -(-n // MIN_CHUNK)))
@@ -416,8 +466,10 @@ def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple, work
 
 def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray, stage: str = "rings") -> tuple:
     """The arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
-    what = "rings" if stage == "rings" else "point distances"
+    what = {"rings": "rings", "AGD": "AGD"}.get(stage, "point distances")
     where = f"{mesh.source}: {what} of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
+    if stage == "AGD":
+        where = f"{mesh.source}: average geodesic distance"
     global _EVER_WORKED
     try:
         result = future.result()
@@ -492,6 +544,17 @@ def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray,
 
     _, index = _worker_mesh(key, payload)
     return (dijkstra(index.graph, indices=sources)[:, targets],)
+
+
+def _worker_agd(key: str, payload: dict, _centers: np.ndarray, n_sources: int, seed: int, method: str,
+                weighting: str) -> tuple[np.ndarray]:
+    """Average geodesic distance of the whole mesh (runs in a worker process)."""
+    from .agd import average_geodesic_distance
+    from .geodesic import GeodesicSolver
+
+    mesh, _ = _worker_mesh(key, payload)
+    return (average_geodesic_distance(mesh, GeodesicSolver(mesh), n_sources, seed, method=method,
+                                      weighting=weighting),)
 
 
 def worker_cpu_seconds() -> float:

@@ -72,6 +72,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Callable, Iterator, Optional
@@ -138,23 +139,37 @@ def _openblas_handles() -> list:
     return handles
 
 
+_BLAS_LOCK = threading.Lock()
+#: [depth, saved thread counts]: nested and concurrent uses of :func:`single_threaded_blas`
+_BLAS_STATE: list = [0, []]
+
+
 @contextmanager
 def single_threaded_blas() -> Iterator[None]:
     """Run the block with OpenBLAS on one thread.
 
     The per-frequency products here are small; a multi-threaded OpenBLAS spins its
     threads on them and costs 4-5x the CPU time (measured). Our own chunk threads give
-    the parallelism instead.
+    the parallelism instead. The setting is process-wide, so uses may nest and overlap in
+    several threads: the first entry saves the thread counts and the last exit restores them
+    (before, two shapes coded in two threads left OpenBLAS on one thread for good).
     """
-    handles = _openblas_handles()
-    before = [get() for get, _ in handles]
-    for _, put in handles:
-        put(1)
+    with _BLAS_LOCK:
+        if _BLAS_STATE[0] == 0:
+            handles = _openblas_handles()
+            _BLAS_STATE[1] = [(put, get()) for get, put in handles]
+            for put, _ in _BLAS_STATE[1]:
+                put(1)
+        _BLAS_STATE[0] += 1
     try:
         yield
     finally:
-        for (_, put), n in zip(handles, before):
-            put(n)
+        with _BLAS_LOCK:
+            _BLAS_STATE[0] -= 1
+            if _BLAS_STATE[0] == 0:
+                for put, n in _BLAS_STATE[1]:
+                    put(n)
+                _BLAS_STATE[1] = []
 
 
 class SiscError(ValueError):
