@@ -242,3 +242,38 @@ def test_encode_refuses_bad_parameters():
         sisc.encode(d, np.full((2, 2, 12, 1), np.inf))
     with pytest.raises(sisc.SiscError, match="no points"):
         sisc.encode(d, np.zeros((0, 2, 12, 1)))
+
+
+def test_single_threaded_blas_overlapping_in_two_threads_restores_the_count():
+    """Two shapes code in two threads: the first to leave must not restore, the last must."""
+    import threading
+
+    from sirf_viewer.engine.sisc import _openblas_handles, single_threaded_blas
+
+    handles = _openblas_handles()
+    if not handles:
+        pytest.skip("no OpenBLAS loaded")
+    before = [get() for get, _ in handles]
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+    seen = {}
+
+    def first():
+        with single_threaded_blas():
+            a_in.set()
+            b_in.wait(5)
+        a_out.set()
+
+    def second():
+        a_in.wait(5)
+        with single_threaded_blas():
+            b_in.set()
+            a_out.wait(5)
+            seen["inside after the first left"] = [get() for get, _ in handles]
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert seen["inside after the first left"] == [1] * len(handles)
+    assert [get() for get, _ in handles] == before
