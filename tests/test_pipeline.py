@@ -133,3 +133,61 @@ def test_coding_in_blocks_gives_the_same_features():
     blocks = _coded_features(dictionary, rings, RECOMMENDED, lambda s, f: reports.append(f), chunk=4)
     np.testing.assert_allclose(blocks, whole, rtol=1e-4, atol=1e-5)     # float32 sums in another order
     assert reports == sorted(reports) and reports[-1] == 1.0
+
+
+def test_memo_keeps_the_last_keys_and_shares_read_only_arrays():
+    from conftest import icosphere
+
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.mesh import mesh_from_arrays
+
+    shape = ShapeAnalysis(mesh_from_arrays(*icosphere(1)))
+    calls = []
+
+    def compute(value):
+        calls.append(value)
+        return np.full(3, float(value))
+
+    first = shape.memo("test", 1, lambda: compute(1))
+    assert shape.memo("test", 1, lambda: compute(1)) is first and calls == [1]
+    with pytest.raises(ValueError):
+        first[0] = 5.0                                     # shared: read-only
+    shape.memo("test", 2, lambda: compute(2))
+    shape.memo("test", 3, lambda: compute(3))             # keep=2: key 1 goes
+    shape.memo("other", 1, lambda: compute(10))           # another kind has its own table
+    shape.memo("test", 1, lambda: compute(1))
+    assert calls == [1, 2, 3, 10, 1]
+
+
+def test_methods_of_one_pair_code_each_shape_once_and_match_as_fresh_shapes():
+    from pathlib import Path
+
+    import sirf_viewer.engine.pipeline as pipeline
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.dictionary_io import load_dictionary
+
+    assets = Path(__file__).resolve().parents[1] / "assets"
+    dictionary = load_dictionary(assets / "default_dictionary.npz")
+
+    def shapes():
+        return [ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off")]
+
+    coded = []
+    original = pipeline._sirf_features
+
+    def counting(analysis, *args):
+        coded.append(analysis)
+        return original(analysis, *args)
+
+    pipeline._sirf_features = counting
+    try:
+        A, B = shapes()
+        raw = pipeline.match_shapes(A, B, dictionary=dictionary, method="raw", n_samples=120)
+        spectral = pipeline.match_shapes(A, B, dictionary=dictionary, method="spectral", n_samples=120)
+        assert len(coded) == 2                            # once per shape, for both methods
+        fresh = pipeline.match_shapes(*shapes(), dictionary=dictionary, method="spectral", n_samples=120)
+    finally:
+        pipeline._sirf_features = original
+    assert len(coded) == 4
+    assert np.array_equal(spectral.target_vertices, fresh.target_vertices)
+    assert raw.source_vertices.size == 120

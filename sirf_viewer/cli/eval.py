@@ -28,6 +28,11 @@ from ._io import atomic_path
 THRESHOLD_SUMMARY = 0.15
 
 
+#: shapes kept between pairs: TOSCA's 284 test pairs touch each of the 76 shapes while at most
+#: 24 others were used since (measured: 76 loads with 24 kept, 92 with 16, 276 with 6)
+SHAPES_KEPT = 24
+
+
 def add_parser(sub) -> argparse.ArgumentParser:
     parser = sub.add_parser(
         "eval", help="correspondence accuracy on a TOSCA-layout data set (Fig. 6)",
@@ -41,6 +46,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="comma list of raw,spectral,refined (default all)")
     parser.add_argument("--side-functions", type=int, default=None, metavar="K",
                         help="side functions for raw SI-RF (default 6; 0: the plain nearest neighbour)")
+    parser.add_argument("--cache-shapes", type=int, default=SHAPES_KEPT, metavar="N",
+                        help=f"analysed shapes kept in memory between pairs (default {SHAPES_KEPT}, "
+                             "about 60 MB each at 5k vertices; every shape of TOSCA's test pairs is "
+                             "then analysed and coded once)")
     return parser
 
 
@@ -259,7 +268,9 @@ def run(args: argparse.Namespace) -> int:
     dictionary = load_optional_dictionary(args.dictionary, descriptors)
     match_kwargs = side_arguments(args.side_functions)
     runs = [(d, m) for d in descriptors for m in methods]
-    cache = ShapeCache(dataset, args.seed)
+    if args.cache_shapes < 2:
+        raise CliError(f"--cache-shapes must be at least 2, got {args.cache_shapes}")
+    cache = ShapeCache(dataset, args.seed, args.cache_shapes)
     records: list[dict] = []
     for k, (a, b) in enumerate(pairs):
         try:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections import OrderedDict
 from typing import Callable, Hashable, Optional, TypeVar
 
 import numpy as np
@@ -58,6 +59,29 @@ class ShapeAnalysis:
             if key not in self._cache:
                 self._cache[key] = compute()
         return self._cache[key]
+
+    def memo(self, kind: str, key: Hashable, compute: Callable[[], T], keep: int = 2) -> T:
+        """``compute()`` for ``key``, kept among the last ``keep`` keys of ``kind``.
+
+        For results that depend on more than the mesh (SI-RF at a set of points with a given
+        dictionary, the distances among a set of points): the pair pipeline asks for them once
+        per method, and an evaluation once per pair the shape is in. Arrays are returned
+        read-only, since every caller shares them. ``key`` must be hashable and must hold
+        every input of ``compute`` (objects without value equality, like a dictionary, by
+        identity: the key keeps them alive).
+        """
+        with self._lock_for(("memo", kind)):        # one kind at a time: the table is shared
+            table = self._cache.setdefault(("memo", kind), OrderedDict())
+            if key in table:
+                table.move_to_end(key)
+                return table[key]
+            value = compute()
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            table[key] = value
+            while len(table) > max(1, int(keep)):
+                table.popitem(last=False)
+            return value
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":

@@ -15,6 +15,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -129,14 +130,58 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     ``handedness_weight > 0`` the shape's global handedness fields at the points
     (:meth:`~.analysis.ShapeAnalysis.handedness`, 21 values, odd under a mirror) are
     appended, scaled so that the block's RMS norm is the weight (beyond the paper: it
-    tells left from right).
+    tells left from right). A :class:`~.analysis.ShapeAnalysis` keeps the result (read-only)
+    for its last two sets of points and settings (:meth:`~.analysis.ShapeAnalysis.memo`), so
+    raw, spectral and refined matching of a pair, and every pair of an evaluation that
+    a shape is in, code its points once.
     """
-    from .rings import RingParams, fill_failed_rings
+    from .rings import RingParams
     from .sirf import RECOMMENDED
 
     ring_params = ring_params or RingParams()
     if dictionary is not None:
         check_dictionary(dictionary, ring_params)
+    points = np.asarray(points, dtype=np.int64)
+    options = sirf_options or RECOMMENDED
+    compute = partial(_sirf_features, analysis, points, dictionary, ring_params, progress, options,
+                      float(handedness_weight))
+    memo = getattr(analysis, "memo", None)
+    if memo is None:
+        return compute()
+    return memo("sirf", _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight), compute)
+
+
+def _feature_key(descriptor: str, points: np.ndarray, dictionary: Any, ring_params: Any, sirf_options: Any,
+                 handedness_weight: float) -> Optional[tuple]:
+    """Everything SI-RF at ``points`` of one shape depends on; None for SI-HKS, whose features
+    are standardised over both shapes of a pair."""
+    from .rings import RingParams
+    from .sirf import RECOMMENDED
+
+    if descriptor != "sirf":
+        return None
+    return (np.asarray(points, dtype=np.int64).tobytes(), dictionary, ring_params or RingParams(),
+            sirf_options or RECOMMENDED, float(handedness_weight))
+
+
+def _shape_symmetry(analysis: Any, feature_key: Optional[tuple], features: np.ndarray, n_handedness: int,
+                    dist: np.ndarray, turning: np.ndarray, spectral_params: SpectralParams, seed: int) -> np.ndarray:
+    """:func:`~.symmetry.self_symmetry` of one shape's points, kept by the facade when the
+    features are the shape's own (``feature_key`` not None)."""
+    compute = partial(self_symmetry, features, n_handedness, dist, turning, spectral_params,
+                      SYMMETRY_EXCLUDE_RADIUS, seed)
+    memo = getattr(analysis, "memo", None)
+    if feature_key is None or memo is None:
+        return compute()
+    return memo("symmetry", feature_key + (int(n_handedness), spectral_params, SYMMETRY_EXCLUDE_RADIUS, int(seed)),
+                compute)
+
+
+def _sirf_features(analysis: Any, points: np.ndarray, dictionary: Any, ring_params: Any,
+                   progress: Optional[ProgressCallback], options: Any, handedness_weight: float) -> np.ndarray:
+    """:func:`sirf_features_at`, computed."""
+    from .rings import fill_failed_rings
+
     report(progress, "descriptors", 0.0)
     rd = analysis.ring_descriptors(np.asarray(points), params=ring_params,
                                    progress=substage(progress, 0.0, 0.5) if progress else None)
@@ -147,7 +192,7 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
         feats = spectrum.reshape(rd.shape[0], -1).astype(np.float32)
     else:
         rd = np.where(bad[:, None, None, None], 0.0, rd)
-        feats = _coded_features(dictionary, rd, sirf_options or RECOMMENDED, progress)
+        feats = _coded_features(dictionary, rd, options, progress)
     if handedness_weight > 0:
         hand = np.asarray(analysis.handedness())[np.asarray(points)]
         hand = hand * (float(handedness_weight) / np.sqrt(hand.shape[1]))
@@ -224,9 +269,19 @@ def point_distances(analysis: Any, points: np.ndarray, progress: Optional[Progre
     it overestimates by a few percent, alike on both shapes, which spectral matching
     tolerates since it compares normalised distances); in the ring worker processes when
     those are in use (the same values). ``"heat"``: one heat-method field per
-    point (more accurate, ~3-5x slower).
+    point (more accurate, ~3-5x slower). A :class:`~.analysis.ShapeAnalysis` keeps the
+    result for its last two sets of points (:meth:`~.analysis.ShapeAnalysis.memo`).
     """
     points = np.asarray(points, dtype=np.int64)
+    memo = getattr(analysis, "memo", None)
+    if memo is not None:           # a ShapeAnalysis: once per set of points (read-only result)
+        return memo("point distances", (points.tobytes(), method),
+                    lambda: _point_distances(analysis, points, progress, stage, method))
+    return _point_distances(analysis, points, progress, stage, method)
+
+
+def _point_distances(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback],
+                     stage: str, method: str) -> np.ndarray:
     if method == "graph":
         from .ring_pool import graph_distances_in_workers
 
@@ -351,10 +406,12 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
         with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-match") as pool:
             # independent steps, two at a time (numpy and scipy release the GIL in them)
-            sym_tgt = pool.submit(self_symmetry, f_tgt, n_hand, d_tgt, turn_tgt, spectral_params,
-                                  SYMMETRY_EXCLUDE_RADIUS, seed)
-            sym_src = pool.submit(self_symmetry, f_src, n_hand, d_src, turn_src, spectral_params,
-                                  SYMMETRY_EXCLUDE_RADIUS, seed) if with_sides else None
+            key_src, key_tgt = (_feature_key(descriptor, points, dictionary, ring_params, sirf_options,
+                                             handedness_weight) for points in (sparse_src, tgt_points))
+            sym_tgt = pool.submit(_shape_symmetry, target, key_tgt, f_tgt, n_hand, d_tgt, turn_tgt,
+                                  spectral_params, seed)
+            sym_src = pool.submit(_shape_symmetry, source, key_src, f_src, n_hand, d_src, turn_src,
+                                  spectral_params, seed) if with_sides else None
             spectral = None if method == "raw" else pool.submit(
                 match_spectral, f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
                 progress=substage(progress, 0.6, 0.9))
