@@ -415,6 +415,57 @@ def test_fill_failed_points_takes_the_nearest_valid_point():
         fill_failed_points(values, D[:4, :4], valid)
 
 
+def test_fill_failed_points_inverse_distance_mean_of_the_k_nearest():
+    from sirf_viewer.engine.retrieval import fill_failed_points
+
+    # points on a line at 0, 1, 3, 4, 10; point 1 failed: its 2 nearest valid points are 0 (1 away)
+    # and 3 (2 away), weights 1/1 and 1/2 -> (2/3, 1/3)
+    x = np.array([0.0, 1.0, 3.0, 4.0, 10.0])
+    D = np.abs(x[:, None] - x[None, :])
+    values = np.array([[0.0, 3.0], [99.0, 99.0], [6.0, 0.0], [9.0, 9.0], [30.0, 30.0]])
+    valid = np.array([True, False, True, True, True])
+    filled = fill_failed_points(values, D, valid, n_neighbours=2)
+    assert np.allclose(filled[1], 2 / 3 * values[0] + 1 / 3 * values[2])
+    assert np.array_equal(np.delete(filled, 1, axis=0), np.delete(values, 1, axis=0))  # valid rows kept
+    # 3 neighbours add point 3 (3 away): weights 1, 1/2, 1/3
+    w = np.array([1.0, 0.5, 1 / 3])
+    assert np.allclose(fill_failed_points(values, D, valid, 3)[1], (w / w.sum()) @ values[[0, 2, 3]])
+    # more neighbours than valid points: all of them; 1 neighbour: the nearest
+    w = 1.0 / np.array([1.0, 2.0, 3.0, 9.0])
+    assert np.allclose(fill_failed_points(values, D, valid, 50)[1], (w / w.sum()) @ values[[0, 2, 3, 4]])
+    assert np.array_equal(fill_failed_points(values, D, valid, 1)[1], values[0])
+    # a valid point at distance 0 (a duplicate) takes all the weight
+    D0 = D.copy()
+    D0[1, 2] = D0[2, 1] = 0.0
+    assert np.allclose(fill_failed_points(values, D0, valid, 3)[1], values[2])
+    with pytest.raises(RetrievalInputError, match="n_neighbours"):
+        fill_failed_points(values, D, valid, 0)
+
+
+def test_word_variation_weights_favour_words_whose_share_varies():
+    from sirf_viewer.engine.retrieval import word_variation_weights
+
+    # 2 blocks of 3 words, 4 shapes; block 0: word 0 always half of the block, words 1 and 2 trade places
+    block0 = np.array([[2.0, 1.0, 1.0], [2.0, 2.0, 0.0], [2.0, 0.0, 2.0], [2.0, 1.5, 0.5]])
+    block1 = np.array([[1.0, 1.0, 1.0]] * 4) * np.array([[1.0], [5.0], [0.1], [3.0]])  # same shares, any mass
+    M = np.hstack([block0 * np.array([[1.0], [10.0], [0.5], [2.0]]), block1])  # block masses do not matter
+    w = word_variation_weights(M, 2, power=1.0)
+    share = block0 / block0.sum(axis=1, keepdims=True)
+    assert np.allclose(w[:3], share.std(axis=0) / share.mean(axis=0))
+    assert w[0] == 0.0 and w[1] > 0 and w[2] > 0 and np.allclose(w[3:], 0.0)
+    assert np.allclose(word_variation_weights(M, 2), w ** 2)  # default power 2
+    assert np.allclose(word_variation_weights(M, 2, power=0.0), 1.0)
+    unused = M.copy()
+    unused[:, 4] = 0.0  # a word no shape uses: weight 0, no NaN
+    assert word_variation_weights(unused, 2)[4] == 0.0 and np.isfinite(word_variation_weights(unused, 2)).all()
+    with pytest.raises(RetrievalInputError, match="n_shapes >= 2"):
+        word_variation_weights(M[:1], 2)
+    with pytest.raises(RetrievalInputError, match="equal blocks"):
+        word_variation_weights(M, 4)
+    with pytest.raises(RetrievalInputError, match="non-negative"):
+        word_variation_weights(-M, 2)
+
+
 def test_sign_blocks_by_dimension_groups_each_dimension_words():
     from sirf_viewer.engine.retrieval import sign_blocks_by_dimension
 
@@ -461,30 +512,63 @@ def test_sirf_block_descriptors_fill_failed_rings_and_keep_shift_and_order_invar
     ok[[3, 7]] = False
     broken = S.copy()
     broken[[3, 7]] = rng.random((2, S.shape[1])) * 100.0  # garbage where the rings failed
-    (vec,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims)
+    one = dict(n_neighbours=1, word_weights="none")  # nearest valid point; one shape: no collection weights
+    (vec,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, **one)
     assert vec.shape == (2 * n_dims * n_bases * (n_bases + 1) // 2,)  # 2 n_dims blocks of n_bases words
     assert np.isclose(np.linalg.norm(vec), 1.0)
-    (per_dim,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, blocks="dimension")
+    (per_dim,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, blocks="dimension", **one)
     assert per_dim.shape == (n_dims * (2 * n_bases) * (2 * n_bases + 1) // 2,)
     with pytest.raises(RetrievalInputError, match="unknown SI-RF blocks"):
-        sirf_block_descriptors([broken], [D], [ok], blocks="atom")
+        sirf_block_descriptors([broken], [D], [ok], blocks="atom", **one)
+    with pytest.raises(RetrievalInputError, match="unknown SI-RF word weights"):
+        sirf_block_descriptors([broken], [D], [ok], word_weights="idf")
+    with pytest.raises(RetrievalInputError, match="n_shapes >= 2"):  # collection weights need a collection
+        sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims)
     # the failed points' garbage is ignored: they carry their nearest valid point's sums
     nearest = [min(np.flatnonzero(ok), key=lambda j: D[i, j]) for i in (3, 7)]
     repaired = S.copy()
     repaired[[3, 7]] = S[nearest]
-    (clean,) = sirf_block_descriptors([repaired], [D], None, sigma=0.3, n_dims=n_dims)
+    (clean,) = sirf_block_descriptors([repaired], [D], None, sigma=0.3, n_dims=n_dims, **one)
     assert np.allclose(vec, clean)
     # dropping them instead is a different descriptor (their points leave the histogram)
-    (dropped,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, fill_failed=False)
+    (dropped,) = sirf_block_descriptors([broken], [D], [ok], sigma=0.3, n_dims=n_dims, fill_failed=False, **one)
     assert not np.allclose(dropped, vec)
     # ring start point (circular shift of the codes) and point order do not matter
     order = rng.permutation(n_points)
     shifted = signed_code_sums(np.roll(codes, 3, axis=3))
     for blocks in ("dimension-sign", "dimension"):
         (again,) = sirf_block_descriptors([shifted[order]], [D[np.ix_(order, order)]], None, 0.3, n_dims=n_dims,
-                                          blocks=blocks)
-        (plain,) = sirf_block_descriptors([S], [D], None, 0.3, n_dims=n_dims, blocks=blocks)
+                                          blocks=blocks, **one)
+        (plain,) = sirf_block_descriptors([S], [D], None, 0.3, n_dims=n_dims, blocks=blocks, **one)
         assert np.allclose(again, plain)
+
+
+def test_sirf_block_descriptors_collection_word_weights_and_idw_fill():
+    from sirf_viewer.engine.retrieval import (
+        block_ss_bof, fill_failed_points, sirf_block_descriptors, word_variation_weights,
+    )
+
+    rng = np.random.default_rng(24)
+    n_dims, n_bases, n_points = 2, 3, 20
+    sums = [rng.random((n_points, 2 * n_dims * n_bases)) * (rng.random((n_points, 1)) + 0.5) for _ in range(4)]
+    dists = [random_distances(rng, n_points) for _ in range(4)]
+    oks = [rng.random(n_points) > 0.2 for _ in range(4)]
+    vecs = sirf_block_descriptors(sums, dists, oks, sigma=0.3, n_dims=n_dims)  # defaults: idw 5, variation^2
+    filled = [fill_failed_points(S, D, ok, 5) for S, D, ok in zip(sums, dists, oks)]
+    w = word_variation_weights(np.array([F.sum(axis=0) for F in filled]), 2 * n_dims, 2.0)
+    expected = [block_ss_bof(F * w, D, 2 * n_dims, 0.3, 0.5) for F, D in zip(filled, dists)]
+    assert np.allclose(vecs, expected)
+    # given weights are used as they are (a query described with a reference collection's weights)
+    assert np.allclose(sirf_block_descriptors(sums[:1], dists[:1], oks[:1], 0.3, n_dims=n_dims, weights=w),
+                       expected[:1])
+    # the weights change the descriptor, the fill too
+    unweighted = sirf_block_descriptors(sums, dists, oks, 0.3, n_dims=n_dims, word_weights="none")
+    assert np.allclose(unweighted, [block_ss_bof(F, D, 2 * n_dims, 0.3, 0.5) for F, D in zip(filled, dists)])
+    assert not np.allclose(unweighted, vecs)
+    nearest = sirf_block_descriptors(sums, dists, oks, 0.3, n_dims=n_dims, n_neighbours=1, word_weights="none")
+    assert not np.allclose(nearest, unweighted)
+    with pytest.raises(RetrievalInputError, match="word weights for"):
+        sirf_block_descriptors(sums, dists, oks, 0.3, n_dims=n_dims, weights=w[:-1])
 
 
 def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
@@ -497,8 +581,11 @@ def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
     out = tmp_path / "r-default"
     assert main(["retrieve", str(cache), "-o", str(out), "--words", "4"]) == 0
     settings = json.loads((out / "settings.json").read_text())
-    assert (settings["sirf_blocks"], settings["failed_rings"]) == ("dimension-sign", "nearest")
-    assert "one block per dimension and sign" in (out / "table.md").read_text()
+    assert (settings["sirf_blocks"], settings["failed_rings"]) == ("dimension-sign", "idw")
+    assert (settings["fill_neighbours"], settings["sirf_word_weights"], settings["sirf_weight_power"]) == \
+        (5, "variation", 2.0)
+    table = (out / "table.md").read_text()
+    assert "one block per dimension and sign" in table and "word weights CV^2" in table
     paths = sorted(cache.glob("h*.npz"), key=lambda p: int(p.stem[1:]))
     # --sirf-blocks none --failed-rings drop is the previous default: one SS-BoF with dimension weights
     old = global_descriptors(paths, 0.1, 4, 0, sirf_blocks="none", failed_rings="drop")["sirf"]
@@ -511,8 +598,19 @@ def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
         blocks = global_descriptors(paths, 0.1, 4, 0, sirf_words=words)["sirf"]
         assert blocks.shape[0] == len(names) and np.allclose(np.linalg.norm(blocks, axis=1), 1.0)
         assert not np.allclose(blocks[:, :old.shape[1]], old[:, :blocks.shape[1]])
+    # the default is the engine's default: idw fill of 5, variation word weights squared
+    from sirf_viewer.engine.retrieval import sirf_block_descriptors
+    default = global_descriptors(paths, 0.1, 4, 0)["sirf"]
+    assert np.allclose(default, sirf_block_descriptors([e["signed_code_sums"] for e in entries],
+                                                       [e["point_distances"].astype(float) for e in entries],
+                                                       [e["ring_ok"] for e in entries], 0.1))
+    plain = global_descriptors(paths, 0.1, 4, 0, sirf_word_weights="none")["sirf"]
+    assert not np.allclose(plain, default)
     for choice in (["--sirf-blocks", "none"], ["--sirf-blocks", "dimension"], ["--failed-rings", "drop"],
-                   ["--sirf-words", "mass"]):
+                   ["--sirf-words", "mass"], ["--failed-rings", "nearest"], ["--sirf-word-weights", "none"],
+                   ["--fill-neighbours", "3", "--sirf-weight-power", "1"]):
         report = tmp_path / ("r" + "".join(choice))
         assert main(["retrieve", str(cache), "-o", str(report), "--words", "4", *choice]) == 0
         assert json.loads((report / "metrics.json").read_text())["sirf"]["FT"] == 100.0
+    for bad in (["--fill-neighbours", "0"], ["--sirf-weight-power", "-1"]):
+        assert main(["retrieve", str(cache), "-o", str(tmp_path / "bad"), "--words", "4", *bad]) == 2

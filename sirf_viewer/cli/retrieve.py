@@ -6,6 +6,7 @@ import argparse
 import csv
 import json
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -19,8 +20,10 @@ DEFAULT_SIRF_WORDS = "signed"
 DEFAULT_SIRF_POWER = 0.5
 SIRF_BLOCKS = ("dimension-sign", "dimension", "none")
 DEFAULT_SIRF_BLOCKS = "dimension-sign"
-FAILED_RINGS = ("nearest", "drop")
-DEFAULT_FAILED_RINGS = "nearest"
+FAILED_RINGS = ("idw", "nearest", "drop")
+DEFAULT_FAILED_RINGS = "idw"
+SIRF_WORD_WEIGHTS = ("variation", "none")
+DEFAULT_SIRF_WORD_WEIGHTS = "variation"
 BLOCK_TITLES = {"dimension-sign": ", one block per dimension and sign", "dimension": ", one block per dimension"}
 PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only
     "SI-HKS (paper, McGill)": {"NN": 89.1, "FT": 57.4, "ST": 71.2, "E": 50.7, "DCG": 85.1},
@@ -59,8 +62,17 @@ def add_parser(sub) -> argparse.ArgumentParser:
                              "(mass words: always one per dimension); 'none': one SS-BoF over all words with "
                              "per-dimension weights (the previous default)")
     parser.add_argument("--failed-rings", choices=FAILED_RINGS, default=DEFAULT_FAILED_RINGS,
-                        help="signed/mass words of points whose rings failed: 'nearest' (default): those of the "
-                             "geodesically nearest point with valid rings; 'drop': the point takes no part")
+                        help="signed/mass words of points whose rings failed: 'idw' (default): the inverse-"
+                             "distance weighted mean of those of the --fill-neighbours geodesically nearest points "
+                             "with valid rings; 'nearest': those of the nearest one; 'drop': the point takes no part")
+    parser.add_argument("--fill-neighbours", type=int, default=None,
+                        help="valid points an 'idw' fill averages (default 5)")
+    parser.add_argument("--sirf-word-weights", choices=SIRF_WORD_WEIGHTS, default=DEFAULT_SIRF_WORD_WEIGHTS,
+                        help="signed words in blocks: 'variation' (default): each word weighted by the coefficient "
+                             "of variation of its share over the collection's shapes, to the power "
+                             "--sirf-weight-power (learned without labels, like a vocabulary); 'none'")
+    parser.add_argument("--sirf-weight-power", type=float, default=None,
+                        help="exponent of those word weights (default 2)")
     parser.add_argument("--no-balance", action="store_true",
                         help="pooled words: do not give the 8 descriptor dimensions equal weight")
     parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
@@ -93,8 +105,17 @@ def run(args: argparse.Namespace) -> int:
     for name, value in (("--power", args.power), ("--sirf-power", args.sirf_power)):
         if not value > 0:
             raise CliError(f"{name} must be positive (got {value})")
+    fill_neighbours = (retrieval.DEFAULT_FILL_NEIGHBOURS if args.fill_neighbours is None
+                       else args.fill_neighbours)
+    weight_power = (retrieval.DEFAULT_WORD_WEIGHT_POWER if args.sirf_weight_power is None
+                    else args.sirf_weight_power)
+    if fill_neighbours < 1:
+        raise CliError(f"--fill-neighbours must be at least 1 (got {fill_neighbours})")
+    if not weight_power >= 0:
+        raise CliError(f"--sirf-weight-power must be non-negative (got {weight_power})")
     vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance,
-                                 args.sirf_words, args.sirf_power, args.sirf_blocks, args.failed_rings)
+                                 args.sirf_words, args.sirf_power, args.sirf_blocks, args.failed_rings,
+                                 fill_neighbours, args.sirf_word_weights, weight_power)
     report_dir = Path(args.output)
     report_dir.mkdir(parents=True, exist_ok=True)
     metrics, per_class, curves = {}, {}, {}
@@ -110,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
     settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
                 "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
                 "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
+                "fill_neighbours": fill_neighbours, "sirf_word_weights": args.sirf_word_weights,
+                "sirf_weight_power": weight_power,
                 "balance_dimensions": not args.no_balance,
                 "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
                 "params": manifest.get("params", {}), "files": files, "labels": labels}
@@ -163,17 +186,24 @@ def read_labels(path: str, files: list[str]) -> list:
 def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int, power: float = 1.0,
                        balance: bool = True, sirf_words: str = DEFAULT_SIRF_WORDS,
                        sirf_power: float = DEFAULT_SIRF_POWER, sirf_blocks: str = DEFAULT_SIRF_BLOCKS,
-                       failed_rings: str = DEFAULT_FAILED_RINGS) -> dict[str, np.ndarray]:
+                       failed_rings: str = DEFAULT_FAILED_RINGS, fill_neighbours: Optional[int] = None,
+                       sirf_word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
+                       sirf_weight_power: Optional[float] = None) -> dict[str, np.ndarray]:
     """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}.
 
     ``sirf_words``: ``"signed"`` or ``"mass"`` (``signed_code_sums``, split by sign or added
     up) or ``"pooled"`` (:func:`retrieval.sirf_descriptors` on ``code_words``). Signed and
-    mass words: ``failed_rings="nearest"`` gives points whose rings failed the sums of their
-    nearest valid point (:func:`retrieval.fill_failed_points`; ``"drop"``: a zero row), and
+    mass words: ``failed_rings="idw"`` gives points whose rings failed the inverse-distance
+    weighted mean of the sums of their ``fill_neighbours`` nearest valid points (default
+    :data:`retrieval.DEFAULT_FILL_NEIGHBOURS`), ``"nearest"`` the sums of the nearest one
+    (:func:`retrieval.fill_failed_points`), ``"drop"`` a zero row; and
     ``sirf_blocks="dimension-sign"`` makes one SS-BoF per descriptor dimension and sign
     (``"dimension"``: per dimension; :func:`retrieval.sirf_block_descriptors`), ``"none"``
-    one SS-BoF with per-dimension weights (:func:`retrieval.sirf_mass_descriptors`). ``power`` is SI-HKS's, ``sirf_power`` SI-RF's
-    (:func:`retrieval.ss_bof`).
+    one SS-BoF with per-dimension weights (:func:`retrieval.sirf_mass_descriptors`).
+    ``sirf_word_weights="variation"`` weights signed words in blocks by
+    :func:`retrieval.word_variation_weights` (exponent ``sirf_weight_power``, default
+    :data:`retrieval.DEFAULT_WORD_WEIGHT_POWER`); the other SI-RF variants ignore it.
+    ``power`` is SI-HKS's, ``sirf_power`` SI-RF's (:func:`retrieval.ss_bof`).
     """
     from sirf_viewer.engine import retrieval
 
@@ -194,7 +224,8 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
         valid = [e["ring_ok"] for e in entries]
         try:
             out["sirf"] = _signed_word_descriptors(sums, distances, valid, sigma, n_dims, sirf_words, sirf_power,
-                                                   sirf_blocks, failed_rings)
+                                                   sirf_blocks, failed_rings, fill_neighbours, sirf_word_weights,
+                                                   sirf_weight_power)
         except retrieval.RetrievalInputError as exc:
             raise CliError(f"{caches[0].parent}: {exc}") from exc
     elif sirf_words in ("signed", "mass") and has_codes:
@@ -214,15 +245,22 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
 
 
 def _signed_word_descriptors(sums: list, distances: list, valid: list, sigma: float, n_dims: int, words: str,
-                             power: float, blocks: str, failed_rings: str) -> np.ndarray:
+                             power: float, blocks: str, failed_rings: str, fill_neighbours: Optional[int] = None,
+                             word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
+                             weight_power: Optional[float] = None) -> np.ndarray:
     """SI-RF SS-BoF of signed or mass words (see :func:`global_descriptors`)."""
     from sirf_viewer.engine import retrieval
 
+    if failed_rings not in FAILED_RINGS:
+        raise CliError(f"unknown failed-ring handling {failed_rings!r} (use one of {', '.join(FAILED_RINGS)})")
+    k = 1 if failed_rings == "nearest" else (fill_neighbours or retrieval.DEFAULT_FILL_NEIGHBOURS)
     if blocks != "none" and words == "signed":
-        return retrieval.sirf_block_descriptors(sums, distances, valid, sigma, n_dims=n_dims, power=power,
-                                                blocks=blocks, fill_failed=failed_rings == "nearest")
-    if failed_rings == "nearest":
-        sums = [retrieval.fill_failed_points(S, D, ok) for S, D, ok in zip(sums, distances, valid)]
+        return retrieval.sirf_block_descriptors(
+            sums, distances, valid, sigma, n_dims=n_dims, power=power, blocks=blocks,
+            fill_failed=failed_rings != "drop", n_neighbours=k, word_weights=word_weights,
+            weight_power=retrieval.DEFAULT_WORD_WEIGHT_POWER if weight_power is None else weight_power)
+    if failed_rings != "drop":
+        sums = [retrieval.fill_failed_points(S, D, ok, k) for S, D, ok in zip(sums, distances, valid)]
         valid = [np.ones(S.shape[0], bool) for S in sums]
     if words == "mass":
         sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
@@ -249,6 +287,11 @@ def table_text(metrics: dict, settings: dict) -> str:
                 title += BLOCK_TITLES.get(settings.get("sirf_blocks"), "")
                 if settings.get("failed_rings") == "nearest":
                     title += ", failed rings from the nearest point"
+                elif settings.get("failed_rings") == "idw":
+                    title += f", failed rings from the {settings.get('fill_neighbours')} nearest points"
+                if settings.get("sirf_words") == "signed" and settings.get("sirf_blocks") != "none" \
+                        and settings.get("sirf_word_weights") == "variation":
+                    title += f", word weights CV^{settings.get('sirf_weight_power'):g}"
             title += ")"
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
     for title, row in PAPER_MCGILL.items():

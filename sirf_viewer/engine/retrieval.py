@@ -51,6 +51,8 @@ from .progress import ProgressCallback, report
 
 Normalisation = Literal["l2", "sum"]
 DEFAULT_SIGMA = 0.1  # spatial kernel width, fraction of the geodesic diameter
+DEFAULT_FILL_NEIGHBOURS = 5  # failed-ring points: inverse-distance mean of this many nearest valid points
+DEFAULT_WORD_WEIGHT_POWER = 2.0  # SI-RF word weights: coefficient of variation over the collection, squared
 PCA_MAX_SAMPLES = 4000  # training rows (seeded subset) used to find a vocabulary's principal axes
 
 
@@ -510,14 +512,15 @@ def sirf_mass_descriptors(code_sums_list: list[np.ndarray], point_distances: lis
     return np.array(out), weights
 
 
-def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Per-point values with every invalid point given the values of its nearest valid point.
+def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: np.ndarray,
+                       n_neighbours: int = 1) -> np.ndarray:
+    """Per-point values with every invalid point given the values of its nearest valid point(s).
 
     SI-RF is undefined where a point's rings failed (a level set in several pieces
     around a limb junction, ...): about 20% of the FPS points of TOSCA's human shapes,
     at places that move with the pose. Leaving those points out punches pose-dependent
-    holes in the spatial histogram (:func:`ss_bof`); filling them with the
-    geodesically nearest valid point's values (nearest-neighbour interpolation of the
+    holes in the spatial histogram (:func:`ss_bof`); filling them from the geodesically
+    nearest valid points (nearest-neighbour or inverse-distance interpolation of the
     per-point field) keeps the point set, and so the spatial kernel, what it was.
 
     Parameters
@@ -529,11 +532,17 @@ def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: n
     valid : (n_points,) bool
         Points whose values are trustworthy (``ring_ok``); rows with non-finite values
         count as invalid too.
+    n_neighbours : int
+        1: the values of the nearest valid point (ties go to the valid point listed
+        first). ``k > 1``: the inverse-distance weighted mean (weights ``1 / d``) of the
+        ``k`` nearest valid points (all of them when there are fewer), a smoother
+        interpolation that depends less on which single point happens to be nearest; a
+        valid point at distance 0 takes all the weight.
 
     Returns
     -------
     (n_points, n_values) float64
-        A copy; valid rows unchanged. Ties go to the valid point listed first.
+        A copy; valid rows unchanged.
     """
     V = np.asarray(values, dtype=np.float64)
     D = np.asarray(point_distances, dtype=np.float64)
@@ -541,13 +550,72 @@ def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: n
     if V.ndim != 2 or ok.shape != (V.shape[0],) or D.shape != (V.shape[0], V.shape[0]):
         raise RetrievalInputError(f"values {V.shape}, distances {D.shape} and valid {ok.shape} do not match "
                                   "(expected (n_points, n_values), (n_points, n_points), (n_points,))")
+    if int(n_neighbours) < 1:
+        raise RetrievalInputError(f"n_neighbours must be at least 1, got {n_neighbours}")
     ok = ok & np.isfinite(V).all(axis=1)
     if not ok.any():
         raise RetrievalInputError("no valid point to take the values from")
-    good = np.flatnonzero(ok)
-    source = good[np.argmin(D[:, good], axis=1)]
-    source[good] = good
-    return V[source]
+    good, bad = np.flatnonzero(ok), np.flatnonzero(~ok)
+    out = V.copy()
+    if bad.size == 0:
+        return out
+    Dg = D[np.ix_(bad, good)]
+    k = min(int(n_neighbours), good.size)
+    if k == 1:
+        out[bad] = V[good[np.argmin(Dg, axis=1)]]
+        return out
+    near = np.argpartition(Dg, k - 1, axis=1)[:, :k]  # (n_bad, k) columns of the k nearest valid points
+    d = np.take_along_axis(Dg, near, axis=1)
+    with np.errstate(divide="ignore"):
+        w = np.where(d.min(axis=1, keepdims=True) > 0, 1.0 / d, (d <= 0).astype(np.float64))
+    w /= w.sum(axis=1, keepdims=True)
+    out[bad] = np.einsum("bk,bkv->bv", w, V[good[near]])
+    return out
+
+
+def word_variation_weights(word_masses: np.ndarray, n_blocks: int,
+                           power: float = DEFAULT_WORD_WEIGHT_POWER) -> np.ndarray:
+    """(n_words,) float64 word weights: how much each word's share of its block varies over a collection.
+
+    For every shape ``s`` and word ``w`` of block ``b``, ``p_s(w)`` is the word's share of
+    the block's mass in that shape (``word_masses[s, w] / sum of word_masses[s, b]``). The
+    weight of ``w`` is ``(std_s p_s(w) / mean_s p_s(w)) ** power``: the coefficient of
+    variation of the share over the shapes, an unsupervised, IDF-like discriminative
+    weight (a word every shape uses in the same proportion tells the shapes nothing).
+    With ``power=2`` on the word weights of :func:`block_ss_bof` and its square-root
+    normalisation, each entry of a shape's vector is scaled by the coefficient of
+    variation of both its words. Learned from the collection without labels, like a
+    k-means vocabulary (Shape Google) or :func:`dimension_weights`, so a shape's
+    descriptor depends on the collection it is in: keep the weights to add queries later.
+
+    Parameters
+    ----------
+    word_masses : (n_shapes, n_words) float
+        Total word weight of each shape (``theta.sum(axis=0)`` of each shape's points).
+    n_blocks : int
+        Number of equal contiguous blocks of words, as in :func:`block_ss_bof`.
+    power : float
+        Exponent of the coefficient of variation (0: all weights 1).
+
+    Returns
+    -------
+    (n_words,) float64, non-negative; 0 for a word no shape uses or all shapes use alike.
+    """
+    M = np.asarray(word_masses, dtype=np.float64)
+    if M.ndim != 2 or M.shape[0] < 2:
+        raise RetrievalInputError(f"word masses must be (n_shapes >= 2, n_words), got shape {M.shape}")
+    if n_blocks < 1 or M.shape[1] % n_blocks:
+        raise RetrievalInputError(f"cannot cut {M.shape[1]} words into {n_blocks} equal blocks")
+    if not np.isfinite(M).all() or (M < 0).any():
+        raise RetrievalInputError("word masses must be finite and non-negative")
+    if not power >= 0:
+        raise RetrievalInputError(f"power must be non-negative, got {power}")
+    B = M.reshape(M.shape[0], n_blocks, -1)
+    total = B.sum(axis=2, keepdims=True)
+    share = np.divide(B, total, out=np.zeros_like(B), where=total > 0).reshape(M.shape)
+    mean = share.mean(axis=0)
+    cv = np.divide(share.std(axis=0), mean, out=np.zeros_like(mean), where=mean > 0)
+    return cv ** power
 
 
 def sign_blocks_by_dimension(signed_sums: np.ndarray, n_dims: int) -> np.ndarray:
@@ -614,21 +682,31 @@ def block_ss_bof(theta: np.ndarray, distances: np.ndarray, n_blocks: int, sigma:
 
 
 SirfBlocks = Literal["dimension-sign", "dimension"]
+WordWeights = Literal["variation", "none"]
 
 
 def sirf_block_descriptors(signed_sums_list: list[np.ndarray], point_distances: list[np.ndarray],
                            valid: Optional[list[np.ndarray]] = None, sigma: float = DEFAULT_SIGMA,
                            n_dims: int = 8, power: float = 0.5, blocks: SirfBlocks = "dimension-sign",
-                           fill_failed: bool = True, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+                           fill_failed: bool = True, n_neighbours: int = DEFAULT_FILL_NEIGHBOURS,
+                           word_weights: WordWeights = "variation",
+                           weight_power: float = DEFAULT_WORD_WEIGHT_POWER,
+                           weights: Optional[np.ndarray] = None,
+                           progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """SI-RF SS-BoF: signed code sums as words, one SS-BoF block per group of words.
 
-    For each shape: points whose rings failed take the code sums of their nearest valid
-    point (:func:`fill_failed_points`; ``fill_failed=False`` gives them a zero row
-    instead), then :func:`block_ss_bof` with one block per (descriptor dimension, sign)
-    (``blocks="dimension-sign"``, ``2 * n_dims`` blocks of ``n_bases`` words: the
-    columns of :func:`signed_code_sums` as they are) or per descriptor dimension
-    (``"dimension"``, ``n_dims`` blocks of ``2 * n_bases`` words, after
-    :func:`sign_blocks_by_dimension`).
+    For each shape: points whose rings failed take the inverse-distance weighted mean of
+    the code sums of their ``n_neighbours`` nearest valid points (:func:`fill_failed_points`;
+    ``n_neighbours=1``: the nearest one's; ``fill_failed=False`` gives them a zero row
+    instead); every word is multiplied by its collection weight
+    (``word_weights="variation"``: :func:`word_variation_weights`, the coefficient of
+    variation of the word's share of its (dimension, sign) group over the shapes, to the power
+    ``weight_power``, whatever ``blocks``; learned
+    from these shapes without labels); then :func:`block_ss_bof` with one block per
+    (descriptor dimension, sign) (``blocks="dimension-sign"``, ``2 * n_dims`` blocks of
+    ``n_bases`` words: the columns of :func:`signed_code_sums` as they are) or per
+    descriptor dimension (``"dimension"``, ``n_dims`` blocks of ``2 * n_bases`` words,
+    after :func:`sign_blocks_by_dimension`).
 
     Parameters
     ----------
@@ -642,25 +720,58 @@ def sirf_block_descriptors(signed_sums_list: list[np.ndarray], point_distances: 
         See :func:`ss_bof`.
     n_dims : int
         Descriptor dimensions (8: SDF, SI-HKS 1-6, AGD).
+    n_neighbours : int
+        See :func:`fill_failed_points`.
+    word_weights : "variation" or "none"
+        Collection word weights (needs at least 2 shapes unless ``weights`` is given), or none.
+    weight_power : float
+        Exponent of the coefficient of variation (:func:`word_variation_weights`).
+    weights : (2 * n_dims * n_bases,) float, optional
+        Word weights to use instead of learning them (for example those of a reference
+        collection, to describe new queries the same way), in the column order of
+        ``signed_sums_list``; overrides ``word_weights``.
 
     Returns
     -------
     (n_shapes, n_blocks * b (b + 1) / 2) float64, unit rows
-        ``b`` the words per block (``n_bases`` or ``2 * n_bases``).
+        ``b`` the words per block (``n_bases`` or ``2 * n_bases``). A block whose words all
+        have weight 0 is a zero block (the row's norm is then below 1).
     """
     if blocks not in ("dimension-sign", "dimension"):
         raise RetrievalInputError(f"unknown SI-RF blocks {blocks!r} (use 'dimension-sign' or 'dimension')")
-    out = []
-    for k, (S, dist) in enumerate(zip(signed_sums_list, point_distances)):
-        report(progress, "SI-RF SS-BoF", k / max(1, len(signed_sums_list)))
-        S = np.asarray(S, dtype=np.float64)
+    if word_weights not in ("variation", "none"):
+        raise RetrievalInputError(f"unknown SI-RF word weights {word_weights!r} (use 'variation' or 'none')")
+
+    def words_of(k: int) -> np.ndarray:  # filled signed sums of shape k, (n_points, n_words)
+        S = np.asarray(signed_sums_list[k], dtype=np.float64)
         if S.ndim != 2 or n_dims < 1 or S.shape[1] % (2 * n_dims):
             raise RetrievalInputError(f"shape {k}: signed code sums of shape {S.shape} for {n_dims} dimensions")
         ok = np.ones(S.shape[0], bool) if valid is None else np.asarray(valid[k], dtype=bool).reshape(-1)
         if ok.shape != (S.shape[0],):
             raise RetrievalInputError(f"shape {k}: {S.shape[0]} points but {ok.size} validity flags")
         ok = ok & np.isfinite(S).all(axis=1)
-        S = fill_failed_points(S, dist, ok) if fill_failed else np.where(ok[:, None], S, 0.0)
+        dist = point_distances[k]
+        return fill_failed_points(S, dist, ok, n_neighbours) if fill_failed else np.where(ok[:, None], S, 0.0)
+
+    n_shapes = len(signed_sums_list)
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    elif word_weights == "variation":  # a first pass for the collection statistics (one shape in memory at a time)
+        masses = []
+        for k in range(n_shapes):
+            report(progress, "SI-RF word weights", k / max(1, n_shapes))
+            masses.append(words_of(k).sum(axis=0))
+        w = word_variation_weights(np.array(masses), 2 * n_dims, weight_power)
+    else:
+        w = None
+    out = []
+    for k in range(n_shapes):
+        report(progress, "SI-RF SS-BoF", k / max(1, n_shapes))
+        S, dist = words_of(k), point_distances[k]
+        if w is not None:
+            if w.shape != (S.shape[1],):
+                raise RetrievalInputError(f"{w.size} word weights for {S.shape[1]} words")
+            S = S * w
         if blocks == "dimension":
             out.append(block_ss_bof(sign_blocks_by_dimension(S, n_dims), dist, n_dims, sigma, power))
         else:
