@@ -60,7 +60,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                              "and code sign (16 blocks of 80 words), each normalised on its own, concatenated (no "
                              "co-occurrence across blocks); 'dimension': one per dimension, both signs together "
                              "(mass words: always one per dimension); 'none': one SS-BoF over all words with "
-                             "per-dimension weights (the previous default)")
+                             "per-dimension weights (an older default)")
     parser.add_argument("--failed-rings", choices=FAILED_RINGS, default=DEFAULT_FAILED_RINGS,
                         help="signed/mass words of points whose rings failed: 'idw' (default): the inverse-"
                              "distance weighted mean of those of the --fill-neighbours geodesically nearest points "

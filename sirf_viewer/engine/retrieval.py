@@ -19,14 +19,18 @@ Two ways to get ``theta`` (paper section 4.2):
   reading), ``|code|`` normalised per point to sum 1. The default of ``sirf retrieve``
   (:func:`sirf_block_descriptors`) keeps the sign of the codes (positive and negative
   parts are separate words, :func:`signed_code_sums`) and their mass (no per-point
-  normalisation); points whose rings failed take the words of their nearest valid
-  point (:func:`fill_failed_points`) instead of leaving a hole; and each (dimension,
-  sign) block of 80 words gets its own SS-BoF, square-rooted and L2-normalised, the 16
-  blocks concatenated (:func:`block_ss_bof`). Measured on TOSCA (76 shapes, 1500 FPS
-  points, sigma 0.1), first tier: 76.7 (paper reading) -> 89.3 (signed words, square
-  root, one SS-BoF with per-dimension weights: :func:`sirf_mass_descriptors`) -> 90.5
-  (+ failed rings filled) -> 91.7 (+ one block per dimension and sign); SI-HKS
-  baseline 92.8.
+  normalisation); points whose rings failed take the inverse-distance weighted mean of
+  the words of their 5 nearest valid points (:func:`fill_failed_points`) instead of
+  leaving a hole; every word is weighted by the squared coefficient of variation of its
+  share over the collection (:func:`word_variation_weights`, learned without labels, like
+  a vocabulary); and each (dimension, sign) block of 80 words gets its own SS-BoF,
+  square-rooted and L2-normalised, the 16 blocks concatenated (:func:`block_ss_bof`).
+  Measured on TOSCA (76 shapes, 1500 FPS points, sigma 0.1), first tier: 76.7 (paper
+  reading) -> 89.3 (signed words, square root, one SS-BoF with per-dimension weights:
+  :func:`sirf_mass_descriptors`) -> 90.5 (+ failed rings from the nearest valid point)
+  -> 91.7 (+ one block per dimension and sign) -> 94.9 (+ 5-point inverse-distance fill
+  and word weights; ST 100, DCG 99.6); SI-HKS baseline 92.8 (ST 99.2, DCG 99.2). These
+  choices were made on those TOSCA results (README, "Retrieval").
 * **SI-HKS baseline**: the original SS-BoF, with a vocabulary learned by seeded
   k-means (:func:`learn_vocabulary`) and a Gaussian soft assignment
   (:func:`soft_assignment`).
