@@ -262,3 +262,30 @@ def test_vertex_descriptors_equal_with_and_without_workers(sphere, monkeypatch):
     pooled = vertex_descriptors(sphere, seed=1)
     assert len(started) == 1 and started[0] is not None      # the AGD went to a worker
     assert pooled.tobytes() == serial.tobytes()
+
+
+def test_eigenpairs_in_a_worker_equal_in_process(sphere, monkeypatch):
+    from sirf_viewer.engine import hks
+
+    assert sphere.n_vertices >= hks.WORKER_MIN_VERTICES
+    monkeypatch.setenv(ring_pool.ENV_VAR, "1")
+    serial = hks.eigenpairs(sphere, 12)
+    calls = []
+    original = ring_pool.start_call
+
+    def spy(*args, **kwargs):
+        future = original(*args, **kwargs)
+        calls.append(future)
+        return future
+
+    monkeypatch.setattr(ring_pool, "start_call", spy)
+    monkeypatch.setenv(ring_pool.ENV_VAR, "2")
+    pooled = hks.eigenpairs(sphere, 12)
+    assert len(calls) == 1 and calls[0] is not None          # solved in a worker
+    assert pooled[0].tobytes() == serial[0].tobytes() and pooled[1].tobytes() == serial[1].tobytes()
+
+
+def test_call_in_worker_names_the_job_that_failed():
+    with pytest.raises(ring_pool.RingPoolError, match="my job: failed in a worker process: ValueError"):
+        ring_pool.call_in_worker(int, "not a number", what="my job", processes=2)
+    assert ring_pool.call_in_worker(int, "12", what="my job", processes=1) == 12

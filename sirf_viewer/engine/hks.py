@@ -57,6 +57,10 @@ TAU_STOP = 20.0
 TAU_STEP = 0.2
 LOG_BASE = 2.0
 DENSE_LIMIT = 600  # below this many vertices the generalized eigenproblem is solved densely
+#: from this many vertices the Lanczos solve runs in a worker process when processes are in use
+#: (:func:`~.ring_pool.call_in_worker`); the two shapes of a pair then solve at once without
+#: sharing the GIL (20k vertices, both shapes: 4.8 s in two threads, see README)
+WORKER_MIN_VERTICES = 2000
 
 
 class SpectrumError(ValueError):
@@ -87,9 +91,11 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
     """The ``k`` smallest Laplace-Beltrami eigenpairs, ``L phi = lambda M phi``.
 
     Solved by shift-invert Lanczos (``scipy.sparse.linalg.eigsh``, sigma slightly
-    below 0) on the mesh rescaled to unit area, so the shift and tolerance mean the
-    same for every mesh size; results are mapped back to mesh units. Meshes with
-    fewer than ``DENSE_LIMIT`` vertices are solved densely.
+    below 0; :func:`shift_invert_eigsh`, on one BLAS thread) on the mesh rescaled to unit
+    area, so the shift and tolerance mean the same for every mesh size; results are mapped
+    back to mesh units. Meshes with fewer than ``DENSE_LIMIT`` vertices are solved densely;
+    from ``WORKER_MIN_VERTICES`` on, in a worker process when processes are in use (the
+    same values).
 
     Parameters
     ----------
@@ -127,13 +133,33 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
         evals, evecs = scipy.linalg.eigh(L.toarray(), M_unit.toarray())
         evals, evecs = evals[:k], evecs[:, :k]
     else:
+        from . import ring_pool
+
         v0 = np.random.default_rng(seed).standard_normal(n)
-        evals, evecs = spla.eigsh(L, k=k, M=M_unit, sigma=-1e-2 * 4 * np.pi, which="LM", v0=v0)
+        args = (L, M_unit, k, -1e-2 * 4 * np.pi, v0)
+        if n >= WORKER_MIN_VERTICES:    # ARPACK's loop holds the GIL: the other shape's thread would wait
+            evals, evecs = ring_pool.call_in_worker(shift_invert_eigsh, *args, what=f"{mesh.source}: eigenpairs",
+                                                    progress=progress)
+        else:
+            evals, evecs = shift_invert_eigsh(*args)
     order = np.argsort(evals)
     evals = np.clip(evals[order], 0.0, None) / area
     evecs = np.ascontiguousarray(evecs[:, order]) / np.sqrt(area)
     report(progress, "eigenpairs", 1.0)
     return evals.astype(np.float64), evecs.astype(np.float64)
+
+
+def shift_invert_eigsh(L: sp.spmatrix, M: sp.spmatrix, k: int, sigma: float,
+                       v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``k`` eigenpairs of ``L phi = lambda M phi`` nearest ``sigma`` (shift-invert Lanczos).
+
+    OpenBLAS runs on one thread, wherever this is called (two shapes' solves at once, a
+    worker process or alone), so the arithmetic and the result are always the same.
+    """
+    from .sisc import single_threaded_blas
+
+    with single_threaded_blas():
+        return spla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0)
 
 
 def tau_grid(tau_start: float = TAU_START, tau_stop: float = TAU_STOP,

@@ -46,7 +46,7 @@ import warnings
 from collections import OrderedDict
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -407,6 +407,80 @@ def agd_result(future: Future, mesh: Mesh, progress: Optional[ProgressCallback] 
     except BaseException:
         future.cancel()
         raise
+
+
+def start_call(function: Callable, *args, processes: Optional[int] = None) -> Optional[Future]:
+    """Start ``function(*args)`` (a module-level function, picklable arguments) in a worker process.
+
+    For single long calls that hold the GIL and would stall the other shape's thread (the
+    shift-invert Lanczos of the eigenpairs: ARPACK's reverse-communication loop runs in
+    Python). Returns None when processes are not to be used (as :func:`processes_for` decides
+    for a big job) or the pool cannot start: the caller then calls ``function`` itself. Collect
+    the result with :func:`call_result` (or use :func:`call_in_worker`, which does both).
+    """
+    wanted = processes_for(MIN_CENTERS_TO_START, processes)
+    if wanted <= 1:
+        return None
+    for attempt in range(2):
+        pool = _get_pool(wanted)
+        try:
+            return pool.submit(function, *args)
+        except BrokenProcessPool:
+            _discard_pool(pool)
+            if not _EVER_WORKED:
+                _disable("the worker pool broke on start")
+                return None
+        except RuntimeError:    # shut down by another thread meanwhile: once more
+            if attempt:
+                raise
+    return None
+
+
+def call_result(future: Future, what: str, progress: Optional[ProgressCallback] = None,
+                stage: str = "eigenpairs") -> Any:
+    """The value of a :func:`start_call` job, waiting; ``what`` names it in errors.
+
+    Calls ``progress(stage, 0.1)`` every :data:`POLL_SECONDS` so that a ``Cancelled`` raised
+    by the callback is seen. Raises :class:`RingPoolError` when the worker failed or died
+    (``_StartFailed`` when no worker of this process ever worked).
+    """
+    global _EVER_WORKED
+    try:
+        while not wait([future], timeout=POLL_SECONDS)[0]:
+            report(progress, stage, 0.1)
+    except BaseException:        # Cancelled by the callback: the job goes, or finishes unread
+        future.cancel()
+        raise
+    try:
+        value = future.result()
+    except BrokenProcessPool as exc:
+        _discard_broken_pool()
+        if not _EVER_WORKED:
+            raise _StartFailed(str(exc)) from exc
+        raise RingPoolError(f"{what}: a worker process died ({exc}); {ENV_VAR}=1 computes in this "
+                            "process") from exc
+    except Exception as exc:
+        raise RingPoolError(f"{what}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
+    _EVER_WORKED = True
+    return value
+
+
+def call_in_worker(function: Callable, *args, what: str, progress: Optional[ProgressCallback] = None,
+                   stage: str = "eigenpairs", processes: Optional[int] = None) -> Any:
+    """``function(*args)`` in a worker process when processes are in use, else in this one.
+
+    The value is the same either way (the worker runs the same code on the same arrays). A
+    pool that cannot start falls back to this process (as the rings do). ``what`` names the
+    job in errors; ``progress`` and ``stage`` as in :func:`call_result`.
+    """
+    future = start_call(function, *args, processes=processes)
+    if future is None:
+        return function(*args)
+    try:
+        return call_result(future, what, progress, stage)
+    except _StartFailed as exc:
+        _disable(str(exc))
+        return function(*args)
 
 
 def _chunks(n: int, processes: int) -> list[tuple[int, int]]:
