@@ -160,3 +160,24 @@ def test_eval_pair_selection_offset_and_bad_values(tosca_dir):
     with pytest.raises(CliError, match="--side-functions"):
         side_arguments(-2)
     assert side_arguments(0)["side_params"].n_functions == 0 and side_arguments(None) == {}
+
+
+def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, monkeypatch):
+    import csv
+
+    import sirf_viewer.cli.eval as eval_cli
+
+    monkeypatch.setattr(eval_cli, "PAIRS_PER_TASK", 1)       # three tasks over the two processes
+    args = ["eval", str(tosca_dir), "--limit", "3", "--descriptors", "sihks", "--methods", "raw",
+            "--samples", "150"]
+
+    def rows(folder):
+        with open(folder / "pairs.csv") as handle:
+            return [row[:-1] for row in csv.reader(handle)]    # all but the seconds
+
+    assert main(args + ["-o", str(tmp_path / "one")]) == 0
+    assert main(args + ["--jobs", "2", "-o", str(tmp_path / "two")]) == 0
+    assert len(rows(tmp_path / "one")) == 4 and rows(tmp_path / "one") == rows(tmp_path / "two")
+    assert "[3/3]" in capsys.readouterr().err
+    assert main(args + ["--jobs", "0", "-o", str(tmp_path / "bad")]) == 2
+    assert "--jobs must be at least 1" in capsys.readouterr().err

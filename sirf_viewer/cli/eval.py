@@ -46,6 +46,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="comma list of raw,spectral,refined (default all)")
     parser.add_argument("--side-functions", type=int, default=None, metavar="K",
                         help="side functions for raw SI-RF (default 6; 0: the plain nearest neighbour)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="worker processes, each matching runs of consecutive pairs with its own "
+                             "shape cache (default 1; the results do not depend on it)")
     parser.add_argument("--cache-shapes", type=int, default=SHAPES_KEPT, metavar="N",
                         help=f"analysed shapes kept in memory between pairs (default {SHAPES_KEPT}, "
                              "about 60 MB each at 5k vertices; every shape of TOSCA's test pairs is "
@@ -255,6 +258,78 @@ def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
     return resolve_dictionary(path, "sirf")
 
 
+#: consecutive pairs per job task with --jobs: a job keeps the shapes of its last pairs, and
+#: TOSCA's test pairs come grouped by class (cat0-cat1, cat0-cat10, ...)
+PAIRS_PER_TASK = 6
+
+_JOB: dict = {}
+
+
+def _job_start(dataset_dir: str, seed: int, cache_shapes: int, dictionary: Any, runs: list, samples: int,
+               match_kwargs: dict, serial: bool = False) -> None:
+    """Set up this process to evaluate pairs (the state of :func:`_job_pairs`)."""
+    from sirf_viewer.engine.datasets import TOSCADataset
+
+    if serial:   # a job process of --jobs: the jobs are the parallelism
+        from sirf_viewer.engine import ring_pool
+
+        os.environ[ring_pool.ENV_VAR] = "1"
+        os.environ["SIRF_THREADS"] = "1"
+    dataset = TOSCADataset.open(dataset_dir)
+    _JOB.update(dataset=dataset, cache=ShapeCache(dataset, seed, cache_shapes), dictionary=dictionary,
+                runs=runs, samples=samples, seed=seed, match_kwargs=match_kwargs)
+
+
+def _job_pairs(pairs: Sequence[tuple[str, str]]) -> list[list[dict]]:
+    """Records of each pair, in order; a bad pair raises CliError naming it."""
+    out = []
+    for a, b in pairs:
+        try:
+            out.append(evaluate_pair(_JOB["dataset"], _JOB["cache"], a, b, _JOB["runs"], _JOB["samples"],
+                                     _JOB["dictionary"], _JOB["seed"], _JOB["match_kwargs"]))
+        except ValueError as exc:
+            raise CliError(f"pair {a}-{b}: {exc}") from exc
+    return out
+
+
+def _blocks(pairs: Sequence[tuple[str, str]], size: int) -> list[list[tuple[str, str]]]:
+    size = max(1, int(size))
+    return [list(pairs[i:i + size]) for i in range(0, len(pairs), size)]
+
+
+def _collect(blocks, pairs: Sequence[tuple[str, str]]) -> list[dict]:
+    """Records of all pairs from an iterable of per-block results (in pair order), printing progress."""
+    records: list[dict] = []
+    k = 0
+    for block in blocks:
+        for recs in block:
+            a, b = pairs[k]
+            k += 1
+            records.extend(recs)
+            line = "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f} ({r['within_mirror']:.3f})"
+                             for r in recs)
+            print(f"[{k}/{len(pairs)}] {a}-{b}: {line}", file=sys.stderr, flush=True)
+    return records
+
+
+def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]]) -> list[dict]:
+    """Pairs in ``jobs`` worker processes, :data:`PAIRS_PER_TASK` consecutive pairs per task."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    start = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
+                             initializer=_job_start,
+                             initargs=context + (True,)) as pool:
+        futures = [pool.submit(_job_pairs, block) for block in _blocks(pairs, PAIRS_PER_TASK)]
+        try:
+            return _collect((future.result() for future in futures), pairs)
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.datasets import TOSCADataset
 
@@ -270,16 +345,15 @@ def run(args: argparse.Namespace) -> int:
     runs = [(d, m) for d in descriptors for m in methods]
     if args.cache_shapes < 2:
         raise CliError(f"--cache-shapes must be at least 2, got {args.cache_shapes}")
-    cache = ShapeCache(dataset, args.seed, args.cache_shapes)
-    records: list[dict] = []
-    for k, (a, b) in enumerate(pairs):
-        try:
-            recs = evaluate_pair(dataset, cache, a, b, runs, args.samples, dictionary, args.seed, match_kwargs)
-        except ValueError as exc:
-            raise CliError(f"pair {a}-{b}: {exc}") from exc
-        records.extend(recs)
-        line = "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f} ({r['within_mirror']:.3f})" for r in recs)
-        print(f"[{k + 1}/{len(pairs)}] {a}-{b}: {line}", file=sys.stderr, flush=True)
+    if args.jobs < 1:
+        raise CliError(f"--jobs must be at least 1, got {args.jobs}")
+    context = (args.dataset, args.seed, args.cache_shapes, dictionary, runs, args.samples, match_kwargs)
+    if args.jobs == 1:
+        _job_start(*context)
+        blocks = map(_job_pairs, _blocks(pairs, 1))          # lazily: a progress line per pair
+        records = _collect(blocks, pairs)
+    else:
+        records = _run_in_jobs(args.jobs, context, pairs)
     summary = summarise(records)
     meta = {"dataset": os.path.abspath(args.dataset), "pairs": [list(p) for p in pairs], "samples": args.samples,
             "side_functions": args.side_functions,
