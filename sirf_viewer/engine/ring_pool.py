@@ -368,45 +368,29 @@ def start_agd_in_worker(mesh: Mesh, graph: sp.csr_matrix, n_sources: int, seed: 
 
     potpourri3d's fast marching holds the GIL, so the AGD of one shape (64 whole-mesh fields)
     stalls every other Python thread: the other shape of a pair, and this shape's SDF. Run in a
-    worker it overlaps them (measured on a 20k-vertex pair: the per-vertex descriptors of both
-    shapes 3.3 s -> see benchmarks/results/). The worker builds the mesh from the same arrays,
-    so the result is bit-identical to the in-process one.
+    worker it overlaps them. The worker rebuilds the mesh from the same arrays (and keeps it for
+    the rings), so the result is bit-identical to the in-process one.
 
-    Returns None when processes are not to be used (:func:`processes_for` for a mesh of
-    fewer than :data:`MIN_AGD_VERTICES` vertices counts as too small) or the pool cannot start;
-    the caller then computes it in-process. Collect the result with :func:`agd_result`.
+    Returns None for meshes of fewer than :data:`MIN_AGD_VERTICES` vertices or when processes
+    are not to be used (:func:`start_call`); the caller then computes it in-process. Collect
+    the result with :func:`agd_result`.
     """
-    size = MIN_CENTERS_TO_START if mesh.n_vertices >= MIN_AGD_VERTICES else 0
-    wanted = processes_for(size, processes)
-    if wanted <= 1:
+    if mesh.n_vertices < MIN_AGD_VERTICES:
         return None
-    key, payload = _mesh_key(mesh, graph), _mesh_payload(mesh, graph)
-    try:
-        return _submit(mesh, wanted, np.zeros(0, dtype=np.int64),
-                       (key, payload, int(n_sources), int(seed), str(method), str(weighting)), _worker_agd)
-    except _StartFailed as exc:
-        _disable(str(exc))
-        return None
+    return start_call(_worker_agd, _mesh_key(mesh, graph), _mesh_payload(mesh, graph), int(n_sources), int(seed),
+                      str(method), str(weighting), processes=processes)
 
 
 def agd_result(future: Future, mesh: Mesh, progress: Optional[ProgressCallback] = None) -> Optional[np.ndarray]:
     """(n_vertices,) float64 AGD from :func:`start_agd_in_worker`; None if the pool failed to start.
 
-    Waits, calling ``progress("AGD", 0.0)`` every :data:`POLL_SECONDS` so that a ``Cancelled``
-    raised by the callback is seen (the job is then cancelled or left to finish unread).
+    Waits as :func:`call_result` does (stage ``"AGD"``).
     """
     try:
-        while True:
-            finished, _ = wait([future], timeout=POLL_SECONDS)
-            if finished:
-                return _chunk_result(future, mesh, np.zeros(1, dtype=np.int64), stage="AGD")[0]
-            report(progress, "AGD", 0.0)
+        return call_result(future, f"{mesh.source}: average geodesic distance", progress, "AGD")
     except _StartFailed as exc:
         _disable(str(exc))
         return None
-    except BaseException:
-        future.cancel()
-        raise
 
 
 def start_call(function: Callable, *args, processes: Optional[int] = None) -> Optional[Future]:
@@ -540,10 +524,8 @@ def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple, work
 
 def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray, stage: str = "rings") -> tuple:
     """The arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
-    what = {"rings": "rings", "AGD": "AGD"}.get(stage, "point distances")
+    what = "rings" if stage == "rings" else "point distances"
     where = f"{mesh.source}: {what} of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
-    if stage == "AGD":
-        where = f"{mesh.source}: average geodesic distance"
     global _EVER_WORKED
     try:
         result = future.result()
@@ -620,15 +602,14 @@ def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray,
     return (dijkstra(index.graph, indices=sources)[:, targets],)
 
 
-def _worker_agd(key: str, payload: dict, _centers: np.ndarray, n_sources: int, seed: int, method: str,
-                weighting: str) -> tuple[np.ndarray]:
+def _worker_agd(key: str, payload: dict, n_sources: int, seed: int, method: str, weighting: str) -> np.ndarray:
     """Average geodesic distance of the whole mesh (runs in a worker process)."""
     from .agd import average_geodesic_distance
     from .geodesic import GeodesicSolver
 
     mesh, _ = _worker_mesh(key, payload)
-    return (average_geodesic_distance(mesh, GeodesicSolver(mesh), n_sources, seed, method=method,
-                                      weighting=weighting),)
+    return average_geodesic_distance(mesh, GeodesicSolver(mesh), n_sources, seed, method=method,
+                                     weighting=weighting)
 
 
 def worker_cpu_seconds() -> float:
