@@ -65,16 +65,16 @@ def vertex_descriptors(mesh: Mesh, solver: Optional[GeodesicSolver] = None,
         Stages ``"eigenpairs"``, ``"SI-HKS"``, ``"SDF"``, ``"AGD"`` (fractions of the
         whole computation).
 
+    Returns
+    -------
+    (n_vertices, 8) float64
+        ``SDF normalised, SI-HKS 1..6, AGD``, all dimensionless.
+
     Notes
     -----
     When worker processes are in use (:func:`.ring_pool.processes_for`), the AGD runs in one
     (:func:`.ring_pool.start_agd_in_worker`) while SI-HKS and the SDF are computed here: its
     fast marching holds the GIL. The values are bit-identical either way.
-
-    Returns
-    -------
-    (n_vertices, 8) float64
-        ``SDF normalised, SI-HKS 1..6, AGD``, all dimensionless.
     """
     n = mesh.n_vertices
     if eig is None:

@@ -59,7 +59,7 @@ LOG_BASE = 2.0
 DENSE_LIMIT = 600  # below this many vertices the generalized eigenproblem is solved densely
 #: from this many vertices the Lanczos solve runs in a worker process when processes are in use
 #: (:func:`~.ring_pool.call_in_worker`); the two shapes of a pair then solve at once without
-#: sharing the GIL (20k vertices, both shapes: 4.8 s in two threads, see README)
+#: sharing the GIL (20k pair: that stage at 100% of both cores, against 58-87% in two threads)
 WORKER_MIN_VERTICES = 2000
 
 
