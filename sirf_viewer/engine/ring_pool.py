@@ -405,19 +405,11 @@ def start_call(function: Callable, *args, processes: Optional[int] = None) -> Op
     wanted = processes_for(MIN_CENTERS_TO_START, processes)
     if wanted <= 1:
         return None
-    for attempt in range(2):
-        pool = _get_pool(wanted)
-        try:
-            return pool.submit(function, *args)
-        except BrokenProcessPool:
-            _discard_pool(pool)
-            if not _EVER_WORKED:
-                _disable("the worker pool broke on start")
-                return None
-        except RuntimeError:    # shut down by another thread meanwhile: once more
-            if attempt:
-                raise
-    return None
+    try:
+        return _submit(getattr(function, "__name__", "job"), wanted, function, *args)
+    except _StartFailed as exc:
+        _disable(str(exc))
+        return None
 
 
 def call_result(future: Future, what: str, progress: Optional[ProgressCallback] = None,
@@ -489,7 +481,8 @@ def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], 
         while waiting or running:
             while waiting and len(running) < in_flight:
                 start, stop = waiting.pop()
-                running[_submit(mesh, in_flight, centers[start:stop], shared, worker)] = (start, stop)
+                running[_submit(mesh.source, in_flight, worker, shared[0], shared[1], centers[start:stop],
+                                *shared[2:])] = (start, stop)
             finished, _ = wait(list(running), timeout=POLL_SECONDS, return_when=FIRST_COMPLETED)
             for future in finished:
                 start, stop = running.pop(future)
@@ -504,18 +497,22 @@ def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], 
         raise
 
 
-def _submit(mesh: Mesh, processes: int, centers: np.ndarray, shared: tuple, worker=None) -> Future:
-    """One chunk to the shared pool (fetched anew: another thread may have grown it meanwhile)."""
+def _submit(what: str, processes: int, function: Callable, *args) -> Future:
+    """``function(*args)`` to the shared pool (fetched anew: another thread may have grown it meanwhile).
+
+    Raises ``_StartFailed`` when the pool broke before any job of this process worked, else
+    :class:`RingPoolError` naming ``what``.
+    """
     for attempt in range(2):
         pool = _get_pool(processes)
         try:
-            return pool.submit(worker or _worker_rings, shared[0], shared[1], centers, *shared[2:])
+            return pool.submit(function, *args)
         except BrokenProcessPool as exc:
             _discard_pool(pool)
             if not _EVER_WORKED:
                 raise _StartFailed(str(exc)) from exc
-            raise RingPoolError(f"{mesh.source}: the ring worker pool is broken ({exc}); the next call "
-                                f"starts a new one ({ENV_VAR}=1 computes rings serially)") from exc
+            raise RingPoolError(f"{what}: the worker pool is broken ({exc}); the next call starts a new "
+                                f"one ({ENV_VAR}=1 computes in this process)") from exc
         except RuntimeError:    # shut down by another thread (grown, or at exit): once more
             if attempt:
                 raise
