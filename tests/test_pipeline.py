@@ -102,8 +102,11 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     # with reference matches (right on most points) the vote decides, either way round
     reference = right.copy()
     reference[::4] = mirrored[::4]
-    assert np.array_equal(mirror_test(A, B, mirrored, *args, reference=reference, d_tgt=d_tgt), sym[mirrored])
-    assert np.array_equal(mirror_test(A, B, right, *args, reference=reference, d_tgt=d_tgt), right)
+    # (the side synchronisation may move a few points where B's rough symmetry disagrees)
+    from_mirrored = mirror_test(A, B, mirrored, *args, reference=reference, d_tgt=d_tgt)
+    from_right = mirror_test(A, B, right, *args, reference=reference, d_tgt=d_tgt)
+    assert np.mean(from_mirrored == sym[mirrored]) > 0.9 and near_truth(from_mirrored) > 0.75
+    assert np.mean(from_right == right) > 0.9 and near_truth(from_right) > 0.8
 
 
 def test_result_cache_keys_change_with_the_engine_version(monkeypatch):

@@ -107,3 +107,40 @@ def test_raw_sirf_with_side_functions_on_the_demo_pair():
     plain, with_sides = near_truth(0), near_truth(6)
     assert with_sides > 0.96
     assert with_sides > plain + 0.03
+
+
+def test_synchronise_sides_makes_a_partly_mirrored_map_agree_on_one_side():
+    """On the demo pair (A symmetric about z, B posed), matches right on the front half and
+    mirrored on the back half come back to one side for (nearly) every point, and a map that
+    already agrees is left alone."""
+    from pathlib import Path
+
+    from scipy.spatial import cKDTree
+
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.pipeline import feature_points, point_distances
+    from sirf_viewer.engine.symmetry import synchronise_sides
+
+    assets = Path(__file__).resolve().parents[1] / "assets"
+    A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
+    truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)
+    gt = np.full(A.mesh.n_vertices, -1)
+    gt[A.mesh.original_to_clean()[truth[:, 0]]] = B.mesh.original_to_clean()[truth[:, 1]]
+    V = A.mesh.vertices
+    sym_a = cKDTree(V).query(V * [1.0, 1.0, -1.0] + [0.0, 0.0, 2.0 * V[:, 2].mean()])[1]
+    src, tgt = feature_points(A, 200), feature_points(B, 200)
+    rows = cKDTree(B.mesh.vertices[tgt])
+    right = rows.query(B.mesh.vertices[gt[src]])[1]
+    mirrored = rows.query(B.mesh.vertices[gt[sym_a[src]]])[1]
+    d_src, d_tgt = point_distances(A, src), point_distances(B, tgt)
+    differ = right != mirrored
+    assert differ.mean() > 0.5
+    back = V[src, 0] < np.median(V[src, 0])
+    partial = np.where(back, mirrored, right)
+    other = np.where(back, right, mirrored)
+    assert 0.3 < np.mean(partial[differ] == right[differ]) < 0.7       # half right, half mirrored
+    keep = synchronise_sides(partial, other, d_src, d_tgt)
+    chosen = np.where(keep, partial, other)
+    on_one_side = max(np.mean(chosen[differ] == right[differ]), np.mean(chosen[differ] == mirrored[differ]))
+    assert on_one_side > 0.95
+    assert synchronise_sides(right, mirrored, d_src, d_tgt)[differ].mean() > 0.95

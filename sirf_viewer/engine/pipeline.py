@@ -24,10 +24,10 @@ from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, 
                              map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
                              turning_sense)
 from .progress import ProgressCallback, report, substage
-from .symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry
+from .symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 3
+PIPELINE_VERSION = 4
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
@@ -475,8 +475,13 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, 
 
     Spectral matching can settle on the mirror image of the right answer for a whole shape
     (measured: victoria12 -> victoria7, with SI-RF and SI-HKS alike), and no local cue
-    decides it reliably. ``sym`` is the target's own left/right symmetry on its points
-    (:func:`~.symmetry.self_symmetry`), and ``sym o matched`` is tried against ``matched``:
+    decides it reliably. It can also settle on the right side for some parts and the mirror
+    for others (measured: michael3 -> michael5, victoria1 -> victoria21). ``sym`` is the
+    target's own left/right symmetry on its points (:func:`~.symmetry.self_symmetry`). With
+    ``d_tgt``, each point first chooses between its match and the match's mirror image so that
+    all points agree on the side (:func:`~.symmetry.synchronise_sides`); the map so made and
+    its mirror image are the two candidates (without ``d_tgt``: ``matched`` and
+    ``sym o matched``). Of the two:
 
     * with ``reference`` (matches made independently, e.g. raw SI-RF with side functions,
       whose orientation is settled per shape), the candidate whose targets lie within
@@ -497,7 +502,9 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, 
     d_src, turn_src, turn_tgt : point distances and turning senses (see :func:`match_shapes`)
     sparse_src, tgt_points : (n,) int64 cleaned vertex ids of the matched points
     reference : (n_source_points,) int64 rows of ``tgt_points``, optional
-    d_tgt : (n_target_points, n_target_points) float64, needed with ``reference``
+    d_tgt : (n_target_points, n_target_points) float64
+        Distances among the target points: for the side synchronisation, and needed with
+        ``reference``.
 
     Returns
     -------
@@ -509,6 +516,9 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, 
     flipped = sym[matched]
     if np.mean(flipped != matched) < FLIP_TEST_MIN_CHANGE:
         return matched
+    if d_tgt is not None:
+        keep = synchronise_sides(matched, flipped, d_src, d_tgt)
+        matched, flipped = np.where(keep, matched, flipped), np.where(keep, flipped, matched)
     if reference is not None and d_tgt is not None:
         near = MIRROR_VOTE_RADIUS * float(d_tgt.max())
         votes = [float(np.mean(d_tgt[candidate, reference] <= near)) for candidate in (matched, flipped)]

@@ -217,3 +217,77 @@ def _nearest_with_ratio(source: np.ndarray, target: np.ndarray) -> tuple[np.ndar
     """Nearest target row of each source row and the ratio nearest / second-nearest distance."""
     index, dist = nearest_features(np.asarray(source, np.float32), np.asarray(target, np.float32), k=2)
     return index[:, 0], dist[:, 0] / np.maximum(dist[:, -1], 1e-300)
+
+
+SYNC_CAP = 0.1  # synchronise_sides: a pair's distance disagreement counts up to this fraction of the diameter
+
+
+def synchronise_sides(matched: np.ndarray, mirrored: np.ndarray, source_dist: np.ndarray,
+                      target_dist: np.ndarray, cap: float = SYNC_CAP, sweeps: int = 20,
+                      block: int = 256) -> np.ndarray:
+    """(n_points,) bool: per source point, keep ``matched`` (True) or take ``mirrored`` (False),
+    so that all points agree on the side.
+
+    A matcher can send one part of a shape to the right side and another part (an arm, the
+    legs) to the mirror image; every candidate is then right up to the mirror, but the map
+    as a whole is neither the truth nor its mirror. With ``mirrored`` the target's mirror
+    symmetry applied to ``matched``, two points that take the same choice keep their geodesic
+    distance as well as the truth does, two that take different choices do not (unless they
+    lie near the symmetry plane, where both choices coincide). So the choice is a ±1 label
+    per point with a pairwise preference for agreeing::
+
+        J_ij = e(i, j | different) - e(i, j | same),
+        e = mean of min(|d_src(i, j) - d_tgt(.)|, cap) over the two label pairs,
+
+    distances as fractions of each shape's largest point distance. The labels are the signs
+    of the leading eigenvector of J (Z2 synchronisation), polished by ``sweeps`` rounds of
+    ``x <- sign(J x)``; the result is flipped if needed so that most points keep ``matched``.
+    Which of the consistent map and its mirror is right is not decided here (both keep
+    distances alike): that is the caller's (see :func:`~.pipeline.mirror_test`).
+
+    Parameters
+    ----------
+    matched, mirrored : (n,) int64 rows of the target points
+    source_dist : (n, n) float64
+        Geodesic distances among the source points (any unit).
+    target_dist : (m, m) float64
+        Same among the target points.
+    cap : float
+    sweeps : int
+    block : int
+        Rows of J computed at once (memory: a few ``block x n`` arrays).
+
+    Returns
+    -------
+    (n,) bool
+    """
+    from scipy.sparse.linalg import eigsh
+
+    a, b = np.asarray(matched, dtype=np.int64), np.asarray(mirrored, dtype=np.int64)
+    n = a.size
+    if n < 3:
+        return np.ones(n, dtype=bool)
+    d_src = np.asarray(source_dist, dtype=np.float64)
+    d_src = d_src / max(float(d_src.max()), 1e-300)
+    d_tgt = np.asarray(target_dist, dtype=np.float64)
+    d_tgt = d_tgt / max(float(d_tgt.max()), 1e-300)
+    J = np.empty((n, n), dtype=np.float64)
+    for start in range(0, n, block):
+        rows = slice(start, min(n, start + block))
+        ds = d_src[rows]
+
+        def cost(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            return np.minimum(np.abs(ds - d_tgt[np.ix_(x[rows], y)]), cap)
+
+        J[rows] = 0.5 * (cost(a, b) + cost(b, a)) - 0.5 * (cost(a, a) + cost(b, b))
+    J = 0.5 * (J + J.T)
+    np.fill_diagonal(J, 0.0)
+    _, vector = eigsh(J, k=1, which="LA", v0=np.ones(n))
+    labels = np.where(vector[:, 0] >= 0, 1.0, -1.0)
+    for _ in range(int(sweeps)):
+        update = np.where(J @ labels >= 0, 1.0, -1.0)
+        if np.array_equal(update, labels):
+            break
+        labels = update
+    keep = labels > 0
+    return keep if keep.mean() >= 0.5 else ~keep
