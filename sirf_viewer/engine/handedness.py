@@ -12,7 +12,7 @@ descriptors are often almost parallel); its heat-diffused version
 
     h_fg,t = sum_{k >= 1} exp(-t lambda_k / lambda_1) <tau_fg, phi_k>_M phi_k
 
-pools it over large regions: on a shape with a left/right symmetry ``h`` is an odd
+smooths and pools it (in 100 eigenfunctions, at the short times of :data:`DEFAULT_TIMES`): on a shape with a left/right symmetry ``h`` is an odd
 function of the symmetry, positive on one side and negative on the other, and it is
 unchanged (up to the pose's deviation from an isometry) by orientation-preserving
 deformations. The constant eigenvector is left out (``tau`` integrates to 0 on a closed
@@ -20,7 +20,8 @@ surface), and every field is divided by its area-weighted RMS (so it is scale in
 
 Used here as a per-point block appended to SI-RF for matching (beyond the paper). ``f`` is
 the AGD and ``g`` each of the other descriptor channels (SDF, 6 SI-HKS) of
-:func:`~.descriptors.vertex_descriptors`; ``t`` in 0.1, 0.5, 2.
+:func:`~.descriptors.vertex_descriptors`; ``t`` in 0.0025, 0.005, 0.01 (see
+:data:`DEFAULT_TIMES`).
 """
 
 from __future__ import annotations
@@ -30,7 +31,12 @@ from typing import Sequence
 import numpy as np
 
 DEFAULT_PAIRS: tuple[tuple[int, int], ...] = tuple((k, 7) for k in range(7))  # (SDF | SI-HKS_k, AGD)
-DEFAULT_TIMES: tuple[float, ...] = (0.1, 0.5, 2.0)
+#: Short times only: measured on 10 TOSCA pairs (all 8 classes), the fields' correlation between
+#: ground-truth corresponding points, less that between mirror-image points, is 0.53 / 0.49 /
+#: 0.42 at t = 0.0025 / 0.005 / 0.01, but 0.12 / 0.10 / 0.01 at the earlier 0.1 / 0.5 / 2 (with an
+#: even part of 0.14 / 0.27 / 0.61, and the sign reversed on human poses from t = 0.05): long
+#: diffusion leaves the pose-dependent part of the lowest eigenfunctions, not left and right.
+DEFAULT_TIMES: tuple[float, ...] = (0.0025, 0.005, 0.01)
 N_FIELDS = len(DEFAULT_PAIRS) * len(DEFAULT_TIMES)  # columns of the default fields (21)
 
 
