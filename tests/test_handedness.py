@@ -68,3 +68,22 @@ def test_bad_columns_are_refused():
         handedness_fields(V, F, _intrinsic_functions(V), evals, evecs, mass, pairs=((0, 5),))
     with pytest.raises(HandednessError, match="descriptors"):
         handedness_fields(V, F, np.zeros((3, 2)), evals, evecs, mass)
+
+
+def test_default_fields_tell_left_from_right_between_two_human_poses(tosca_dir):
+    """victoria25 -> victoria7 (TOSCA): every default field agrees in sign at ground-truth
+    corresponding vertices and disagrees at mirror-image ones. (With the earlier long
+    diffusion times, 0.1 / 0.5 / 2, the mean left/right correlation here was negative.)"""
+    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.datasets import TOSCADataset
+
+    dataset = TOSCADataset.open(tosca_dir)
+    A, B = (ShapeAnalysis.from_file(dataset.mesh_path(name)) for name in ("victoria25", "victoria7"))
+    fields_a, fields_b = A.handedness(), B.handedness()
+    correlation = []
+    for symmetric in (False, True):
+        src, tgt = dataset.ground_truth("victoria25", "victoria7", A.mesh, B.mesh, symmetric=symmetric)
+        correlation.append(np.mean(fields_a[src] * fields_b[tgt], axis=0))   # (21,), fields have unit RMS
+    left_right = 0.5 * (correlation[0] - correlation[1])
+    assert left_right.mean() > 0.3
+    assert np.all(correlation[0] > 0) and np.all(correlation[1] < 0)
