@@ -12,7 +12,8 @@ descriptors are often almost parallel); its heat-diffused version
 
     h_fg,t = sum_{k >= 1} exp(-t lambda_k / lambda_1) <tau_fg, phi_k>_M phi_k
 
-smooths and pools it (in 100 eigenfunctions, at the short times of :data:`DEFAULT_TIMES`): on a shape with a left/right symmetry ``h`` is an odd
+smooths and pools it (in the eigenfunctions given, 100 in ``ShapeAnalysis``, at the short
+times of :data:`DEFAULT_TIMES`): on a shape with a left/right symmetry ``h`` is an odd
 function of the symmetry, positive on one side and negative on the other, and it is
 unchanged (up to the pose's deviation from an isometry) by orientation-preserving
 deformations. The constant eigenvector is left out (``tau`` integrates to 0 on a closed

@@ -31,6 +31,7 @@ from typing import Optional
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse.linalg import eigsh
 
 from .correspondence import SpectralParams, match_spectral, nearest_features
 
@@ -261,8 +262,6 @@ def synchronise_sides(matched: np.ndarray, mirrored: np.ndarray, source_dist: np
     -------
     (n,) bool
     """
-    from scipy.sparse.linalg import eigsh
-
     a, b = np.asarray(matched, dtype=np.int64), np.asarray(mirrored, dtype=np.int64)
     n = a.size
     if n < 3:
