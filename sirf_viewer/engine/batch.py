@@ -39,7 +39,7 @@ import numpy as np
 
 from .mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
-PIPELINE_VERSION = "retrieval-cache-5"
+PIPELINE_VERSION = "retrieval-cache-6"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 TEMP_PREFIX = ".tmp-"

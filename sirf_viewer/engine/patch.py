@@ -13,10 +13,11 @@ outer ring radius ``r`` of their centre. :func:`local_patch` therefore
    boundary). Fast marching is causal, so distances below that bound (``trusted``) are the ones a
    whole-mesh run would give. If the check fails, the ball grows by 1.25x and the steps repeat.
 
-:func:`center_frame` and :meth:`PatchIndex.tracer` give the geodesic ray along which the
-rings of one point start (see :mod:`sirf_viewer.engine.rings`).
+:func:`center_frame` gives a tangent frame at a vertex (for tests and plots); the geodesic ray
+along which the rings of one point start is traced by :mod:`sirf_viewer.engine.geodesic_ray`
+over this module's edge/face tables.
 
-The per-mesh structures (edge graph, edge/face tables, the geodesic tracer) live in a
+The per-mesh structures (edge graph, edge/face and vertex/face tables) live in a
 :class:`PatchIndex`; :func:`patch_index` builds it once and caches it per :class:`Mesh` object
 (a weak-key cache: it goes away with the mesh).
 """
@@ -24,7 +25,7 @@ The per-mesh structures (edge graph, edge/face tables, the geodesic tracer) live
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
@@ -78,13 +79,6 @@ class PatchIndex:
     edge_keys: np.ndarray
     vertex_face_ptr: np.ndarray
     vertex_faces: np.ndarray
-    _tracer: list = field(default_factory=list, repr=False)
-
-    def tracer(self, mesh: Mesh) -> "pp3d.GeodesicTracer":
-        """potpourri3d ``GeodesicTracer`` of the whole mesh, built on first use (tracing is local)."""
-        if not self._tracer:
-            self._tracer.append(pp3d.GeodesicTracer(mesh.vertices, mesh.faces))
-        return self._tracer[0]
 
 
 _INDEX_CACHE: "weakref.WeakKeyDictionary[Mesh, PatchIndex]" = weakref.WeakKeyDictionary()
@@ -107,7 +101,7 @@ def patch_index(mesh: Mesh, graph: Optional[sp.csr_matrix] = None) -> PatchIndex
         graph = checked_graph(mesh, graph)
     except ValueError as exc:
         raise PatchError(str(exc)) from exc
-    if cached is not None:  # another graph object for the same mesh: keep the tables and tracer
+    if cached is not None:  # another graph object for the same mesh: keep the tables
         index = replace(cached, graph=graph)
         _INDEX_CACHE[mesh] = index
         return index

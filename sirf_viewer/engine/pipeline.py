@@ -27,7 +27,7 @@ from .progress import ProgressCallback, report, substage
 from .symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 4
+PIPELINE_VERSION = 5
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)

@@ -29,17 +29,19 @@ How a ring is made (all distances are local, see :mod:`sirf_viewer.engine.patch`
   other rings of the point are kept. Nothing raises for a bad neighbourhood.
 * Orientation: every ring runs counter-clockwise about the normal at its centre seen from
   outside (the centre side on the left), the same for every ring of every point.
-* Start point and alignment: let ``n`` be the area-weighted normal at the centre, ``e1`` the
-  direction towards the centre's neighbour with the smallest vertex id, projected onto the
-  tangent plane, and ``e2 = n x e1``. A geodesic is traced (potpourri3d ``GeodesicTracer``, on
-  the whole mesh but only along the path) from the centre in the direction
-  ``cos(start_angle) e1 + sin(start_angle) e2``; ring ``i`` starts at its point nearest to the
-  point at distance ``d_i`` along that geodesic. All rings of a point thus start on one
-  geodesic ray (aligned in angle); ``start_angle`` (radians, counter-clockwise about ``n``)
-  rotates the start. Where the ray stops being a shortest path before ``d_i`` (its point is
-  farther than ``d_1 / 4`` from ring ``i``; this happens on thin or strongly curved parts),
-  ring ``i`` starts at its point nearest to the start of ring ``i - 1`` instead. Sample ``k``
-  lies at arc-length fraction ``k / Ns`` from the start.
+* Start point and alignment: a geodesic ray is traced from the centre
+  (:func:`~sirf_viewer.engine.geodesic_ray.trace_ray`, straightest geodesic by unfolding
+  triangles, pure Python) at polar angle ``start_angle`` (radians, counter-clockwise about the
+  outward normal) from the edge towards the centre's neighbour with the smallest vertex id, in
+  the centre's tangent plane scaled to a full turn of ``2 pi`` (an intrinsic angle: the same
+  after an isometric bending). Ring ``i`` starts at its point nearest to the point at distance
+  ``d_i`` along that ray, so all rings of a point start on one geodesic ray (aligned in angle).
+  Where the ray stops being a shortest path before ``d_i`` (its point is farther than
+  ``d_1 / 4`` from ring ``i``; this happens on thin or strongly curved parts), ring ``i``
+  starts at its point nearest to the start of ring ``i - 1`` instead. A point whose ray cannot
+  be started (non-manifold or degenerate faces at the centre) is FAILED. Sample ``k`` lies at
+  arc-length fraction ``k / Ns`` from the start. (potpourri3d's ``GeodesicTracer`` is not used:
+  it kills the process at many vertices of some valid irregular meshes.)
 """
 
 from __future__ import annotations
@@ -53,8 +55,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from . import ring_pool
+from .geodesic_ray import points_along, trace_ray
 from .mesh import Mesh
-from .patch import LocalPatch, PatchError, PatchIndex, center_frame, local_patch, patch_index
+from .patch import LocalPatch, PatchError, PatchIndex, local_patch, patch_index
 from .progress import ProgressCallback, report
 
 RAY_TOLERANCE = 0.25  # the ray point must be this close to its ring, in units of d_1
@@ -331,19 +334,15 @@ def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarra
 
 def _start_targets(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray,
                    start_angle: float) -> np.ndarray:
-    """(Nr, 3) points at distance d_i along the geodesic ray from the centre in the start direction."""
-    e1, e2, _ = center_frame(mesh, index, center)
-    direction = np.cos(start_angle) * e1 + np.sin(start_angle) * e2
-    origin = mesh.vertices[center]
-    try:
-        path = np.asarray(index.tracer(mesh).trace_geodesic_from_vertex(int(center), direction * radii[-1]),
-                          dtype=np.float64).reshape(-1, 3)
-    except (RuntimeError, ValueError):
-        path = np.zeros((0, 3))
-    if path.shape[0] < 2 or not np.isfinite(path).all():
-        return origin + radii[:, None] * direction
-    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    return np.stack([np.interp(radii, along, path[:, k]) for k in range(3)], axis=1)
+    """(Nr, 3) points at distance d_i along the geodesic ray from the centre at ``start_angle``.
+
+    Raises
+    ------
+    PatchError
+        The ray cannot be started (non-manifold or degenerate faces at the centre).
+    """
+    path = trace_ray(mesh, index, center, start_angle, float(radii[-1]))
+    return points_along(path, radii)
 
 
 @dataclass

@@ -1,0 +1,305 @@
+"""Straightest geodesic rays from a vertex, traced by unfolding triangles (no native tracer).
+
+The rings of one point start on one geodesic ray from their centre
+(:mod:`sirf_viewer.engine.rings`). potpourri3d's ``GeodesicTracer.trace_geodesic_from_vertex``
+did that, but it kills the whole process (a segfault, no Python exception) at many start
+vertices of some valid irregular meshes (valence-3 vertices, edge lengths varying 20x), so the
+ray is traced here, in pure Python over the mesh's edge/face tables:
+
+* Directions at a vertex are polar angles of its discrete tangent plane: the corner angles of
+  the faces around the vertex, taken counter-clockwise about the outward normal (the faces'
+  orientation) from the edge towards the vertex's neighbour with the smallest id, scaled by
+  ``2 pi / (angle sum)`` so that a full turn is ``2 pi`` (the polar map of Polthier and
+  Schmies). The angle is intrinsic: it does not change when the surface bends isometrically.
+* Inside a face the ray is a straight line; crossing an edge the next face is unfolded into
+  the plane of the current one (placed by its edge lengths on the other side of the shared
+  edge), so the ray stays a straight line of the developed strip and its length is the
+  geodesic length.
+* Through a vertex (the ray meets it within ``VERTEX_SNAP`` of an edge's length) it leaves
+  along the *straightest* direction: the one with equal angle on both sides (half the vertex's
+  angle sum), which is the straight line again where the surface is flat.
+* The ray stops at a mesh boundary, a degenerate face or a non-manifold vertex, and returns
+  what it traced so far.
+
+Everything is deterministic (the same mesh and arguments give the same polyline) and bounded
+(at most ``MAX_STEPS`` faces per ray).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+
+from .mesh import Mesh
+from .patch import PatchError, PatchIndex
+
+VERTEX_SNAP = 1e-9   # a crossing this close to an edge's end (fraction of the edge) passes through the vertex
+MAX_STEPS = 100_000  # faces crossed by one ray at most
+
+
+def trace_ray(mesh: Mesh, index: PatchIndex, center: int, angle: float, length: float) -> np.ndarray:
+    """Polyline of the straightest geodesic of ``length`` from ``center`` at polar ``angle``.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    index : PatchIndex
+        ``patch_index(mesh)`` (the edge/face tables are used, not the graph).
+    center : int
+        Cleaned vertex id of the start.
+    angle : float
+        Polar angle (radians, counter-clockwise about the outward normal) from the edge towards
+        the centre's neighbour with the smallest vertex id, in the centre's tangent plane scaled
+        to a full turn of ``2 pi`` (see the module docstring).
+    length : float
+        Geodesic length to trace (mesh units, > 0).
+
+    Returns
+    -------
+    (k, 3) float64
+        The centre, each edge or vertex crossing, and the end point (k >= 2); shorter than
+        ``length`` when the ray meets a mesh boundary or a degenerate face first.
+
+    Raises
+    ------
+    PatchError
+        The centre's faces do not form one fan (non-manifold vertex), a corner is degenerate, or
+        the ray cannot leave the centre.
+    """
+    if not (np.isfinite(angle) and np.isfinite(length) and length > 0):
+        raise PatchError(f"a geodesic ray needs a finite angle and a positive length, got {angle!r}, {length!r}")
+    V = mesh.vertices
+    fan = _fan(mesh, index, int(center))
+    if fan is None:
+        raise PatchError(f"{mesh.source}: the faces at vertex {center} do not form one fan")
+    faces, firsts, corners, closed = fan
+    total = sum(corners)
+    if not total > 0:
+        raise PatchError(f"{mesh.source}: the faces at vertex {center} have no angle")
+    if closed:   # a full turn is 2 pi; the fan starts at the edge to the smallest neighbour id
+        phi = (float(angle) % (2.0 * math.pi)) * total / (2.0 * math.pi)
+    else:        # a boundary vertex: unscaled angles from the edge to the smallest neighbour id
+        last = next(c for c in mesh.faces[faces[-1]].tolist() if c not in (center, firsts[-1]))
+        edges = firsts + [last]
+        reference = edges.index(min(edges))
+        phi = sum(corners[:reference]) + float(angle)
+    state = _leave_vertex(mesh, int(center), faces, corners, phi, 0.0)
+    if state is None:
+        raise PatchError(f"{mesh.source}: the ray at vertex {center} points out of its faces")
+    points = [V[int(center)].copy()]
+    _walk(mesh, index, state, float(length), points)
+    if len(points) < 2:
+        raise PatchError(f"{mesh.source}: the ray from vertex {center} could not leave it")
+    return np.asarray(points, dtype=np.float64)
+
+
+def points_along(polyline: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """(k, 3) float64 points of ``polyline`` at arc lengths ``distances`` (clamped to its end)."""
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(polyline, axis=0), axis=1))])
+    return np.stack([np.interp(distances, along, polyline[:, k]) for k in range(3)], axis=1)
+
+
+# ------------------------------------------------------------------------------- internals
+
+
+class _State:
+    """The face being crossed, laid out in the plane, and where the ray is in it."""
+
+    __slots__ = ("face", "corners", "xy", "point", "direction", "entry", "walked")
+
+    def __init__(self, face: int, corners: list, xy: list, point: tuple, direction: tuple, entry: int,
+                 walked: float):
+        self.face = face            # mesh face id
+        self.corners = corners      # [i, j, k] its vertex ids (side 0: i-j, 1: j-k, 2: k-i)
+        self.xy = xy                # [(x, y)] * 3 plane positions of the corners
+        self.point = point          # (x, y) where the ray is (the last point traced)
+        self.direction = direction  # (x, y) unit direction of the ray
+        self.entry = entry          # side entered through; -1 when leaving corner 0 (a vertex)
+        self.walked = walked        # length traced so far (mesh units)
+
+
+def _corner_angle(V: np.ndarray, v: int, a: int, b: int) -> float:
+    """Angle (radians) at ``v`` of the triangle (v, a, b)."""
+    p, q = V[a] - V[v], V[b] - V[v]
+    return math.atan2(float(np.linalg.norm(np.cross(p, q))), float(p @ q))
+
+
+def _fan(mesh: Mesh, index: PatchIndex, v: int):
+    """The faces at ``v`` in counter-clockwise order about the outward normal.
+
+    Returns ``(faces, firsts, corner_angles, closed)``: each face is ``(v, a, b)`` in its own
+    cyclic order (``firsts`` holds the ``a``; the next face's ``a`` is this one's ``b``), the
+    cycle of a closed fan starting at the face whose ``a`` is the smallest neighbour id, an open
+    fan (boundary vertex) at its first face. None when the faces do not form one fan.
+    """
+    F = mesh.faces
+    around = index.vertex_faces[index.vertex_face_ptr[v]:index.vertex_face_ptr[v + 1]].tolist()
+    by_first: dict[int, tuple[int, int]] = {}
+    seconds = set()
+    for f in around:
+        row = F[f].tolist()
+        k = row.index(v)
+        a, b = row[(k + 1) % 3], row[(k + 2) % 3]
+        if a in by_first or b in seconds:
+            return None
+        by_first[a] = (f, b)
+        seconds.add(b)
+    starts = [a for a in by_first if a not in seconds]
+    if not around or len(starts) > 1:
+        return None
+    closed = not starts
+    a = min(by_first) if closed else starts[0]
+    faces, firsts, corners = [], [], []
+    while a in by_first and len(faces) < len(around):
+        f, b = by_first[a]
+        faces.append(f)
+        firsts.append(a)
+        corners.append(_corner_angle(mesh.vertices, v, a, b))
+        a = b
+    if len(faces) != len(around) or (closed and a != firsts[0]):
+        return None
+    return faces, firsts, corners, closed
+
+
+def _leave_vertex(mesh: Mesh, v: int, faces: list, corners: list, phi: float,
+                  walked: float) -> Optional[_State]:
+    """State leaving ``v`` at fan angle ``phi`` (unscaled radians from the fan's first edge)."""
+    if phi < -1e-12:
+        return None
+    for k, (f, corner) in enumerate(zip(faces, corners)):
+        if phi <= corner or k == len(faces) - 1:
+            if phi > corner + 1e-12:
+                return None
+            return _vertex_state(mesh, v, f, max(0.0, min(phi, corner)), walked)
+        phi -= corner
+    return None
+
+
+def _vertex_state(mesh: Mesh, v: int, f: int, beta: float, walked: float) -> Optional[_State]:
+    """Face ``f = (v, a, b)`` laid out with ``v`` at the origin and ``a`` on the x axis; leave at ``beta``."""
+    V = mesh.vertices
+    row = mesh.faces[f].tolist()
+    k = row.index(v)
+    a, b = row[(k + 1) % 3], row[(k + 2) % 3]
+    la = float(np.linalg.norm(V[a] - V[v]))
+    lb = float(np.linalg.norm(V[b] - V[v]))
+    corner = _corner_angle(V, v, a, b)
+    if la == 0 or lb == 0 or not 0 < corner < math.pi:
+        return None
+    xy = [(0.0, 0.0), (la, 0.0), (lb * math.cos(corner), lb * math.sin(corner))]
+    return _State(f, [v, a, b], xy, (0.0, 0.0), (math.cos(beta), math.sin(beta)), -1, walked)
+
+
+def _walk(mesh: Mesh, index: PatchIndex, state: _State, length: float, points: list) -> None:
+    """Advance ``state`` along the ray up to ``length``, appending the 3-D points to ``points``."""
+    V = mesh.vertices
+    for _ in range(MAX_STEPS):
+        hit = _exit(state)
+        if hit is None:
+            return
+        side, t, s = hit
+        i, j = state.corners[side], state.corners[(side + 1) % 3]
+        crossing = (1.0 - s) * V[i] + s * V[j]
+        if state.walked + t >= length:           # the ray ends inside this face (linear in it)
+            last = points[-1]
+            points.append(last + (length - state.walked) / t * (crossing - last))
+            return
+        if s <= VERTEX_SNAP or s >= 1.0 - VERTEX_SNAP:
+            w = i if s <= VERTEX_SNAP else j
+            points.append(V[w].copy())
+            state = _through_vertex(mesh, index, state, w, state.walked + t)
+        else:
+            points.append(crossing)
+            state = _across_edge(mesh, index, state, side, t, s)
+        if state is None:
+            return
+
+
+def _exit(state: _State) -> Optional[tuple[int, float, float]]:
+    """``(side, t, s)``: the side the ray leaves through, the distance to it, the fraction along it."""
+    px, py = state.point
+    ux, uy = state.direction
+    best = None
+    for side in ((1,) if state.entry == -1 else [k for k in range(3) if k != state.entry]):
+        (ax, ay), (bx, by) = state.xy[side], state.xy[(side + 1) % 3]
+        ex, ey = bx - ax, by - ay
+        den = ux * ey - uy * ex
+        if den == 0:
+            continue
+        wx, wy = ax - px, ay - py
+        t = (wx * ey - wy * ex) / den
+        s = (wx * uy - wy * ux) / den
+        key = (max(0.0, -s, s - 1.0), -t)
+        if t > 0 and (best is None or key < best[0]):
+            best = (key, side, t, min(1.0, max(0.0, s)))
+    if best is None or best[0][0] > 1e-6:
+        return None
+    return best[1], best[2], best[3]
+
+
+def _edge_neighbour(mesh: Mesh, index: PatchIndex, face: int, i: int, j: int) -> int:
+    """The other face on edge (i, j) of ``face``, or -1 (boundary)."""
+    n = mesh.n_vertices
+    key = min(i, j) * n + max(i, j)
+    e = int(np.searchsorted(index.edge_keys, key))
+    if e >= index.edge_keys.size or index.edge_keys[e] != key:
+        return -1
+    f0, f1 = index.edge_faces[e].tolist()
+    return f1 if f0 == face else f0
+
+
+def _across_edge(mesh: Mesh, index: PatchIndex, state: _State, side: int, t: float,
+                 s: float) -> Optional[_State]:
+    """Unfold the face across ``side`` into the plane and continue there."""
+    i, j = state.corners[side], state.corners[(side + 1) % 3]
+    g = _edge_neighbour(mesh, index, state.face, i, j)
+    if g < 0:
+        return None
+    rest = [c for c in mesh.faces[g].tolist() if c != i and c != j]
+    if len(rest) != 1:
+        return None
+    k = rest[0]
+    (xi, yi), (xj, yj), (xo, yo) = (state.xy[(side + c) % 3] for c in range(3))
+    ex, ey = xj - xi, yj - yi
+    L = math.hypot(ex, ey)
+    V = mesh.vertices
+    li = float(np.linalg.norm(V[k] - V[i]))
+    lj = float(np.linalg.norm(V[k] - V[j]))
+    if L == 0:
+        return None
+    x = (li * li - lj * lj + L * L) / (2.0 * L)
+    y = math.sqrt(max(li * li - x * x, 0.0))
+    if y <= 1e-12 * L:
+        return None
+    nx, ny = -ey / L, ex / L
+    if (xo - xi) * nx + (yo - yi) * ny > 0:      # the new corner goes on the other side
+        nx, ny = -nx, -ny
+    xk, yk = xi + x * ex / L + y * nx, yi + x * ey / L + y * ny
+    px, py = state.point
+    ux, uy = state.direction
+    return _State(g, [i, j, k], [(xi, yi), (xj, yj), (xk, yk)], (px + t * ux, py + t * uy),
+                  state.direction, 0, state.walked + t)
+
+
+def _through_vertex(mesh: Mesh, index: PatchIndex, state: _State, w: int,
+                    walked: float) -> Optional[_State]:
+    """Leave vertex ``w`` (reached in ``state.face``) the straightest way: half its angle sum on each side."""
+    fan = _fan(mesh, index, w)
+    if fan is None or not fan[3]:              # non-manifold or boundary vertex: stop
+        return None
+    faces, firsts, corners, _ = fan
+    if state.face not in faces:
+        return None
+    at = faces.index(state.face)
+    c = state.corners.index(w)
+    a = firsts[at]
+    wx, wy = state.xy[c]
+    ax, ay = state.xy[state.corners.index(a)]
+    rx, ry = -state.direction[0], -state.direction[1]     # back along the ray, into state.face
+    px, py = ax - wx, ay - wy
+    alpha = math.atan2(abs(px * ry - py * rx), px * rx + py * ry)
+    phi = sum(corners[:at]) + min(alpha, corners[at])
+    total = sum(corners)
+    return _leave_vertex(mesh, w, faces, corners, math.fmod(phi + 0.5 * total, total), walked)

@@ -1,0 +1,177 @@
+"""The tracer-free ring start ray: straight on a plane, great circles on a sphere, intrinsic angles,
+and no crash (nor lost point) on irregular meshes where potpourri3d's GeodesicTracer segfaults."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from conftest import REPO_ROOT, SHARED, icosphere
+from scipy.spatial import ConvexHull
+from test_rings import flat_disc, tangent_angles, wrap
+
+from sirf_viewer.engine.geodesic_ray import trace_ray
+from sirf_viewer.engine.mesh import mesh_from_arrays
+from sirf_viewer.engine.patch import PatchError, center_frame, patch_index
+from sirf_viewer.engine.rings import RingStatus, compute_rings
+
+CRASH_MESH = SHARED / "data" / "crash_repro" / "shrec07_302.off"
+CRASH_VERTICES = [396, 608, 9293, 9529, 9869, 10784]
+
+
+def length_of(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+@pytest.fixture(scope="module")
+def disc():
+    return mesh_from_arrays(*flat_disc())
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return mesh_from_arrays(*icosphere(4))
+
+
+def irregular_sphere(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V, F) of a closed irregular mesh: valence-3 vertices, slivers, edge lengths varying > 20x.
+
+    Points on the unit sphere, dense in one cap and sparse elsewhere (convex hull, outward
+    faces); then random faces split at a point near one of their edges (valence-3 vertices and
+    slivers), some of them twice.
+    """
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(400, 3))
+    P /= np.linalg.norm(P, axis=1, keepdims=True)
+    cap = rng.normal(size=(1200, 3)) * [0.15, 0.15, 1.0] + [0.0, 0.0, 3.0]
+    P = np.vstack([P, cap / np.linalg.norm(cap, axis=1, keepdims=True)])
+    hull = ConvexHull(P)
+    F = hull.simplices.copy()
+    flip = np.einsum("ij,ij->i", np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]]), P[F].mean(axis=1)) < 0
+    F[flip] = F[flip][:, ::-1]
+    V = list(P)
+    faces = [list(f) for f in F]
+    for _ in range(2):
+        for f in rng.choice(len(faces), size=len(faces) // 4, replace=False):
+            a, b, c = faces[f]
+            w = rng.uniform(0.001, 0.05)                    # near edge a-b: a sliver
+            t = rng.uniform(0.2, 0.8)
+            point = (1 - w) * ((1 - t) * V[a] + t * V[b]) + w * V[c]
+            V.append(point)
+            v = len(V) - 1
+            faces[f] = [a, b, v]
+            faces.append([b, c, v])
+            faces.append([c, a, v])
+    return np.asarray(V), np.asarray(faces, dtype=np.int64)
+
+
+@pytest.fixture(scope="module", params=[0, 1, 2])
+def irregular(request):
+    return mesh_from_arrays(*irregular_sphere(request.param))
+
+
+def test_ray_on_a_plane_is_a_straight_line_at_the_angle(disc):
+    index = patch_index(disc)
+    e1, e2, _ = center_frame(disc, index, 0)
+    for angle in (0.0, 0.3, 1.0, 2.5, 4.0, 6.0, -1.0):
+        path = trace_ray(disc, index, 0, angle, 0.6)
+        chord = path[-1] - path[0]
+        assert length_of(path) == pytest.approx(0.6, rel=1e-12)
+        assert np.linalg.norm(chord) == pytest.approx(0.6, rel=1e-9)       # straight
+        assert abs(wrap(np.arctan2(chord @ e2, chord @ e1) - angle)) < 1e-9
+
+
+def test_ray_on_a_sphere_is_a_great_circle(sphere):
+    index = patch_index(sphere)
+    for center in (0, 100, 1000, 2000):
+        for angle in (0.5, 2.0, 5.0):
+            path = trace_ray(sphere, index, center, angle, 1.2)
+            assert length_of(path) == pytest.approx(1.2, rel=1e-12)
+            normal = np.cross(path[0], path[-1])
+            normal /= np.linalg.norm(normal)
+            assert np.abs(path @ normal).max() < 0.01                      # in a plane through the centre
+            arc = np.arccos(np.clip(path[0] @ path[-1] / np.linalg.norm(path[-1]), -1, 1))
+            assert arc == pytest.approx(1.2, rel=0.01)
+
+
+def test_ray_angle_is_intrinsic_under_bending(disc):
+    """Rolling the flat disc onto a cylinder (an isometry) leaves the ray's unrolled path in place."""
+    radius = 0.5
+    x, y = disc.vertices[:, 0], disc.vertices[:, 1]
+    rolled = mesh_from_arrays(np.c_[radius * np.sin(x / radius), y, radius * (1 - np.cos(x / radius))], disc.faces)
+    flat_index, rolled_index = patch_index(disc), patch_index(rolled)
+    for angle in (0.4, 1.9, 3.3):
+        flat = trace_ray(disc, flat_index, 0, angle, 0.6)[-1]
+        end = trace_ray(rolled, rolled_index, 0, angle, 0.6)[-1]
+        unrolled = np.array([radius * np.arctan2(end[0], radius - end[2]), end[1]])
+        assert np.linalg.norm(unrolled - flat[:2]) < 0.01
+
+
+def test_ray_refuses_bad_arguments(sphere):
+    index = patch_index(sphere)
+    with pytest.raises(PatchError):
+        trace_ray(sphere, index, 0, np.nan, 1.0)
+    with pytest.raises(PatchError):
+        trace_ray(sphere, index, 0, 0.0, 0.0)
+
+
+def test_irregular_meshes_rays_reach_full_length_everywhere(irregular):
+    """Fuzz: every vertex, several angles; a closed mesh never cuts a ray short."""
+    index = patch_index(irregular)
+    lengths = np.linalg.norm(irregular.vertices[irregular.faces[:, [1, 2, 0]]] - irregular.vertices[irregular.faces], axis=2)
+    assert lengths.max() / lengths.min() > 20
+    valence = np.bincount(irregular.faces.reshape(-1))
+    assert (valence == 3).sum() > 50
+    rng = np.random.default_rng(0)
+    for center in range(irregular.n_vertices):
+        path = trace_ray(irregular, index, center, float(rng.uniform(-7, 7)), 0.5)
+        assert np.isfinite(path).all()
+        assert length_of(path) == pytest.approx(0.5, rel=1e-9)
+        radii = np.linalg.norm(path, axis=1)
+        assert radii.max() < 1 + 1e-9 and radii.min() > 0.9                # on the hull of the sphere
+
+
+def test_irregular_meshes_rings_are_aligned_and_flag_failures(irregular):
+    """Rings at 300 vertices, valence-3 ones first: no exception, statuses valid, the OK rings of a
+    point start on one ray."""
+    valence = np.bincount(irregular.faces.reshape(-1))
+    centers = np.argsort(valence, kind="stable")[:300]
+    assert (valence[centers] == 3).sum() > 50
+    rings = compute_rings(irregular, centers, 0.3, processes=1)
+    assert set(np.unique(rings.status)) <= {int(s) for s in RingStatus}
+    assert rings.ok.mean() > 0.95
+    angles = tangent_angles(irregular, rings)[rings.ok]                     # (n_ok, Nr, Ns)
+    between = np.abs(wrap(angles[:, 0, 0] - angles[:, -1, 0]))
+    assert np.degrees(np.median(between)) < 3.0
+    failed = rings.status == RingStatus.FAILED
+    assert np.isnan(rings.positions[failed]).any(axis=(2, 3)).any(axis=1).all()
+
+
+@pytest.mark.shared
+def test_crash_mesh_rings_in_one_process():
+    """The SHREC'07 mesh on which potpourri3d's tracer segfaults: rings at the crashing vertices
+    and 300 FPS points, serially, in a child process (a crash would show as its exit status)."""
+    if not CRASH_MESH.is_file():
+        pytest.skip("../shared/data/crash_repro is absent")
+    script = textwrap.dedent(f"""
+        import numpy as np
+        from sirf_viewer.engine.geodesic import GeodesicSolver
+        from sirf_viewer.engine.mesh import load_mesh
+        from sirf_viewer.engine.rings import compute_rings, ring_radius
+        from sirf_viewer.engine.sampling import farthest_point_sampling
+        mesh = load_mesh({str(CRASH_MESH)!r})
+        solver = GeodesicSolver(mesh)
+        points = np.r_[{CRASH_VERTICES!r}, farthest_point_sampling(mesh, 300, graph=solver.edge_graph)]
+        rings = compute_rings(mesh, points, ring_radius(mesh, solver=solver), graph=solver.edge_graph,
+                              processes=1)
+        print(rings.ok[:6].sum(), rings.ok.mean())
+    """)
+    done = subprocess.run([sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=600,
+                          cwd=REPO_ROOT)
+    assert done.returncode == 0, done.stderr[-2000:]
+    listed_ok, ok_fraction = done.stdout.split()
+    assert int(listed_ok) == len(CRASH_VERTICES)
+    assert float(ok_fraction) > 0.9
