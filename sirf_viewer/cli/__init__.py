@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
+import threading
 import warnings
 from typing import Sequence
 
@@ -19,6 +22,14 @@ COMMANDS = ("describe", "learn", "match", "eval", "sweep", "batch", "retrieve", 
 
 class CliError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C (SIGINT): one line on stderr, exit status 143 (130 for SIGINT)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,6 +48,53 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one ``sirf`` command; returns its exit status.
+
+    SIGTERM is handled like SIGINT (one line, exit status 143 and 130; the commands' temporary
+    files go with the exception that unwinds them). As the console script (``argv`` None) an
+    interrupted command then exits at once, killing its worker processes, instead of waiting
+    for threads that finish work nobody wants.
+    """
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    try:
+        status = _main(argv)
+    except KeyboardInterrupt as exc:   # outside the command's own handling (imports, parsing)
+        status = _interrupted(sys.argv[1] if argv is None and len(sys.argv) > 1 else "", type(exc), argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    return status
+
+
+def _interrupted(command: str, exc_type: type, argv: Sequence[str] | None) -> int:
+    """Print the interrupt line; exit at once as the console script, else return the status."""
+    terminated = issubclass(exc_type, Terminated)
+    status = 143 if terminated else 130
+    print(f"sirf {command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr, flush=True)
+    if argv is None:
+        from sirf_viewer.engine import ring_pool
+
+        ring_pool.kill_pool()
+        _release_process_resources()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+def _release_process_resources() -> None:
+    """What a normal exit would do for multiprocessing (join the killed workers, release their
+    semaphores), so the resource tracker has nothing to warn about."""
+    import multiprocessing.util
+
+    try:
+        multiprocessing.util._exit_function()
+    except Exception:  # noqa: BLE001 - best effort on the way out
+        pass
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from sirf_viewer.engine import ring_pool
@@ -57,9 +115,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except user_errors as exc:
         print(f"sirf {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"sirf {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _interrupted(args.command, type(exc), argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -266,13 +266,20 @@ _JOB: dict = {}
 
 
 def _job_start(dataset_dir: str, seed: int, cache_shapes: int, dictionary: Any, runs: list, samples: int,
-               match_kwargs: dict, serial: bool = False) -> None:
-    """Set up this process to evaluate pairs (the state of :func:`_job_pairs`)."""
+               match_kwargs: dict, serial: bool = False, parent_pid: Optional[int] = None) -> None:
+    """Set up this process to evaluate pairs (the state of :func:`_job_pairs`).
+
+    In a job process of ``--jobs`` (``serial``), ``parent_pid`` is the ``sirf eval`` process:
+    the job ends when it does (:func:`~sirf_viewer.engine.lifeline.watch_parent`).
+    """
     from sirf_viewer.engine.datasets import TOSCADataset
 
     if serial:   # a job process of --jobs: the jobs are the parallelism
         from sirf_viewer.engine import ring_pool
+        from sirf_viewer.engine.lifeline import watch_parent
 
+        if parent_pid is not None:
+            watch_parent(parent_pid)
         os.environ[ring_pool.ENV_VAR] = "1"
         os.environ["SIRF_THREADS"] = "1"
     dataset = TOSCADataset.open(dataset_dir)
@@ -317,17 +324,19 @@ def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]]) ->
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
+    from sirf_viewer.engine.lifeline import kill_executor
+
     start = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
-                             initializer=_job_start,
-                             initargs=context + (True,)) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
+                               initializer=_job_start, initargs=context + (True, os.getpid()))
+    try:
         futures = [pool.submit(_job_pairs, block) for block in _blocks(pairs, PAIRS_PER_TASK)]
-        try:
-            return _collect((future.result() for future in futures), pairs)
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
+        records = _collect((future.result() for future in futures), pairs)
+    except BaseException:        # an error or an interrupt: the other jobs' results are not wanted
+        kill_executor(pool)
+        raise
+    pool.shutdown(wait=True)
+    return records
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,6 +11,7 @@ a client cancels by raising :class:`~.progress.Cancelled` from the callback.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -404,7 +405,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
-        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-match") as pool:
+        with two_threads("sirf-match") as pool:
             # independent steps, two at a time (numpy and scipy release the GIL in them)
             key_src, key_tgt = (_feature_key(descriptor, points, dictionary, ring_params, sirf_options,
                                              handedness_weight) for points in (sparse_src, tgt_points))
@@ -617,9 +618,23 @@ def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]]
 
     from .sisc import single_threaded_blas
 
-    with single_threaded_blas(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
+    with single_threaded_blas(), two_threads("sirf-shape") as pool:
         futures = [pool.submit(compute, *first, reporter(0)), pool.submit(compute, *second, reporter(1))]
         return futures[0].result(), futures[1].result()
+
+
+@contextlib.contextmanager
+def two_threads(prefix: str):
+    """A two-thread pool that, when the block raises (an error, ``Cancelled``, Ctrl-C), does not
+    wait for the other thread's running task: the exception reaches the caller at once (a
+    ``with ThreadPoolExecutor`` would first wait for work whose result nobody wants)."""
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix=prefix)
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,

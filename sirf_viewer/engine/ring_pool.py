@@ -51,6 +51,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 import scipy.sparse as sp
 
+from .lifeline import kill_executor, watch_parent
 from .mesh import Mesh
 from .patch import PatchIndex, patch_index
 from .progress import ProgressCallback, report
@@ -207,7 +208,7 @@ def _get_pool(processes: int) -> ProcessPoolExecutor:
             _POOL = None
         if _POOL is None:
             _POOL = ProcessPoolExecutor(max_workers=processes, mp_context=_context(),
-                                        initializer=_mark_worker)
+                                        initializer=_mark_worker, initargs=(os.getpid(),))
             _POOL_SIZE = processes
         return _POOL
 
@@ -246,6 +247,15 @@ def shutdown_pool() -> None:
         pool, _POOL, _POOL_SIZE = _POOL, None, 0
     if pool is not None:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def kill_pool() -> None:
+    """Kill the worker processes at once, without waiting (for a process about to exit on a signal)."""
+    global _POOL, _POOL_SIZE
+    with _POOL_LOCK:
+        pool, _POOL, _POOL_SIZE = _POOL, None, 0
+    if pool is not None:
+        kill_executor(pool)
 
 
 def pool_size() -> int:
@@ -559,9 +569,12 @@ def _mesh_payload(mesh: Mesh, graph: sp.csr_matrix) -> dict:
 _WORKER_MESHES: "OrderedDict[str, tuple[Mesh, PatchIndex]]" = OrderedDict()
 
 
-def _mark_worker() -> None:
+def _mark_worker(parent_pid: Optional[int] = None) -> None:
+    """Worker initializer: no pool of its own, and it dies with ``parent_pid`` (:mod:`.lifeline`)."""
     global _IN_WORKER
     _IN_WORKER = True
+    if parent_pid is not None:
+        watch_parent(parent_pid)
 
 
 def _worker_mesh(key: str, payload: dict) -> tuple[Mesh, PatchIndex]:
