@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 from pathlib import Path
@@ -100,8 +101,9 @@ def test_run_resumes_and_records_failures(dataset, tmp_path):
     errors = {r.file: r.error for r in summary.failed}
     assert "broken1.off" in errors["broken1.off"] and "MeshError" in errors["broken1.off"]
     assert "synthetic failure" in errors["sub/explode0.off"]
-    failures = (cache / "failures.csv").read_text().splitlines()
-    assert failures[0] == "file,error" and len(failures) == 3
+    with open(cache / "failures.csv", newline="") as handle:
+        failures = list(csv.reader(handle))
+    assert failures[0] == ["file", "error", "detail"] and len(failures) == 3
     manifest = read_manifest(cache)
     assert [s["file"] for s in manifest["shapes"]] == list(status)
     done = {r.file: r for r in summary.results if r.status == "done"}

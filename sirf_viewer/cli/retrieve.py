@@ -148,10 +148,19 @@ def run(args: argparse.Namespace) -> int:
 
 def usable_shapes(manifest: dict, cache: Path) -> tuple[list[str], list[Path]]:
     """Files of the last batch run whose cache file exists, in manifest order."""
+    from sirf_viewer.engine import batch
+
     files, caches = [], []
     for shape in manifest.get("shapes", []):
-        path = cache / shape.get("cache", "")
-        if shape.get("status") in ("done", "cached") and path.is_file():
+        if shape.get("status") not in ("done", "cached"):
+            continue
+        try:   # a name outside the cache folder, or an entry whose size or checksum changed: one line
+            path = batch.confined_entry(cache, shape.get("cache", ""))
+            if path.is_file():
+                batch.verify_entry(path, shape.get("size"), shape.get("sha256"), load=not shape.get("sha256"))
+        except batch.CacheEntryError as exc:
+            raise CliError(str(exc)) from exc
+        if path.is_file():
             files.append(shape["file"])
             caches.append(path)
     n_failed = sum(s.get("status") == "failed" for s in manifest.get("shapes", []))
@@ -209,12 +218,16 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
 
     wanted = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
     entries = []
+    from sirf_viewer.engine.batch import CacheEntryError, load_cache_entry
+
     for path in caches:
-        with np.load(path, allow_pickle=False) as data:
-            names = set(data.files)
-            if "sihks" not in names or "point_distances" not in names:
-                raise CliError(f"{path}: not a retrieval cache entry (run 'sirf batch' again)")
-            entries.append({name: data[name] for name in wanted if name in names})
+        try:
+            data = load_cache_entry(path, wanted)
+        except CacheEntryError as exc:
+            raise CliError(str(exc)) from exc
+        if "sihks" not in data or "point_distances" not in data:
+            raise CliError(f"{path}: not a retrieval cache entry (run 'sirf batch' again)")
+        entries.append({name: data[name] for name in wanted if name in data})
     distances = [e["point_distances"].astype(np.float64) for e in entries]
     out = {}
     n_dims = len(DESCRIPTOR_COUNT)

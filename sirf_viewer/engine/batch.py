@@ -13,8 +13,25 @@ file per mesh, named ``<content hash>-<parameter key>.npz``
 * a failing mesh (unreadable file, engine error, worker killed) is recorded with its
   error and the run continues.
 
-Each run also writes ``manifest.json`` (every file, its cache file or its error)
-and ``failures.csv`` (``file,error``) in the cache folder.
+Each run also writes ``manifest.json`` (every file, its cache file with its size and
+SHA-256, or its error) and ``failures.csv`` (``file,error,detail``: the one-line error and
+the traceback) in the cache folder.
+
+What a cache can be trusted for:
+
+* an existing entry is used only after a load test (every member read with
+  ``allow_pickle=False``, so zip CRCs are checked, and the entry's own keys present); a
+  truncated, random, empty or pickled entry is removed and recomputed. ``sirf retrieve``
+  checks size and SHA-256 against the manifest (:func:`verify_entry`);
+* every cache path read from a manifest is confined to the cache folder
+  (:func:`confined_entry`): a name with a folder part, ``..`` or an absolute path is refused;
+* one writer per entry: a worker computes an entry only while it holds an ``flock`` on
+  ``.locks/<entry>.lock`` in the cache folder, so two runs on one cache share the work (a
+  mesh locked by the other run is put back and found cached later) instead of both computing
+  everything; ``flock`` is per host, so runs on several hosts sharing a network folder are
+  not coordinated;
+* temporary files (``.tmp-*``) of a killed writer are removed by the next run: an entry's
+  temporary file once nobody holds its lock, other ones after :data:`STALE_TEMP_SECONDS`.
 
 Dask: by default a :class:`distributed.LocalCluster` made for the run (worker
 processes, one thread each: potpourri3d holds the GIL); or any running scheduler
@@ -23,7 +40,9 @@ given by address. Workers must see the mesh and cache folders at the same paths.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import hashlib
 import json
 import os
@@ -31,6 +50,7 @@ import resource
 import time
 import traceback
 import uuid
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
@@ -45,10 +65,19 @@ FAILURES_NAME = "failures.csv"
 TEMP_PREFIX = ".tmp-"
 MANIFEST_INTERVAL = 5.0  # s between rewrites of the manifest during a run
 DISTANCE_METHODS = ("dijkstra", "heat", "fmm")
+LOCK_FOLDER = ".locks"
+#: a temporary file that belongs to no entry (manifest, failures) is stale after this many seconds
+STALE_TEMP_SECONDS = 600.0
+#: members every cache entry has (written by :func:`process_mesh`)
+ENTRY_KEYS = ("source_file", "params_json")
 
 
 class BatchError(ValueError):
     """A batch run cannot start (bad folder, bad parameters, no meshes)."""
+
+
+class CacheEntryError(BatchError):
+    """A cache entry is missing, corrupt or outside the cache folder; the message names the file."""
 
 
 @dataclass(frozen=True)
@@ -144,6 +173,12 @@ class MeshResult:
         Peak resident memory of the worker process so far, MiB (``ru_maxrss``).
     worker : str
         Worker identifier (process id on its host).
+    size : int
+        Bytes of the cache file (0 when failed).
+    sha256 : str
+        SHA-256 (hex) of the cache file (empty when failed).
+    detail : str
+        Traceback of a failure (for ``failures.csv``; empty otherwise).
     """
 
     file: str
@@ -154,6 +189,9 @@ class MeshResult:
     cpu_seconds: float = 0.0
     peak_rss_mb: float = 0.0
     worker: str = ""
+    size: int = 0
+    sha256: str = ""
+    detail: str = ""
 
 
 @dataclass
@@ -211,20 +249,150 @@ def write_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
             tmp.unlink()
 
 
-def load_cache_entry(path: str | os.PathLike) -> dict:
-    """All arrays of one cache file as a dict (loaded into memory)."""
-    with np.load(path, allow_pickle=False) as data:
-        return {name: data[name] for name in data.files}
+def load_cache_entry(path: str | os.PathLike, names: Optional[Iterable[str]] = None) -> dict:
+    """The arrays of one cache file as a dict (loaded into memory): all, or those of ``names`` it has.
+
+    Raises
+    ------
+    CacheEntryError
+        The file is not a readable ``.npz`` of plain arrays (truncated, random, empty, pickled).
+    """
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise ValueError("a single array, not an .npz archive")
+            wanted = data.files if names is None else [n for n in names if n in data.files]
+            return {name: data[name] for name in wanted}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise CacheEntryError(f"{path}: corrupt cache entry ({_one_line(exc)}); run 'sirf batch' again "
+                              "to recompute it") from exc
+
+
+def file_digest(path: str | os.PathLike) -> tuple[int, str]:
+    """``(size in bytes, SHA-256 hex)`` of a file."""
+    digest = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+            size += len(block)
+    return size, digest.hexdigest()
+
+
+def verify_entry(path: str | os.PathLike, size: Optional[int] = None, sha256: Optional[str] = None,
+                 load: bool = True) -> Optional[dict]:
+    """Check one cache entry before trusting it; returns its arrays (None with ``load=False``).
+
+    Size and SHA-256 are compared when given (from the manifest), then, with ``load``, the
+    entry is loaded (every member, zip CRCs checked, no pickles) and must hold :data:`ENTRY_KEYS`.
+
+    Raises
+    ------
+    CacheEntryError
+        Missing, a different size or checksum, unreadable, or not a cache entry; one line naming
+        the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CacheEntryError(f"{path}: cache entry is missing; run 'sirf batch' again to recompute it")
+    if size or sha256:
+        actual_size, actual_sha = file_digest(path)
+        if size and actual_size != int(size):
+            raise CacheEntryError(f"{path}: corrupt cache entry ({actual_size} bytes, the manifest says {size}); "
+                                  "run 'sirf batch' again to recompute it")
+        if sha256 and actual_sha != sha256:
+            raise CacheEntryError(f"{path}: corrupt cache entry (its SHA-256 differs from the manifest's); "
+                                  "run 'sirf batch' again to recompute it")
+    if not load:
+        return None
+    arrays = load_cache_entry(path)
+    missing = [k for k in ENTRY_KEYS if k not in arrays]
+    if missing:
+        raise CacheEntryError(f"{path}: not a cache entry of 'sirf batch' (no {', '.join(missing)}); "
+                              "run 'sirf batch' again to recompute it")
+    return arrays
+
+
+def confined_entry(cache_dir: str | os.PathLike, name: object) -> Path:
+    """The path of cache entry ``name`` inside ``cache_dir``; a :class:`CacheEntryError` for any other name.
+
+    Only a plain file name ending in ``.npz`` is accepted: no folder part, no ``..``, not absolute.
+    """
+    cache = Path(cache_dir)
+    text = name if isinstance(name, str) else ""
+    if (not text or text != os.path.basename(text) or "\\" in text or text in (".", "..")
+            or not text.endswith(".npz") or "\0" in text):
+        raise CacheEntryError(f"{cache / MANIFEST_NAME}: cache entry {name!r} is not a file name inside "
+                              "the cache folder (refused)")
+    path = cache / text
+    if path.resolve().parent != cache.resolve():
+        raise CacheEntryError(f"{cache / MANIFEST_NAME}: cache entry {name!r} leads outside the cache folder "
+                              "(refused)")
+    return path
+
+
+@contextlib.contextmanager
+def entry_lock(cache_dir: str | os.PathLike, name: str, wait: bool = True):
+    """Hold the ``flock`` of cache entry ``name`` (yields True), or yield False when another
+    process holds it and ``wait`` is False."""
+    folder = Path(cache_dir) / LOCK_FOLDER
+    folder.mkdir(exist_ok=True)
+    fd = os.open(folder / f"{name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+def clean_stale_temp_files(cache_dir: str | os.PathLike, now: Optional[float] = None) -> list[str]:
+    """Remove temporary files left by killed writers; returns their names.
+
+    An entry's temporary file (``.tmp-<entry stem>-<8 hex>.npz``) goes once nobody holds that
+    entry's lock; any other ``.tmp-*`` file once it is :data:`STALE_TEMP_SECONDS` old.
+    """
+    cache = Path(cache_dir)
+    now = time.time() if now is None else now
+    removed = []
+    for path in sorted(cache.glob(f"{TEMP_PREFIX}*")):
+        if not path.is_file():
+            continue
+        stem = path.name[len(TEMP_PREFIX):]
+        entry = stem.rsplit("-", 1)[0] + ".npz" if stem.endswith(".npz") and "-" in stem else None
+        try:
+            if entry is not None and (cache / LOCK_FOLDER / f"{entry}.lock").exists():
+                with entry_lock(cache, entry, wait=False) as free:
+                    if not free:
+                        continue
+                    path.unlink()
+            elif now - path.stat().st_mtime > STALE_TEMP_SECONDS or entry is not None:
+                path.unlink()
+            else:
+                continue
+        except FileNotFoundError:
+            continue
+        removed.append(path.name)
+    return removed
 
 
 # ------------------------------------------------------------------ one mesh
 
 
 def process_mesh(path: str, relative: str, cache_dir: str, params: BatchParams,
-                 compute: MeshFunction) -> MeshResult:
+                 compute: MeshFunction, wait: bool = True) -> MeshResult:
     """Load, hash, skip-if-cached, compute and store one mesh. Never raises on mesh errors.
 
-    Runs inside a Dask worker (or directly, for tests and single runs).
+    Runs inside a Dask worker (or directly, for tests and single runs). An existing entry is
+    used only if it passes :func:`verify_entry` (else it is removed and recomputed). The entry
+    is computed under its lock (:func:`entry_lock`); when another process holds it and
+    ``wait`` is False the result has status ``"busy"`` (the caller tries again later).
     """
     start, cpu_start = time.perf_counter(), time.process_time()
     result = MeshResult(file=relative, status="failed", worker=f"{os.uname().nodename}:{os.getpid()}")
@@ -232,23 +400,41 @@ def process_mesh(path: str, relative: str, cache_dir: str, params: BatchParams,
         mesh = load_mesh(path)
         result.cache = cache_name(mesh.content_hash, params)
         target = Path(cache_dir) / result.cache
-        if target.is_file():
-            result.status = "cached"
-        else:
-            arrays = dict(compute(mesh, params))
-            arrays.setdefault("source_file", np.array(relative))
-            arrays.setdefault("params_json", np.array(json.dumps(asdict(params), sort_keys=True)))
-            write_npz_atomic(target, arrays)
-            result.status = "done"
+        with entry_lock(cache_dir, result.cache, wait=wait) as mine:
+            if not mine:
+                result.status = "busy"
+            elif _usable(target):
+                result.status = "cached"
+            else:
+                arrays = dict(compute(mesh, params))
+                arrays.setdefault("source_file", np.array(relative))
+                arrays.setdefault("params_json", np.array(json.dumps(asdict(params), sort_keys=True)))
+                write_npz_atomic(target, arrays)
+                result.status = "done"
+            if mine:
+                result.size, result.sha256 = file_digest(target)
     except Exception as exc:  # one bad mesh must not stop the run: record it
         result.status = "failed"
         result.error = _one_line(exc)
+        result.detail = traceback.format_exc()
         if not isinstance(exc, ValueError):  # an engine bug rather than bad input: keep where
             result.error += " @ " + _where(exc)
     result.seconds = time.perf_counter() - start
     result.cpu_seconds = time.process_time() - cpu_start
     result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return result
+
+
+def _usable(target: Path) -> bool:
+    """True when ``target`` is a sound cache entry; a corrupt one is removed (to be recomputed)."""
+    if not target.is_file():
+        return False
+    try:
+        verify_entry(target)
+    except CacheEntryError:
+        target.unlink()
+        return False
+    return True
 
 
 # ------------------------------------------------------------------ the run
@@ -288,7 +474,7 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
         Results in the order of the file list (the meshes are *computed* in the seeded
         order of :func:`submission_order`).
     """
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, as_completed
 
     root = Path(dataset_dir).resolve()
     files = [Path(f).resolve() for f in files] if files is not None else find_meshes(root)
@@ -296,19 +482,14 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
         raise BatchError(f"{root}: no mesh files ({', '.join(SUPPORTED_SUFFIXES)}) found")
     if int(n_workers) < 1:
         raise BatchError(f"--workers must be at least 1, got {n_workers}")
+    if scheduler is None:
+        check_memory_limit(memory_limit)
     cache = Path(cache_dir).resolve()
     cache.mkdir(parents=True, exist_ok=True)
+    clean_stale_temp_files(cache)
     relative = [_relative(f, root) for f in files]
     started = time.perf_counter()
-    cluster = None
-    if scheduler is None:
-        import dask
-
-        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
-                              "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_TRIM}):
-            cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
-                                   memory_limit=memory_limit, host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                                   worker_dashboard_address=None)
+    cluster = local_cluster(int(n_workers), memory_limit) if scheduler is None else None
     results: dict[int, MeshResult] = {}
     last_write = time.perf_counter()
     try:
@@ -317,17 +498,26 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
             order = submission_order(len(files), params.seed)
             for rank, index in enumerate(order):
                 future = client.submit(process_mesh, str(files[index]), relative[index], str(cache), params,
-                                       compute, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}", pure=False,
+                                       compute, False, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}", pure=False,
                                        retries=0, priority=len(files) - rank)
                 futures[future] = index
-            for future in as_completed(futures):
+            running = as_completed(futures)
+            for future in running:
                 index = futures[future]
                 try:
                     result = future.result()
                 except Exception as exc:  # the worker died (memory limit) or could not run the task
-                    result = MeshResult(file=relative[index], status="failed", error=_one_line(exc))
-                results[index] = result
+                    result = MeshResult(file=relative[index], status="failed", error=_one_line(exc),
+                                        detail=_dask_failure_detail(exc))
                 future.release()
+                if result.status == "busy":   # another run computes it: wait for it after the rest
+                    again = client.submit(process_mesh, str(files[index]), relative[index], str(cache), params,
+                                          compute, True, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}",
+                                          pure=False, retries=0, priority=-1)
+                    futures[again] = index
+                    running.add(again)
+                    continue
+                results[index] = result
                 if time.perf_counter() - last_write > MANIFEST_INTERVAL:  # a killed run keeps a manifest
                     partial = BatchSummary([results[i] for i in sorted(results)], time.perf_counter() - started)
                     write_manifest(cache, root, params, partial, complete=False)
@@ -340,6 +530,59 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
     summary = BatchSummary([results[i] for i in range(len(files))], time.perf_counter() - started)
     write_manifest(cache, root, params, summary)
     return summary
+
+
+#: smallest memory limit of a LocalCluster worker: an idle worker process takes ~150 MB, and below
+#: its own size the nanny restarts it forever without running a task
+MIN_WORKER_MEMORY = 256 * 2 ** 20
+#: times a mesh's task may kill its worker (memory limit, crash) before it is recorded as failed
+WORKER_DEATHS_PER_MESH = 2
+
+
+def check_memory_limit(memory_limit) -> None:
+    """A :class:`BatchError` (one line) for a LocalCluster memory limit that is unreadable or too small."""
+    from dask.utils import parse_bytes
+
+    if memory_limit in (None, "auto", 0, "0"):
+        return
+    try:
+        value = parse_bytes(memory_limit) if isinstance(memory_limit, str) else int(memory_limit)
+    except (ValueError, TypeError) as exc:
+        raise BatchError(f"--memory-limit {memory_limit!r}: not a size (e.g. 4GB)") from exc
+    if value < MIN_WORKER_MEMORY:
+        raise BatchError(f"--memory-limit {memory_limit}: below the {MIN_WORKER_MEMORY >> 20} MiB a worker "
+                         "process needs to start")
+
+
+def local_cluster(n_workers: int, memory_limit):
+    """The LocalCluster of a run: worker processes with one thread each, reachable only with this run's
+    credentials.
+
+    The scheduler and workers listen on 127.0.0.1 over TLS with mutual authentication by
+    certificates made for this cluster (``Security.temporary()``, held in this process's
+    memory): another local user's or process's client cannot connect, submit code or read
+    results. Dask's own log lines are silenced (failures go to ``failures.csv``); a mesh whose
+    task kills its worker more than :data:`WORKER_DEATHS_PER_MESH` times is recorded as failed.
+    """
+    import logging
+
+    import dask
+    from distributed import LocalCluster
+    from distributed.security import Security
+
+    settings = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
+                "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_TRIM,
+                "distributed.scheduler.allowed-failures": WORKER_DEATHS_PER_MESH}
+    with dask.config.set(settings):
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
+                            host="127.0.0.1", protocol="tls", security=Security.temporary(),
+                            dashboard_address=None, worker_dashboard_address=None,
+                            silence_logs=logging.CRITICAL)
+
+
+def _dask_failure_detail(exc: BaseException) -> str:
+    """The traceback text of a task that failed in Dask (for ``failures.csv``)."""
+    return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
 
 
 def submission_order(n_files: int, seed: int) -> np.ndarray:
@@ -363,7 +606,7 @@ def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchS
                 "complete": bool(complete), "wall_seconds": summary.wall_seconds,
                 "shapes": [asdict(r) for r in summary.results]}
     _write_text_atomic(cache / MANIFEST_NAME, json.dumps(manifest, indent=1))
-    rows = [["file", "error"]] + [[r.file, r.error] for r in summary.failed]
+    rows = [["file", "error", "detail"]] + [[r.file, r.error, r.detail] for r in summary.failed]
     tmp = cache / f"{TEMP_PREFIX}{uuid.uuid4().hex[:8]}.csv"
     with open(tmp, "w", newline="") as handle:
         csv.writer(handle).writerows(rows)
@@ -383,9 +626,35 @@ def read_manifest(cache_dir: str | os.PathLike) -> dict:
             raise BatchError(f"{path}: no manifest and no cache files; run 'sirf batch DATASET -o {cache_dir}' first")
         return scanned
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise BatchError(f"{path}: unreadable manifest ({exc})") from exc
+    except OSError as exc:
+        raise BatchError(f"{path}: cannot read the manifest ({exc.strerror or exc})") from exc
+    return checked_manifest(manifest, path)
+
+
+def checked_manifest(manifest: object, path: str | os.PathLike = MANIFEST_NAME) -> dict:
+    """``manifest`` if it has the structure :func:`write_manifest` gives it; else a :class:`BatchError`.
+
+    A JSON object whose ``shapes`` is a list of objects, each with string ``file``, ``status``
+    and ``cache``; ``params`` (if any) an object. Cache names are checked where they are used
+    (:func:`confined_entry`).
+    """
+    if not isinstance(manifest, dict):
+        raise BatchError(f"{path}: not a batch manifest (a JSON {type(manifest).__name__}, not an object)")
+    shapes = manifest.get("shapes", [])
+    if not isinstance(shapes, list):
+        raise BatchError(f"{path}: not a batch manifest ('shapes' is a {type(shapes).__name__}, not a list)")
+    for k, shape in enumerate(shapes):
+        if not isinstance(shape, dict) or not all(isinstance(shape.get(f, ""), str) for f in ("file", "status", "cache")):
+            raise BatchError(f"{path}: not a batch manifest (shape {k} is not an object with string "
+                             "file, status and cache)")
+        if not isinstance(shape.get("size", 0), int) or not isinstance(shape.get("sha256", ""), str):
+            raise BatchError(f"{path}: not a batch manifest (shape {k} has a malformed size or sha256)")
+    if not isinstance(manifest.get("params", {}), dict):
+        raise BatchError(f"{path}: not a batch manifest ('params' is not an object)")
+    return manifest
 
 
 def scan_cache(cache_dir: str | os.PathLike) -> dict:
