@@ -75,12 +75,21 @@ def _interrupted(command: str, exc_type: type, argv: Sequence[str] | None) -> in
     if argv is None:
         from sirf_viewer.engine import ring_pool
 
+        _silence_stderr()   # threads still running may warn while they die: the line above is the last
         ring_pool.kill_pool()
         _release_process_resources()
         sys.stdout.flush()
-        sys.stderr.flush()
         os._exit(status)
     return status
+
+
+def _silence_stderr() -> None:
+    try:
+        sys.stderr.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+    except OSError:
+        pass
 
 
 def _release_process_resources() -> None:
