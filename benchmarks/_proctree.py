@@ -9,7 +9,9 @@ process and all its descendants (``psutil``) every ``interval`` seconds:
   between two samples loses at most ``interval`` of CPU).
 * memory: the peak of the summed RSS of the tree. Pages shared between processes (a forked
   worker's copy of the interpreter) are counted once per process, so this is an upper bound
-  of what the tree holds.
+  of what the tree holds. With ``pss=True`` also the peak summed PSS (proportional set size:
+  a page shared by k processes counts 1/k in each), which is what the tree really holds;
+  reading it costs a few milliseconds per process and sample.
 """
 
 from __future__ import annotations
@@ -31,9 +33,11 @@ class TreeMonitor:
     ``take_peak()`` may be called at any time (stage boundaries).
     """
 
-    def __init__(self, pid: Optional[int] = None, interval: float = 0.02) -> None:
+    def __init__(self, pid: Optional[int] = None, interval: float = 0.02, pss: bool = False) -> None:
         self.root = psutil.Process(pid or os.getpid())
         self.interval = float(interval)
+        self.pss = bool(pss)
+        self._peak_pss = 0
         self._cpu: dict[int, float] = {}
         self._lock = threading.Lock()
         self._peak = 0
@@ -59,17 +63,21 @@ class TreeMonitor:
             procs = [self.root] + self.root.children(recursive=True)
         except psutil.NoSuchProcess:
             return 0
-        rss = 0
+        rss = pss = 0
         with self._lock:
             for proc in procs:
                 try:
                     with proc.oneshot():
                         times = proc.cpu_times()
                         rss += proc.memory_info().rss
+                        if self.pss:
+                            pss += proc.memory_full_info().pss
+                        key = (proc.pid, proc.create_time())
                 except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
                     continue
-                self._cpu[(proc.pid, proc.create_time())] = times.user + times.system
+                self._cpu[key] = times.user + times.system
             self._peak = max(self._peak, rss)
+            self._peak_pss = max(self._peak_pss, pss)
         return rss
 
     def cpu(self) -> float:
@@ -91,6 +99,12 @@ class TreeMonitor:
         with self._lock:
             return self._peak / 2 ** 20
 
+    @property
+    def peak_pss_mb(self) -> float:
+        """Peak summed PSS (MB) since the start (0 unless ``pss=True``)."""
+        with self._lock:
+            return self._peak_pss / 2 ** 20
+
 
 @dataclass
 class RunFigures:
@@ -99,12 +113,13 @@ class RunFigures:
     wall: float
     cpu: float
     peak_mb: float
+    peak_pss_mb: float
     returncode: int
     stdout: str
     stderr: str
 
 
-def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: float = 0.02) -> RunFigures:
+def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: float = 0.05) -> RunFigures:
     """Run ``command`` and measure its whole process tree (wall, CPU, peak summed RSS).
 
     The CPU is the larger of the sampled tree CPU and the kernel's ``RUSAGE_CHILDREN`` account
@@ -113,10 +128,11 @@ def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: f
     before = os.times()
     clock = time.perf_counter()
     proc = subprocess.Popen(list(command), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    monitor = TreeMonitor(proc.pid, interval)
+    monitor = TreeMonitor(proc.pid, interval, pss=True)
     with monitor:
         out, err = proc.communicate()
     wall = time.perf_counter() - clock
     after = os.times()
     reaped = (after.children_user - before.children_user) + (after.children_system - before.children_system)
-    return RunFigures(wall, max(reaped, monitor.cpu()), monitor.peak_mb, proc.returncode, out, err)
+    return RunFigures(wall, max(reaped, monitor.cpu()), monitor.peak_mb, monitor.peak_pss_mb, proc.returncode,
+                      out, err)

@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -51,7 +50,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from _proctree import TreeMonitor, run_measured  # noqa: E402
+from _proctree import TreeMonitor, run_measured
 
 SHARED = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared"))
 TOSCA = SHARED / "data" / "tosca_isometric_5k"
@@ -195,7 +194,7 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         clock.rows[1]["cpu"] += clock.rows[0]["cpu"]
         clock.rows[1]["peak_mb"] = max(clock.rows[0]["peak_mb"], clock.rows[1]["peak_mb"])
         del clock.rows[0]
-        each = lambda f: [f(s) for s in shapes]  # noqa: E731
+        each = lambda f: [f(s) for s in shapes]
         clock.run("diameter", each, lambda s: s.diameter)
         points = clock.run("FPS", each, lambda s: pl.feature_points(s, samples))
         eig = clock.run("eigenpairs", each, lambda s: s.eigenpairs(params.n_eigenpairs))
@@ -406,7 +405,8 @@ def main() -> int:
             figures["load"] = load
             emit(print_stage_table(size, figures, None))
         summary = [f"### {size}: end to end, whole process tree ({load_average()} at the start)", "",
-                   "| run | wall s | CPU s | peak MB | within 0.15 | mean error |", "|---|---|---|---|---|---|"]
+                   "| run | wall s | CPU s | peak MB (RSS sum) | peak MB (PSS sum) | within 0.15 | mean error |",
+                   "|---|---|---|---|---|---|---|"]
         if args.cli:
             for method in args.methods.split(","):
                 for k in range(args.repeat):
@@ -421,7 +421,7 @@ def main() -> int:
                     pairs = np.loadtxt(out_map, dtype=np.int64).reshape(-1, 2)
                     acc = scorer.score(pairs[:, 0], pairs[:, 1], target_positions)
                     summary.append(f"| sirf match --method {method} (run {k + 1}) | {run.wall:.2f} | {run.cpu:.2f} | "
-                                   f"{run.peak_mb:.0f} | {acc['within']:.3f} | {acc['mean_error']:.4f} |")
+                                   f"{run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | {acc['mean_error']:.4f} |")
                     print(summary[-1], "  ", run.stdout.strip().splitlines()[-1][-160:], flush=True)
         if args.pyfm and have_pyfm:
             for k in range(args.repeat):
@@ -430,16 +430,16 @@ def main() -> int:
                                    env=child_env(args.pyfm_threads))
                 if run.returncode != 0:
                     print(run.stderr[-2000:], file=sys.stderr)
-                    summary.append(f"| pyFM (run {k + 1}) | failed | | | | |")
+                    summary.append(f"| pyFM (run {k + 1}) | failed | | | | | |")
                     continue
                 pairs = np.loadtxt(out_map, dtype=np.int64).reshape(-1, 2)
                 acc = scorer.score(pairs[:, 0], pairs[:, 1], target_positions)
                 summary.append(f"| pyFM WKS + orientation + ZoomOut, {args.pyfm_threads} BLAS thread(s) (run {k + 1}) "
-                               f"| {run.wall:.2f} | {run.cpu:.2f} | {run.peak_mb:.0f} | {acc['within']:.3f} | "
+                               f"| {run.wall:.2f} | {run.cpu:.2f} | {run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | "
                                f"{acc['mean_error']:.4f} |")
                 print(summary[-1], flush=True)
         elif args.pyfm:
-            summary.append("| pyFM | not installed (pip install .[bench]) | | | | |")
+            summary.append("| pyFM | not installed (pip install .[bench]) | | | | | |")
         if len(summary) > 4:
             emit(summary + [""])
     if args.markdown:
