@@ -17,6 +17,7 @@ SI-HKS and SI-RF go through the same code. All vertex ids are cleaned ids.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional
 
@@ -75,7 +76,11 @@ def nearest_features(source: np.ndarray, target: np.ndarray, k: int = 1,
     target_sq = np.einsum("ij,ij->i", target, target)
     index = np.empty((source.shape[0], k), dtype=np.int64)
     dist = np.empty((source.shape[0], k))
-    for start in range(0, source.shape[0], chunk):
+    n_threads = _row_threads(source.shape[0], target.shape[0], source.shape[1])
+    if n_threads > 1:
+        chunk = min(chunk, -(-source.shape[0] // (2 * n_threads)))
+
+    def rows(start: int) -> None:
         block = source[start:start + chunk]
         d2 = target_sq[None, :] - 2.0 * (block @ target.T)
         if k == 1:
@@ -88,7 +93,38 @@ def nearest_features(source: np.ndarray, target: np.ndarray, k: int = 1,
         index[start:start + chunk] = np.take_along_axis(part, order, axis=1)
         block_sq = np.einsum("ij,ij->i", block, block)[:, None]
         dist[start:start + chunk] = np.sqrt(np.maximum(np.take_along_axis(vals, order, axis=1) + block_sq, 0.0))
+
+    starts = range(0, source.shape[0], chunk)
+    if n_threads > 1:
+        with ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="sirf-nearest") as pool:
+            list(pool.map(rows, starts))
+    else:
+        for start in starts:
+            rows(start)
     return index, dist
+
+
+#: fewest multiply-adds (source rows x target rows x dimensions) for which nearest_features
+#: splits its row blocks over threads
+THREADED_MIN_WORK = 2e8
+
+
+def _row_threads(n_source: int, n_target: int, dim: int) -> int:
+    """Threads for a brute-force search: the usable cores (at most 2) for big ones, else 1.
+
+    The blocks' products run in numpy with the GIL released, so threads give the parallelism;
+    OpenBLAS itself may be held to one thread meanwhile (``single_threaded_blas``, as
+    ``match_shapes`` does), which avoids its spinning threads on a loaded machine.
+    """
+    if float(n_source) * n_target * dim < THREADED_MIN_WORK or n_source < 128:
+        return 1
+    try:
+        import os
+
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = 1
+    return max(1, min(2, cores))
 
 
 def match_raw(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -230,30 +266,16 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
                                   params.exclude_radius)
     pairs = _source_pairs(ds, params.n_neighbors, params.n_random, seed)
     report(progress, "matching", 0.2)
-    # every candidate combination of every pair: (n_pairs, k, k)
-    i, ip = pairs[:, 0], pairs[:, 1]
-    j = cand[i][:, :, None]
-    jp = cand[ip][:, None, :]
-    diff = ds[i, ip][:, None, None] - dt[j, jp]
-    weight = np.exp(-0.5 * (diff / params.sigma) ** 2)
-    weight[j == jp] = 0.0
     use_turn = source_turn is not None and target_turn is not None and params.orientation_weight > 0
-    if use_turn:
-        near = ds[i, ip] < params.orientation_radius
-        agree = np.asarray(source_turn)[i, ip][:, None, None] * np.asarray(target_turn)[j, jp]
-        agree += np.asarray(source_turn)[ip, i][:, None, None] * np.asarray(target_turn)[jp, j]
-        factor = np.exp(params.orientation_weight * np.clip(agree, -2.0, 2.0) - 2.0 * params.orientation_weight)
-        weight = np.where(near[:, None, None], weight * factor, weight)
-    a = (i[:, None, None] * k + np.arange(k)[None, :, None]) * np.ones((1, 1, k), dtype=np.int64)
-    b = (ip[:, None, None] * k + np.arange(k)[None, None, :]) * np.ones((1, k, 1), dtype=np.int64)
-    keep = weight.reshape(-1) > 1e-4
-    rows, cols, vals = a.reshape(-1)[keep], b.reshape(-1)[keep], weight.reshape(-1)[keep]
+    rows, cols, vals = _pair_affinities(pairs, cand, ds, dt, params, source_turn if use_turn else None,
+                                        target_turn if use_turn else None)
     size = n_s * k
     scale = np.median(feat_dist[:, 0]) + 1e-12
     unary = np.exp(-0.5 * (feat_dist / (2.0 * scale)) ** 2).reshape(-1)
-    affinity = sp.coo_matrix((np.r_[vals, vals, unary], (np.r_[rows, cols, np.arange(size)],
-                                                         np.r_[cols, rows, np.arange(size)])),
+    diagonal = np.arange(size, dtype=rows.dtype)
+    affinity = sp.coo_matrix((np.r_[vals, vals, unary], (np.r_[rows, cols, diagonal], np.r_[cols, rows, diagonal])),
                              shape=(size, size)).tocsr()
+    del rows, cols, vals
     report(progress, "matching", 0.5)
     x = _leading_eigenvector(affinity, seed)
     report(progress, "matching", 0.8)
@@ -269,6 +291,51 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
         confidence = np.where(target == greedy, confidence, 0.0)
     report(progress, "matching", 1.0)
     return SpectralResult(target, confidence)
+
+
+#: source point pairs whose (k x k) candidate combinations are scored at once in
+#: :func:`_pair_affinities` (memory: ~10 arrays of block x k x k float64, 4 MB each at k = 10)
+PAIR_BLOCK = 4096
+
+
+def _pair_affinities(pairs: np.ndarray, cand: np.ndarray, ds: np.ndarray, dt: np.ndarray,
+                     params: SpectralParams, source_turn: Optional[np.ndarray],
+                     target_turn: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairwise entries ``(rows, cols, vals)`` of the spectral affinity (assignment ``i * k + c``).
+
+    Every candidate combination of every source pair scores the agreement of the normalised
+    geodesic distances (Gaussian, ``params.sigma``), times the turning-sense agreement for
+    near pairs when both turning matrices are given; entries of at most 1e-4 are dropped.
+    Computed :data:`PAIR_BLOCK` pairs at a time, so the memory stays bounded (the whole
+    (n_pairs, k, k) set at once took ~300 MB for 1000 points); the entries and their order do
+    not depend on the block size.
+    """
+    k = cand.shape[1]
+    out_rows, out_cols, out_vals = [], [], []
+    for start in range(0, pairs.shape[0], PAIR_BLOCK):
+        i, ip = pairs[start:start + PAIR_BLOCK, 0], pairs[start:start + PAIR_BLOCK, 1]
+        index_type = np.int32 if cand.shape[0] * k < 2 ** 31 else np.int64   # halves the entries' memory
+        j = cand[i][:, :, None]
+        jp = cand[ip][:, None, :]
+        diff = ds[i, ip][:, None, None] - dt[j, jp]
+        weight = np.exp(-0.5 * (diff / params.sigma) ** 2)
+        weight[j == jp] = 0.0
+        if source_turn is not None and target_turn is not None:
+            near = ds[i, ip] < params.orientation_radius
+            agree = np.asarray(source_turn)[i, ip][:, None, None] * np.asarray(target_turn)[j, jp]
+            agree += np.asarray(source_turn)[ip, i][:, None, None] * np.asarray(target_turn)[jp, j]
+            factor = np.exp(params.orientation_weight * np.clip(agree, -2.0, 2.0) - 2.0 * params.orientation_weight)
+            weight = np.where(near[:, None, None], weight * factor, weight)
+        a = (i[:, None, None] * k + np.arange(k)[None, :, None]) * np.ones((1, 1, k), dtype=np.int64)
+        b = (ip[:, None, None] * k + np.arange(k)[None, None, :]) * np.ones((1, k, 1), dtype=np.int64)
+        keep = weight.reshape(-1) > 1e-4
+        out_rows.append(a.reshape(-1)[keep].astype(index_type))
+        out_cols.append(b.reshape(-1)[keep].astype(index_type))
+        out_vals.append(weight.reshape(-1)[keep])
+    if not out_rows:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty.copy(), np.zeros(0)
+    return np.concatenate(out_rows), np.concatenate(out_cols), np.concatenate(out_vals)
 
 
 def _candidates(source: np.ndarray, target: np.ndarray, k: int, self_dist: Optional[np.ndarray],

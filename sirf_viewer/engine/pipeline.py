@@ -42,7 +42,7 @@ ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of 
 FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
 SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
 FLIP_TEST_VERTICES = 6000  # the mirror test's dense maps use at most this many vertices per shape
-CODING_CHUNK = 256  # points coded at once (memory: ~52 MB of codes per block)
+CODING_CHUNK = 128  # points coded at once (memory: ~26 MB of codes and ~27 MB of their spectra per block)
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
 MIRROR_VOTE_RADIUS = 0.1   # mirror test with reference matches: "agrees" within this fraction of the diameter
 MIRROR_VOTE_MARGIN = 0.2   # ... and decides when one candidate agrees on this many more points
@@ -316,6 +316,26 @@ def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
     return evecs, analysis.vertex_areas
 
 
+def _one_blas_thread(function: Callable) -> Callable:
+    """Run ``function`` with OpenBLAS on one thread (:func:`~.sisc.single_threaded_blas`).
+
+    The pipeline's parallelism is its own (two shapes in two threads, worker processes, row
+    blocks of the nearest-neighbour searches in threads); a multi-threaded OpenBLAS next to
+    it spins its threads: measured on the shared 2-core machine, a (3000 x 60) ZoomOut fit
+    took 208 ms of CPU with two BLAS threads and 3 ms with one.
+    """
+    from functools import wraps
+
+    @wraps(function)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from .sisc import single_threaded_blas
+
+        with single_threaded_blas():
+            return function(*args, **kwargs)
+    return wrapper
+
+
+@_one_blas_thread
 def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: str = "sirf",
                  method: str = "raw", n_samples: int = 1000, source_vertices: Optional[np.ndarray] = None,
                  seed: int = 0, progress: Optional[ProgressCallback] = None,
