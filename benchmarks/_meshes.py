@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sirf_viewer.engine.mesh import Mesh, load_mesh, mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh, mesh_from_arrays
 
 SHARED = Path(os.environ.get("SIRF_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 TOSCA_5K = SHARED / "data" / "tosca_isometric_5k" / "vtx_5k"

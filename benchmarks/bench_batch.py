@@ -33,7 +33,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO.parent / "shared" / "data" / "tosca_isometric_5k" / "vtx_5k"
-DEFAULT_DICTIONARY = REPO / "assets" / "default_dictionary.npz"
+DEFAULT_DICTIONARY = REPO / "sirf_viewer" / "assets" / "default_dictionary.npz"
 
 
 def main(argv=None) -> int:
@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-retrieve", action="store_true", help="do not run sirf retrieve on the last cache")
     args = parser.parse_args(argv)
 
-    from sirf_viewer.engine import batch
-    from sirf_viewer.engine.retrieval import class_labels_from_names
+    from sirf_viewer.engine.retrieval import batch
+    from sirf_viewer.engine.retrieval.ssbof import class_labels_from_names
 
     files = batch.find_meshes(args.data)
     if args.subset:

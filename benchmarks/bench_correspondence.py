@@ -32,7 +32,7 @@ TOSCA = REPO.parent / "shared" / "data" / "tosca_isometric_5k"
 def accuracy(args: argparse.Namespace) -> dict:
     from sirf_viewer.cli.eval import ShapeCache, evaluate_pair, select_pairs, summarise
     from sirf_viewer.cli.match import resolve_dictionary
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     ds = TOSCADataset.open(args.dataset)
     pairs = select_pairs(ds, None, args.every, args.limit)
@@ -91,11 +91,11 @@ def scaling(args: argparse.Namespace) -> dict:
     import resource
 
     from sirf_viewer.cli.match import resolve_dictionary
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.datasets import TOSCADataset
-    from sirf_viewer.engine.evaluation import score_matches
-    from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
-    from sirf_viewer.engine.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.evaluation import score_matches
+    from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
+    from sirf_viewer.engine.matching.pipeline import match_shapes
     from scipy.spatial import cKDTree
 
     descriptor = args.descriptors.split(",")[0]
@@ -133,9 +133,9 @@ def scaling(args: argparse.Namespace) -> dict:
 
 
 def main() -> int:
-    from sirf_viewer.engine import ring_pool
+    from sirf_viewer.engine.parallel import pool
 
-    ring_pool.use_processes_by_default()   # rings in worker processes, as the sirf command
+    pool.use_processes_by_default()   # rings in worker processes, as the sirf command
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(TOSCA))
     parser.add_argument("--every", type=int, default=12)

@@ -28,11 +28,11 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sirf_viewer.engine import hks  # noqa: E402
-from sirf_viewer.engine.agd import average_geodesic_distance, geodesic_fps_fields  # noqa: E402
-from sirf_viewer.engine.geodesic import GeodesicSolver  # noqa: E402
-from sirf_viewer.engine.mesh import Mesh, load_mesh, mesh_from_arrays  # noqa: E402
-from sirf_viewer.engine.sdf import shape_diameter  # noqa: E402
+from sirf_viewer.engine.features import hks  # noqa: E402
+from sirf_viewer.engine.features.agd import average_geodesic_distance, geodesic_fps_fields  # noqa: E402
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver  # noqa: E402
+from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh, mesh_from_arrays  # noqa: E402
+from sirf_viewer.engine.features.sdf import shape_diameter  # noqa: E402
 
 TOSCA = REPO.parent / "shared" / "data" / "tosca_isometric_5k" / "vtx_5k"
 

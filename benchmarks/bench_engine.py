@@ -48,14 +48,14 @@ class Stages:
 
 def measure(mesh_path: str, size: str) -> dict:
     from _meshes import subdivided_mesh  # benchmarks/_meshes.py
-    from sirf_viewer.engine.agd import average_geodesic_distance
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.geodesic import GeodesicSolver, edge_graph
-    from sirf_viewer.engine.hks import eigenpairs, si_hks
-    from sirf_viewer.engine.mesh import load_mesh
-    from sirf_viewer.engine.rings import RingParams, compute_rings
-    from sirf_viewer.engine.sampling import farthest_point_sampling
-    from sirf_viewer.engine.sdf import shape_diameter
+    from sirf_viewer.engine.features.agd import average_geodesic_distance
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, edge_graph
+    from sirf_viewer.engine.features.hks import eigenpairs, si_hks
+    from sirf_viewer.engine.geometry.mesh import load_mesh
+    from sirf_viewer.engine.rings.iso_rings import RingParams, compute_rings
+    from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
+    from sirf_viewer.engine.features.sdf import shape_diameter
 
     st = Stages()
     if size == "5k":

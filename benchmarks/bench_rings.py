@@ -7,7 +7,7 @@ separately) and warm. Times are wall clock (perf_counter) and CPU (process_time)
 machine the CPU column is the more reliable one.
 
 With ``--processes`` it prints instead serial against worker processes
-(:mod:`sirf_viewer.engine.ring_pool`): the pool's start-up; the rings of a few centres with a
+(:mod:`sirf_viewer.engine.parallel.pool`): the pool's start-up; the rings of a few centres with a
 warm pool (where processes start to pay off); rings at 1000 FPS points on 5k and 20k; and two
 shapes at once in two threads, as ``engine.pipeline._both_shapes`` runs a pair. Each figure is
 the median of ``--repeats`` runs; CPU is the parent's ``process_time`` plus the workers'
@@ -31,12 +31,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _meshes import subdivided_mesh, tosca_path  # noqa: E402
 
-from sirf_viewer.engine.geodesic import GeodesicSolver, geodesic_diameter  # noqa: E402
-from sirf_viewer.engine.mesh import load_mesh  # noqa: E402
-from sirf_viewer.engine import ring_pool  # noqa: E402
-from sirf_viewer.engine.patch import patch_index  # noqa: E402
-from sirf_viewer.engine.rings import RingParams, RingStatus, compute_rings  # noqa: E402
-from sirf_viewer.engine.sampling import farthest_point_sampling  # noqa: E402
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter  # noqa: E402
+from sirf_viewer.engine.geometry.mesh import load_mesh  # noqa: E402
+from sirf_viewer.engine.parallel import pool as ring_pool  # noqa: E402
+from sirf_viewer.engine.geometry.patch import patch_index  # noqa: E402
+from sirf_viewer.engine.rings.iso_rings import RingParams, RingStatus, compute_rings  # noqa: E402
+from sirf_viewer.engine.geometry.sampling import farthest_point_sampling  # noqa: E402
 
 PARAMS = RingParams()
 
@@ -56,7 +56,7 @@ def alignment(mesh, rings) -> str:
     surface is too curved for a projected angle to mean anything); median and 95th percentile
     over those points and all samples.
     """
-    from sirf_viewer.engine.patch import center_frame
+    from sirf_viewer.engine.geometry.patch import center_frame
 
     index = patch_index(mesh)
     gaps, first, used = [], [], 0

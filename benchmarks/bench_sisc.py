@@ -9,7 +9,7 @@ when present, else smooth synthetic rings):
    zero dual (the coding before it, like ``n_iter=30`` then), and the relative objective gap
    over a converged solution (1000 float64 iterations) on the first ``--ref-points`` points;
 3. objective reached vs ADMM iterations on real rings (``--real``: cat0 of TOSCA 5k coded with
-   assets/default_dictionary.npz), relative to a 1000-iteration float64 solution;
+   sirf_viewer/assets/default_dictionary.npz), relative to a 1000-iteration float64 solution;
 4. with ``--chunks``: coding time per chunk size (``sisc.CHUNK``), one thread;
 5. sporco (if importable; ``pip install sporco``) on the same one-dimension problem:
    ``cbpdn.ConvBPDN`` coding of 200 signals with our learned atoms, and with
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sirf_viewer.engine import sisc
+from sirf_viewer.engine.coding import sisc
 
 
 def rings(n: int, seed: int, cache: str) -> tuple[np.ndarray, str]:
@@ -64,8 +64,8 @@ TOSCA = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared")) / "data" / "
 
 def real_rings(name: str, n_points: int = 1000) -> np.ndarray:
     """Ring descriptors of FPS points of one TOSCA 5k shape; failed rings filled, NaN rows dropped."""
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.rings import fill_failed_rings
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.rings.iso_rings import fill_failed_rings
 
     shape = ShapeAnalysis.from_file(TOSCA / "vtx_5k" / f"{name}.off")
     rd, _ = fill_failed_rings(shape.ring_descriptors(shape.feature_points(n_points)))
@@ -181,7 +181,7 @@ def main() -> None:
     parser.add_argument("--real", action="store_true", help="objective vs iterations on cat0 rings")
     parser.add_argument("--chunks", action="store_true", help="coding time per chunk size")
     parser.add_argument("--skip-learn", action="store_true",
-                        help="do not learn: code with assets/default_dictionary.npz")
+                        help="do not learn: code with sirf_viewer/assets/default_dictionary.npz")
     parser.add_argument("--iterations", type=int, nargs="+", default=[10, 15, 20, 30, 40],
                         help="code iteration counts of the coding table")
     parser.add_argument("--ref-points", type=int, default=96, help="points of the converged reference")
@@ -190,9 +190,9 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, cpu affinity "
           f"{sorted(os.sched_getaffinity(0))}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     if args.real or args.chunks:
-        from sirf_viewer.engine.dictionary_io import load_dictionary
+        from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
-        d = load_dictionary(REPO / "assets" / "default_dictionary.npz")
+        d = load_dictionary(REPO / "sirf_viewer" / "assets" / "default_dictionary.npz")
         rd = real_rings("cat0")
         if args.real:
             objective_vs_iterations(d, rd[:200], n_threads=args.threads)
@@ -202,10 +202,10 @@ def main() -> None:
     test, _ = rings(1000, 1, args.cache)
     print(f"data: {source}; threads {args.threads or sisc.default_threads()}")
     if args.skip_learn:
-        from sirf_viewer.engine.dictionary_io import load_dictionary
+        from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
-        d = load_dictionary(REPO / "assets" / "default_dictionary.npz")
-        print(f"dictionary: assets/default_dictionary.npz (q={d.q}, lam={d.lam}), not learned here")
+        d = load_dictionary(REPO / "sirf_viewer" / "assets" / "default_dictionary.npz")
+        print(f"dictionary: sirf_viewer/assets/default_dictionary.npz (q={d.q}, lam={d.lam}), not learned here")
     else:
         d, wall, cpu = timed(sisc.learn_dictionary, train, n_threads=args.threads)
         print(f"learn 8 dims x 80 atoms (q={d.q}, lam={d.lam}, {d.params['n_iter']} iterations), 1500 rings: "

@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sirf_viewer.engine import sisc
-from sirf_viewer.engine.sirf import RECOMMENDED, SirfOptions, feature_dimension, sirf_features
+from sirf_viewer.engine.coding import sisc
+from sirf_viewer.engine.coding.sirf import RECOMMENDED, SirfOptions, feature_dimension, sirf_features
 
 REPO = Path(__file__).resolve().parents[1]
 TOSCA = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared")) / "data" / "tosca_isometric_5k"
@@ -79,7 +79,7 @@ RAW_RINGS = {"raw rings: 8 freq sqrt+block + orient 0.5": SirfOptions(n_freq=8, 
 def shape_data(name: str, cache: Path) -> dict:
     path = cache / f"{name}.npz"
     if not path.exists():
-        from sirf_viewer.engine.analysis import ShapeAnalysis
+        from sirf_viewer.engine.api.shape import ShapeAnalysis
 
         shape = ShapeAnalysis.from_file(TOSCA / "vtx_5k" / f"{name}.off")
         centers = shape.feature_points(1000, seed=0)
@@ -101,10 +101,10 @@ class PairScorer:
     """Ground truth and target distance fields of one (source, target) pair."""
 
     def __init__(self, src: str, tgt: str, src_data: dict, tgt_data: dict):
-        from sirf_viewer.engine.datasets import TOSCADataset
-        from sirf_viewer.engine.evaluation import DistanceFields
-        from sirf_viewer.engine.geodesic import GeodesicSolver
-        from sirf_viewer.engine.mesh import load_mesh
+        from sirf_viewer.engine.data.datasets import TOSCADataset
+        from sirf_viewer.engine.matching.evaluation import DistanceFields
+        from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+        from sirf_viewer.engine.geometry.mesh import load_mesh
 
         ds = TOSCADataset.open(TOSCA)
         self.src_mesh, self.tgt_mesh = load_mesh(ds.mesh_path(src)), load_mesh(ds.mesh_path(tgt))
@@ -115,7 +115,7 @@ class PairScorer:
         self.src_points, self.tgt_points = src_data["centers"], tgt_data["centers"]
 
     def score(self, f_src: np.ndarray, f_tgt: np.ndarray) -> tuple[float, float]:
-        from sirf_viewer.engine.evaluation import score_matches
+        from sirf_viewer.engine.matching.evaluation import score_matches
 
         sq = (f_src.astype(np.float64) ** 2).sum(1)[:, None] + (f_tgt.astype(np.float64) ** 2).sum(1)[None]
         nearest = np.argmin(sq - 2.0 * f_src.astype(np.float64) @ f_tgt.T.astype(np.float64), axis=1)
@@ -138,7 +138,7 @@ def parse_args() -> argparse.Namespace:
                         help=f"any of {sorted(TABLE_VARIANTS)}, or 'all' for every variant of VARIANTS")
     parser.add_argument("--save-codes", action="store_true", help="keep the codes in the cache folder")
     parser.add_argument("--dictionary", default=None,
-                        help="score this dictionary file instead of learning the --grid (e.g. assets/default_dictionary.npz)")
+                        help="score this dictionary file instead of learning the --grid (e.g. sirf_viewer/assets/default_dictionary.npz)")
     return parser.parse_args()
 
 
@@ -202,7 +202,7 @@ def main() -> None:
           f"iterations, {args.code_iterations} code iterations, 80 atoms, seed 0", flush=True)
     rows = []
     if args.dictionary:
-        from sirf_viewer.engine.dictionary_io import load_dictionary
+        from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
         d = load_dictionary(args.dictionary)
         print(f"dictionary {args.dictionary}: q={d.q} lam={d.lam} (not learned here: learn times 0)")

@@ -11,7 +11,7 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SIRF_SHARED", REPO_ROOT.parent / "shared"))
 TOSCA = SHARED / "data" / "tosca_isometric_5k"
-ASSETS = REPO_ROOT / "assets"
+ASSETS = REPO_ROOT / "sirf_viewer" / "assets"
 
 
 @pytest.fixture(scope="session")

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine.agd import average_geodesic_distance, geodesic_fps_fields
-from sirf_viewer.engine.geodesic import GeodesicSolver
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
-from sirf_viewer.engine.sdf import vertex_areas
+from sirf_viewer.engine.features.agd import average_geodesic_distance, geodesic_fps_fields
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.features.sdf import vertex_areas
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine import batch
-from sirf_viewer.engine.batch import (
+from sirf_viewer.engine.retrieval import batch
+from sirf_viewer.engine.retrieval.batch import (
     BatchError, BatchParams, find_meshes, load_cache_entry, make_params, process_mesh, read_manifest,
     run_batch,
 )
-from sirf_viewer.engine.mesh import load_mesh
+from sirf_viewer.engine.geometry.mesh import load_mesh
 
 
 def summary_compute(mesh, params):
@@ -155,10 +155,10 @@ def test_run_on_an_existing_scheduler(dataset, tmp_path):
 
 
 def test_describe_for_retrieval_on_a_small_sphere(tmp_path, monkeypatch):
-    from sirf_viewer.engine import sisc
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.dictionary_io import save_dictionary
-    from sirf_viewer.engine.mesh import mesh_from_arrays
+    from sirf_viewer.engine.coding import sisc
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.coding.dictionary_file import save_dictionary
+    from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
     mesh = mesh_from_arrays(*icosphere(3))
     out = batch.describe_for_retrieval(mesh, BatchParams(n_points=12))

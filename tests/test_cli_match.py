@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.filterwarnings("ignore::sirf_viewer.engine.mesh.MeshWarning")
+pytestmark = pytest.mark.filterwarnings("ignore::sirf_viewer.engine.geometry.mesh.MeshWarning")
 
 from sirf_viewer.cli import main
 
@@ -109,8 +109,8 @@ def test_target_smaller_than_samples(meshes, tmp_path, capsys):
 
 
 def test_dictionary_that_does_not_fit(meshes, tmp_path, capsys):
-    from sirf_viewer.engine.dictionary_io import save_dictionary
-    from sirf_viewer.engine.sisc import Dictionary
+    from sirf_viewer.engine.coding.dictionary_file import save_dictionary
+    from sirf_viewer.engine.coding.sisc import Dictionary
 
     rng = np.random.default_rng(0)
     atoms = rng.standard_normal((8, 3, 16, 3))                 # Nr = 3 rings: the paper's rings are 4
@@ -133,7 +133,7 @@ def test_existing_output_survives_a_failure(meshes, tmp_path, capsys):
 
 def test_tosca_pair_refined_beats_raw(tosca_dir):
     from sirf_viewer.cli.eval import ShapeCache, evaluate_pair
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     ds = TOSCADataset.open(tosca_dir)
     a, b = ds.pairs()[0]
@@ -149,7 +149,7 @@ def test_tosca_pair_refined_beats_raw(tosca_dir):
 def test_eval_pair_selection_offset_and_bad_values(tosca_dir):
     from sirf_viewer.cli import CliError
     from sirf_viewer.cli.eval import select_pairs, side_arguments
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     ds = TOSCADataset.open(tosca_dir)
     everything = ds.pairs()

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
+from sirf_viewer.engine.matching.correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
                                                 reassign_by_anchors,
                                                match_raw, match_spectral, nearest_features, refine_dense,
                                                turning_sense)
@@ -178,7 +178,7 @@ def test_refine_needs_seeds(permuted_pair):
 
 
 def test_map_coverage_counts_distinct_targets():
-    from sirf_viewer.engine.correspondence import map_coverage
+    from sirf_viewer.engine.matching.correspondence import map_coverage
 
     assert map_coverage(np.array([0, 1, 2, 3]), 4) == 1.0
     assert map_coverage(np.array([0, 0, 2, 2]), 4) == 0.5           # a fold halves it

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.datasets import (DatasetError, TOSCADataset, ground_truth_map, load_pairs, load_vts,
+from sirf_viewer.engine.data.datasets import (DatasetError, TOSCADataset, ground_truth_map, load_pairs, load_vts,
                                          vts_pairs_to_clean)
-from sirf_viewer.engine.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
 from conftest import icosphere
 
@@ -92,7 +92,7 @@ def test_ground_truth_map_lookup_and_fill():
 
 
 def test_tosca_ground_truth(tosca_dir):
-    from sirf_viewer.engine.mesh import load_mesh
+    from sirf_viewer.engine.geometry.mesh import load_mesh
 
     ds = TOSCADataset.open(tosca_dir)
     a, b = ds.pairs()[0]

@@ -1,4 +1,4 @@
-"""The bundled demo pair (assets/) and the procedural figures of sirf_viewer.engine.demo."""
+"""The bundled demo pair (assets/) and the procedural figures of sirf_viewer.engine.data.demo."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import ASSETS
-from sirf_viewer.engine import demo
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.data import demo
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.progress import Cancelled
 
 # measured on the committed pair: mean 0.031, geodesic 0.009, rigid residual 0.47 of the diagonal
@@ -116,7 +116,7 @@ def test_regeneration_is_byte_identical(tmp_path, monkeypatch):
 
 
 def _read_off_arrays(path):
-    from sirf_viewer.engine.mesh import load_mesh
+    from sirf_viewer.engine.geometry.mesh import load_mesh
 
     mesh = load_mesh(path)
     return mesh.vertices, mesh.faces

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine.agd import average_geodesic_distance
-from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES, DescriptorParams, vertex_descriptors
-from sirf_viewer.engine.geodesic import GeodesicSolver
-from sirf_viewer.engine.hks import eigenpairs, si_hks
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.features.agd import average_geodesic_distance
+from sirf_viewer.engine.features.descriptors import DESCRIPTOR_NAMES, DescriptorParams, vertex_descriptors
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+from sirf_viewer.engine.features.hks import eigenpairs, si_hks
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.progress import Cancelled
-from sirf_viewer.engine.sdf import sdf_normalized
+from sirf_viewer.engine.features.sdf import sdf_normalized
 
 PARAMS = DescriptorParams(n_eigenpairs=40, agd_sources=16)
 

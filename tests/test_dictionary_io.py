@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import sirf_viewer
-from sirf_viewer.engine import sisc
-from sirf_viewer.engine.dictionary_io import (FORMAT_VERSION, DictionaryError, check_compatible,
+from sirf_viewer.engine.coding import sisc
+from sirf_viewer.engine.coding.dictionary_file import (FORMAT_VERSION, DictionaryError, check_compatible,
                                               load_dictionary, load_metadata, save_dictionary)
 
 

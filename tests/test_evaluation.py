@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.evaluation import (DEFAULT_THRESHOLDS, DistanceFields, accuracy_curve, geodesic_errors,
+from sirf_viewer.engine.matching.evaluation import (DEFAULT_THRESHOLDS, DistanceFields, accuracy_curve, geodesic_errors,
                                            mirror_forgiven_errors, score_matches, summarize)
-from sirf_viewer.engine.geodesic import GeodesicSolver
-from sirf_viewer.engine.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
 from conftest import icosphere
 

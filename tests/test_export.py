@@ -11,7 +11,7 @@ import pytest
 
 from conftest import icosphere
 from sirf_viewer import scene
-from sirf_viewer.engine.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 from sirf_viewer.scene.export import render_views, save_png
 
 scene.export.use_egl_if_headless()
@@ -95,7 +95,7 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_sirf_render_writes_the_png_headless(tmp_path):
-    from sirf_viewer.engine.demo import write_off
+    from sirf_viewer.engine.data.demo import write_off
 
     V, F = icosphere(3)
     mesh_path = tmp_path / "s.off"

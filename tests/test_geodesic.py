@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine.geodesic import GeodesicSolver, edge_graph
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
-from sirf_viewer.engine.patch import PatchError, center_frame, local_patch, patch_index
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, edge_graph
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.geometry.patch import PatchError, center_frame, local_patch, patch_index
 
 
 @pytest.fixture(scope="module")

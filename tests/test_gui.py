@@ -24,9 +24,9 @@ from PySide6.QtCore import QPoint, QSettings, Qt  # noqa: E402
 from PySide6.QtWidgets import QMessageBox  # noqa: E402
 
 from conftest import icosphere  # noqa: E402
-from sirf_viewer.engine.demo import write_off  # noqa: E402
+from sirf_viewer.engine.data.demo import write_off  # noqa: E402
 from sirf_viewer.engine.progress import report  # noqa: E402
-from sirf_viewer.engine import session as bridge  # noqa: E402
+from sirf_viewer.engine.api import viewer as bridge  # noqa: E402
 from sirf_viewer.gui.main_window import MainWindow  # noqa: E402
 from sirf_viewer.scene.layers import CORRECT_COLOR, NEUTRAL_COLOR, WRONG_COLOR  # noqa: E402
 
@@ -285,7 +285,7 @@ def test_drop_a_file_on_view_b(qtbot, pair_window, sphere_files):
 
 
 def test_feature_points_toggle_shows_fps_rings(qtbot, pair_window):
-    pytest.importorskip("sirf_viewer.engine.sampling")
+    pytest.importorskip("sirf_viewer.engine.geometry.sampling")
     window = pair_window
     slot = window.slots["A"]
     window.panel.n_features.setValue(6)
@@ -300,7 +300,7 @@ def test_feature_points_toggle_shows_fps_rings(qtbot, pair_window):
 
 def test_real_engine_match_completes_in_the_worker(qtbot, tmp_path, errors_dialogs):
     """No fakes: the engine's pipeline matches two small shapes, errors come from engine.evaluation."""
-    pytest.importorskip("sirf_viewer.engine.pipeline")
+    pytest.importorskip("sirf_viewer.engine.matching.pipeline")
     V, F = icosphere(3)
     squash = V * [1.0, 0.8, 0.6]                       # an ellipsoid: SI-HKS is not constant on it
     write_off(tmp_path / "e1.off", squash, F)

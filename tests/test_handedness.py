@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.correspondence import laplacian_eigenpairs
-from sirf_viewer.engine.handedness import HandednessError, handedness_fields, pseudo_scalars
+from sirf_viewer.engine.matching.correspondence import laplacian_eigenpairs
+from sirf_viewer.engine.features.handedness import HandednessError, handedness_fields, pseudo_scalars
 
 from conftest import icosphere
 
@@ -74,8 +74,8 @@ def test_default_fields_tell_left_from_right_between_two_human_poses(tosca_dir):
     """victoria25 -> victoria7 (TOSCA): every default field agrees in sign at ground-truth
     corresponding vertices and disagrees at mirror-image ones. (With the earlier long
     diffusion times, 0.1 / 0.5 / 2, the mean left/right correlation here was negative.)"""
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     dataset = TOSCADataset.open(tosca_dir)
     A, B = (ShapeAnalysis.from_file(dataset.mesh_path(name)) for name in ("victoria25", "victoria7"))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine import hks
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.features import hks
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 
 
 def bumpy_ellipsoid(subdivisions: int = 4):

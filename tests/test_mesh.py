@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine.mesh import Mesh, MeshError, MeshWarning, load_mesh, mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import Mesh, MeshError, MeshWarning, load_mesh, mesh_from_arrays
 
 TETRA_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
 TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])

@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.pipeline import MatchError, _both_shapes, normalise_descriptor, normalise_method
+from sirf_viewer.engine.matching.pipeline import MatchError, _both_shapes, normalise_descriptor, normalise_method
 from sirf_viewer.engine.progress import Cancelled
 
 
@@ -64,14 +64,14 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
 
     from scipy.spatial import cKDTree
 
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.correspondence import SpectralParams, turning_sense
-    from sirf_viewer.engine.dictionary_io import load_dictionary
-    from sirf_viewer.engine.pipeline import (_features, _orientation_scalar, feature_points, mirror_test,
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.matching.correspondence import SpectralParams, turning_sense
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
+    from sirf_viewer.engine.matching.pipeline import (_features, _orientation_scalar, feature_points, mirror_test,
                                              point_distances)
-    from sirf_viewer.engine.symmetry import self_symmetry
+    from sirf_viewer.engine.matching.symmetry import self_symmetry
 
-    assets = Path(__file__).resolve().parents[1] / "assets"
+    assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
     A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
     truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)          # file ids: A vertex -> B vertex
     gt = np.full(A.mesh.n_vertices, -1)
@@ -110,7 +110,7 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
 
 
 def test_result_cache_keys_change_with_the_engine_version(monkeypatch):
-    import sirf_viewer.engine.pipeline as pipeline
+    import sirf_viewer.engine.matching.pipeline as pipeline
     from sirf_viewer.gui.cache import cache_key
 
     before = cache_key("hash-a", "hash-b", ("sirf", "refined"))
@@ -122,11 +122,11 @@ def test_result_cache_keys_change_with_the_engine_version(monkeypatch):
 def test_coding_in_blocks_gives_the_same_features():
     from pathlib import Path
 
-    from sirf_viewer.engine.dictionary_io import load_dictionary
-    from sirf_viewer.engine.pipeline import _coded_features
-    from sirf_viewer.engine.sirf import RECOMMENDED
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
+    from sirf_viewer.engine.matching.pipeline import _coded_features
+    from sirf_viewer.engine.coding.sirf import RECOMMENDED
 
-    dictionary = load_dictionary(Path(__file__).resolve().parents[1] / "assets" / "default_dictionary.npz")
+    dictionary = load_dictionary(Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "default_dictionary.npz")
     rng = np.random.default_rng(2)
     t = np.linspace(0, 2 * np.pi, dictionary.n_samples, endpoint=False)
     rings = (np.sin(t[None, None, :, None] * rng.integers(1, 4, (9, 1, 1, 8)) + rng.random((9, 4, 1, 8)) * 6)
@@ -141,8 +141,8 @@ def test_coding_in_blocks_gives_the_same_features():
 def test_memo_keeps_the_last_keys_and_shares_read_only_arrays():
     from conftest import icosphere
 
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.mesh import mesh_from_arrays
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
     shape = ShapeAnalysis(mesh_from_arrays(*icosphere(1)))
     calls = []
@@ -165,11 +165,11 @@ def test_memo_keeps_the_last_keys_and_shares_read_only_arrays():
 def test_methods_of_one_pair_code_each_shape_once_and_match_as_fresh_shapes():
     from pathlib import Path
 
-    import sirf_viewer.engine.pipeline as pipeline
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.dictionary_io import load_dictionary
+    import sirf_viewer.engine.matching.pipeline as pipeline
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
-    assets = Path(__file__).resolve().parents[1] / "assets"
+    assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
     dictionary = load_dictionary(assets / "default_dictionary.npz")
 
     def shapes():

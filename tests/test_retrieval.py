@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from sirf_viewer.engine.retrieval import (
+from sirf_viewer.engine.retrieval.ssbof import (
     RetrievalInputError, bag_of_features, l2_distance_matrix, learn_vocabulary, point_distances,
     pooled_codes, soft_assignment, spatial_kernel, ss_bof,
 )
@@ -127,8 +127,8 @@ def test_retrieval_separates_two_synthetic_classes():
 
 @pytest.mark.parametrize("method, tolerance", [("heat", 0.02), ("fmm", 0.02), ("dijkstra", 0.06)])
 def test_point_distances_on_a_sphere(sphere_arrays, method, tolerance):
-    from sirf_viewer.engine.geodesic import GeodesicSolver
-    from sirf_viewer.engine.mesh import mesh_from_arrays
+    from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+    from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
     mesh = mesh_from_arrays(*sphere_arrays)
     points = np.array([0, 5, 100, 2000])
@@ -150,7 +150,7 @@ def test_kernel_rejects_bad_sigma():
 
 def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16, with_sums=True):
     """A batch cache whose shapes favour words (and SI-HKS values) by class name."""
-    from sirf_viewer.engine.batch import BatchParams, BatchSummary, MeshResult, write_manifest, write_npz_atomic
+    from sirf_viewer.engine.retrieval.batch import BatchParams, BatchSummary, MeshResult, write_manifest, write_npz_atomic
 
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -220,7 +220,7 @@ def test_cli_retrieve_with_a_labels_file_and_a_class_of_one(tmp_path):
 
 
 def test_class_labels_from_names():
-    from sirf_viewer.engine.retrieval import class_labels_from_names
+    from sirf_viewer.engine.retrieval.ssbof import class_labels_from_names
 
     assert class_labels_from_names(["cat0.off", "cat10.off", "horse_3.ply", "7.off"]) == ["cat", "cat", "horse", "7"]
     assert class_labels_from_names(["dogs/a1.off", "cats/b.off"]) == ["dogs", "cats"]
@@ -228,7 +228,7 @@ def test_class_labels_from_names():
 
 
 def test_balance_dimensions_and_power():
-    from sirf_viewer.engine.retrieval import balance_dimensions
+    from sirf_viewer.engine.retrieval.ssbof import balance_dimensions
 
     rng = np.random.default_rng(8)
     theta = random_theta(rng, 5, 6)
@@ -252,7 +252,7 @@ def test_balance_dimensions_and_power():
 
 
 def test_vocabulary_projection_and_unstandardised_features():
-    from sirf_viewer.engine.retrieval import principal_axes
+    from sirf_viewer.engine.retrieval.ssbof import principal_axes
 
     rng = np.random.default_rng(9)
     # three blobs in a 2-D plane embedded in 20 dimensions, plus small isotropic noise
@@ -277,7 +277,7 @@ def test_vocabulary_projection_and_unstandardised_features():
 
 
 def test_vocabulary_descriptors_separate_classes_and_skip_nan_points():
-    from sirf_viewer.engine.retrieval import vocabulary_descriptors
+    from sirf_viewer.engine.retrieval.ssbof import vocabulary_descriptors
 
     rng = np.random.default_rng(10)
     features, distances = [], []
@@ -306,7 +306,7 @@ def test_vocabulary_descriptors_separate_classes_and_skip_nan_points():
 
 
 def test_code_sums_keep_the_mass_that_pooled_codes_normalise_away():
-    from sirf_viewer.engine.retrieval import code_sums
+    from sirf_viewer.engine.retrieval.ssbof import code_sums
 
     rng = np.random.default_rng(11)
     codes = (rng.normal(size=(5, 2, 3, 10)) * (rng.random((5, 2, 3, 10)) < 0.4)).astype(np.float32)
@@ -320,7 +320,7 @@ def test_code_sums_keep_the_mass_that_pooled_codes_normalise_away():
 
 
 def test_dimension_weights_equalise_mean_mass_per_dimension():
-    from sirf_viewer.engine.retrieval import dimension_weights
+    from sirf_viewer.engine.retrieval.ssbof import dimension_weights
 
     rng = np.random.default_rng(12)
     sums = [rng.random((8, 6)) * [1, 1, 1, 50, 50, 50] for _ in range(3)]  # dimension 1 is 50x louder
@@ -336,7 +336,7 @@ def test_dimension_weights_equalise_mean_mass_per_dimension():
 
 
 def test_sirf_mass_descriptors_see_code_mass():
-    from sirf_viewer.engine.retrieval import sirf_mass_descriptors, sirf_descriptors
+    from sirf_viewer.engine.retrieval.ssbof import sirf_mass_descriptors, sirf_descriptors
 
     rng = np.random.default_rng(13)
     D = random_distances(rng, 20)
@@ -379,7 +379,7 @@ def test_cli_retrieve_sirf_word_choices(tmp_path, capsys):
 
 
 def test_signed_code_sums_split_the_absolute_sums_by_sign():
-    from sirf_viewer.engine.retrieval import code_sums, signed_code_sums
+    from sirf_viewer.engine.retrieval.ssbof import code_sums, signed_code_sums
 
     rng = np.random.default_rng(15)
     codes = rng.normal(size=(4, 2, 3, 10)) * (rng.random((4, 2, 3, 10)) < 0.5)
@@ -394,7 +394,7 @@ def test_signed_code_sums_split_the_absolute_sums_by_sign():
 
 
 def test_fill_failed_points_takes_the_nearest_valid_point():
-    from sirf_viewer.engine.retrieval import fill_failed_points
+    from sirf_viewer.engine.retrieval.ssbof import fill_failed_points
 
     # points on a line at 0, 1, 2, 3.5, 10; points 1 and 3 failed (3 has a NaN row too)
     x = np.array([0.0, 1.0, 2.0, 3.5, 10.0])
@@ -416,7 +416,7 @@ def test_fill_failed_points_takes_the_nearest_valid_point():
 
 
 def test_fill_failed_points_inverse_distance_mean_of_the_k_nearest():
-    from sirf_viewer.engine.retrieval import fill_failed_points
+    from sirf_viewer.engine.retrieval.ssbof import fill_failed_points
 
     # points on a line at 0, 1, 3, 4, 10; point 1 failed: its 2 nearest valid points are 0 (1 away)
     # and 3 (2 away), weights 1/1 and 1/2 -> (2/3, 1/3)
@@ -443,7 +443,7 @@ def test_fill_failed_points_inverse_distance_mean_of_the_k_nearest():
 
 
 def test_word_variation_weights_favour_words_whose_share_varies():
-    from sirf_viewer.engine.retrieval import word_variation_weights
+    from sirf_viewer.engine.retrieval.ssbof import word_variation_weights
 
     # 2 blocks of 3 words, 4 shapes; block 0: word 0 always half of the block, words 1 and 2 trade places
     block0 = np.array([[2.0, 1.0, 1.0], [2.0, 2.0, 0.0], [2.0, 0.0, 2.0], [2.0, 1.5, 0.5]])
@@ -467,7 +467,7 @@ def test_word_variation_weights_favour_words_whose_share_varies():
 
 
 def test_sign_blocks_by_dimension_groups_each_dimension_words():
-    from sirf_viewer.engine.retrieval import sign_blocks_by_dimension
+    from sirf_viewer.engine.retrieval.ssbof import sign_blocks_by_dimension
 
     n_dims, n_bases = 3, 2
     # column names 'sign dim basis' in the sign-major order of signed_code_sums
@@ -481,7 +481,7 @@ def test_sign_blocks_by_dimension_groups_each_dimension_words():
 
 
 def test_block_ss_bof_is_the_concatenation_of_normalised_block_ss_bofs():
-    from sirf_viewer.engine.retrieval import block_ss_bof
+    from sirf_viewer.engine.retrieval.ssbof import block_ss_bof
 
     rng = np.random.default_rng(21)
     T, D = rng.random((30, 12)), random_distances(rng, 30)
@@ -501,7 +501,7 @@ def test_block_ss_bof_is_the_concatenation_of_normalised_block_ss_bofs():
 
 
 def test_sirf_block_descriptors_fill_failed_rings_and_keep_shift_and_order_invariance():
-    from sirf_viewer.engine.retrieval import sirf_block_descriptors, signed_code_sums
+    from sirf_viewer.engine.retrieval.ssbof import sirf_block_descriptors, signed_code_sums
 
     rng = np.random.default_rng(22)
     n_points, n_dims, n_bases, n_shifts = 25, 2, 3, 8
@@ -544,7 +544,7 @@ def test_sirf_block_descriptors_fill_failed_rings_and_keep_shift_and_order_invar
 
 
 def test_sirf_block_descriptors_collection_word_weights_and_idw_fill():
-    from sirf_viewer.engine.retrieval import (
+    from sirf_viewer.engine.retrieval.ssbof import (
         block_ss_bof, fill_failed_points, sirf_block_descriptors, word_variation_weights,
     )
 
@@ -574,7 +574,7 @@ def test_sirf_block_descriptors_collection_word_weights_and_idw_fill():
 def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
     from sirf_viewer.cli import main
     from sirf_viewer.cli.retrieve import global_descriptors
-    from sirf_viewer.engine.retrieval import sirf_mass_descriptors
+    from sirf_viewer.engine.retrieval.ssbof import sirf_mass_descriptors
 
     names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
     cache = synthetic_cache(tmp_path, names, np.random.default_rng(23))
@@ -599,7 +599,7 @@ def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
         assert blocks.shape[0] == len(names) and np.allclose(np.linalg.norm(blocks, axis=1), 1.0)
         assert not np.allclose(blocks[:, :old.shape[1]], old[:, :blocks.shape[1]])
     # the default is the engine's default: idw fill of 5, variation word weights squared
-    from sirf_viewer.engine.retrieval import sirf_block_descriptors
+    from sirf_viewer.engine.retrieval.ssbof import sirf_block_descriptors
     default = global_descriptors(paths, 0.1, 4, 0)["sirf"]
     assert np.allclose(default, sirf_block_descriptors([e["signed_code_sums"] for e in entries],
                                                        [e["point_distances"].astype(float) for e in entries],

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.retrieval_metrics import (
+from sirf_viewer.engine.retrieval.metrics import (
     RetrievalError, evaluate_retrieval, ranked_lists,
 )
 
@@ -104,7 +104,7 @@ def test_perfect_ranking_with_a_deep_class():
 
 
 def test_precision_recall_by_hand():
-    from sirf_viewer.engine.retrieval_metrics import _interpolated_precision
+    from sirf_viewer.engine.retrieval.metrics import _interpolated_precision
 
     # hits at ranks 2 and 4: precision 1/2 at recall 1/2 and 2/4 at recall 1
     hits = np.array([False, True, False, True, False])

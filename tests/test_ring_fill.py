@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sirf_viewer.engine.rings import fill_failed_rings
+from sirf_viewer.engine.rings.iso_rings import fill_failed_rings
 
 
 def test_failed_rings_copy_the_nearest_valid_inner_ring():

@@ -8,13 +8,13 @@ import pytest
 from scipy.spatial import Delaunay
 
 from conftest import icosphere
-from sirf_viewer.engine.geodesic import GeodesicSolver, edge_graph, geodesic_diameter
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
-from sirf_viewer.engine.patch import center_frame, local_patch, patch_index
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, edge_graph, geodesic_diameter
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.geometry.patch import center_frame, local_patch, patch_index
 from sirf_viewer.engine.progress import Cancelled
-from sirf_viewer.engine.rings import (RingParams, RingSet, RingStatus, _level_segments, compute_rings,
+from sirf_viewer.engine.rings.iso_rings import (RingParams, RingSet, RingStatus, _level_segments, compute_rings,
                                       explain_rings)
-from sirf_viewer.engine.sampling import farthest_point_sampling
+from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
 SPHERE_CENTERS = [0, 100, 1000, 2000, 2500]
 

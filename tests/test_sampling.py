@@ -7,10 +7,10 @@ import pytest
 from scipy.sparse.csgraph import dijkstra
 
 from conftest import icosphere
-from sirf_viewer.engine.geodesic import edge_graph
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.geometry.geodesic import edge_graph
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.progress import Cancelled
-from sirf_viewer.engine.sampling import farthest_point_sampling
+from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import pytest
 
 from conftest import icosphere
 from sirf_viewer import scene
-from sirf_viewer.engine.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 from sirf_viewer.scene.build import choose_lines, tube_radius_for
 from sirf_viewer.scene.layers import CORRECT_COLOR, NEUTRAL_COLOR, WRONG_COLOR
 

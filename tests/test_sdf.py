@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine.mesh import load_mesh, mesh_from_arrays
-from sirf_viewer.engine.sdf import (SDFError, cone_directions, sdf_normalized, shape_diameter,
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
+from sirf_viewer.engine.features.sdf import (SDFError, cone_directions, sdf_normalized, shape_diameter,
                                     surface_area, vertex_areas)
 
 
@@ -102,7 +102,7 @@ def test_rays_leaving_through_a_wrongly_oriented_face_are_dropped():
     V = np.vstack([Vo, Vi])
     F = np.vstack([Fo, Fi + len(Vo)])
     # mesh_from_arrays keeps only the largest component, so cast on arrays through a Mesh-like object
-    from sirf_viewer.engine.mesh import Mesh
+    from sirf_viewer.engine.geometry.mesh import Mesh
     mesh = Mesh(V, F, np.arange(len(V)), len(V))
     sdf = shape_diameter(mesh)
     assert np.isfinite(sdf).all()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine import sisc
-from sirf_viewer.engine.sirf import (RECOMMENDED, SirfError, SirfOptions, feature_dimension,
+from sirf_viewer.engine.coding import sisc
+from sirf_viewer.engine.coding.sirf import (RECOMMENDED, SirfError, SirfOptions, feature_dimension,
                                      orientation_features, sirf_features)
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine import sisc
+from sirf_viewer.engine.coding import sisc
 from sirf_viewer.engine.progress import Cancelled
-from sirf_viewer.engine.sirf import sirf_features
+from sirf_viewer.engine.coding.sirf import sirf_features
 
 
 def smooth_rings(n: int, n_rings: int = 4, n_samples: int = 32, n_dims: int = 2, seed: int = 0) -> np.ndarray:
@@ -248,12 +248,11 @@ def test_single_threaded_blas_overlapping_in_two_threads_restores_the_count():
     """Two shapes code in two threads: the first to leave must not restore, the last must."""
     import threading
 
-    from sirf_viewer.engine.sisc import _openblas_handles, single_threaded_blas
+    from sirf_viewer.engine.parallel.threads import blas_thread_counts, single_threaded_blas
 
-    handles = _openblas_handles()
-    if not handles:
-        pytest.skip("no OpenBLAS loaded")
-    before = [get() for get, _ in handles]
+    before = blas_thread_counts()
+    if not before:
+        pytest.skip("no BLAS loaded")
     a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
     seen = {}
 
@@ -268,12 +267,12 @@ def test_single_threaded_blas_overlapping_in_two_threads_restores_the_count():
         with single_threaded_blas():
             b_in.set()
             a_out.wait(5)
-            seen["inside after the first left"] = [get() for get, _ in handles]
+            seen["inside after the first left"] = blas_thread_counts()
 
     threads = [threading.Thread(target=first), threading.Thread(target=second)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(10)
-    assert seen["inside after the first left"] == [1] * len(handles)
-    assert [get() for get, _ in handles] == before
+    assert seen["inside after the first left"] == [1] * len(before)
+    assert blas_thread_counts() == before

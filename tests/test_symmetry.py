@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
-from sirf_viewer.engine.correspondence import laplacian_eigenpairs, match_raw
-from sirf_viewer.engine.symmetry import SideParams, align_sides, match_raw_with_sides, odd_functions
+from sirf_viewer.engine.matching.correspondence import laplacian_eigenpairs, match_raw
+from sirf_viewer.engine.matching.symmetry import SideParams, align_sides, match_raw_with_sides, odd_functions
 
 
 @pytest.fixture(scope="module")
@@ -84,11 +84,11 @@ def test_raw_sirf_with_side_functions_on_the_demo_pair():
     of raw SI-RF matching (measured 0.913 -> 0.993 of 300 points near the truth)."""
     from pathlib import Path
 
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.dictionary_io import load_dictionary
-    from sirf_viewer.engine.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
+    from sirf_viewer.engine.matching.pipeline import match_shapes
 
-    assets = Path(__file__).resolve().parents[1] / "assets"
+    assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
     A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
     truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)
     gt = np.full(A.mesh.n_vertices, -1)
@@ -117,11 +117,11 @@ def test_synchronise_sides_makes_a_partly_mirrored_map_agree_on_one_side():
 
     from scipy.spatial import cKDTree
 
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.pipeline import feature_points, point_distances
-    from sirf_viewer.engine.symmetry import synchronise_sides
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.matching.pipeline import feature_points, point_distances
+    from sirf_viewer.engine.matching.symmetry import synchronise_sides
 
-    assets = Path(__file__).resolve().parents[1] / "assets"
+    assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
     A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
     truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)
     gt = np.full(A.mesh.n_vertices, -1)

@@ -1,10 +1,10 @@
 #!/usr/bin/env python
-"""Regenerate the bundled demo pair: assets/demo_a.off, assets/demo_b.off, assets/demo_map.txt.
+"""Regenerate the bundled demo pair: sirf_viewer/assets/demo_a.off, demo_b.off, demo_map.txt.
 
 Usage: python tools/make_demo_pair.py [--seed N] [--out FOLDER]
 
 The figure, its poses and the shuffle of B's vertices are fixed by the code in
-sirf_viewer/engine/demo.py and the seed, so running this again gives byte-identical
+sirf_viewer/engine/data/demo.py and the seed, so running this again gives byte-identical
 files (on the same platform and library versions: pymeshlab's remeshing and numpy's
 floating point are deterministic, but not guaranteed identical across versions).
 """
@@ -19,13 +19,13 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from sirf_viewer.engine.demo import DEMO_SEED, write_demo_pair  # noqa: E402
+from sirf_viewer.engine.data.demo import DEMO_SEED, write_demo_pair  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=DEMO_SEED, help=f"shuffle seed (default {DEMO_SEED})")
-    parser.add_argument("--out", type=Path, default=REPO_ROOT / "assets", help="output folder (default assets/)")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "sirf_viewer" / "assets", help="output folder (default assets/)")
     args = parser.parse_args(argv)
     paths = write_demo_pair(args.out, seed=args.seed)
     for path in paths:

@@ -96,9 +96,9 @@ def main() -> int:
     from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
 
-    from sirf_viewer.engine import ring_pool
+    from sirf_viewer.engine.parallel import pool
 
-    ring_pool.use_processes_by_default()   # as the app does
+    pool.use_processes_by_default()   # as the app does
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     from sirf_viewer.gui.app import make_window
@@ -129,7 +129,7 @@ def main() -> int:
     _save_small(out / "main_window.png", _grab(window, app))
 
     try:
-        import sirf_viewer.engine.pipeline  # noqa: F401
+        import sirf_viewer.engine.matching.pipeline  # noqa: F401
     except ImportError as exc:
         print(f"screenshots: skipping correspondence views ({exc})", file=sys.stderr)
         window.close()

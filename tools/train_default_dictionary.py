@@ -1,7 +1,7 @@
-"""Train the shipped default dictionary, assets/default_dictionary.npz.
+"""Train the shipped default dictionary, sirf_viewer/assets/default_dictionary.npz.
 
 It is trained only on shapes the project makes itself (never on ../shared data):
-the procedurally generated figures of :func:`sirf_viewer.engine.demo.make_training_shapes`
+the procedurally generated figures of :func:`sirf_viewer.engine.data.demo.make_training_shapes`
 (quadrupeds and humanoids in random poses; the demo pair itself is NOT among them, so
 matching the demo pair is a fair test). The figures are written to a temporary folder as
 OFF files and passed to ``sirf learn``, so the shipped file is exactly what the CLI makes;
@@ -9,7 +9,7 @@ the metadata records the content hash of every training mesh.
 
 Usage::
 
-    python tools/train_default_dictionary.py [--shapes 6] [--seed 0] [-o assets/default_dictionary.npz]
+    python tools/train_default_dictionary.py [--shapes 6] [--seed 0] [-o sirf_viewer/assets/default_dictionary.npz]
 """
 
 from __future__ import annotations
@@ -33,13 +33,13 @@ def write_off(path: Path, V: np.ndarray, F: np.ndarray) -> None:
 
 def main() -> int:
     from sirf_viewer.cli import main as sirf
-    from sirf_viewer.engine.demo import make_training_shapes
+    from sirf_viewer.engine.data.demo import make_training_shapes
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--points", type=int, default=300, help="FPS points per training shape")
-    parser.add_argument("-o", "--output", default=str(REPO / "assets" / "default_dictionary.npz"))
+    parser.add_argument("-o", "--output", default=str(REPO / "sirf_viewer" / "assets" / "default_dictionary.npz"))
     args, extra = parser.parse_known_args()
     with tempfile.TemporaryDirectory() as folder:
         paths = []

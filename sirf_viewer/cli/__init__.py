@@ -39,14 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sirf_viewer.engine import ring_pool
-    from sirf_viewer.engine.mesh import MeshError
+    from sirf_viewer.engine.parallel import pool
+    from sirf_viewer.engine.geometry.mesh import MeshError
 
-    ring_pool.use_processes_by_default()   # the console script's main module is import-safe
+    pool.use_processes_by_default()   # the console script's main module is import-safe
 
     user_errors: tuple[type[BaseException], ...] = (CliError, MeshError, FileNotFoundError)
     try:
-        from sirf_viewer.engine.dictionary_io import DictionaryError  # type: ignore
+        from sirf_viewer.engine.coding.dictionary_file import DictionaryError  # type: ignore
         user_errors += (DictionaryError,)
     except ImportError:
         pass

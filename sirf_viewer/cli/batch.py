@@ -11,7 +11,10 @@ import numpy as np
 
 from . import CliError
 
-DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
+from sirf_viewer.engine.data.package_files import asset_path
+
+DEFAULT_DICTIONARY = asset_path(_DEFAULT_NAME)   # shipped inside the package
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -27,7 +30,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--points", type=int, default=1500, help="FPS points per mesh (default 1500)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--dictionary", metavar="D", default=None,
-                        help=f"SISC dictionary file (default {DEFAULT_DICTIONARY.name} from assets/)")
+                        help=f"SISC dictionary file (default: the shipped {DEFAULT_DICTIONARY.name})")
     parser.add_argument("--code-iterations", type=int, default=20,
                         help="ADMM iterations of the sparse coding (default 20)")
     parser.add_argument("--distances", choices=("dijkstra", "heat", "fmm"), default="dijkstra",
@@ -44,7 +47,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine import batch
+    from sirf_viewer.engine.retrieval import batch
 
     dictionary = None
     if not args.no_dictionary:

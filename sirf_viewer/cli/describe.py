@@ -29,9 +29,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES
-    from sirf_viewer.engine.rings import RingParams
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.features.descriptors import DESCRIPTOR_NAMES
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
     if not str(args.output).endswith(".npz"):
         raise CliError(f"{args.output}: the output must be a .npz file")

@@ -67,7 +67,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, metavar="N", help="use at most N pairs")
     parser.add_argument("--samples", type=int, default=1000, help="FPS points per shape (default 1000)")
     parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
-                        help="SISC dictionary for SI-RF (default: assets/default_dictionary.npz)")
+                        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
 
 
@@ -106,7 +106,7 @@ class ShapeCache:
         self._items: OrderedDict[str, Any] = OrderedDict()
 
     def get(self, name: str):
-        from sirf_viewer.engine.analysis import ShapeAnalysis
+        from sirf_viewer.engine.api.shape import ShapeAnalysis
 
         if name in self._items:
             self._items.move_to_end(name)
@@ -126,8 +126,8 @@ def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name
     Returns one record per run: names, ``n``, ``within``, ``mean_error``, ``within_mirror``,
     ``mean_error_mirror``, ``curve``, ``curve_mirror`` (lists) and ``seconds``.
     """
-    from sirf_viewer.engine.evaluation import DistanceFields, score_matches
-    from sirf_viewer.engine.pipeline import match_shapes
+    from sirf_viewer.engine.matching.evaluation import DistanceFields, score_matches
+    from sirf_viewer.engine.matching.pipeline import match_shapes
 
     source, target = cache.get(source_name), cache.get(target_name)
     gt = dataset.ground_truth(source_name, target_name, source.mesh, target.mesh)
@@ -153,7 +153,7 @@ def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name
 
 def side_arguments(n_functions: Optional[int]) -> dict:
     """``match_shapes`` keyword arguments for ``--side-functions`` (empty: the default)."""
-    from sirf_viewer.engine.symmetry import SideParams
+    from sirf_viewer.engine.matching.symmetry import SideParams
 
     if n_functions is None:
         return {}
@@ -185,7 +185,7 @@ def summarise(records: Sequence[dict]) -> dict:
 
 def write_reports(folder: str, records: Sequence[dict], summary: dict, meta: dict) -> None:
     """pairs.csv, curves.csv, summary.json and accuracy.png in ``folder`` (each written atomically)."""
-    from sirf_viewer.engine.evaluation import DEFAULT_THRESHOLDS
+    from sirf_viewer.engine.matching.evaluation import DEFAULT_THRESHOLDS
 
     os.makedirs(folder, exist_ok=True)
     with atomic_path(os.path.join(folder, "pairs.csv")) as tmp:
@@ -229,7 +229,7 @@ def plot_curves(summary: dict, path: str, mirror: bool = False) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sirf_viewer.engine.evaluation import DEFAULT_THRESHOLDS
+    from sirf_viewer.engine.matching.evaluation import DEFAULT_THRESHOLDS
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
     for ax, key, title in ((axes[0], "curve", "direct"), (axes[1], "curve_mirror_forgiven", "mirror forgiven")):
@@ -268,12 +268,12 @@ _JOB: dict = {}
 def _job_start(dataset_dir: str, seed: int, cache_shapes: int, dictionary: Any, runs: list, samples: int,
                match_kwargs: dict, serial: bool = False) -> None:
     """Set up this process to evaluate pairs (the state of :func:`_job_pairs`)."""
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     if serial:   # a job process of --jobs: the jobs are the parallelism
-        from sirf_viewer.engine import ring_pool
+        from sirf_viewer.engine.parallel import pool
 
-        os.environ[ring_pool.ENV_VAR] = "1"
+        os.environ[pool.ENV_VAR] = "1"
         os.environ["SIRF_THREADS"] = "1"
     dataset = TOSCADataset.open(dataset_dir)
     _JOB.update(dataset=dataset, cache=ShapeCache(dataset, seed, cache_shapes), dictionary=dictionary,
@@ -331,7 +331,7 @@ def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]]) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     descriptors = parse_list(args.descriptors, ("sirf", "sihks"), "--descriptors")
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")

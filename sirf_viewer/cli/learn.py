@@ -12,7 +12,7 @@ from ._io import atomic_path
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
-    from sirf_viewer.engine.sisc import DEFAULT_LAM, DEFAULT_N_ITER, DEFAULT_Q
+    from sirf_viewer.engine.coding.sisc import DEFAULT_LAM, DEFAULT_N_ITER, DEFAULT_Q
 
     parser = sub.add_parser(
         "learn", help="learn SISC dictionaries from the ring descriptors of meshes",
@@ -54,7 +54,7 @@ def _progress(quiet: bool):
 
 
 def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[dict]]:
-    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
 
     parts, meshes = [], []
     for path in args.meshes:
@@ -75,9 +75,9 @@ def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.dictionary_io import save_dictionary
-    from sirf_viewer.engine.rings import RingParams
-    from sirf_viewer.engine.sisc import SiscError, learn_dictionary
+    from sirf_viewer.engine.coding.dictionary_file import save_dictionary
+    from sirf_viewer.engine.rings.iso_rings import RingParams
+    from sirf_viewer.engine.coding.sisc import SiscError, learn_dictionary
 
     if not str(args.output).endswith(".npz"):
         raise CliError(f"{args.output}: the output must be a .npz file")

@@ -16,7 +16,10 @@ import numpy as np
 from . import CliError
 from ._io import atomic_path
 
-DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
+from sirf_viewer.engine.data.package_files import asset_path
+
+DEFAULT_DICTIONARY = asset_path(_DEFAULT_NAME)   # shipped inside the package
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -29,7 +32,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("target", metavar="TGT", help="target mesh")
     parser.add_argument("-o", "--output", required=True, metavar="MAP.txt", help="output map file")
     parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
-                        help="SISC dictionary for SI-RF (default: assets/default_dictionary.npz)")
+                        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)")
     parser.add_argument("--descriptor", choices=("sirf", "sihks"), default="sirf",
                         help="per-point feature (default sirf)")
     parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
@@ -68,7 +71,7 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
     """The dictionary to use (loaded), or None for SI-HKS; CliError when none can be found."""
     if descriptor != "sirf":
         return None
-    from sirf_viewer.engine.dictionary_io import load_dictionary
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
     if path is None:
         if not DEFAULT_DICTIONARY.is_file():
@@ -78,9 +81,9 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.mesh import MeshError
-    from sirf_viewer.engine.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.geometry.mesh import MeshError
+    from sirf_viewer.engine.matching.pipeline import match_shapes
 
     if args.samples < 3:
         raise CliError(f"--samples must be at least 3 (got {args.samples})")

@@ -61,7 +61,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="geodesic error (fraction of the diameter) drawn green (default 0.15)")
     parser.add_argument("--ground-truth", metavar="MAP", help="map file 'source target' (0-based), or "
                         "'A.vts,B.vts'; default: found next to the meshes (demo map, TOSCA corres/)")
-    parser.add_argument("--dictionary", help="SI-RF dictionary .npz (default: assets/default_dictionary.npz)")
+    parser.add_argument("--dictionary", help="SI-RF dictionary .npz (default: the shipped default_dictionary.npz)")
     parser.add_argument("--seed", type=int, default=0, help="seed of FPS and matching (default 0)")
     return parser
 
@@ -83,7 +83,7 @@ def _shapes_views(args, a, b):
     import numpy as np
 
     from sirf_viewer import scene
-    from sirf_viewer.engine import session as calls
+    from sirf_viewer.engine.api import viewer as calls
     from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 
     names = calls.descriptor_names()
@@ -126,7 +126,7 @@ def _shapes_views(args, a, b):
 
 
 def _ground_truth(args, a, b):
-    from sirf_viewer.engine import session as calls
+    from sirf_viewer.engine.api import viewer as calls
 
     if args.ground_truth:
         if "," in args.ground_truth:
@@ -138,7 +138,7 @@ def _ground_truth(args, a, b):
 
 def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
     from sirf_viewer import scene
-    from sirf_viewer.engine import session as calls
+    from sirf_viewer.engine.api import viewer as calls
 
     settings = calls.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
                                    dictionary=args.dictionary or "")
@@ -156,7 +156,7 @@ def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.mesh import MeshError
+    from sirf_viewer.engine.geometry.mesh import MeshError
 
     try:
         return _run(args)
@@ -171,7 +171,7 @@ def _run(args: argparse.Namespace) -> int:
     from sirf_viewer.scene.export import use_egl_if_headless
 
     use_egl_if_headless()
-    from sirf_viewer.engine import session as calls
+    from sirf_viewer.engine.api import viewer as calls
     from sirf_viewer.scene.export import export_png
 
     a = calls.load_shape(args.shape_a)

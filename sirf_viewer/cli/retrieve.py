@@ -82,7 +82,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine import batch, retrieval
-    from sirf_viewer.engine.retrieval_metrics import evaluate_retrieval
+    from sirf_viewer.engine.retrieval.metrics import evaluate_retrieval
 
     sigma = retrieval.DEFAULT_SIGMA if args.sigma is None else args.sigma
     if not sigma > 0:
@@ -205,7 +205,7 @@ def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int
     :data:`retrieval.DEFAULT_WORD_WEIGHT_POWER`); the other SI-RF variants ignore it.
     ``power`` is SI-HKS's, ``sirf_power`` SI-RF's (:func:`retrieval.ss_bof`).
     """
-    from sirf_viewer.engine import retrieval
+    from sirf_viewer.engine.retrieval import ssbof as retrieval
 
     wanted = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
     entries = []
@@ -249,7 +249,7 @@ def _signed_word_descriptors(sums: list, distances: list, valid: list, sigma: fl
                              word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
                              weight_power: Optional[float] = None) -> np.ndarray:
     """SI-RF SS-BoF of signed or mass words (see :func:`global_descriptors`)."""
-    from sirf_viewer.engine import retrieval
+    from sirf_viewer.engine.retrieval import ssbof as retrieval
 
     if failed_rings not in FAILED_RINGS:
         raise CliError(f"unknown failed-ring handling {failed_rings!r} (use one of {', '.join(FAILED_RINGS)})")

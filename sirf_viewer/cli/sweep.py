@@ -71,7 +71,7 @@ def training_descriptors(cache: ShapeCache, names: Sequence[str], n_points: int,
 
 def run_setting(dataset: Any, cache: ShapeCache, pairs: Sequence[tuple[str, str]], train: Sequence[str],
                 ring_params: Any, n_bases: int, methods: Sequence[str], args: argparse.Namespace) -> dict:
-    from sirf_viewer.engine.sisc import learn_dictionary
+    from sirf_viewer.engine.coding.sisc import learn_dictionary
 
     data = training_descriptors(cache, train, args.train_points, ring_params, args.seed)
     dictionary = learn_dictionary(data, n_bases=n_bases, n_iter=args.learn_iterations, seed=args.seed)
@@ -111,8 +111,8 @@ def plot_sweep(xs: Sequence[float], results: Sequence[dict], methods: Sequence[s
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.datasets import TOSCADataset
-    from sirf_viewer.engine.rings import RingParams
+    from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
     radii = _floats(args.radii, "--radii")

@@ -32,9 +32,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     from PySide6.QtWidgets import QApplication
 
-    from sirf_viewer.engine import ring_pool
+    from sirf_viewer.engine.parallel import pool
 
-    ring_pool.use_processes_by_default()   # rings of many points in worker processes
+    pool.use_processes_by_default()   # rings of many points in worker processes
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("sirf-viewer")
@@ -51,7 +51,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def _apply_ground_truth_when_loaded(window, path: str) -> None:
     from PySide6.QtCore import QTimer
 
-    from sirf_viewer.engine import session as bridge
+    from sirf_viewer.engine.api import viewer as bridge
 
     def check() -> None:
         a, b = window.slots["A"].shape, window.slots["B"].shape

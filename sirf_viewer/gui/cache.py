@@ -19,8 +19,8 @@ def cache_key(*parts: Any) -> str:
     The engine's pipeline and coding versions are part of every key, so results made by an
     older engine are never served after an upgrade.
     """
-    from sirf_viewer.engine.pipeline import PIPELINE_VERSION
-    from sirf_viewer.engine.sisc import CODING_VERSION
+    from sirf_viewer.engine.matching.pipeline import PIPELINE_VERSION
+    from sirf_viewer.engine.coding.sisc import CODING_VERSION
 
     versioned = (("pipeline", PIPELINE_VERSION), ("coding", CODING_VERSION)) + parts
     return hashlib.sha256(repr(versioned).encode("utf-8")).hexdigest()[:32]

@@ -22,7 +22,7 @@ from pyvistaqt import QtInteractor
 from sirf_viewer import scene
 from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 
-from sirf_viewer.engine import session as bridge
+from sirf_viewer.engine.api import viewer as bridge
 from .cache import ResultCache, cache_key
 from .panel import ControlPanel, stage_bar
 from .worker import TaskRunner
@@ -131,7 +131,7 @@ class MainWindow(QMainWindow):
         self.setCentralWidget(self.tabs)
         self.panel = ControlPanel(bridge.descriptor_names())
         if bridge.default_dictionary_path():
-            self.panel.dictionary_label.setText("dictionary: shipped default (assets/default_dictionary.npz)")
+            self.panel.dictionary_label.setText("dictionary: shipped default (default_dictionary.npz)")
         scroll = QScrollArea()
         scroll.setWidget(self.panel)
         scroll.setWidgetResizable(True)
@@ -227,7 +227,7 @@ class MainWindow(QMainWindow):
 
     def open_demo(self) -> None:
         if not self.demo:
-            self.show_error("Demo pair", "the demo pair (assets/demo_a.off, demo_b.off) is not available")
+            self.show_error("Demo pair", "the demo pair (sirf_viewer/assets/demo_a.off, demo_b.off) is not available")
             return
         self.open_pair(self.demo[0], self.demo[1])
 

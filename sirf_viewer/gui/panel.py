@@ -5,7 +5,7 @@ from __future__ import annotations
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout,
                                QLabel, QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
 
-from sirf_viewer.engine.session import MATCH_DESCRIPTORS, MATCH_METHODS
+from sirf_viewer.engine.api.viewer import MATCH_DESCRIPTORS, MATCH_METHODS
 
 COLORMAPS = ("viridis", "plasma", "inferno", "magma", "cividis", "coolwarm", "jet", "turbo", "RdYlBu_r")
 STAGES = ("descriptors", "dictionary", "coding", "matching")

@@ -20,9 +20,9 @@ from typing import Callable, Hashable, Optional, TypeVar
 
 import numpy as np
 
-from .geodesic import GeodesicSolver, geodesic_diameter
-from .mesh import Mesh, load_mesh
-from .progress import ProgressCallback, report, substage
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
+from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh
+from sirf_viewer.engine.progress import ProgressCallback, report, substage
 
 T = TypeVar("T")
 
@@ -33,7 +33,7 @@ class ShapeAnalysis:
     Parameters
     ----------
     mesh : Mesh
-        The cleaned mesh (see :func:`sirf_viewer.engine.mesh.load_mesh`).
+        The cleaned mesh (see :func:`sirf_viewer.engine.geometry.mesh.load_mesh`).
     seed : int
         Seed for every random choice made here (SDF rays, AGD sources).
     """
@@ -108,7 +108,7 @@ class ShapeAnalysis:
 
     def laplacian(self):
         """``(L, M)``: cotan Laplacian and lumped mass (:func:`~.hks.laplacian`), built once."""
-        from .hks import laplacian
+        from sirf_viewer.engine.features.hks import laplacian
 
         return self._cached("laplacian", lambda: laplacian(self.mesh))
 
@@ -122,7 +122,7 @@ class ShapeAnalysis:
 
         Cached; a request for fewer pairs than cached is served from the cache.
         """
-        from .hks import eigenpairs
+        from sirf_viewer.engine.features.hks import eigenpairs
 
         with self._lock_for("eig"):
             cached = self._cache.get("eig")
@@ -137,7 +137,7 @@ class ShapeAnalysis:
 
     def vertex_descriptors(self, progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_vertices, 8) float64: SDF, SI-HKS 1-6, AGD (paper eq. 1). Cached."""
-        from .descriptors import vertex_descriptors
+        from sirf_viewer.engine.features.descriptors import vertex_descriptors
 
         def compute() -> np.ndarray:
             eig = self.eigenpairs(100, progress=substage(progress, 0.0, 0.4))
@@ -148,7 +148,7 @@ class ShapeAnalysis:
 
     def handedness(self, progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_vertices, 21) float64 global handedness fields (:mod:`~.handedness`). Cached."""
-        from .handedness import handedness_fields
+        from sirf_viewer.engine.features.handedness import handedness_fields
 
         def compute() -> np.ndarray:
             descriptors = self.vertex_descriptors(progress=progress)
@@ -161,7 +161,7 @@ class ShapeAnalysis:
     def feature_points(self, n_points: int, seed: int = 0,
                        progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_points,) int64 farthest-point samples (cleaned vertex ids). Cached per (n, seed)."""
-        from .sampling import farthest_point_sampling
+        from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
         return self._cached(("fps", int(n_points), int(seed)), lambda: farthest_point_sampling(
             self.mesh, int(n_points), seed=int(seed), graph=self.edge_graph, progress=progress))
@@ -170,21 +170,21 @@ class ShapeAnalysis:
 
     def ring_radius(self, params=None) -> float:
         """Outer ring radius in mesh units: ``params.radius_fraction`` x geodesic diameter."""
-        from .rings import RingParams
+        from sirf_viewer.engine.rings.iso_rings import RingParams
 
         params = params or RingParams()
         return float(params.radius_fraction * self.diameter)
 
     def rings(self, centers, params=None, start_angle: float = 0.0,
               progress: Optional[ProgressCallback] = None, processes: Optional[int] = None):
-        """Iso-geodesic rings (:class:`~sirf_viewer.engine.rings.RingSet`) at cleaned vertex ids ``centers``.
+        """Iso-geodesic rings (:class:`~sirf_viewer.engine.rings.iso_rings.RingSet`) at cleaned vertex ids ``centers``.
 
         The last result is cached, so ``ring_descriptors`` followed by ``rings`` on the
         same centres computes the rings once. ``processes`` as in
-        :func:`~sirf_viewer.engine.rings.compute_rings` (None: worker processes for many
-        centres, see :mod:`~sirf_viewer.engine.ring_pool`; the result does not depend on it).
+        :func:`~sirf_viewer.engine.rings.iso_rings.compute_rings` (None: worker processes for many
+        centres, see :mod:`~sirf_viewer.engine.parallel.pool`; the result does not depend on it).
         """
-        from .rings import RingParams, compute_rings
+        from sirf_viewer.engine.rings.iso_rings import RingParams, compute_rings
 
         params = params or RingParams()
         centers = np.atleast_1d(np.asarray(centers, dtype=np.int64))

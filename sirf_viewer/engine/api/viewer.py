@@ -14,15 +14,15 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 MATCH_DESCRIPTORS = ("SI-RF", "SI-HKS")
 MATCH_METHODS = ("raw", "spectral", "refined")
 
 
 def descriptor_names() -> tuple[str, ...]:
-    """``DESCRIPTOR_NAMES`` of engine/descriptors.py (the paper's 8-vector)."""
-    from .descriptors import DESCRIPTOR_NAMES
+    """``DESCRIPTOR_NAMES`` of engine/features/descriptors.py (the paper's 8-vector)."""
+    from sirf_viewer.engine.features.descriptors import DESCRIPTOR_NAMES
 
     return tuple(DESCRIPTOR_NAMES)
 
@@ -46,11 +46,11 @@ class LoadedShape:
 
 
 def load_shape(path: str | os.PathLike) -> LoadedShape:
-    """Load ``path`` into two :class:`~sirf_viewer.engine.analysis.ShapeAnalysis` instances.
+    """Load ``path`` into two :class:`~sirf_viewer.engine.api.shape.ShapeAnalysis` instances.
 
     Raises ``MeshError`` (a ValueError naming the file) on bad input.
     """
-    from .analysis import ShapeAnalysis
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
 
     path = os.fspath(path)
     compute = ShapeAnalysis.from_file(path)
@@ -59,7 +59,7 @@ def load_shape(path: str | os.PathLike) -> LoadedShape:
 
 def demo_files() -> tuple[str, str, str]:
     """``(demo_a.off, demo_b.off, demo_map.txt)`` of the bundled demo pair (made if missing)."""
-    from .demo import demo_paths
+    from sirf_viewer.engine.data.demo import demo_paths
 
     return tuple(str(p) for p in demo_paths(generate_if_missing=True))  # type: ignore[return-value]
 
@@ -73,7 +73,7 @@ def shading_values(shape: LoadedShape, progress: Optional[ProgressCallback] = No
 
 def ring_params(n_rings: int, n_samples: int, radius_fraction: float):
     """An engine ``RingParams`` (raises a ValueError naming the bad parameter)."""
-    from .rings import RingParams
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
     if n_rings < 1:
         raise ValueError(f"Nr must be at least 1, got {n_rings}")
@@ -106,7 +106,7 @@ def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params,
 
 def warm_up_rings(shape: LoadedShape, params=None, progress: Optional[ProgressCallback] = None) -> None:
     """Compute the geodesic diameter and the ring search structures once, so the first click is fast."""
-    from .rings import RingParams
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
     analysis = shape.interactive
     report(progress, "diameter", 0.0)
@@ -140,9 +140,11 @@ class MatchSettings:
 
 
 def default_dictionary_path() -> Optional[str]:
-    """``assets/default_dictionary.npz`` when it exists."""
-    path = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"  # repository assets/
-    return str(path) if path.is_file() else None
+    """The shipped ``sirf_viewer/assets/default_dictionary.npz`` when it is installed."""
+    from sirf_viewer.engine.data.package_files import default_dictionary_path as shipped
+
+    path = shipped()
+    return str(path) if path is not None else None
 
 
 def default_dictionary_tag() -> str:
@@ -156,7 +158,7 @@ def default_dictionary_tag() -> str:
 
 def load_dictionary(path: str):
     """Read a dictionary file (:func:`~.dictionary_io.load_dictionary`)."""
-    from .dictionary_io import load_dictionary as load
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary as load
 
     return load(path)
 
@@ -186,7 +188,7 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
     """
     from scipy.spatial import cKDTree
 
-    from .pipeline import feature_points, sihks_features, sirf_features_at
+    from sirf_viewer.engine.matching.pipeline import feature_points, sihks_features, sirf_features_at
 
     memo = {} if memo is None else memo
     dictionary = resolve_dictionary(settings, dictionary, progress)
@@ -215,7 +217,7 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
 def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
               progress: Optional[ProgressCallback] = None):
     """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
-    from .pipeline import match_shapes
+    from sirf_viewer.engine.matching.pipeline import match_shapes
 
     dictionary = resolve_dictionary(settings, dictionary, progress)
     return match_shapes(a.analysis, b.analysis, dictionary=dictionary, descriptor=settings.descriptor,
@@ -231,10 +233,10 @@ def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300
     failed are left out. Stages reported: "descriptors" (ring descriptors), then the engine's
     "dictionary l=..." iterations.
     """
-    from .pipeline import feature_points
-    from .progress import substage
-    from .rings import RingParams
-    from .sisc import learn_dictionary
+    from sirf_viewer.engine.matching.pipeline import feature_points
+    from sirf_viewer.engine.progress import substage
+    from sirf_viewer.engine.rings.iso_rings import RingParams
+    from sirf_viewer.engine.coding.sisc import learn_dictionary
 
     params = ring_params or RingParams()
     parts = []
@@ -292,7 +294,7 @@ def ground_truth_from_map(path: str, mesh_a, mesh_b) -> GroundTruth:
 
 def ground_truth_from_vts(path_a: str, path_b: str, mesh_a, mesh_b) -> GroundTruth:
     """Two ``.vts`` files (TOSCA layout): line i of A's file corresponds to line i of B's."""
-    from .datasets import load_vts, vts_pairs_to_clean
+    from sirf_viewer.engine.data.datasets import load_vts, vts_pairs_to_clean
 
     src, tgt = vts_pairs_to_clean(load_vts(path_a), load_vts(path_b), mesh_a, mesh_b, f"{path_a} / {path_b}")
     return GroundTruth(src, tgt, f"{os.path.basename(path_a)} / {os.path.basename(path_b)}")
@@ -314,8 +316,8 @@ def find_ground_truth(path_a: str, path_b: str, mesh_a, mesh_b,
 def match_errors(b: LoadedShape, gt: GroundTruth, source_vertices: np.ndarray, target_vertices: np.ndarray,
                  mesh_a, progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_matches,) float64 geodesic error of each match, fraction of B's geodesic diameter."""
-    from .evaluation import geodesic_errors
-    from .datasets import ground_truth_map
+    from sirf_viewer.engine.matching.evaluation import geodesic_errors
+    from sirf_viewer.engine.data.datasets import ground_truth_map
 
     true = ground_truth_map(gt.source, gt.target, np.asarray(source_vertices), mesh_a.vertices)
     return geodesic_errors(b.analysis.solver, np.asarray(target_vertices), true, b.analysis.diameter,

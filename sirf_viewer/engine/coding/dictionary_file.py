@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from sirf_viewer.engine.sisc import Dictionary
+from sirf_viewer.engine.coding.sisc import Dictionary
 
 FORMAT = "sirf-dictionary"
 FORMAT_VERSION = 1

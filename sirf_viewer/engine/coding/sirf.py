@@ -157,7 +157,7 @@ def sirf_features(codes: np.ndarray, options: SirfOptions = SirfOptions(), dicti
     Parameters
     ----------
     codes : (n_points, n_dims, n_bases, n_samples) float
-        From :func:`sirf_viewer.engine.sisc.encode`.
+        From :func:`sirf_viewer.engine.coding.sisc.encode`.
     options : SirfOptions
         Default: the paper's feature (all frequencies, |FFT|, no orientation terms).
         :data:`RECOMMENDED` is the variant chosen by measurement.
@@ -185,7 +185,7 @@ def sirf_features(codes: np.ndarray, options: SirfOptions = SirfOptions(), dicti
     if ring_descriptors is None:
         if dictionary is None:
             raise SirfError("orientation terms need the dictionary (to rebuild the rings) or ring_descriptors")
-        from .sisc import reconstruct
+        from sirf_viewer.engine.coding.sisc import reconstruct
 
         ring_descriptors = reconstruct(dictionary, codes)
     orient = orientation_features(ring_descriptors, options.orientation_freqs) * np.float32(options.orientation_weight)

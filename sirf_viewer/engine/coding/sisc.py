@@ -41,7 +41,7 @@ Iterations vs quality. Objective per point and dimension, excess over a 1000-ite
 solution (96 TOSCA points, a dictionary learned on 1500 other TOSCA rings; bench_sisc.py),
 dual start / zero dual: 10 it +8.3% / +22.8%, 15 it +4.0% / +6.6%, 20 it +2.3% / +3.1%,
 30 it +1.2% / +1.4%. Raw nearest-neighbour SI-RF matching (cat0-cat1, david0-david11,
-horse0-horse6, mean fraction within 0.15, assets/default_dictionary.npz;
+horse0-horse6, mean fraction within 0.15, sirf_viewer/assets/default_dictionary.npz;
 benchmarks/results/sweep_code_iterations.txt) does not follow the objective, it gets slightly
 worse with more iterations (sparser codes): sirf.RECOMMENDED 0.801 / 0.796 / 0.792 / 0.791 at
 10 / 15 / 20 / 30 iterations, paper |FFT| 0.733 / 0.730 / 0.730 / 0.726. Hence 15.
@@ -70,16 +70,14 @@ very different scales and a common ``lam`` would otherwise mean different things
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-import os
-import threading
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
-from typing import Callable, Iterator, Optional
+from dataclasses import dataclass, field
+from typing import Callable, Optional
 
 import numpy as np
 import scipy.fft as sfft
 
+from sirf_viewer.engine.parallel.threads import default_threads, single_threaded_blas
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 #: signals per chunk in the code step: the working set of one chunk (~5 arrays of
@@ -113,63 +111,6 @@ DEFAULT_CODE_ITER = 15
 CODING_VERSION = 2
 
 IterationCallback = Callable[[int, int, float], None]
-
-
-def _openblas_handles() -> list:
-    """(get, set) thread-count functions of every OpenBLAS loaded in this process (Linux)."""
-    import ctypes
-
-    handles = []
-    try:
-        with open("/proc/self/maps") as maps:
-            paths = {line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line}
-    except OSError:
-        return handles
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for prefix in ("scipy_openblas", "openblas"):
-            for suffix in ("64_", ""):
-                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
-                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
-                if get is not None and put is not None:
-                    handles.append((get, put))
-    return handles
-
-
-_BLAS_LOCK = threading.Lock()
-#: [depth, saved thread counts]: nested and concurrent uses of :func:`single_threaded_blas`
-_BLAS_STATE: list = [0, []]
-
-
-@contextmanager
-def single_threaded_blas() -> Iterator[None]:
-    """Run the block with OpenBLAS on one thread.
-
-    The per-frequency products here are small; a multi-threaded OpenBLAS spins its
-    threads on them and costs 4-5x the CPU time (measured). Our own chunk threads give
-    the parallelism instead. The setting is process-wide, so uses may nest and overlap in
-    several threads: the first entry saves the thread counts and the last exit restores them
-    (before, two shapes coded in two threads left OpenBLAS on one thread for good).
-    """
-    with _BLAS_LOCK:
-        if _BLAS_STATE[0] == 0:
-            handles = _openblas_handles()
-            _BLAS_STATE[1] = [(put, get()) for get, put in handles]
-            for put, _ in _BLAS_STATE[1]:
-                put(1)
-        _BLAS_STATE[0] += 1
-    try:
-        yield
-    finally:
-        with _BLAS_LOCK:
-            _BLAS_STATE[0] -= 1
-            if _BLAS_STATE[0] == 0:
-                for put, n in _BLAS_STATE[1]:
-                    put(n)
-                _BLAS_STATE[1] = []
 
 
 class SiscError(ValueError):
@@ -223,14 +164,6 @@ class Dictionary:
     @property
     def n_rings(self) -> int:
         return int(self.atoms.shape[3])
-
-
-def default_threads() -> int:
-    """Worker threads for coding: the CPU count, at most 4 (env ``SIRF_THREADS`` overrides)."""
-    env = os.environ.get("SIRF_THREADS")
-    if env:
-        return max(1, int(env))
-    return max(1, min(4, os.cpu_count() or 1))
 
 
 def default_rho(lam: float) -> float:

@@ -23,7 +23,7 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .mesh import Mesh
+from sirf_viewer.engine.geometry.mesh import Mesh
 
 MESH_SUFFIXES = (".off", ".obj", ".ply")
 

@@ -7,7 +7,7 @@ remeshed isotropically (pymeshlab) and projected back onto the implicit surface.
 Poses are made by linear-blend skinning of that one rest mesh, so every pose of a
 figure has the same connectivity and the vertex correspondence is the identity.
 
-The demo pair (``assets/demo_a.off``, ``assets/demo_b.off``, ``assets/demo_map.txt``)
+The demo pair (``sirf_viewer/assets/demo_a.off``, ``demo_b.off``, ``demo_map.txt``)
 is a quadruped in two poses; shape B's vertices are stored in a seeded shuffled
 order and the map file gives, for each vertex of A, its vertex in B.
 Regenerate it with ``python tools/make_demo_pair.py``.
@@ -27,7 +27,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 from scipy.sparse.csgraph import connected_components
 
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 DEMO_SEED = 20261214
 DEMO_FILES = ("demo_a.off", "demo_b.off", "demo_map.txt")
@@ -598,20 +598,19 @@ def read_map(path: str | os.PathLike) -> np.ndarray:
 
 
 def _candidate_folders() -> list[Path]:
-    here = Path(__file__).resolve()
+    from sirf_viewer.engine.data.package_files import assets_dir
+
     folders = []
     if os.environ.get("SIRF_DEMO_DIR"):
         folders.append(Path(os.environ["SIRF_DEMO_DIR"]))
-    folders.append(here.parents[2] / "assets")   # source tree / editable install
-    folders.append(here.parents[1] / "assets")   # installed package data, if shipped
+    folders.append(assets_dir())   # shipped inside the package
     return folders
 
 
 def demo_paths(generate_if_missing: bool = True) -> tuple[Path, Path, Path]:
     """Paths of the demo pair: ``(demo_a.off, demo_b.off, demo_map.txt)``.
 
-    Looks in ``$SIRF_DEMO_DIR``, then the repository's ``assets/`` folder, then
-    ``sirf_viewer/assets/`` (package data). If none holds all three files and
+    Looks in ``$SIRF_DEMO_DIR``, then ``sirf_viewer/assets/`` (package data). If none holds all three files and
     ``generate_if_missing`` is true, the pair is made (a few seconds) into the user cache
     folder (``$XDG_CACHE_HOME/sirf-viewer/demo``, default ``~/.cache/...``) and those paths returned.
 

@@ -38,9 +38,9 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from .geodesic import GeodesicSolver, Method
-from .mesh import Mesh
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, Method
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 Weighting = Literal["vertex", "area"]
 

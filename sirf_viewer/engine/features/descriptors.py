@@ -19,13 +19,13 @@ from typing import Optional
 
 import numpy as np
 
-from . import ring_pool
-from .agd import Weighting, average_geodesic_distance
-from .geodesic import GeodesicSolver, Method
-from .hks import eigenpairs, si_hks
-from .mesh import Mesh
-from .progress import ProgressCallback, report, substage
-from .sdf import Normalization, sdf_normalized, shape_diameter
+from sirf_viewer.engine.features import jobs as agd_jobs
+from sirf_viewer.engine.features.agd import Weighting, average_geodesic_distance
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, Method
+from sirf_viewer.engine.features.hks import eigenpairs, si_hks
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.progress import ProgressCallback, report, substage
+from sirf_viewer.engine.features.sdf import Normalization, sdf_normalized, shape_diameter
 
 DESCRIPTOR_NAMES: tuple[str, ...] = ("SDF",) + tuple(f"SI-HKS {k}" for k in range(1, 7)) + ("AGD",)
 
@@ -72,8 +72,8 @@ def vertex_descriptors(mesh: Mesh, solver: Optional[GeodesicSolver] = None,
 
     Notes
     -----
-    When worker processes are in use (:func:`.ring_pool.processes_for`), the AGD runs in one
-    (:func:`.ring_pool.start_agd_in_worker`) while SI-HKS and the SDF are computed here: its
+    When worker processes are in use (:func:`~sirf_viewer.engine.parallel.pool.processes_for`), the AGD runs in one
+    (:func:`.jobs.start_agd_in_worker`) while SI-HKS and the SDF are computed here: its
     fast marching holds the GIL. The values are bit-identical either way.
     """
     n = mesh.n_vertices
@@ -85,14 +85,14 @@ def vertex_descriptors(mesh: Mesh, solver: Optional[GeodesicSolver] = None,
                          f"expected ({n}, {evals.size}) for {mesh.source}")
     out = np.empty((n, len(DESCRIPTOR_NAMES)), dtype=np.float64)
     solver = solver if solver is not None else GeodesicSolver(mesh)
-    pending = ring_pool.start_agd_in_worker(mesh, solver.edge_graph, params.agd_sources, seed,
+    pending = agd_jobs.start_agd_in_worker(mesh, solver.edge_graph, params.agd_sources, seed,
                                             params.agd_method, params.agd_weighting)
     out[:, 1:7] = si_hks(evals, evecs, n_frequencies=6, include_dc=params.include_dc,
                          progress=substage(progress, 0.35, 0.4))
     raw_sdf = shape_diameter(mesh, n_rays=params.n_rays, cone_degrees=params.cone_degrees, seed=seed,
                              progress=substage(progress, 0.4, 0.55))
     out[:, 0] = sdf_normalized(mesh, raw_sdf, params.sdf_normalization)
-    agd = None if pending is None else ring_pool.agd_result(pending, mesh, substage(progress, 0.55, 1.0))
+    agd = None if pending is None else agd_jobs.agd_result(pending, mesh, substage(progress, 0.55, 1.0))
     if agd is None:
         agd = average_geodesic_distance(mesh, solver=solver, n_sources=params.agd_sources, seed=seed,
                                         method=params.agd_method, weighting=params.agd_weighting,

@@ -49,8 +49,8 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .mesh import Mesh
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 TAU_START = 1.0
 TAU_STOP = 20.0
@@ -58,7 +58,7 @@ TAU_STEP = 0.2
 LOG_BASE = 2.0
 DENSE_LIMIT = 600  # below this many vertices the generalized eigenproblem is solved densely
 #: from this many vertices the Lanczos solve runs in a worker process when processes are in use
-#: (:func:`~.ring_pool.call_in_worker`); the two shapes of a pair then solve at once without
+#: (:func:`~sirf_viewer.engine.parallel.pool.call_in_worker`); the two shapes of a pair then solve at once without
 #: sharing the GIL (20k pair: that stage at 100% of both cores, against 58-87% in two threads)
 WORKER_MIN_VERTICES = 2000
 
@@ -133,12 +133,12 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
         evals, evecs = scipy.linalg.eigh(L.toarray(), M_unit.toarray())
         evals, evecs = evals[:k], evecs[:, :k]
     else:
-        from . import ring_pool
+        from sirf_viewer.engine.parallel import pool
 
         v0 = np.random.default_rng(seed).standard_normal(n)
         args = (L, M_unit, k, -1e-2 * 4 * np.pi, v0)
         if n >= WORKER_MIN_VERTICES:    # ARPACK's loop holds the GIL: the other shape's thread would wait
-            evals, evecs = ring_pool.call_in_worker(shift_invert_eigsh, *args, what=f"{mesh.source}: eigenpairs",
+            evals, evecs = pool.call_in_worker(shift_invert_eigsh, *args, what=f"{mesh.source}: eigenpairs",
                                                     progress=progress)
         else:
             evals, evecs = shift_invert_eigsh(*args)
@@ -156,7 +156,7 @@ def shift_invert_eigsh(L: sp.spmatrix, M: sp.spmatrix, k: int, sigma: float,
     OpenBLAS runs on one thread, wherever this is called (two shapes' solves at once, a
     worker process or alone), so the arithmetic and the result are always the same.
     """
-    from .sisc import single_threaded_blas
+    from sirf_viewer.engine.parallel.threads import single_threaded_blas
 
     with single_threaded_blas():
         return spla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0)

@@ -27,8 +27,8 @@ from typing import Literal, Optional
 import numpy as np
 import scipy.sparse as sp
 
-from .mesh import Mesh
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 Normalization = Literal["area", "mean"]
 

@@ -13,7 +13,7 @@ import numpy as np
 import potpourri3d as pp3d
 import scipy.sparse as sp
 
-from .mesh import Mesh, face_edges
+from sirf_viewer.engine.geometry.mesh import Mesh, face_edges
 
 Method = Literal["fmm", "heat"]
 

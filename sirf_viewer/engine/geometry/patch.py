@@ -1,6 +1,6 @@
 """Local geodesic patches: fast-marching distances near one vertex, never on the whole mesh.
 
-Iso-geodesic rings (:mod:`sirf_viewer.engine.rings`) need geodesic distances only within the
+Iso-geodesic rings (:mod:`sirf_viewer.engine.rings.iso_rings`) need geodesic distances only within the
 outer ring radius ``r`` of their centre. :func:`local_patch` therefore
 
 1. runs Dijkstra on the mesh's edge graph from the centre with ``limit = ball_factor * r``
@@ -14,7 +14,7 @@ outer ring radius ``r`` of their centre. :func:`local_patch` therefore
    whole-mesh run would give. If the check fails, the ball grows by 1.25x and the steps repeat.
 
 :func:`center_frame` and :meth:`PatchIndex.tracer` give the geodesic ray along which the
-rings of one point start (see :mod:`sirf_viewer.engine.rings`).
+rings of one point start (see :mod:`sirf_viewer.engine.rings.iso_rings`).
 
 The per-mesh structures (edge graph, edge/face tables, the geodesic tracer) live in a
 :class:`PatchIndex`; :func:`patch_index` builds it once and caches it per :class:`Mesh` object
@@ -32,8 +32,8 @@ import potpourri3d as pp3d
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from .geodesic import checked_graph
-from .mesh import Mesh, face_edges
+from sirf_viewer.engine.geometry.geodesic import checked_graph
+from sirf_viewer.engine.geometry.mesh import Mesh, face_edges
 
 DEFAULT_BALL_FACTOR = 1.6
 GROWTH = 1.25

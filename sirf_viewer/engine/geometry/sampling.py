@@ -15,9 +15,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from .geodesic import checked_graph
-from .mesh import Mesh
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.geometry.geodesic import checked_graph
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 
 def farthest_point_sampling(mesh: Mesh, n_points: int, seed: int = 0,

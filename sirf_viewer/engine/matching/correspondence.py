@@ -25,7 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.spatial import cKDTree
 
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 BRUTE_FORCE_MIN_DIM = 16  # above this many feature dimensions, BLAS brute force beats a KD-tree
 
@@ -434,7 +434,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def vertex_gradients(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray) -> np.ndarray:
     """(n_vertices, 3) float64 area-weighted sum of the per-face gradients of ``scalar`` (n_vertices,)
     around each vertex (:func:`~.handedness.face_gradients`; only its direction is used here)."""
-    from .handedness import face_gradients
+    from sirf_viewer.engine.features.handedness import face_gradients
 
     F = np.asarray(faces, dtype=np.int64)
     grads, _, area = face_gradients(vertices, F, np.asarray(scalar, dtype=np.float64)[:, None])
@@ -614,14 +614,14 @@ def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Laplace-Beltrami eigenpairs of raw arrays, with the lumped mass (for tests and scripts).
 
-    A thin wrapper of :func:`sirf_viewer.engine.hks.eigenpairs` and :func:`~.hks.laplacian`.
+    A thin wrapper of :func:`sirf_viewer.engine.features.hks.eigenpairs` and :func:`~.hks.laplacian`.
 
     Returns
     -------
     evals : (k,) float64, evecs : (n_vertices, k) float64 (M-orthonormal), mass : (n_vertices,) float64
     """
-    from .hks import eigenpairs, laplacian
-    from .mesh import mesh_from_arrays
+    from sirf_viewer.engine.features.hks import eigenpairs, laplacian
+    from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
     mesh = mesh_from_arrays(vertices, faces)
     evals, evecs = eigenpairs(mesh, k=int(min(k, mesh.n_vertices - 2)))

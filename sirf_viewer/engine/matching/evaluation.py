@@ -13,8 +13,8 @@ from typing import Callable, Optional, Union
 
 import numpy as np
 
-from .geodesic import GeodesicSolver, Method
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, Method
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 DEFAULT_THRESHOLDS = np.linspace(0.0, 0.25, 26)
 
@@ -172,7 +172,7 @@ def score_matches(fields: DistanceSource, diameter: float, source_vertices: np.n
         ``errors`` (n,), ``curve`` (m,), ``within``, ``mean_error`` and, with the mirrored
         truth, ``errors_mirror``, ``curve_mirror``, ``within_mirror``, ``mean_error_mirror``.
     """
-    from .datasets import ground_truth_map
+    from sirf_viewer.engine.data.datasets import ground_truth_map
 
     fields = _as_fields(fields)
     true = ground_truth_map(ground_truth[0], ground_truth[1], source_vertices, source_positions)

@@ -20,11 +20,11 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, consistent_matches,
+from sirf_viewer.engine.matching.correspondence import (CorrespondenceError, RefineParams, SpectralParams, consistent_matches,
                              map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
                              turning_sense)
-from .progress import ProgressCallback, report, substage
-from .symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
+from sirf_viewer.engine.progress import ProgressCallback, report, substage
+from sirf_viewer.engine.matching.symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
 
 #: Bump when the same inputs give different matches (caches of results key on it).
 PIPELINE_VERSION = 4
@@ -135,8 +135,8 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     raw, spectral and refined matching of a pair, and every pair of an evaluation that
     a shape is in, code its points once.
     """
-    from .rings import RingParams
-    from .sirf import RECOMMENDED
+    from sirf_viewer.engine.rings.iso_rings import RingParams
+    from sirf_viewer.engine.coding.sirf import RECOMMENDED
 
     ring_params = ring_params or RingParams()
     if dictionary is not None:
@@ -155,8 +155,8 @@ def _feature_key(descriptor: str, points: np.ndarray, dictionary: Any, ring_para
                  handedness_weight: float) -> Optional[tuple]:
     """Everything SI-RF at ``points`` of one shape depends on; None for SI-HKS, whose features
     are standardised over both shapes of a pair."""
-    from .rings import RingParams
-    from .sirf import RECOMMENDED
+    from sirf_viewer.engine.rings.iso_rings import RingParams
+    from sirf_viewer.engine.coding.sirf import RECOMMENDED
 
     if descriptor != "sirf":
         return None
@@ -180,7 +180,7 @@ def _shape_symmetry(analysis: Any, feature_key: Optional[tuple], features: np.nd
 def _sirf_features(analysis: Any, points: np.ndarray, dictionary: Any, ring_params: Any,
                    progress: Optional[ProgressCallback], options: Any, handedness_weight: float) -> np.ndarray:
     """:func:`sirf_features_at`, computed."""
-    from .rings import fill_failed_rings
+    from sirf_viewer.engine.rings.iso_rings import fill_failed_rings
 
     report(progress, "descriptors", 0.0)
     rd = analysis.ring_descriptors(np.asarray(points), params=ring_params,
@@ -209,8 +209,8 @@ def _coded_features(dictionary: Any, ring_descriptors: np.ndarray, options: Any,
     the feature step makes complex copies of them; in blocks the peak memory and the page
     faults stay small. A point's code depends on that point only, so the result is the same.
     """
-    from .sirf import sirf_features
-    from .sisc import encode
+    from sirf_viewer.engine.coding.sirf import sirf_features
+    from sirf_viewer.engine.coding.sisc import encode
 
     n = ring_descriptors.shape[0]
     blocks = []
@@ -228,7 +228,7 @@ def _coded_features(dictionary: Any, ring_descriptors: np.ndarray, options: Any,
 
 def check_dictionary(dictionary: Any, ring_params: Any) -> None:
     """Raise ``DictionaryError`` unless the dictionary codes descriptors of ``ring_params`` (8 channels)."""
-    from .dictionary_io import check_compatible
+    from sirf_viewer.engine.coding.dictionary_file import check_compatible
 
     check_compatible(dictionary, ring_params.n_rings, ring_params.n_samples, 8)
 
@@ -283,11 +283,11 @@ def point_distances(analysis: Any, points: np.ndarray, progress: Optional[Progre
 def _point_distances(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback],
                      stage: str, method: str) -> np.ndarray:
     if method == "graph":
-        from .ring_pool import graph_distances_in_workers
+        from sirf_viewer.engine.geometry.jobs import graph_distances_in_workers
 
         pooled = graph_distances_in_workers(analysis.mesh, analysis.solver.edge_graph, points,
                                             progress, stage=stage)
-        if pooled is not None:        # worker processes (see ring_pool.processes_for)
+        if pooled is not None:        # worker processes (see parallel.pool.processes_for)
             report(progress, stage, 1.0)
             return 0.5 * (pooled + pooled.T)
     out = np.empty((points.size, points.size))
@@ -370,7 +370,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                          f"fewer than the {n_target} samples requested")
     explicit = source_vertices is not None
     if descriptor == "sirf" and dictionary is not None:
-        from .rings import RingParams
+        from sirf_viewer.engine.rings.iso_rings import RingParams
 
         check_dictionary(dictionary, ring_params or RingParams())
     if explicit:
@@ -443,7 +443,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
 
 
 def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
-    from .handedness import N_FIELDS
+    from sirf_viewer.engine.features.handedness import N_FIELDS
 
     return N_FIELDS if descriptor == "sirf" and handedness_weight > 0 else 0
 
@@ -615,7 +615,7 @@ def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]]
             progress(stage, mean)
         return callback
 
-    from .sisc import single_threaded_blas
+    from sirf_viewer.engine.parallel.threads import single_threaded_blas
 
     with single_threaded_blas(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
         futures = [pool.submit(compute, *first, reporter(0)), pool.submit(compute, *second, reporter(1))]

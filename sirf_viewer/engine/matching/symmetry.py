@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.linalg import eigsh
 
-from .correspondence import SpectralParams, match_spectral, nearest_features
+from sirf_viewer.engine.matching.correspondence import SpectralParams, match_spectral, nearest_features
 
 
 @dataclass(frozen=True)

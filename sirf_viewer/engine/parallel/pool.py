@@ -1,59 +1,49 @@
-"""Iso-geodesic rings of many centres in worker processes (potpourri3d holds the GIL).
+"""A persistent pool of worker processes for calls that hold the GIL (generic: it knows no mesh).
 
-:func:`~sirf_viewer.engine.rings.compute_rings` loops in Python over the centres, and the fast
-marching it calls (potpourri3d) does not release the GIL, so threads do not overlap it. This
-module runs that loop in a persistent pool of worker processes instead:
+potpourri3d's fast marching, scipy's Dijkstra and ARPACK's Lanczos loop hold the GIL, so
+threads do not overlap them. Callers send module-level functions and picklable arguments:
 
 * The pool is started on first use and kept (module level, shared by every thread; shut down
   at exit). Its processes come from a ``forkserver`` (Linux; a fresh interpreter that forks
   the workers, so it is safe to start from a threaded process such as the Qt app), or from
   ``spawn`` where there is no forkserver. Size: the number of usable cores, at most
-  :data:`MAX_PROCESSES`.
-* Each call splits the centres into contiguous chunks (about :data:`CHUNKS_PER_PROCESS` per
-  process, at least :data:`MIN_CHUNK` centres each) and sends every chunk with the cleaned
-  mesh's arrays and edge graph. A worker rebuilds the :class:`~.mesh.Mesh` as it is (no second
-  cleaning: same vertices, faces and ids) and its :class:`~.patch.PatchIndex` once per mesh
-  content (keyed by :attr:`Mesh.content_hash` and a hash of the graph; the last
-  :data:`WORKER_CACHE_SIZE` meshes are kept), then runs the same serial loop
-  (:func:`~.rings.rings_of_points`). The chunks are put together in order, so the
-  :class:`~.rings.RingSet` is bit-identical to the serial one.
-* At most ``processes`` chunks of a call are in flight at once; progress is reported as chunks
-  finish (and every :data:`POLL_SECONDS` while waiting, so a ``Cancelled`` raised by the
-  callback is seen quickly). On ``Cancelled`` the call's queued chunks are cancelled (running
-  ones finish in the background, their results dropped) and the exception propagates; the
-  pool stays usable.
+  :data:`MAX_PROCESSES`. Modules named with :func:`preload` are imported once by the
+  forkserver, so every worker has them loaded.
+* :func:`run_chunks` splits a list of items into contiguous chunks (about
+  :data:`CHUNKS_PER_PROCESS` per process, at least :data:`MIN_CHUNK` items each,
+  :func:`chunk_bounds`), keeps at most ``in_flight`` chunks running, copies every result into
+  the caller's arrays in order (so results are bit-identical to a serial loop) and reports
+  progress as chunks finish (and every :data:`POLL_SECONDS` while waiting, so a ``Cancelled``
+  raised by the callback is seen quickly). On ``Cancelled`` the queued chunks are cancelled
+  (running ones finish in the background, their results dropped); the pool stays usable.
+* :func:`start_call` / :func:`call_result` / :func:`call_in_worker` run one long call.
 
 When processes are used (:func:`processes_for`): an explicit ``processes`` argument, else the
 environment variable ``SIRF_RING_PROCESSES`` (``1`` = serial, ``0``/``auto`` = all usable cores up
 to :data:`MAX_PROCESSES`), else all usable cores if :func:`use_processes_by_default` was called
 (the ``sirf`` command and the app do; plain library use stays serial, since worker processes
-import the caller's main script), and only for enough centres to pay off: at least
-:data:`MIN_CENTERS_TO_START` to start the pool, :data:`MIN_PARALLEL_CENTERS` once it runs (a
-click computes the rings of one point, serially and at once). Never inside a daemonic
-process (Dask nanny workers, which cannot have children) nor inside a Dask worker task (the
-Dask workers are the parallelism there): serial.
+import the caller's main script), and only for enough items to pay off: at least
+:data:`MIN_CENTERS_TO_START` to start the pool, :data:`MIN_PARALLEL_CENTERS` once it runs.
+Never inside a daemonic process (Dask nanny workers, which cannot have children) nor inside a
+Dask worker task (the Dask workers are the parallelism there): serial. A pool that cannot start
+raises :class:`PoolStartFailed` once; the caller computes in-process and the pool stays off.
 """
 
 from __future__ import annotations
 
 import atexit
-import hashlib
 import multiprocessing
 import os
 import sys
 import threading
 import warnings
-from collections import OrderedDict
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
-import scipy.sparse as sp
 
-from .mesh import Mesh
-from .patch import PatchIndex, patch_index
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 #: largest pool, whatever the number of cores
 MAX_PROCESSES = 8
@@ -65,15 +55,10 @@ MIN_PARALLEL_CENTERS = 64
 #: fewest centres for which a pool is started: start-up took 0.48 s (forkserver and a worker),
 #: what 2 processes save on about 300 centres of a 5k mesh (3.2 ms each serially)
 MIN_CENTERS_TO_START = 300
-#: fewest mesh vertices for which the AGD is computed in a worker (:func:`start_agd_in_worker`):
-#: below, its ~0.1 s of fast marching is not worth the trip
-MIN_AGD_VERTICES = 2000
 #: chunks per process in one call (progress granularity and load balance)
 CHUNKS_PER_PROCESS = 4
 #: fewest centres in a chunk (a chunk carries the mesh arrays)
 MIN_CHUNK = 16
-#: meshes (with their patch index and tracer) each worker keeps
-WORKER_CACHE_SIZE = 4
 #: seconds between progress calls while waiting for chunks
 POLL_SECONDS = 0.25
 
@@ -81,16 +66,16 @@ POLL_SECONDS = 0.25
 _DEFAULT_ON = False  # see use_processes_by_default
 
 
-class RingPoolError(RuntimeError):
-    """A ring worker process failed or died; the message names the mesh and the centres."""
+class PoolError(RuntimeError):
+    """A worker process failed or died; the message names the job (mesh, items)."""
 
 
-class RingPoolWarning(UserWarning):
-    """The worker processes could not start: rings are computed serially from then on."""
+class PoolWarning(UserWarning):
+    """The worker processes could not start: work is computed in this process from then on."""
 
 
-class _StartFailed(Exception):
-    """The pool broke before any chunk ever came back (internal)."""
+class PoolStartFailed(Exception):
+    """The pool broke before any job of this process came back (the caller computes in-process)."""
 
 
 # --------------------------------------------------------------------------- settings
@@ -184,6 +169,7 @@ _POOL: Optional[ProcessPoolExecutor] = None
 _POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 _IN_WORKER = False
+_PRELOAD: list[str] = []         # modules the forkserver imports (see preload)
 _EVER_WORKED = False            # a chunk came back from a worker in this process
 _DISABLED: Optional[str] = None  # why the workers cannot start here (then always serial)
 
@@ -193,9 +179,18 @@ def _context() -> multiprocessing.context.BaseContext:
         context = multiprocessing.get_context("forkserver")
         # the forkserver imports the engine once; every worker forked from it has it loaded
         # (ignored when this process's forkserver already runs)
-        context.set_forkserver_preload(["__main__", __name__, f"{__package__}.rings"])
+        context.set_forkserver_preload(["__main__", __name__, *_PRELOAD])
         return context
     return multiprocessing.get_context("spawn")
+
+
+def preload(module: str) -> None:
+    """Have the forkserver import ``module`` (a module of job functions) before forking workers.
+
+    Takes effect for a forkserver started after the call (modules of job functions call it
+    at import)."""
+    if module not in _PRELOAD:
+        _PRELOAD.append(module)
 
 
 def _get_pool(processes: int) -> ProcessPoolExecutor:
@@ -229,13 +224,13 @@ def _discard_broken_pool() -> None:
         _discard_pool(pool)
 
 
-def _disable(reason: str) -> None:
+def disable(reason: str) -> None:
     """No worker processes in this process from now on (they broke before doing any work)."""
     global _DISABLED
     _DISABLED = reason
-    warnings.warn(RingPoolWarning(
-        f"the ring worker processes could not start ({reason}); rings are computed serially from now "
-        "on. A script that computes rings must keep its top-level code under "
+    warnings.warn(PoolWarning(
+        f"the worker processes could not start ({reason}); rings and other long steps are computed "
+        "serially from now on. A script that uses them must keep its top-level code under "
         f"`if __name__ == \"__main__\":` (the workers import it); {ENV_VAR}=1 skips the workers"), stacklevel=4)
 
 
@@ -259,140 +254,6 @@ atexit.register(shutdown_pool)
 # --------------------------------------------------------------------------- parent side
 
 
-def compute_rings_parallel(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
-                           params=None, graph: Optional[sp.csr_matrix] = None, start_angle: float = 0.0,
-                           progress: Optional[ProgressCallback] = None,
-                           processes: Optional[int] = None):
-    """:func:`~.rings.compute_rings` in worker processes, whatever the number of centres.
-
-    Parameters are those of :func:`~.rings.compute_rings`; ``processes`` (>= 1, default
-    :func:`default_processes`) is the number of workers used (even 1: one worker process).
-    Use ``compute_rings`` itself to choose between serial and parallel automatically.
-
-    Returns
-    -------
-    RingSet
-        Bit-identical to the serial result.
-
-    Raises
-    ------
-    ValueError
-        Bad centre ids, radius, angle or ``processes``.
-    RingPoolError
-        A worker failed or died.
-    """
-    from .rings import RingParams, checked_ring_inputs
-
-    params = params if params is not None else RingParams()
-    if processes is not None and (int(processes) != processes or processes < 1):
-        raise ValueError(f"processes must be an integer >= 1, got {processes!r}")
-    centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
-    index = patch_index(mesh, graph)
-    workers = min(default_processes() if processes is None else int(processes), MAX_PROCESSES)
-    return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle, progress,
-                            max(1, workers))
-
-
-def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: np.ndarray, n_samples: int,
-                     start_angle: float, progress: Optional[ProgressCallback], processes: int):
-    """The rings of validated centres, computed in ``processes`` worker processes.
-
-    Parameters
-    ----------
-    mesh : Mesh
-    index : PatchIndex
-        ``patch_index(mesh, graph)``; its graph is sent to the workers.
-    centers : (n_points,) int64
-        Valid cleaned vertex ids.
-    radii : (n_rings,) float64
-        Ring distances, mesh units.
-    n_samples : int
-    start_angle : float
-        Radians.
-    progress : ProgressCallback, optional
-        ``progress("rings", fraction)``; may raise ``Cancelled``.
-    processes : int
-        Chunks in flight at once (the pool has at least this many processes).
-
-    Returns
-    -------
-    RingSet
-    """
-    from .rings import RingSet, empty_ring_arrays, rings_of_points
-
-    n = int(centers.size)
-    positions, faces, bary, status = empty_ring_arrays(n, radii.size, n_samples)
-    report(progress, "rings", 0.0)
-    if n:
-        chunks = _chunks(n, processes)
-        key, payload = _mesh_key(mesh, index.graph), _mesh_payload(mesh, index.graph)
-        try:
-            _run_chunks(mesh, centers, chunks, (key, payload, radii, n_samples, start_angle),
-                        (positions, faces, bary, status), progress, processes)
-        except _StartFailed as exc:
-            _disable(str(exc))
-            positions, faces, bary, status = rings_of_points(mesh, index, centers, radii, n_samples,
-                                                             start_angle, progress)
-    report(progress, "rings", 1.0)
-    return RingSet(centers, radii, positions, faces, bary, status)
-
-
-def graph_distances_in_workers(mesh: Mesh, graph: sp.csr_matrix, points: np.ndarray,
-                               progress: Optional[ProgressCallback] = None, processes: Optional[int] = None,
-                               stage: str = "matching") -> Optional[np.ndarray]:
-    """(n, n) float64 edge-graph (Dijkstra) distances among ``points``, computed in the pool.
-
-    scipy's Dijkstra holds the GIL, so the two shapes of a pair do not overlap in threads; here
-    the sources are split over the worker processes (the same pool and mesh cache as the
-    rings). Returns None when processes are not to be used (:func:`processes_for`), so the
-    caller runs it in-process; the rows are exactly ``dijkstra(graph, indices=points)[:, points]``.
-    """
-    points = np.asarray(points, dtype=np.int64)
-    wanted = processes_for(int(points.size), processes)
-    if wanted <= 1:
-        return None
-    out = np.empty((points.size, points.size))
-    key, payload = _mesh_key(mesh, graph), _mesh_payload(mesh, graph)
-    try:
-        _run_chunks(mesh, points, _chunks(int(points.size), wanted), (key, payload, points), (out,),
-                    progress, wanted, worker=_worker_graph_distances, stage=stage)
-    except _StartFailed as exc:
-        _disable(str(exc))
-        return None
-    return out
-
-
-def start_agd_in_worker(mesh: Mesh, graph: sp.csr_matrix, n_sources: int, seed: int, method: str,
-                        weighting: str, processes: Optional[int] = None) -> Optional[Future]:
-    """Start :func:`~.agd.average_geodesic_distance` of ``mesh`` in a worker process.
-
-    potpourri3d's fast marching holds the GIL, so the AGD of one shape (64 whole-mesh fields)
-    stalls every other Python thread: the other shape of a pair, and this shape's SDF. Run in a
-    worker it overlaps them. The worker rebuilds the mesh from the same arrays (and keeps it for
-    the rings), so the result is bit-identical to the in-process one.
-
-    Returns None for meshes of fewer than :data:`MIN_AGD_VERTICES` vertices or when processes
-    are not to be used (:func:`start_call`); the caller then computes it in-process. Collect
-    the result with :func:`agd_result`.
-    """
-    if mesh.n_vertices < MIN_AGD_VERTICES:
-        return None
-    return start_call(_worker_agd, _mesh_key(mesh, graph), _mesh_payload(mesh, graph), int(n_sources), int(seed),
-                      str(method), str(weighting), processes=processes)
-
-
-def agd_result(future: Future, mesh: Mesh, progress: Optional[ProgressCallback] = None) -> Optional[np.ndarray]:
-    """(n_vertices,) float64 AGD from :func:`start_agd_in_worker`; None if the pool failed to start.
-
-    Waits as :func:`call_result` does (stage ``"AGD"``).
-    """
-    try:
-        return call_result(future, f"{mesh.source}: average geodesic distance", progress, "AGD")
-    except _StartFailed as exc:
-        _disable(str(exc))
-        return None
-
-
 def start_call(function: Callable, *args, processes: Optional[int] = None) -> Optional[Future]:
     """Start ``function(*args)`` (a module-level function, picklable arguments) in a worker process.
 
@@ -407,8 +268,8 @@ def start_call(function: Callable, *args, processes: Optional[int] = None) -> Op
         return None
     try:
         return _submit(getattr(function, "__name__", "job"), wanted, function, *args)
-    except _StartFailed as exc:
-        _disable(str(exc))
+    except PoolStartFailed as exc:
+        disable(str(exc))
         return None
 
 
@@ -417,8 +278,8 @@ def call_result(future: Future, what: str, progress: Optional[ProgressCallback] 
     """The value of a :func:`start_call` job, waiting; ``what`` names it in errors.
 
     Calls ``progress(stage, 0.1)`` every :data:`POLL_SECONDS` so that a ``Cancelled`` raised
-    by the callback is seen. Raises :class:`RingPoolError` when the worker failed or died
-    (``_StartFailed`` when no worker of this process ever worked).
+    by the callback is seen. Raises :class:`PoolError` when the worker failed or died
+    (``PoolStartFailed`` when no worker of this process ever worked).
     """
     global _EVER_WORKED
     try:
@@ -432,11 +293,11 @@ def call_result(future: Future, what: str, progress: Optional[ProgressCallback] 
     except BrokenProcessPool as exc:
         _discard_broken_pool()
         if not _EVER_WORKED:
-            raise _StartFailed(str(exc)) from exc
-        raise RingPoolError(f"{what}: a worker process died ({exc}); {ENV_VAR}=1 computes in this "
+            raise PoolStartFailed(str(exc)) from exc
+        raise PoolError(f"{what}: a worker process died ({exc}); {ENV_VAR}=1 computes in this "
                             "process") from exc
     except Exception as exc:
-        raise RingPoolError(f"{what}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
+        raise PoolError(f"{what}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
     _EVER_WORKED = True
     return value
 
@@ -454,43 +315,65 @@ def call_in_worker(function: Callable, *args, what: str, progress: Optional[Prog
         return function(*args)
     try:
         return call_result(future, what, progress, stage)
-    except _StartFailed as exc:
-        _disable(str(exc))
+    except PoolStartFailed as exc:
+        disable(str(exc))
         return function(*args)
 
 
-def _chunks(n: int, processes: int) -> list[tuple[int, int]]:
-    """Contiguous ``(start, stop)`` ranges of the centres."""
+def chunk_bounds(n: int, processes: int) -> list[tuple[int, int]]:
+    """Contiguous ``(start, stop)`` ranges splitting ``n`` items for ``processes`` workers."""
     count = max(1, min(processes * CHUNKS_PER_PROCESS, -(-n // MIN_CHUNK)))
     bounds = np.linspace(0, n, count + 1).round().astype(int)
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
-def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], shared: tuple,
-                outputs: tuple, progress: Optional[ProgressCallback], in_flight: int,
-                worker=None, stage: str = "rings") -> None:
-    """Submit the chunks (at most ``in_flight`` at once), copy each result into ``outputs`` in place.
+def run_chunks(function: Callable, lead: tuple, items: np.ndarray, tail: tuple, outputs: tuple, *,
+               in_flight: int, what: str, noun: str, progress: Optional[ProgressCallback] = None,
+               stage: str = "rings") -> None:
+    """``function(*lead, items[start:stop], *tail)`` for every chunk of ``items``, in the pool.
 
-    ``worker(key, payload, centers_chunk, *rest)`` runs in the pool (default: the rings of a
-    chunk) and returns one array per output."""
-    worker = worker or _worker_rings
+    Parameters
+    ----------
+    function : callable
+        A module-level function; returns one array per output, each with ``stop - start`` rows.
+    lead, tail : tuple
+        Picklable arguments before and after the chunk of items.
+    items : (n_items,) ndarray
+        What is split (centres, sources...), :func:`chunk_bounds` of ``in_flight`` processes.
+    outputs : tuple of ndarray
+        Filled in place: ``out[start:stop] = part``.
+    in_flight : int
+        Chunks running at once (the pool has at least this many processes).
+    what, noun : str
+        Name the job in errors: ``"{what}: {noun} of centres a..b (n points)"``.
+    progress : ProgressCallback, optional
+        ``progress(stage, fraction)`` as chunks finish; may raise ``Cancelled``.
+
+    Raises
+    ------
+    PoolStartFailed
+        The pool broke before any job of this process came back (call :func:`disable` and
+        compute in-process).
+    PoolError
+        A worker failed or died.
+    """
     running: dict[Future, tuple[int, int]] = {}
-    waiting = list(reversed(chunks))
-    done_centres = 0
+    waiting = list(reversed(chunk_bounds(int(items.size), in_flight)))
+    done_items = 0
     try:
         while waiting or running:
             while waiting and len(running) < in_flight:
                 start, stop = waiting.pop()
-                running[_submit(mesh.source, in_flight, worker, shared[0], shared[1], centers[start:stop],
-                                *shared[2:])] = (start, stop)
+                running[_submit(what, in_flight, function, *lead, items[start:stop], *tail)] = (start, stop)
             finished, _ = wait(list(running), timeout=POLL_SECONDS, return_when=FIRST_COMPLETED)
             for future in finished:
                 start, stop = running.pop(future)
-                result = _chunk_result(future, mesh, centers[start:stop], stage)
-                for out, part in zip(outputs, result):
+                chunk = items[start:stop]
+                where = f"{what}: {noun} of centres {int(chunk[0])}..{int(chunk[-1])} ({chunk.size} points)"
+                for out, part in zip(outputs, _chunk_result(future, where)):
                     out[start:stop] = part
-                done_centres += stop - start
-            report(progress, stage, done_centres / centers.size)
+                done_items += stop - start
+            report(progress, stage, done_items / items.size)
     except BaseException:
         for future in running:   # queued chunks go; running ones finish in the background
             future.cancel()
@@ -500,8 +383,8 @@ def _run_chunks(mesh: Mesh, centers: np.ndarray, chunks: list[tuple[int, int]], 
 def _submit(what: str, processes: int, function: Callable, *args) -> Future:
     """``function(*args)`` to the shared pool (fetched anew: another thread may have grown it meanwhile).
 
-    Raises ``_StartFailed`` when the pool broke before any job of this process worked, else
-    :class:`RingPoolError` naming ``what``.
+    Raises ``PoolStartFailed`` when the pool broke before any job of this process worked, else
+    :class:`PoolError` naming ``what``.
     """
     for attempt in range(2):
         pool = _get_pool(processes)
@@ -510,8 +393,8 @@ def _submit(what: str, processes: int, function: Callable, *args) -> Future:
         except BrokenProcessPool as exc:
             _discard_pool(pool)
             if not _EVER_WORKED:
-                raise _StartFailed(str(exc)) from exc
-            raise RingPoolError(f"{what}: the worker pool is broken ({exc}); the next call starts a new "
+                raise PoolStartFailed(str(exc)) from exc
+            raise PoolError(f"{what}: the worker pool is broken ({exc}); the next call starts a new "
                                 f"one ({ENV_VAR}=1 computes in this process)") from exc
         except RuntimeError:    # shut down by another thread (grown, or at exit): once more
             if attempt:
@@ -519,10 +402,8 @@ def _submit(what: str, processes: int, function: Callable, *args) -> Future:
     raise AssertionError("unreachable")
 
 
-def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray, stage: str = "rings") -> tuple:
-    """The arrays of one chunk, or a :class:`RingPoolError` naming what failed."""
-    what = "rings" if stage == "rings" else "point distances"
-    where = f"{mesh.source}: {what} of centres {int(centers[0])}..{int(centers[-1])} ({centers.size} points)"
+def _chunk_result(future: Future, where: str) -> tuple:
+    """The arrays of one chunk, or a :class:`PoolError` naming ``where`` it failed."""
     global _EVER_WORKED
     try:
         result = future.result()
@@ -531,82 +412,19 @@ def _chunk_result(future: Future, mesh: Mesh, centers: np.ndarray, stage: str = 
     except BrokenProcessPool as exc:
         _discard_broken_pool()
         if not _EVER_WORKED:
-            raise _StartFailed(str(exc)) from exc
-        raise RingPoolError(f"{where}: a worker process died ({exc}). If this runs from a script, "
+            raise PoolStartFailed(str(exc)) from exc
+        raise PoolError(f"{where}: a worker process died ({exc}). If this runs from a script, "
                             "its top-level code must be under `if __name__ == \"__main__\":`; "
-                            f"{ENV_VAR}=1 computes rings serially") from exc
+                            f"{ENV_VAR}=1 computes in this process") from exc
     except Exception as exc:
-        raise RingPoolError(f"{where}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
-
-
-def _mesh_key(mesh: Mesh, graph: sp.csr_matrix) -> str:
-    """Content hash of the mesh and of the exact edge graph the rings use."""
-    digest = hashlib.sha256(mesh.content_hash.encode())
-    for part in (graph.data, graph.indices, graph.indptr):
-        digest.update(np.ascontiguousarray(part).tobytes())
-    return digest.hexdigest()[:24]
-
-
-def _mesh_payload(mesh: Mesh, graph: sp.csr_matrix) -> dict:
-    """What a worker needs to rebuild ``mesh`` and its patch index exactly."""
-    return {"vertices": mesh.vertices, "faces": mesh.faces, "original_ids": mesh.original_ids,
-            "n_original": mesh.n_original, "source": mesh.source, "repairs": mesh.repairs,
-            "graph": (graph.data, graph.indices, graph.indptr, graph.shape)}
+        raise PoolError(f"{where}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- worker side
 
-_WORKER_MESHES: "OrderedDict[str, tuple[Mesh, PatchIndex]]" = OrderedDict()
-
-
 def _mark_worker() -> None:
     global _IN_WORKER
     _IN_WORKER = True
-
-
-def _worker_mesh(key: str, payload: dict) -> tuple[Mesh, PatchIndex]:
-    """The mesh and patch index of ``key``, rebuilt from ``payload`` on first use in this worker."""
-    cached = _WORKER_MESHES.get(key)
-    if cached is not None:
-        _WORKER_MESHES.move_to_end(key)
-        return cached
-    mesh = Mesh(payload["vertices"], payload["faces"], payload["original_ids"], int(payload["n_original"]),
-                payload["source"], tuple(payload["repairs"]))    # already cleaned: rebuilt as it is
-    data, indices, indptr, shape = payload["graph"]
-    graph = sp.csr_matrix((data, indices, indptr), shape=shape)
-    entry = (mesh, patch_index(mesh, graph))
-    _WORKER_MESHES[key] = entry
-    while len(_WORKER_MESHES) > WORKER_CACHE_SIZE:
-        _WORKER_MESHES.popitem(last=False)
-    return entry
-
-
-def _worker_rings(key: str, payload: dict, centers: np.ndarray, radii: np.ndarray, n_samples: int,
-                  start_angle: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rings of one chunk of centres (runs in a worker process)."""
-    from .rings import rings_of_points
-
-    mesh, index = _worker_mesh(key, payload)
-    return rings_of_points(mesh, index, centers, radii, n_samples, start_angle)
-
-
-def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray,
-                            targets: np.ndarray) -> tuple[np.ndarray]:
-    """Dijkstra rows of one chunk of sources at ``targets`` (runs in a worker process)."""
-    from scipy.sparse.csgraph import dijkstra
-
-    _, index = _worker_mesh(key, payload)
-    return (dijkstra(index.graph, indices=sources)[:, targets],)
-
-
-def _worker_agd(key: str, payload: dict, n_sources: int, seed: int, method: str, weighting: str) -> np.ndarray:
-    """Average geodesic distance of the whole mesh (runs in a worker process)."""
-    from .agd import average_geodesic_distance
-    from .geodesic import GeodesicSolver
-
-    mesh, _ = _worker_mesh(key, payload)
-    return average_geodesic_distance(mesh, GeodesicSolver(mesh), n_sources, seed, method=method,
-                                     weighting=weighting)
 
 
 def worker_cpu_seconds() -> float:

@@ -37,7 +37,7 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 
-from .mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
+from sirf_viewer.engine.geometry.mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
 PIPELINE_VERSION = "retrieval-cache-5"
 MANIFEST_NAME = "manifest.json"
@@ -501,8 +501,8 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         ``sirf_options`` (JSON of those options). Points whose rings failed keep their
         (meaningless) SI-RF row; use ``ring_ok``.
     """
-    from .analysis import ShapeAnalysis
-    from .retrieval import point_distances
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.retrieval.ssbof import point_distances
 
     clock = _StepClock()
     shape = ShapeAnalysis(mesh, seed=params.seed)
@@ -533,10 +533,10 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
 
 def _sparse_code_features(shape, points: np.ndarray, params: BatchParams, clock: _StepClock) -> dict:
     """``ring_ok``, ``code_words``, ``sirf``, ``sirf_options`` of :func:`describe_for_retrieval`."""
-    from .dictionary_io import load_dictionary
-    from .retrieval import pooled_codes, signed_code_sums
-    from .sirf import RECOMMENDED, sirf_features
-    from .sisc import encode
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
+    from sirf_viewer.engine.retrieval.ssbof import pooled_codes, signed_code_sums
+    from sirf_viewer.engine.coding.sirf import RECOMMENDED, sirf_features
+    from sirf_viewer.engine.coding.sisc import encode
 
     dictionary = load_dictionary(params.dictionary)
     ring_descriptors = np.nan_to_num(shape.ring_descriptors(points))

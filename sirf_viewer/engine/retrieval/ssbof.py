@@ -51,7 +51,7 @@ from typing import Literal, Optional
 import numpy as np
 from scipy.cluster.vq import kmeans2
 
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 Normalisation = Literal["l2", "sum"]
 DEFAULT_SIGMA = 0.1  # spatial kernel width, fraction of the geodesic diameter

@@ -4,7 +4,7 @@ For a centre vertex and an outer radius ``r`` the rings are the level sets of th
 distance from the centre at ``d_i = i r / Nr`` (``i = 1..Nr``), each resampled to ``Ns`` points
 equally spaced along its arc length.
 
-How a ring is made (all distances are local, see :mod:`sirf_viewer.engine.patch`):
+How a ring is made (all distances are local, see :mod:`sirf_viewer.engine.geometry.patch`):
 
 * Distances: fast marching (potpourri3d, the paper's method) on a sub-mesh inside a Dijkstra
   ball around the centre, checked to equal a whole-mesh run wherever a ring is drawn; never a
@@ -52,12 +52,16 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from . import ring_pool
-from .mesh import Mesh
-from .patch import LocalPatch, PatchError, PatchIndex, center_frame, local_patch, patch_index
-from .progress import ProgressCallback, report
+from sirf_viewer.engine.geometry.jobs import mesh_key, mesh_payload, on_worker_mesh
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.geometry.patch import LocalPatch, PatchError, PatchIndex, center_frame, local_patch, patch_index
+from sirf_viewer.engine.parallel import pool
+from sirf_viewer.engine.progress import ProgressCallback, report
 
 RAY_TOLERANCE = 0.25  # the ray point must be this close to its ring, in units of d_1
+
+pool.preload(__name__)   # the workers run rings_of_points
+
 
 class RingStatus(IntEnum):
     """Outcome of ring extraction at one point (larger is worse)."""
@@ -163,7 +167,7 @@ class RingSet:
 
 def ring_radius(mesh: Mesh, params: RingParams = RingParams(), solver=None) -> float:
     """Outer ring radius ``params.radius_fraction * geodesic diameter`` in mesh units."""
-    from .geodesic import GeodesicSolver, geodesic_diameter
+    from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
 
     solver = solver if solver is not None else GeodesicSolver(mesh)
     return float(params.radius_fraction * geodesic_diameter(solver))
@@ -191,10 +195,10 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
     progress : ProgressCallback, optional
         Called as ``progress("rings", fraction)``.
     processes : int, optional
-        Worker processes for the centres (:mod:`~sirf_viewer.engine.ring_pool`): 1 computes
+        Worker processes for the centres (:mod:`~sirf_viewer.engine.parallel.pool`): 1 computes
         here, serially; None takes ``SIRF_RING_PROCESSES`` or all cores. Processes are used
-        only for enough centres to pay off (``ring_pool.MIN_CENTERS_TO_START`` to start the
-        pool, ``ring_pool.MIN_PARALLEL_CENTERS`` once it runs) and never inside a daemonic
+        only for enough centres to pay off (``pool.MIN_CENTERS_TO_START`` to start the
+        pool, ``pool.MIN_PARALLEL_CENTERS`` once it runs) and never inside a daemonic
         process or a Dask worker; the result is bit-identical either way.
 
     Returns
@@ -205,18 +209,98 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
     ------
     ValueError
         Bad centre ids, radius or angle.
-    ring_pool.RingPoolError
+    sirf_viewer.engine.parallel.pool.PoolError
         A worker process failed or died (the message names the mesh and the centres).
     """
     centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
     index = patch_index(mesh, graph)
-    workers = ring_pool.processes_for(centers.size, processes)
+    workers = pool.processes_for(centers.size, processes)
     if workers > 1:
-        return ring_pool.rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle,
-                                          progress, workers)
+        return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle,
+                                progress, workers)
     arrays = rings_of_points(mesh, index, centers, radii, int(params.n_samples), start_angle, progress)
     report(progress, "rings", 1.0)
     return RingSet(centers, radii, *arrays)
+
+
+def compute_rings_parallel(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
+                           params=None, graph: Optional[sp.csr_matrix] = None, start_angle: float = 0.0,
+                           progress: Optional[ProgressCallback] = None,
+                           processes: Optional[int] = None):
+    """:func:`compute_rings` in worker processes, whatever the number of centres.
+
+    Parameters are those of :func:`compute_rings`; ``processes`` (>= 1, default
+    :func:`~.pool.default_processes`) is the number of workers used (even 1: one worker process).
+    Use ``compute_rings`` itself to choose between serial and parallel automatically.
+
+    Returns
+    -------
+    RingSet
+        Bit-identical to the serial result.
+
+    Raises
+    ------
+    ValueError
+        Bad centre ids, radius, angle or ``processes``.
+    PoolError
+        A worker failed or died.
+    """
+    params = params if params is not None else RingParams()
+    if processes is not None and (int(processes) != processes or processes < 1):
+        raise ValueError(f"processes must be an integer >= 1, got {processes!r}")
+    centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
+    index = patch_index(mesh, graph)
+    workers = min(pool.default_processes() if processes is None else int(processes), pool.MAX_PROCESSES)
+    return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle, progress,
+                            max(1, workers))
+
+
+def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: np.ndarray, n_samples: int,
+                     start_angle: float, progress: Optional[ProgressCallback], processes: int):
+    """The rings of validated centres, computed in ``processes`` worker processes.
+
+    potpourri3d's fast marching holds the GIL, so threads do not overlap it: the centres are
+    split into chunks for the pool (:func:`~sirf_viewer.engine.parallel.pool.run_chunks`), each
+    worker rebuilds the mesh and its patch index once
+    (:func:`~sirf_viewer.engine.geometry.jobs.worker_mesh`) and runs :func:`rings_of_points`; the
+    chunks are put together in order, so the result is bit-identical to the serial one.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    index : PatchIndex
+        ``patch_index(mesh, graph)``; its graph is sent to the workers.
+    centers : (n_points,) int64
+        Valid cleaned vertex ids.
+    radii : (n_rings,) float64
+        Ring distances, mesh units.
+    n_samples : int
+    start_angle : float
+        Radians.
+    progress : ProgressCallback, optional
+        ``progress("rings", fraction)``; may raise ``Cancelled``.
+    processes : int
+        Chunks in flight at once (the pool has at least this many processes).
+
+    Returns
+    -------
+    RingSet
+    """
+    n = int(centers.size)
+    positions, faces, bary, status = empty_ring_arrays(n, radii.size, n_samples)
+    report(progress, "rings", 0.0)
+    if n:
+        lead = (rings_of_points, mesh_key(mesh, index.graph), mesh_payload(mesh, index.graph))
+        try:
+            pool.run_chunks(on_worker_mesh, lead, centers, (radii, n_samples, start_angle),
+                            (positions, faces, bary, status), in_flight=processes, what=mesh.source,
+                            noun="rings", progress=progress, stage="rings")
+        except pool.PoolStartFailed as exc:
+            pool.disable(str(exc))
+            positions, faces, bary, status = rings_of_points(mesh, index, centers, radii, n_samples,
+                                                             start_angle, progress)
+    report(progress, "rings", 1.0)
+    return RingSet(centers, radii, positions, faces, bary, status)
 
 
 def checked_ring_inputs(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,

@@ -1,0 +1,76 @@
+"""Threads of this process: the BLAS thread count and the coding threads.
+
+The one place that sets how many BLAS threads run (through threadpoolctl) and how many
+threads sparse coding uses. Worker processes are :mod:`~sirf_viewer.engine.parallel.pool`.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from contextlib import contextmanager
+from typing import Iterator, Optional
+
+import threadpoolctl
+from threadpoolctl import ThreadpoolController
+
+#: environment variable fixing the coding threads (:func:`default_threads`)
+THREADS_ENV_VAR = "SIRF_THREADS"
+#: most coding threads when none are asked for
+MAX_DEFAULT_THREADS = 4
+
+_BLAS_LOCK = threading.Lock()
+_BLAS_DEPTH = 0
+_BLAS_LIMITS: Optional[object] = None   # threadpoolctl limiter of the outermost block
+
+
+def blas_thread_counts() -> list[int]:
+    """Threads of every BLAS library loaded in this process (empty when none is)."""
+    return [int(info["num_threads"]) for info in ThreadpoolController().select(user_api="blas").info()]
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the block with every loaded BLAS on one thread.
+
+    The per-frequency products of sparse coding are small; a multi-threaded OpenBLAS spins
+    its threads on them and costs 4-5x the CPU time. Our own threads give the parallelism
+    instead, and one BLAS thread keeps the arithmetic (and so the results) the same wherever
+    the block runs. The setting is process-wide, so uses may nest and overlap in several
+    threads: the first entry saves the thread counts and the last exit restores them.
+    """
+    global _BLAS_DEPTH, _BLAS_LIMITS
+    with _BLAS_LOCK:
+        if _BLAS_DEPTH == 0:   # a new controller: it sees every BLAS loaded by now (scipy's too)
+            _take_blas_control()
+            _BLAS_LIMITS = ThreadpoolController().limit(limits=1, user_api="blas")
+        _BLAS_DEPTH += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_DEPTH -= 1
+            if _BLAS_DEPTH == 0 and _BLAS_LIMITS is not None:
+                _take_blas_control()
+                _BLAS_LIMITS.restore_original_limits()
+                _BLAS_LIMITS = None
+
+
+def _take_blas_control() -> None:
+    """Let this thread set OpenBLAS's process-wide thread count.
+
+    threadpoolctl lets only the first thread that set a pthreads OpenBLAS change it again
+    (others silently do nothing); here every change is made under ``_BLAS_LOCK``, by whichever
+    thread enters first or leaves last, so the ownership is handed over explicitly.
+    """
+    clear = getattr(getattr(threadpoolctl, "OpenBLASController", None), "clear_controlling_thread", None)
+    if clear is not None:
+        clear(force=True)
+
+
+def default_threads() -> int:
+    """Worker threads for coding: the CPU count, at most 4 (env ``SIRF_THREADS`` overrides)."""
+    env = os.environ.get(THREADS_ENV_VAR)
+    if env:
+        return max(1, int(env))
+    return max(1, min(MAX_DEFAULT_THREADS, os.cpu_count() or 1))
