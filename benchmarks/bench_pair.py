@@ -87,7 +87,7 @@ def write_off(path: Path, V: np.ndarray, F: np.ndarray) -> None:
 
 def pair_files(pair: tuple[str, str], level: int, workdir: Path) -> tuple[Path, Path]:
     """The pair's OFF files subdivided ``level`` times (level 0: the shared files themselves)."""
-    from sirf_viewer.engine.mesh import load_mesh
+    from sirf_viewer.engine.geometry.mesh import load_mesh
 
     paths = [TOSCA / "vtx_5k" / f"{name}.off" for name in pair]
     if level == 0:
@@ -116,9 +116,9 @@ class Scorer:
     def __init__(self, pair: tuple[str, str], n_probe: int = 1000) -> None:
         from scipy.spatial import cKDTree
 
-        from sirf_viewer.engine.analysis import ShapeAnalysis
-        from sirf_viewer.engine.datasets import TOSCADataset
-        from sirf_viewer.engine.mesh import load_mesh
+        from sirf_viewer.engine.api.shape import ShapeAnalysis
+        from sirf_viewer.engine.data.datasets import TOSCADataset
+        from sirf_viewer.engine.geometry.mesh import load_mesh
 
         ds = TOSCADataset.open(TOSCA)
         self.base = [load_mesh(ds.mesh_path(name)) for name in pair]
@@ -130,7 +130,7 @@ class Scorer:
 
     def score(self, src_file: np.ndarray, tgt_file: np.ndarray, target_vertices: np.ndarray) -> dict:
         """``src_file -> tgt_file`` (file ids); ``target_vertices`` are the target file's positions."""
-        from sirf_viewer.engine.evaluation import score_matches
+        from sirf_viewer.engine.matching.evaluation import score_matches
 
         lookup = np.full(int(max(src_file.max(), self.probe.max())) + 1, -1, dtype=np.int64)
         lookup[src_file] = tgt_file
@@ -143,7 +143,7 @@ class Scorer:
 
 
 def read_off_vertices(path: Path) -> np.ndarray:
-    from sirf_viewer.engine.mesh import load_mesh
+    from sirf_viewer.engine.geometry.mesh import load_mesh
 
     mesh = load_mesh(path)
     V = np.empty((mesh.n_original, 3))
@@ -174,17 +174,18 @@ class StageClock:
 def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
     """Runs in a fresh process: every stage in turn, returns the rows and the refined map."""
     from sirf_viewer.cli.match import resolve_dictionary
-    from sirf_viewer.engine import pipeline as pl
-    from sirf_viewer.engine import ring_pool
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.descriptors import DescriptorParams
-    from sirf_viewer.engine.hks import si_hks
-    from sirf_viewer.engine.rings import fill_failed_rings
-    from sirf_viewer.engine.sdf import sdf_normalized, shape_diameter
-    from sirf_viewer.engine.sirf import RECOMMENDED, sirf_features
-    from sirf_viewer.engine.sisc import encode
+    from sirf_viewer.engine.matching import pipeline as pl
+    from sirf_viewer.engine.features import jobs as agd_jobs
+    from sirf_viewer.engine.parallel import pool
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.features.descriptors import DescriptorParams
+    from sirf_viewer.engine.features.hks import si_hks
+    from sirf_viewer.engine.rings.iso_rings import fill_failed_rings
+    from sirf_viewer.engine.features.sdf import sdf_normalized, shape_diameter
+    from sirf_viewer.engine.coding.sirf import RECOMMENDED, sirf_features
+    from sirf_viewer.engine.coding.sisc import encode
 
-    ring_pool.use_processes_by_default()      # as the sirf command
+    pool.use_processes_by_default()      # as the sirf command
     params = DescriptorParams()
     with TreeMonitor() as monitor:
         clock = StageClock(monitor)
@@ -207,11 +208,11 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
             *eig[i], n_frequencies=6, include_dc=params.include_dc)) for i in range(2)])
 
         def agd(s):
-            future = ring_pool.start_agd_in_worker(s.mesh, s.solver.edge_graph, params.agd_sources, s.seed,
+            future = agd_jobs.start_agd_in_worker(s.mesh, s.solver.edge_graph, params.agd_sources, s.seed,
                                                    params.agd_method, params.agd_weighting)
-            value = None if future is None else ring_pool.agd_result(future, s.mesh)
+            value = None if future is None else agd_jobs.agd_result(future, s.mesh)
             if value is None:
-                from sirf_viewer.engine.agd import average_geodesic_distance
+                from sirf_viewer.engine.features.agd import average_geodesic_distance
 
                 value = average_geodesic_distance(s.mesh, s.solver, params.agd_sources, s.seed,
                                                   method=params.agd_method, weighting=params.agd_weighting)
@@ -253,7 +254,7 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         clock.rows.append({"stage": "coding", **coding})
         clock.rows.append({"stage": "SI-RF", **feature_rows})
         clock.run("point distances", lambda: [pl.point_distances(s, p) for s, p in zip(shapes, points)])
-        from sirf_viewer.engine.correspondence import SpectralParams, turning_sense
+        from sirf_viewer.engine.matching.correspondence import SpectralParams, turning_sense
 
         def symmetry(i):
             s, p = shapes[i], points[i]
