@@ -81,7 +81,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine import batch, retrieval
+    from sirf_viewer.engine.retrieval import batch
+    from sirf_viewer.engine.retrieval import ssbof as retrieval
     from sirf_viewer.engine.retrieval.metrics import evaluate_retrieval
 
     sigma = retrieval.DEFAULT_SIGMA if args.sigma is None else args.sigma
