@@ -185,9 +185,11 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
     from sirf_viewer.engine.coding.sirf import RECOMMENDED, sirf_features
     from sirf_viewer.engine.coding.sisc import encode
 
+    from sirf_viewer.engine.parallel.threads import single_threaded_blas
+
     pool.use_processes_by_default()      # as the sirf command
     params = DescriptorParams()
-    with TreeMonitor() as monitor:
+    with TreeMonitor() as monitor, single_threaded_blas():     # as match_shapes
         clock = StageClock(monitor)
         dictionary = clock.run("load", resolve_dictionary, None, "sirf")
         shapes = clock.run("load", lambda: [ShapeAnalysis.from_file(p) for p in (src, tgt)])

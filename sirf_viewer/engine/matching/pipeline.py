@@ -317,7 +317,7 @@ def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _one_blas_thread(function: Callable) -> Callable:
-    """Run ``function`` with OpenBLAS on one thread (:func:`~.sisc.single_threaded_blas`).
+    """Run ``function`` with OpenBLAS on one thread (:func:`~sirf_viewer.engine.parallel.threads.single_threaded_blas`).
 
     The pipeline's parallelism is its own (two shapes in two threads, worker processes, row
     blocks of the nearest-neighbour searches in threads); a multi-threaded OpenBLAS next to
@@ -328,7 +328,7 @@ def _one_blas_thread(function: Callable) -> Callable:
 
     @wraps(function)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from .sisc import single_threaded_blas
+        from sirf_viewer.engine.parallel.threads import single_threaded_blas
 
         with single_threaded_blas():
             return function(*args, **kwargs)
