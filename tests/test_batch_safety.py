@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from sirf_viewer.engine import batch
-from sirf_viewer.engine.batch import BatchError, BatchParams, process_mesh, run_batch
-from sirf_viewer.engine.mesh import load_mesh
+from sirf_viewer.engine.retrieval import batch
+from sirf_viewer.engine.retrieval.batch import BatchError, BatchParams, process_mesh, run_batch
+from sirf_viewer.engine.geometry.mesh import load_mesh
 from test_batch import dataset, summary_compute  # noqa: F401  (the fixture)
 
 
@@ -181,7 +181,7 @@ def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capsys): 
     from sirf_viewer.cli import main
 
     cache = tmp_path / "cache"
-    from sirf_viewer.engine import batch as engine_batch
+    from sirf_viewer.engine.retrieval import batch as engine_batch
 
     original = engine_batch.describe_for_retrieval
     engine_batch.describe_for_retrieval = summary_compute

@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.pipeline import MatchResult
-from sirf_viewer.engine.sisc import Dictionary
+from sirf_viewer.engine.matching.pipeline import MatchResult
+from sirf_viewer.engine.coding.sisc import Dictionary
 from sirf_viewer.gui.cache import ResultCache, cache_key
 
 

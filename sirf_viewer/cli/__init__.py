@@ -73,10 +73,10 @@ def _interrupted(command: str, exc_type: type, argv: Sequence[str] | None) -> in
     status = 143 if terminated else 130
     print(f"sirf {command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr, flush=True)
     if argv is None:
-        from sirf_viewer.engine import ring_pool
+        from sirf_viewer.engine.parallel import pool
 
         _silence_stderr()   # threads still running may warn while they die: the line above is the last
-        ring_pool.kill_pool()
+        pool.kill_pool()
         _release_process_resources()
         sys.stdout.flush()
         os._exit(status)
@@ -106,14 +106,14 @@ def _release_process_resources() -> None:
 def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sirf_viewer.engine import ring_pool
-    from sirf_viewer.engine.mesh import MeshError
+    from sirf_viewer.engine.parallel import pool
+    from sirf_viewer.engine.geometry.mesh import MeshError
 
-    ring_pool.use_processes_by_default()   # the console script's main module is import-safe
+    pool.use_processes_by_default()   # the console script's main module is import-safe
 
     user_errors: tuple[type[BaseException], ...] = (CliError, MeshError, FileNotFoundError)
     try:
-        from sirf_viewer.engine.dictionary_io import DictionaryError  # type: ignore
+        from sirf_viewer.engine.coding.dictionary_file import DictionaryError  # type: ignore
         user_errors += (DictionaryError,)
     except ImportError:
         pass
