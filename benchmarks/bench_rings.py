@@ -102,7 +102,6 @@ def click_block(mesh) -> None:
     graph = timed("cold: edge graph", lambda: solver.edge_graph)
     radius = PARAMS.radius_fraction * timed("cold: geodesic diameter (once per mesh)", geodesic_diameter, solver)
     index = timed("cold: patch_index (edge tables)", patch_index, mesh, graph)
-    timed("cold: geodesic tracer (first use)", index.tracer, mesh)
     rng = np.random.default_rng(1)
     clicks = rng.integers(mesh.n_vertices, size=21)
     timed("first click: rings of 1 vertex", compute_rings, mesh, clicks[:1], radius, PARAMS, graph=graph)
@@ -147,7 +146,6 @@ def _prepared(mesh):
     graph = solver.edge_graph
     radius = PARAMS.radius_fraction * geodesic_diameter(solver)
     points = farthest_point_sampling(mesh, 1000, graph=graph)
-    patch_index(mesh, graph).tracer(mesh)
     return mesh, graph, radius, points
 
 

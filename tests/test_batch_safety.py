@@ -42,12 +42,16 @@ def corrupt(path, how: str) -> None:
         path.write_bytes(pickle.dumps({"centroid": np.zeros(3)}))
     elif how == "object-array":
         np.savez(path, source_file=np.array("x"), params_json=np.array("{}"), x=np.array([{}], dtype=object))
+    elif how == "single-array":                                  # a plain .npy under the entry's name
+        with open(path, "wb") as handle:
+            np.save(handle, np.zeros(3))
     elif how == "one-byte":                                       # inside the members: CRC or header
         k = len(data) // 2
         path.write_bytes(data[:k] + bytes([data[k] ^ 1]) + data[k + 1:])
 
 
-@pytest.mark.parametrize("how", ["truncated", "random", "empty", "pickled", "object-array", "one-byte"])
+@pytest.mark.parametrize("how", ["truncated", "random", "empty", "pickled", "object-array", "single-array",
+                                 "one-byte"])
 def test_a_corrupt_entry_is_recomputed(dataset, tmp_path, how):  # noqa: F811
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -63,15 +67,15 @@ def test_a_corrupt_entry_is_recomputed(dataset, tmp_path, how):  # noqa: F811
     assert process_mesh(str(mesh_path), "ball0.off", str(cache), params, never_compute).status == "cached"
 
 
-def run_cli(args, capsys):
+def run_cli(args, capfd):
     from sirf_viewer.cli import main
 
     code = main([str(a) for a in args])
-    captured = capsys.readouterr()
+    captured = capfd.readouterr()
     return code, captured.err.strip().splitlines()
 
 
-def test_batch_recomputes_and_retrieve_names_a_corrupt_entry(dataset, tmp_path, capsys):  # noqa: F811
+def test_batch_recomputes_and_retrieve_names_a_corrupt_entry(dataset, tmp_path, capfd):  # noqa: F811
     cache = tmp_path / "cache"
     params = BatchParams(n_points=5)
     files = [dataset / "ball0.off", dataset / "ball1.off", dataset / "sub" / "egg0.off"]
@@ -80,7 +84,7 @@ def test_batch_recomputes_and_retrieve_names_a_corrupt_entry(dataset, tmp_path, 
     entry = {s["file"]: s for s in manifest["shapes"]}["ball1.off"]
     assert entry["size"] > 0 and len(entry["sha256"]) == 64
     corrupt(cache / entry["cache"], "one-byte")                  # same size, other bytes
-    code, lines = run_cli(["retrieve", cache, "-o", tmp_path / "report"], capsys)
+    code, lines = run_cli(["retrieve", cache, "-o", tmp_path / "report"], capfd)
     assert code == 2 and len(lines) == 1 and entry["cache"] in lines[0] and "corrupt" in lines[0], lines
     assert not (tmp_path / "report").exists()
     corrupt(cache / entry["cache"], "truncated")
@@ -98,11 +102,11 @@ def test_batch_recomputes_and_retrieve_names_a_corrupt_entry(dataset, tmp_path, 
     ({"shapes": [{"file": "a.off", "status": "done", "cache": "sub/x.npz"}]}, "refused"),
     ({"shapes": [{"file": "a.off", "status": "done", "cache": 7}]}, "not an object with string"),
 ])
-def test_retrieve_refuses_a_hostile_manifest_in_one_line(tmp_path, capsys, manifest, message):
+def test_retrieve_refuses_a_hostile_manifest_in_one_line(tmp_path, capfd, manifest, message):
     cache = tmp_path / "cache"
     cache.mkdir()
     (cache / "manifest.json").write_text(json.dumps(manifest))
-    code, lines = run_cli(["retrieve", cache, "-o", tmp_path / "report"], capsys)
+    code, lines = run_cli(["retrieve", cache, "-o", tmp_path / "report"], capfd)
     assert code == 2 and len(lines) == 1 and message in lines[0], lines
     assert "manifest.json" in lines[0]
 
@@ -163,7 +167,7 @@ def test_a_locked_entry_is_left_to_its_writer(dataset, tmp_path):  # noqa: F811
                                                            "sub/egg0.off": "done"}
 
 
-def test_a_mesh_that_kills_its_worker_fails_and_the_batch_goes_on(dataset, tmp_path, capsys):  # noqa: F811
+def test_a_mesh_that_kills_its_worker_fails_and_the_batch_goes_on(dataset, tmp_path, capfd):  # noqa: F811
     cache = tmp_path / "cache"
     files = [dataset / "ball0.off", dataset / "sub" / "explode0.off", dataset / "sub" / "egg0.off"]
     summary = run_batch(dataset, cache, BatchParams(n_points=5), killing_compute, n_workers=1,
@@ -174,10 +178,10 @@ def test_a_mesh_that_kills_its_worker_fails_and_the_batch_goes_on(dataset, tmp_p
         rows = list(csv.DictReader(handle))
     assert [r["file"] for r in rows] == ["sub/explode0.off"]
     assert "KilledWorker" in rows[0]["error"] and "\n" not in rows[0]["error"]
-    assert "Traceback" not in capsys.readouterr().err
+    assert "Traceback" not in capfd.readouterr().err
 
 
-def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capsys):  # noqa: F811
+def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capfd):  # noqa: F811
     from sirf_viewer.cli import main
 
     cache = tmp_path / "cache"
@@ -190,7 +194,7 @@ def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capsys): 
                      "--no-dictionary", "--no-progress"])
     finally:
         engine_batch.describe_for_retrieval = original
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert code == 1 and "Traceback" not in err
     assert sorted(line.split(":")[1].strip() for line in err.splitlines() if line.startswith("failed:")) == \
         ["broken1.off", "sub/explode0.off"]

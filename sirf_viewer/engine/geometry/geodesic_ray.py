@@ -28,6 +28,7 @@ Everything is deterministic (the same mesh and arguments give the same polyline)
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Optional
 
 import numpy as np
@@ -70,8 +71,9 @@ def trace_ray(mesh: Mesh, index: PatchIndex, center: int, angle: float, length: 
     """
     if not (np.isfinite(angle) and np.isfinite(length) and length > 0):
         raise PatchError(f"a geodesic ray needs a finite angle and a positive length, got {angle!r}, {length!r}")
-    V = mesh.vertices
-    fan = _fan(mesh, index, int(center))
+    tab = _tables(mesh, index)
+    center = int(center)
+    fan = _fan(tab, center)
     if fan is None:
         raise PatchError(f"{mesh.source}: the faces at vertex {center} do not form one fan")
     faces, firsts, corners, closed = fan
@@ -81,15 +83,15 @@ def trace_ray(mesh: Mesh, index: PatchIndex, center: int, angle: float, length: 
     if closed:   # a full turn is 2 pi; the fan starts at the edge to the smallest neighbour id
         phi = (float(angle) % (2.0 * math.pi)) * total / (2.0 * math.pi)
     else:        # a boundary vertex: unscaled angles from the edge to the smallest neighbour id
-        last = next(c for c in mesh.faces[faces[-1]].tolist() if c not in (center, firsts[-1]))
+        last = next(c for c in tab.F[faces[-1]] if c not in (center, firsts[-1]))
         edges = firsts + [last]
         reference = edges.index(min(edges))
         phi = sum(corners[:reference]) + float(angle)
-    state = _leave_vertex(mesh, int(center), faces, corners, phi, 0.0)
+    state = _leave_vertex(tab, center, faces, corners, phi, 0.0)
     if state is None:
         raise PatchError(f"{mesh.source}: the ray at vertex {center} points out of its faces")
-    points = [V[int(center)].copy()]
-    _walk(mesh, index, state, float(length), points)
+    points = [tab.V[center]]
+    _walk(tab, state, float(length), points)
     if len(points) < 2:
         raise PatchError(f"{mesh.source}: the ray from vertex {center} could not leave it")
     return np.asarray(points, dtype=np.float64)
@@ -104,10 +106,56 @@ def points_along(polyline: np.ndarray, distances: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------- internals
 
 
+class _Tables:
+    """Rows of the mesh as Python tuples and lists, converted on first use and kept (the walk takes
+    a few dozen steps per ray: numpy calls on 3-vectors would cost more than the arithmetic; only
+    the rows near traced rays are ever converted, so a big mesh does not double in memory)."""
+
+    def __init__(self, mesh: Mesh, index: PatchIndex) -> None:
+        self._vertices, self._faces, self._index = mesh.vertices, mesh.faces, index
+        self.n = mesh.n_vertices
+        self.V = _Rows(lambda i: tuple(self._vertices[i].tolist()))
+        self.F = _Rows(lambda f: self._faces[f].tolist())
+        self.faces_at = _Rows(lambda v: self._index.vertex_faces[
+            self._index.vertex_face_ptr[v]:self._index.vertex_face_ptr[v + 1]].tolist())
+
+    def edge_faces(self, i: int, j: int) -> Optional[tuple[int, int]]:
+        """The two faces of edge (i, j) (-1 for a missing one), or None when there is no such edge."""
+        keys = self._index.edge_keys
+        key = min(i, j) * self.n + max(i, j)
+        e = int(np.searchsorted(keys, key))
+        if e >= keys.size or int(keys[e]) != key:
+            return None
+        f0, f1 = self._index.edge_faces[e].tolist()
+        return f0, f1
+
+
+class _Rows(dict):
+    """A dict that fills itself from ``make(key)`` on a miss."""
+
+    def __init__(self, make) -> None:
+        super().__init__()
+        self._make = make
+
+    def __missing__(self, key):
+        value = self[key] = self._make(key)
+        return value
+
+
+_TABLES: "weakref.WeakKeyDictionary[PatchIndex, _Tables]" = weakref.WeakKeyDictionary()
+
+
+def _tables(mesh: Mesh, index: PatchIndex) -> _Tables:
+    tab = _TABLES.get(index)
+    if tab is None:
+        tab = _TABLES[index] = _Tables(mesh, index)
+    return tab
+
+
 class _State:
     """The face being crossed, laid out in the plane, and where the ray is in it."""
 
-    __slots__ = ("face", "corners", "xy", "point", "direction", "entry", "walked")
+    __slots__ = ("corners", "direction", "entry", "face", "point", "walked", "xy")
 
     def __init__(self, face: int, corners: list, xy: list, point: tuple, direction: tuple, entry: int,
                  walked: float):
@@ -120,13 +168,22 @@ class _State:
         self.walked = walked        # length traced so far (mesh units)
 
 
-def _corner_angle(V: np.ndarray, v: int, a: int, b: int) -> float:
+def _sub(a: tuple, b: tuple) -> tuple:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _norm(a: tuple) -> float:
+    return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+
+
+def _corner_angle(V: list, v: int, a: int, b: int) -> float:
     """Angle (radians) at ``v`` of the triangle (v, a, b)."""
-    p, q = V[a] - V[v], V[b] - V[v]
-    return math.atan2(float(np.linalg.norm(np.cross(p, q))), float(p @ q))
+    p, q = _sub(V[a], V[v]), _sub(V[b], V[v])
+    cross = (p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0])
+    return math.atan2(_norm(cross), p[0] * q[0] + p[1] * q[1] + p[2] * q[2])
 
 
-def _fan(mesh: Mesh, index: PatchIndex, v: int):
+def _fan(tab: _Tables, v: int):
     """The faces at ``v`` in counter-clockwise order about the outward normal.
 
     Returns ``(faces, firsts, corner_angles, closed)``: each face is ``(v, a, b)`` in its own
@@ -134,12 +191,11 @@ def _fan(mesh: Mesh, index: PatchIndex, v: int):
     cycle of a closed fan starting at the face whose ``a`` is the smallest neighbour id, an open
     fan (boundary vertex) at its first face. None when the faces do not form one fan.
     """
-    F = mesh.faces
-    around = index.vertex_faces[index.vertex_face_ptr[v]:index.vertex_face_ptr[v + 1]].tolist()
+    around = tab.faces_at[v]
     by_first: dict[int, tuple[int, int]] = {}
     seconds = set()
     for f in around:
-        row = F[f].tolist()
+        row = tab.F[f]
         k = row.index(v)
         a, b = row[(k + 1) % 3], row[(k + 2) % 3]
         if a in by_first or b in seconds:
@@ -156,14 +212,14 @@ def _fan(mesh: Mesh, index: PatchIndex, v: int):
         f, b = by_first[a]
         faces.append(f)
         firsts.append(a)
-        corners.append(_corner_angle(mesh.vertices, v, a, b))
+        corners.append(_corner_angle(tab.V, v, a, b))
         a = b
     if len(faces) != len(around) or (closed and a != firsts[0]):
         return None
     return faces, firsts, corners, closed
 
 
-def _leave_vertex(mesh: Mesh, v: int, faces: list, corners: list, phi: float,
+def _leave_vertex(tab: _Tables, v: int, faces: list, corners: list, phi: float,
                   walked: float) -> Optional[_State]:
     """State leaving ``v`` at fan angle ``phi`` (unscaled radians from the fan's first edge)."""
     if phi < -1e-12:
@@ -172,47 +228,49 @@ def _leave_vertex(mesh: Mesh, v: int, faces: list, corners: list, phi: float,
         if phi <= corner or k == len(faces) - 1:
             if phi > corner + 1e-12:
                 return None
-            return _vertex_state(mesh, v, f, max(0.0, min(phi, corner)), walked)
+            return _vertex_state(tab, v, f, max(0.0, min(phi, corner)), walked)
         phi -= corner
     return None
 
 
-def _vertex_state(mesh: Mesh, v: int, f: int, beta: float, walked: float) -> Optional[_State]:
+def _vertex_state(tab: _Tables, v: int, f: int, beta: float, walked: float) -> Optional[_State]:
     """Face ``f = (v, a, b)`` laid out with ``v`` at the origin and ``a`` on the x axis; leave at ``beta``."""
-    V = mesh.vertices
-    row = mesh.faces[f].tolist()
+    row = tab.F[f]
     k = row.index(v)
     a, b = row[(k + 1) % 3], row[(k + 2) % 3]
-    la = float(np.linalg.norm(V[a] - V[v]))
-    lb = float(np.linalg.norm(V[b] - V[v]))
-    corner = _corner_angle(V, v, a, b)
+    la = _norm(_sub(tab.V[a], tab.V[v]))
+    lb = _norm(_sub(tab.V[b], tab.V[v]))
+    corner = _corner_angle(tab.V, v, a, b)
     if la == 0 or lb == 0 or not 0 < corner < math.pi:
         return None
     xy = [(0.0, 0.0), (la, 0.0), (lb * math.cos(corner), lb * math.sin(corner))]
     return _State(f, [v, a, b], xy, (0.0, 0.0), (math.cos(beta), math.sin(beta)), -1, walked)
 
 
-def _walk(mesh: Mesh, index: PatchIndex, state: _State, length: float, points: list) -> None:
+def _walk(tab: _Tables, state: _State, length: float, points: list) -> None:
     """Advance ``state`` along the ray up to ``length``, appending the 3-D points to ``points``."""
-    V = mesh.vertices
+    V = tab.V
     for _ in range(MAX_STEPS):
         hit = _exit(state)
         if hit is None:
             return
         side, t, s = hit
         i, j = state.corners[side], state.corners[(side + 1) % 3]
-        crossing = (1.0 - s) * V[i] + s * V[j]
+        vi, vj = V[i], V[j]
+        crossing = (vi[0] + s * (vj[0] - vi[0]), vi[1] + s * (vj[1] - vi[1]), vi[2] + s * (vj[2] - vi[2]))
         if state.walked + t >= length:           # the ray ends inside this face (linear in it)
             last = points[-1]
-            points.append(last + (length - state.walked) / t * (crossing - last))
+            u = (length - state.walked) / t
+            points.append((last[0] + u * (crossing[0] - last[0]), last[1] + u * (crossing[1] - last[1]),
+                           last[2] + u * (crossing[2] - last[2])))
             return
         if s <= VERTEX_SNAP or s >= 1.0 - VERTEX_SNAP:
             w = i if s <= VERTEX_SNAP else j
-            points.append(V[w].copy())
-            state = _through_vertex(mesh, index, state, w, state.walked + t)
+            points.append(V[w])
+            state = _through_vertex(tab, state, w, state.walked + t)
         else:
             points.append(crossing)
-            state = _across_edge(mesh, index, state, side, t, s)
+            state = _across_edge(tab, state, side, t)
         if state is None:
             return
 
@@ -239,34 +297,29 @@ def _exit(state: _State) -> Optional[tuple[int, float, float]]:
     return best[1], best[2], best[3]
 
 
-def _edge_neighbour(mesh: Mesh, index: PatchIndex, face: int, i: int, j: int) -> int:
+def _edge_neighbour(tab: _Tables, face: int, i: int, j: int) -> int:
     """The other face on edge (i, j) of ``face``, or -1 (boundary)."""
-    n = mesh.n_vertices
-    key = min(i, j) * n + max(i, j)
-    e = int(np.searchsorted(index.edge_keys, key))
-    if e >= index.edge_keys.size or index.edge_keys[e] != key:
+    pair = tab.edge_faces(i, j)
+    if pair is None:
         return -1
-    f0, f1 = index.edge_faces[e].tolist()
-    return f1 if f0 == face else f0
+    return pair[1] if pair[0] == face else pair[0]
 
 
-def _across_edge(mesh: Mesh, index: PatchIndex, state: _State, side: int, t: float,
-                 s: float) -> Optional[_State]:
+def _across_edge(tab: _Tables, state: _State, side: int, t: float) -> Optional[_State]:
     """Unfold the face across ``side`` into the plane and continue there."""
     i, j = state.corners[side], state.corners[(side + 1) % 3]
-    g = _edge_neighbour(mesh, index, state.face, i, j)
+    g = _edge_neighbour(tab, state.face, i, j)
     if g < 0:
         return None
-    rest = [c for c in mesh.faces[g].tolist() if c != i and c != j]
+    rest = [c for c in tab.F[g] if c != i and c != j]
     if len(rest) != 1:
         return None
     k = rest[0]
     (xi, yi), (xj, yj), (xo, yo) = (state.xy[(side + c) % 3] for c in range(3))
     ex, ey = xj - xi, yj - yi
     L = math.hypot(ex, ey)
-    V = mesh.vertices
-    li = float(np.linalg.norm(V[k] - V[i]))
-    lj = float(np.linalg.norm(V[k] - V[j]))
+    li = _norm(_sub(tab.V[k], tab.V[i]))
+    lj = _norm(_sub(tab.V[k], tab.V[j]))
     if L == 0:
         return None
     x = (li * li - lj * lj + L * L) / (2.0 * L)
@@ -283,10 +336,9 @@ def _across_edge(mesh: Mesh, index: PatchIndex, state: _State, side: int, t: flo
                   state.direction, 0, state.walked + t)
 
 
-def _through_vertex(mesh: Mesh, index: PatchIndex, state: _State, w: int,
-                    walked: float) -> Optional[_State]:
+def _through_vertex(tab: _Tables, state: _State, w: int, walked: float) -> Optional[_State]:
     """Leave vertex ``w`` (reached in ``state.face``) the straightest way: half its angle sum on each side."""
-    fan = _fan(mesh, index, w)
+    fan = _fan(tab, w)
     if fan is None or not fan[3]:              # non-manifold or boundary vertex: stop
         return None
     faces, firsts, corners, _ = fan
@@ -302,4 +354,4 @@ def _through_vertex(mesh: Mesh, index: PatchIndex, state: _State, w: int,
     alpha = math.atan2(abs(px * ry - py * rx), px * rx + py * ry)
     phi = sum(corners[:at]) + min(alpha, corners[at])
     total = sum(corners)
-    return _leave_vertex(mesh, w, faces, corners, math.fmod(phi + 0.5 * total, total), walked)
+    return _leave_vertex(tab, w, faces, corners, math.fmod(phi + 0.5 * total, total), walked)

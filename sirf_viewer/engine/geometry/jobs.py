@@ -21,7 +21,7 @@ from sirf_viewer.engine.geometry.patch import PatchIndex, patch_index
 from sirf_viewer.engine.parallel import pool
 from sirf_viewer.engine.progress import ProgressCallback
 
-#: meshes (with their patch index and tracer) each worker keeps
+#: meshes (with their patch index) each worker keeps
 WORKER_CACHE_SIZE = 4
 
 pool.preload(__name__)

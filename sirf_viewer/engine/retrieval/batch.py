@@ -263,7 +263,7 @@ def load_cache_entry(path: str | os.PathLike, names: Optional[Iterable[str]] = N
                 raise ValueError("a single array, not an .npz archive")
             wanted = data.files if names is None else [n for n in names if n in data.files]
             return {name: data[name] for name in wanted}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except (OSError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile, KeyError) as exc:
         raise CacheEntryError(f"{path}: corrupt cache entry ({_one_line(exc)}); run 'sirf batch' again "
                               "to recompute it") from exc
 
@@ -562,7 +562,8 @@ def local_cluster(n_workers: int, memory_limit):
     certificates made for this cluster (``Security.temporary()``, held in this process's
     memory): another local user's or process's client cannot connect, submit code or read
     results. Dask's own log lines are silenced (failures go to ``failures.csv``); a mesh whose
-    task kills its worker more than :data:`WORKER_DEATHS_PER_MESH` times is recorded as failed.
+    task kills its worker more than :data:`WORKER_DEATHS_PER_MESH` times is recorded as failed,
+    and only that mesh (a worker holds one task at a time).
     """
     import logging
 
@@ -572,7 +573,10 @@ def local_cluster(n_workers: int, memory_limit):
 
     settings = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
                 "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_TRIM,
-                "distributed.scheduler.allowed-failures": WORKER_DEATHS_PER_MESH}
+                "distributed.scheduler.allowed-failures": WORKER_DEATHS_PER_MESH,
+                # one task per worker thread at a time: a worker killed by its mesh takes no queued
+                # mesh with it (Dask counts a death against every task processing on the worker)
+                "distributed.scheduler.worker-saturation": 1.0}
     with dask.config.set(settings):
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
                             host="127.0.0.1", protocol="tls", security=Security.temporary(),
