@@ -100,8 +100,8 @@ def test_sigint_stops_a_running_match_promptly(big_sphere, tmp_path):
 
 @pytest.mark.shared
 def test_no_job_survives_a_killed_eval(tosca_dir, tmp_path):
-    pairs = tmp_path / "pairs.txt"
-    pairs.write_text("cat0\tcat1\ndavid0\tdavid1\n")
+    pairs = tmp_path / "pairs.txt"   # 7 pairs: two tasks of eval.PAIRS_PER_TASK, so two jobs run
+    pairs.write_text("".join(f"cat0\tcat{k}\n" for k in range(1, 8)))
     process = start(["eval", tosca_dir, "--pairs", pairs, "--jobs", "2", "--descriptors", "sihks",
                      "--methods", "raw", "-o", tmp_path / "report"], tmp_path)
     children = wait_for_children(process, n=4)   # resource tracker, forkserver, two jobs

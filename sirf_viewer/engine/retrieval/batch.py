@@ -40,6 +40,7 @@ given by address. Workers must see the mesh and cache folders at the same paths.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import csv
 import fcntl
@@ -474,7 +475,7 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
         Results in the order of the file list (the meshes are *computed* in the seeded
         order of :func:`submission_order`).
     """
-    from distributed import Client, as_completed
+    from distributed import Client
 
     root = Path(dataset_dir).resolve()
     files = [Path(f).resolve() for f in files] if files is not None else find_meshes(root)
@@ -501,12 +502,14 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
                                        compute, False, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}", pure=False,
                                        retries=0, priority=len(files) - rank)
                 futures[future] = index
-            running = as_completed(futures)
-            for future in running:
+            for future in _as_completed(client, futures, cluster is not None):
                 index = futures[future]
                 try:
+                    if future.cancelled():
+                        raise BatchError(f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one "
+                                         "died and could not be restarted)")
                     result = future.result()
-                except Exception as exc:  # the worker died (memory limit) or could not run the task
+                except (Exception, asyncio.CancelledError) as exc:  # the worker died, or could not run it
                     result = MeshResult(file=relative[index], status="failed", error=_one_line(exc),
                                         detail=_dask_failure_detail(exc))
                 future.release()
@@ -515,7 +518,6 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
                                           compute, True, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}",
                                           pure=False, retries=0, priority=-1)
                     futures[again] = index
-                    running.add(again)
                     continue
                 results[index] = result
                 if time.perf_counter() - last_write > MANIFEST_INTERVAL:  # a killed run keeps a manifest
@@ -587,6 +589,50 @@ def local_cluster(n_workers: int, memory_limit):
 def _dask_failure_detail(exc: BaseException) -> str:
     """The traceback text of a task that failed in Dask (for ``failures.csv``)."""
     return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+
+
+#: seconds a LocalCluster may have no worker at all before the meshes left are recorded as failed
+#: (a worker restart can fail, e.g. under extreme load, and Dask then waits forever)
+NO_WORKER_SECONDS = 120.0
+POLL_SECONDS = 2.0
+
+
+def _as_completed(client, futures: dict, own_cluster: bool):
+    """Yield the futures of ``futures`` as they finish, including ones added to it meanwhile.
+
+    With ``own_cluster`` (a LocalCluster of this run), when no worker has been alive for
+    :data:`NO_WORKER_SECONDS` the futures left are cancelled and yielded anyway (their
+    ``result()`` raises), so the run ends with those meshes failed instead of hanging.
+    """
+    from distributed import wait as dask_wait
+
+    seen: set = set()
+    no_worker_since = None
+    while True:
+        pending = [f for f in futures if f not in seen]
+        if not pending:
+            return
+        try:
+            done, _ = dask_wait(pending, timeout=POLL_SECONDS, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            done = set()
+        for future in pending:
+            if future in done:
+                seen.add(future)
+                yield future
+        if done or not own_cluster:
+            no_worker_since = None
+            continue
+        if client.scheduler_info().get("workers"):
+            no_worker_since = None
+        elif no_worker_since is None:
+            no_worker_since = time.monotonic()
+        elif time.monotonic() - no_worker_since > NO_WORKER_SECONDS:
+            for future in pending:
+                future.cancel()
+            for future in pending:
+                seen.add(future)
+                yield future
 
 
 def submission_order(n_files: int, seed: int) -> np.ndarray:
