@@ -173,7 +173,9 @@ def test_a_mesh_that_kills_its_worker_fails_and_the_batch_goes_on(dataset, tmp_p
     summary = run_batch(dataset, cache, BatchParams(n_points=5), killing_compute, n_workers=1,
                         memory_limit="1GB", files=files)
     status = {r.file: r.status for r in summary.results}
-    assert status == {"ball0.off": "done", "sub/explode0.off": "failed", "sub/egg0.off": "done"}
+    assert status.pop("sub/explode0.off") == "failed"
+    # a finished mesh whose result died with a worker is run again and found cached
+    assert set(status.values()) <= {"done", "cached"}, status
     with open(cache / "failures.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert [r["file"] for r in rows] == ["sub/explode0.off"]
@@ -210,7 +212,11 @@ def test_a_memory_limit_no_worker_can_run_under_is_refused(dataset, tmp_path, li
 
 
 def test_the_local_cluster_refuses_clients_without_its_credentials():
+    import socket
+    import ssl
+
     from distributed import Client
+    from distributed.security import Security
 
     cluster = batch.local_cluster(1, "1GB")
     try:
@@ -218,8 +224,21 @@ def test_the_local_cluster_refuses_clients_without_its_credentials():
         assert address.startswith("tls://127.0.0.1:")
         with Client(cluster) as client:                         # the run's own client works
             assert client.submit(sum, [1, 2, 3]).result(timeout=60) == 6
-        for intruder in (address, address.replace("tls://", "tcp://")):
-            with pytest.raises((OSError, TimeoutError)):
-                Client(intruder, timeout="3s")
+        known = set(cluster.scheduler.clients)
+        attempts = [dict(address=address.replace("tls://", "tcp://")),              # plain TCP
+                    dict(address=address),                                         # no TLS settings
+                    dict(address=address, security=Security.temporary())]          # another CA's certificates
+        for attempt in attempts:
+            with pytest.raises(Exception):  # noqa: B017 - whatever the client raises, it must not connect
+                Client(timeout="5s", **attempt)
+        assert set(cluster.scheduler.clients) == known          # no intruder ever registered
+        host, port = address[len("tls://"):].rsplit(":", 1)
+        context = ssl.create_default_context()
+        context.check_hostname, context.verify_mode = False, ssl.CERT_NONE
+        with socket.create_connection((host, int(port)), timeout=10) as raw:   # TLS, no client certificate
+            with pytest.raises(OSError):
+                with context.wrap_socket(raw) as tls:
+                    tls.sendall(b"x" * 64)
+                    assert tls.recv(1) != b""                   # the server hangs up
     finally:
         cluster.close()

@@ -508,7 +508,7 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
                     if future.cancelled():
                         raise BatchError(f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one "
                                          "died and could not be restarted)")
-                    result = future.result()
+                    result = _future_result(client, future, cluster is not None)
                 except (Exception, asyncio.CancelledError) as exc:  # the worker died, or could not run it
                     result = MeshResult(file=relative[index], status="failed", error=_one_line(exc),
                                         detail=_dask_failure_detail(exc))
@@ -597,6 +597,34 @@ NO_WORKER_SECONDS = 120.0
 POLL_SECONDS = 2.0
 
 
+class _NoWorkers:
+    """Whether a LocalCluster has been without any worker for :data:`NO_WORKER_SECONDS`."""
+
+    def __init__(self, client) -> None:
+        self.client, self.since = client, None
+
+    def for_too_long(self) -> bool:
+        if self.client.scheduler_info().get("workers"):
+            self.since = None
+        elif self.since is None:
+            self.since = time.monotonic()
+        return self.since is not None and time.monotonic() - self.since > NO_WORKER_SECONDS
+
+
+def _future_result(client, future, own_cluster: bool):
+    """``future.result()``, waiting in steps: a finished task whose result was lost with its worker
+    is run again, and with no worker left (``own_cluster``) that would be forever."""
+    watch = _NoWorkers(client)
+    while True:
+        try:
+            return future.result(timeout=POLL_SECONDS)
+        except TimeoutError:
+            if own_cluster and watch.for_too_long():
+                future.cancel()
+                raise BatchError(f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one died "
+                                 "and could not be restarted)") from None
+
+
 def _as_completed(client, futures: dict, own_cluster: bool):
     """Yield the futures of ``futures`` as they finish, including ones added to it meanwhile.
 
@@ -607,7 +635,7 @@ def _as_completed(client, futures: dict, own_cluster: bool):
     from distributed import wait as dask_wait
 
     seen: set = set()
-    no_worker_since = None
+    watch = _NoWorkers(client)
     while True:
         pending = [f for f in futures if f not in seen]
         if not pending:
@@ -621,13 +649,9 @@ def _as_completed(client, futures: dict, own_cluster: bool):
                 seen.add(future)
                 yield future
         if done or not own_cluster:
-            no_worker_since = None
+            watch.since = None
             continue
-        if client.scheduler_info().get("workers"):
-            no_worker_since = None
-        elif no_worker_since is None:
-            no_worker_since = time.monotonic()
-        elif time.monotonic() - no_worker_since > NO_WORKER_SECONDS:
+        if watch.for_too_long():
             for future in pending:
                 future.cancel()
             for future in pending:
