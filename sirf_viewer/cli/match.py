@@ -42,6 +42,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--source-vertices", default=None, metavar="FILE",
                         help="match exactly these source vertices (one 0-based file id per line)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--cache", default=None, metavar="DIR",
+                        help="per-shape cache folder (created): each shape's descriptors, eigenpairs, SI-RF "
+                             "features and point distances are read from it when there and written to it "
+                             "otherwise, so a template matched against many shapes is analysed once")
     return parser
 
 
@@ -83,10 +87,11 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.geometry.mesh import MeshError
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
 
     if args.samples < 3:
         raise CliError(f"--samples must be at least 3 (got {args.samples})")
+    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)
     source = ShapeAnalysis.from_file(args.source, seed=args.seed)
     target = ShapeAnalysis.from_file(args.target, seed=args.seed)
@@ -101,9 +106,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
                        f"fewer than --samples {args.samples}")
     try:
-        result = match_shapes(source, target, dictionary=dictionary, descriptor=args.descriptor,
-                              method=args.method, n_samples=args.samples, source_vertices=clean_ids,
-                              seed=args.seed)
+        result = match_shapes_cached(source, target, cache, dictionary=dictionary, descriptor=args.descriptor,
+                                     method=args.method, n_samples=args.samples, source_vertices=clean_ids,
+                                     seed=args.seed)
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)
@@ -113,6 +118,21 @@ def run(args: argparse.Namespace) -> int:
     with atomic_path(args.output) as tmp:
         np.savetxt(tmp, np.column_stack([src_file, tgt_file]), fmt="%d")
     timing = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
+    cached = "" if cache is None else "; cache " + ", ".join(sorted(cache.last_status.values()))
     print(f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
-          f"{timing}) -> {args.output}")
+          f"{timing}{cached}) -> {args.output}")
     return 0
+
+
+def check_cache_folder(path: str) -> str:
+    """``path`` made a writable folder (created when missing); CliError when it cannot be."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise CliError(f"{path}: --cache must be a folder, and this is a file")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"{path}: cannot create the cache folder ({exc.strerror or exc})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CliError(f"{path}: the cache folder is not writable")
+    return str(folder)

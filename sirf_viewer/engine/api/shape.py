@@ -83,6 +83,22 @@ class ShapeAnalysis:
                 table.popitem(last=False)
             return value
 
+    def memo_peek(self, kind: str, key: Hashable) -> Optional[object]:
+        """The value :meth:`memo` keeps for ``(kind, key)``, or None (nothing is computed)."""
+        with self._lock_for(("memo", kind)):
+            return self._cache.get(("memo", kind), {}).get(key)
+
+    def restore(self, key: Hashable, value: object) -> None:
+        """Put a value computed elsewhere (a disk cache, :mod:`.shape_cache`) under a cache key
+        of this facade (``"diameter"``, ``"eig"``, ``"descriptors"``, ``"handedness"``,
+        ``("fps", n, seed)``), unless one is there already."""
+        with self._lock_for(key):
+            self._cache.setdefault(key, value)
+
+    def cached_value(self, key: Hashable) -> Optional[object]:
+        """What the facade holds under ``key`` (see :meth:`restore`), or None."""
+        return self._cache.get(key)
+
     @classmethod
     def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":
         """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input."""
