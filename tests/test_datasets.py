@@ -103,3 +103,19 @@ def test_tosca_ground_truth(tosca_dir):
     assert np.array_equal(s, s2)                      # the same source points, mirrored targets
     assert 0 <= t.min() and t.max() < B.n_vertices
     assert not np.array_equal(t, t2)
+
+
+def test_dense_map_file(tmp_path):
+    from sirf_viewer.engine.datasets import DatasetError, load_vertex_map
+
+    path = tmp_path / "lion2cat"
+    path.write_text("3\n0\n\n7\n")
+    assert load_vertex_map(path).tolist() == [3, 0, 7]
+    path.write_text("3\nx\n")
+    with pytest.raises(DatasetError, match="line 2"):
+        load_vertex_map(path)
+    path.write_text("-1\n")
+    with pytest.raises(DatasetError, match="negative"):
+        load_vertex_map(path)
+    with pytest.raises(DatasetError, match="no such file"):
+        load_vertex_map(tmp_path / "missing")

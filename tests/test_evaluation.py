@@ -87,3 +87,34 @@ def test_score_matches_with_ground_truth_pairs():
     np.testing.assert_allclose(out["errors_mirror"], [0.0, 0.0, 1 / 3])
     assert out["within"] == pytest.approx(1 / 3)
     assert out["mean_error_mirror"] == pytest.approx(1 / 9)
+
+
+def test_sparse_ground_truth_is_scored_at_its_points_only(sphere_solver):
+    """Ground truth on a tenth of the vertices (the TOSCA non-isometric layout): the scored
+    points are exactly the ground-truth points, each taking its own match or that of the
+    nearest matched vertex along the edges."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from sirf_viewer.engine.evaluation import ground_truth_coverage, matches_at
+
+    n = sphere_solver.mesh.n_vertices
+    rng = np.random.default_rng(4)
+    gt_src = np.sort(rng.choice(n, n // 10, replace=False))
+    gt_tgt = gt_src.copy()                                   # identity map
+    graph = sphere_solver.edge_graph
+    assert ground_truth_coverage((gt_src, gt_tgt), n) == pytest.approx(gt_src.size / n)
+    matched_src = np.sort(rng.choice(n, n // 3, replace=False))
+    exact = score_matches(sphere_solver, np.pi, matched_src, matched_src, (gt_src, gt_tgt), (gt_src, gt_tgt),
+                          source_graph=graph)
+    assert exact["scored_at"] == "ground truth"
+    assert exact["errors"].size == gt_src.size
+    # each ground-truth point took the nearest matched vertex: its error is that graph distance
+    near = dijkstra(graph, directed=False, indices=matched_src).min(axis=0)[gt_src] / np.pi
+    np.testing.assert_allclose(exact["errors"], near, atol=0.02)
+    assert np.all(exact["errors"][np.isin(gt_src, matched_src)] < 1e-6)
+    mapped = matches_at(graph, matched_src, matched_src, gt_src)
+    assert np.array_equal(mapped[np.isin(gt_src, matched_src)], gt_src[np.isin(gt_src, matched_src)])
+    # a dense ground truth keeps the old behaviour: the matched points are scored
+    dense = score_matches(sphere_solver, np.pi, matched_src, matched_src, (np.arange(n), np.arange(n)),
+                          source_graph=graph)
+    assert dense["scored_at"] == "matches" and dense["errors"].size == matched_src.size

@@ -120,11 +120,16 @@ class ShapeCache:
 
 def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name: str,
                   runs: Sequence[tuple[str, str]], samples: int, dictionary: Any, seed: int,
-                  match_kwargs: Optional[dict] = None) -> list[dict]:
+                  match_kwargs: Optional[dict] = None, keep_result: bool = False) -> list[dict]:
     """Match one pair for each ``(descriptor, method)`` of ``runs`` and score it.
 
-    Returns one record per run: names, ``n``, ``within``, ``mean_error``, ``within_mirror``,
-    ``mean_error_mirror``, ``curve``, ``curve_mirror`` (lists) and ``seconds``.
+    With a sparse ground truth (the TOSCA non-isometric layout: 900 template points of ~5000
+    vertices, pairs across classes) only the ground-truth points are scored
+    (:func:`~sirf_viewer.engine.evaluation.score_matches` with the source's edge graph).
+    Returns one record per run: names, ``n`` (points scored), ``scored_at``, ``within``, ``mean_error``, ``within_mirror``,
+    ``mean_error_mirror``, ``curve``, ``curve_mirror`` (lists), ``seconds``, ``quality`` (the
+    checked refinement's scores, when the method reports them) and, with ``keep_result``, the
+    :class:`~sirf_viewer.engine.pipeline.MatchResult` itself.
     """
     from sirf_viewer.engine.evaluation import DistanceFields, score_matches
     from sirf_viewer.engine.pipeline import match_shapes
@@ -141,13 +146,18 @@ def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name
                               **(match_kwargs or {}))
         seconds = time.perf_counter() - clock
         score = score_matches(fields, target.diameter, result.source_vertices, result.target_vertices,
-                              gt, gt_sym, source.mesh.vertices)
+                              gt, gt_sym, source.mesh.vertices, source_graph=source.solver.edge_graph)
         records.append({"source": source_name, "target": target_name, "descriptor": descriptor,
-                        "method": method, "n": int(result.source_vertices.size),
+                        "method": method, "n": int(np.isfinite(score["errors"]).sum()),
+                        "scored_at": score["scored_at"],
                         "within": score["within"], "mean_error": score["mean_error"],
                         "within_mirror": score["within_mirror"], "mean_error_mirror": score["mean_error_mirror"],
                         "curve": score["curve"].tolist(), "curve_mirror": score["curve_mirror"].tolist(),
                         "seconds": seconds, "timings": result.timings})
+        if getattr(result, "quality", None) is not None:
+            records[-1]["quality"] = result.quality
+        if keep_result:
+            records[-1]["result"] = result
     return records
 
 

@@ -66,6 +66,40 @@ def load_vts(path: str | os.PathLike) -> np.ndarray:
     return np.asarray(ids, dtype=np.int64)
 
 
+def load_vertex_map(path: str | os.PathLike) -> np.ndarray:
+    """Read a dense map file: line i holds the 0-based target vertex of source vertex i
+    (pyFM's ``lion2cat``).
+
+    Returns
+    -------
+    (n_source_vertices,) int64
+
+    Raises
+    ------
+    DatasetError
+        Missing or empty file, or a line that is not a non-negative integer.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise DatasetError(f"{path}: no such file")
+    ids: list[int] = []
+    with open(path, "r", encoding="ascii", errors="replace") as handle:
+        for number, line in enumerate(handle, start=1):
+            text = line.strip()
+            if not text:
+                continue
+            try:
+                value = int(text.split()[0])
+            except ValueError:
+                raise DatasetError(f"{path}: line {number} is not a vertex id ({text[:30]!r})") from None
+            if value < 0:
+                raise DatasetError(f"{path}: line {number}: negative vertex id {value}")
+            ids.append(value)
+    if not ids:
+        raise DatasetError(f"{path}: the file holds no vertex ids")
+    return np.asarray(ids, dtype=np.int64)
+
+
 def load_pairs(path: str | os.PathLike) -> list[tuple[str, str]]:
     """Read a pairs file: two shape names per line (tab or space separated); blank lines skipped."""
     path = os.fspath(path)

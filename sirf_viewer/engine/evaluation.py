@@ -145,11 +145,60 @@ def summarize(errors: np.ndarray, threshold: float = 0.15) -> dict[str, float]:
             "mean_error": float(np.nanmean(errors)) if errors.size else float("nan")}
 
 
+#: Ground truth covering fewer source vertices than this fraction is "sparse" (the TOSCA
+#: non-isometric set: 900 template points of ~5000 vertices): matches are scored at the
+#: ground-truth points only (:func:`score_matches`).
+SPARSE_GROUND_TRUTH = 0.5
+
+
+def ground_truth_coverage(ground_truth: tuple[np.ndarray, np.ndarray], n_source_vertices: int) -> float:
+    """Fraction of the ``n_source_vertices`` that occur on a ground-truth line."""
+    return float(np.unique(np.asarray(ground_truth[0])).size) / float(max(1, n_source_vertices))
+
+
+def matches_at(source_graph, source_vertices: np.ndarray, target_vertices: np.ndarray,
+               query: np.ndarray) -> np.ndarray:
+    """Target of each ``query`` source vertex under a (possibly sparse) map.
+
+    A query vertex that is matched keeps its match; any other takes the match of the
+    matched source vertex nearest to it along the edges of ``source_graph`` (scipy's
+    multi-source Dijkstra; 1000 matched points on a 5k mesh are ~0.02 of the diameter apart).
+
+    Parameters
+    ----------
+    source_graph : (n_source_vertices, n_source_vertices) scipy sparse
+        Edge lengths of the source mesh (``GeodesicSolver.edge_graph``).
+    source_vertices, target_vertices : (n,) int64
+        The map: matched source vertices and their targets (cleaned ids).
+    query : (q,) int64
+        Source vertices to look up.
+
+    Returns
+    -------
+    (q,) int64 target vertex ids
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    src = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
+    tgt = np.asarray(target_vertices, dtype=np.int64).reshape(-1)
+    query = np.asarray(query, dtype=np.int64).reshape(-1)
+    n = source_graph.shape[0]
+    lookup = np.full(n, -1, dtype=np.int64)
+    lookup[src] = tgt
+    out = lookup[query]
+    missing = out < 0
+    if missing.any():
+        _, _, nearest = dijkstra(source_graph, directed=False, indices=np.unique(src), min_only=True,
+                                 return_predecessors=True)
+        out[missing] = lookup[nearest[query[missing]]]
+    return out
+
+
 def score_matches(fields: DistanceSource, diameter: float, source_vertices: np.ndarray,
                   target_vertices: np.ndarray, ground_truth: tuple[np.ndarray, np.ndarray],
                   ground_truth_sym: Optional[tuple[np.ndarray, np.ndarray]] = None,
                   source_positions: Optional[np.ndarray] = None,
-                  thresholds: np.ndarray = DEFAULT_THRESHOLDS) -> dict:
+                  thresholds: np.ndarray = DEFAULT_THRESHOLDS, source_graph=None) -> dict:
     """Errors, accuracy curves and summaries of one set of matches.
 
     Parameters
@@ -165,21 +214,34 @@ def score_matches(fields: DistanceSource, diameter: float, source_vertices: np.n
         :meth:`~.datasets.TOSCADataset.ground_truth`.
     source_positions : (n_source_vertices, 3) float64, optional
         For source vertices without ground truth (see :func:`~.datasets.ground_truth_map`).
+    source_graph : (n_source_vertices, n_source_vertices) scipy sparse, optional
+        The source's edge graph. With it and a *sparse* ground truth (on fewer than
+        :data:`SPARSE_GROUND_TRUTH` of the source vertices, as in the TOSCA non-isometric
+        set), only the ground-truth points are scored: each takes its match, or the match
+        of the nearest matched source vertex (:func:`matches_at`).
 
     Returns
     -------
     dict
-        ``errors`` (n,), ``curve`` (m,), ``within``, ``mean_error`` and, with the mirrored
-        truth, ``errors_mirror``, ``curve_mirror``, ``within_mirror``, ``mean_error_mirror``.
+        ``errors`` (n,), ``curve`` (m,), ``within``, ``mean_error``, ``scored_at``
+        (``"matches"`` or ``"ground truth"``) and, with the mirrored truth,
+        ``errors_mirror``, ``curve_mirror``, ``within_mirror``, ``mean_error_mirror``.
     """
     from .datasets import ground_truth_map
 
     fields = _as_fields(fields)
+    n_source = None if source_graph is None else source_graph.shape[0]
+    if n_source is not None and ground_truth_coverage(ground_truth, n_source) < SPARSE_GROUND_TRUTH:
+        points = np.unique(np.asarray(ground_truth[0], dtype=np.int64))
+        mapped = matches_at(source_graph, source_vertices, target_vertices, points)
+        out = score_matches(fields, diameter, points, mapped, ground_truth, ground_truth_sym, None, thresholds)
+        out["scored_at"] = "ground truth"
+        return out
     true = ground_truth_map(ground_truth[0], ground_truth[1], source_vertices, source_positions)
     known = true >= 0
     errors = np.full(true.size, np.nan)
     errors[known] = geodesic_errors(fields, np.asarray(target_vertices)[known], true[known], diameter)
-    out = {"errors": errors, "curve": accuracy_curve(errors[known], thresholds)}
+    out = {"errors": errors, "curve": accuracy_curve(errors[known], thresholds), "scored_at": "matches"}
     out.update(summarize(errors[known]))
     if ground_truth_sym is not None:
         sym = ground_truth_map(ground_truth_sym[0], ground_truth_sym[1], source_vertices, source_positions)
