@@ -71,6 +71,18 @@ def test_refined_gives_every_source_vertex(meshes, tmp_path):
     assert np.mean(pairs[:, 1] == truth) > 0.9
 
 
+def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
+    out = tmp_path / "map.txt"
+    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
+                 "--method", "refined", "--samples", "100", "--verbose"]) == 0
+    text = capsys.readouterr().out
+    assert "refinement check: metric distortion" in text
+    scores = text.split("scores: ")[1].split(";")[0]
+    assert "seed" in scores and "zoomout" in scores
+    kept = text.split("kept: ")[1].split()[0]
+    assert kept in scores
+
+
 def _fails(args, capsys, out, needle):
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()

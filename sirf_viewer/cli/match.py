@@ -39,7 +39,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--source-vertices", default=None, metavar="FILE",
                         help="match exactly these source vertices (one 0-based file id per line)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="also print the refinement check (criterion, each candidate's score, the map kept)")
     return parser
+
+
+def describe_quality(quality: Optional[dict]) -> list[str]:
+    """Lines for ``--verbose``: the checked refinement's criterion, scores and choice."""
+    if not quality:
+        return []
+    scores = ", ".join(f"{name} {value:.4f}" for name, value in quality["scores"].items())
+    return [f"refinement check: {quality['criterion']}",
+            f"  scores: {scores}; kept: {quality['kept']}"]
 
 
 def read_vertex_ids(path: str, n_original: int) -> np.ndarray:
@@ -112,4 +123,7 @@ def run(args: argparse.Namespace) -> int:
     timing = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
     print(f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
           f"{timing}) -> {args.output}")
+    if getattr(args, "verbose", False):
+        for line in describe_quality(result.quality):
+            print(line)
     return 0

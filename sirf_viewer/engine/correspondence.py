@@ -688,3 +688,171 @@ def map_coverage(mapping: np.ndarray, n_target: int) -> float:
 def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
     cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     return float(np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0)
+
+
+# ------------------------------------------------------------ checked refinement
+
+
+def nearest_points(graph: sp.spmatrix, points: np.ndarray) -> np.ndarray:
+    """(n_vertices,) int64: for every vertex, the row of ``points`` nearest to it along the edges.
+
+    One multi-source Dijkstra (scipy) over ``graph``, the mesh's edge lengths
+    ``(n_vertices, n_vertices)``; ``points`` are (m,) int64 vertex ids.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    points = np.asarray(points, dtype=np.int64).reshape(-1)
+    if points.size == 0:
+        raise CorrespondenceError("no points")
+    _, _, nearest = dijkstra(graph, directed=False, indices=points, min_only=True, return_predecessors=True)
+    row = np.full(int(points.max()) + 1, -1, dtype=np.int64)
+    row[points] = np.arange(points.size)
+    out = np.where(nearest >= 0, row[np.maximum(nearest, 0)], 0)
+    return out.astype(np.int64)
+
+
+def map_distortion(source_dist: np.ndarray, target_dist: np.ndarray, matched: np.ndarray,
+                   local: float = 0.0) -> float:
+    """Mean metric distortion of a map between two point sets (ground-truth free; lower is better).
+
+    ``mean |ds(i, j) - dt(m_i, m_j)| / mean ds(i, j)`` over the source point pairs, each
+    distance matrix divided by its largest entry (so shapes of different size and proportion
+    compare). An isometry scores 0; a map that sends a part to its mirror image, folds two
+    parts onto one or tears a part away scores higher, also between shapes of different
+    classes (whose correct maps distort too, but less than wrong ones).
+
+    Parameters
+    ----------
+    source_dist : (n, n) float
+        Geodesic distances among the source points.
+    target_dist : (m, m) float
+        Geodesic distances among the target points.
+    matched : (n,) int64
+        Row of the target points matched to each source point.
+    local : float
+        If > 0, only pairs closer than this fraction of the source diameter count.
+
+    Returns
+    -------
+    float
+    """
+    ds = np.asarray(source_dist, dtype=np.float64)
+    dt = np.asarray(target_dist, dtype=np.float64)
+    matched = np.asarray(matched, dtype=np.int64).reshape(-1)
+    if ds.shape != (matched.size, matched.size):
+        raise CorrespondenceError(f"source distances {ds.shape} do not fit {matched.size} matches")
+    ds = ds / max(float(ds.max()), 1e-300)
+    dt = dt / max(float(dt.max()), 1e-300)
+    mapped = dt[np.ix_(matched, matched)]
+    weight = np.triu(np.ones_like(ds, dtype=bool), 1)
+    if local > 0:
+        weight &= ds < local
+    if not weight.any():
+        raise CorrespondenceError("no point pairs to measure the distortion on")
+    return float(np.abs(ds - mapped)[weight].mean() / ds[weight].mean())
+
+
+def refine_bijective(source_basis: np.ndarray, target_basis: np.ndarray, seed_source: np.ndarray,
+                     seed_target: np.ndarray, params: RefineParams = RefineParams(),
+                     source_mass: Optional[np.ndarray] = None, target_mass: Optional[np.ndarray] = None,
+                     bijectivity: float = 1.0, source_extra: Optional[np.ndarray] = None,
+                     target_extra: Optional[np.ndarray] = None,
+                     progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bidirectional ZoomOut: a forward and a backward map grown together, each kept close to
+    the inverse of the other (the bijectivity term of Ren et al. 2021, "Discrete optimization
+    for shape matching", as in Magnet's bijective ZoomOut).
+
+    With ``C`` (source basis -> target embedding, ``Phi_s C ~ Phi_t[forward]``) and ``D``
+    (``Phi_t D ~ Phi_s[backward]``), the forward map takes for each source vertex the target
+    vertex nearest in the stacked embedding ``[Phi_t C^T, w Phi_t D]`` to ``[Phi_s, w Phi_s]``
+    (coupling + bijectivity, ``w = bijectivity``), the backward map symmetrically; then ``C``
+    and ``D`` are refitted in a basis ``params.step`` larger. ``source_extra`` /
+    ``target_extra`` (per-vertex functions that correspond, e.g. side functions that tell
+    left from right) are appended to both queries as a pointwise term.
+
+    Parameters
+    ----------
+    source_basis : (n_s, K) float64, target_basis : (n_t, K) float64
+        Laplace-Beltrami eigenvectors (ascending), ``K >= params.k_final``.
+    seed_source, seed_target : (n_seeds,) int64
+        Matched vertex pairs that fix the initial maps.
+    params : RefineParams
+    source_mass, target_mass : (n_s,), (n_t,) float64, optional
+        Lumped vertex areas (M-weighted fits).
+    bijectivity : float
+        Weight of the bijectivity term (0: two independent ZoomOuts).
+    source_extra, target_extra : (n_s, p), (n_t, p) float64, optional
+
+    Returns
+    -------
+    forward : (n_s,) int64 target vertex of every source vertex
+    backward : (n_t,) int64 source vertex of every target vertex
+    """
+    seed_source = np.asarray(seed_source, dtype=np.int64)
+    seed_target = np.asarray(seed_target, dtype=np.int64)
+    if seed_source.size < 3 or seed_source.shape != seed_target.shape:
+        raise CorrespondenceError("refinement needs at least 3 seed matches of matching length")
+    k_max = min(params.k_final, source_basis.shape[1], target_basis.shape[1])
+    k0 = min(params.k_init, k_max)
+    report(progress, "refining", 0.0)
+    C = _seed_fit(source_basis[seed_source, :k0], target_basis[seed_target, :k0], params.ridge)
+    D = _seed_fit(target_basis[seed_target, :k0], source_basis[seed_source, :k0], params.ridge)
+    sizes = list(range(k0, k_max + 1, max(1, params.step)))
+    if sizes[-1] != k_max:
+        sizes.append(k_max)
+    rng = np.random.default_rng(params.seed)
+    s_query = _subset(source_basis.shape[0], params.max_samples, rng)
+    t_query = _subset(target_basis.shape[0], params.max_samples, rng)
+    s_ref = _subset(source_basis.shape[0], params.max_target_samples, rng)
+    t_ref = _subset(target_basis.shape[0], params.max_target_samples, rng)
+    w = float(bijectivity)
+    for it, k in enumerate(sizes):
+        forward = t_ref[_stacked_query(source_basis[s_query], target_basis[t_ref], C, D, w,
+                                       _rows(source_extra, s_query), _rows(target_extra, t_ref))]
+        backward = s_ref[_stacked_query(target_basis[t_query], source_basis[s_ref], D, C, w,
+                                        _rows(target_extra, t_query), _rows(source_extra, s_ref))]
+        report(progress, "refining", (it + 1) / (len(sizes) + 1))
+        k_next = sizes[min(it + 1, len(sizes) - 1)]
+        C = _fit_map(source_basis[s_query, :k_next], target_basis[forward, :k_next],
+                     None if source_mass is None else np.asarray(source_mass)[s_query])
+        D = _fit_map(target_basis[t_query, :k_next], source_basis[backward, :k_next],
+                     None if target_mass is None else np.asarray(target_mass)[t_query])
+    forward = _stacked_query(source_basis, target_basis, C, D, w, source_extra, target_extra)
+    backward = _stacked_query(target_basis, source_basis, D, C, w, target_extra, source_extra)
+    report(progress, "refining", 1.0)
+    return forward, backward
+
+
+def _seed_fit(A: np.ndarray, B: np.ndarray, ridge: float) -> np.ndarray:
+    """(k, k) ridge least squares ``A C ~ B`` (the seed fit of :func:`refine_dense`)."""
+    k = A.shape[1]
+    gram = A.T @ A
+    gram += ridge * np.trace(gram) / k * np.eye(k)
+    return np.linalg.solve(gram, A.T @ B)
+
+
+def _subset(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    if n <= size:
+        return np.arange(n)
+    return np.sort(rng.choice(n, size, replace=False))
+
+
+def _rows(values: Optional[np.ndarray], rows: np.ndarray) -> Optional[np.ndarray]:
+    return None if values is None else np.asarray(values)[rows]
+
+
+def _stacked_query(query_basis: np.ndarray, reference_basis: np.ndarray, C: np.ndarray, D: np.ndarray,
+                   weight: float, query_extra: Optional[np.ndarray],
+                   reference_extra: Optional[np.ndarray]) -> np.ndarray:
+    """(n_query,) int64 rows of the reference: nearest in ``[Phi_r C^T, w Phi_r D]`` to
+    ``[Phi_q, w Phi_q]`` (plus the extra pointwise columns)."""
+    kq, kr = C.shape
+    query = [query_basis[:, :kq]]
+    reference = [reference_basis[:, :kr] @ C.T]
+    if weight > 0:
+        query.append(weight * query_basis[:, :kq])
+        reference.append(weight * (reference_basis[:, :D.shape[0]] @ D))
+    if query_extra is not None and reference_extra is not None:
+        query.append(np.asarray(query_extra))
+        reference.append(np.asarray(reference_extra))
+    return _nearest_embedding(np.concatenate(query, axis=1), np.concatenate(reference, axis=1))

@@ -21,13 +21,13 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from .correspondence import (CorrespondenceError, RefineParams, SpectralParams, consistent_matches,
-                             map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
-                             turning_sense)
+                             map_coverage, map_distortion, map_orientation, match_raw, match_spectral,
+                             nearest_points, refine_dense, turning_sense)
 from .progress import ProgressCallback, report, substage
 from .symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 4
+PIPELINE_VERSION = 5
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
@@ -37,7 +37,6 @@ REFINE_EIGENPAIRS = 60
 #: 0 disables it). Chosen on the 12 TOSCA test pairs of `sirf eval --every 24` (raw SI-RF, fraction
 #: within 0.15): 0 -> 0.759, 0.4 -> 0.794, 0.8 -> 0.793, 1.2 -> 0.763 (block RMS norm = weight).
 HANDEDNESS_WEIGHT = 0.4
-ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of the refined map
 #: ZoomOut used only to decide between a match and its mirror image (cheaper than the final one)
 FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
 SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
@@ -70,6 +69,10 @@ class MatchResult:
         The sparse matches the result was built from (equal to the result for raw/spectral).
     confidence : (m,) float64 or None
         Spectral confidence of the sparse matches (None for raw).
+    quality : dict or None
+        For ``method="refined"``: the ground-truth-free check of the refinement
+        (:func:`checked_refinement`): ``criterion`` (what was measured), ``scores`` (each
+        candidate map's value, lower is better), ``kept`` (the name of the map returned).
     """
 
     source_vertices: np.ndarray
@@ -80,6 +83,7 @@ class MatchResult:
     sparse_source: Optional[np.ndarray] = None
     sparse_target: Optional[np.ndarray] = None
     confidence: Optional[np.ndarray] = None
+    quality: Optional[dict] = None
 
 
 def normalise_descriptor(name: str) -> str:
@@ -430,16 +434,16 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
     out_src, out_tgt = sparse_src, sparse_tgt
+    quality = None
     if method == "refined":
         clock = time.perf_counter()
-        seeds = consistent_matches(matched, d_src, confidence, turn_src, turn_tgt)
-        dense = refine_from_seeds(source, target, sparse_src[seeds], sparse_tgt[seeds], sparse_src,
-                                  refine_params, progress)
+        dense, quality = checked_refinement(source, target, sparse_src, tgt_points, matched, confidence,
+                                            d_src, d_tgt, turn_src, turn_tgt, refine_params, progress)
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
         out_tgt = dense[out_src]
         timings["refining"] = time.perf_counter() - clock
     return MatchResult(np.asarray(out_src, dtype=np.int64), np.asarray(out_tgt, dtype=np.int64),
-                       descriptor, method, timings, sparse_src, sparse_tgt, confidence)
+                       descriptor, method, timings, sparse_src, sparse_tgt, confidence, quality)
 
 
 def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
@@ -541,6 +545,103 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, 
     return flipped if coverage[1] > coverage[0] else matched
 
 
+def checked_refinement(source: Any, target: Any, sparse_src: np.ndarray, tgt_points: np.ndarray,
+                       matched: np.ndarray, confidence: Optional[np.ndarray], d_src: np.ndarray,
+                       d_tgt: np.ndarray, turn_src: np.ndarray, turn_tgt: np.ndarray,
+                       refine_params: RefineParams = RefineParams(k_final=60),
+                       progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, dict]:
+    """The dense map of ``method="refined"``: refined from the sparse matches, kept only when it
+    is better than its seed by a ground-truth-free measure.
+
+    Candidates: ``"seed"``, the sparse matches themselves extended to every source vertex
+    (each vertex takes the match of its nearest matched point along the edges,
+    :func:`~.correspondence.nearest_points`), and the refined maps of
+    :func:`refined_candidates`. Each is scored by its metric distortion on the sparse points
+    (:func:`~.correspondence.map_distortion`: a dense map is read at the source points and
+    each image snapped to its nearest target point); the refined map with the lowest score is
+    returned unless it scores worse than the seed (on a tie the dense map wins: it is the
+    same at the points and smooth between them), else the seed.
+
+    Parameters
+    ----------
+    source, target : ShapeAnalysis
+    sparse_src : (n,) int64 source vertex ids; tgt_points : (m,) int64 target vertex ids
+    matched : (n,) int64 rows of ``tgt_points`` (the seed); confidence : (n,) float64 or None
+    d_src, d_tgt : (n, n), (m, m) float64 geodesic distances among the points
+    turn_src, turn_tgt : (n, n), (m, m) float64 turning senses (:func:`~.correspondence.turning_sense`)
+    refine_params : RefineParams
+
+    Returns
+    -------
+    dense : (n_source_vertices,) int64 target vertex of every source vertex
+    quality : dict
+        ``criterion`` (str), ``scores`` ({name: float}, lower is better), ``kept`` (name).
+    """
+    report(progress, "refining", 0.0)
+    sparse_tgt = tgt_points[matched]
+    near_t = nearest_points(target.edge_graph, tgt_points)
+
+    def score(dense: np.ndarray) -> float:
+        return map_distortion(d_src, d_tgt, near_t[dense[sparse_src]])
+
+    candidates = {"seed": sparse_tgt[nearest_points(source.edge_graph, sparse_src)]}
+    scores = {"seed": map_distortion(d_src, d_tgt, matched)}
+    refined = refined_candidates(source, target, sparse_src, sparse_tgt, matched, confidence, d_src, turn_src,
+                                 turn_tgt, refine_params, score, substage(progress, 0.0, 0.95))
+    for name, dense in refined.items():
+        candidates[name], scores[name] = dense, score(dense)
+    best = min(refined, key=scores.get)
+    kept = best if scores[best] <= scores["seed"] else "seed"
+    report(progress, "refining", 1.0)
+    return candidates[kept], {"criterion": QUALITY_CRITERION, "scores": scores, "kept": kept}
+
+
+#: What :func:`checked_refinement` measures (reported in ``MatchResult.quality``)
+QUALITY_CRITERION = ("metric distortion on the sparse points: mean |d_S(i,j) - d_T(m(i),m(j))| / mean d_S(i,j), "
+                     "distances divided by the largest; lower is better")
+
+
+def refined_candidates(source: Any, target: Any, sparse_src: np.ndarray, sparse_tgt: np.ndarray,
+                       matched: np.ndarray, confidence: Optional[np.ndarray], d_src: np.ndarray,
+                       turn_src: np.ndarray, turn_tgt: np.ndarray, refine_params: RefineParams,
+                       score: Callable[[np.ndarray], float],
+                       progress: Optional[ProgressCallback] = None) -> dict[str, np.ndarray]:
+    """``{name: (n_source_vertices,) int64}``: the refined maps :func:`checked_refinement` chooses from.
+
+    * ``"zoomout"``: ZoomOut (:func:`~.correspondence.refine_dense`) from the
+      orientation-consistent matches (:func:`~.correspondence.consistent_matches`);
+    * ``"zoomout-all"``: ZoomOut from all sparse matches. Across classes (gorilla -> human) the
+      turning-sense test rejects many right matches, and a functional map fitted to the few left
+      over misplaces limbs (measured on the TOSCA non-isometric dev pairs: docs/nonisometric.md);
+    * ``"reoriented"``: only when the better of the two (by :func:`~.correspondence.map_distortion`)
+      mirrors more than :data:`REORIENT_SHARE` of the sparse points
+      (:func:`~.correspondence.map_orientation`), ZoomOut again from the points where it keeps
+      the orientation (which drops mirrored parts).
+
+    ``score(dense) -> float`` is the check's measure (lower is better).
+    """
+    basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
+    basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
+    seeds = consistent_matches(matched, d_src, confidence, turn_src, turn_tgt)
+    out = {"zoomout": refine_dense(basis_s, basis_t, sparse_src[seeds], sparse_tgt[seeds], refine_params,
+                                   source_mass=mass_s, progress=substage(progress, 0.0, 0.4)),
+           "zoomout-all": refine_dense(basis_s, basis_t, sparse_src, sparse_tgt, refine_params,
+                                       source_mass=mass_s, progress=substage(progress, 0.4, 0.8))}
+    best = min(out, key=lambda name: score(out[name]))
+    orientation = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices,
+                                  target.mesh.faces, out[best])[sparse_src]
+    keep = sparse_src[orientation > 0.5]
+    if np.mean(orientation < 0) > REORIENT_SHARE and keep.size >= 3:
+        out["reoriented"] = refine_dense(basis_s, basis_t, keep, out[best][keep], refine_params, source_mass=mass_s,
+                                         progress=substage(progress, 0.8, 1.0))
+    return out
+
+
+#: :func:`refined_candidates` re-seeds from the orientation-keeping points when the map mirrors
+#: more than this share of the sparse points
+REORIENT_SHARE = 0.1
+
+
 def _vertex_subset(n_vertices: int, keep: np.ndarray, seed: int) -> np.ndarray:
     """(m,) int64 sorted vertex ids: all of them up to ``FLIP_TEST_VERTICES``, else a seeded
     random subset of that size plus ``keep``. The mirror test runs at this resolution, so its
@@ -549,41 +650,6 @@ def _vertex_subset(n_vertices: int, keep: np.ndarray, seed: int) -> np.ndarray:
         return np.arange(n_vertices, dtype=np.int64)
     chosen = np.random.default_rng(seed).choice(n_vertices, FLIP_TEST_VERTICES, replace=False)
     return np.union1d(chosen, np.asarray(keep, dtype=np.int64))
-
-
-def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: np.ndarray,
-                      probe_src: np.ndarray, refine_params: RefineParams = RefineParams(k_final=60),
-                      progress: Optional[ProgressCallback] = None) -> np.ndarray:
-    """(n_source_vertices,) int64 dense map from seed matches (cleaned ids).
-
-    ZoomOut from the seeds (:func:`~.correspondence.refine_dense`), then
-    ``ORIENTATION_ROUNDS`` re-seedings from the ``probe_src`` vertices where that map keeps
-    the orientation (:func:`~.correspondence.map_orientation`), which drops mirrored parts.
-    Of the maps so made, the one that covers the most target vertices is returned: ZoomOut
-    can settle in a folded local optimum, and a fold (two parts sent to one) leaves target
-    vertices unmatched. Measured on 12 TOSCA pairs, this picks the better map where the
-    rounds disagree.
-    """
-    report(progress, "refining", 0.0)
-    basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
-    basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
-    rounds = 1 + ORIENTATION_ROUNDS
-    dense = refine_dense(basis_s, basis_t, seed_src, seed_tgt, refine_params, source_mass=mass_s,
-                         progress=substage(progress, 0.0, 1.0 / rounds))
-    best, best_cover = dense, map_coverage(dense, target.mesh.n_vertices)
-    for round_ in range(1, rounds):
-        orientation = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices,
-                                      target.mesh.faces, dense)
-        keep = probe_src[orientation[probe_src] > 0.5]
-        if keep.size < 3:
-            break
-        dense = refine_dense(basis_s, basis_t, keep, dense[keep], refine_params, source_mass=mass_s,
-                             progress=substage(progress, round_ / rounds, (round_ + 1) / rounds))
-        cover = map_coverage(dense, target.mesh.n_vertices)
-        if cover > best_cover:
-            best, best_cover = dense, cover
-    report(progress, "refining", 1.0)
-    return best
 
 
 def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]], np.ndarray],
