@@ -42,7 +42,7 @@ DAMAGE = 0.02   # refined below its seed by more than this: the refinement damag
 def dataset_pairs(args: argparse.Namespace, dictionary) -> list[dict]:
     """One row per pair of the TOSCA-layout data set: scores per method, times."""
     from sirf_viewer.cli.eval import ShapeCache, evaluate_pair, select_pairs
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     ds = TOSCADataset.open(args.dataset)
     pairs = select_pairs(ds, None, args.every, args.limit, args.offset)
@@ -70,10 +70,10 @@ def dump(path: Path, records: list[dict]) -> None:
 
 def cat_lion_row(args: argparse.Namespace, dictionary) -> dict:
     """lion -> cat with pyFM's approximate dense ground truth (no mirrored truth: direct only)."""
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.datasets import load_vertex_map, vts_pairs_to_clean
-    from sirf_viewer.engine.evaluation import DistanceFields, score_matches
-    from sirf_viewer.engine.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.data.datasets import load_vertex_map, vts_pairs_to_clean
+    from sirf_viewer.engine.matching.evaluation import DistanceFields, score_matches
+    from sirf_viewer.engine.matching.pipeline import match_shapes
 
     lion = ShapeAnalysis.from_file(CAT_LION / "lion-00.off")
     cat = ShapeAnalysis.from_file(CAT_LION / "cat-00.off")
@@ -151,9 +151,9 @@ def print_summary(title: str, s: dict) -> None:
 
 def main() -> int:
     from sirf_viewer.cli.match import resolve_dictionary
-    from sirf_viewer.engine import ring_pool
+    from sirf_viewer.engine.parallel import pool
 
-    ring_pool.use_processes_by_default()   # rings in worker processes, as the sirf command
+    pool.use_processes_by_default()   # rings in worker processes, as the sirf command
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(DEV))
     parser.add_argument("--every", type=int, default=1)

@@ -7,7 +7,7 @@ import pytest
 from scipy.sparse.csgraph import dijkstra
 from test_correspondence import _bumpy, _permuted
 
-from sirf_viewer.engine.correspondence import (
+from sirf_viewer.engine.matching.correspondence import (
     CorrespondenceError,
     RefineParams,
     laplacian_eigenpairs,
@@ -15,9 +15,9 @@ from sirf_viewer.engine.correspondence import (
     nearest_points,
     refine_bijective,
 )
-from sirf_viewer.engine.geodesic import edge_graph
-from sirf_viewer.engine.mesh import mesh_from_arrays
-from sirf_viewer.engine.sampling import farthest_point_sampling
+from sirf_viewer.engine.geometry.geodesic import edge_graph
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
 
 @pytest.fixture(scope="module")
@@ -116,9 +116,9 @@ def test_bijectivity_term_keeps_the_maps_inverse(permuted_pair):
 @pytest.fixture(scope="module")
 def analysed_pair():
     """A bumpy shape and a vertex-permuted copy, analysed, with exact matches at FPS points."""
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.correspondence import turning_sense
-    from sirf_viewer.engine.pipeline import _orientation_scalar, point_distances
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.matching.correspondence import turning_sense
+    from sirf_viewer.engine.matching.pipeline import _orientation_scalar, point_distances
 
     V, F = _bumpy(3)
     V2, F2, perm = _permuted(V, F)
@@ -141,7 +141,7 @@ def _accuracy(dense, truth, target):
 def test_checked_refinement_keeps_a_seed_the_refinement_would_damage(analysed_pair):
     """ZoomOut confined to 2 -> 3 eigenfunctions cannot represent the map and scrambles it: the check
     keeps the seed (extended to every vertex), which is the more accurate map."""
-    from sirf_viewer.engine.pipeline import checked_refinement, refined_candidates
+    from sirf_viewer.engine.matching.pipeline import checked_refinement, refined_candidates
 
     source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, (ts, tt) = analysed_pair
     crippled = RefineParams(k_init=2, k_final=3, step=1)
@@ -162,7 +162,7 @@ def test_checked_refinement_keeps_a_seed_the_refinement_would_damage(analysed_pa
 
 
 def test_checked_refinement_keeps_a_good_refinement(analysed_pair):
-    from sirf_viewer.engine.pipeline import checked_refinement
+    from sirf_viewer.engine.matching.pipeline import checked_refinement
 
     source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, (ts, tt) = analysed_pair
     rng = np.random.default_rng(2)
