@@ -46,7 +46,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="per-shape cache folder (created): each shape's descriptors, eigenpairs, SI-RF "
                              "features and point distances are read from it when there and written to it "
                              "otherwise, so a template matched against many shapes is analysed once")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="also print the refinement check (criterion, each candidate's score, the map kept)")
     return parser
+
+
+def describe_quality(quality: Optional[dict]) -> list[str]:
+    """Lines for ``--verbose``: the checked refinement's criterion, scores and choice."""
+    if not quality:
+        return []
+    scores = ", ".join(f"{name} {value:.4f}" for name, value in quality["scores"].items())
+    return [f"refinement check: {quality['criterion']}",
+            f"  scores: {scores}; kept: {quality['kept']}"]
 
 
 def read_vertex_ids(path: str, n_original: int) -> np.ndarray:
@@ -121,6 +132,9 @@ def run(args: argparse.Namespace) -> int:
     cached = "" if cache is None else "; cache " + ", ".join(sorted(cache.last_status.values()))
     print(f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
           f"{timing}{cached}) -> {args.output}")
+    if getattr(args, "verbose", False):
+        for line in describe_quality(result.quality):
+            print(line)
     return 0
 
 
