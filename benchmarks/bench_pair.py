@@ -199,7 +199,8 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         del clock.rows[0]
         each = lambda f: [f(s) for s in shapes]
         clock.run("diameter", each, lambda s: s.diameter)
-        points = clock.run("FPS", each, lambda s: pl.feature_points(s, samples))
+        counts = pl.sample_counts("refined", samples) if hasattr(pl, "sample_counts") else (samples, samples)
+        points = clock.run("FPS", lambda: [pl.feature_points(s, n) for s, n in zip(shapes, counts)])
         eig = clock.run("eigenpairs", each, lambda s: s.eigenpairs(params.n_eigenpairs))
         desc = [np.empty((s.mesh.n_vertices, 8)) for s in shapes]
         clock.run("SDF", each, lambda s: desc[shapes.index(s)].__setitem__(
@@ -268,9 +269,10 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         clock.run("self-symmetries (sides)", lambda: [symmetry(i) for i in range(2)])
         results = {}
         for method in ("raw", "spectral", "refined"):
+            sizes = {"n_samples": samples} if method == "refined" else {"n_samples": counts[0],
+                                                                         "n_target_samples": counts[1]}
             results[method] = clock.run(method if method != "refined" else "refinement", pl.match_shapes,
-                                        shapes[0], shapes[1], dictionary=dictionary, method=method,
-                                        n_samples=samples)
+                                        shapes[0], shapes[1], dictionary=dictionary, method=method, **sizes)
         refined_row = clock.rows[-1]
         spectral_wall = clock.rows[-2]["wall"]
         refined_row["note"] = (f"refined call {refined_row['wall']:.2f} s, its refining "
@@ -289,6 +291,7 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         clock.run("writing", write)
         total_peak = max(r["peak_mb"] for r in clock.rows)
     return {"rows": clock.rows, "peak_mb": total_peak, "n_vertices": [s.mesh.n_vertices for s in shapes],
+            "n_points": list(counts),
             "timings": {m: r.timings for m, r in results.items()}}
 
 
@@ -320,9 +323,9 @@ def child_command(*args: str) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), *args]
 
 
-def child_env(blas_threads: Optional[int] = None) -> dict:
+def child_env(blas_threads: Optional[int] = None, code: Optional[str] = None) -> dict:
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = str(code or REPO) + os.pathsep + env.get("PYTHONPATH", "")
     if blas_threads:
         for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env[name] = str(blas_threads)
@@ -336,7 +339,8 @@ def sirf_command() -> list[str]:
 def print_stage_table(size: str, figures: dict, e2e_refined: Optional[dict]) -> list[str]:
     rows = figures["rows"]
     lines = [f"### {size}: stages one after the other ({figures['n_vertices'][0]} / {figures['n_vertices'][1]} "
-             f"vertices; {figures['load']})", "",
+             f"vertices, {figures['n_points'][0]} / {figures['n_points'][1]} FPS points as refined matching "
+             f"samples them; {figures['load']})", "",
              "| stage (both shapes) | wall s | CPU s (tree) | peak MB (tree) |", "|---|---|---|---|"]
     for r in rows:
         note = f" ({r['note']})" if r.get("note") else ""
@@ -360,6 +364,9 @@ def main() -> int:
     parser.add_argument("--no-pyfm", dest="pyfm", action="store_false")
     parser.add_argument("--pyfm-threads", type=int, default=1, help="BLAS threads for pyFM (default 1)")
     parser.add_argument("--sirf-args", default="", help="extra arguments for sirf match (e.g. '--cache DIR')")
+    parser.add_argument("--code", action="append", default=[], metavar="DIR",
+                        help="also run the end-to-end sirf match with this checkout's sirf_viewer (e.g. an older "
+                             "release unpacked with git archive), alternating with this one; repeatable")
     parser.add_argument("--workdir", default=None, help="where subdivided meshes and maps go (default: a temp dir)")
     parser.add_argument("--markdown", default=None, help="also append the tables to this file")
     parser.add_argument("--_stages", nargs=4, help=argparse.SUPPRESS)
@@ -413,19 +420,21 @@ def main() -> int:
         if args.cli:
             for method in args.methods.split(","):
                 for k in range(args.repeat):
-                    out_map = work / f"map_{size}_{method}.txt"
-                    command = sirf_command() + ["match", str(src), str(tgt), "-o", str(out_map),
-                                                "--method", method, "--samples", str(args.samples)]
-                    command += args.sirf_args.split()
-                    run = run_measured(command, env=child_env())
-                    if run.returncode != 0:
-                        print(run.stderr, file=sys.stderr)
-                        return 1
-                    pairs = np.loadtxt(out_map, dtype=np.int64).reshape(-1, 2)
-                    acc = scorer.score(pairs[:, 0], pairs[:, 1], target_positions)
-                    summary.append(f"| sirf match --method {method} (run {k + 1}) | {run.wall:.2f} | {run.cpu:.2f} | "
-                                   f"{run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | {acc['mean_error']:.4f} |")
-                    print(summary[-1], "  ", run.stdout.strip().splitlines()[-1][-160:], flush=True)
+                    for code in [None] + args.code:
+                        label = "" if code is None else f" [{code}]"
+                        out_map = work / f"map_{size}_{method}.txt"
+                        command = sirf_command() + ["match", str(src), str(tgt), "-o", str(out_map),
+                                                    "--method", method, "--samples", str(args.samples)]
+                        command += args.sirf_args.split() if code is None else []
+                        run = run_measured(command, env=child_env(code=code))
+                        if run.returncode != 0:
+                            print(run.stderr, file=sys.stderr)
+                            return 1
+                        pairs = np.loadtxt(out_map, dtype=np.int64).reshape(-1, 2)
+                        acc = scorer.score(pairs[:, 0], pairs[:, 1], target_positions)
+                        summary.append(f"| sirf match --method {method}{label} (run {k + 1}) | {run.wall:.2f} | {run.cpu:.2f} | "
+                                       f"{run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | {acc['mean_error']:.4f} |")
+                        print(summary[-1], "  ", run.stdout.strip().splitlines()[-1][-160:], flush=True)
         if args.pyfm and have_pyfm:
             for k in range(args.repeat):
                 out_map = work / f"map_{size}_pyfm.txt"

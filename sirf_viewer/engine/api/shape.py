@@ -47,9 +47,11 @@ class ShapeAnalysis:
         self._locks_guard = threading.Lock()
         self._last_rings: Optional[tuple] = None
 
-    def _lock_for(self, key: Hashable) -> threading.Lock:
+    def _lock_for(self, key: Hashable) -> threading.RLock:
+        """The lock of one cache key (re-entrant: a memo computation may read the kept results
+        of its own kind, see :meth:`memo_items`)."""
         with self._locks_guard:
-            return self._locks.setdefault(key, threading.Lock())
+            return self._locks.setdefault(key, threading.RLock())
 
     def _cached(self, key: Hashable, compute: Callable[[], T]) -> T:
         """Return ``self._cache[key]``, computing it once (under a per-key lock)."""
@@ -87,6 +89,11 @@ class ShapeAnalysis:
         """The value :meth:`memo` keeps for ``(kind, key)``, or None (nothing is computed)."""
         with self._lock_for(("memo", kind)):
             return self._cache.get(("memo", kind), {}).get(key)
+
+    def memo_items(self, kind: str) -> list[tuple[Hashable, object]]:
+        """The ``(key, value)`` pairs :meth:`memo` keeps for ``kind``, oldest first."""
+        with self._lock_for(("memo", kind)):
+            return list(self._cache.get(("memo", kind), {}).items())
 
     def restore(self, key: Hashable, value: object) -> None:
         """Put a value computed elsewhere (a disk cache, :mod:`.shape_cache`) under a cache key

@@ -192,9 +192,11 @@ def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Opt
 
     if cache is None:
         return match_shapes(source, target, dictionary=dictionary, **match_kwargs)
+    from sirf_viewer.engine.matching.pipeline import sample_counts
+
     args = _match_arguments(**match_kwargs)
-    n_samples = int(args["n_samples"])
-    n_target = int(args.get("n_target_samples") or n_samples)
+    n_samples, n_target = sample_counts(args["method"], int(args["n_samples"]), args.get("n_target_samples"),
+                                        args.get("refine_samples"))
     shared = {k: match_kwargs[k] for k in ("seed", "ring_params", "sirf_options", "handedness_weight",
                                            "spectral_params") if k in match_kwargs}
     roles = [(target, settings_for(target, min(n_target, target.mesh.n_vertices), dictionary, **shared))]

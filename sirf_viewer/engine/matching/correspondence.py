@@ -671,10 +671,50 @@ def _fit_map(source: np.ndarray, mapped_target: np.ndarray, mass: Optional[np.nd
 def _nearest_embedding(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """(n_query,) int64 nearest row of ``reference`` for each row of ``query``.
 
-    float32 BLAS brute force (faster than a KD-tree in more than ~16 dimensions).
+    float32 BLAS brute force (faster than a KD-tree in more than ~16 dimensions); for more than
+    :data:`TWO_LEVEL_MIN_REFERENCE` reference rows, :func:`_nearest_two_level`.
     """
+    query, reference = query.astype(np.float32), reference.astype(np.float32)
+    if reference.shape[0] > TWO_LEVEL_MIN_REFERENCE and query.shape[0] > TWO_LEVEL_MIN_REFERENCE // 4:
+        return _nearest_two_level(query, reference)
     chunk = max(64, int(2e7 // max(1, reference.shape[0])))
-    return nearest_features(query.astype(np.float32), reference.astype(np.float32), k=1, chunk=chunk)[0][:, 0]
+    return nearest_features(query, reference, k=1, chunk=chunk)[0][:, 0]
+
+
+#: reference rows from which :func:`_nearest_embedding` searches in two levels (the dense maps of
+#: meshes above ~30k vertices: at 80k the brute force is 80k x 80k x 60 multiply-adds per map)
+TWO_LEVEL_MIN_REFERENCE = 30000
+TWO_LEVEL_CENTRES = 4000   # reference rows that stand for the others (a seeded random subset)
+TWO_LEVEL_PROBES = 12      # nearest centres per query whose members are searched exactly
+
+
+def _nearest_two_level(query: np.ndarray, reference: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(n_query,) int64 nearest ``reference`` row, searched among the members of the query's
+    :data:`TWO_LEVEL_PROBES` nearest centres.
+
+    Every reference row joins its nearest of :data:`TWO_LEVEL_CENTRES` random centres; a query
+    compares itself exactly with the members of its nearest centres (about ``PROBES x n /
+    CENTRES`` rows instead of ``n``). The nearest row is missed only when it belongs to none
+    of those centres, which the embeddings' smoothness (spectral coordinates of neighbouring
+    vertices are close) makes rare; cost ~(2 x CENTRES + PROBES x n / CENTRES) products per
+    query instead of n.
+    """
+    n_ref = reference.shape[0]
+    rng = np.random.default_rng(seed)
+    centres = np.sort(rng.choice(n_ref, min(TWO_LEVEL_CENTRES, n_ref), replace=False))
+    owner = nearest_features(reference, reference[centres], k=1)[0][:, 0]           # (n_ref,)
+    order = np.argsort(owner, kind="stable")
+    starts = np.searchsorted(owner[order], np.arange(centres.size + 1))
+    probes = nearest_features(query, reference[centres], k=min(TWO_LEVEL_PROBES, centres.size))[0]
+    ref_sq = np.einsum("ij,ij->i", reference, reference)
+    out = np.empty(query.shape[0], dtype=np.int64)
+    for q in range(0, query.shape[0], 256):
+        block = probes[q:q + 256]
+        for row, chosen in enumerate(block):
+            members = np.concatenate([order[starts[c]:starts[c + 1]] for c in chosen])
+            d2 = ref_sq[members] - 2.0 * (reference[members] @ query[q + row])
+            out[q + row] = members[int(np.argmin(d2))]
+    return out
 
 
 def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100

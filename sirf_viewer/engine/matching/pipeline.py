@@ -152,7 +152,27 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     memo = getattr(analysis, "memo", None)
     if memo is None:
         return compute()
-    return memo("sirf", _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight), compute)
+    key = _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight)
+    return memo("sirf", key, partial(_from_prefix, analysis, "sirf", key, compute, lambda rows, n: rows[:n]))
+
+
+def _from_prefix(analysis: Any, kind: str, key: tuple, compute: Callable[[], np.ndarray],
+                 take: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
+    """``take(value, n)`` of a kept result of ``kind`` whose points begin with this key's points
+    (the rest of the key equal), else ``compute()``.
+
+    FPS samples are nested (the first n of 1000 samples are the n samples), and a point's
+    SI-RF and distances do not depend on the other points: so refined matching's seeds
+    (:data:`REFINE_SAMPLES`) reuse what raw or spectral matching of the same pair computed
+    (distances bit for bit; SI-RF up to the float32 rounding of the coding's last partial
+    batch of 16 points, ~1e-6).
+    """
+    points, rest = key[0], key[1:]
+    items = getattr(analysis, "memo_items", None)
+    for other, value in (items(kind) if items is not None else []):
+        if other[1:] == rest and len(other[0]) > len(points) and other[0].startswith(points):
+            return np.array(take(value, len(points) // 8))
+    return compute()
 
 
 def _feature_key(descriptor: str, points: np.ndarray, dictionary: Any, ring_params: Any, sirf_options: Any,
@@ -279,8 +299,10 @@ def point_distances(analysis: Any, points: np.ndarray, progress: Optional[Progre
     points = np.asarray(points, dtype=np.int64)
     memo = getattr(analysis, "memo", None)
     if memo is not None:           # a ShapeAnalysis: once per set of points (read-only result)
-        return memo("point distances", (points.tobytes(), method),
-                    lambda: _point_distances(analysis, points, progress, stage, method))
+        key = (points.tobytes(), method)
+        return memo("point distances", key, partial(
+            _from_prefix, analysis, "point distances", key,
+            lambda: _point_distances(analysis, points, progress, stage, method), lambda d, n: d[:n, :n]))
     return _point_distances(analysis, points, progress, stage, method)
 
 
@@ -320,6 +342,34 @@ def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
     return evecs, analysis.vertex_areas
 
 
+#: FPS points of each shape that seed a refined map (coarse to fine: the dense map comes from
+#: ZoomOut, which needs a few hundred good seeds, not a match at every sample). On 4 TOSCA pairs
+#: (cat10-cat7, david0-david11, michael13-michael2, victoria12-victoria7; features of the same
+#: 1000 FPS points, refined fraction within 0.15 / mean error): 1000 points 0.991 / 0.0220,
+#: 500 0.980 / 0.0264, 350 0.995 / 0.0206 (victoria12-victoria7 0.973, 0.928, 0.989: its mirror
+#: flips decide, not the number), at 1.6 s of matching CPU against 8.3 s; rings and coding
+#: shrink in proportion. docs/speed.md.
+REFINE_SAMPLES = 350
+
+
+def sample_counts(method: str, n_samples: int, n_target_samples: Optional[int] = None,
+                  refine_samples: Optional[int] = None) -> tuple[int, int]:
+    """``(source points, target points)`` that :func:`match_shapes` samples by FPS.
+
+    ``n_samples`` and ``n_target_samples`` (default ``n_samples``) for raw and spectral
+    matching; for ``"refined"`` both at most ``refine_samples`` (default :data:`REFINE_SAMPLES`)
+    unless ``n_target_samples`` is given.
+    """
+    n_source = int(n_samples)
+    n_target = int(n_target_samples or n_samples)
+    if normalise_method(method) == "refined":
+        cap = max(3, int(refine_samples or REFINE_SAMPLES))
+        n_source = min(n_source, cap)
+        if not n_target_samples:
+            n_target = min(n_target, cap)
+    return n_source, n_target
+
+
 def _one_blas_thread(function: Callable) -> Callable:
     """Run ``function`` with OpenBLAS on one thread (:func:`~sirf_viewer.engine.parallel.threads.single_threaded_blas`).
 
@@ -348,7 +398,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
                  refine_params: RefineParams = RefineParams(k_final=60),
                  ring_params: Any = None, sirf_options: Any = None,
                  handedness_weight: float = HANDEDNESS_WEIGHT,
-                 side_params: SideParams = SideParams()) -> MatchResult:
+                 side_params: SideParams = SideParams(),
+                 refine_samples: Optional[int] = None) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
@@ -379,6 +430,9 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
         Side functions for raw SI-RF matching from FPS samples (:mod:`.symmetry`;
         ``SideParams(n_functions=0)`` gives the plain nearest neighbour, as do SI-HKS and
         explicit ``source_vertices``).
+    refine_samples : int, optional
+        ``method="refined"``: FPS points of each shape whose sparse matches seed the dense map
+        (default :data:`REFINE_SAMPLES`; at most ``n_samples``), see :func:`sample_counts`.
 
     Returns
     -------
@@ -388,7 +442,7 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     n_samples = int(n_samples)
     if n_samples < 3:
         raise MatchError(f"n_samples must be at least 3, got {n_samples}")
-    n_target = int(n_target_samples or n_samples)
+    n_samples, n_target = sample_counts(method, n_samples, n_target_samples, refine_samples)
     if target.mesh.n_vertices < n_target:
         raise MatchError(f"{target.mesh.source}: the target has {target.mesh.n_vertices} vertices, "
                          f"fewer than the {n_target} samples requested")
