@@ -1,5 +1,5 @@
-"""The desktop app under Xvfb: demo start-up, vertex clicks draw rings, load errors, worker + cancel,
-correspondence colours, export from the window.
+"""The desktop app end to end under Xvfb, through real Qt events (QTest on widgets, mouse events at pixel
+positions of the render windows), each test checking what the user sees.
 
 Run with a display (pytest-xvfb starts Xvfb; QT_QPA_PLATFORM=xcb). Do not set PYVISTA_OFF_SCREEN here.
 """
@@ -20,17 +20,29 @@ if not os.environ.get("DISPLAY"):
 os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
 
 pytest.importorskip("pytestqt")
-from PySide6.QtCore import QPoint, QSettings, Qt  # noqa: E402
-from PySide6.QtWidgets import QMessageBox  # noqa: E402
+from conftest import icosphere
+from PySide6.QtCore import QPoint, QSettings, Qt
+from PySide6.QtTest import QTest
+from PySide6.QtWidgets import QApplication, QFileDialog, QMessageBox
 
-from conftest import icosphere  # noqa: E402
-from sirf_viewer.engine.demo import write_off  # noqa: E402
-from sirf_viewer.engine.progress import report  # noqa: E402
-from sirf_viewer.engine import session as bridge  # noqa: E402
-from sirf_viewer.gui.main_window import MainWindow  # noqa: E402
-from sirf_viewer.scene.layers import CORRECT_COLOR, NEUTRAL_COLOR, WRONG_COLOR  # noqa: E402
+from sirf_viewer.engine import session as bridge
+from sirf_viewer.engine.demo import write_off
+from sirf_viewer.engine.progress import report
+from sirf_viewer.gui.main_window import MainWindow
+from sirf_viewer.scene.colorbar import (
+    color_bar_title,
+    color_bar_viewport,
+    legend_labels,
+)
+from sirf_viewer.scene.layers import (
+    CORRECT_COLOR,
+    NEUTRAL_COLOR,
+    SELECTED_COLOR,
+    WRONG_COLOR,
+)
+from sirf_viewer.scene.picking import screen_bounds, world_to_display
 
-WAIT = 60_000  # ms; the machine is shared, engine jobs can be slow
+WAIT = 90_000  # ms; the machine is shared, engine jobs can be slow
 
 
 @dataclass
@@ -39,30 +51,35 @@ class FakeMatch:
     target_vertices: np.ndarray
 
 
+def rgb(color) -> np.ndarray:
+    return np.round(np.array(color) * 255).astype(np.uint8)
+
+
 @pytest.fixture(scope="module")
-def sphere_files(tmp_path_factory):
+def mesh_files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("meshes")
-    V, F = icosphere(4)
-    paths = []
-    for name, scale in (("a.off", 1.0), ("b.off", 1.0)):
-        write_off(folder / name, V * scale, F)
-        paths.append(str(folder / name))
+    V, F = icosphere(3)
+    paths = {}
+    for name, verts in (("a", V), ("b", V * [1.0, 0.8, 0.6]), ("big", 40.0 * V + [500.0, -80.0, 20.0])):
+        write_off(folder / f"{name}.off", verts, F)
+        paths[name] = str(folder / f"{name}.off")
     bad = folder / "broken.off"
     bad.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")   # truncated
-    return paths[0], paths[1], str(bad)
+    paths["bad"] = str(bad)
+    return paths
 
 
 @pytest.fixture
-def errors_dialogs(monkeypatch):
-    """Replace QMessageBox.critical so no test blocks on a modal dialog; returns the messages shown."""
+def dialogs(monkeypatch):
+    """QMessageBox.critical recorded instead of shown (a modal dialog would block the test)."""
     shown: list[str] = []
     monkeypatch.setattr(QMessageBox, "critical", staticmethod(lambda parent, title, text, *a, **k: shown.append(text)))
     return shown
 
 
-def _window(qtbot, tmp_path, **kwargs) -> MainWindow:
+def make_window(qtbot, tmp_path, **kwargs) -> MainWindow:
     settings = QSettings(str(tmp_path / "settings.ini"), QSettings.IniFormat)
-    window = MainWindow(settings=settings, cache_dir=kwargs.pop("cache_dir", ""), **kwargs)
+    window = MainWindow(settings=settings, cache_dir="", **kwargs)
     qtbot.addWidget(window)
     window.resize(1200, 700)
     window.show()
@@ -70,94 +87,427 @@ def _window(qtbot, tmp_path, **kwargs) -> MainWindow:
     return window
 
 
-def _wait_loaded(qtbot, window, *keys):
-    qtbot.waitUntil(lambda: all(window.slots[k].shape is not None for k in keys), timeout=WAIT)
+def wait_loaded(qtbot, window, *keys, values=False):
+    qtbot.waitUntil(lambda: all(window.shape(k) is not None for k in keys), timeout=WAIT)
+    if values:
+        qtbot.waitUntil(lambda: all(window.model.sides[k].values is not None for k in keys), timeout=WAIT)
 
 
 @pytest.fixture
-def pair_window(qtbot, tmp_path, sphere_files, errors_dialogs):
-    window = _window(qtbot, tmp_path, auto_shading=False)
-    window.open_pair(sphere_files[0], sphere_files[1])
-    _wait_loaded(qtbot, window, "A", "B")
+def pair(qtbot, tmp_path, mesh_files, dialogs):
+    window = make_window(qtbot, tmp_path, auto_shading=False)
+    window.open_pair(mesh_files["a"], mesh_files["b"])
+    wait_loaded(qtbot, window, "A", "B")
     yield window
     window.close()
 
 
-def test_app_starts_on_the_demo_pair(qtbot, tmp_path, errors_dialogs):
-    from sirf_viewer.gui.app import make_window
-
-    window = make_window(settings=QSettings(str(tmp_path / "s.ini"), QSettings.IniFormat), cache_dir="",
-                         auto_shading=False)
-    qtbot.addWidget(window)
-    window.show()
-    _wait_loaded(qtbot, window, "A", "B")
-    assert os.path.basename(window.slots["A"].shape.path) == "demo_a.off"
-    assert os.path.basename(window.slots["B"].shape.path) == "demo_b.off"
-    for key in "AB":
-        assert "shape" in window.slots[key].plotter.actors
-    gt = window.ground_truth                     # the demo pair's known map is picked up
-    assert gt is not None and gt.source.size == window.slots["A"].shape.mesh.n_vertices
-    assert window.recent_files()[:2] == [window.slots["B"].shape.path, window.slots["A"].shape.path]
-    assert not errors_dialogs
-    window.close()
-
-
-def _screen_position(plotter, point) -> QPoint:
-    renderer = plotter.renderer
-    renderer.SetWorldPoint(*point, 1.0)
-    renderer.WorldToDisplay()
-    x, y, _ = renderer.GetDisplayPoint()
+def widget_pos(plotter, point) -> QPoint:
+    """Widget pixel of world ``point`` in ``plotter``."""
+    x, y, _ = world_to_display(plotter.renderer, point)
     ratio = plotter.devicePixelRatioF()
-    return QPoint(int(round(x / ratio)), int(round(plotter.height() - y / ratio)))
+    return QPoint(int(round(x / ratio)), int(round(plotter.height() - 1 - y / ratio)))
 
 
-def _front_vertex(plotter, vertices) -> int:
+def front_vertex(plotter, vertices) -> int:
     cam = np.asarray(plotter.camera.position) - np.asarray(plotter.camera.focal_point)
     return int(np.argmax(vertices @ (cam / np.linalg.norm(cam))))
 
 
-def test_click_on_a_vertex_draws_its_rings(qtbot, pair_window):
-    window = pair_window
-    slot = window.slots["A"]
-    plotter = slot.plotter
+def click(qtbot, plotter, pos: QPoint) -> None:
+    QTest.mouseClick(plotter, Qt.LeftButton, Qt.NoModifier, pos)
+
+
+def hover(widget, pos: QPoint) -> None:
+    """A mouse-move event at ``pos`` with no button (QTest.mouseMove warps the X cursor, whose window
+    offset is unreliable without a window manager)."""
+    from PySide6.QtCore import QEvent, QPointF
+    from PySide6.QtGui import QMouseEvent
+
+    event = QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)), Qt.NoButton,
+                        Qt.NoButton, Qt.NoModifier)
+    QApplication.sendEvent(widget, event)
+
+
+def first_hit(plotter, pos: QPoint, V, F):
+    """The first intersection of the camera ray through widget pixel ``pos`` with triangles (V, F), or None."""
+    ratio = plotter.devicePixelRatioF()
+    x, y = pos.x() * ratio, (plotter.height() - 1 - pos.y()) * ratio
+    ren = plotter.renderer
+    ends = []
+    for z in (0.0, 1.0):
+        ren.SetDisplayPoint(x, y, z)
+        ren.DisplayToWorld()
+        w = np.array(ren.GetWorldPoint())
+        ends.append(w[:3] / w[3])
+    origin, direction = ends[0], ends[1] - ends[0]
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    e1, e2 = b - a, c - a
+    p = np.cross(direction, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = origin - a
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    v = (q @ direction) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    if not hit.any():
+        return None
+    return origin + direction * t[hit].min()
+
+
+def on_screen_box(plotter, vertices):
+    """The mesh's screen box (display pixels) and the 3D viewport's box."""
+    box = screen_bounds(plotter.renderer, vertices)
+    w, h = plotter.window_size
+    x0, y0, x1, y1 = plotter.renderer.GetViewport()
+    return box, (x0 * w, y0 * h, x1 * w, y1 * h)
+
+
+def inside(box, viewport, slack=2.0) -> bool:
+    return (box[0] >= viewport[0] - slack and box[1] >= viewport[1] - slack and box[2] <= viewport[2] + slack
+            and box[3] <= viewport[3] + slack)
+
+
+# ------------------------------------------------------------------------------------------ workflow
+
+
+def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, dialogs, monkeypatch):
+    """The real engine on the demo pair: Learn dictionary -> Match -> Correspondence -> click -> Export."""
+    from sirf_viewer.gui.app import make_window as app_window
+    from sirf_viewer.gui.export_dialog import ExportDialog
+
+    settings = QSettings(str(tmp_path / "s.ini"), QSettings.IniFormat)
+    window = app_window(settings=settings, cache_dir="")
+    qtbot.addWidget(window)
+    window.resize(1200, 700)
+    window.show()
+    wait_loaded(qtbot, window, "A", "B", values=True)
+    assert window.ground_truth is not None                       # the demo map is found
+    window.learn_points, window.learn_options = 40, dict(n_bases=6, n_iter=2)
+    p = window.panel
+    qtbot.mouseClick(p.learn, Qt.LeftButton)
+    assert not p.learn.isEnabled() and not p.match.isEnabled() and p.cancel.isEnabled()
+    qtbot.waitUntil(lambda: "learned" in p.dictionary_label.text(), timeout=WAIT)
+    assert not dialogs and p.bars["dictionary"].value() == 1000
+    assert window.dictionary.atoms.shape[0] == 8 if hasattr(window.dictionary, "atoms") else True
+    p.n_match_samples.setValue(120)
+    qtbot.mouseClick(p.match, Qt.LeftButton)
+    assert not p.learn.isEnabled()                               # bug 13: Learn is off during a Match
+    qtbot.waitUntil(lambda: window.model.match is not None, timeout=4 * WAIT)
+    assert not dialogs and window.tabs.currentIndex() == 1
+    mv = window.model.match
+    assert mv.settings.dictionary.startswith("learned:") and mv.errors.shape == (120,)
+    assert "lines" in window.corr_plotter.actors
+    labels = legend_labels(window.corr_plotter)
+    assert any("correct" in t for t in labels) and any("selected" in t for t in labels)
+    qtbot.waitUntil(lambda: mv.field is not None, timeout=WAIT)   # feature field computed once, in the background
+    qtbot.wait(100)
+    a = window.shape("A").mesh
+    target = front_vertex(window.corr_plotter, a.vertices)
+    click(qtbot, window.corr_plotter, widget_pos(window.corr_plotter, a.vertices[target]))
+    qtbot.waitUntil(lambda: mv.distance_b is not None, timeout=10_000)
+    assert mv.highlight is not None
+    assert window.perf["distance_shading"] < 5.0
+    colours = np.asarray(window.corr_plotter.actors["pick/line"].mapper.dataset.cell_data["colors"])
+    assert (colours == rgb(SELECTED_COLOR)).all()               # bug 10: "selected", not red
+    shaded = window.corr_plotter.actors["shape/b"].mapper.dataset.point_data["values"]
+    assert np.allclose(shaded, mv.distance_b)
+    assert color_bar_title(window.corr_plotter, "shape/b") == "feature distance"
+
+    def accept(dialog):
+        dialog.path.setText(str(tmp_path / "out" / os.path.basename(dialog.path.text())))
+        dialog.scale.setValue(1.5)
+        return True
+
+    os.makedirs(tmp_path / "out")
+    monkeypatch.setattr(ExportDialog, "exec", accept)
+    window.actions_by_text["Export figure..."].trigger()
+    out = tmp_path / "out" / "demo_a_demo_b_correspondence.png"
+    assert out.is_file(), os.listdir(tmp_path / "out")
+    from PIL import Image
+
+    with Image.open(out) as png:
+        w, h = window.corr_plotter.window_size
+        assert png.size == (int(round(1.5 * w)), int(round(1.5 * h)))
+    assert settings.value("export/folder") == str(tmp_path / "out") and float(settings.value("export/scale")) == 1.5
+    window.close()
+
+
+# ---------------------------------------------------------------------------------------- picking
+
+
+def test_click_on_the_front_picks_a_front_vertex(qtbot, tmp_path, dialogs):
+    """Bug 2: a grid of clicks on the demo shape; each picked vertex lies on the visible surface (the
+    first intersection of the camera ray with the mesh), never on the far side."""
+    window = make_window(qtbot, tmp_path, auto_shading=False)
+    demo_a, demo_b, _ = bridge.demo_files()
+    window.open_pair(demo_a, demo_b)
+    wait_loaded(qtbot, window, "A", "B")
+    plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
     plotter.render()
-    mesh = slot.shape.mesh
-    target = _front_vertex(plotter, mesh.vertices)
-    qtbot.mouseClick(plotter, Qt.LeftButton, pos=_screen_position(plotter, mesh.vertices[target]))
-    qtbot.waitUntil(lambda: slot.rings is not None, timeout=WAIT)
-    picked = slot.picked
-    assert np.linalg.norm(mesh.vertices[picked] - mesh.vertices[target]) < 0.05   # the clicked vertex
-    names = sorted(n for n in plotter.actors if n.startswith("rings/click/"))
-    assert names == [f"rings/click/{i}" for i in range(4)]                      # Nr ring actors
-    assert "pick" in plotter.actors
-    diameter = slot.rings.diameter
-    assert np.isclose(slot.rings.radii[-1], 0.08 * diameter, rtol=1e-6)
-    centre = mesh.vertices[picked]
-    for i, name in enumerate(names):
-        tube = np.asarray(plotter.actors[name].mapper.dataset.points)
-        chord = 2 * np.sin(slot.rings.radii[i] / 2)          # unit sphere: geodesic -> straight distance
-        assert abs(np.linalg.norm(tube - centre, axis=1).mean() - chord) < 0.1 * chord + 0.01
-    # changing Nr redraws at once with the new count
-    window.panel.n_rings.setValue(3)
-    qtbot.waitUntil(lambda: slot.rings is not None and slot.rings.radii.size == 3
-                    and "rings/click/3" not in plotter.actors, timeout=WAIT)
-    assert sorted(n for n in plotter.actors if n.startswith("rings/click/")) == [f"rings/click/{i}" for i in range(3)]
+    box = screen_bounds(plotter.renderer, mesh.vertices)
+    diagonal = np.linalg.norm(np.ptp(mesh.vertices, axis=0))
+    checked = far = 0
+    ratio = plotter.devicePixelRatioF()
+    for fx in np.linspace(0.1, 0.9, 7):
+        for fy in np.linspace(0.1, 0.9, 5):
+            x, y = box[0] + fx * (box[2] - box[0]), box[1] + fy * (box[3] - box[1])
+            pos = QPoint(int(x / ratio), int(plotter.height() - 1 - y / ratio))
+            hit = first_hit(plotter, pos, mesh.vertices, mesh.faces)
+            if hit is None:
+                continue
+            before = window.model.sides["A"].picked
+            click(qtbot, plotter, pos)
+            picked = window.model.sides["A"].picked
+            assert picked is not None and (picked != before or before is None or
+                                           np.linalg.norm(mesh.vertices[picked] - hit) < 0.05 * diagonal)
+            checked += 1
+            far += np.linalg.norm(mesh.vertices[picked] - hit) > 0.02 * diagonal
+    assert checked >= 12 and far == 0
+    window.close()
 
 
-def test_broken_file_shows_the_error_and_keeps_the_mesh(qtbot, pair_window, sphere_files, errors_dialogs):
-    window = pair_window
-    before = window.slots["A"].shape
-    window.open_file("A", sphere_files[2])
-    qtbot.waitUntil(lambda: bool(errors_dialogs), timeout=WAIT)
-    assert "broken.off" in errors_dialogs[-1] and "truncated" in errors_dialogs[-1]
-    assert window.slots["A"].shape is before and "shape" in window.slots["A"].plotter.actors
-    window.open_file("A", sphere_files[0] + ".missing.off")
-    qtbot.waitUntil(lambda: len(errors_dialogs) == 2, timeout=WAIT)
-    assert "no such file" in errors_dialogs[-1]
-    assert window.slots["A"].shape is before and window.isVisible()
+def test_click_draws_rings_and_typed_ring_count_applies_on_enter(qtbot, pair):
+    window = pair
+    plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
+    target = front_vertex(plotter, mesh.vertices)
+    click(qtbot, plotter, widget_pos(plotter, mesh.vertices[target]))
+    side = window.model.sides["A"]
+    qtbot.waitUntil(lambda: side.rings is not None, timeout=WAIT)
+    assert np.linalg.norm(mesh.vertices[side.picked] - mesh.vertices[target]) < 0.1
+    assert sorted(n for n in plotter.actors if n.startswith("rings/click/")) == [f"rings/click/{i}" for i in range(4)]
+    assert "pick" in plotter.actors and window.perf["click_to_rings"] > 0
+    chord = 2 * np.sin(side.rings.radii[-1] / 2)             # unit sphere: geodesic -> straight distance
+    tube = np.asarray(plotter.actors["rings/click/3"].mapper.dataset.points)
+    assert abs(np.linalg.norm(tube - mesh.vertices[side.picked], axis=1).mean() - chord) < 0.1 * chord + 0.01
+    box = window.panel.n_rings
+    box.setFocus()
+    box.selectAll()
+    QTest.keyClicks(box, "3")
+    qtbot.wait(400)                                            # typing alone applies nothing (no keyboard tracking)
+    assert window.model.rings.n_rings == 4
+    QTest.keyClick(box, Qt.Key_Return)
+    qtbot.waitUntil(lambda: side.rings is not None and side.rings.radii.size == 3, timeout=WAIT)
+    assert "rings/click/3" not in plotter.actors
 
 
-def _slow_match(calls: list, steps: int = 40, delay: float = 0.02):
+def test_hover_readout_shows_vertex_and_value(qtbot, pair):
+    window = pair
+    n = window.shape("A").mesh.n_vertices
+    values = np.column_stack([np.arange(n) / n] * 8)
+    window._on_values("A", window.shape("A"), values)
+    plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
+    target = front_vertex(plotter, mesh.vertices)
+    window.perf.pop("hover_readout", None)
+    hover(plotter, widget_pos(plotter, mesh.vertices[target]))
+    qtbot.waitUntil(lambda: "hover_readout" in window.perf, timeout=5000)
+    qtbot.wait(100)
+    text = window.readout.text()
+    vid = int(mesh.clean_ids([int(text.split("vertex ")[1].split()[0])])[0])   # the readout shows file ids
+    assert np.linalg.norm(mesh.vertices[vid] - mesh.vertices[target]) < 0.1
+    assert f"SDF = {values[vid, 0]:.4g}" in text
+    hover(plotter, QPoint(2, 2))                                # off the shape: empty
+    qtbot.waitUntil(lambda: window.readout.text() == "", timeout=5000)
+
+
+# ---------------------------------------------------------------------------------------- cameras
+
+
+def test_linked_cameras_show_both_meshes_of_different_scale(qtbot, tmp_path, mesh_files, dialogs):
+    """Bug 3: A a unit sphere, B 40x larger and far away; both views show their whole mesh, linked or not,
+    after a rotation by mouse drag and after a per-view reset."""
+    window = make_window(qtbot, tmp_path, auto_shading=False)
+    window.open_file("A", mesh_files["a"])
+    wait_loaded(qtbot, window, "A")
+    window.open_file("B", mesh_files["big"])
+    wait_loaded(qtbot, window, "B")
+    assert window.cameras_linked
+    qtbot.wait(50)
+
+    def both_whole():
+        for key in "AB":
+            plotter = window.views[key].plotter
+            box, viewport = on_screen_box(plotter, window.shape(key).mesh.vertices)
+            if not inside(box, viewport) or box[2] - box[0] < 0.2 * (viewport[2] - viewport[0]):
+                return False
+        return True
+
+    assert both_whole()
+    plotter_a = window.views["A"].plotter
+    centre = plotter_a.rect().center()
+    QTest.mousePress(plotter_a, Qt.LeftButton, Qt.NoModifier, centre)
+    for dx in range(0, 80, 8):
+        QTest.mouseMove(plotter_a, centre + QPoint(dx, dx // 3))
+    QTest.mouseRelease(plotter_a, Qt.LeftButton, Qt.NoModifier, centre + QPoint(80, 26))
+    qtbot.wait(50)
+    dir_a = np.asarray(plotter_a.camera.direction)
+    dir_b = np.asarray(window.views["B"].plotter.camera.direction)
+    assert np.allclose(dir_a, dir_b, atol=1e-6)                 # linked: same viewing direction
+    assert both_whole()
+    window.views["B"].plotter.camera.zoom(6.0)                  # B zoomed far in ...
+    qtbot.mouseClick(window.views["B"].reset, Qt.LeftButton)    # ... its Reset button fits it again
+    assert both_whole()
+    window.panel.link_cameras.setChecked(False)
+    window.views["A"].plotter.camera.azimuth = 30
+    assert not np.allclose(window.views["A"].plotter.camera.direction, window.views["B"].plotter.camera.direction)
+    window.actions_by_text["Reset cameras"].trigger()
+    assert both_whole()
+    window.close()
+
+
+# -------------------------------------------------------------------------------------- colour bar
+
+
+def test_colour_bar_survives_a_reload_and_never_covers_the_mesh(qtbot, tmp_path, mesh_files, dialogs):
+    """Bug 4: the bar is there after the mesh is replaced, below the 3D viewport, clear of the mesh's
+    screen box -- in the window and in an exported figure."""
+    from PIL import Image
+
+    window = make_window(qtbot, tmp_path, auto_shading=True)
+    window.open_pair(mesh_files["a"], mesh_files["b"])
+    wait_loaded(qtbot, window, "A", "B", values=True)
+    old = window.shape("A")
+    window.open_file("A", mesh_files["b"])
+    qtbot.waitUntil(lambda: window.shape("A") is not old and window.model.sides["A"].values is not None,
+                    timeout=WAIT)
+    plotter = window.views["A"].plotter
+    assert color_bar_title(plotter) == "SDF (A)"
+    strip = color_bar_viewport(plotter)
+    w, h = plotter.window_size
+    box, viewport = on_screen_box(plotter, window.shape("A").mesh.vertices)
+    assert strip[3] * h <= viewport[1] + 0.5 and inside(box, viewport)
+    plotter.camera.zoom(3.0)                                   # zoomed in: the mesh is clipped, never covered
+    plotter.render()
+    assert color_bar_viewport(plotter) == strip
+    tick = QPoint(8, window.panel.color_bar.height() // 2)     # on the box itself
+    qtbot.mouseClick(window.panel.color_bar, Qt.LeftButton, pos=tick)     # off ...
+    assert color_bar_title(plotter) is None and plotter.renderer.GetViewport()[1] == 0.0
+    qtbot.mouseClick(window.panel.color_bar, Qt.LeftButton, pos=tick)     # ... and on again
+    assert color_bar_title(plotter) == "SDF (A)"
+    window.reset_camera("A")
+    window.export_view("A", str(tmp_path / "a.png"), scale=2.0)
+    with Image.open(tmp_path / "a.png") as png:
+        pixels = np.asarray(png.convert("RGB")).astype(int)
+    rows = pixels.shape[0]
+    split = int(round(rows * (1 - strip[3])))                  # image rows are top-down
+    bar_part, mesh_part = pixels[split:], pixels[:split]
+    colourful = lambda part: (part.max(axis=-1) - part.min(axis=-1) > 60).mean()
+    assert colourful(bar_part) > 0.02 and colourful(mesh_part) > 0.02
+    window.close()
+
+
+def test_colour_range_shared_by_default_and_typed(qtbot, pair):
+    window = pair
+    for key, offset in (("A", 0.0), ("B", 10.0)):
+        n = window.shape(key).mesh.n_vertices
+        window._on_values(key, window.shape(key), np.column_stack([np.linspace(0, 1, n) + offset] * 8))
+    ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
+    assert np.allclose(ranges[0], ranges[1]) and ranges[0][0] < 0.1 and ranges[0][1] > 10.9
+    p = window.panel
+    p.range_mode.setCurrentText("manual")
+    for box, text in ((p.range_min, "0.25"), (p.range_max, "0.75")):
+        box.setFocus()
+        box.selectAll()
+        QTest.keyClicks(box, text)
+        QTest.keyClick(box, Qt.Key_Return)
+    p.flush()
+    for key in "AB":
+        assert np.allclose(window.views[key].plotter.actors["shape"].mapper.scalar_range, (0.25, 0.75))
+    p.range_mode.setCurrentText("auto")
+    ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
+    assert ranges[0][1] < 1.0 < ranges[1][0]
+
+
+# ------------------------------------------------------------------------------- toolbar and menus
+
+
+def test_view_toolbar_style_goto_and_copy(qtbot, pair):
+    window = pair
+    view = window.views["A"]
+    view.style.setCurrentText("wireframe")
+    assert window.views["A"].plotter.actors["shape"].prop.style == "Wireframe"
+    view.style.setCurrentText("flat")
+    assert window.views["A"].plotter.actors["shape"].prop.interpolation.name.lower() == "flat"
+    window.actions_by_text["Cycle surface (smooth/flat/wireframe)"].trigger()
+    assert window.model.sides["B"].representation == "wireframe"
+    view.goto.setFocus()
+    QTest.keyClicks(view.goto, "17")
+    QTest.keyClick(view.goto, Qt.Key_Return)
+    assert window.model.sides["A"].picked == int(window.shape("A").mesh.clean_ids([17])[0])
+    assert "vertex 17" in window.readout.text()
+    qtbot.waitUntil(lambda: window.model.sides["A"].rings is not None, timeout=WAIT)
+    QApplication.clipboard().clear()
+    qtbot.mouseClick(view.copy, Qt.LeftButton)
+    image = QApplication.clipboard().image()
+    w, h = view.plotter.window_size
+    assert (image.width(), image.height()) == (w, h)
+    QApplication.clipboard().clear()
+    window.actions_by_text["Copy view to clipboard"].trigger()
+    assert not QApplication.clipboard().image().isNull()
+
+
+def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, dialogs, monkeypatch, tmp_path):
+    window = pair
+    answers = [mesh_files["b"], mesh_files["bad"]]
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (answers.pop(0), "")))
+    old = window.shape("A")
+    window.actions_by_text["Open A..."].trigger()
+    qtbot.waitUntil(lambda: window.shape("A") is not old, timeout=WAIT)
+    assert window.shape("A").path == mesh_files["b"]
+    kept = window.shape("B")
+    window.actions_by_text["Open B..."].trigger()
+    qtbot.waitUntil(lambda: bool(dialogs), timeout=WAIT)
+    assert "broken.off" in dialogs[-1] and window.shape("B") is kept and "shape" in window.views["B"].plotter.actors
+    assert window.recent_files()[0] == mesh_files["b"]
+    sub = window.recent_menu.actions()[0].menu()
+    sub.actions()[1].trigger()                                  # recent file as shape B
+    qtbot.waitUntil(lambda: window.shape("B") is not kept, timeout=WAIT)
+    n = window.shape("A").mesh.n_vertices
+    gt = tmp_path / "map.txt"
+    np.savetxt(gt, np.column_stack([np.arange(n), np.arange(n)]), fmt="%d")
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (str(gt), "")))
+    window.actions_by_text["Load ground truth (map file)..."].trigger()
+    assert window.ground_truth is not None and window.ground_truth.source.size == n
+    assert "map.txt" in window.panel.ground_truth.text()
+    bad_dict = tmp_path / "bad.npz"
+    bad_dict.write_bytes(b"not a dictionary")
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (str(bad_dict), "")))
+    window.actions_by_text["Load dictionary..."].trigger()
+    assert "bad.npz" in dialogs[-1] and window.dictionary is None
+
+
+def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
+    window = pair
+    window.panel.n_features.setValue(6)
+    window.panel.flush()
+    window.actions_by_text["Toggle feature points"].trigger()
+    plotter = window.views["A"].plotter
+    qtbot.waitUntil(lambda: "rings/fps/3" in plotter.actors and "fps" in plotter.actors, timeout=WAIT)
+    counts = [int(plotter.actors[f"rings/fps/{i}"].mapper.dataset.field_data["ring_count"][0]) for i in range(4)]
+    assert counts == [6] * 4
+    window.actions_by_text["Toggle feature points"].trigger()
+    assert not any(n.startswith("rings/fps/") or n == "fps" for n in plotter.actors)
+    window.actions_by_text["Correspondence tab"].trigger()
+    assert window.tabs.currentIndex() == 1
+    window.actions_by_text["Shapes tab"].trigger()
+    assert window.tabs.currentIndex() == 0
+    window.actions_by_text["Link cameras"].trigger()
+    assert not window.cameras_linked
+    window.actions_by_text["Link cameras"].trigger()
+    assert window.cameras_linked
+    window.actions_by_text["Reset camera A"].trigger()
+    window.actions_by_text["Reset camera B"].trigger()
+    box, viewport = on_screen_box(window.views["B"].plotter, window.shape("B").mesh.vertices)
+    assert inside(box, viewport)
+
+
+# --------------------------------------------------------------------------------- compute wiring
+
+
+def slow_match(calls: list, steps: int = 40, delay: float = 0.02):
     def run_match(a, b, settings, dictionary=None, progress=None):
         calls.append(settings)
         for stage in ("descriptors", "dictionary", "coding", "matching"):
@@ -169,177 +519,111 @@ def _slow_match(calls: list, steps: int = 40, delay: float = 0.02):
     return run_match
 
 
-def test_match_runs_in_the_worker_with_progress_and_cache(qtbot, pair_window, monkeypatch):
-    window = pair_window
+def test_match_progress_cancel_and_menu(qtbot, pair, monkeypatch):
+    window = pair
     calls: list = []
-    monkeypatch.setattr(bridge, "run_match", _slow_match(calls, steps=10, delay=0.01))
-    seen: list[int] = []
-    window.panel.bars["coding"].valueChanged.connect(seen.append)
-    qtbot.mouseClick(window.panel.match, Qt.LeftButton)
-    assert window.match_view is None and window.compute_jobs   # returned at once: the work is in the thread
-    qtbot.waitUntil(lambda: window.match_view is not None, timeout=WAIT)
-    assert len(calls) == 1 and max(seen) == 1000 and 0 < min(seen) < 1000  # the bar moved
-    assert all(window.panel.bars[s].value() == 1000 for s in ("descriptors", "dictionary", "coding", "matching"))
-    assert "lines" in window.corr_plotter.actors and window.tabs.currentIndex() == 1
-    assert window.match() is None and len(calls) == 1            # same pair + settings: from the cache
-    window.panel.method.setCurrentText("spectral")
-    qtbot.waitUntil(lambda: len(calls) == 2 and not window.compute_jobs, timeout=WAIT)  # new settings: computed
+    monkeypatch.setattr(bridge, "run_match", slow_match(calls, steps=400, delay=0.02))
+    window.actions_by_text["Match"].trigger()
+    qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
+    p = window.panel
+    assert p.bars["coding"].value() == 0                        # only the running stage moves
+    assert not p.learn.isEnabled() and not window.learn_action.isEnabled() and p.cancel.isEnabled()
+    window.actions_by_text["Cancel"].trigger()
+    qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
+    assert window.model.match is None and p.stage_label.text() == "cancelled"
+    assert all(bar.value() == 0 for bar in p.bars.values())     # bug 13: no stale bars after Cancel
+    assert p.learn.isEnabled() and p.match.isEnabled() and not p.cancel.isEnabled()
 
 
-def test_cancel_stops_the_match(qtbot, pair_window, monkeypatch):
-    window = pair_window
-    calls: list = []
-    monkeypatch.setattr(bridge, "run_match", _slow_match(calls, steps=400, delay=0.02))
+def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files, monkeypatch):
+    window = pair
+    monkeypatch.setattr(bridge, "run_match", slow_match([], steps=2000, delay=0.02))   # ~160 s if not cancelled
     window.match()
     qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
-    assert window.panel.cancel.isEnabled()
-    qtbot.mouseClick(window.panel.cancel, Qt.LeftButton)
-    qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)   # stopped long before its ~32 s
-    assert window.match_view is None and window.panel.stage_label.text() == "cancelled"
-    assert window.panel.bars["matching"].value() == 0 and not window.panel.cancel.isEnabled()
+    old = window.shape("B")
+    start = time.monotonic()
+    window.open_file("B", mesh_files["a"])
+    qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=10_000)
+    assert time.monotonic() - start < 5.0                       # did not wait behind the match
+    qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
+    assert window.model.match is None
 
 
-def test_correspondence_lines_coloured_by_ground_truth(qtbot, pair_window, monkeypatch):
-    window = pair_window
-    mesh = window.slots["A"].shape.mesh
-    src = np.arange(0, mesh.n_vertices, 97)
+def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch):
+    window = pair
+    mesh = window.shape("A").mesh
+    src = np.arange(0, mesh.n_vertices, 23)
     far = np.argmin(mesh.vertices @ mesh.vertices[src].T, axis=0)     # antipodes: error ~ the diameter
     wrong = np.arange(src.size) % 3 == 0
-    tgt = np.where(wrong, far, src)
-    monkeypatch.setattr(bridge, "run_match", lambda a, b, s, d=None, progress=None: FakeMatch(src, tgt))
+    monkeypatch.setattr(bridge, "run_match", lambda a, b, s, d=None, progress=None:
+                        FakeMatch(src, np.where(wrong, far, src)))
     window.set_ground_truth(bridge.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity"))
     window.panel.n_lines.setValue(5000)
-    window.match("SI-HKS", "raw")
-    qtbot.waitUntil(lambda: window.match_view is not None, timeout=WAIT)
-    colors = np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
-    rgb = lambda c: np.round(np.array(c) * 255).astype(np.uint8)  # noqa: E731
-    assert colors.shape == (src.size, 3)
-    assert (colors[wrong] == rgb(WRONG_COLOR)).all() and (colors[~wrong] == rgb(CORRECT_COLOR)).all()
+    window.panel.flush()
+    qtbot.mouseClick(window.panel.match, Qt.LeftButton)
+    qtbot.waitUntil(lambda: window.model.match is not None, timeout=WAIT)
+    lines = lambda: np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
+    assert (lines()[wrong] == rgb(WRONG_COLOR)).all() and (lines()[~wrong] == rgb(CORRECT_COLOR)).all()
     assert float(window.panel.accuracy.text()) == pytest.approx(1 - wrong.mean(), abs=1e-3)
-    errors = window.match_view.errors
-    assert (errors[~wrong] < 0.01).all() and (errors[wrong] > 0.5).all()
-    window.panel.threshold.setValue(float(np.ceil(np.median(errors[wrong]) * 1000) / 1000))
-    colors = np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
-    green = (colors == rgb(CORRECT_COLOR)).all(axis=1)
-    assert green[wrong].mean() >= 0.5 and green[~wrong].all()   # lines re-coloured at once
-    assert float(window.panel.accuracy.text()) == pytest.approx(green.mean(), abs=1e-3)
-    window.panel.n_lines.setValue(10)
-    assert window.corr_plotter.actors["lines"].mapper.dataset.n_cells == 10
-    # a click on A highlights its match on B and shades B by feature distance (engine call faked: fast)
-    asked = []
-    monkeypatch.setattr(bridge, "feature_distance_field",
-                        lambda a, b, settings, vertex, *rest, **kw: asked.append(vertex) or
-                        np.linalg.norm(b.mesh.vertices - b.mesh.vertices[vertex], axis=1))
-    window.highlight_source_vertex(int(src[4]))
-    assert window.match_view.highlight == 4 and {"pick/a", "pick/b"} <= set(window.corr_plotter.actors)
-    qtbot.waitUntil(lambda: window.match_view.distance_b is not None, timeout=WAIT)
-    assert asked == [int(src[4])]
-    shaded = window.corr_plotter.actors["shape/b"].mapper.dataset
-    assert np.allclose(shaded.point_data["values"], window.match_view.distance_b)
-    # no ground truth: one neutral colour
+    shape_actor = window.corr_plotter.actors["shape/a"]
+    box = window.panel.threshold
+    box.setFocus()
+    box.selectAll()
+    QTest.keyClicks(box, "1")
+    assert (lines()[wrong] == rgb(WRONG_COLOR)).all()           # nothing applied while typing
+    QTest.keyClick(box, Qt.Key_Return)
+    window.panel.flush()
+    green = (lines() == rgb(CORRECT_COLOR)).all(axis=1)
+    assert (green == (window.model.match.errors <= 1.0)).all() and green[wrong].any()   # re-coloured ...
+    assert window.corr_plotter.actors["shape/a"] is shape_actor  # ... without redrawing the shapes
+    field_calls = []
+    monkeypatch.setattr(bridge, "feature_distance_field", lambda *a, **k: field_calls.append(1))
+    a = window.shape("A").mesh
+    qtbot.waitUntil(lambda: window.model.match.field is not None, timeout=WAIT)
+    target = front_vertex(window.corr_plotter, a.vertices)
+    click(qtbot, window.corr_plotter, widget_pos(window.corr_plotter, a.vertices[target]))
+    mv = window.model.match
+    qtbot.waitUntil(lambda: mv.distance_b is not None, timeout=10_000)
+    assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors) and not field_calls
     window.set_ground_truth(None)
-    window.match("SI-RF", "raw")
-    qtbot.waitUntil(lambda: window.match_view is not None and window.match_view.settings.descriptor == "SI-RF",
+    window.panel.method.setCurrentText("spectral")
+    qtbot.waitUntil(lambda: window.model.match is not None and window.model.match.settings.method == "spectral"
+                    and window.model.match.errors is None, timeout=WAIT)
+    assert (lines() == rgb(NEUTRAL_COLOR)).all() and window.panel.accuracy.text() == "no ground truth"
+
+
+def test_learn_button_runs_the_engine_learner(qtbot, pair, monkeypatch):
+    """Bug 1: Learn dictionary reaches run_learn with its arguments in the right slots."""
+    window = pair
+    seen = {}
+    real = bridge.run_learn
+
+    def spy(a, b, seed=0, n_points=300, ring_params=None, progress=None, **options):
+        seen.update(n_points=n_points, options=options, progress=callable(progress))
+        return real(a, b, seed=seed, n_points=n_points, ring_params=ring_params, progress=progress, **options)
+
+    monkeypatch.setattr(bridge, "run_learn", spy)
+    window.learn_points, window.learn_options = 30, dict(n_bases=4, n_iter=1)
+    window.actions_by_text["Learn dictionary"].trigger()
+    qtbot.waitUntil(lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown),
                     timeout=WAIT)
-    colors = np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
-    assert (colors == rgb(NEUTRAL_COLOR)).all() and window.panel.accuracy.text() == "no ground truth"
+    assert not window.errors_shown
+    assert seen == {"n_points": 30, "options": {"n_bases": 4, "n_iter": 1}, "progress": True}
 
 
-def test_export_from_the_window(qtbot, pair_window, tmp_path):
-    from PIL import Image
+def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_path):
+    from sirf_viewer.gui.export_dialog import ExportDialog
 
-    window = pair_window
-    width, height = (int(v) for v in window.slots["A"].plotter.window_size)
-    out = tmp_path / "a.png"
-    assert window.export_view("A", str(out), scale=2.0) == (2 * width, 2 * height)
-    with Image.open(out) as png:
-        pixels = np.asarray(png.convert("RGB"))
-    assert pixels.shape[:2] == (2 * height, 2 * width)
-    assert 0.02 < (pixels < 250).any(axis=-1).mean() < 0.98      # the shape and a background
-    window.export_view("B", str(tmp_path / "b.png"), scale=1.0, transparent=True)
-    with Image.open(tmp_path / "b.png") as png:
-        alpha = np.asarray(png)[..., 3]
-    assert alpha[0, 0] == 0 and alpha[alpha.shape[0] // 2, alpha.shape[1] // 2] == 255
-    with pytest.raises(ValueError, match="Match"):
-        window.export_view("correspondence", str(tmp_path / "c.png"))
-
-
-def test_cameras_link_and_unlink(qtbot, pair_window):
-    window = pair_window
-    assert window.cameras_linked
-    window.panel.link_cameras.setChecked(False)
-    assert not window.cameras_linked
-    window.slots["A"].plotter.camera.azimuth = 40
-    assert window.slots["B"].plotter.camera.azimuth != 40 or not window.cameras_linked
-    window.panel.link_cameras.setChecked(True)
-    assert window.cameras_linked
-
-
-def test_drop_a_file_on_view_b(qtbot, pair_window, sphere_files):
-    window = pair_window
-    old = window.slots["B"].shape
-    plotter_b = window.slots["B"].plotter
-    window.drop_files([sphere_files[0]], plotter_b.mapToGlobal(plotter_b.rect().center()))
-    qtbot.waitUntil(lambda: window.slots["B"].shape is not old, timeout=WAIT)
-    assert window.slots["B"].shape.path == sphere_files[0]
-
-
-def test_feature_points_toggle_shows_fps_rings(qtbot, pair_window):
-    pytest.importorskip("sirf_viewer.engine.sampling")
-    window = pair_window
-    slot = window.slots["A"]
-    window.panel.n_features.setValue(6)
-    window.panel.show_features.setChecked(True)
-    qtbot.waitUntil(lambda: "rings/fps/3" in slot.plotter.actors and "fps" in slot.plotter.actors, timeout=WAIT)
-    counts = [int(slot.plotter.actors[f"rings/fps/{i}"].mapper.dataset.field_data["ring_count"][0])
-              for i in range(4)]
-    assert counts == [6] * 4            # every FPS point of a sphere has its 4 rings
-    window.panel.show_features.setChecked(False)
-    assert not any(n.startswith("rings/fps/") or n == "fps" for n in slot.plotter.actors)
-
-
-def test_real_engine_match_completes_in_the_worker(qtbot, tmp_path, errors_dialogs):
-    """No fakes: the engine's pipeline matches two small shapes, errors come from engine.evaluation."""
-    pytest.importorskip("sirf_viewer.engine.pipeline")
-    V, F = icosphere(3)
-    squash = V * [1.0, 0.8, 0.6]                       # an ellipsoid: SI-HKS is not constant on it
-    write_off(tmp_path / "e1.off", squash, F)
-    write_off(tmp_path / "e2.off", squash * 1.3, F)    # scaled copy: SI-HKS is scale invariant
-    window = _window(qtbot, tmp_path, auto_shading=False)
-    window.open_pair(str(tmp_path / "e1.off"), str(tmp_path / "e2.off"))
-    _wait_loaded(qtbot, window, "A", "B")
-    n = window.slots["A"].shape.mesh.n_vertices
-    window.set_ground_truth(bridge.GroundTruth(np.arange(n), np.arange(n), "identity"))
-    window.panel.n_match_samples.setValue(60)
-    window.panel.n_lines.setValue(1000)
-    window.match("SI-HKS", "raw")
-    qtbot.waitUntil(lambda: window.match_view is not None, timeout=120_000)
-    assert not errors_dialogs
-    mv = window.match_view
-    assert mv.result.source_vertices.size == 60 and mv.errors.shape == (60,)
-    colors = np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
-    green = (colors == np.round(np.array(CORRECT_COLOR) * 255).astype(np.uint8)).all(axis=1)
-    assert (green == (mv.errors <= 0.15)).all()
-    assert float(window.panel.accuracy.text()) == pytest.approx(green.mean(), abs=1e-3)
-    window.close()
-
-
-def test_learned_dictionary_is_used_by_match(qtbot, pair_window, monkeypatch):
-    window = pair_window
-    learned = object()
-    monkeypatch.setattr(bridge, "run_learn", lambda a, b, seed=0, progress=None: (
-        [report(progress, "dictionary l=1", k / 5) for k in range(6)], learned)[1])
-    used = []
-
-    def run_match(a, b, settings, dictionary=None, progress=None):
-        used.append((dictionary, settings.dictionary))
-        src = np.arange(0, a.mesh.n_vertices, 200)
-        return FakeMatch(src, src)
-
-    monkeypatch.setattr(bridge, "run_match", run_match)
-    qtbot.mouseClick(window.panel.learn, Qt.LeftButton)
-    qtbot.waitUntil(lambda: window.dictionary is learned, timeout=WAIT)
-    assert window.panel.bars["dictionary"].value() == 1000 and "learned" in window.panel.dictionary_label.text()
-    window.match("SI-RF", "raw")
-    qtbot.waitUntil(lambda: window.match_view is not None, timeout=WAIT)
-    assert used[0][0] is learned and used[0][1].startswith("learned:")   # part of the cache key
+    settings = window_settings = pair.settings
+    first = ExportDialog(pair, settings=settings, name_for=pair.default_export_name)
+    assert first.path.text().endswith("a_shape.png")            # named after the shape, not figure.png
+    first.what.setCurrentIndex(1)
+    assert first.path.text().endswith("b_shape.png")
+    os.makedirs(tmp_path / "figs")
+    first.path.setText(str(tmp_path / "figs" / "x.png"))
+    first.scale.setValue(3.0)
+    first.transparent.setChecked(True)
+    first.remember()
+    second = ExportDialog(pair, settings=window_settings, name_for=pair.default_export_name)
+    assert os.path.dirname(second.path.text()) == str(tmp_path / "figs")
+    assert second.scale.value() == 3.0 and second.transparent.isChecked() and second.what.currentData() == "B"

@@ -118,7 +118,9 @@ def test_draw_view_puts_every_layer_into_a_plain_plotter(spheres):
         radial = np.linalg.norm(tubes.points[:, :2], axis=1)
         # tube surface around a circle of radius 0.3 with the given tube radius
         assert abs(radial.mean() - 0.3) < tube_radius_for(a.vertices)
-        assert "SDF" in plotter.scalar_bars
+        from sirf_viewer.scene.colorbar import color_bar_title
+
+        assert color_bar_title(plotter, "shape") == "SDF"
         scene.draw_view(plotter, scene.shape_view(a))  # re-drawing clears the old layers
         assert "rings/0" not in plotter.actors
     finally:

@@ -36,8 +36,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("shape_a", help="mesh file of shape A")
     parser.add_argument("shape_b", nargs="?", help="mesh file of shape B (needed for correspondence views)")
     parser.add_argument("--out", "-o", required=True, help="output .png file")
-    parser.add_argument("--view", choices=VIEWS, default=None,
-                        help="what to draw (default: figure5 with two shapes, shapes with one)")
+    parser.add_argument("--view", choices=VIEWS, default="shapes",
+                        help="what to draw (default: shapes, i.e. A and B side by side, shaded; "
+                             "correspondence and figure5 run matches first: figure5 runs four)")
     parser.add_argument("--size", type=_size, default=(800, 500), help="figure size at scale 1, WxH (default 800x500)")
     parser.add_argument("--scale", type=float, default=1.0, help="resolution multiplier 1-4 (default 1)")
     parser.add_argument("--transparent", action="store_true", help="transparent background")
@@ -67,7 +68,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def _check(args) -> str:
-    view = args.view or ("figure5" if args.shape_b else "shapes")
+    view = args.view
     if view != "shapes" and not args.shape_b:
         raise CliError(f"--view {view} needs two shapes (A and B)")
     if not 1.0 <= args.scale <= 4.0:

@@ -161,6 +161,21 @@ def load_dictionary(path: str):
     return load(path)
 
 
+_LOADED: dict[tuple, Any] = {}
+
+
+def _load_once(path: str):
+    """:func:`load_dictionary`, one object per (path, size, mtime): the features a match computes are
+    kept by the shapes' analyses under a key holding the dictionary, so a second call (the feature
+    field of the match) must see the same object to reuse them."""
+    stat = os.stat(path)
+    key = (os.path.abspath(path), stat.st_size, stat.st_mtime_ns)
+    if key not in _LOADED:
+        _LOADED.clear()
+        _LOADED[key] = load_dictionary(path)
+    return _LOADED[key]
+
+
 def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
                        progress: Optional[ProgressCallback] = None) -> Any:
     """The dictionary an SI-RF match uses: the given one, else ``settings.dictionary``, else the shipped default."""
@@ -170,7 +185,7 @@ def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
     path = tag if tag and not tag.startswith(("learned:", "default:")) else default_dictionary_path()
     if path:
         report(progress, "dictionary", 0.0)
-        dictionary = load_dictionary(path)
+        dictionary = _load_once(path)
         report(progress, "dictionary", 1.0)
     return dictionary
 
@@ -212,6 +227,64 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
     return distance[nearest]
 
 
+@dataclass
+class FeatureField:
+    """Match features of both shapes, kept so a click shades B by feature distance without engine work.
+
+    Attributes
+    ----------
+    source_points : (n_a,) int64
+        A's FPS points the match computed features at (cleaned ids).
+    source_features : (n_a, D) float64
+        Their features, divided by ``scale``.
+    target_features : (n_c, D) float64
+        Features of B's FPS candidates, divided by ``scale``.
+    nearest : (n_vertices_b,) int64
+        Index of the candidate nearest (Euclidean) to each vertex of B.
+    """
+
+    source_points: np.ndarray
+    source_features: np.ndarray
+    target_features: np.ndarray
+    nearest: np.ndarray
+
+    def distances_from(self, source_vertex: int, source_vertices: np.ndarray) -> np.ndarray:
+        """(n_vertices_b,) float64 feature distance of B's vertices to the FPS point of A nearest to
+        ``source_vertex`` (``source_vertices`` are A's (n, 3) positions)."""
+        V = np.asarray(source_vertices, dtype=np.float64)
+        d = np.einsum("ij,ij->i", V[self.source_points] - V[int(source_vertex)],
+                      V[self.source_points] - V[int(source_vertex)])
+        query = self.source_features[int(np.argmin(d))]
+        distance = np.sqrt(np.nansum((self.target_features - query) ** 2, axis=1))
+        return distance[self.nearest]
+
+
+def match_feature_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
+                        progress: Optional[ProgressCallback] = None) -> FeatureField:
+    """The :class:`FeatureField` of a match made with ``settings``.
+
+    The features are those :func:`run_match` computed (same FPS points, seed, dictionary), which the
+    shapes' analyses keep (``ShapeAnalysis.memo``), so right after a match this costs no coding.
+    """
+    from scipy.spatial import cKDTree
+
+    from .pipeline import feature_points, sihks_features, sirf_features_at
+
+    dictionary = resolve_dictionary(settings, dictionary, progress)
+    src = feature_points(a.analysis, min(settings.n_samples, a.mesh.n_vertices), settings.seed)
+    tgt = feature_points(b.analysis, min(settings.n_samples, b.mesh.n_vertices), settings.seed)
+    if settings.descriptor == "SI-HKS":
+        f_src, f_tgt = sihks_features(a.analysis, src, progress), sihks_features(b.analysis, tgt, progress)
+    else:
+        f_src = sirf_features_at(a.analysis, src, dictionary, progress=progress)
+        f_tgt = sirf_features_at(b.analysis, tgt, dictionary, progress=progress)
+    f_src, f_tgt = np.asarray(f_src, dtype=np.float64), np.asarray(f_tgt, dtype=np.float64)
+    scale = np.nanstd(np.vstack([f_src, f_tgt]), axis=0)
+    scale[~(scale > 0)] = 1.0
+    _, nearest = cKDTree(b.mesh.vertices[tgt]).query(b.mesh.vertices)
+    return FeatureField(src, f_src / scale, f_tgt / scale, np.asarray(nearest, dtype=np.int64))
+
+
 def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
               progress: Optional[ProgressCallback] = None):
     """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
@@ -224,12 +297,13 @@ def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionar
 
 
 def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300, ring_params=None,
-              progress: Optional[ProgressCallback] = None):
+              progress: Optional[ProgressCallback] = None, **learn_options: Any):
     """Learn an SISC dictionary (engine ``sisc.learn_dictionary``) from ring descriptors of both shapes.
 
     ``n_points`` FPS points per shape (engine ``pipeline.feature_points``); points whose rings
     failed are left out. Stages reported: "descriptors" (ring descriptors), then the engine's
-    "dictionary l=..." iterations.
+    "dictionary l=..." iterations. ``learn_options`` go to ``sisc.learn_dictionary`` (e.g.
+    ``n_bases``, ``n_iter``: small values make a quick, rough dictionary).
     """
     from .pipeline import feature_points
     from .progress import substage
@@ -248,7 +322,7 @@ def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300
         raise ValueError(f"only {training.shape[0]} usable training rings on the two shapes; "
                          "try a smaller ring radius")
     report(progress, "descriptors", 1.0)
-    return learn_dictionary(training, seed=seed, progress=progress)
+    return learn_dictionary(training, seed=seed, progress=progress, **learn_options)
 
 
 def _as_stage(progress: Optional[ProgressCallback], stage: str) -> Optional[ProgressCallback]:

@@ -54,7 +54,7 @@ def _apply_ground_truth_when_loaded(window, path: str) -> None:
     from sirf_viewer.engine import session as bridge
 
     def check() -> None:
-        a, b = window.slots["A"].shape, window.slots["B"].shape
+        a, b = window.shape("A"), window.shape("B")
         if a is None or b is None:
             QTimer.singleShot(200, check)
             return

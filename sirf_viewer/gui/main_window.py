@@ -1,66 +1,54 @@
-"""The sirf-viewer main window: two shape views, a correspondence view, controls, status bar.
+"""The sirf-viewer main window: draws a :class:`~sirf_viewer.model.ViewerModel`, hands user actions back.
 
-Threads: engine work runs on two :class:`~sirf_viewer.gui.worker.TaskRunner` threads
-(``compute`` for loading, descriptors, learning and matching; ``rings`` for the quick
-ring requests of clicks, so a click never waits behind a long match). Results come back
-by signal; only this (GUI) thread touches a plotter.
+The window holds no viewer state of its own: the model has it and emits events; the handlers
+here (``_on_*``) draw what changed, and only that -- a click redraws the ring actors of one view,
+a threshold change the line colours. Every view renders on demand (no auto-update timers).
+
+Threads: three :class:`~sirf_viewer.gui.worker.TaskRunner` threads so nothing quick waits behind
+something slow: ``compute`` (learning, matching, match errors), ``loader`` (reading meshes and their
+per-vertex descriptors) and ``interactive`` (rings of clicks and feature points, the feature field of a
+match). A load cancels the compute jobs it makes obsolete. Results come back by signal; only this
+(GUI) thread touches a plotter.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
-from PySide6.QtCore import QSettings, QStandardPaths, Qt
+from PySide6.QtCore import QSettings, QStandardPaths, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QKeySequence
-from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBox, QScrollArea, QSplitter,
-                               QTabWidget, QWidget, QVBoxLayout, QLabel)
-from pyvistaqt import QtInteractor
+from PySide6.QtWidgets import (
+    QDockWidget,
+    QFileDialog,
+    QLabel,
+    QMainWindow,
+    QMessageBox,
+    QScrollArea,
+    QSplitter,
+    QTabWidget,
+)
 
 from sirf_viewer import scene
-from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
-
 from sirf_viewer.engine import session as bridge
+from sirf_viewer.model import MatchState, ViewerModel
+from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
+from sirf_viewer.scene.cameras import Frame, get_pose, set_pose, transfer_pose
+from sirf_viewer.scene.draw import apply_camera
+from sirf_viewer.scene.picking import SurfacePicker
+
 from .cache import ResultCache, cache_key
 from .panel import ControlPanel, stage_bar
+from .views import View3D
 from .worker import TaskRunner
 
 MESH_FILTER = "Meshes (*.off *.obj *.ply *.stl);;All files (*)"
 MAX_RECENT = 8
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
-
-
-@dataclass
-class ShapeSlot:
-    """One side (A or B): its data, its view and what is drawn there."""
-
-    key: str
-    plotter: Any
-    shape: Optional[bridge.LoadedShape] = None
-    values: Optional[np.ndarray] = None          # (n_vertices, 8) per-vertex descriptors
-    view: scene.ViewSpec = field(default_factory=scene.ViewSpec)
-    picked: Optional[int] = None                 # clicked cleaned vertex id
-    ring_job: int = 0
-    fps_job: int = 0
-    rings: Optional[bridge.RingResult] = None
-
-
-@dataclass
-class MatchView:
-    """The match shown in the correspondence view."""
-
-    settings: bridge.MatchSettings
-    result: Any
-    errors: Optional[np.ndarray]
-    highlight: Optional[int] = None
-    distance_b: Optional[np.ndarray] = None
-    memo: dict = field(default_factory=dict)     # B's candidate features, kept between clicks
-
-
-def _nearest_vertex(vertices: np.ndarray, point) -> int:
-    return int(np.argmin(np.einsum("ij,ij->i", vertices - point, vertices - point)))
+MARKER_DELAY_MS = 120   # the pick marker alone is drawn only if the rings take longer than this
 
 
 class MainWindow(QMainWindow):
@@ -69,14 +57,24 @@ class MainWindow(QMainWindow):
     Parameters
     ----------
     settings : QSettings or None
-        Where the recent-files list lives (tests pass a temporary INI file).
+        Recent files, last folders and export options (tests pass a temporary INI file).
     cache_dir : str or None
         Disk cache of results; default: the user's cache location. ``""`` keeps the cache in memory.
     auto_shading : bool
         Compute the per-vertex descriptors of each loaded shape in the background (SDF shading).
+
+    Attributes
+    ----------
+    model : ViewerModel
+        The state this window draws.
+    perf : dict[str, float]
+        Seconds of the last measured interactions, from the Qt mouse event to the end of the
+        render that shows the result: ``click_to_rings``, ``hover_readout``, ``distance_shading``.
     """
 
-    def __init__(self, settings: Optional[QSettings] = None, cache_dir: Optional[str] = None,
+    perf_measured = Signal(str, float)
+
+    def __init__(self, settings: QSettings | None = None, cache_dir: str | None = None,
                  auto_shading: bool = True) -> None:
         super().__init__()
         self.auto_shading = auto_shading
@@ -87,14 +85,26 @@ class MainWindow(QMainWindow):
             cache_dir = os.path.join(QStandardPaths.writableLocation(QStandardPaths.CacheLocation), "results")
         self.cache = ResultCache(cache_dir or None)
         self.compute = TaskRunner("sirf-compute", self)
-        self.ring_runner = TaskRunner("sirf-rings", self)
+        self.loader = TaskRunner("sirf-load", self)
+        self.interactive = TaskRunner("sirf-interactive", self)
+        self.model = ViewerModel(bridge.descriptor_names())
         self.demo = bridge.demo_files()
-        self.ground_truth: Optional[bridge.GroundTruth] = None
         self.dictionary: Any = None
         self.dictionary_name = ""              # "" = the shipped default (if any); else a path or "learned:..."
-        self.match_view: Optional[MatchView] = None
-        self.compute_jobs: list[int] = []
-        self.errors_shown: list[str] = []       # every error message shown (for tests and the log)
+        self.learn_points = 300                # FPS points per shape used to learn a dictionary
+        self.learn_options: dict = {}          # extra engine learn_dictionary options (tests: few iterations)
+        self.compute_jobs: dict[int, tuple[str, tuple]] = {}   # job id -> (kind, shapes it uses)
+        self.errors_shown: list[str] = []      # every error message shown (for tests and the log)
+        self.perf: dict[str, float] = {}
+        self.pickers: dict[str, SurfacePicker | None] = {"A": None, "B": None}
+        self.corr_pickers: dict[str, SurfacePicker | None] = {"A": None, "B": None}
+        self._ring_jobs = {"A": 0, "B": 0}
+        self._fps_jobs = {"A": 0, "B": 0}
+        self._click_stamp: dict[str, float | None] = {"A": None, "B": None}
+        self._corr_stamp: float | None = None
+        self._linked = False
+        self._syncing = False
+        self._pending_sync: set[str] = set()
         self._build_ui()
         self._build_menus()
         self._connect()
@@ -102,32 +112,29 @@ class MainWindow(QMainWindow):
 
     # ------------------------------------------------------------------ UI
 
-    def _make_plotter(self, parent) -> QtInteractor:
-        plotter = QtInteractor(parent)
-        plotter.set_background("white")
-        plotter.enable_lightkit()
-        plotter.add_axes(interactive=False, line_width=2)
-        return plotter
+    @property
+    def plotters(self) -> dict[str, Any]:
+        """The ``QtInteractor`` of views "A", "B" and "correspondence"."""
+        return {"A": self.views["A"].plotter, "B": self.views["B"].plotter, "correspondence": self.corr_plotter}
 
     def _build_ui(self) -> None:
         self.tabs = QTabWidget()
         pair = QSplitter(Qt.Horizontal)
-        self.slots: dict[str, ShapeSlot] = {}
+        self.views: dict[str, View3D] = {}
+        self.specs: dict[str, scene.ViewSpec] = {}
         for key in ("A", "B"):
-            holder = QWidget()
-            box = QVBoxLayout(holder)
-            box.setContentsMargins(0, 0, 0, 0)
-            title = QLabel(f"Shape {key}")
-            title.setAlignment(Qt.AlignCenter)
-            box.addWidget(title)
-            plotter = self._make_plotter(holder)
-            box.addWidget(plotter.interactor if hasattr(plotter, "interactor") else plotter, 1)
-            pair.addWidget(holder)
-            self.slots[key] = ShapeSlot(key, plotter)
-            self.slots[key].title = title  # type: ignore[attr-defined]
+            view = View3D(f"Shape {key}")
+            pair.addWidget(view)
+            self.views[key] = view
+            self.specs[key] = scene.ViewSpec()
         self.tabs.addTab(pair, "Shapes")
-        self.corr_plotter = self._make_plotter(self)
-        self.tabs.addTab(self.corr_plotter, "Correspondence")
+        self.corr_view = View3D("Correspondence: click a point of A to select its match")
+        self.corr_view.style.setVisible(False)
+        self.corr_view.goto.setVisible(False)
+        self.corr_plotter = self.corr_view.plotter
+        self.corr_spec: scene.ViewSpec | None = None
+        self._corr_drawn_aspect = 1.6
+        self.tabs.addTab(self.corr_view, "Correspondence")
         self.setCentralWidget(self.tabs)
         self.panel = ControlPanel(bridge.descriptor_names())
         if bridge.default_dictionary_path():
@@ -140,15 +147,10 @@ class MainWindow(QMainWindow):
         dock.setWidget(scroll)
         dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetFloatable)
         self.addDockWidget(Qt.RightDockWidgetArea, dock)
+        self.readout = QLabel("")
+        self.readout.setObjectName("readout")
+        self.statusBar().addPermanentWidget(self.readout)
         self.statusBar().showMessage("Open two shapes (File > Open A / Open B) or drop files on the views")
-        for key, slot in self.slots.items():
-            slot.plotter.enable_point_picking(callback=lambda point, k=key: self._on_pick(k, point),
-                                              left_clicking=True, picker="point", show_message=False,
-                                              show_point=False, tolerance=0.01)
-        self.corr_plotter.enable_point_picking(callback=self._on_corr_pick, left_clicking=True, picker="point",
-                                               show_message=False, show_point=False, tolerance=0.01)
-        self._camera_observers: list = []
-        self._set_cameras_linked(True)
 
     def _action(self, menu, text: str, slot: Callable, shortcut=None) -> QAction:
         action = QAction(text, self)
@@ -156,9 +158,11 @@ class MainWindow(QMainWindow):
             action.setShortcut(QKeySequence(shortcut))
         action.triggered.connect(slot)
         menu.addAction(action)
+        self.actions_by_text[text.replace("&", "")] = action
         return action
 
     def _build_menus(self) -> None:
+        self.actions_by_text: dict[str, QAction] = {}
         bar = self.menuBar()
         file_menu = bar.addMenu("&File")
         self._action(file_menu, "Open &A...", lambda: self.choose_file("A"), QKeySequence.Open)
@@ -172,41 +176,67 @@ class MainWindow(QMainWindow):
         self._action(file_menu, "Load dictionary...", self.choose_dictionary)
         file_menu.addSeparator()
         self._action(file_menu, "&Export figure...", self.show_export_dialog, "Ctrl+E")
+        self._action(file_menu, "&Copy view to clipboard", self.copy_current_view, "Ctrl+Shift+C")
         file_menu.addSeparator()
         self._action(file_menu, "&Quit", self.close, QKeySequence.Quit)
         view_menu = bar.addMenu("&View")
         self._action(view_menu, "&Reset cameras", self.reset_cameras, "R")
+        self._action(view_menu, "Reset camera A", lambda: self.reset_camera("A"))
+        self._action(view_menu, "Reset camera B", lambda: self.reset_camera("B"))
         self._action(view_menu, "&Link cameras", lambda: self.panel.link_cameras.toggle(), "Ctrl+L")
         self._action(view_menu, "Toggle &feature points", lambda: self.panel.show_features.toggle(), "F")
+        self._action(view_menu, "Cycle surface (smooth/flat/wireframe)", self.cycle_representation, "W")
         self._action(view_menu, "Shapes tab", lambda: self.tabs.setCurrentIndex(0), "Ctrl+1")
         self._action(view_menu, "Correspondence tab", lambda: self.tabs.setCurrentIndex(1), "Ctrl+2")
         compute_menu = bar.addMenu("&Compute")
-        self._action(compute_menu, "&Learn dictionary", self.learn_dictionary, "Ctrl+Shift+L")
-        self._action(compute_menu, "&Match", self.match, "Ctrl+M")
-        self._action(compute_menu, "&Cancel", self.cancel, "Esc")
+        self.learn_action = self._action(compute_menu, "&Learn dictionary", self.learn_dictionary, "Ctrl+Shift+L")
+        self.match_action = self._action(compute_menu, "&Match", self.match, "Ctrl+M")
+        self.cancel_action = self._action(compute_menu, "&Cancel", self.cancel, "Esc")
+        self.cancel_action.setEnabled(False)
 
     def _connect(self) -> None:
-        p = self.panel
-        p.descriptor.currentIndexChanged.connect(lambda *_: self.redraw_shading())
-        p.colormap.currentIndexChanged.connect(lambda *_: self.redraw_shading())
-        p.color_bar.toggled.connect(lambda *_: self.redraw_shading())
+        p, m = self.panel, self.model
+        p.descriptor.currentIndexChanged.connect(lambda i: m.set_shading(descriptor=max(0, i)))
+        p.colormap.currentTextChanged.connect(lambda name: m.set_shading(cmap=name))
+        p.color_bar.toggled.connect(lambda on: m.set_shading(color_bar=bool(on)))
+        p.range_mode.currentTextChanged.connect(lambda mode: self._apply_range())
+        p.range_changed.connect(self._apply_range)
         p.link_cameras.toggled.connect(self._set_cameras_linked)
-        for box in (p.radius, p.n_rings, p.n_samples):
-            box.valueChanged.connect(lambda *_: self.refresh_rings())
+        p.ring_settings_changed.connect(self._apply_ring_settings)
         p.show_features.toggled.connect(lambda *_: self.refresh_feature_rings())
-        p.n_features.valueChanged.connect(lambda *_: self.refresh_feature_rings())
+        p.n_features_changed.connect(lambda: self.refresh_feature_rings())
         p.learn.clicked.connect(self.learn_dictionary)
         p.match.clicked.connect(self.match)
         p.cancel.clicked.connect(self.cancel)
-        p.threshold.valueChanged.connect(lambda *_: self.redraw_correspondence(keep_camera=True))
-        p.n_lines.valueChanged.connect(lambda *_: self.redraw_correspondence(keep_camera=True))
+        p.threshold_changed.connect(lambda: self._apply_threshold())
         p.match_descriptor.currentIndexChanged.connect(lambda *_: self._rematch())
         p.method.currentIndexChanged.connect(lambda *_: self._rematch())
         self.compute.job_ended.connect(self._on_compute_ended)
+        for key, view in self.views.items():
+            view.clicked.connect(lambda x, y, t, k=key: self.click_view(k, x, y, t))
+            view.hovered.connect(lambda x, y, t, k=key: self.hover_view(k, x, y, t))
+            view.reset_requested.connect(lambda k=key: self.reset_camera(k))
+            view.representation_changed.connect(lambda rep, k=key: m.set_representation(k, rep))
+            view.goto_requested.connect(lambda vid, k=key: self.go_to_vertex(k, vid))
+        self.corr_view.clicked.connect(self.click_correspondence)
+        self.corr_view.hovered.connect(self.hover_correspondence)
+        self.corr_view.reset_requested.connect(self.reset_correspondence_camera)
+        ev = m.events
+        ev.shape.connect(lambda e: self._on_shape(e.key))
+        ev.values.connect(lambda e: self._on_values_event(e.key))
+        ev.selection.connect(lambda e: self._on_selection(e.key))
+        ev.rings.connect(lambda e: self._on_rings(e.key))
+        ev.ring_settings.connect(lambda e: self.refresh_rings())
+        ev.shading.connect(lambda e: self.redraw_shading())
+        ev.representation.connect(lambda e: self.redraw_shading(only=e.key))
+        ev.match.connect(lambda e: self._on_match())
+        ev.highlight.connect(lambda e: self._on_highlight())
+        ev.threshold.connect(lambda e: self._on_threshold())
+        self._set_cameras_linked(True)
 
     def _rematch(self) -> None:
         """A different feature or method while a match is shown: show that one (cached or computed)."""
-        if self.match_view is not None and not self.compute_jobs:
+        if self.model.match is not None and not self.compute_jobs:
             self.match()
 
     # ------------------------------------------------------------- errors
@@ -218,6 +248,14 @@ class MainWindow(QMainWindow):
         QMessageBox.critical(self, title, message)
 
     # ------------------------------------------------------------ loading
+
+    @property
+    def ground_truth(self) -> bridge.GroundTruth | None:
+        return self.model.ground_truth
+
+    def shape(self, key: str):
+        """The engine ``LoadedShape`` shown on side ``key`` (None when empty)."""
+        return self.model.sides[key].shape
 
     def choose_file(self, key: str) -> None:
         start = self.settings.value("last_dir", os.getcwd())
@@ -231,80 +269,95 @@ class MainWindow(QMainWindow):
             return
         self.open_pair(self.demo[0], self.demo[1])
 
-    def open_pair(self, path_a: Optional[str], path_b: Optional[str]) -> None:
+    def open_pair(self, path_a: str | None, path_b: str | None) -> None:
         if path_a:
             self.open_file("A", path_a)
         if path_b:
             self.open_file("B", path_b)
 
     def open_file(self, key: str, path: str) -> int:
-        """Load ``path`` as shape ``key`` in the background; returns the job id."""
+        """Load ``path`` as shape ``key`` on the loader thread (never behind a match); returns the job id."""
         path = os.path.abspath(os.fspath(path))
         self.statusBar().showMessage(f"Loading {os.path.basename(path)} as shape {key}...")
-        return self.compute.submit(lambda progress: bridge.load_shape(path),
-                                   done=lambda shape: self._on_loaded(key, shape),
-                                   error=lambda msg: self._on_load_failed(key, path, msg))
+        return self.loader.submit(lambda progress: bridge.load_shape(path),
+                                  done=lambda shape: self._on_loaded(key, shape),
+                                  error=lambda msg: self._on_load_failed(key, path, msg))
 
     def _on_load_failed(self, key: str, path: str, message: str) -> None:
-        kept = self.slots[key].shape
+        kept = self.shape(key)
         tail = f"\n\nShape {key} still shows {os.path.basename(kept.path)}." if kept else ""
         self.show_error("Cannot open mesh", f"{os.path.basename(path)} could not be loaded:\n{message}{tail}")
 
     def _on_loaded(self, key: str, shape: bridge.LoadedShape) -> None:
-        slot = self.slots[key]
-        slot.shape, slot.values, slot.picked, slot.rings = shape, None, None, None
-        slot.ring_job = slot.fps_job = 0
-        slot.title.setText(f"Shape {key}: {os.path.basename(shape.path)}  ({shape.mesh.n_vertices} vertices)")
-        self.match_view = None
-        self.corr_plotter.clear_actors()
-        self.panel.accuracy.setText("-")
+        old = self.shape(key)
+        for job, (kind, shapes) in list(self.compute_jobs.items()):
+            if old is not None and old in shapes:       # a match or learning of the replaced shape
+                self.compute.cancel(job)
+        self.model.set_shape(key, shape)
         self._add_recent(shape.path)
         self.settings.setValue("last_dir", os.path.dirname(shape.path))
-        slot.view = scene.shape_view(shape.mesh)
-        scene.draw_view(slot.plotter, slot.view, camera=True)
-        slot.plotter.render()
         self._update_ground_truth()
         self._update_status()
         cached = self.cache.get(cache_key("values", shape.mesh.content_hash))
-        if not self.auto_shading:
-            pass
-        elif cached is not None:
+        if cached is not None:
             self._on_values(key, shape, cached)
-        else:
-            self._track(self.compute.submit(lambda progress: bridge.shading_values(shape, progress),
-                                            done=lambda values: self._on_values(key, shape, values),
-                                            error=lambda msg: self._on_values_failed(key, msg),
-                                            progress=self._on_progress, cancelled=self._on_cancelled))
-        self.ring_runner.submit(lambda progress: bridge.warm_up_rings(shape),
+        elif self.auto_shading:
+            self.loader.submit(lambda progress: bridge.shading_values(shape, progress),
+                               done=lambda values: self._on_values(key, shape, values),
+                               error=lambda msg: self._on_values_failed(key, msg))
+        self.interactive.submit(lambda progress: bridge.warm_up_rings(shape),
                                 error=lambda msg: None)  # a failure here shows again on the first click
         self.refresh_feature_rings(only=key)
 
+    def _on_shape(self, key: str) -> None:
+        """Model event: side ``key`` shows a new shape -- draw it from scratch and fit the camera."""
+        view, side = self.views[key], self.model.sides[key]
+        self._ring_jobs[key] = self._fps_jobs[key] = 0
+        if side.shape is None:
+            view.plotter.clear_actors()
+            view.plotter.render()
+            return
+        mesh = side.shape.mesh
+        view.title.setText(f"Shape {key}: {os.path.basename(side.shape.path)}  ({mesh.n_vertices} vertices)")
+        self.specs[key] = scene.shape_view(mesh)
+        self.specs[key].layers[0] = self._shape_layer(key)
+        scene.draw_view(view.plotter, self.specs[key], camera=False)
+        self._make_picker(key)
+        other = "B" if key == "A" else "A"
+        if self._linked and self.shape(other) is not None:
+            self._sync_camera(other, key, render=False)
+        else:
+            self._fit_camera(key)
+        view.plotter.render()
+
     def _on_values(self, key: str, shape, values: np.ndarray) -> None:
-        slot = self.slots[key]
         self.cache.put(cache_key("values", shape.mesh.content_hash), values)
-        if slot.shape is shape:
-            slot.values = np.asarray(values)
-            self.redraw_shading(only=key)
+        self.model.set_values(key, shape, values)
+
+    def _on_values_event(self, key: str) -> None:
+        shared = self.model.shading.range_mode == "shared"
+        self.redraw_shading(only=None if shared else key)
 
     def _on_values_failed(self, key: str, message: str) -> None:
         self.statusBar().showMessage(f"Descriptors of shape {key} unavailable: {message.splitlines()[0]}", 10000)
 
     def _update_status(self) -> None:
         parts = []
-        for key, slot in self.slots.items():
-            if slot.shape:
-                m = slot.shape.mesh
-                parts.append(f"{key}: {os.path.basename(slot.shape.path)} ({m.n_vertices} v, {m.n_faces} f)")
+        for key in ("A", "B"):
+            shape = self.shape(key)
+            if shape:
+                m = shape.mesh
+                parts.append(f"{key}: {os.path.basename(shape.path)} ({m.n_vertices} v, {m.n_faces} f)")
         gt = f" | ground truth: {self.ground_truth.label}" if self.ground_truth else ""
         self.statusBar().showMessage("  ".join(parts) + gt)
 
     # -------------------------------------------------------- drag & drop
 
-    def dragEnterEvent(self, event) -> None:  # noqa: N802 (Qt name)
+    def dragEnterEvent(self, event) -> None:
         if event.mimeData().hasUrls():
             event.acceptProposedAction()
 
-    def dropEvent(self, event) -> None:  # noqa: N802
+    def dropEvent(self, event) -> None:
         paths = [u.toLocalFile() for u in event.mimeData().urls() if u.isLocalFile()]
         self.drop_files(paths, self.mapToGlobal(event.position().toPoint()))
         event.acceptProposedAction()
@@ -318,9 +371,8 @@ class MainWindow(QMainWindow):
             return
         key = "A"
         if global_pos is not None:
-            widget_b = self.slots["B"].plotter
-            local = widget_b.mapFromGlobal(global_pos)
-            if widget_b.rect().contains(local):
+            widget_b = self.views["B"]
+            if widget_b.rect().contains(widget_b.mapFromGlobal(global_pos)):
                 key = "B"
         self.open_file(key, paths[0])
 
@@ -350,186 +402,366 @@ class MainWindow(QMainWindow):
 
     # ------------------------------------------------------------ cameras
 
+    def _frame(self, key: str) -> Frame | None:
+        shape = self.shape(key)
+        return None if shape is None else Frame.of(shape.mesh.vertices)
+
     def _set_cameras_linked(self, linked: bool) -> None:
-        a, b = self.slots["A"].plotter, self.slots["B"].plotter
-        for iren, tag in self._camera_observers:
-            iren.RemoveObserver(tag)
-        self._camera_observers = []
-        if linked:
-            b.renderer.camera = a.renderer.camera
-            for src, dst in ((a, b), (b, a)):
-                iren = src.iren.interactor
-                tag = iren.AddObserver("InteractionEvent", lambda *_, d=dst: d.render())
-                self._camera_observers.append((iren, tag))
-            b.render()
-        else:
-            camera = a.renderer.camera.copy() if hasattr(a.renderer.camera, "copy") else None
-            if camera is not None:
-                b.renderer.camera = camera
-            b.render()
+        """Linked views keep a camera each and copy the relative pose (see :mod:`sirf_viewer.scene.cameras`)."""
+        if not hasattr(self, "_camera_tags"):
+            self._camera_tags = []
+            for key in ("A", "B"):
+                camera = self.views[key].plotter.renderer.GetActiveCamera()
+                tag = camera.AddObserver("ModifiedEvent", lambda *_, k=key: self._camera_moved(k))
+                self._camera_tags.append((camera, tag))
+        self._linked = bool(linked)
+        if self._linked and self.shape("A") is not None and self.shape("B") is not None:
+            self._sync_camera("A", "B", render=True)
 
     @property
     def cameras_linked(self) -> bool:
-        return self.slots["A"].plotter.renderer.camera is self.slots["B"].plotter.renderer.camera
+        return self._linked
+
+    def _camera_moved(self, key: str) -> None:
+        if not self._linked or self._syncing:
+            return
+        other = "B" if key == "A" else "A"
+        if self.shape(key) is None or self.shape(other) is None:
+            return
+        self._sync_camera(key, other, render=False)
+        if other not in self._pending_sync:     # one render of the other view per event-loop pass
+            self._pending_sync.add(other)
+            QTimer.singleShot(0, lambda k=other: self._render_synced(k))
+
+    def _render_synced(self, key: str) -> None:
+        self._pending_sync.discard(key)
+        self.views[key].plotter.render()
+
+    def _sync_camera(self, source: str, target: str, render: bool) -> None:
+        """Pose ``target``'s camera as ``source``'s, mapped through the two shapes' bounding boxes."""
+        frames = self._frame(source), self._frame(target)
+        if frames[0] is None or frames[1] is None:
+            return
+        src_cam = self.views[source].plotter.renderer.GetActiveCamera()
+        dst_plotter = self.views[target].plotter
+        self._syncing = True
+        try:
+            dst = dst_plotter.renderer.GetActiveCamera()
+            set_pose(dst, transfer_pose(get_pose(src_cam), frames[0], frames[1]))
+            dst.SetViewAngle(src_cam.GetViewAngle())
+            dst.SetParallelProjection(src_cam.GetParallelProjection())
+            dst_plotter.renderer.ResetCameraClippingRange()
+            dst_plotter.renderer.camera_set = True    # else pyvista's first render resets this camera
+        finally:
+            self._syncing = False
+        if render:
+            dst_plotter.render()
+
+    def _fit_camera(self, key: str) -> None:
+        shape = self.shape(key)
+        if shape is None:
+            return
+        self._syncing = True
+        try:
+            apply_camera(self.views[key].plotter, scene.shape_view(shape.mesh))
+        finally:
+            self._syncing = False
+
+    def reset_camera(self, key: str) -> None:
+        """Fit view ``key`` to its whole shape (the other view follows when the cameras are linked)."""
+        self._fit_camera(key)
+        self.views[key].plotter.render()
+        other = "B" if key == "A" else "A"
+        if self._linked and self.shape(other) is not None:
+            self._sync_camera(key, other, render=True)
 
     def reset_cameras(self) -> None:
-        from sirf_viewer.scene.draw import apply_camera
+        """Fit both shape views (and the correspondence view)."""
+        for key in ("A", "B"):
+            self._fit_camera(key)
+            self.views[key].plotter.render()
+        if self._linked and self.shape("A") is not None and self.shape("B") is not None:
+            self._sync_camera("A", "B", render=True)
+        self.reset_correspondence_camera()
 
-        for slot in self.slots.values():
-            if slot.shape is not None:
-                apply_camera(slot.plotter, scene.shape_view(slot.shape.mesh))
-            slot.plotter.render()
-        if self.match_view is not None:
-            apply_camera(self.corr_plotter, self.correspondence_spec())
-        self.corr_plotter.render()
+    def reset_correspondence_camera(self) -> None:
+        if self.corr_spec is not None:
+            apply_camera(self.corr_plotter, scene.ViewSpec(layers=self.corr_spec.layers,
+                                                           default_view=self.corr_spec.default_view,
+                                                           toward=self.corr_spec.toward,
+                                                           view_up=self.corr_spec.view_up))
+            self.corr_plotter.render()
 
     # ------------------------------------------------------------ shading
 
     def shading_index(self) -> int:
-        return self.panel.descriptor.currentIndex()
+        return self.model.shading.descriptor
 
-    def redraw_shading(self, only: Optional[str] = None) -> None:
-        """Re-shade the shapes with the chosen descriptor, colormap and colour bar."""
-        index = self.shading_index()
-        name = self.panel.descriptor.currentText()
-        for key, slot in self.slots.items():
-            if (only and key != only) or slot.shape is None:
+    def _shape_layer(self, key: str):
+        m, side = self.model, self.model.sides[key]
+        values = m.scalars(key)
+        title = None
+        if values is not None and m.shading.color_bar:
+            title = f"{m.descriptor_name()} ({key})"
+        layer = scene.shape_layer(side.mesh, scalars=values, title=title, cmap=m.shading.cmap,
+                                  clim=m.color_range(key))
+        layer.scalar_bar_title = title
+        layer.representation = side.representation
+        return layer
+
+    def redraw_shading(self, only: str | None = None) -> None:
+        """Re-shade the shapes with the model's descriptor, colormap, range, bar and surface style."""
+        for key in ("A", "B"):
+            if (only and key != only) or self.shape(key) is None:
                 continue
-            values = None if slot.values is None else slot.values[:, index]
-            old = slot.view.layer("shape")
-            if old is not None and old.scalar_bar_title and old.scalar_bar_title in slot.plotter.scalar_bars:
-                slot.plotter.remove_scalar_bar(old.scalar_bar_title, render=False)
-            layer = scene.shape_layer(slot.shape.mesh, scalars=values,
-                                      title=name if self.panel.color_bar.isChecked() else None,
-                                      cmap=self.panel.colormap.currentText())
-            layer.scalar_bar_title = f"{name} ({key})" if layer.scalar_bar_title else None
-            slot.view.put(layer)
-            scene.draw_layer(slot.plotter, layer)
-            slot.plotter.render()
+            layer = self._shape_layer(key)
+            self.specs[key].put(layer)
+            scene.draw_layer(self.views[key].plotter, layer)
+            self._make_picker(key)
+            self.views[key].plotter.render()
+        self._show_range()
+
+    def _make_picker(self, key: str) -> None:
+        actor = self.views[key].plotter.actors.get("shape")
+        self.pickers[key] = None if actor is None else SurfacePicker(self.views[key].plotter.renderer, actor)
+
+    def _apply_range(self) -> None:
+        p = self.panel
+        mode = p.range_mode.currentText()
+        try:
+            if mode == "manual":
+                self.model.set_shading(range_mode=mode, manual_range=(p.range_min.value(), p.range_max.value()))
+            else:
+                self.model.set_shading(range_mode=mode)
+        except ValueError as exc:
+            self.statusBar().showMessage(f"colour range: {exc}", 8000)
+
+    def _show_range(self) -> None:
+        """Show the automatic range in the min/max boxes (so typing starts from what is shown)."""
+        p = self.panel
+        manual = self.model.shading.range_mode == "manual"
+        p.range_min.setEnabled(manual)
+        p.range_max.setEnabled(manual)
+        if manual:
+            return
+        ranges = [r for r in (self.model.color_range(k) for k in ("A", "B")) if r is not None]
+        if ranges:
+            p.show_range(min(r[0] for r in ranges), max(r[1] for r in ranges))
+
+    def cycle_representation(self) -> None:
+        """Smooth -> flat -> wireframe -> smooth on both shape views (the W key)."""
+        order = ("smooth", "flat", "wireframe")
+        current = self.model.sides["A"].representation
+        nxt = order[(order.index(current) + 1) % len(order)]
+        for key in ("A", "B"):
+            self.views[key].style.setCurrentText(nxt)
 
     # -------------------------------------------------------------- rings
 
     def ring_params(self):
-        p = self.panel
-        return bridge.ring_params(p.n_rings.value(), p.n_samples.value(), p.radius.value())
+        r = self.model.rings
+        return bridge.ring_params(r.n_rings, r.n_samples, r.radius)
 
-    def _on_pick(self, key: str, point) -> None:
-        slot = self.slots[key]
-        if slot.shape is None or point is None:
+    def _apply_ring_settings(self) -> None:
+        p = self.panel
+        try:
+            self.model.set_ring_settings(p.n_rings.value(), p.n_samples.value(), p.radius.value())
+        except ValueError as exc:
+            self.statusBar().showMessage(f"rings: {exc}", 8000)
+
+    def pick(self, key: str, x: float, y: float) -> int | None:
+        """The visible vertex of shape ``key`` under display pixel ``(x, y)`` (None off the shape)."""
+        picker = self.pickers.get(key)
+        if picker is None:
+            return None
+        hit = picker.pick(x, y)
+        return None if hit is None else hit.vertex
+
+    def click_view(self, key: str, x: float, y: float, stamp: float | None = None) -> None:
+        """A click at display pixel ``(x, y)`` of view ``key``: select the visible vertex there."""
+        vertex = self.pick(key, x, y)
+        if vertex is None:
             return
-        self.pick_vertex(key, _nearest_vertex(slot.shape.mesh.vertices, np.asarray(point, dtype=float)))
+        self._click_stamp[key] = stamp if stamp is not None else time.perf_counter()
+        self.model.select_vertex(key, vertex)
 
     def pick_vertex(self, key: str, vertex: int) -> None:
-        """Draw the rings of cleaned vertex ``vertex`` on shape ``key`` (computed on the ring thread)."""
-        slot = self.slots[key]
-        slot.picked = int(vertex)
-        shape = slot.shape
-        radius = 0.006 * bbox_diagonal(shape.mesh.vertices)
-        layer = scene.point_layer(shape.mesh.vertices[vertex], "pick", radius=radius)
-        slot.view.put(layer)
-        scene.draw_layer(slot.plotter, layer)
-        slot.plotter.render()
+        """Select cleaned vertex ``vertex`` of shape ``key`` (its rings are computed in the background)."""
+        self._click_stamp[key] = time.perf_counter()
+        self.model.select_vertex(key, vertex)
+
+    def go_to_vertex(self, key: str, file_id: int) -> None:
+        """Select the vertex with 0-based file id ``file_id`` (the view's "go to vertex" box)."""
+        try:
+            self._click_stamp[key] = time.perf_counter()
+            self.model.select_file_vertex(key, file_id)
+        except ValueError as exc:
+            self.statusBar().showMessage(str(exc), 8000)
+            return
+        vertex = self.model.sides[key].picked
+        self.readout.setText(self.model.readout(key, vertex))
+
+    def _on_selection(self, key: str) -> None:
+        """Model event: draw the marker of the selected vertex and ask for its rings."""
+        side, view = self.model.sides[key], self.views[key]
+        spec = self.specs[key]
+        for name in spec.drop("rings/click/"):
+            scene.remove_layer(view.plotter, name)
+        if side.picked is None:
+            for name in spec.drop("pick"):
+                scene.remove_layer(view.plotter, name)
+            view.plotter.render()
+            return
+        mesh = side.mesh
+        layer = scene.point_layer(mesh.vertices[side.picked], "pick", radius=0.006 * bbox_diagonal(mesh.vertices))
+        spec.put(layer)
+        scene.draw_layer(view.plotter, layer)
+        self.readout.setText(self.model.readout(key, side.picked))
         self._request_rings(key)
+        picked = side.picked
+        QTimer.singleShot(MARKER_DELAY_MS, lambda: self._render_marker(key, picked))
+
+    def _render_marker(self, key: str, vertex: int) -> None:
+        side = self.model.sides[key]
+        if side.picked == vertex and side.rings is None:
+            self.views[key].plotter.render()    # the rings are slow: show the marker meanwhile
 
     def _request_rings(self, key: str) -> None:
-        slot = self.slots[key]
-        if slot.shape is None or slot.picked is None:
+        side = self.model.sides[key]
+        if side.shape is None or side.picked is None:
             return
         try:
             params = self.ring_params()
         except (ValueError, ImportError) as exc:
             self.statusBar().showMessage(f"rings unavailable: {exc}", 8000)
             return
-        shape, vertex = slot.shape, slot.picked
-        self.ring_runner.cancel(slot.ring_job) if slot.ring_job else None
-        job = self.ring_runner.submit(
+        shape, vertex = side.shape, side.picked
+        if self._ring_jobs[key]:
+            self.interactive.cancel(self._ring_jobs[key])
+        self._ring_jobs[key] = self.interactive.submit(
             lambda progress: bridge.compute_ring_set(shape, np.array([vertex]), params, progress),
-            done=lambda rings: self._on_rings(key, shape, job, rings, "rings/click"),
-            error=lambda msg: self.statusBar().showMessage(f"rings: {msg.splitlines()[0]}", 8000))
-        slot.ring_job = job
+            done=lambda rings: self.model.set_rings(key, shape, vertex, rings),
+            error=lambda msg: self._on_rings_failed(key, msg))
 
-    def _on_rings(self, key: str, shape, job: int, rings: bridge.RingResult, prefix: str) -> None:
-        slot = self.slots[key]
-        current = slot.ring_job if prefix == "rings/click" else slot.fps_job
-        if slot.shape is not shape or job != current:
-            return  # stale: the user clicked again or loaded another shape
-        if prefix == "rings/click":
-            slot.rings = rings
-        for name in slot.view.drop(prefix + "/"):
-            scene.remove_layer(slot.plotter, name)
-        layers = scene.rings_layers(rings.positions, rings.ok, tube_radius_for(shape.mesh.vertices), prefix=prefix)
-        for layer in layers:
-            slot.view.put(layer)
-            scene.draw_layer(slot.plotter, layer)
-        if prefix == "rings/click" and not rings.ok.all():
-            self.statusBar().showMessage(f"shape {key}: the rings of vertex {slot.picked} could not be traced "
-                                         "(boundary or too large a radius)", 8000)
-        elif prefix == "rings/click":
+    def _on_rings_failed(self, key: str, message: str) -> None:
+        self.statusBar().showMessage(f"rings: {message.splitlines()[0]}", 8000)
+        self.views[key].plotter.render()
+
+    def _on_rings(self, key: str) -> None:
+        """Model event: the rings of the selected vertex arrived -- replace the ring actors, render once."""
+        side, view = self.model.sides[key], self.views[key]
+        rings = side.rings
+        self._draw_rings(key, rings, "rings/click")
+        if not rings.ok.all():
+            self.statusBar().showMessage(f"shape {key}: the rings of vertex {self.model.file_id(key, side.picked)} "
+                                         "could not be traced (boundary or too large a radius)", 8000)
+        else:
             self.statusBar().showMessage(
-                f"shape {key}: vertex {slot.picked}, ring radii " +
+                f"shape {key}: vertex {self.model.file_id(key, side.picked)}, ring radii " +
                 ", ".join(f"{r / rings.diameter:.3f}" for r in rings.radii) + " of the geodesic diameter", 8000)
-        slot.plotter.render()
+        view.plotter.render()
+        self._record("click_to_rings", self._click_stamp.get(key))
+        self._click_stamp[key] = None
+
+    def _draw_rings(self, key: str, rings: bridge.RingResult, prefix: str) -> None:
+        view, spec, mesh = self.views[key], self.specs[key], self.shape(key).mesh
+        for name in spec.drop(prefix + "/"):
+            scene.remove_layer(view.plotter, name)
+        for layer in scene.rings_layers(rings.positions, rings.ok, tube_radius_for(mesh.vertices), prefix=prefix):
+            spec.put(layer)
+            scene.draw_layer(view.plotter, layer)
 
     def refresh_rings(self) -> None:
-        for key in self.slots:
+        for key in ("A", "B"):
             self._request_rings(key)
         self.refresh_feature_rings()
 
-    def refresh_feature_rings(self, only: Optional[str] = None) -> None:
+    def refresh_feature_rings(self, only: str | None = None) -> None:
         """Show (or hide) the FPS feature points of both shapes with their rings."""
         show = self.panel.show_features.isChecked()
-        for key, slot in self.slots.items():
-            if (only and key != only) or slot.shape is None:
+        for key in ("A", "B"):
+            shape = self.shape(key)
+            if (only and key != only) or shape is None:
                 continue
+            view, spec = self.views[key], self.specs[key]
             if not show:
-                slot.fps_job = 0
-                for name in slot.view.drop("rings/fps/") + slot.view.drop("fps"):
-                    scene.remove_layer(slot.plotter, name)
-                slot.plotter.render()
+                self._fps_jobs[key] = 0
+                for name in spec.drop("rings/fps/") + spec.drop("fps"):
+                    scene.remove_layer(view.plotter, name)
+                view.plotter.render()
                 continue
             try:
                 params = self.ring_params()
             except (ValueError, ImportError) as exc:
                 self.statusBar().showMessage(f"rings unavailable: {exc}", 8000)
                 return
-            shape, n = slot.shape, self.panel.n_features.value()
-            job = self.ring_runner.submit(
-                lambda progress, s=shape: bridge.feature_rings(s, n, params, 0, progress),
+            n = self.panel.n_features.value()
+            job = self.interactive.submit(
+                lambda progress, s=shape, n=n, params=params: bridge.feature_rings(s, n, params, 0, progress),
                 done=lambda rings, k=key, s=shape: self._on_feature_rings(k, s, rings),
                 error=lambda msg: self.statusBar().showMessage(f"feature points: {msg.splitlines()[0]}", 8000))
-            slot.fps_job = job
+            self._fps_jobs[key] = job
 
     def _on_feature_rings(self, key: str, shape, rings: bridge.RingResult) -> None:
-        slot = self.slots[key]
-        if slot.shape is not shape or not self.panel.show_features.isChecked():
+        if self.shape(key) is not shape or not self.panel.show_features.isChecked():
             return
-        layer = scene.point_layer(shape.mesh.vertices[rings.centers], "fps", radius=0.005 * bbox_diagonal(
-            shape.mesh.vertices))
-        slot.view.put(layer)
-        scene.draw_layer(slot.plotter, layer)
-        self._on_rings(key, shape, slot.fps_job, rings, "rings/fps")
+        view, spec = self.views[key], self.specs[key]
+        layer = scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
+                                  radius=0.005 * bbox_diagonal(shape.mesh.vertices))
+        spec.put(layer)
+        scene.draw_layer(view.plotter, layer)
+        self._draw_rings(key, rings, "rings/fps")
+        view.plotter.render()
+
+    # -------------------------------------------------------------- hover
+
+    def hover_view(self, key: str, x: float, y: float, stamp: float | None = None) -> None:
+        """The cursor at display pixel ``(x, y)`` of view ``key`` (x < 0: it left): update the readout."""
+        vertex = None if x < 0 else self.pick(key, x, y)
+        self.readout.setText(self.model.readout(key, vertex))
+        self._record("hover_readout", stamp)
+
+    def hover_correspondence(self, x: float, y: float, stamp: float | None = None) -> None:
+        side, vertex = self._pick_correspondence(x, y) if x >= 0 else (None, None)
+        self.readout.setText(self.model.readout(side, vertex) if side else "")
+        self._record("hover_readout", stamp)
+
+    def _record(self, name: str, stamp: float | None) -> None:
+        if stamp is None:
+            return
+        seconds = time.perf_counter() - stamp
+        self.perf[name] = seconds
+        self.perf_measured.emit(name, seconds)
 
     # ------------------------------------------------------------ compute
 
-    def _track(self, job: int) -> int:
-        self.compute_jobs.append(job)
-        self.panel.cancel.setEnabled(True)
+    def _track(self, job: int, kind: str, shapes: tuple) -> int:
+        self.compute_jobs[job] = (kind, shapes)
+        self._set_busy(True)
         return job
 
+    def _set_busy(self, busy: bool) -> None:
+        """While a compute job runs: Cancel on, Learn and Match off (menu and buttons alike)."""
+        p = self.panel
+        p.cancel.setEnabled(busy)
+        self.cancel_action.setEnabled(busy)
+        for widget in (p.learn, p.match, self.learn_action, self.match_action):
+            widget.setEnabled(not busy)
+
     def _on_compute_ended(self, job: int) -> None:
-        if job in self.compute_jobs:
-            self.compute_jobs.remove(job)
+        self.compute_jobs.pop(job, None)
         if not self.compute_jobs:
-            self.panel.cancel.setEnabled(False)
-            self.panel.learn.setEnabled(True)
-            self.panel.match.setEnabled(True)
+            self._set_busy(False)
 
     def _on_progress(self, stage: str, fraction: float) -> None:
+        """Move the bar of ``stage`` only, and only forward (sub-steps of one bar report their own
+        fractions; the bars are reset when a job starts and after a cancel)."""
         bar = self.panel.bars[stage_bar(stage)]
-        bar.setValue(int(round(1000 * fraction)))
+        bar.setValue(max(bar.value(), int(round(1000 * fraction))))
         self.panel.stage_label.setText(f"{stage}: {100 * fraction:.0f}%")
 
     def _on_cancelled(self) -> None:
+        self.panel.reset_bars()
         self.panel.stage_label.setText("cancelled")
         self.statusBar().showMessage("Cancelled", 5000)
 
@@ -541,13 +773,13 @@ class MainWindow(QMainWindow):
             self.panel.stage_label.setText("cancelling...")
 
     def _pair(self):
-        a, b = self.slots["A"].shape, self.slots["B"].shape
+        a, b = self.shape("A"), self.shape("B")
         if a is None or b is None:
             self.show_error("Shapes missing", "open both shape A and shape B first")
             return None
         return a, b
 
-    def match_settings(self, descriptor: Optional[str] = None, method: Optional[str] = None) -> bridge.MatchSettings:
+    def match_settings(self, descriptor: str | None = None, method: str | None = None) -> bridge.MatchSettings:
         p = self.panel
         return bridge.MatchSettings(descriptor=descriptor or p.match_descriptor.currentText(),
                                     method=method or p.method.currentText(),
@@ -557,20 +789,22 @@ class MainWindow(QMainWindow):
     def learn_dictionary(self) -> None:
         """Learn an SISC dictionary from shapes A and B in the background."""
         pair = self._pair()
-        if pair is None:
+        if pair is None or self.compute_jobs:
             return
         a, b = pair
-        key = cache_key("dictionary", a.mesh.content_hash, b.mesh.content_hash)
+        n_points, options = int(self.learn_points), dict(self.learn_options)
+        key = cache_key("dictionary", a.mesh.content_hash, b.mesh.content_hash, n_points, sorted(options.items()))
         cached = self.cache.get(key)
         if cached is not None:
             self._on_learned(cached, key)
             return
         self.panel.reset_bars()
-        self.panel.learn.setEnabled(False)
-        self._track(self.compute.submit(lambda progress: bridge.run_learn(a, b, 0, progress),
-                                        done=lambda d: self._on_learned(d, key), progress=self._on_progress,
-                                        error=lambda msg: self.show_error("Learning failed", msg),
-                                        cancelled=self._on_cancelled))
+        self.panel.stage_label.setText("learning...")
+        self._track(self.compute.submit(
+            lambda progress: bridge.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
+            done=lambda d: self._on_learned(d, key), progress=self._on_progress,
+            error=lambda msg: self.show_error("Learning failed", msg), cancelled=self._on_cancelled),
+            "learn", (a, b))
 
     def _on_learned(self, dictionary, key: str) -> None:
         self.cache.put(key, dictionary)
@@ -590,8 +824,8 @@ class MainWindow(QMainWindow):
         self.dictionary_name = os.path.abspath(path)
         self.panel.dictionary_label.setText(f"dictionary: {os.path.basename(path)}")
 
-    def match(self, descriptor: Optional[str] = None, method: Optional[str] = None,
-              then: Optional[Callable[[MatchView], None]] = None, show: bool = True) -> Optional[int]:
+    def match(self, descriptor: str | None = None, method: str | None = None,
+              then: Callable[[MatchState], None] | None = None, show: bool = True) -> int | None:
         """Match A to B with the chosen (or given) feature and method; cached by content hashes + settings.
 
         Returns the job id, or None when the result came from the cache (shown at once).
@@ -611,13 +845,13 @@ class MainWindow(QMainWindow):
             self.cache.put(key, result)
             if errors is not None:
                 self.cache.put(err_key, errors)
-            if self.slots["A"].shape is not a or self.slots["B"].shape is not b:
+            if not self.model.match_applies(a, b):
                 return  # a shape was replaced while matching: the result is cached but no longer shown
-            view = MatchView(settings, result, errors)
+            state = MatchState(settings, result, errors, shapes=(a, b))
             if show:
-                self.show_match(view)
+                self.show_match(state)
             if then is not None:
-                then(view)
+                then(state)
 
         cached, cached_errors = self.cache.get(key), self.cache.get(err_key)
         if cached is not None and (gt is None or cached_errors is not None):
@@ -635,38 +869,72 @@ class MainWindow(QMainWindow):
             return result, errors
 
         self.panel.reset_bars()
-        self.panel.match.setEnabled(False)
         return self._track(self.compute.submit(job, done=finish, progress=self._on_progress,
                                                error=lambda msg: self.show_error("Matching failed", msg),
-                                               cancelled=self._on_cancelled))
+                                               cancelled=self._on_cancelled), "match", (a, b))
 
     # ------------------------------------------------------ correspondence
 
-    def show_match(self, view: MatchView) -> None:
-        self.match_view = view
-        self.panel.stage_label.setText(f"matched: {view.settings.descriptor} {view.settings.method}")
+    @property
+    def match_view(self) -> MatchState | None:
+        return self.model.match
+
+    def show_match(self, state: MatchState) -> None:
+        self.model.set_match(state)
+        self.panel.stage_label.setText(f"matched: {state.settings.descriptor} {state.settings.method}")
         self.tabs.setCurrentIndex(1)
-        self.redraw_correspondence(keep_camera=False)
 
-    def accuracy(self) -> Optional[float]:
+    def _on_match(self) -> None:
+        """Model event: a match was shown or cleared -- draw the correspondence view from scratch."""
+        mv = self.model.match
+        if mv is None:
+            self.corr_spec = None
+            self.corr_plotter.clear_actors()
+            scene.draw_view(self.corr_plotter, scene.ViewSpec(), camera=False)
+            self.corr_plotter.render()
+            self.panel.accuracy.setText("-")
+            return
+        self._corr_drawn_aspect = self._corr_aspect()
+        self.corr_spec = self.correspondence_spec(aspect=self._corr_drawn_aspect)
+        scene.draw_view(self.corr_plotter, self.corr_spec, camera=True)
+        self._make_corr_pickers()
+        self._show_accuracy()
+        self.corr_plotter.render()
+        a, b = mv.shapes
+        dictionary = self.dictionary
+        self.interactive.submit(
+            lambda progress: bridge.match_feature_field(a, b, mv.settings, dictionary, progress),
+            done=lambda field: self.model.set_feature_field(mv, field),
+            error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000))
+
+    def _make_corr_pickers(self) -> None:
+        for key, name in (("A", "shape/a"), ("B", "shape/b")):
+            actor = self.corr_plotter.actors.get(name)
+            self.corr_pickers[key] = None if actor is None else SurfacePicker(self.corr_plotter.renderer, actor)
+
+    def _show_accuracy(self) -> None:
+        acc = self.model.accuracy()
+        self.panel.accuracy.setText("no ground truth" if acc is None else f"{acc:.3f}")
+
+    def accuracy(self) -> float | None:
         """Fraction of all matches with geodesic error <= threshold (None without ground truth)."""
-        if self.match_view is None or self.match_view.errors is None:
-            return None
-        errors = np.asarray(self.match_view.errors)
-        return float(np.mean(errors <= self.panel.threshold.value())) if errors.size else 0.0
+        return self.model.accuracy()
 
-    def correspondence_spec(self, match_view: Optional[MatchView] = None, title: bool = True) -> scene.ViewSpec:
-        mv = match_view or self.match_view
-        a, b = self.slots["A"].shape.mesh, self.slots["B"].shape.mesh
+    def correspondence_spec(self, match: MatchState | None = None, title: bool = True,
+                            aspect: float | None = None) -> scene.ViewSpec:
+        mv = match or self.model.match
+        a, b = mv.shapes[0].mesh, mv.shapes[1].mesh
         label = f"{mv.settings.descriptor} {mv.settings.method}"
+        threshold = self.model.threshold
         if mv.errors is not None:
-            label += f"  {np.mean(np.asarray(mv.errors) <= self.panel.threshold.value()):.1%} correct"
+            label += f"  {np.mean(np.asarray(mv.errors) <= threshold):.1%} correct"
+        distance = mv.distance_b if mv is self.model.match else None
         return scene.correspondence_view(
             a, b, mv.result.source_vertices, mv.result.target_vertices, errors=mv.errors,
-            threshold=self.panel.threshold.value(), n_lines=self.panel.n_lines.value(),
-            title=label if title else None, highlight=mv.highlight, scalars_b=mv.distance_b,
-            scalars_b_title="feature distance" if mv.distance_b is not None else None,
-            aspect=self._corr_aspect())
+            threshold=threshold, n_lines=self.model.n_lines, title=label if title else None,
+            highlight=mv.highlight if mv is self.model.match else None, scalars_b=distance,
+            scalars_b_title="feature distance" if distance is not None else None,
+            aspect=aspect or self._corr_aspect())
 
     def _corr_aspect(self) -> float:
         """Width / height of the correspondence view (the tab pages share one size, shown or not)."""
@@ -674,64 +942,78 @@ class MainWindow(QMainWindow):
         w, h = page.width(), page.height()
         return w / h if w > 10 and h > 10 else 1.6
 
-    def redraw_correspondence(self, keep_camera: bool = True) -> None:
-        if self.match_view is None or self.slots["A"].shape is None or self.slots["B"].shape is None:
+    def _redraw_corr_layers(self, prefixes: tuple[str, ...]) -> None:
+        """Replace only the correspondence layers whose names start with one of ``prefixes``."""
+        if self.model.match is None or self.corr_spec is None:
             return
-        camera = scene.camera_of(self.corr_plotter) if keep_camera else None
-        spec = self.correspondence_spec()
-        if "feature distance" in self.corr_plotter.scalar_bars:
-            self.corr_plotter.remove_scalar_bar("feature distance", render=False)
-        scene.draw_view(self.corr_plotter, spec, camera=not keep_camera)
-        if camera is not None and keep_camera:
-            spec.camera, spec.view_angle, spec.parallel_scale = camera["camera"], camera["view_angle"], \
-                camera["parallel_scale"]
-        acc = self.accuracy()
-        self.panel.accuracy.setText("no ground truth" if acc is None else f"{acc:.3f}")
+        spec = self.correspondence_spec(aspect=self._corr_drawn_aspect)   # B stays where it was drawn
+        new_names = {layer.name for layer in spec.layers}
+        for layer in list(self.corr_spec.layers):
+            if layer.name.startswith(prefixes) and layer.name not in new_names:
+                self.corr_spec.drop(layer.name)
+                scene.remove_layer(self.corr_plotter, layer.name)
+        for layer in spec.layers:
+            if layer.name.startswith(prefixes):
+                self.corr_spec.put(layer)
+                scene.draw_layer(self.corr_plotter, layer)
+        if any(p.startswith("shape") for p in prefixes):
+            self._make_corr_pickers()
+
+    def _on_highlight(self) -> None:
+        """Model event: the selected match or B's feature distances changed."""
+        self._redraw_corr_layers(("pick/", "legend", "shape/b"))
+        self.corr_plotter.render()
+        mv = self.model.match
+        if mv is not None and mv.distance_b is not None:
+            self._record("distance_shading", self._corr_stamp)
+            self._corr_stamp = None
+
+    def _apply_threshold(self) -> None:
+        p = self.panel
+        try:
+            self.model.set_threshold(p.threshold.value(), p.n_lines.value())
+        except ValueError as exc:
+            self.statusBar().showMessage(str(exc), 8000)
+
+    def _on_threshold(self) -> None:
+        """Model event: threshold or line count changed -- recolour the lines, nothing else."""
+        self._redraw_corr_layers(("lines", "legend", "title"))
+        self._show_accuracy()
         self.corr_plotter.render()
 
-    def _on_corr_pick(self, point) -> None:
-        mv = self.match_view
-        if mv is None or point is None:
-            return
-        a, b = self.slots["A"].shape.mesh, self.slots["B"].shape.mesh
-        offset = self.correspondence_spec().offset_b
-        point = np.asarray(point, dtype=float)
-        on_a, on_b = _nearest_vertex(a.vertices, point), _nearest_vertex(b.vertices + offset, point)
-        if np.linalg.norm(a.vertices[on_a] - point) > np.linalg.norm(b.vertices[on_b] + offset - point):
-            return  # a click on B
-        self.highlight_source_vertex(on_a)
+    def _pick_correspondence(self, x: float, y: float) -> tuple[str | None, int | None]:
+        """(side, vertex) of the front surface under pixel ``(x, y)`` of the correspondence view."""
+        hits = []
+        for key in ("A", "B"):
+            picker = self.corr_pickers.get(key)
+            hit = None if picker is None else picker.pick(x, y)
+            if hit is not None:
+                cam = np.asarray(self.corr_plotter.camera.position)
+                hits.append((float(np.linalg.norm(hit.point - cam)), key, hit.vertex))
+        if not hits:
+            return None, None
+        _, key, vertex = min(hits)
+        return key, vertex
+
+    def click_correspondence(self, x: float, y: float, stamp: float | None = None) -> None:
+        key, vertex = self._pick_correspondence(x, y)
+        if key == "A":
+            self._corr_stamp = stamp if stamp is not None else time.perf_counter()
+            self.model.select_match_near(vertex)
 
     def highlight_source_vertex(self, vertex: int) -> None:
-        """Highlight the match of the matched A point nearest to ``vertex`` and shade B by feature distance."""
-        mv = self.match_view
-        a = self.slots["A"].shape.mesh
-        src = np.asarray(mv.result.source_vertices)
-        d = np.linalg.norm(a.vertices[src] - a.vertices[vertex], axis=1)
-        k = int(np.argmin(d))
-        mv.highlight = k
-        self.redraw_correspondence(keep_camera=True)
-        a_shape, b_shape, vertex_a = self.slots["A"].shape, self.slots["B"].shape, int(src[k])
-        dictionary = self.dictionary
-
-        def done(distance) -> None:
-            if self.match_view is mv and mv.highlight == k:
-                mv.distance_b = distance
-                self.redraw_correspondence(keep_camera=True)
-
-        self._track(self.compute.submit(
-            lambda progress: bridge.feature_distance_field(a_shape, b_shape, mv.settings, vertex_a, dictionary,
-                                                           mv.memo, progress),
-            done=done, progress=self._on_progress, cancelled=self._on_cancelled,
-            error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000)))
+        """Select the match of the matched A point nearest to ``vertex`` (B is shaded by feature distance)."""
+        self._corr_stamp = time.perf_counter()
+        self.model.select_match_near(vertex)
 
     # ----------------------------------------------------- ground truth
 
     def _update_ground_truth(self) -> None:
-        a, b = self.slots["A"].shape, self.slots["B"].shape
-        self.ground_truth = None
+        a, b = self.shape("A"), self.shape("B")
+        self.model.ground_truth = None
         if a is not None and b is not None:
             try:
-                self.ground_truth = bridge.find_ground_truth(a.path, b.path, a.mesh, b.mesh, self.demo)
+                self.model.ground_truth = bridge.find_ground_truth(a.path, b.path, a.mesh, b.mesh, self.demo)
             except ValueError as exc:
                 self.statusBar().showMessage(f"ground truth ignored: {exc}", 8000)
         self._show_ground_truth_label()
@@ -741,8 +1023,8 @@ class MainWindow(QMainWindow):
         self.panel.ground_truth.setText(f"ground truth: {gt.label} ({gt.source.size} pairs)" if gt
                                         else "ground truth: none (lines in one colour)")
 
-    def set_ground_truth(self, gt: Optional[bridge.GroundTruth]) -> None:
-        self.ground_truth = gt
+    def set_ground_truth(self, gt: bridge.GroundTruth | None) -> None:
+        self.model.ground_truth = gt
         self._show_ground_truth_label()
         self._update_status()
 
@@ -777,16 +1059,15 @@ class MainWindow(QMainWindow):
 
     def view_spec(self, which: str) -> tuple[scene.ViewSpec, tuple[int, int]]:
         """The ViewSpec of view ``which`` ("A", "B" or "correspondence") with its on-screen camera and size."""
-        plotter = self.corr_plotter if which == "correspondence" else self.slots[which].plotter
+        plotter = self.plotters[which]
         if which == "correspondence":
-            if self.match_view is None:
+            if self.model.match is None or self.corr_spec is None:
                 raise ValueError("no correspondence to export yet: run Match first")
-            spec = self.correspondence_spec()
+            spec = scene.ViewSpec(layers=list(self.corr_spec.layers))
         else:
-            if self.slots[which].shape is None:
+            if self.shape(which) is None:
                 raise ValueError(f"shape {which} is not loaded")
-            spec = self.slots[which].view
-            spec = scene.ViewSpec(layers=list(spec.layers))
+            spec = scene.ViewSpec(layers=list(self.specs[which].layers))
         cam = scene.camera_of(plotter)
         spec.camera, spec.view_angle, spec.parallel_scale = cam["camera"], cam["view_angle"], cam["parallel_scale"]
         size = tuple(int(v) for v in plotter.window_size)
@@ -800,24 +1081,24 @@ class MainWindow(QMainWindow):
         return export_png([spec], path, size, scale=scale, transparent=transparent)
 
     def export_figure5(self, path: str, scale: float = 1.0, transparent: bool = False,
-                       done: Optional[Callable[[tuple[int, int]], None]] = None) -> None:
+                       done: Callable[[tuple[int, int]], None] | None = None) -> None:
         """The paper's Fig. 5 layout (SI-HKS raw, SI-RF raw / SI-HKS spectral, SI-RF spectral) as a PNG.
 
         Missing matches are computed in the background first; the figure is written on the GUI thread.
         """
-        views: dict[tuple[str, str], MatchView] = {}
+        states: dict[tuple[str, str], MatchState] = {}
 
-        def collect(view: MatchView, panel) -> None:
-            views[panel] = view
-            if len(views) == len(FIG5_PANELS):
+        def collect(state: MatchState, panel) -> None:
+            states[panel] = state
+            if len(states) == len(FIG5_PANELS):
                 write()
 
         def write() -> None:
             size = tuple(int(v) for v in self.corr_plotter.window_size)
-            cam = scene.camera_of(self.corr_plotter) if self.match_view is not None else None
+            cam = scene.camera_of(self.corr_plotter) if self.model.match is not None else None
             specs = []
             for panel in FIG5_PANELS:
-                spec = self.correspondence_spec(views[panel])
+                spec = self.correspondence_spec(states[panel])
                 if cam is not None:
                     spec.camera, spec.view_angle, spec.parallel_scale = cam["camera"], cam["view_angle"], \
                         cam["parallel_scale"]
@@ -832,13 +1113,26 @@ class MainWindow(QMainWindow):
         for panel in FIG5_PANELS:
             self.match(panel[0], panel[1], then=lambda v, p=panel: collect(v, p), show=False)
 
+    def default_export_name(self, which: str) -> str:
+        """``<A>_<B>_<view>.png`` from the loaded file names (e.g. ``cat0_cat1_correspondence.png``)."""
+        stems = [os.path.splitext(os.path.basename(s.path))[0] for s in (self.shape("A"), self.shape("B")) if s]
+        if which in ("A", "B") and self.shape(which) is not None:
+            stems = [os.path.splitext(os.path.basename(self.shape(which).path))[0]]
+            which = "shape"
+        return "_".join(stems + [which]) + ".png"
+
     def show_export_dialog(self) -> None:
         from .export_dialog import ExportDialog
 
-        dialog = ExportDialog(self, has_match=self.match_view is not None)
+        dialog = ExportDialog(self, has_match=self.model.match is not None, settings=self.settings,
+                              name_for=self.default_export_name)
         if not dialog.exec():
             return
         which, path, scale, transparent = dialog.values()
+        dialog.remember()
+        self.run_export(which, path, scale, transparent)
+
+    def run_export(self, which: str, path: str, scale: float, transparent: bool) -> None:
         try:
             if which == "figure5":
                 self.export_figure5(path, scale, transparent)
@@ -848,6 +1142,17 @@ class MainWindow(QMainWindow):
         except (ValueError, OSError) as exc:
             self.show_error("Export failed", str(exc))
 
+    def copy_current_view(self) -> None:
+        """Copy the view under the mouse (else the correspondence view on its tab, else A) to the clipboard."""
+        if self.tabs.currentIndex() == 1:
+            self.corr_view.copy_to_clipboard()
+            return
+        for key in ("B", "A"):
+            if self.views[key].underMouse():
+                self.views[key].copy_to_clipboard()
+                return
+        self.views["A"].copy_to_clipboard()
+
     # ------------------------------------------------------------- close
 
     def shutdown(self) -> None:
@@ -855,11 +1160,12 @@ class MainWindow(QMainWindow):
         if getattr(self, "_shut", False):
             return
         self._shut = True
-        self.compute.shutdown()
-        self.ring_runner.shutdown()
-        for plotter in [s.plotter for s in self.slots.values()] + [self.corr_plotter]:
-            plotter.close()
+        self.model.events.disconnect_all()
+        for runner in (self.compute, self.loader, self.interactive):
+            runner.shutdown()
+        for view in list(self.views.values()) + [self.corr_view]:
+            view.close_plotter()
 
-    def closeEvent(self, event) -> None:  # noqa: N802
+    def closeEvent(self, event) -> None:
         self.shutdown()
         super().closeEvent(event)

@@ -1,9 +1,19 @@
-"""The control panel: plain widgets, no logic (the main window connects them)."""
+"""The control panel: plain widgets, no logic (the main window connects them to the model).
+
+Spin boxes do not apply on every keystroke: keyboard tracking is off (a typed value applies on
+Enter or focus-out, i.e. ``editingFinished``), and arrow / wheel steps are debounced by
+:data:`DEBOUNCE_MS` before the grouped ``*_changed`` signal fires.
+"""
 
 from __future__ import annotations
 
+from PySide6.QtCore import QSignalBlocker, QTimer, Signal
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout,
                                QLabel, QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
+
+from sirf_viewer.model import RANGE_MODES
+
+DEBOUNCE_MS = 250
 
 from sirf_viewer.engine.session import MATCH_DESCRIPTORS, MATCH_METHODS
 
@@ -36,20 +46,51 @@ def _spin(lo, hi, value, step=1, decimals=None, tip=""):
         box.setDecimals(decimals)
     box.setValue(value)
     box.setToolTip(tip)
+    box.setKeyboardTracking(False)     # typed digits apply on Enter / focus-out, not per keystroke
     return box
 
 
 class ControlPanel(QWidget):
-    """All the viewer's controls, grouped as in the paper's workflow."""
+    """All the viewer's controls, grouped as in the paper's workflow.
+
+    Grouped, debounced signals: ``ring_settings_changed`` (Nr, Ns, radius), ``n_features_changed``,
+    ``threshold_changed`` (threshold, lines drawn), ``range_changed`` (typed colour range).
+    """
+
+    ring_settings_changed = Signal()
+    n_features_changed = Signal()
+    threshold_changed = Signal()
+    range_changed = Signal()
+
+    def _debounced(self, signal, *boxes) -> None:
+        timer = QTimer(self)
+        timer.setSingleShot(True)
+        timer.setInterval(DEBOUNCE_MS)
+        timer.timeout.connect(signal)
+        for box in boxes:
+            box.valueChanged.connect(lambda *_: timer.start())
+        self._timers.append(timer)
+
+    def flush(self) -> None:
+        """Fire every pending debounced signal now (tests; also before a long action)."""
+        for timer in self._timers:
+            if timer.isActive():
+                timer.stop()
+                timer.timeout.emit()
 
     def __init__(self, descriptor_names: tuple[str, ...], parent=None) -> None:
         super().__init__(parent)
+        self._timers: list[QTimer] = []
         layout = QVBoxLayout(self)
         layout.addWidget(self._shading_group(descriptor_names))
         layout.addWidget(self._rings_group())
         layout.addWidget(self._compute_group())
         layout.addWidget(self._correspondence_group())
         layout.addStretch(1)
+        self._debounced(self.ring_settings_changed, self.radius, self.n_rings, self.n_samples)
+        self._debounced(self.n_features_changed, self.n_features)
+        self._debounced(self.threshold_changed, self.threshold, self.n_lines)
+        self._debounced(self.range_changed, self.range_min, self.range_max)
 
     def _shading_group(self, names) -> QGroupBox:
         box = QGroupBox("Shading")
@@ -63,8 +104,21 @@ class ControlPanel(QWidget):
         self.color_bar.setChecked(True)
         self.link_cameras = QCheckBox("Link cameras (Ctrl+L)")
         self.link_cameras.setChecked(True)
+        self.range_mode = QComboBox()
+        self.range_mode.addItems(list(RANGE_MODES))
+        self.range_mode.setToolTip("Colour range: shared by A and B (equal colours = equal values), "
+                                   "auto (each shape its own 2-98th percentile) or manual (type min / max)")
+        self.range_min = _spin(-1e9, 1e9, 0.0, 0.01, 4, "Colour range minimum (manual mode)")
+        self.range_max = _spin(-1e9, 1e9, 1.0, 0.01, 4, "Colour range maximum (manual mode)")
+        self.range_min.setEnabled(False)
+        self.range_max.setEnabled(False)
+        limits = QHBoxLayout()
+        limits.addWidget(self.range_min)
+        limits.addWidget(self.range_max)
         form.addRow("Descriptor", self.descriptor)
         form.addRow("Colormap", self.colormap)
+        form.addRow("Range", self.range_mode)
+        form.addRow("Min / max", limits)
         form.addRow(self.color_bar)
         form.addRow(self.link_cameras)
         return box
@@ -141,3 +195,9 @@ class ControlPanel(QWidget):
     def reset_bars(self) -> None:
         for bar in self.bars.values():
             bar.setValue(0)
+
+    def show_range(self, lo: float, hi: float) -> None:
+        """Show ``lo``, ``hi`` in the min / max boxes without firing ``range_changed``."""
+        for box, value in ((self.range_min, lo), (self.range_max, hi)):
+            with QSignalBlocker(box):
+                box.setValue(float(value))

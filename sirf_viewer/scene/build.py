@@ -7,7 +7,8 @@ from typing import Optional
 import numpy as np
 
 from .draw import mesh_polydata
-from .layers import (CORRECT_COLOR, NEUTRAL_COLOR, PICK_COLOR, WRONG_COLOR, LineLayer, PointLayer,
+from .layers import (CORRECT_COLOR, NEUTRAL_COLOR, PICK_COLOR, SELECTED_COLOR, WRONG_COLOR, LegendLayer,
+                     LineLayer, PointLayer,
                      RingLayer, ShapeLayer, TextLayer, ViewSpec)
 
 __all__ = ["shape_layer", "rings_layers", "point_layer", "correspondence_colors", "side_by_side_offset",
@@ -173,7 +174,8 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
     scalars_b : (n_vertices_b,) float64 or None
         Optional shading of B (e.g. feature distance to a clicked point of A).
     highlight : int or None
-        Index into the matches to highlight (its two ends drawn as red spheres, its line thick).
+        Index into the matches to highlight (its two ends drawn as spheres and its line thick, in
+        :data:`~.layers.SELECTED_COLOR`, which no correct / wrong / neutral line uses).
     aspect : float or None
         Width / height of the viewport: B goes right of A or below it, whichever fits better
         (see :func:`side_by_side_offset`); None: always to the right.
@@ -195,15 +197,29 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
     radius = 0.006 * max(bbox_diagonal(mesh_a.vertices), bbox_diagonal(mesh_b.vertices))
     if highlight is not None:
         k = int(highlight)
-        view.put(point_layer(mesh_a.vertices[src[k]], "pick/a", radius=2 * radius))
-        view.put(point_layer(mesh_b.vertices[tgt[k]], "pick/b", radius=2 * radius, offset=offset))
+        selected = np.round(np.array(SELECTED_COLOR) * 255).astype(np.uint8)[None]
+        view.put(point_layer(mesh_a.vertices[src[k]], "pick/a", color=SELECTED_COLOR, radius=2 * radius))
+        view.put(point_layer(mesh_b.vertices[tgt[k]], "pick/b", color=SELECTED_COLOR, radius=2 * radius,
+                             offset=offset))
         view.put(LineLayer(name="pick/line", starts=mesh_a.vertices[src[k]][None],
-                           ends=(mesh_b.vertices[tgt[k]] + offset)[None],
-                           colors=np.array([[255, 0, 0]], dtype=np.uint8), width_px=4 * width_px))
+                           ends=(mesh_b.vertices[tgt[k]] + offset)[None], colors=selected,
+                           width_px=4 * width_px))
     if title:
         view.put(TextLayer(name="title", text=title, position="upper_edge", font_px=10))
+    view.put(correspondence_legend(errors is not None, threshold, highlight is not None))
     view.offset_b = offset
     return view
+
+
+def correspondence_legend(with_errors: bool, threshold: float, selected: bool) -> LegendLayer:
+    """What the line colours mean: green / red against ground truth (or one neutral colour), and the
+    selected match."""
+    if with_errors:
+        entries = [(f"correct (error <= {threshold:g})", CORRECT_COLOR), (f"wrong (error > {threshold:g})", WRONG_COLOR)]
+    else:
+        entries = [("match (no ground truth)", NEUTRAL_COLOR)]
+    entries.append(("selected match" if selected else "selected match (click on A)", SELECTED_COLOR))
+    return LegendLayer(name="legend", entries=entries)
 
 
 def shape_view(mesh, scalars: Optional[np.ndarray] = None, title: Optional[str] = None,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pyvista as pv
 
-from .layers import LineLayer, PointLayer, RingLayer, ShapeLayer, TextLayer, ViewSpec
+from .colorbar import color_bar_title, remove_color_bar, remove_legend, show_color_bar, show_legend
+from .layers import LegendLayer, LineLayer, PointLayer, RingLayer, ShapeLayer, TextLayer, ViewSpec
 
 
 def mesh_polydata(vertices: np.ndarray, faces: np.ndarray) -> pv.PolyData:
@@ -27,20 +28,29 @@ def _clim(layer: ShapeLayer) -> tuple[float, float]:
 
 def _draw_shape(plotter: pv.Plotter, layer: ShapeLayer, scale: float):
     poly = mesh_polydata(np.asarray(layer.vertices) + np.asarray(layer.offset), layer.faces)
-    kwargs = dict(name=layer.name, smooth_shading=layer.smooth_shading, opacity=layer.opacity,
-                  reset_camera=False, pickable=True)
+    style = "wireframe" if layer.representation == "wireframe" else "surface"
+    kwargs = dict(name=layer.name, smooth_shading=layer.smooth_shading and layer.representation == "smooth",
+                  opacity=layer.opacity, reset_camera=False, pickable=True, style=style, render=False,
+                  show_scalar_bar=False)
     if layer.scalars is None:
-        return plotter.add_mesh(poly, color=layer.color, show_scalar_bar=False, **kwargs)
+        actor = plotter.add_mesh(poly, color=layer.color, **kwargs)
+        _flat(actor, layer)
+        remove_color_bar(plotter, layer.name)
+        return actor
     poly.point_data["values"] = np.asarray(layer.scalars, dtype=np.float64)
-    bar = layer.scalar_bar_title is not None
-    bar_args = {}
-    if bar:
-        font = max(6, int(round(layer.font_px * scale)))
-        bar_args = dict(title=layer.scalar_bar_title, vertical=True, position_x=0.87, position_y=0.10,
-                        width=0.05, height=0.60, title_font_size=font, label_font_size=font,
-                        n_labels=4, fmt="%.3g", color="black", bold=False)
-    return plotter.add_mesh(poly, scalars="values", cmap=layer.cmap, clim=_clim(layer),
-                            show_scalar_bar=bar, scalar_bar_args=bar_args, nan_color="lightgray", **kwargs)
+    actor = plotter.add_mesh(poly, scalars="values", cmap=layer.cmap, clim=_clim(layer),
+                             nan_color="lightgray", **kwargs)
+    _flat(actor, layer)
+    if layer.scalar_bar_title is not None:
+        show_color_bar(plotter, actor, layer.scalar_bar_title, layer.name, font_px=layer.font_px, scale=scale)
+    else:
+        remove_color_bar(plotter, layer.name)
+    return actor
+
+
+def _flat(actor, layer: ShapeLayer) -> None:
+    if layer.representation == "flat":
+        actor.GetProperty().SetInterpolationToFlat()
 
 
 def _ring_polydata(polylines: np.ndarray) -> pv.PolyData:
@@ -63,7 +73,7 @@ def _draw_rings(plotter: pv.Plotter, layer: RingLayer, scale: float):
     tubes = centre.tube(radius=float(layer.tube_radius), n_sides=10, capping=False)
     tubes.field_data["ring_count"] = np.array([len(rings)])
     return plotter.add_mesh(tubes, color=layer.color, name=layer.name, smooth_shading=True,
-                            reset_camera=False, pickable=False)
+                            reset_camera=False, pickable=False, render=False)
 
 
 def _draw_points(plotter: pv.Plotter, layer: PointLayer, scale: float):
@@ -75,7 +85,7 @@ def _draw_points(plotter: pv.Plotter, layer: PointLayer, scale: float):
         glyphs = pv.PolyData(points).glyph(geom=pv.Sphere(radius=float(layer.radius), theta_resolution=16,
                                                           phi_resolution=12), scale=False, orient=False)
         return plotter.add_mesh(glyphs, color=layer.color, name=layer.name, smooth_shading=True,
-                                reset_camera=False, pickable=False)
+                                reset_camera=False, pickable=False, render=False)
     return plotter.add_mesh(pv.PolyData(points), color=layer.color, name=layer.name, reset_camera=False,
                             point_size=layer.size_px * scale, render_points_as_spheres=True, pickable=False)
 
@@ -93,16 +103,23 @@ def _draw_lines(plotter: pv.Plotter, layer: LineLayer, scale: float):
     poly = pv.PolyData(points, lines=cells)
     poly.cell_data["colors"] = np.asarray(layer.colors, dtype=np.uint8).reshape(n, 3)
     return plotter.add_mesh(poly, scalars="colors", rgb=True, line_width=layer.width_px * scale,
-                            name=layer.name, reset_camera=False, pickable=False, lighting=False)
+                            name=layer.name, reset_camera=False, pickable=False, lighting=False, render=False)
 
 
 def _draw_text(plotter: pv.Plotter, layer: TextLayer, scale: float):
     return plotter.add_text(layer.text, position=layer.position, font_size=max(4, int(round(layer.font_px * scale))),
-                            color=layer.color, name=layer.name)
+                            color=layer.color, name=layer.name, render=False)
+
+
+def _draw_legend(plotter: pv.Plotter, layer: LegendLayer, scale: float):
+    if not layer.entries:
+        remove_legend(plotter)
+        return None
+    return show_legend(plotter, layer.entries, font_px=layer.font_px, scale=scale)
 
 
 _DRAWERS = {ShapeLayer: _draw_shape, RingLayer: _draw_rings, PointLayer: _draw_points,
-            LineLayer: _draw_lines, TextLayer: _draw_text}
+            LineLayer: _draw_lines, TextLayer: _draw_text, LegendLayer: _draw_legend}
 
 
 def draw_layer(plotter: pv.Plotter, layer, scale: float = 1.0):
@@ -117,6 +134,7 @@ def draw_layer(plotter: pv.Plotter, layer, scale: float = 1.0):
 def remove_layer(plotter: pv.Plotter, name: str) -> None:
     """Remove the actor of layer ``name`` (and its colour bar) if present."""
     plotter.remove_actor(name, render=False)
+    remove_color_bar(plotter, name)
 
 
 def apply_camera(plotter: pv.Plotter, view: ViewSpec) -> None:
@@ -141,13 +159,12 @@ def apply_camera(plotter: pv.Plotter, view: ViewSpec) -> None:
 def draw_view(plotter: pv.Plotter, view: ViewSpec, scale: float = 1.0, camera: bool = True) -> None:
     """Clear the active renderer and draw every layer of ``view``; then set its camera if ``camera``."""
     plotter.renderer.clear_actors()
-    bars = getattr(plotter, "scalar_bars", None)
-    for layer in view.layers:
-        title = getattr(layer, "scalar_bar_title", None)
-        if bars is not None and title in bars:
-            plotter.remove_scalar_bar(title, render=False)
+    remove_color_bar(plotter)
     plotter.set_background(view.background)
     for layer in view.layers:
         draw_layer(plotter, layer, scale)
     if camera:
         apply_camera(plotter, view)
+
+
+__all__ = ["mesh_polydata", "draw_layer", "draw_view", "remove_layer", "apply_camera", "color_bar_title"]

@@ -17,6 +17,7 @@ CORRECT_COLOR: RGB = (0.10, 0.75, 0.15)   # green: geodesic error <= threshold
 WRONG_COLOR: RGB = (0.90, 0.10, 0.10)     # red: error above the threshold
 NEUTRAL_COLOR: RGB = (0.20, 0.45, 0.85)   # blue: no ground truth
 PICK_COLOR: RGB = (1.0, 0.0, 0.0)         # the clicked point (paper Fig. 1: red)
+SELECTED_COLOR: RGB = (1.0, 0.80, 0.0)    # the selected match in the correspondence view (amber, not red)
 SHAPE_COLOR: RGB = (0.82, 0.82, 0.78)
 
 
@@ -40,6 +41,8 @@ class ShapeLayer:
         Title of the colour bar; ``None`` hides the bar.
     offset : (3,) float64
         Translation added to every vertex (used for side-by-side correspondence views).
+    representation : str
+        ``"smooth"`` (interpolated normals), ``"flat"`` (one normal per face) or ``"wireframe"``.
     """
 
     name: str
@@ -54,6 +57,7 @@ class ShapeLayer:
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     smooth_shading: bool = True
     font_px: int = 11
+    representation: str = "smooth"   # "smooth" (Gouraud), "flat" (per face) or "wireframe"
 
 
 @dataclass
@@ -117,7 +121,16 @@ class TextLayer:
     color: RGB = (0.1, 0.1, 0.1)
 
 
-Layer = Union[ShapeLayer, RingLayer, PointLayer, LineLayer, TextLayer]
+@dataclass
+class LegendLayer:
+    """Colour swatches with labels, drawn in the strip under the view (never over the shapes)."""
+
+    name: str
+    entries: list      # [(label, (r, g, b) floats 0-1), ...]
+    font_px: int = 11
+
+
+Layer = Union[ShapeLayer, RingLayer, PointLayer, LineLayer, TextLayer, LegendLayer]
 
 
 @dataclass

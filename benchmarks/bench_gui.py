@@ -1,0 +1,293 @@
+"""What a user of the desktop viewer waits for, measured on the REAL window under Xvfb; prints JSON.
+
+    python benchmarks/bench_gui.py [--sizes 5k,80k] [--clicks 10] [--idle 20] [--out FILE]
+
+Without a DISPLAY it re-executes itself under ``xvfb-run``. Every figure is from the Qt mouse
+event (QTest on the render window, at the pixel of a vertex seen from the camera) to the end
+of the render that shows the result:
+
+* ``click_to_rings_s``: a click on a shape view -> its rings drawn (median / max of N clicks);
+* ``hover_readout_s``: a mouse move -> the status-bar readout of the vertex under the cursor;
+* ``feature_distance_shading_s`` (5k): after a Match, a click on A in the correspondence view ->
+  B shaded by feature distance;
+* ``idle_cpu_percent``: CPU time of the whole process (all threads) over ``--idle`` seconds of
+  an idle event loop, in % of one core;
+* ``load_during_match_s`` (5k): File > Open B while a Match runs -> the new B drawn.
+
+5k is the bundled demo pair; 80k is the demo shape subdivided twice (midpoint subdivision,
+75k vertices), written to a temporary folder. Wall and CPU seconds and the load average are
+printed with the figures: the machine may be shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def _reexec_under_xvfb() -> None:
+    if os.environ.get("DISPLAY") or os.environ.get("SIRF_BENCH_CHILD"):
+        return
+    xvfb = shutil.which("xvfb-run")
+    if xvfb is None:
+        sys.exit("bench_gui.py: no DISPLAY and no xvfb-run (apt-get install xvfb xauth)")
+    env = dict(os.environ, SIRF_BENCH_CHILD="1", QT_QPA_PLATFORM="xcb")
+    env.pop("PYVISTA_OFF_SCREEN", None)
+    sys.exit(subprocess.call([xvfb, "-a", "-s", "-screen 0 1600x1000x24", sys.executable, *sys.argv], env=env))
+
+
+def subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One midpoint subdivision: every triangle into four (vertices: n + n_edges)."""
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    inv = inv.reshape(3, -1).T + len(V)
+    V = np.vstack([V, V[uniq].mean(axis=1)])
+    a, b, c = F.T
+    ab, bc, ca = inv.T
+    return V, np.vstack([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
+
+
+def hover(widget, pos) -> None:
+    """A real Qt mouse-move event (no button) at widget position ``pos``."""
+    from PySide6.QtCore import QEvent, QPointF, Qt
+    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtWidgets import QApplication
+
+    QApplication.sendEvent(widget, QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)),
+                                               Qt.NoButton, Qt.NoButton, Qt.NoModifier))
+
+
+def cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+class Driver:
+    """Runs the real MainWindow and sends it real Qt mouse events."""
+
+    def __init__(self, auto_shading: bool) -> None:
+        from PySide6.QtCore import QSettings
+        from PySide6.QtWidgets import QApplication
+
+        self.app = QApplication.instance() or QApplication([])
+        from sirf_viewer.gui.main_window import MainWindow
+
+        self.tmp = tempfile.mkdtemp(prefix="bench-gui-")
+        settings = QSettings(os.path.join(self.tmp, "s.ini"), QSettings.IniFormat)
+        self.window = MainWindow(settings=settings, cache_dir="", auto_shading=auto_shading)
+        self.window.resize(1400, 820)
+        self.window.show()
+        self.pump(0.5)
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.app.processEvents()
+            time.sleep(0.002)
+
+    def wait(self, condition, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.app.processEvents()
+            if condition():
+                return True
+            time.sleep(0.001)
+        return False
+
+    def front_points(self, key_or_plotter, vertices: np.ndarray, n: int, seed: int = 0):
+        """Widget positions of ``n`` vertices facing the camera (picked among the front 10%)."""
+        from PySide6.QtCore import QPoint
+
+        from sirf_viewer.scene.picking import world_to_display
+
+        plotter = key_or_plotter
+        cam = np.asarray(plotter.camera.position) - np.asarray(plotter.camera.focal_point)
+        depth = vertices @ (cam / np.linalg.norm(cam))
+        front = np.argsort(-depth)[: max(n, len(vertices) // 10)]
+        rng = np.random.default_rng(seed)
+        points = []
+        for v in rng.choice(front, size=n, replace=False):
+            x, y, _ = world_to_display(plotter.renderer, vertices[v])
+            ratio = plotter.devicePixelRatioF()
+            points.append(QPoint(int(round(x / ratio)), int(round(plotter.height() - 1 - y / ratio))))
+        return points
+
+    def measure(self, name: str, action, timeout: float = 60.0) -> float | None:
+        self.window.perf.pop(name, None)
+        action()
+        if not self.wait(lambda: name in self.window.perf, timeout):
+            return None
+        return self.window.perf[name]
+
+    def close(self) -> None:
+        self.window.close()
+        self.pump(0.2)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _stats(values: list) -> dict:
+    got = [v for v in values if v is not None]
+    if not got:
+        return {"n": 0}
+    return {"median": round(float(np.median(got)), 4), "max": round(float(np.max(got)), 4), "n": len(got),
+            "missed": len(values) - len(got)}
+
+
+def bench_size(driver: Driver, path_a: str, path_b: str, clicks: int, with_match: bool) -> dict:
+    from PySide6.QtCore import Qt
+    from PySide6.QtTest import QTest
+
+    w = driver.window
+    w.open_pair(path_a, path_b)
+    t0 = time.monotonic()
+    driver.wait(lambda: w.shape("A") is not None and w.shape("B") is not None, 600)
+    out = {"vertices": w.shape("A").mesh.n_vertices, "load_pair_s": round(time.monotonic() - t0, 3)}
+    if w.auto_shading:
+        driver.wait(lambda: all(w.model.sides[k].values is not None for k in "AB"), 600)
+    driver.wait(lambda: not w.interactive.busy and not w.loader.busy, 600)
+    driver.pump(0.3)
+    plotter = w.views["A"].plotter
+    V = w.shape("A").mesh.vertices
+    cpu0, wall0 = cpu_seconds(), time.monotonic()
+    times = []
+    for pos in driver.front_points(plotter, V, clicks):
+        times.append(driver.measure("click_to_rings", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton,
+                                                                                    Qt.NoModifier, p)))
+        driver.pump(0.05)
+    out["click_to_rings_s"] = _stats(times)
+    out["click_cpu_s"] = round(cpu_seconds() - cpu0, 3)
+    out["click_wall_s"] = round(time.monotonic() - wall0, 3)
+    hovers = []
+    for pos in driver.front_points(plotter, V, clicks, seed=1):
+        hovers.append(driver.measure("hover_readout", lambda p=pos: hover(plotter, p), timeout=5))
+        driver.pump(0.03)
+    out["hover_readout_s"] = _stats(hovers)
+    out["hover_text"] = w.readout.text()
+    if with_match:
+        out.update(bench_match(driver, clicks))
+    return out
+
+
+def bench_match(driver: Driver, clicks: int) -> dict:
+    from PySide6.QtCore import Qt
+    from PySide6.QtTest import QTest
+
+    w = driver.window
+    out = {}
+    t0, cpu0 = time.monotonic(), cpu_seconds()
+    QTest.mouseClick(w.panel.match, Qt.LeftButton)
+    ok = driver.wait(lambda: w.model.match is not None, 1800)
+    out["match_s"] = round(time.monotonic() - t0, 2) if ok else None
+    out["match_cpu_s"] = round(cpu_seconds() - cpu0, 2)
+    t0 = time.monotonic()
+    driver.wait(lambda: w.model.match is not None and w.model.match.field is not None, 600)
+    out["feature_field_after_match_s"] = round(time.monotonic() - t0, 3)
+    driver.pump(0.3)
+    plotter = w.corr_plotter
+    V = w.shape("A").mesh.vertices
+    times = []
+    for pos in driver.front_points(plotter, V, clicks, seed=2):
+        times.append(driver.measure("distance_shading", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton,
+                                                                                      Qt.NoModifier, p), 30))
+        driver.pump(0.05)
+    out["feature_distance_shading_s"] = _stats(times)
+    return out
+
+
+def bench_idle(driver: Driver, seconds: float) -> dict:
+    from PySide6.QtCore import QTimer
+
+    driver.wait(lambda: not (driver.window.compute.busy or driver.window.interactive.busy
+                             or driver.window.loader.busy), 600)
+    driver.pump(1.0)
+    cpu0, wall0 = cpu_seconds(), time.monotonic()
+    QTimer.singleShot(int(seconds * 1000), driver.app.quit)
+    driver.app.exec()
+    cpu, wall = cpu_seconds() - cpu0, time.monotonic() - wall0
+    return {"idle_cpu_percent": round(100.0 * cpu / wall, 2), "idle_wall_s": round(wall, 2),
+            "idle_cpu_s": round(cpu, 3)}
+
+
+def bench_load_during_match(driver: Driver, other_b: str) -> dict:
+    """Start a Match that is not cached, then open another B while it runs."""
+    w = driver.window
+    w.panel.method.setCurrentText("spectral")
+    w.match()
+    driver.wait(lambda: w.panel.bars["descriptors"].value() > 0 or w.panel.bars["coding"].value() > 0, 120)
+    driver.pump(2.0)
+    running = bool(w.compute_jobs)
+    old = w.shape("B")
+    t0 = time.perf_counter()
+    w.open_file("B", other_b)
+    ok = driver.wait(lambda: w.shape("B") is not old, 300)
+    seconds = time.perf_counter() - t0 if ok else None
+    cancelled = driver.wait(lambda: not w.compute_jobs, 120)
+    return {"load_during_match_s": None if seconds is None else round(seconds, 3), "match_was_running": running,
+            "obsolete_match_cancelled_within_120s": cancelled}
+
+
+def main() -> int:
+    _reexec_under_xvfb()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="5k,80k")
+    parser.add_argument("--clicks", type=int, default=10)
+    parser.add_argument("--idle", type=float, default=20.0)
+    parser.add_argument("--no-match", action="store_true", help="skip Match, feature distances and load-during-match")
+    parser.add_argument("--out", help="also write the JSON here")
+    args = parser.parse_args()
+    os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
+    from sirf_viewer.engine import session as bridge
+    from sirf_viewer.engine.demo import write_off
+    from sirf_viewer.engine.mesh import load_mesh
+
+    demo_a, demo_b, _ = bridge.demo_files()
+    report: dict = {"load_avg_start": [round(x, 2) for x in os.getloadavg()], "cpu_count": os.cpu_count()}
+    wall0, cpu0 = time.monotonic(), cpu_seconds()
+    sizes = args.sizes.split(",")
+    tmp = tempfile.mkdtemp(prefix="bench-gui-meshes-")
+    try:
+        if "5k" in sizes:
+            driver = Driver(auto_shading=True)
+            report["5k"] = bench_size(driver, demo_a, demo_b, args.clicks, with_match=not args.no_match)
+            report["idle"] = bench_idle(driver, args.idle)
+            if not args.no_match:
+                report["5k"].update(bench_load_during_match(driver, demo_a))
+            driver.close()
+        if "80k" in sizes:
+            mesh = load_mesh(demo_a)
+            V, F = mesh.vertices, mesh.faces
+            for _ in range(2):
+                V, F = subdivide(V, F)
+            big = os.path.join(tmp, "demo_a_80k.off")
+            write_off(big, V, F)
+            driver = Driver(auto_shading=False)
+            report["80k"] = bench_size(driver, big, big, args.clicks, with_match=False)
+            driver.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    report["total_wall_s"] = round(time.monotonic() - wall0, 1)
+    report["total_cpu_s"] = round(cpu_seconds() - cpu0, 1)
+    report["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
