@@ -250,9 +250,9 @@ def main() -> int:
     parser.add_argument("--out", help="also write the JSON here")
     args = parser.parse_args()
     os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
-    from sirf_viewer.engine import session as bridge
-    from sirf_viewer.engine.demo import write_off
-    from sirf_viewer.engine.mesh import load_mesh
+    from sirf_viewer.engine.api import viewer as bridge
+    from sirf_viewer.engine.data.demo import write_off
+    from sirf_viewer.engine.geometry.mesh import load_mesh
 
     demo_a, demo_b, _ = bridge.demo_files()
     report: dict = {"load_avg_start": [round(x, 2) for x in os.getloadavg()], "cpu_count": os.cpu_count()}

@@ -25,8 +25,8 @@ from PySide6.QtCore import QPoint, QSettings, Qt
 from PySide6.QtTest import QTest
 from PySide6.QtWidgets import QApplication, QFileDialog, QMessageBox
 
-from sirf_viewer.engine import session as bridge
-from sirf_viewer.engine.demo import write_off
+from sirf_viewer.engine.api import viewer as bridge
+from sirf_viewer.engine.data.demo import write_off
 from sirf_viewer.engine.progress import report
 from sirf_viewer.gui.main_window import MainWindow
 from sirf_viewer.scene.colorbar import (
@@ -122,8 +122,13 @@ def hover(widget, pos: QPoint) -> None:
     """A mouse-move event at ``pos`` with no button (QTest.mouseMove warps the X cursor, whose window
     offset is unreliable without a window manager)."""
     from PySide6.QtCore import QEvent, QPointF
-    from PySide6.QtGui import QMouseEvent
+    from PySide6.QtGui import QCursor, QMouseEvent
 
+    screen = QApplication.primaryScreen().geometry()
+    QCursor.setPos(screen.right() - 2, screen.bottom() - 2)   # the X cursor away from the window: no
+    deadline = time.monotonic() + 0.2                          # synthetic move of Qt's replaces this one
+    while time.monotonic() < deadline:
+        QApplication.processEvents()
     event = QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)), Qt.NoButton,
                         Qt.NoButton, Qt.NoModifier)
     QApplication.sendEvent(widget, event)
@@ -302,6 +307,7 @@ def test_hover_readout_shows_vertex_and_value(qtbot, pair):
     plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
     target = front_vertex(plotter, mesh.vertices)
     window.perf.pop("hover_readout", None)
+    qtbot.wait(200)                                            # layout settled
     hover(plotter, widget_pos(plotter, mesh.vertices[target]))
     qtbot.waitUntil(lambda: "hover_readout" in window.perf, timeout=5000)
     qtbot.wait(100)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import icosphere
 
-from sirf_viewer.engine.mesh import mesh_from_arrays
-from sirf_viewer.engine.session import FeatureField
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
+from sirf_viewer.engine.api.viewer import FeatureField
 from sirf_viewer.model import MatchState, ViewerModel
 from sirf_viewer.model.events import EmitterGroup
 

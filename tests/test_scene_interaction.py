@@ -7,7 +7,7 @@ import pytest
 from conftest import icosphere
 
 from sirf_viewer import scene
-from sirf_viewer.engine.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 from sirf_viewer.scene.cameras import Frame, fit_pose, get_pose, set_pose, transfer_pose
 from sirf_viewer.scene.colorbar import (
     STRIP_FRACTION,

@@ -26,7 +26,7 @@ def test_render_defaults_to_shapes_and_says_so():
 def test_render_of_two_shapes_writes_both_side_by_side(tmp_path):
     from PIL import Image
 
-    from sirf_viewer.engine.demo import write_off
+    from sirf_viewer.engine.data.demo import write_off
 
     V, F = icosphere(3)
     write_off(tmp_path / "a.off", V, F)

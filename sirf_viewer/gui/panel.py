@@ -15,7 +15,7 @@ from sirf_viewer.model import RANGE_MODES
 
 DEBOUNCE_MS = 250
 
-from sirf_viewer.engine.session import MATCH_DESCRIPTORS, MATCH_METHODS
+from sirf_viewer.engine.api.viewer import MATCH_DESCRIPTORS, MATCH_METHODS
 
 COLORMAPS = ("viridis", "plasma", "inferno", "magma", "cividis", "coolwarm", "jet", "turbo", "RdYlBu_r")
 STAGES = ("descriptors", "dictionary", "coding", "matching")
@@ -110,8 +110,9 @@ class ControlPanel(QWidget):
                                    "auto (each shape its own 2-98th percentile) or manual (type min / max)")
         self.range_min = _spin(-1e9, 1e9, 0.0, 0.01, 4, "Colour range minimum (manual mode)")
         self.range_max = _spin(-1e9, 1e9, 1.0, 0.01, 4, "Colour range maximum (manual mode)")
-        self.range_min.setEnabled(False)
-        self.range_max.setEnabled(False)
+        for limit in (self.range_min, self.range_max):
+            limit.setEnabled(False)
+            limit.setMaximumWidth(110)    # the panel must not widen when values arrive
         limits = QHBoxLayout()
         limits.addWidget(self.range_min)
         limits.addWidget(self.range_max)
