@@ -2,9 +2,11 @@
 
     python tools/screenshots.py [--out docs/screenshots]
 
-Writes ``main_window.png`` (demo pair, SDF shading, rings of a clicked vertex on A and of its
-ground-truth match on B), ``correspondence.png`` (the correspondence tab after Match) and
-``figure5.png`` (the exported 2x2 figure: SI-HKS raw, SI-RF raw / SI-HKS spectral, SI-RF spectral).
+Writes ``main_window.png`` (demo pair, SDF shading in a shared colour range, rings of a clicked
+vertex on A and of its ground-truth match on B, the hover readout of a vertex of B in the status
+bar), ``correspondence.png`` (the correspondence tab after Match, with a point of A clicked: its
+match selected in amber, B shaded by feature distance) and, with ``--figure5``, ``figure5.png``
+(the exported 2x2 figure: SI-HKS raw, SI-RF raw / SI-HKS spectral, SI-RF spectral; four matches).
 Views that need an engine step this build lacks are skipped with a message.
 """
 
@@ -32,6 +34,13 @@ def _reexec_under_xvfb() -> None:
     env.pop("PYVISTA_OFF_SCREEN", None)
     cmd = [xvfb, "-a", "-s", "-screen 0 1600x1000x24", sys.executable, *sys.argv]
     sys.exit(subprocess.call(cmd, env=env))
+
+
+def _pump(app, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        app.processEvents()
+        time.sleep(0.01)
 
 
 def _wait(app, condition, timeout: float, what: str) -> bool:
@@ -68,7 +77,7 @@ def _grab(window, app) -> "object":
     from PIL import Image
     from PySide6.QtCore import QBuffer, QIODevice
 
-    for plotter in [s.plotter for s in window.slots.values()] + [window.corr_plotter]:
+    for plotter in window.plotters.values():
         plotter.render()
     for _ in range(20):
         app.processEvents()
@@ -82,10 +91,36 @@ def _grab(window, app) -> "object":
     return Image.open(io.BytesIO(bytes(buffer.data())))
 
 
+def _display_xy(plotter, point) -> tuple[float, float]:
+    from sirf_viewer.scene.picking import world_to_display
+
+    x, y, _ = world_to_display(plotter.renderer, point)
+    return x, y
+
+
+def _widget_pos(plotter, point):
+    from PySide6.QtCore import QPoint
+
+    x, y = _display_xy(plotter, point)
+    ratio = plotter.devicePixelRatioF()
+    return QPoint(int(round(x / ratio)), int(round(plotter.height() - 1 - y / ratio)))
+
+
+def _hover(app, widget, pos) -> None:
+    """A real Qt mouse-move event over ``widget`` (the status bar then shows the readout)."""
+    from PySide6.QtCore import QEvent, QPointF, Qt
+    from PySide6.QtGui import QMouseEvent
+
+    app.sendEvent(widget, QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)),
+                                      Qt.NoButton, Qt.NoButton, Qt.NoModifier))
+    _pump(app, 0.3)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(ROOT / "docs" / "screenshots"))
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for each engine step")
+    parser.add_argument("--figure5", action="store_true", help="also export the 2x2 figure (four matches)")
     args = parser.parse_args()
     _reexec_under_xvfb()
     out = Path(args.out)
@@ -108,42 +143,50 @@ def main() -> int:
                          cache_dir=os.path.join(tmp, "cache"))
     window.resize(1500, 860)
     window.show()
-    if not _wait(app, lambda: all(s.shape is not None for s in window.slots.values()), args.timeout, "the demo pair"):
+    sides = window.model.sides
+    if not _wait(app, lambda: all(s.shape is not None for s in sides.values()), args.timeout, "the demo pair"):
         return 1
-    _wait(app, lambda: all(s.values is not None for s in window.slots.values()), args.timeout, "SDF shading")
-    a, b = window.slots["A"], window.slots["B"]
-    mesh_a = a.shape.mesh
+    _wait(app, lambda: all(s.values is not None for s in sides.values()), args.timeout, "SDF shading")
+    plotter_a, plotter_b = window.views["A"].plotter, window.views["B"].plotter
+    mesh_a, mesh_b = sides["A"].mesh, sides["B"].mesh
     # a vertex on the flank of the body, facing the camera
-    cam = np.asarray(a.plotter.camera.position) - np.asarray(a.plotter.camera.focal_point)
+    cam = np.asarray(plotter_a.camera.position) - np.asarray(plotter_a.camera.focal_point)
     centre = mesh_a.vertices.mean(axis=0)
     score = (mesh_a.vertices - centre) @ (cam / np.linalg.norm(cam)) - 0.5 * np.linalg.norm(
         mesh_a.vertices - centre, axis=1)
     vertex = int(np.argmax(score))
     window.pick_vertex("A", vertex)
     gt = window.ground_truth
+    match_b = None
     if gt is not None:
         lookup = dict(zip(gt.source.tolist(), gt.target.tolist()))
-        if vertex in lookup:
-            window.pick_vertex("B", int(lookup[vertex]))
-    _wait(app, lambda: a.rings is not None and (gt is None or b.rings is not None), args.timeout, "rings")
+        match_b = lookup.get(vertex)
+        if match_b is not None:
+            window.pick_vertex("B", int(match_b))
+    _wait(app, lambda: sides["A"].rings is not None and (match_b is None or sides["B"].rings is not None),
+          args.timeout, "rings")
+    hover_vertex = int(np.argmax(mesh_b.vertices @ (cam / np.linalg.norm(cam))))   # front of B
+    _hover(app, plotter_b, _widget_pos(plotter_b, mesh_b.vertices[hover_vertex]))
     _save_small(out / "main_window.png", _grab(window, app))
 
-    try:
-        import sirf_viewer.engine.matching.pipeline  # noqa: F401
-    except ImportError as exc:
-        print(f"screenshots: skipping correspondence views ({exc})", file=sys.stderr)
-        window.close()
-        return 0
     window.panel.n_lines.setValue(120)
+    window.panel.flush()
     window.match("SI-RF", "raw")
-    if _wait(app, lambda: window.match_view is not None, args.timeout, "Match"):
+    if _wait(app, lambda: window.model.match is not None, args.timeout, "Match"):
+        mv = window.model.match
+        _wait(app, lambda: mv.field is not None, args.timeout, "feature field")
+        _pump(app, 0.5)
+        window.click_correspondence(*_display_xy(window.corr_plotter, mesh_a.vertices[vertex]))
+        _wait(app, lambda: mv.distance_b is not None, args.timeout, "feature distances")
+        _hover(app, window.corr_plotter, _widget_pos(window.corr_plotter, mesh_a.vertices[vertex]))
         _save_small(out / "correspondence.png", _grab(window, app))
-    done: list = []
-    window.export_figure5(os.path.join(tmp, "figure5.png"), scale=1.0, done=done.append)
-    if _wait(app, lambda: bool(done), 4 * args.timeout, "the 2x2 figure"):
-        from PIL import Image
+    if args.figure5:
+        done: list = []
+        window.export_figure5(os.path.join(tmp, "figure5.png"), scale=1.0, done=done.append)
+        if _wait(app, lambda: bool(done), 4 * args.timeout, "the 2x2 figure"):
+            from PIL import Image
 
-        _save_small(out / "figure5.png", Image.open(os.path.join(tmp, "figure5.png")))
+            _save_small(out / "figure5.png", Image.open(os.path.join(tmp, "figure5.png")))
     window.close()
     return 0
 

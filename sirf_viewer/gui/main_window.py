@@ -51,6 +51,17 @@ FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI
 MARKER_DELAY_MS = 120   # the pick marker alone is drawn only if the rings take longer than this
 
 
+def _picker(plotter, name: str) -> SurfacePicker | None:
+    """A :class:`SurfacePicker` of actor ``name`` (None when it is absent or has no triangles)."""
+    actor = plotter.actors.get(name)
+    if actor is None:
+        return None
+    try:
+        return SurfacePicker(plotter.renderer, actor)
+    except ValueError:
+        return None
+
+
 class MainWindow(QMainWindow):
     """The viewer window.
 
@@ -524,8 +535,7 @@ class MainWindow(QMainWindow):
         self._show_range()
 
     def _make_picker(self, key: str) -> None:
-        actor = self.views[key].plotter.actors.get("shape")
-        self.pickers[key] = None if actor is None else SurfacePicker(self.views[key].plotter.renderer, actor)
+        self.pickers[key] = _picker(self.views[key].plotter, "shape")
 
     def _apply_range(self) -> None:
         p = self.panel
@@ -911,8 +921,7 @@ class MainWindow(QMainWindow):
 
     def _make_corr_pickers(self) -> None:
         for key, name in (("A", "shape/a"), ("B", "shape/b")):
-            actor = self.corr_plotter.actors.get(name)
-            self.corr_pickers[key] = None if actor is None else SurfacePicker(self.corr_plotter.renderer, actor)
+            self.corr_pickers[key] = _picker(self.corr_plotter, name)
 
     def _show_accuracy(self) -> None:
         acc = self.model.accuracy()

@@ -36,9 +36,10 @@ class _Strip:
     def layout(self) -> None:
         left = 0.02
         if self.legend is not None:
-            self.legend.SetPosition(0.01, 0.04)
-            self.legend.SetPosition2(0.36 if self.bars else 0.6, 0.92)
-            left = 0.42
+            # the legend box scales its text to fit: a narrow box keeps the text at label size
+            self.legend.SetPosition(0.01, 0.08)
+            self.legend.SetPosition2(0.2, 0.84)
+            left = 0.3
         n = max(len(self.bars), 1)
         span = 0.97 - left
         for i, bar in enumerate(self.bars.values()):

@@ -46,6 +46,8 @@ class SurfacePicker:
         dataset = getattr(mapper, "dataset", None) or mapper.GetInputDataObject(0, 0)
         self._points = np.asarray(_points_of(dataset))
         self._faces = _faces_of(dataset)
+        if len(self._faces) == 0:
+            raise ValueError("SurfacePicker needs an actor with triangles")
         locator = vtkStaticCellLocator()
         locator.SetDataSet(dataset)
         locator.BuildLocator()
