@@ -214,10 +214,21 @@ def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Opt
 
 
 def _write_npz_atomic(path: Path, arrays: dict) -> None:
-    """``sirf batch``'s atomic write (:func:`~sirf_viewer.engine.retrieval.batch.write_npz_atomic`)."""
-    from sirf_viewer.engine.retrieval.batch import write_npz_atomic
+    """Write ``arrays`` to ``path`` as ``sirf batch`` writes its entries (retrieval.batch's
+    ``write_npz_atomic``, not imported: engine.retrieval imports this package): under a temporary
+    name in the same folder, flushed to disk, then renamed over ``path``."""
+    import uuid
 
-    write_npz_atomic(path, arrays)
+    tmp = path.with_name(f"{TEMP_PREFIX}{path.stem}-{uuid.uuid4().hex[:8]}.npz")
+    try:
+        with open(tmp, "wb") as handle:
+            np.savez(handle, **arrays)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def _read_entry(path: Path, analysis: ShapeAnalysis, settings: CacheSettings) -> dict:
