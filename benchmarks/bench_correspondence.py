@@ -95,7 +95,7 @@ def scaling(args: argparse.Namespace) -> dict:
     from sirf_viewer.engine.data.datasets import TOSCADataset
     from sirf_viewer.engine.matching.evaluation import score_matches
     from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    from sirf_viewer.engine.matching.pipeline import MatchOptions, match_shapes
     from scipy.spatial import cKDTree
 
     descriptor = args.descriptors.split(",")[0]
@@ -115,8 +115,8 @@ def scaling(args: argparse.Namespace) -> dict:
                 V, F = subdivide(V, F)
             shapes.append(ShapeAnalysis(mesh_from_arrays(V, F, source=f"{Path(mesh.source).stem}x{4 ** level}")))
         clock, cpu = time.perf_counter(), time.process_time()
-        result = match_shapes(shapes[0], shapes[1], dictionary=dictionary, descriptor=descriptor,
-                              method="refined", n_samples=args.samples)
+        result = match_shapes(shapes[0], shapes[1], MatchOptions(descriptor=descriptor, method="refined",
+                                                                 n_samples=args.samples), dictionary=dictionary)
         wall, cpu = time.perf_counter() - clock, time.process_time() - cpu
         dense = np.empty(shapes[0].mesh.n_vertices, dtype=np.int64)
         dense[result.source_vertices] = result.target_vertices

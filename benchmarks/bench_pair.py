@@ -253,7 +253,7 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
             feats.append(f)
         clock.rows.append({"stage": "coding", **coding})
         clock.rows.append({"stage": "SI-RF", **feature_rows})
-        clock.run("point distances", lambda: [pl.point_distances(s, p) for s, p in zip(shapes, points)])
+        clock.run("point distances", lambda: [s.point_distances(p) for s, p in zip(shapes, points)])
         from sirf_viewer.engine.matching.correspondence import SpectralParams, turning_sense
 
         def symmetry(i):
@@ -261,14 +261,14 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
             turn = turning_sense(s.mesh.vertices, s.mesh.faces, pl._orientation_scalar(s), p)
             key = pl._feature_key("sirf", p, dictionary, None, None, pl.HANDEDNESS_WEIGHT)
             return pl._shape_symmetry(s, key, feats[i], pl._handedness_columns("sirf", pl.HANDEDNESS_WEIGHT),
-                                      pl.point_distances(s, p), turn, SpectralParams(n_candidates=10, sigma=0.05), 0)
+                                      s.point_distances(p), turn, SpectralParams(n_candidates=10, sigma=0.05), 0)
 
         clock.run("self-symmetries (sides)", lambda: [symmetry(i) for i in range(2)])
         results = {}
         for method in ("raw", "spectral", "refined"):
             results[method] = clock.run(method if method != "refined" else "refinement", pl.match_shapes,
-                                        shapes[0], shapes[1], dictionary=dictionary, method=method,
-                                        n_samples=samples)
+                                        shapes[0], shapes[1], pl.MatchOptions(method=method, n_samples=samples),
+                                        dictionary=dictionary)
         refined_row = clock.rows[-1]
         spectral_wall = clock.rows[-2]["wall"]
         refined_row["note"] = (f"refined call {refined_row['wall']:.2f} s, its refining "

@@ -9,7 +9,7 @@ from conftest import icosphere
 from sirf_viewer.engine.features.agd import average_geodesic_distance, geodesic_fps_fields
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
-from sirf_viewer.engine.features.sdf import vertex_areas
+from sirf_viewer.engine.geometry.ops import vertex_areas
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def test_mean_is_exactly_one(ellipsoid):
     agd = average_geodesic_distance(ellipsoid, n_sources=20)
     assert agd.shape == (ellipsoid.n_vertices,) and agd.dtype == np.float64
     assert agd.mean() == pytest.approx(1.0, abs=1e-12)
-    weights = vertex_areas(ellipsoid)
+    weights = vertex_areas(ellipsoid.vertices, ellipsoid.faces)
     area_agd = average_geodesic_distance(ellipsoid, n_sources=20, weighting="area")
     assert np.sum(weights * area_agd) / weights.sum() == pytest.approx(1.0, abs=1e-12)
 

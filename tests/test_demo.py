@@ -7,6 +7,7 @@ import pytest
 
 from conftest import ASSETS
 from sirf_viewer.engine.data import demo
+from sirf_viewer.engine.geometry.ops import signed_volume
 from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.progress import Cancelled
 
@@ -50,7 +51,7 @@ def test_demo_meshes_are_clean_closed_manifold_outward(pair, which):
     assert mesh.n_vertices == mesh.n_original
     assert 4000 <= mesh.n_vertices <= 6000
     demo.check_closed_manifold(mesh.vertices, mesh.faces, mesh.source)  # one component, genus 0, outward
-    assert demo.signed_volume(mesh.vertices, mesh.faces) > 0
+    assert signed_volume(mesh.vertices, mesh.faces) > 0
     assert demo.count_self_intersections(mesh.vertices, mesh.faces) == 0
 
 
@@ -129,7 +130,7 @@ def test_marching_tetrahedra_sphere():
     values = np.sqrt(X ** 2 + Y ** 2 + Z ** 2) - radius
     V, F = demo.marching_tetrahedra(values, np.array([-1.5] * 3), step)
     demo.check_closed_manifold(V, F, "sphere")
-    assert abs(demo.signed_volume(V, F) - 4 / 3 * np.pi) < 0.03 * 4 / 3 * np.pi
+    assert abs(signed_volume(V, F) - 4 / 3 * np.pi) < 0.03 * 4 / 3 * np.pi
     assert np.abs(np.linalg.norm(V, axis=1) - radius).max() < step
     with pytest.raises(demo.DemoError, match="border"):
         demo.marching_tetrahedra(values - 10.0, np.zeros(3), step)

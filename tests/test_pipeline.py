@@ -67,8 +67,8 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.matching.correspondence import SpectralParams, turning_sense
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
-    from sirf_viewer.engine.matching.pipeline import (_features, _orientation_scalar, feature_points, mirror_test,
-                                             point_distances)
+    from sirf_viewer.engine.features.descriptors import AGD_COLUMN
+    from sirf_viewer.engine.matching.pipeline import MatchedPoints, feature_points, mirror_test, sirf_features_at
     from sirf_viewer.engine.matching.symmetry import self_symmetry
 
     assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
@@ -80,31 +80,33 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     reflected = V * [1.0, 1.0, -1.0] + [0.0, 0.0, 2.0 * V[:, 2].mean()]
     sym_a = cKDTree(V).query(reflected)[1]                              # A's mirror symmetry
     src, tgt = feature_points(A, 150), feature_points(B, 150)
-    f_src, f_tgt = _features(A, B, src, tgt, "sirf", load_dictionary(assets / "default_dictionary.npz"),
-                             None, None)
-    d_src, d_tgt = point_distances(A, src), point_distances(B, tgt)
-    turn_src = turning_sense(V, A.mesh.faces, _orientation_scalar(A), src)
-    turn_tgt = turning_sense(B.mesh.vertices, B.mesh.faces, _orientation_scalar(B), tgt)
+    dictionary = load_dictionary(assets / "default_dictionary.npz")
+    f_tgt = np.array(sirf_features_at(B, tgt, dictionary))
+    failed = ~np.isfinite(f_tgt).all(axis=1)                             # failed rings: column means
+    f_tgt[failed] = np.nanmean(f_tgt[~failed], axis=0)
+    d_src, d_tgt = A.point_distances(src), B.point_distances(tgt)
+    turn_src = turning_sense(V, A.mesh.faces, A.vertex_descriptors()[:, AGD_COLUMN], src)
+    turn_tgt = turning_sense(B.mesh.vertices, B.mesh.faces, B.vertex_descriptors()[:, AGD_COLUMN], tgt)
     rows = cKDTree(B.mesh.vertices[tgt])
     right = rows.query(B.mesh.vertices[gt[src]])[1]
     mirrored = rows.query(B.mesh.vertices[gt[sym_a[src]]])[1]
     assert np.mean(right != mirrored) > 0.5
     sym = self_symmetry(f_tgt, 21, d_tgt, turn_tgt, SpectralParams(n_candidates=10, sigma=0.05))
-    args = (sym, d_src, turn_src, turn_tgt, src, tgt)
+    pair = MatchedPoints(A, B, src, tgt, d_src, d_tgt, turn_src, turn_tgt)
 
     def near_truth(rows_found):
         error = np.linalg.norm(B.mesh.vertices[tgt[rows_found]] - B.mesh.vertices[gt[src]], axis=1)
         return np.mean(error < 0.1 * np.ptp(B.mesh.vertices, axis=0).max())
 
     assert near_truth(mirrored) < 0.5
-    assert near_truth(mirror_test(A, B, mirrored, *args)) > 0.7                 # B is posed: its symmetry is rough
-    assert near_truth(mirror_test(A, B, right, *args)) > 0.8
+    assert near_truth(mirror_test(pair, mirrored, sym, synchronise=False)) > 0.7   # B is posed: its symmetry is rough
+    assert near_truth(mirror_test(pair, right, sym, synchronise=False)) > 0.8
     # with reference matches (right on most points) the vote decides, either way round
     reference = right.copy()
     reference[::4] = mirrored[::4]
     # (the side synchronisation may move a few points where B's rough symmetry disagrees)
-    from_mirrored = mirror_test(A, B, mirrored, *args, reference=reference, d_tgt=d_tgt)
-    from_right = mirror_test(A, B, right, *args, reference=reference, d_tgt=d_tgt)
+    from_mirrored = mirror_test(pair, mirrored, sym, reference=reference)
+    from_right = mirror_test(pair, right, sym, reference=reference)
     assert np.mean(from_mirrored == sym[mirrored]) > 0.9 and near_truth(from_mirrored) > 0.75
     assert np.mean(from_right == right) > 0.9 and near_truth(from_right) > 0.8
 
@@ -123,7 +125,7 @@ def test_coding_in_blocks_gives_the_same_features():
     from pathlib import Path
 
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
-    from sirf_viewer.engine.matching.pipeline import _coded_features
+    from sirf_viewer.engine.matching.pipeline import coded_sirf_features
     from sirf_viewer.engine.coding.sirf import RECOMMENDED
 
     dictionary = load_dictionary(Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "default_dictionary.npz")
@@ -132,8 +134,8 @@ def test_coding_in_blocks_gives_the_same_features():
     rings = (np.sin(t[None, None, :, None] * rng.integers(1, 4, (9, 1, 1, 8)) + rng.random((9, 4, 1, 8)) * 6)
              + 0.1 * rng.standard_normal((9, 4, dictionary.n_samples, 8)))
     reports = []
-    whole = _coded_features(dictionary, rings, RECOMMENDED, None, chunk=64)
-    blocks = _coded_features(dictionary, rings, RECOMMENDED, lambda s, f: reports.append(f), chunk=4)
+    whole = coded_sirf_features(dictionary, rings, RECOMMENDED, None, chunk=64)
+    blocks = coded_sirf_features(dictionary, rings, RECOMMENDED, lambda s, f: reports.append(f), chunk=4)
     np.testing.assert_allclose(blocks, whole, rtol=1e-4, atol=1e-5)     # float32 sums in another order
     assert reports == sorted(reports) and reports[-1] == 1.0
 
@@ -185,10 +187,12 @@ def test_methods_of_one_pair_code_each_shape_once_and_match_as_fresh_shapes():
     pipeline._sirf_features = counting
     try:
         A, B = shapes()
-        raw = pipeline.match_shapes(A, B, dictionary=dictionary, method="raw", n_samples=120)
-        spectral = pipeline.match_shapes(A, B, dictionary=dictionary, method="spectral", n_samples=120)
+        raw = pipeline.match_shapes(A, B, pipeline.MatchOptions(method="raw", n_samples=120), dictionary=dictionary)
+        spectral = pipeline.match_shapes(A, B, pipeline.MatchOptions(method="spectral", n_samples=120),
+                                         dictionary=dictionary)
         assert len(coded) == 2                            # once per shape, for both methods
-        fresh = pipeline.match_shapes(*shapes(), dictionary=dictionary, method="spectral", n_samples=120)
+        fresh = pipeline.match_shapes(*shapes(), pipeline.MatchOptions(method="spectral", n_samples=120),
+                                      dictionary=dictionary)
     finally:
         pipeline._sirf_features = original
     assert len(coded) == 4

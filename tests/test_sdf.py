@@ -7,8 +7,8 @@ import pytest
 
 from conftest import icosphere
 from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
-from sirf_viewer.engine.features.sdf import (SDFError, cone_directions, sdf_normalized, shape_diameter,
-                                    surface_area, vertex_areas)
+from sirf_viewer.engine.features.sdf import SDFError, cone_directions, sdf_normalized, shape_diameter
+from sirf_viewer.engine.geometry.ops import total_area, vertex_areas
 
 
 def expected_sphere_sdf(radius: float, n_rays: int = 30, cone_degrees: float = 30.0) -> float:
@@ -134,8 +134,8 @@ def test_normalized_sdf_is_scale_invariant(sphere):
         a = sdf_normalized(mesh, raw, normalization)
         b = sdf_normalized(big, normalization=normalization)
         np.testing.assert_allclose(a, b, rtol=1e-4)
-    np.testing.assert_allclose(sdf_normalized(mesh, raw), raw / np.sqrt(surface_area(mesh)))
-    weights = vertex_areas(mesh)
+    np.testing.assert_allclose(sdf_normalized(mesh, raw), raw / np.sqrt(total_area(mesh.vertices, mesh.faces)))
+    weights = vertex_areas(mesh.vertices, mesh.faces)
     assert np.sum(weights * sdf_normalized(mesh, raw, "mean")) / weights.sum() == pytest.approx(1.0, abs=1e-12)
 
 

@@ -86,7 +86,7 @@ def test_raw_sirf_with_side_functions_on_the_demo_pair():
 
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    from sirf_viewer.engine.matching.pipeline import MatchOptions, match_shapes
 
     assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
     A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
@@ -97,8 +97,8 @@ def test_raw_sirf_with_side_functions_on_the_demo_pair():
     scale = np.ptp(B.mesh.vertices, axis=0).max()
 
     def near_truth(n_functions):
-        result = match_shapes(A, B, dictionary=dictionary, method="raw", n_samples=300,
-                              side_params=SideParams(n_functions=n_functions))
+        result = match_shapes(A, B, MatchOptions(method="raw", n_samples=300,
+                                                 sides=SideParams(n_functions=n_functions)), dictionary=dictionary)
         known = gt[result.source_vertices] >= 0
         error = np.linalg.norm(B.mesh.vertices[result.target_vertices] - B.mesh.vertices[gt[result.source_vertices]],
                                axis=1)[known]
@@ -118,7 +118,7 @@ def test_synchronise_sides_makes_a_partly_mirrored_map_agree_on_one_side():
     from scipy.spatial import cKDTree
 
     from sirf_viewer.engine.api.shape import ShapeAnalysis
-    from sirf_viewer.engine.matching.pipeline import feature_points, point_distances
+    from sirf_viewer.engine.matching.pipeline import feature_points
     from sirf_viewer.engine.matching.symmetry import synchronise_sides
 
     assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
@@ -132,7 +132,7 @@ def test_synchronise_sides_makes_a_partly_mirrored_map_agree_on_one_side():
     rows = cKDTree(B.mesh.vertices[tgt])
     right = rows.query(B.mesh.vertices[gt[src]])[1]
     mirrored = rows.query(B.mesh.vertices[gt[sym_a[src]]])[1]
-    d_src, d_tgt = point_distances(A, src), point_distances(B, tgt)
+    d_src, d_tgt = A.point_distances(src), B.point_distances(tgt)
     differ = right != mirrored
     assert differ.mean() > 0.5
     back = V[src, 0] < np.median(V[src, 0])

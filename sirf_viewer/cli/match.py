@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import os
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -83,7 +82,7 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.geometry.mesh import MeshError
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    from sirf_viewer.engine.matching.pipeline import MatchOptions, match_shapes
 
     if args.samples < 3:
         raise CliError(f"--samples must be at least 3 (got {args.samples})")
@@ -101,9 +100,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
                        f"fewer than --samples {args.samples}")
     try:
-        result = match_shapes(source, target, dictionary=dictionary, descriptor=args.descriptor,
-                              method=args.method, n_samples=args.samples, source_vertices=clean_ids,
-                              seed=args.seed)
+        options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples,
+                               seed=args.seed)
+        result = match_shapes(source, target, options, dictionary=dictionary, source_vertices=clean_ids)
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)

@@ -1,9 +1,11 @@
-"""``ShapeAnalysis``: a thin cached facade over the engine for one mesh.
+"""``ShapeAnalysis``: the one cached facade over the engine for one mesh.
 
-The GUI, the CLI and the benchmarks all go through this class, so every costly
-per-mesh quantity (geodesic solvers, diameter, eigenpairs, per-vertex
-descriptors, FPS points) is computed once and shared. Every method is a call
-of a pure engine function; the facade only caches.
+The GUI, the CLI, the viewer calls (:mod:`.viewer`) and the benchmarks all go through this
+class, so every costly per-mesh quantity (geodesic solver, diameter, eigenpairs, per-vertex
+descriptors, FPS points, rings, distances among points) is computed once and shared. Every
+method is a call of a pure engine function; the facade only caches. It is what
+:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` asks of a shape
+(:class:`~sirf_viewer.engine.matching.pipeline.MatchShape`).
 
 Thread safety: each cached quantity is filled under its own lock, so one
 instance can be shared by a compute thread and an interactive thread: a click
@@ -20,8 +22,10 @@ from typing import Callable, Hashable, Optional, TypeVar
 
 import numpy as np
 
+from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
 from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh
+from sirf_viewer.engine.geometry.ops import total_area
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 
 T = TypeVar("T")
@@ -103,8 +107,16 @@ class ShapeAnalysis:
     @property
     def area(self) -> float:
         """Total surface area, squared mesh units."""
-        V, F = self.mesh.vertices, self.mesh.faces
-        return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
+        return total_area(self.mesh.vertices, self.mesh.faces)
+
+    def point_distances(self, points: np.ndarray, progress: Optional[ProgressCallback] = None,
+                        stage: str = "matching", method: str = "dijkstra") -> np.ndarray:
+        """(n, n) float64 symmetric geodesic distances among ``points``, mesh units
+        (:func:`~sirf_viewer.engine.geometry.distances.point_distances`); kept (read-only) for the
+        last two sets of points (:meth:`memo`)."""
+        points = np.asarray(points, dtype=np.int64)
+        return self.memo("point distances", (points.tobytes(), method),
+                         lambda: point_distances(self.solver, points, method, progress=progress, stage=stage))
 
     def laplacian(self):
         """``(L, M)``: cotan Laplacian and lumped mass (:func:`~.hks.laplacian`), built once."""

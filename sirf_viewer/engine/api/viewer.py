@@ -1,6 +1,6 @@
 """A viewing session's engine calls, shared by the Qt viewer (in its worker threads) and ``sirf render``.
 
-No Qt and no plotter here: plain functions over :class:`~.analysis.ShapeAnalysis` that
+No Qt and no plotter here: plain functions over :class:`~.shape.ShapeAnalysis` that
 package what a viewer needs (shading values, rings, matches, ground truth, errors). Each
 takes the caller's ``progress(stage, fraction)`` callback where the step is long.
 """
@@ -10,11 +10,17 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import numpy as np
 
-from sirf_viewer.engine.progress import ProgressCallback, report
+from sirf_viewer.engine.api.shape import ShapeAnalysis
+from sirf_viewer.engine.coding.sisc import Dictionary
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.matching.pipeline import (MatchOptions, MatchResult, feature_points, match_shapes,
+                                                  sihks_features, sirf_features_at)
+from sirf_viewer.engine.progress import ProgressCallback, report, substage
+from sirf_viewer.engine.rings.iso_rings import RingParams
 
 MATCH_DESCRIPTORS = ("SI-RF", "SI-HKS")
 MATCH_METHODS = ("raw", "spectral", "refined")
@@ -29,32 +35,27 @@ def descriptor_names() -> tuple[str, ...]:
 
 @dataclass
 class LoadedShape:
-    """A loaded shape. ``analysis`` serves compute jobs, ``interactive`` ring jobs.
+    """A loaded shape: its file and its one :class:`~.shape.ShapeAnalysis`.
 
-    Both are the same :class:`ShapeAnalysis`: its caches are filled under per-key locks, so
-    the ring thread and the compute thread share the diameter, FPS points and descriptors
-    instead of computing them twice.
+    The compute thread and the ring thread share the analysis: its caches are filled under
+    per-key locks, so the diameter, FPS points and descriptors are computed once.
     """
 
     path: str
-    analysis: Any            # ShapeAnalysis for the compute thread
-    interactive: Any         # ShapeAnalysis for the ring thread
+    analysis: ShapeAnalysis
 
     @property
-    def mesh(self):
+    def mesh(self) -> Mesh:
         return self.analysis.mesh
 
 
 def load_shape(path: str | os.PathLike) -> LoadedShape:
-    """Load ``path`` into two :class:`~sirf_viewer.engine.api.shape.ShapeAnalysis` instances.
+    """Load ``path`` into a :class:`~sirf_viewer.engine.api.shape.ShapeAnalysis`.
 
     Raises ``MeshError`` (a ValueError naming the file) on bad input.
     """
-    from sirf_viewer.engine.api.shape import ShapeAnalysis
-
     path = os.fspath(path)
-    compute = ShapeAnalysis.from_file(path)
-    return LoadedShape(path=path, analysis=compute, interactive=compute)
+    return LoadedShape(path=path, analysis=ShapeAnalysis.from_file(path))
 
 
 def demo_files() -> tuple[str, str, str]:
@@ -71,10 +72,8 @@ def shading_values(shape: LoadedShape, progress: Optional[ProgressCallback] = No
     return values
 
 
-def ring_params(n_rings: int, n_samples: int, radius_fraction: float):
+def ring_params(n_rings: int, n_samples: int, radius_fraction: float) -> RingParams:
     """An engine ``RingParams`` (raises a ValueError naming the bad parameter)."""
-    from sirf_viewer.engine.rings.iso_rings import RingParams
-
     if n_rings < 1:
         raise ValueError(f"Nr must be at least 1, got {n_rings}")
     if n_samples < 3:
@@ -95,30 +94,29 @@ class RingResult:
     diameter: float
 
 
-def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params,
+def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params: RingParams,
                      progress: Optional[ProgressCallback] = None) -> RingResult:
-    """Rings at ``centers`` through the interactive analysis (run on the ring thread)."""
-    analysis = shape.interactive
+    """Rings at ``centers`` through the shape's analysis (run on the ring thread)."""
+    analysis = shape.analysis
     rings = analysis.rings(np.asarray(centers, dtype=np.int64), params, progress=progress)
     return RingResult(np.asarray(rings.centers), np.asarray(rings.positions), np.asarray(rings.ok),
                       np.asarray(rings.radii), float(analysis.diameter))
 
 
-def warm_up_rings(shape: LoadedShape, params=None, progress: Optional[ProgressCallback] = None) -> None:
+def warm_up_rings(shape: LoadedShape, params: Optional[RingParams] = None,
+                  progress: Optional[ProgressCallback] = None) -> None:
     """Compute the geodesic diameter and the ring search structures once, so the first click is fast."""
-    from sirf_viewer.engine.rings.iso_rings import RingParams
-
-    analysis = shape.interactive
+    analysis = shape.analysis
     report(progress, "diameter", 0.0)
     analysis.diameter
     analysis.rings(np.array([0]), params or RingParams())
     report(progress, "diameter", 1.0)
 
 
-def feature_rings(shape: LoadedShape, n_points: int, params, seed: int = 0,
+def feature_rings(shape: LoadedShape, n_points: int, params: RingParams, seed: int = 0,
                   progress: Optional[ProgressCallback] = None) -> RingResult:
     """FPS feature points of the shape and their rings."""
-    centers = shape.interactive.feature_points(int(n_points), seed=seed)
+    centers = shape.analysis.feature_points(int(n_points), seed=seed)
     return compute_ring_set(shape, centers, params, progress)
 
 
@@ -156,15 +154,15 @@ def default_dictionary_tag() -> str:
     return f"default:{stat.st_size}:{int(stat.st_mtime)}"
 
 
-def load_dictionary(path: str):
-    """Read a dictionary file (:func:`~.dictionary_io.load_dictionary`)."""
+def load_dictionary(path: str) -> Dictionary:
+    """Read a dictionary file (:func:`~sirf_viewer.engine.coding.dictionary_file.load_dictionary`)."""
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary as load
 
     return load(path)
 
 
-def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
-                       progress: Optional[ProgressCallback] = None) -> Any:
+def resolve_dictionary(settings: MatchSettings, dictionary: Optional[Dictionary] = None,
+                       progress: Optional[ProgressCallback] = None) -> Optional[Dictionary]:
     """The dictionary an SI-RF match uses: the given one, else ``settings.dictionary``, else the shipped default."""
     if dictionary is not None or settings.descriptor != "SI-RF":
         return dictionary
@@ -178,7 +176,7 @@ def resolve_dictionary(settings: MatchSettings, dictionary: Any = None,
 
 
 def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings, source_vertex: int,
-                           dictionary: Any = None, memo: Optional[dict] = None,
+                           dictionary: Optional[Dictionary] = None, memo: Optional[dict] = None,
                            progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_vertices_b,) float64: feature distance from A's vertex ``source_vertex`` to B.
 
@@ -187,8 +185,6 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
     ``memo`` (a dict the caller keeps per match) holds B's candidate features between clicks.
     """
     from scipy.spatial import cKDTree
-
-    from sirf_viewer.engine.matching.pipeline import feature_points, sihks_features, sirf_features_at
 
     memo = {} if memo is None else memo
     dictionary = resolve_dictionary(settings, dictionary, progress)
@@ -214,28 +210,23 @@ def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettin
     return distance[nearest]
 
 
-def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
-              progress: Optional[ProgressCallback] = None):
-    """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
-    from sirf_viewer.engine.matching.pipeline import match_shapes
-
+def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Optional[Dictionary] = None,
+              progress: Optional[ProgressCallback] = None) -> MatchResult:
+    """:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` on the two shapes."""
     dictionary = resolve_dictionary(settings, dictionary, progress)
-    return match_shapes(a.analysis, b.analysis, dictionary=dictionary, descriptor=settings.descriptor,
-                        method=settings.method, n_samples=settings.n_samples, seed=settings.seed,
-                        progress=progress)
+    options = MatchOptions(descriptor=settings.descriptor, method=settings.method, n_samples=settings.n_samples,
+                           seed=settings.seed)
+    return match_shapes(a.analysis, b.analysis, options, dictionary=dictionary, progress=progress)
 
 
-def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300, ring_params=None,
-              progress: Optional[ProgressCallback] = None):
+def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300,
+              ring_params: Optional[RingParams] = None, progress: Optional[ProgressCallback] = None) -> Dictionary:
     """Learn an SISC dictionary (engine ``sisc.learn_dictionary``) from ring descriptors of both shapes.
 
     ``n_points`` FPS points per shape (engine ``pipeline.feature_points``); points whose rings
     failed are left out. Stages reported: "descriptors" (ring descriptors), then the engine's
     "dictionary l=..." iterations.
     """
-    from sirf_viewer.engine.matching.pipeline import feature_points
-    from sirf_viewer.engine.progress import substage
-    from sirf_viewer.engine.rings.iso_rings import RingParams
     from sirf_viewer.engine.coding.sisc import learn_dictionary
 
     params = ring_params or RingParams()
@@ -272,7 +263,7 @@ class GroundTruth:
     label: str
 
 
-def ground_truth_from_map(path: str, mesh_a, mesh_b) -> GroundTruth:
+def ground_truth_from_map(path: str, mesh_a: Mesh, mesh_b: Mesh) -> GroundTruth:
     """A map file: one ``a b`` pair of 0-based file vertex ids per line ('#' comments allowed)."""
     try:
         pairs = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
@@ -292,7 +283,7 @@ def ground_truth_from_map(path: str, mesh_a, mesh_b) -> GroundTruth:
     return GroundTruth(cs[keep], ct[keep], os.path.basename(path))
 
 
-def ground_truth_from_vts(path_a: str, path_b: str, mesh_a, mesh_b) -> GroundTruth:
+def ground_truth_from_vts(path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh) -> GroundTruth:
     """Two ``.vts`` files (TOSCA layout): line i of A's file corresponds to line i of B's."""
     from sirf_viewer.engine.data.datasets import load_vts, vts_pairs_to_clean
 
@@ -300,7 +291,7 @@ def ground_truth_from_vts(path_a: str, path_b: str, mesh_a, mesh_b) -> GroundTru
     return GroundTruth(src, tgt, f"{os.path.basename(path_a)} / {os.path.basename(path_b)}")
 
 
-def find_ground_truth(path_a: str, path_b: str, mesh_a, mesh_b,
+def find_ground_truth(path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh,
                       demo: Optional[tuple[str, str, str]] = None) -> Optional[GroundTruth]:
     """Ground truth found next to the files: the demo map, or ``corres/NAME.vts`` of a TOSCA folder."""
     if demo is not None and os.path.isfile(demo[2]):
@@ -314,7 +305,7 @@ def find_ground_truth(path_a: str, path_b: str, mesh_a, mesh_b,
 
 
 def match_errors(b: LoadedShape, gt: GroundTruth, source_vertices: np.ndarray, target_vertices: np.ndarray,
-                 mesh_a, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+                 mesh_a: Mesh, progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_matches,) float64 geodesic error of each match, fraction of B's geodesic diameter."""
     from sirf_viewer.engine.matching.evaluation import geodesic_errors
     from sirf_viewer.engine.data.datasets import ground_truth_map

@@ -72,7 +72,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable, Iterator, Optional
 
 import numpy as np
 import scipy.fft as sfft
@@ -111,6 +111,9 @@ DEFAULT_CODE_ITER = 15
 CODING_VERSION = 2
 
 IterationCallback = Callable[[int, int, float], None]
+
+#: points coded at once by :func:`encode_chunks` (the codes of 256 points are ~52 MB)
+CODING_CHUNK = 256
 
 
 class SiscError(ValueError):
@@ -362,6 +365,29 @@ def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = D
     with single_threaded_blas():
         _encode_dims(dictionary, x, codes, n_iter, dtype, n_threads, progress)
     return codes
+
+
+def encode_chunks(dictionary: Dictionary, ring_descriptors: np.ndarray, chunk: int = CODING_CHUNK, *,
+                  n_iter: int = DEFAULT_CODE_ITER, n_threads: Optional[int] = None,
+                  progress: Optional[ProgressCallback] = None) -> Iterator[tuple[slice, np.ndarray]]:
+    """:func:`encode` of ``chunk`` points at a time: yields ``(part, codes)`` per chunk, in order.
+
+    The codes are ``n_dims * n_bases * n_samples`` floats per point (205 MB for 1000 points), and
+    what is made of them (SI-RF, code words) makes copies; in chunks the peak memory and the page
+    faults stay small. A point's code depends on that point only, so the codes are those of one
+    :func:`encode` call. ``part`` is the slice of ``ring_descriptors`` coded; progress
+    ``("coding", fraction)`` runs over all chunks.
+    """
+    if int(chunk) < 1:
+        raise SiscError(f"chunk must be at least 1, got {chunk!r}")
+    n = ring_descriptors.shape[0]
+    for start in range(0, n, int(chunk)):
+        part = slice(start, min(start + int(chunk), n))
+        done, size = start / max(n, 1), (part.stop - start) / max(n, 1)
+        callback = None if progress is None else (
+            lambda _stage, fraction, done=done, size=size: progress("coding", done + size * fraction))
+        yield part, encode(dictionary, ring_descriptors[part], n_iter=n_iter, n_threads=n_threads,
+                           progress=callback)
 
 
 def _encode_dims(dictionary: Dictionary, x: np.ndarray, codes: np.ndarray, n_iter: int, dtype,

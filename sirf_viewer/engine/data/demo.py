@@ -27,6 +27,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 from scipy.sparse.csgraph import connected_components
 
+from sirf_viewer.engine.geometry.ops import signed_volume, total_area
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 DEMO_SEED = 20261214
@@ -363,7 +364,7 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
     values = _field(grid.reshape(-1, 3), fig).reshape(grid.shape[:3])
     V, F = marching_tetrahedra(values, low, step)
     report(progress, "figure surface", 0.4)
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()
+    area = total_area(V, F)
     length = np.sqrt(2.0 * area / (np.sqrt(3.0) * target_vertices))
     if F.shape[0] > 4 * 2 * target_vertices:  # coarsen first: remeshing a fine mesh is slow
         ms = pymeshlab.MeshSet()
@@ -427,9 +428,6 @@ def count_self_intersections(V: np.ndarray, F: np.ndarray) -> int:
     return int(ms.current_mesh().selected_face_number())
 
 
-def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
-    """Signed enclosed volume, cubic mesh units; positive when the normals point outwards."""
-    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
 # -------------------------------------------------------------------- skinning

@@ -40,6 +40,7 @@ import numpy as np
 
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, Method
 from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.geometry.ops import vertex_areas
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 Weighting = Literal["vertex", "area"]
@@ -52,12 +53,7 @@ def _vertex_weights(mesh: Mesh, weighting: Weighting) -> np.ndarray:
     if weighting == "vertex":
         return np.ones(mesh.n_vertices)
     if weighting == "area":
-        V, F = mesh.vertices, mesh.faces
-        area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-        weights = np.zeros(mesh.n_vertices)
-        for corner in range(3):
-            np.add.at(weights, F[:, corner], area / 3.0)
-        return weights
+        return vertex_areas(mesh.vertices, mesh.faces)
     raise AGDError(f"average_geodesic_distance: unknown weighting {weighting!r} (use 'vertex' or 'area')")
 
 

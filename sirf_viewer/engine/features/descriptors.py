@@ -28,6 +28,10 @@ from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.features.sdf import Normalization, sdf_normalized, shape_diameter
 
 DESCRIPTOR_NAMES: tuple[str, ...] = ("SDF",) + tuple(f"SI-HKS {k}" for k in range(1, 7)) + ("AGD",)
+#: columns of :func:`vertex_descriptors` (the one place they are defined)
+SDF_COLUMN = 0
+SIHKS_COLUMNS = slice(1, 7)
+AGD_COLUMN = 7
 
 
 @dataclass(frozen=True)
@@ -87,16 +91,16 @@ def vertex_descriptors(mesh: Mesh, solver: Optional[GeodesicSolver] = None,
     solver = solver if solver is not None else GeodesicSolver(mesh)
     pending = agd_jobs.start_agd_in_worker(mesh, solver.edge_graph, params.agd_sources, seed,
                                             params.agd_method, params.agd_weighting)
-    out[:, 1:7] = si_hks(evals, evecs, n_frequencies=6, include_dc=params.include_dc,
+    out[:, SIHKS_COLUMNS] = si_hks(evals, evecs, n_frequencies=6, include_dc=params.include_dc,
                          progress=substage(progress, 0.35, 0.4))
     raw_sdf = shape_diameter(mesh, n_rays=params.n_rays, cone_degrees=params.cone_degrees, seed=seed,
                              progress=substage(progress, 0.4, 0.55))
-    out[:, 0] = sdf_normalized(mesh, raw_sdf, params.sdf_normalization)
+    out[:, SDF_COLUMN] = sdf_normalized(mesh, raw_sdf, params.sdf_normalization)
     agd = None if pending is None else agd_jobs.agd_result(pending, mesh, substage(progress, 0.55, 1.0))
     if agd is None:
         agd = average_geodesic_distance(mesh, solver=solver, n_sources=params.agd_sources, seed=seed,
                                         method=params.agd_method, weighting=params.agd_weighting,
                                         progress=substage(progress, 0.55, 1.0))
-    out[:, 7] = agd
+    out[:, AGD_COLUMN] = agd
     report(progress, "AGD", 1.0)
     return out

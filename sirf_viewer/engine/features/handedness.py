@@ -31,6 +31,8 @@ from typing import Sequence
 
 import numpy as np
 
+from sirf_viewer.engine.geometry.ops import outward_sign
+
 DEFAULT_PAIRS: tuple[tuple[int, int], ...] = tuple((k, 7) for k in range(7))  # (SDF | SI-HKS_k, AGD)
 #: Short times only: measured on 10 TOSCA pairs (all 8 classes), the fields' correlation between
 #: ground-truth corresponding points, less that between mirror-image points, is 0.53 / 0.49 /
@@ -84,8 +86,7 @@ def pseudo_scalars(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray,
     """
     V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     grads, unit, area = face_gradients(V, F, values)
-    volume = np.einsum("ij,ij->", V[F[:, 0]], np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]))
-    outward = 1.0 if volume >= 0 else -1.0
+    outward = outward_sign(V, F)
     tau = np.stack([outward * np.einsum("ij,ij->i", unit, np.cross(grads[:, a], grads[:, b])) for a, b in pairs],
                    axis=1)                                                     # (n_faces, P)
     n = V.shape[0]

@@ -28,6 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.geometry.ops import face_normals, signed_volume, total_area, vertex_areas, vertex_normals
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 Normalization = Literal["area", "mean"]
@@ -35,27 +36,6 @@ Normalization = Literal["area", "mean"]
 
 class SDFError(ValueError):
     """The shape diameter function cannot be computed for this mesh."""
-
-
-def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n_faces, 3) float64 un-normalised face normals (length = 2 * area)."""
-    return np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n_vertices, 3) float64 unit area-weighted vertex normals (face orientation)."""
-    fn = face_normals(vertices, faces)
-    normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], fn)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return normals / np.where(length > 0, length, 1.0)
-
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed enclosed volume (positive for outward-oriented closed meshes), mesh units cubed."""
-    a, b, c = (vertices[faces[:, i]] - vertices.mean(axis=0) for i in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
 def cone_directions(n_rays: int, cone_degrees: float) -> tuple[np.ndarray, np.ndarray]:
@@ -224,20 +204,6 @@ def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, see
     return result * scale
 
 
-def surface_area(mesh: Mesh) -> float:
-    """Total surface area, mesh units squared."""
-    return float(0.5 * np.linalg.norm(face_normals(mesh.vertices, mesh.faces), axis=1).sum())
-
-
-def vertex_areas(mesh: Mesh) -> np.ndarray:
-    """(n_vertices,) float64 barycentric vertex areas (a third of each incident face), units squared."""
-    area = 0.5 * np.linalg.norm(face_normals(mesh.vertices, mesh.faces), axis=1)
-    out = np.zeros(mesh.n_vertices)
-    for corner in range(3):
-        np.add.at(out, mesh.faces[:, corner], area / 3.0)
-    return out
-
-
 def sdf_normalized(mesh: Mesh, sdf: Optional[np.ndarray] = None, normalization: Normalization = "area",
                    **kwargs) -> np.ndarray:
     """Scale-invariant SDF for the descriptor f(x).
@@ -267,8 +233,8 @@ def sdf_normalized(mesh: Mesh, sdf: Optional[np.ndarray] = None, normalization: 
     if values.shape != (mesh.n_vertices,):
         raise SDFError(f"sdf_normalized: sdf has shape {values.shape}, expected ({mesh.n_vertices},)")
     if normalization == "area":
-        return values / np.sqrt(surface_area(mesh))
+        return values / np.sqrt(total_area(mesh.vertices, mesh.faces))
     if normalization == "mean":
-        weights = vertex_areas(mesh)
+        weights = vertex_areas(mesh.vertices, mesh.faces)
         return values / float((weights * values).sum() / weights.sum())
     raise SDFError(f"sdf_normalized: unknown normalization {normalization!r} (use 'area' or 'mean')")

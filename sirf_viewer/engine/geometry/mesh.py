@@ -18,6 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from sirf_viewer.engine.geometry.ops import face_areas
+
 SUPPORTED_SUFFIXES = (".off", ".obj", ".ply", ".stl")
 
 
@@ -280,8 +282,7 @@ def _triangulate(faces, source: str) -> np.ndarray:
 
 def _drop_bad_faces(V: np.ndarray, F: np.ndarray, repairs: list[str]) -> np.ndarray:
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
-    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    area = face_areas(V, F)
     scale = max(float(np.ptp(V, axis=0).max()), 1e-300)
     degenerate = repeated | (area <= 1e-14 * scale * scale)
     if degenerate.any():
@@ -314,7 +315,7 @@ def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool,
         raise MeshError(f"{source}: {n_edges} non-manifold edge(s) (shared by more than two faces); "
                         "repair the mesh first (or load it with repair_non_manifold=True)")
     m = F.shape[0]
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    area = face_areas(V, F)
     keep = np.ones(m, dtype=bool)
     face_of_edge = np.arange(3 * m) % m
     # at each non-manifold edge keep the two faces best embedded in the surface:

@@ -25,6 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.spatial import cKDTree
 
+from sirf_viewer.engine.geometry.ops import face_areas, outward_sign, vertex_normals
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 BRUTE_FORCE_MIN_DIM = 16  # above this many feature dimensions, BLAS brute force beats a KD-tree
@@ -418,19 +419,6 @@ def _greedy_discretise(scores: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray
 # --------------------------------------------------------------- orientation term
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n_vertices, 3) float64 unit area-weighted normals, oriented outwards (positive volume)."""
-    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
-    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    normals = np.zeros_like(V)
-    for corner in range(3):
-        np.add.at(normals, F[:, corner], cross)
-    volume = np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0
-    if volume < 0:
-        normals = -normals
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-
-
 def vertex_gradients(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray) -> np.ndarray:
     """(n_vertices, 3) float64 area-weighted sum of the per-face gradients of ``scalar`` (n_vertices,)
     around each vertex (:func:`~.handedness.face_gradients`; only its direction is used here)."""
@@ -650,14 +638,14 @@ def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, targe
     """
     Vs, Fs = np.asarray(source_vertices, dtype=np.float64), np.asarray(source_faces, dtype=np.int64)
     Vt = np.asarray(target_vertices, dtype=np.float64)
-    source_sign = 1.0 if _signed_volume(Vs, Fs) >= 0 else -1.0
+    source_sign = outward_sign(Vs, Fs)
     normals_t = vertex_normals(Vt, target_faces)
     mapped = np.asarray(mapping, dtype=np.int64)[Fs]                          # (m_s, 3)
     Y = Vt[mapped]
     image_normal = np.cross(Y[:, 1] - Y[:, 0], Y[:, 2] - Y[:, 0]) * source_sign
     reference = normals_t[mapped].sum(axis=1)
     face_sign = np.sign(np.einsum("ij,ij->i", image_normal, reference))
-    area = 0.5 * np.linalg.norm(np.cross(Vs[Fs[:, 1]] - Vs[Fs[:, 0]], Vs[Fs[:, 2]] - Vs[Fs[:, 0]]), axis=1)
+    area = face_areas(Vs, Fs)
     n = Vs.shape[0]
     total = np.zeros(n)
     weight = np.zeros(n)
@@ -683,8 +671,3 @@ def map_coverage(mapping: np.ndarray, n_target: int) -> float:
     if n_target <= 0:
         raise CorrespondenceError(f"n_target must be positive, got {n_target}")
     return float(np.unique(mapping).size) / float(n_target)
-
-
-def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
-    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return float(np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0)

@@ -1,9 +1,10 @@
-"""Shape matching end to end: the one orchestration shared by the GUI, the CLI and benchmarks.
+"""Shape matching end to end (paper section 4.1): the one orchestration of the GUI, the CLI and benchmarks.
 
-``match_shapes(source, target, ...)`` takes two :class:`~.analysis.ShapeAnalysis`
-(cached per mesh), computes per-point features (SI-RF or SI-HKS), matches them
-(raw / spectral / refined, :mod:`.correspondence`) and returns a :class:`MatchResult`
-in cleaned vertex ids with the time spent in each stage.
+``match_shapes(source, target, MatchOptions(...), dictionary=...)`` takes two per-shape facades
+(:class:`MatchShape`, e.g. :class:`~sirf_viewer.engine.api.shape.ShapeAnalysis`, cached per mesh),
+computes per-point features (SI-RF or SI-HKS), matches them (raw / spectral / refined,
+:mod:`.correspondence`) and returns a :class:`MatchResult` in cleaned vertex ids with the time
+spent in each stage.
 
 Progress stages: ``"descriptors"``, ``"coding"``, ``"matching"``, ``"refining"``;
 a client cancels by raising :class:`~.progress.Cancelled` from the callback.
@@ -15,23 +16,31 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import partial
-from typing import Any, Callable, Optional
+from typing import Callable, Hashable, Optional, Protocol, TypeVar
 
 import numpy as np
+import scipy.sparse as sp
 
-from sirf_viewer.engine.matching.correspondence import (CorrespondenceError, RefineParams, SpectralParams, consistent_matches,
+from sirf_viewer.engine.coding.dictionary_file import check_compatible
+from sirf_viewer.engine.coding.sirf import RECOMMENDED, SirfOptions, sirf_features
+from sirf_viewer.engine.coding.sisc import CODING_CHUNK, Dictionary, encode_chunks
+from sirf_viewer.engine.features.descriptors import AGD_COLUMN, SIHKS_COLUMNS
+from sirf_viewer.engine.features.handedness import N_FIELDS
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.rings.iso_rings import RingParams, fill_failed_rings
+from sirf_viewer.engine.matching.correspondence import (RefineParams, SpectralParams, consistent_matches,
                              map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
                              turning_sense)
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.matching.symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
 
+T = TypeVar("T")
+
 #: Bump when the same inputs give different matches (caches of results key on it).
 PIPELINE_VERSION = 4
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
-AGD_COLUMN = 7            # column of the AGD in vertex_descriptors (orientation reference)
-SIHKS_COLUMNS = slice(1, 7)
 REFINE_EIGENPAIRS = 60
 #: Weight of the global handedness block appended to SI-RF for matching (:mod:`.handedness`;
 #: 0 disables it). Chosen on the 12 TOSCA test pairs of `sirf eval --every 24` (raw SI-RF, fraction
@@ -42,7 +51,6 @@ ORIENTATION_ROUNDS = 1  # dense re-seeding rounds that remove mirrored parts of 
 FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
 SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
 FLIP_TEST_VERTICES = 6000  # the mirror test's dense maps use at most this many vertices per shape
-CODING_CHUNK = 256  # points coded at once (memory: ~52 MB of codes per block)
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
 MIRROR_VOTE_RADIUS = 0.1   # mirror test with reference matches: "agrees" within this fraction of the diameter
 MIRROR_VOTE_MARGIN = 0.2   # ... and decides when one candidate agrees on this many more points
@@ -50,6 +58,86 @@ MIRROR_VOTE_MARGIN = 0.2   # ... and decides when one candidate agrees on this m
 
 class MatchError(ValueError):
     """Inputs of :func:`match_shapes` do not fit (names the parameter and the problem)."""
+
+
+class MatchShape(Protocol):
+    """What matching asks of one shape: the per-shape facade (:class:`~sirf_viewer.engine.api.shape.ShapeAnalysis`).
+
+    Every method is cached by the facade; ``memo`` keeps results that depend on more than the
+    mesh (SI-RF at a set of points, the distances among them, the self-symmetry).
+    """
+
+    mesh: Mesh
+    solver: GeodesicSolver
+
+    @property
+    def vertex_areas(self) -> np.ndarray: ...
+    @property
+    def edge_graph(self) -> sp.csr_matrix: ...
+    def feature_points(self, n_points: int, seed: int = 0,
+                       progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
+    def vertex_descriptors(self, progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
+    def ring_descriptors(self, centers: np.ndarray, params: Optional[RingParams] = None, start_angle: float = 0.0,
+                         progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
+    def handedness(self, progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
+    def eigenpairs(self, k: int = 100,
+                   progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]: ...
+    def point_distances(self, points: np.ndarray, progress: Optional[ProgressCallback] = None,
+                        stage: str = "matching") -> np.ndarray: ...
+    def memo(self, kind: str, key: Hashable, compute: Callable[[], T], keep: int = 2) -> T: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatchOptions:
+    """Everything a match depends on besides the two shapes, the dictionary and explicit source vertices.
+
+    Attributes
+    ----------
+    descriptor : "sirf" or "sihks"
+        Also "SI-RF", "SI-HKS" (normalised on construction).
+    method : "raw", "spectral" or "refined"
+    n_samples : int
+        FPS points on the source (unless explicit source vertices) and target candidates, >= 3.
+    n_target_samples : int, optional
+        Target candidates (default ``n_samples``).
+    seed : int
+        Seed of every random choice.
+    spectral, refine : SpectralParams, RefineParams
+        See :mod:`.correspondence`.
+    rings : RingParams
+        Rings for SI-RF (default: the paper's Nr=4, Ns=80, r=0.08); a dictionary must fit them.
+    sirf : SirfOptions
+        SI-RF variant (default ``sirf.RECOMMENDED``; ``SirfOptions()`` is the paper's |FFT|).
+    handedness_weight : float
+        Weight of the global handedness block appended to SI-RF (0: none), see :func:`sirf_features_at`.
+    sides : SideParams
+        Side functions for raw SI-RF matching from FPS samples (:mod:`.symmetry`;
+        ``SideParams(n_functions=0)`` gives the plain nearest neighbour, as do SI-HKS and explicit
+        source vertices).
+    """
+
+    descriptor: str = "sirf"
+    method: str = "raw"
+    n_samples: int = 1000
+    n_target_samples: Optional[int] = None
+    seed: int = 0
+    spectral: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05)
+    refine: RefineParams = RefineParams(k_final=60)
+    rings: RingParams = RingParams()
+    sirf: SirfOptions = RECOMMENDED
+    handedness_weight: float = HANDEDNESS_WEIGHT
+    sides: SideParams = SideParams()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "descriptor", normalise_descriptor(self.descriptor))
+        object.__setattr__(self, "method", normalise_method(self.method))
+        if int(self.n_samples) != self.n_samples or self.n_samples < 3:
+            raise MatchError(f"n_samples must be an integer of at least 3, got {self.n_samples}")
+
+    @property
+    def target_samples(self) -> int:
+        """Target candidates: ``n_target_samples`` or ``n_samples``."""
+        return int(self.n_target_samples or self.n_samples)
 
 
 @dataclass
@@ -100,7 +188,7 @@ def normalise_method(name: str) -> str:
 # ------------------------------------------------------------------ features
 
 
-def feature_points(analysis: Any, n_points: int, seed: int = 0,
+def feature_points(analysis: MatchShape, n_points: int, seed: int = 0,
                    progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_points,) int64 farthest-point samples of one shape (cached by the facade)."""
     n = analysis.mesh.n_vertices
@@ -109,13 +197,15 @@ def feature_points(analysis: Any, n_points: int, seed: int = 0,
     return np.asarray(analysis.feature_points(int(n_points), seed=int(seed), progress=progress), dtype=np.int64)
 
 
-def sihks_features(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def sihks_features(analysis: MatchShape, points: np.ndarray,
+                   progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_points, 6) float64 SI-HKS (columns 1-6 of the per-vertex descriptors) at ``points``."""
     return np.asarray(analysis.vertex_descriptors(progress=progress))[np.asarray(points), SIHKS_COLUMNS]
 
 
-def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, ring_params: Any = None,
-                     progress: Optional[ProgressCallback] = None, sirf_options: Any = None,
+def sirf_features_at(analysis: MatchShape, points: np.ndarray, dictionary: Optional[Dictionary] = None,
+                     ring_params: Optional[RingParams] = None, progress: Optional[ProgressCallback] = None,
+                     sirf_options: Optional[SirfOptions] = None,
                      handedness_weight: float = HANDEDNESS_WEIGHT) -> np.ndarray:
     """(n_points, D) float32 SI-RF at ``points``.
 
@@ -135,53 +225,46 @@ def sirf_features_at(analysis: Any, points: np.ndarray, dictionary: Any = None, 
     raw, spectral and refined matching of a pair, and every pair of an evaluation that
     a shape is in, code its points once.
     """
-    from sirf_viewer.engine.rings.iso_rings import RingParams
-    from sirf_viewer.engine.coding.sirf import RECOMMENDED
-
     ring_params = ring_params or RingParams()
     if dictionary is not None:
         check_dictionary(dictionary, ring_params)
     points = np.asarray(points, dtype=np.int64)
     options = sirf_options or RECOMMENDED
-    compute = partial(_sirf_features, analysis, points, dictionary, ring_params, progress, options,
-                      float(handedness_weight))
-    memo = getattr(analysis, "memo", None)
-    if memo is None:
-        return compute()
-    return memo("sirf", _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight), compute)
+    return analysis.memo("sirf", _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight),
+                         lambda: _sirf_features(analysis, points, dictionary, ring_params, progress, options,
+                                                float(handedness_weight)))
 
 
-def _feature_key(descriptor: str, points: np.ndarray, dictionary: Any, ring_params: Any, sirf_options: Any,
+def _feature_key(descriptor: str, points: np.ndarray, dictionary: Optional[Dictionary],
+                 ring_params: Optional[RingParams], sirf_options: Optional[SirfOptions],
                  handedness_weight: float) -> Optional[tuple]:
     """Everything SI-RF at ``points`` of one shape depends on; None for SI-HKS, whose features
     are standardised over both shapes of a pair."""
-    from sirf_viewer.engine.rings.iso_rings import RingParams
-    from sirf_viewer.engine.coding.sirf import RECOMMENDED
-
     if descriptor != "sirf":
         return None
     return (np.asarray(points, dtype=np.int64).tobytes(), dictionary, ring_params or RingParams(),
             sirf_options or RECOMMENDED, float(handedness_weight))
 
 
-def _shape_symmetry(analysis: Any, feature_key: Optional[tuple], features: np.ndarray, n_handedness: int,
-                    dist: np.ndarray, turning: np.ndarray, spectral_params: SpectralParams, seed: int) -> np.ndarray:
+def _shape_symmetry(analysis: MatchShape, feature_key: Optional[tuple], features: np.ndarray,
+                    n_handedness: int, dist: np.ndarray, turning: np.ndarray, spectral_params: SpectralParams,
+                    seed: int) -> np.ndarray:
     """:func:`~.symmetry.self_symmetry` of one shape's points, kept by the facade when the
     features are the shape's own (``feature_key`` not None)."""
-    compute = partial(self_symmetry, features, n_handedness, dist, turning, spectral_params,
-                      SYMMETRY_EXCLUDE_RADIUS, seed)
-    memo = getattr(analysis, "memo", None)
-    if feature_key is None or memo is None:
+
+    def compute() -> np.ndarray:
+        return self_symmetry(features, n_handedness, dist, turning, spectral_params, SYMMETRY_EXCLUDE_RADIUS, seed)
+
+    if feature_key is None:
         return compute()
-    return memo("symmetry", feature_key + (int(n_handedness), spectral_params, SYMMETRY_EXCLUDE_RADIUS, int(seed)),
+    return analysis.memo("symmetry", feature_key + (int(n_handedness), spectral_params, SYMMETRY_EXCLUDE_RADIUS, int(seed)),
                 compute)
 
 
-def _sirf_features(analysis: Any, points: np.ndarray, dictionary: Any, ring_params: Any,
-                   progress: Optional[ProgressCallback], options: Any, handedness_weight: float) -> np.ndarray:
+def _sirf_features(analysis: MatchShape, points: np.ndarray, dictionary: Optional[Dictionary],
+                   ring_params: RingParams, progress: Optional[ProgressCallback], options: SirfOptions,
+                   handedness_weight: float) -> np.ndarray:
     """:func:`sirf_features_at`, computed."""
-    from sirf_viewer.engine.rings.iso_rings import fill_failed_rings
-
     report(progress, "descriptors", 0.0)
     rd = analysis.ring_descriptors(np.asarray(points), params=ring_params,
                                    progress=substage(progress, 0.0, 0.5) if progress else None)
@@ -192,7 +275,7 @@ def _sirf_features(analysis: Any, points: np.ndarray, dictionary: Any, ring_para
         feats = spectrum.reshape(rd.shape[0], -1).astype(np.float32)
     else:
         rd = np.where(bad[:, None, None, None], 0.0, rd)
-        feats = _coded_features(dictionary, rd, options, progress)
+        feats = coded_sirf_features(dictionary, rd, options, progress)
     if handedness_weight > 0:
         hand = np.asarray(analysis.handedness())[np.asarray(points)]
         hand = hand * (float(handedness_weight) / np.sqrt(hand.shape[1]))
@@ -201,42 +284,24 @@ def _sirf_features(analysis: Any, points: np.ndarray, dictionary: Any, ring_para
     return feats
 
 
-def _coded_features(dictionary: Any, ring_descriptors: np.ndarray, options: Any,
-                    progress: Optional[ProgressCallback], chunk: int = CODING_CHUNK) -> np.ndarray:
-    """(n_points, D) float32 SI-RF, coded ``chunk`` points at a time.
+def coded_sirf_features(dictionary: Dictionary, ring_descriptors: np.ndarray, options: SirfOptions,
+                        progress: Optional[ProgressCallback] = None, chunk: int = CODING_CHUNK) -> np.ndarray:
+    """(n_points, D) float32 SI-RF of ring descriptors ``(n_points, n_rings, n_samples, 8)``.
 
-    Codes are ``n_dims * n_bases * n_samples`` floats per point (205 MB for 1000 points), and
-    the feature step makes complex copies of them; in blocks the peak memory and the page
-    faults stay small. A point's code depends on that point only, so the result is the same.
+    Coded ``chunk`` points at a time (:func:`~sirf_viewer.engine.coding.sisc.encode_chunks`: the
+    codes of 1000 points are 205 MB, and the feature step makes complex copies of them); a point's
+    code depends on that point only, so the result does not depend on ``chunk``. Stage ``"coding"``.
     """
-    from sirf_viewer.engine.coding.sirf import sirf_features
-    from sirf_viewer.engine.coding.sisc import encode
-
-    n = ring_descriptors.shape[0]
-    blocks = []
-    for start in range(0, n, chunk):
-        part = ring_descriptors[start:start + chunk]
-        done, size = start / max(n, 1), part.shape[0] / max(n, 1)
-        callback = None if progress is None else (
-            lambda _stage, fraction, done=done, size=size: progress("coding", done + size * fraction))
-        codes = encode(dictionary, part, progress=callback)
-        blocks.append(np.asarray(sirf_features(codes, options, dictionary=dictionary, ring_descriptors=part),
-                                 dtype=np.float32))
+    blocks = [np.asarray(sirf_features(codes, options, dictionary=dictionary, ring_descriptors=ring_descriptors[part]),
+                         dtype=np.float32)
+              for part, codes in encode_chunks(dictionary, ring_descriptors, chunk, progress=progress)]
     report(progress, "coding", 1.0)
     return np.concatenate(blocks, axis=0)
 
 
-def check_dictionary(dictionary: Any, ring_params: Any) -> None:
+def check_dictionary(dictionary: Dictionary, ring_params: RingParams) -> None:
     """Raise ``DictionaryError`` unless the dictionary codes descriptors of ``ring_params`` (8 channels)."""
-    from sirf_viewer.engine.coding.dictionary_file import check_compatible
-
     check_compatible(dictionary, ring_params.n_rings, ring_params.n_samples, 8)
-
-
-def _rename(progress: Optional[ProgressCallback], stage: str) -> Optional[ProgressCallback]:
-    if progress is None:
-        return None
-    return lambda _stage, fraction: progress(stage, fraction)
 
 
 def _fill_nan_rows(features: np.ndarray) -> np.ndarray:
@@ -261,118 +326,79 @@ def _standardise(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np
 # ------------------------------------------------------------------- matching
 
 
-def point_distances(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback] = None,
-                    stage: str = "matching", method: str = "graph") -> np.ndarray:
-    """(n, n) float64 symmetric geodesic distances among ``points``, mesh units.
-
-    ``method="graph"``: Dijkstra on the edge graph (scipy, ~1 ms per point at 5k vertices;
-    it overestimates by a few percent, alike on both shapes, which spectral matching
-    tolerates since it compares normalised distances); in the ring worker processes when
-    those are in use (the same values). ``"heat"``: one heat-method field per
-    point (more accurate, ~3-5x slower). A :class:`~.analysis.ShapeAnalysis` keeps the
-    result for its last two sets of points (:meth:`~.analysis.ShapeAnalysis.memo`).
-    """
-    points = np.asarray(points, dtype=np.int64)
-    memo = getattr(analysis, "memo", None)
-    if memo is not None:           # a ShapeAnalysis: once per set of points (read-only result)
-        return memo("point distances", (points.tobytes(), method),
-                    lambda: _point_distances(analysis, points, progress, stage, method))
-    return _point_distances(analysis, points, progress, stage, method)
-
-
-def _point_distances(analysis: Any, points: np.ndarray, progress: Optional[ProgressCallback],
-                     stage: str, method: str) -> np.ndarray:
-    if method == "graph":
-        from sirf_viewer.engine.geometry.jobs import graph_distances_in_workers
-
-        pooled = graph_distances_in_workers(analysis.mesh, analysis.solver.edge_graph, points,
-                                            progress, stage=stage)
-        if pooled is not None:        # worker processes (see parallel.pool.processes_for)
-            report(progress, stage, 1.0)
-            return 0.5 * (pooled + pooled.T)
-    out = np.empty((points.size, points.size))
-    block = 64
-    for start in range(0, points.size, block):
-        report(progress, stage, start / points.size)
-        chunk = points[start:start + block]
-        if method == "graph":
-            from scipy.sparse.csgraph import dijkstra
-
-            out[start:start + block] = dijkstra(analysis.solver.edge_graph, indices=chunk)[:, points]
-        else:
-            out[start:start + block] = [analysis.solver.distance(int(p), "heat")[points] for p in chunk]
-    report(progress, stage, 1.0)
-    return 0.5 * (out + out.T)
-
-
-def _orientation_scalar(analysis: Any) -> np.ndarray:
+def _orientation_scalar(analysis: MatchShape) -> np.ndarray:
     """(n_vertices,) float64 AGD: the intrinsic scalar whose gradient orients the spectral term."""
     return np.asarray(analysis.vertex_descriptors())[:, AGD_COLUMN]
 
 
-def _eigenbasis(analysis: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _eigenbasis(analysis: MatchShape, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(evecs (n, k), lumped mass (n,)) of one shape, both cached by the facade."""
     _, evecs = analysis.eigenpairs(k)
     return evecs, analysis.vertex_areas
 
 
-def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: str = "sirf",
-                 method: str = "raw", n_samples: int = 1000, source_vertices: Optional[np.ndarray] = None,
-                 seed: int = 0, progress: Optional[ProgressCallback] = None,
-                 n_target_samples: Optional[int] = None,
-                 spectral_params: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05),
-                 refine_params: RefineParams = RefineParams(k_final=60),
-                 ring_params: Any = None, sirf_options: Any = None,
-                 handedness_weight: float = HANDEDNESS_WEIGHT,
-                 side_params: SideParams = SideParams()) -> MatchResult:
+@dataclass(frozen=True, eq=False)
+class MatchedPoints:
+    """The points of a pair being matched, with what the mirror test and the refinement measure on them.
+
+    Attributes
+    ----------
+    source, target : MatchShape
+    source_points : (n,) int64
+        Cleaned source vertex ids of the matched points.
+    target_points : (m,) int64
+        Cleaned target vertex ids of the candidates (matches are rows of this array).
+    source_dist : (n, n) float64
+    target_dist : (m, m) float64
+        Geodesic distances among the points, mesh units.
+    source_turn : (n,) float64
+    target_turn : (m,) float64
+        Turning senses at the points (:func:`~.correspondence.turning_sense`).
+    """
+
+    source: MatchShape
+    target: MatchShape
+    source_points: np.ndarray
+    target_points: np.ndarray
+    source_dist: np.ndarray
+    target_dist: np.ndarray
+    source_turn: np.ndarray
+    target_turn: np.ndarray
+
+
+def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions = MatchOptions(), *,
+                 dictionary: Optional[Dictionary] = None, source_vertices: Optional[np.ndarray] = None,
+                 progress: Optional[ProgressCallback] = None) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
     ----------
-    source, target : ShapeAnalysis
-        Cached per-mesh analyses (``.mesh``, ``.solver``, ``.vertex_descriptors()``, ...).
-    dictionary : sisc.Dictionary, optional
+    source, target : MatchShape
+        Cached per-mesh facades (:class:`~sirf_viewer.engine.api.shape.ShapeAnalysis`).
+    options : MatchOptions
+        Descriptor, method, samples, seed and the parameters of every step.
+    dictionary : Dictionary, optional
         For ``descriptor="sirf"``; without it SI-RF falls back to |FFT| of raw ring descriptors.
-    descriptor : "sirf" or "sihks" (also "SI-RF", "SI-HKS")
-    method : "raw", "spectral" or "refined"
-    n_samples : int
-        FPS points on the source (unless ``source_vertices``) and target candidates.
+        It must fit ``options.rings``.
     source_vertices : (n,) int64, optional
         Cleaned source vertex ids to match exactly (refined: the dense map is reported there).
-    seed : int
     progress : ProgressCallback, optional
-    n_target_samples : int, optional
-        Target candidates (default ``n_samples``).
-    spectral_params, refine_params : see :mod:`.correspondence`
-    ring_params : rings.RingParams, optional
-        Rings for SI-RF (default: the paper's); a dictionary must fit them.
-    sirf_options : sirf.SirfOptions, optional
-        SI-RF variant (default: ``sirf.RECOMMENDED``; ``SirfOptions()`` is the paper's |FFT|).
-    handedness_weight : float
-        Weight of the global handedness block appended to SI-RF (0: none), see
-        :func:`sirf_features_at`.
-    side_params : symmetry.SideParams
-        Side functions for raw SI-RF matching from FPS samples (:mod:`.symmetry`;
-        ``SideParams(n_functions=0)`` gives the plain nearest neighbour, as do SI-HKS and
-        explicit ``source_vertices``).
+        Stages ``"descriptors"``, ``"coding"``, ``"matching"``, ``"refining"``; raise ``Cancelled`` to stop.
 
     Returns
     -------
     MatchResult
     """
-    descriptor, method = normalise_descriptor(descriptor), normalise_method(method)
-    n_samples = int(n_samples)
-    if n_samples < 3:
-        raise MatchError(f"n_samples must be at least 3, got {n_samples}")
-    n_target = int(n_target_samples or n_samples)
+    descriptor, method, seed = options.descriptor, options.method, options.seed
+    n_samples, n_target = options.n_samples, options.target_samples
+    ring_params, sirf_options, handedness_weight = options.rings, options.sirf, options.handedness_weight
+    spectral_params, refine_params, side_params = options.spectral, options.refine, options.sides
     if target.mesh.n_vertices < n_target:
         raise MatchError(f"{target.mesh.source}: the target has {target.mesh.n_vertices} vertices, "
                          f"fewer than the {n_target} samples requested")
     explicit = source_vertices is not None
     if descriptor == "sirf" and dictionary is not None:
-        from sirf_viewer.engine.rings.iso_rings import RingParams
-
-        check_dictionary(dictionary, ring_params or RingParams())
+        check_dictionary(dictionary, ring_params)
     if explicit:
         source_vertices = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
         if source_vertices.size == 0:
@@ -399,11 +425,12 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
     if method == "raw" and not with_sides:
         matched = match_raw(f_src, f_tgt)
     else:
-        d_src = point_distances(source, sparse_src, substage(progress, 0.0, 0.3))
-        d_tgt = point_distances(target, tgt_points, substage(progress, 0.3, 0.6))
+        d_src = source.point_distances(sparse_src, substage(progress, 0.0, 0.3))
+        d_tgt = target.point_distances(tgt_points, substage(progress, 0.3, 0.6))
         agd_s, agd_t = _orientation_scalar(source), _orientation_scalar(target)
         turn_src = turning_sense(source.mesh.vertices, source.mesh.faces, agd_s, sparse_src)
         turn_tgt = turning_sense(target.mesh.vertices, target.mesh.faces, agd_t, tgt_points)
+        pair = MatchedPoints(source, target, sparse_src, tgt_points, d_src, d_tgt, turn_src, turn_tgt)
         with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-match") as pool:
             # independent steps, two at a time (numpy and scipy release the GIL in them)
             key_src, key_tgt = (_feature_key(descriptor, points, dictionary, ring_params, sirf_options,
@@ -424,8 +451,8 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
             else:
                 result = spectral.result()
                 matched, confidence = result.target, result.confidence
-                matched = mirror_test(source, target, matched, sym_tgt.result(), d_src, turn_src, turn_tgt,
-                                      sparse_src, tgt_points, seed, substage(progress, 0.9, 1.0), reference, d_tgt)
+                matched = mirror_test(pair, matched, sym_tgt.result(), seed=seed,
+                                      progress=substage(progress, 0.9, 1.0), reference=reference)
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
@@ -443,12 +470,10 @@ def match_shapes(source: Any, target: Any, dictionary: Any = None, descriptor: s
 
 
 def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
-    from sirf_viewer.engine.features.handedness import N_FIELDS
-
     return N_FIELDS if descriptor == "sirf" and handedness_weight > 0 else 0
 
 
-def raw_with_sides(source: Any, target: Any, f_src: np.ndarray, f_tgt: np.ndarray, sym_src: np.ndarray,
+def raw_with_sides(source: MatchShape, target: MatchShape, f_src: np.ndarray, f_tgt: np.ndarray, sym_src: np.ndarray,
                    sym_tgt: np.ndarray, sparse_src: np.ndarray, tgt_points: np.ndarray,
                    side_params: SideParams) -> np.ndarray:
     """(n_source_points,) int64 rows of ``tgt_points``: raw matches with side functions.
@@ -467,10 +492,9 @@ def raw_with_sides(source: Any, target: Any, f_src: np.ndarray, f_tgt: np.ndarra
     return match_raw_with_sides(f_src, f_tgt, sides[0], sides[1], side_params)[0]
 
 
-def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, d_src: np.ndarray,
-                turn_src: np.ndarray, turn_tgt: np.ndarray, sparse_src: np.ndarray, tgt_points: np.ndarray,
-                seed: int = 0, progress: Optional[ProgressCallback] = None,
-                reference: Optional[np.ndarray] = None, d_tgt: Optional[np.ndarray] = None) -> np.ndarray:
+def mirror_test(pair: MatchedPoints, matched: np.ndarray, sym: np.ndarray, *, seed: int = 0,
+                progress: Optional[ProgressCallback] = None, reference: Optional[np.ndarray] = None,
+                synchronise: bool = True) -> np.ndarray:
     """``matched`` or its image under the target's intrinsic mirror symmetry ``sym``, whichever is better.
 
     Spectral matching can settle on the mirror image of the right answer for a whole shape
@@ -478,10 +502,9 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, 
     decides it reliably. It can also settle on the right side for some parts and the mirror
     for others (measured: michael3 -> michael5, victoria1 -> victoria21). ``sym`` is the
     target's own left/right symmetry on its points (:func:`~.symmetry.self_symmetry`). With
-    ``d_tgt``, each point first chooses between its match and the match's mirror image so that
+    ``synchronise``, each point first chooses between its match and the match's mirror image so that
     all points agree on the side (:func:`~.symmetry.synchronise_sides`); the map so made and
-    its mirror image are the two candidates (without ``d_tgt``: ``matched`` and
-    ``sym o matched``). Of the two:
+    its mirror image are the two candidates (otherwise: ``matched`` and ``sym o matched``). Of the two:
 
     * with ``reference`` (matches made independently, e.g. raw SI-RF with side functions,
       whose orientation is settled per shape), the candidate whose targets lie within
@@ -497,29 +520,32 @@ def mirror_test(source: Any, target: Any, matched: np.ndarray, sym: np.ndarray, 
 
     Parameters
     ----------
-    matched : (n_source_points,) int64 rows of ``tgt_points``
-    sym : (n_target_points,) int64 rows of ``tgt_points``
-    d_src, turn_src, turn_tgt : point distances and turning senses (see :func:`match_shapes`)
-    sparse_src, tgt_points : (n,) int64 cleaned vertex ids of the matched points
-    reference : (n_source_points,) int64 rows of ``tgt_points``, optional
-    d_tgt : (n_target_points, n_target_points) float64
-        Distances among the target points: for the side synchronisation, and needed with
-        ``reference``.
+    pair : MatchedPoints
+        The points, their distances and turning senses.
+    matched : (n_source_points,) int64 rows of ``pair.target_points``
+    sym : (n_target_points,) int64 rows of ``pair.target_points``
+    seed : int
+        Seeds the vertex subsets of the quick dense maps.
+    reference : (n_source_points,) int64 rows of ``pair.target_points``, optional
+    synchronise : bool
+        Synchronise the sides first (:func:`~.symmetry.synchronise_sides`).
 
     Returns
     -------
-    (n_source_points,) int64 rows of ``tgt_points``
+    (n_source_points,) int64 rows of ``pair.target_points``
     """
+    source, target, d_src, d_tgt = pair.source, pair.target, pair.source_dist, pair.target_dist
+    turn_src, turn_tgt, sparse_src, tgt_points = pair.source_turn, pair.target_turn, pair.source_points, pair.target_points
     if matched.size < 30:
         return matched
     report(progress, "matching", 0.0)
     flipped = sym[matched]
     if np.mean(flipped != matched) < FLIP_TEST_MIN_CHANGE:
         return matched
-    if d_tgt is not None:
+    if synchronise:
         keep = synchronise_sides(matched, flipped, d_src, d_tgt)
         matched, flipped = np.where(keep, matched, flipped), np.where(keep, flipped, matched)
-    if reference is not None and d_tgt is not None:
+    if reference is not None:
         near = MIRROR_VOTE_RADIUS * float(d_tgt.max())
         votes = [float(np.mean(d_tgt[candidate, reference] <= near)) for candidate in (matched, flipped)]
         if abs(votes[1] - votes[0]) >= MIRROR_VOTE_MARGIN:
@@ -551,7 +577,7 @@ def _vertex_subset(n_vertices: int, keep: np.ndarray, seed: int) -> np.ndarray:
     return np.union1d(chosen, np.asarray(keep, dtype=np.int64))
 
 
-def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: np.ndarray,
+def refine_from_seeds(source: MatchShape, target: MatchShape, seed_src: np.ndarray, seed_tgt: np.ndarray,
                       probe_src: np.ndarray, refine_params: RefineParams = RefineParams(k_final=60),
                       progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_source_vertices,) int64 dense map from seed matches (cleaned ids).
@@ -586,8 +612,8 @@ def refine_from_seeds(source: Any, target: Any, seed_src: np.ndarray, seed_tgt: 
     return best
 
 
-def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]], np.ndarray],
-                 first: tuple[Any, np.ndarray], second: tuple[Any, np.ndarray],
+def _both_shapes(compute: Callable[[MatchShape, np.ndarray, Optional[ProgressCallback]], np.ndarray],
+                 first: tuple[MatchShape, np.ndarray], second: tuple[MatchShape, np.ndarray],
                  progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
     """``compute(analysis, points, progress)`` for two shapes at once, in two threads.
 
@@ -622,22 +648,20 @@ def _both_shapes(compute: Callable[[Any, np.ndarray, Optional[ProgressCallback]]
         return futures[0].result(), futures[1].result()
 
 
-def _features(source: Any, target: Any, src_points: np.ndarray, tgt_points: np.ndarray, descriptor: str,
-              dictionary: Any, ring_params: Any, progress: Optional[ProgressCallback],
-              sirf_options: Any = None, handedness_weight: float = HANDEDNESS_WEIGHT
+def _features(source: MatchShape, target: MatchShape, src_points: np.ndarray, tgt_points: np.ndarray,
+              descriptor: str, dictionary: Optional[Dictionary], ring_params: Optional[RingParams],
+              progress: Optional[ProgressCallback], sirf_options: Optional[SirfOptions] = None,
+              handedness_weight: float = HANDEDNESS_WEIGHT
               ) -> tuple[np.ndarray, np.ndarray]:
     if descriptor == "sihks":
         f_src = sihks_features(source, src_points, substage(progress, 0.0, 0.5))
         f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
         f_src, f_tgt = _standardise(f_src, f_tgt)
     else:
-        def one(analysis: Any, points: np.ndarray, callback: Optional[ProgressCallback]) -> np.ndarray:
+        def one(analysis: MatchShape, points: np.ndarray, callback: Optional[ProgressCallback]) -> np.ndarray:
             return sirf_features_at(analysis, points, dictionary, ring_params, callback, sirf_options,
                                     handedness_weight)
 
         f_src, f_tgt = _both_shapes(one, (source, src_points), (target, tgt_points), progress)
     report(progress, "descriptors", 1.0)
-    try:
-        return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)
-    except CorrespondenceError as exc:
-        raise MatchError(str(exc)) from exc
+    return _fill_nan_rows(f_src), _fill_nan_rows(f_tgt)
