@@ -30,9 +30,12 @@ TOSCA = REPO.parent / "shared" / "data" / "tosca_isometric_5k"
 
 
 def accuracy(args: argparse.Namespace) -> dict:
-    from sirf_viewer.cli.eval import ShapeCache, evaluate_pair, select_pairs, summarise
+    from sirf_viewer.cli.eval import select_pairs
     from sirf_viewer.cli.match import resolve_dictionary
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.dataset_eval import ShapeCache, evaluate_pair, summarise
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     ds = TOSCADataset.open(args.dataset)
     pairs = select_pairs(ds, None, args.every, args.limit)
@@ -41,12 +44,12 @@ def accuracy(args: argparse.Namespace) -> dict:
     dictionary = None
     if "sirf" in descriptors and args.dictionary:
         dictionary = resolve_dictionary(args.dictionary, "sirf")
-    cache = ShapeCache(ds, 0)
+    cache = ShapeCache(ds, ShapeAnalysis.from_file, 0)
     records = []
     for k, (a, b) in enumerate(pairs):
         cpu = time.process_time()
-        recs = evaluate_pair(ds, cache, a, b, [(d, m) for d in descriptors for m in methods], args.samples,
-                             dictionary, 0)
+        recs = evaluate_pair(ds, cache, a, b, [(d, m) for d in descriptors for m in methods],
+                             MatchOptions(n_samples=args.samples), dictionary)
         records.extend(recs)
         print(f"[{k + 1}/{len(pairs)}] {a}-{b} (cpu {time.process_time() - cpu:.0f} s): "
               + "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f}/{r['within_mirror']:.3f} "

@@ -132,12 +132,15 @@ def test_existing_output_survives_a_failure(meshes, tmp_path, capsys):
 
 
 def test_tosca_pair_refined_beats_raw(tosca_dir):
-    from sirf_viewer.cli.eval import ShapeCache, evaluate_pair
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.dataset_eval import ShapeCache, evaluate_pair
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     ds = TOSCADataset.open(tosca_dir)
     a, b = ds.pairs()[0]
-    records = evaluate_pair(ds, ShapeCache(ds, 0), a, b, [("sihks", "raw"), ("sihks", "refined")], 300, None, 0)
+    records = evaluate_pair(ds, ShapeCache(ds, ShapeAnalysis.from_file, 0), a, b,
+                            [("sihks", "raw"), ("sihks", "refined")], MatchOptions(n_samples=300))
     raw, refined = records
     assert raw["n"] == 300 and refined["n"] > 4000
     for rec in records:
@@ -159,15 +162,15 @@ def test_eval_pair_selection_offset_and_bad_values(tosca_dir):
         select_pairs(ds, None, 1, None, -1)
     with pytest.raises(CliError, match="--side-functions"):
         side_arguments(-2)
-    assert side_arguments(0)["side_params"].n_functions == 0 and side_arguments(None) == {}
+    assert side_arguments(0)["sides"].n_functions == 0 and side_arguments(None) == {}
 
 
 def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, monkeypatch):
     import csv
 
-    import sirf_viewer.cli.eval as eval_cli
+    from sirf_viewer.engine.matching import dataset_eval
 
-    monkeypatch.setattr(eval_cli, "PAIRS_PER_TASK", 1)       # three tasks over the two processes
+    monkeypatch.setattr(dataset_eval, "PAIRS_PER_TASK", 1)   # three tasks over the two processes
     args = ["eval", str(tosca_dir), "--limit", "3", "--descriptors", "sihks", "--methods", "raw",
             "--samples", "150"]
 

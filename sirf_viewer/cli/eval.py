@@ -16,21 +16,15 @@ import csv
 import json
 import os
 import sys
-import time
-from collections import OrderedDict
-from typing import Any, Optional, Sequence
-
-import numpy as np
+from typing import TYPE_CHECKING, Optional, Sequence
 
 from . import CliError
 from ._io import atomic_path
 
 THRESHOLD_SUMMARY = 0.15
 
-
-#: shapes kept between pairs: TOSCA's 284 test pairs touch each of the 76 shapes while at most
-#: 24 others were used since (measured: 76 loads with 24 kept, 92 with 16, 276 with 6)
-SHAPES_KEPT = 24
+if TYPE_CHECKING:   # the engine is imported when a command runs, not to parse its arguments
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -49,8 +43,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
                         help="worker processes, each matching runs of consecutive pairs with its own "
                              "shape cache (default 1; the results do not depend on it)")
-    parser.add_argument("--cache-shapes", type=int, default=SHAPES_KEPT, metavar="N",
-                        help=f"analysed shapes kept in memory between pairs (default {SHAPES_KEPT}, "
+    parser.add_argument("--cache-shapes", type=int, default=None, metavar="N",
+                        help="analysed shapes kept in memory between pairs (default 24, the engine's "
+                             "SHAPES_KEPT; "
                              "about 60 MB each at 5k vertices; every shape of TOSCA's test pairs is "
                              "then analysed and coded once)")
     return parser
@@ -71,7 +66,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
 
 
-def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Optional[int],
+def select_pairs(dataset: "TOSCADataset", pairs_file: Optional[str], every: int, limit: Optional[int],
                  offset: int = 0) -> list[tuple[str, str]]:
     if every < 1:
         raise CliError(f"--every must be at least 1 (got {every})")
@@ -98,89 +93,15 @@ def parse_list(text: str, allowed: Sequence[str], option: str) -> list[str]:
     return items
 
 
-class ShapeCache:
-    """The last few loaded shapes of a data set (ShapeAnalysis, ground truth files), by name."""
-
-    def __init__(self, dataset: Any, seed: int, size: int = 6) -> None:
-        self.dataset, self.seed, self.size = dataset, seed, size
-        self._items: OrderedDict[str, Any] = OrderedDict()
-
-    def get(self, name: str):
-        from sirf_viewer.engine.api.shape import ShapeAnalysis
-
-        if name in self._items:
-            self._items.move_to_end(name)
-            return self._items[name]
-        shape = ShapeAnalysis.from_file(self.dataset.mesh_path(name), seed=self.seed)
-        self._items[name] = shape
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
-        return shape
-
-
-def evaluate_pair(dataset: Any, cache: ShapeCache, source_name: str, target_name: str,
-                  runs: Sequence[tuple[str, str]], samples: int, dictionary: Any, seed: int,
-                  match_kwargs: Optional[dict] = None) -> list[dict]:
-    """Match one pair for each ``(descriptor, method)`` of ``runs`` and score it.
-
-    Returns one record per run: names, ``n``, ``within``, ``mean_error``, ``within_mirror``,
-    ``mean_error_mirror``, ``curve``, ``curve_mirror`` (lists) and ``seconds``.
-    """
-    from sirf_viewer.engine.matching.evaluation import DistanceFields, score_matches
-    from sirf_viewer.engine.matching.pipeline import match_shapes
-
-    source, target = cache.get(source_name), cache.get(target_name)
-    gt = dataset.ground_truth(source_name, target_name, source.mesh, target.mesh)
-    gt_sym = dataset.ground_truth(source_name, target_name, source.mesh, target.mesh, symmetric=True)
-    fields = DistanceFields(target.solver)
-    records = []
-    for descriptor, method in runs:
-        clock = time.perf_counter()
-        result = match_shapes(source, target, dictionary=dictionary if descriptor == "sirf" else None,
-                              descriptor=descriptor, method=method, n_samples=samples, seed=seed,
-                              **(match_kwargs or {}))
-        seconds = time.perf_counter() - clock
-        score = score_matches(fields, target.diameter, result.source_vertices, result.target_vertices,
-                              gt, gt_sym, source.mesh.vertices)
-        records.append({"source": source_name, "target": target_name, "descriptor": descriptor,
-                        "method": method, "n": int(result.source_vertices.size),
-                        "within": score["within"], "mean_error": score["mean_error"],
-                        "within_mirror": score["within_mirror"], "mean_error_mirror": score["mean_error_mirror"],
-                        "curve": score["curve"].tolist(), "curve_mirror": score["curve_mirror"].tolist(),
-                        "seconds": seconds, "timings": result.timings})
-    return records
-
-
 def side_arguments(n_functions: Optional[int]) -> dict:
-    """``match_shapes`` keyword arguments for ``--side-functions`` (empty: the default)."""
+    """``MatchOptions`` keyword arguments for ``--side-functions`` (empty: the default)."""
     from sirf_viewer.engine.matching.symmetry import SideParams
 
     if n_functions is None:
         return {}
     if n_functions < 0:
         raise CliError(f"--side-functions must not be negative (got {n_functions})")
-    return {"side_params": SideParams(n_functions=int(n_functions))}
-
-
-def summarise(records: Sequence[dict]) -> dict:
-    """``{descriptor: {method: {...means over pairs...}}}``, fractions of the diameter."""
-    out: dict = {}
-    for rec in records:
-        out.setdefault(rec["descriptor"], {}).setdefault(rec["method"], []).append(rec)
-    summary: dict = {}
-    for descriptor, methods in out.items():
-        for method, recs in methods.items():
-            summary.setdefault(descriptor, {})[method] = {
-                "n_pairs": len(recs),
-                "within_0.15": float(np.mean([r["within"] for r in recs])),
-                "mean_error": float(np.mean([r["mean_error"] for r in recs])),
-                "within_0.15_mirror_forgiven": float(np.mean([r["within_mirror"] for r in recs])),
-                "mean_error_mirror_forgiven": float(np.mean([r["mean_error_mirror"] for r in recs])),
-                "mean_seconds_per_pair": float(np.mean([r["seconds"] for r in recs])),
-                "curve": np.mean([r["curve"] for r in recs], axis=0).tolist(),
-                "curve_mirror_forgiven": np.mean([r["curve_mirror"] for r in recs], axis=0).tolist(),
-            }
-    return summary
+    return {"sides": SideParams(n_functions=int(n_functions))}
 
 
 def write_reports(folder: str, records: Sequence[dict], summary: dict, meta: dict) -> None:
@@ -258,80 +179,16 @@ def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
     return resolve_dictionary(path, "sirf")
 
 
-#: consecutive pairs per job task with --jobs: a job keeps the shapes of its last pairs, and
-#: TOSCA's test pairs come grouped by class (cat0-cat1, cat0-cat10, ...)
-PAIRS_PER_TASK = 6
-
-_JOB: dict = {}
-
-
-def _job_start(dataset_dir: str, seed: int, cache_shapes: int, dictionary: Any, runs: list, samples: int,
-               match_kwargs: dict, serial: bool = False) -> None:
-    """Set up this process to evaluate pairs (the state of :func:`_job_pairs`)."""
-    from sirf_viewer.engine.data.datasets import TOSCADataset
-
-    if serial:   # a job process of --jobs: the jobs are the parallelism
-        from sirf_viewer.engine.parallel import pool
-
-        os.environ[pool.ENV_VAR] = "1"
-        os.environ["SIRF_THREADS"] = "1"
-    dataset = TOSCADataset.open(dataset_dir)
-    _JOB.update(dataset=dataset, cache=ShapeCache(dataset, seed, cache_shapes), dictionary=dictionary,
-                runs=runs, samples=samples, seed=seed, match_kwargs=match_kwargs)
-
-
-def _job_pairs(pairs: Sequence[tuple[str, str]]) -> list[list[dict]]:
-    """Records of each pair, in order; a bad pair raises CliError naming it."""
-    out = []
-    for a, b in pairs:
-        try:
-            out.append(evaluate_pair(_JOB["dataset"], _JOB["cache"], a, b, _JOB["runs"], _JOB["samples"],
-                                     _JOB["dictionary"], _JOB["seed"], _JOB["match_kwargs"]))
-        except ValueError as exc:
-            raise CliError(f"pair {a}-{b}: {exc}") from exc
-    return out
-
-
-def _blocks(pairs: Sequence[tuple[str, str]], size: int) -> list[list[tuple[str, str]]]:
-    size = max(1, int(size))
-    return [list(pairs[i:i + size]) for i in range(0, len(pairs), size)]
-
-
-def _collect(blocks, pairs: Sequence[tuple[str, str]]) -> list[dict]:
-    """Records of all pairs from an iterable of per-block results (in pair order), printing progress."""
-    records: list[dict] = []
-    k = 0
-    for block in blocks:
-        for recs in block:
-            a, b = pairs[k]
-            k += 1
-            records.extend(recs)
-            line = "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f} ({r['within_mirror']:.3f})"
-                             for r in recs)
-            print(f"[{k}/{len(pairs)}] {a}-{b}: {line}", file=sys.stderr, flush=True)
-    return records
-
-
-def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]]) -> list[dict]:
-    """Pairs in ``jobs`` worker processes, :data:`PAIRS_PER_TASK` consecutive pairs per task."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    start = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
-                             initializer=_job_start,
-                             initargs=context + (True,)) as pool:
-        futures = [pool.submit(_job_pairs, block) for block in _blocks(pairs, PAIRS_PER_TASK)]
-        try:
-            return _collect((future.result() for future in futures), pairs)
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
+def print_pair(k: int, n: int, a: str, b: str, records: list) -> None:
+    """One progress line per pair on stderr."""
+    line = "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f} ({r['within_mirror']:.3f})" for r in records)
+    print(f"[{k}/{n}] {a}-{b}: {line}", file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.matching.dataset_eval import SHAPES_KEPT, evaluate_pairs, summarise
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     descriptors = parse_list(args.descriptors, ("sirf", "sihks"), "--descriptors")
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
@@ -341,19 +198,18 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     dictionary = load_optional_dictionary(args.dictionary, descriptors)
-    match_kwargs = side_arguments(args.side_functions)
+    options = MatchOptions(n_samples=args.samples, seed=args.seed, **side_arguments(args.side_functions))
     runs = [(d, m) for d in descriptors for m in methods]
-    if args.cache_shapes < 2:
-        raise CliError(f"--cache-shapes must be at least 2, got {args.cache_shapes}")
+    cache_shapes = SHAPES_KEPT if args.cache_shapes is None else args.cache_shapes
+    if cache_shapes < 2:
+        raise CliError(f"--cache-shapes must be at least 2, got {cache_shapes}")
     if args.jobs < 1:
         raise CliError(f"--jobs must be at least 1, got {args.jobs}")
-    context = (args.dataset, args.seed, args.cache_shapes, dictionary, runs, args.samples, match_kwargs)
-    if args.jobs == 1:
-        _job_start(*context)
-        blocks = map(_job_pairs, _blocks(pairs, 1))          # lazily: a progress line per pair
-        records = _collect(blocks, pairs)
-    else:
-        records = _run_in_jobs(args.jobs, context, pairs)
+    try:
+        records = evaluate_pairs(args.dataset, pairs, runs, options, ShapeAnalysis.from_file, dictionary=dictionary,
+                                 jobs=args.jobs, cache_shapes=cache_shapes, on_pair=print_pair)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
     summary = summarise(records)
     meta = {"dataset": os.path.abspath(args.dataset), "pairs": [list(p) for p in pairs], "samples": args.samples,
             "side_functions": args.side_functions,

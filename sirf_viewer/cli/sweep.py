@@ -16,13 +16,18 @@ import csv
 import json
 import os
 import sys
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from . import CliError
 from ._io import atomic_path
-from .eval import ShapeCache, add_common_arguments, evaluate_pair, parse_list, select_pairs
+from .eval import add_common_arguments, parse_list, select_pairs
+
+if TYPE_CHECKING:   # the engine is imported when the command runs
+    from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.dataset_eval import ShapeCache
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -54,7 +59,7 @@ def _floats(text: str, option: str) -> list[float]:
     return values
 
 
-def training_descriptors(cache: ShapeCache, names: Sequence[str], n_points: int, ring_params: Any,
+def training_descriptors(cache: "ShapeCache", names: Sequence[str], n_points: int, ring_params: "RingParams",
                          seed: int) -> np.ndarray:
     """(n, Nr, Ns, 8) ring descriptors at FPS points of the training shapes (failed rings dropped)."""
     parts = []
@@ -69,9 +74,12 @@ def training_descriptors(cache: ShapeCache, names: Sequence[str], n_points: int,
     return data
 
 
-def run_setting(dataset: Any, cache: ShapeCache, pairs: Sequence[tuple[str, str]], train: Sequence[str],
-                ring_params: Any, n_bases: int, methods: Sequence[str], args: argparse.Namespace) -> dict:
+def run_setting(dataset: "TOSCADataset", cache: "ShapeCache", pairs: Sequence[tuple[str, str]],
+                train: Sequence[str], ring_params: "RingParams", n_bases: int, methods: Sequence[str],
+                args: argparse.Namespace) -> dict:
     from sirf_viewer.engine.coding.sisc import learn_dictionary
+    from sirf_viewer.engine.matching.dataset_eval import evaluate_pair
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     data = training_descriptors(cache, train, args.train_points, ring_params, args.seed)
     dictionary = learn_dictionary(data, n_bases=n_bases, n_iter=args.learn_iterations, seed=args.seed)
@@ -79,8 +87,8 @@ def run_setting(dataset: Any, cache: ShapeCache, pairs: Sequence[tuple[str, str]
     within: dict[str, list[float]] = {m: [] for m in methods}
     mirror: dict[str, list[float]] = {m: [] for m in methods}
     for a, b in pairs:
-        for rec in evaluate_pair(dataset, cache, a, b, runs, args.samples, dictionary, args.seed,
-                                 match_kwargs={"ring_params": ring_params}):
+        options = MatchOptions(n_samples=args.samples, seed=args.seed, rings=ring_params)
+        for rec in evaluate_pair(dataset, cache, a, b, runs, options, dictionary):
             within[rec["method"]].append(rec["within"])
             mirror[rec["method"]].append(rec["within_mirror"])
     return {m: {"within_0.15": float(np.mean(within[m])), "within_0.15_mirror_forgiven": float(np.mean(mirror[m]))}
@@ -111,7 +119,9 @@ def plot_sweep(xs: Sequence[float], results: Sequence[dict], methods: Sequence[s
 
 
 def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.dataset_eval import ShapeCache
     from sirf_viewer.engine.rings.iso_rings import RingParams
 
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
@@ -127,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     train = sorted({a for a, _ in pairs})
-    cache = ShapeCache(dataset, args.seed, size=max(6, len(train) + 2))
+    cache = ShapeCache(dataset, ShapeAnalysis.from_file, args.seed, size=max(6, len(train) + 2))
     os.makedirs(args.output, exist_ok=True)
     report: dict = {"pairs": [list(p) for p in pairs], "train": train, "samples": args.samples}
     rows: list[list] = []

@@ -81,6 +81,16 @@ class PoolStartFailed(Exception):
 # --------------------------------------------------------------------------- settings
 
 
+def stay_serial(reason: str) -> None:
+    """No worker processes in this process from now on, whatever ``SIRF_RING_PROCESSES`` says.
+
+    For processes that are themselves one of several parallel jobs (``evaluate_pairs`` with
+    ``jobs > 1``): their own pool would only oversubscribe the cores.
+    """
+    global _DISABLED
+    _DISABLED = str(reason)
+
+
 def use_processes_by_default(enabled: bool = True) -> None:
     """Let ``processes=None`` mean worker processes (all usable cores) in this process.
 

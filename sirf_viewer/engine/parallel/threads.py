@@ -19,6 +19,7 @@ THREADS_ENV_VAR = "SIRF_THREADS"
 #: most coding threads when none are asked for
 MAX_DEFAULT_THREADS = 4
 
+_DEFAULT_THREADS: Optional[int] = None   # set_default_threads
 _BLAS_LOCK = threading.Lock()
 _BLAS_DEPTH = 0
 _BLAS_LIMITS: Optional[object] = None   # threadpoolctl limiter of the outermost block
@@ -68,8 +69,19 @@ def _take_blas_control() -> None:
         clear(force=True)
 
 
+def set_default_threads(n_threads: Optional[int]) -> None:
+    """Fix the coding threads of this process (None: back to ``SIRF_THREADS`` / the CPU count)."""
+    global _DEFAULT_THREADS
+    if n_threads is not None and int(n_threads) < 1:
+        raise ValueError(f"n_threads must be at least 1, got {n_threads}")
+    _DEFAULT_THREADS = None if n_threads is None else int(n_threads)
+
+
 def default_threads() -> int:
-    """Worker threads for coding: the CPU count, at most 4 (env ``SIRF_THREADS`` overrides)."""
+    """Worker threads for coding: :func:`set_default_threads`, else env ``SIRF_THREADS``, else the
+    CPU count, at most 4."""
+    if _DEFAULT_THREADS is not None:
+        return _DEFAULT_THREADS
     env = os.environ.get(THREADS_ENV_VAR)
     if env:
         return max(1, int(env))
