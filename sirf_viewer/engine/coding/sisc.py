@@ -112,8 +112,8 @@ CODING_VERSION = 2
 
 IterationCallback = Callable[[int, int, float], None]
 
-#: points coded at once by :func:`encode_chunks` (the codes of 256 points are ~52 MB)
-CODING_CHUNK = 256
+#: points coded at once by :func:`encode_chunks` (memory: ~26 MB of codes and ~27 MB of their spectra per block)
+CODING_CHUNK = 128
 
 
 class SiscError(ValueError):

@@ -16,6 +16,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import wraps
 from typing import Callable, Hashable, Optional, Protocol, TypeVar
 
 import numpy as np
@@ -33,6 +34,7 @@ from sirf_viewer.engine.matching.correspondence import (RefineParams, SpectralPa
                              map_coverage, map_orientation, match_raw, match_spectral, refine_dense,
                              turning_sense)
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
+from sirf_viewer.engine.parallel.threads import single_threaded_blas
 from sirf_viewer.engine.matching.symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
 
 T = TypeVar("T")
@@ -366,6 +368,22 @@ class MatchedPoints:
     target_turn: np.ndarray
 
 
+def _one_blas_thread(function: Callable) -> Callable:
+    """Run ``function`` with OpenBLAS on one thread (:func:`~sirf_viewer.engine.parallel.threads.single_threaded_blas`).
+
+    The pipeline's parallelism is its own (two shapes in two threads, worker processes, row
+    blocks of the nearest-neighbour searches in threads); a multi-threaded OpenBLAS next to
+    it spins its threads: measured on the shared 2-core machine, a (3000 x 60) ZoomOut fit
+    took 208 ms of CPU with two BLAS threads and 3 ms with one.
+    """
+    @wraps(function)
+    def wrapper(*args: object, **kwargs: object) -> MatchResult:
+        with single_threaded_blas():
+            return function(*args, **kwargs)
+    return wrapper
+
+
+@_one_blas_thread
 def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions = MatchOptions(), *,
                  dictionary: Optional[Dictionary] = None, source_vertices: Optional[np.ndarray] = None,
                  progress: Optional[ProgressCallback] = None) -> MatchResult:
@@ -641,7 +659,6 @@ def _both_shapes(compute: Callable[[MatchShape, np.ndarray, Optional[ProgressCal
             progress(stage, mean)
         return callback
 
-    from sirf_viewer.engine.parallel.threads import single_threaded_blas
 
     with single_threaded_blas(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
         futures = [pool.submit(compute, *first, reporter(0)), pool.submit(compute, *second, reporter(1))]
