@@ -659,7 +659,6 @@ def _both_shapes(compute: Callable[[MatchShape, np.ndarray, Optional[ProgressCal
             progress(stage, mean)
         return callback
 
-
     with single_threaded_blas(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
         futures = [pool.submit(compute, *first, reporter(0)), pool.submit(compute, *second, reporter(1))]
         return futures[0].result(), futures[1].result()
