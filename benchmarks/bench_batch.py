@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-retrieve", action="store_true", help="do not run sirf retrieve on the last cache")
     args = parser.parse_args(argv)
 
+    from sirf_viewer.engine.api import describe
     from sirf_viewer.engine.retrieval import batch
     from sirf_viewer.engine.retrieval.ssbof import class_labels_from_names
 
@@ -69,7 +70,7 @@ def main(argv=None) -> int:
         cache = root / f"cache-{n_workers}w"
         if cache.exists():
             shutil.rmtree(cache)  # a fresh cache: every shape is computed
-        summary = batch.run_batch(args.data, cache, params, batch.describe_for_retrieval,
+        summary = batch.run_batch(args.data, cache, params, describe.describe_for_retrieval,
                                   n_workers=n_workers, memory_limit=args.memory_limit, files=files)
         walls[n_workers] = summary.wall_seconds
         describe(n_workers, summary, cache)

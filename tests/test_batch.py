@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import icosphere
+from sirf_viewer.engine.api import describe
 from sirf_viewer.engine.retrieval import batch
 from sirf_viewer.engine.retrieval.batch import (
     BatchError, BatchParams, find_meshes, load_cache_entry, make_params, process_mesh, read_manifest,
@@ -129,7 +130,7 @@ def test_run_refuses_an_empty_folder(tmp_path):
 def test_cli_batch_exit_status_and_outputs(dataset, tmp_path, monkeypatch, capsys):
     from sirf_viewer.cli import main
 
-    monkeypatch.setattr(batch, "describe_for_retrieval", summary_compute)
+    monkeypatch.setattr(describe, "describe_for_retrieval", summary_compute)
     cache = tmp_path / "cli-cache"
     code = main(["batch", str(dataset), "-o", str(cache), "--points", "9", "--workers", "1",
                  "--memory-limit", "1GB", "--no-dictionary"])
@@ -161,7 +162,7 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path, monkeypatch):
     from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
     mesh = mesh_from_arrays(*icosphere(3))
-    out = batch.describe_for_retrieval(mesh, BatchParams(n_points=12))
+    out = describe.describe_for_retrieval(mesh, BatchParams(n_points=12))
     n = 12
     assert out["points"].shape == (n,) and len(set(out["points"].tolist())) == n
     assert out["vertex_descriptors"].shape == (mesh.n_vertices, 8)
@@ -179,7 +180,7 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path, monkeypatch):
     dictionary = sisc.learn_dictionary(train, n_bases=3, q=8, lam=0.1, n_iter=2, seed=0)
     save_dictionary(tmp_path / "d.npz", dictionary)
     params = batch.make_params(n_points=n, dictionary=tmp_path / "d.npz", code_iterations=10)
-    out = batch.describe_for_retrieval(mesh, params)
+    out = describe.describe_for_retrieval(mesh, params)
     assert out["code_words"].shape == (n, 8 * 3)
     assert np.allclose(out["code_words"][out["ring_ok"]].sum(axis=1), 1.0, atol=1e-5)
     assert out["sirf"].shape[0] == n and out["sirf"].dtype == np.float16
@@ -189,8 +190,8 @@ def test_describe_for_retrieval_on_a_small_sphere(tmp_path, monkeypatch):
     assert np.allclose(sums / sums.sum(axis=1, keepdims=True), out["code_words"][out["ring_ok"]], atol=1e-5)
     assert "sparse coding" in json.loads(str(out["step_cpu_json"]))
     # coding in chunks gives the codes of one pass over all points (codes are per point)
-    monkeypatch.setattr(batch, "CODE_CHUNK", 5)
-    chunked = batch.describe_for_retrieval(mesh, params)
+    monkeypatch.setattr(describe, "CODE_CHUNK", 5)
+    chunked = describe.describe_for_retrieval(mesh, params)
     assert np.allclose(chunked["code_words"], out["code_words"], atol=1e-6)
     assert np.allclose(chunked["sirf"].astype(float), out["sirf"].astype(float), atol=1e-3)
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
+from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.retrieval.ssbof import (
-    RetrievalInputError, bag_of_features, l2_distance_matrix, learn_vocabulary, point_distances,
+    RetrievalInputError, bag_of_features, l2_distance_matrix, learn_vocabulary,
     pooled_codes, soft_assignment, spatial_kernel, ss_bof,
 )
 
@@ -132,13 +133,13 @@ def test_point_distances_on_a_sphere(sphere_arrays, method, tolerance):
 
     mesh = mesh_from_arrays(*sphere_arrays)
     points = np.array([0, 5, 100, 2000])
-    D = point_distances(GeodesicSolver(mesh), points, diameter=np.pi, method=method)
+    D = point_distances(GeodesicSolver(mesh), points, method=method) / np.pi
     V = mesh.vertices[points]
     exact = np.arccos(np.clip(V @ V.T, -1, 1)) / np.pi  # great circle / diameter
     assert np.allclose(D, D.T) and np.allclose(np.diag(D), 0, atol=1e-2)
     assert np.abs(D - exact).max() < tolerance
-    with pytest.raises(RetrievalInputError, match="distance method"):
-        point_distances(GeodesicSolver(mesh), points, diameter=np.pi, method="euclid")
+    with pytest.raises(ValueError, match="distance method"):
+        point_distances(GeodesicSolver(mesh), points, method="euclid")
 
 
 def test_kernel_rejects_bad_sigma():
@@ -573,7 +574,10 @@ def test_sirf_block_descriptors_collection_word_weights_and_idw_fill():
 
 def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
     from sirf_viewer.cli import main
-    from sirf_viewer.cli.retrieve import global_descriptors
+    from sirf_viewer.engine.retrieval.collection import RetrievalOptions, load_entries, shape_vectors
+
+    def global_descriptors(paths, sigma, n_words, seed, **choices):
+        return shape_vectors(load_entries(paths), RetrievalOptions(sigma=sigma, n_words=n_words, seed=seed, **choices))
     from sirf_viewer.engine.retrieval.ssbof import sirf_mass_descriptors
 
     names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]

@@ -25,13 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sirf", description="Shift-Invariant Ring Feature (SI-RF) for 3D shapes")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"sirf_viewer.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"sirf_viewer.cli.{name}":
-                continue  # command not built yet
-            raise
+    for name in COMMANDS:   # a command module that fails to import is a bug: let it raise
+        module = importlib.import_module(f"sirf_viewer.cli.{name}")
         module.add_parser(sub).set_defaults(_run=module.run)
     return parser
 
@@ -44,12 +39,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     pool.use_processes_by_default()   # the console script's main module is import-safe
 
-    user_errors: tuple[type[BaseException], ...] = (CliError, MeshError, FileNotFoundError)
-    try:
-        from sirf_viewer.engine.coding.dictionary_file import DictionaryError  # type: ignore
-        user_errors += (DictionaryError,)
-    except ImportError:
-        pass
+    from sirf_viewer.engine.coding.dictionary_file import DictionaryError
+
+    user_errors: tuple[type[BaseException], ...] = (CliError, MeshError, FileNotFoundError, DictionaryError)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")

@@ -47,6 +47,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sirf_viewer.engine.api import describe
     from sirf_viewer.engine.retrieval import batch
 
     dictionary = None
@@ -77,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"failed: {result.file}: {result.error}", file=sys.stderr)
 
     try:
-        summary = batch.run_batch(args.dataset, args.output, params, batch.describe_for_retrieval,
+        summary = batch.run_batch(args.dataset, args.output, params, describe.describe_for_retrieval,
                                   scheduler=args.scheduler, n_workers=args.workers,
                                   memory_limit=args.memory_limit, on_result=on_result, files=files)
     except batch.BatchError as exc:

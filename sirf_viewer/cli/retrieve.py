@@ -6,15 +6,15 @@ import argparse
 import csv
 import json
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from . import CliError
 from ._io import atomic_path
 
-DESCRIPTOR_COUNT = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
+# the choices and defaults of engine/retrieval/collection.py (RetrievalOptions), repeated so that
+# parsing the command line does not import the engine
 SIRF_WORDS = ("signed", "mass", "pooled")
 DEFAULT_SIRF_WORDS = "signed"
 DEFAULT_SIRF_POWER = 0.5
@@ -83,6 +83,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.retrieval import batch
     from sirf_viewer.engine.retrieval import ssbof as retrieval
+    from sirf_viewer.engine.retrieval.collection import RetrievalOptions, load_entries, shape_vectors
     from sirf_viewer.engine.retrieval.metrics import evaluate_retrieval
 
     sigma = retrieval.DEFAULT_SIGMA if args.sigma is None else args.sigma
@@ -114,9 +115,18 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--fill-neighbours must be at least 1 (got {fill_neighbours})")
     if not weight_power >= 0:
         raise CliError(f"--sirf-weight-power must be non-negative (got {weight_power})")
-    vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance,
-                                 args.sirf_words, args.sirf_power, args.sirf_blocks, args.failed_rings,
-                                 fill_neighbours, args.sirf_word_weights, weight_power)
+    options = RetrievalOptions(sigma=sigma, n_words=args.words, seed=args.seed, power=args.power,
+                               balance=not args.no_balance, sirf_words=args.sirf_words, sirf_power=args.sirf_power,
+                               sirf_blocks=args.sirf_blocks, failed_rings=args.failed_rings,
+                               fill_neighbours=fill_neighbours, sirf_word_weights=args.sirf_word_weights,
+                               sirf_weight_power=weight_power)
+    try:
+        vectors = shape_vectors(load_entries(caches), options)
+    except retrieval.RetrievalInputError as exc:
+        hint = " (--sirf-words pooled reads the older cache; --no-balance skips the dimensions)"
+        raise CliError(f"{args.cache}: {exc}{hint}") from exc
+    if "sirf" not in vectors:
+        print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
     report_dir = Path(args.output)
     report_dir.mkdir(parents=True, exist_ok=True)
     metrics, per_class, curves = {}, {}, {}
@@ -182,95 +192,6 @@ def read_labels(path: str, files: list[str]) -> list:
         label = table.get(f, table.get(Path(f).name, table.get(Path(f).stem)))
         out.append(label)
     return out
-
-
-def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int, power: float = 1.0,
-                       balance: bool = True, sirf_words: str = DEFAULT_SIRF_WORDS,
-                       sirf_power: float = DEFAULT_SIRF_POWER, sirf_blocks: str = DEFAULT_SIRF_BLOCKS,
-                       failed_rings: str = DEFAULT_FAILED_RINGS, fill_neighbours: Optional[int] = None,
-                       sirf_word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
-                       sirf_weight_power: Optional[float] = None) -> dict[str, np.ndarray]:
-    """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}.
-
-    ``sirf_words``: ``"signed"`` or ``"mass"`` (``signed_code_sums``, split by sign or added
-    up) or ``"pooled"`` (:func:`retrieval.sirf_descriptors` on ``code_words``). Signed and
-    mass words: ``failed_rings="idw"`` gives points whose rings failed the inverse-distance
-    weighted mean of the sums of their ``fill_neighbours`` nearest valid points (default
-    :data:`retrieval.DEFAULT_FILL_NEIGHBOURS`), ``"nearest"`` the sums of the nearest one
-    (:func:`retrieval.fill_failed_points`), ``"drop"`` a zero row; and
-    ``sirf_blocks="dimension-sign"`` makes one SS-BoF per descriptor dimension and sign
-    (``"dimension"``: per dimension; :func:`retrieval.sirf_block_descriptors`), ``"none"``
-    one SS-BoF with per-dimension weights (:func:`retrieval.sirf_mass_descriptors`).
-    ``sirf_word_weights="variation"`` weights signed words in blocks by
-    :func:`retrieval.word_variation_weights` (exponent ``sirf_weight_power``, default
-    :data:`retrieval.DEFAULT_WORD_WEIGHT_POWER`); the other SI-RF variants ignore it.
-    ``power`` is SI-HKS's, ``sirf_power`` SI-RF's (:func:`retrieval.ss_bof`).
-    """
-    from sirf_viewer.engine.retrieval import ssbof as retrieval
-
-    wanted = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
-    entries = []
-    for path in caches:
-        with np.load(path, allow_pickle=False) as data:
-            names = set(data.files)
-            if "sihks" not in names or "point_distances" not in names:
-                raise CliError(f"{path}: not a retrieval cache entry (run 'sirf batch' again)")
-            entries.append({name: data[name] for name in wanted if name in names})
-    distances = [e["point_distances"].astype(np.float64) for e in entries]
-    out = {}
-    n_dims = len(DESCRIPTOR_COUNT)
-    has_codes = all("code_words" in e for e in entries)
-    if sirf_words in ("signed", "mass") and all("signed_code_sums" in e and "ring_ok" in e for e in entries):
-        sums = [e["signed_code_sums"].astype(np.float64) for e in entries]
-        valid = [e["ring_ok"] for e in entries]
-        try:
-            out["sirf"] = _signed_word_descriptors(sums, distances, valid, sigma, n_dims, sirf_words, sirf_power,
-                                                   sirf_blocks, failed_rings, fill_neighbours, sirf_word_weights,
-                                                   sirf_weight_power)
-        except retrieval.RetrievalInputError as exc:
-            raise CliError(f"{caches[0].parent}: {exc}") from exc
-    elif sirf_words in ("signed", "mass") and has_codes:
-        raise CliError(f"{caches[0].parent}: the cache has no signed_code_sums (written by an older 'sirf batch'): "
-                       "run 'sirf batch' again, or use --sirf-words pooled")
-    elif has_codes:
-        try:
-            out["sirf"] = retrieval.sirf_descriptors([e["code_words"] for e in entries], distances, sigma,
-                                                     n_dims=n_dims if balance else None, power=sirf_power)
-        except retrieval.RetrievalInputError as exc:
-            raise CliError(f"{caches[0].parent}: {exc} (use --no-balance)") from exc
-    if "sirf" not in out:
-        print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
-    out["sihks"], _ = retrieval.sihks_descriptors([e["sihks"] for e in entries], distances,
-                                                  n_words=n_words, sigma=sigma, seed=seed, power=power)
-    return out
-
-
-def _signed_word_descriptors(sums: list, distances: list, valid: list, sigma: float, n_dims: int, words: str,
-                             power: float, blocks: str, failed_rings: str, fill_neighbours: Optional[int] = None,
-                             word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
-                             weight_power: Optional[float] = None) -> np.ndarray:
-    """SI-RF SS-BoF of signed or mass words (see :func:`global_descriptors`)."""
-    from sirf_viewer.engine.retrieval import ssbof as retrieval
-
-    if failed_rings not in FAILED_RINGS:
-        raise CliError(f"unknown failed-ring handling {failed_rings!r} (use one of {', '.join(FAILED_RINGS)})")
-    k = 1 if failed_rings == "nearest" else (fill_neighbours or retrieval.DEFAULT_FILL_NEIGHBOURS)
-    if blocks != "none" and words == "signed":
-        return retrieval.sirf_block_descriptors(
-            sums, distances, valid, sigma, n_dims=n_dims, power=power, blocks=blocks,
-            fill_failed=failed_rings != "drop", n_neighbours=k, word_weights=word_weights,
-            weight_power=retrieval.DEFAULT_WORD_WEIGHT_POWER if weight_power is None else weight_power)
-    if failed_rings != "drop":
-        sums = [retrieval.fill_failed_points(S, D, ok, k) for S, D, ok in zip(sums, distances, valid)]
-        valid = [np.ones(S.shape[0], bool) for S in sums]
-    if words == "mass":
-        sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
-    if blocks != "none":  # mass words, one block per dimension
-        thetas = [np.where(np.asarray(ok, bool)[:, None], S, 0.0) for S, ok in zip(sums, valid)]
-        return np.array([retrieval.block_ss_bof(T, D, n_dims, sigma, power) for T, D in zip(thetas, distances)])
-    vectors, _ = retrieval.sirf_mass_descriptors(sums, distances, valid, sigma,
-                                                 n_dims=2 * n_dims if words == "signed" else n_dims, power=power)
-    return vectors
 
 
 def table_text(metrics: dict, settings: dict) -> str:

@@ -334,45 +334,6 @@ def l2_distance_matrix(vectors: np.ndarray) -> np.ndarray:
     return D
 
 
-def point_distances(solver, points: np.ndarray, diameter: float, method: str = "dijkstra",
-                    graph=None, progress: Optional[ProgressCallback] = None) -> np.ndarray:
-    """(n_points, n_points) float64 geodesic distances between sampled points / diameter, symmetrised.
-
-    Parameters
-    ----------
-    solver : GeodesicSolver
-        Of the mesh the points belong to.
-    points : (n_points,) int
-        Cleaned vertex ids.
-    diameter : float
-        Geodesic diameter, mesh units.
-    method : "dijkstra", "heat" or "fmm"
-        ``"dijkstra"`` (default): shortest paths along the mesh edges (scipy), all points at
-        once, ~0.7 ms per point on a 5k mesh against ~1.2 ms for the heat method and ~3 ms
-        for fast marching. Edge paths are a few % longer than geodesics (2.4% mean error,
-        /work/shared/NOTES.md), far below the spatial kernel width (0.1 of the diameter).
-    graph : sparse matrix, optional
-        The mesh's edge-length graph (``solver.edge_graph`` by default), for ``"dijkstra"``.
-    """
-    points = np.asarray(points, dtype=np.int64).reshape(-1)
-    if method == "dijkstra":
-        from scipy.sparse.csgraph import dijkstra
-
-        report(progress, "point distances", 0.0)
-        graph = solver.edge_graph if graph is None else graph
-        D = dijkstra(graph, directed=False, indices=points)[:, points]
-    elif method in ("heat", "fmm"):
-        D = np.empty((points.size, points.size))
-        for k, source in enumerate(points):
-            if k % 50 == 0:
-                report(progress, "point distances", k / points.size)
-            D[k] = solver.distance(int(source), method)[points]
-    else:
-        raise RetrievalInputError(f"unknown distance method {method!r} (use 'dijkstra', 'heat' or 'fmm')")
-    report(progress, "point distances", 1.0)
-    return 0.5 * (D + D.T) / float(diameter)
-
-
 def _vectorise(F: np.ndarray, normalise: Normalisation, power: float = 1.0) -> np.ndarray:
     if normalise not in ("l2", "sum"):
         raise RetrievalInputError(f"unknown normalisation {normalise!r} (use 'l2' or 'sum')")
