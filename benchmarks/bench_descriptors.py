@@ -23,16 +23,16 @@ from pathlib import Path
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # single-threaded BLAS: CPU times are single-core work, no spinning
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sirf_viewer.engine.features import hks  # noqa: E402
-from sirf_viewer.engine.features.agd import average_geodesic_distance, geodesic_fps_fields  # noqa: E402
-from sirf_viewer.engine.geometry.geodesic import GeodesicSolver  # noqa: E402
-from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh, mesh_from_arrays  # noqa: E402
-from sirf_viewer.engine.features.sdf import shape_diameter  # noqa: E402
+from sirf_viewer.engine.features import hks
+from sirf_viewer.engine.features.agd import average_geodesic_distance, geodesic_fps_fields
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
+from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh, mesh_from_arrays
+from sirf_viewer.engine.features.sdf import shape_diameter
 
 TOSCA = REPO.parent / "shared" / "data" / "tosca_isometric_5k" / "vtx_5k"
 

@@ -11,7 +11,7 @@ With ``--processes`` it prints instead serial against worker processes
 warm pool (where processes start to pay off); rings at 1000 FPS points on 5k and 20k; and two
 shapes at once in two threads, as ``engine.pipeline._both_shapes`` runs a pair. Each figure is
 the median of ``--repeats`` runs; CPU is the parent's ``process_time`` plus the workers'
-(``ring_pool.worker_cpu_seconds``). Parallel results are checked bit-identical to serial.
+(``parallel.pool.worker_cpu_seconds``). Parallel results are checked bit-identical to serial.
 
 Usage::
 
@@ -29,14 +29,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _meshes import subdivided_mesh, tosca_path  # noqa: E402
+from _meshes import subdivided_mesh, tosca_path
 
-from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter  # noqa: E402
-from sirf_viewer.engine.geometry.mesh import load_mesh  # noqa: E402
-from sirf_viewer.engine.parallel import pool as ring_pool  # noqa: E402
-from sirf_viewer.engine.geometry.patch import patch_index  # noqa: E402
-from sirf_viewer.engine.rings.iso_rings import RingParams, RingStatus, compute_rings  # noqa: E402
-from sirf_viewer.engine.geometry.sampling import farthest_point_sampling  # noqa: E402
+from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
+from sirf_viewer.engine.geometry.mesh import load_mesh
+from sirf_viewer.engine.parallel import pool
+from sirf_viewer.engine.geometry.patch import patch_index
+from sirf_viewer.engine.rings import RingParams, RingStatus, compute_rings, compute_rings_parallel
+from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
 PARAMS = RingParams()
 
@@ -121,7 +121,7 @@ def click_block(mesh) -> None:
 
 def _clock():
     """(wall, parent CPU + workers' CPU) now."""
-    return time.perf_counter(), time.process_time() + ring_pool.worker_cpu_seconds()
+    return time.perf_counter(), time.process_time() + pool.worker_cpu_seconds()
 
 
 def _median_run(fn, repeats: int):
@@ -161,16 +161,16 @@ def processes_block(processes: int, repeats: int, skip_20k: bool, scan: bool = T
     print(f"rings in {processes} worker processes vs serial, median of {repeats} "
           f"(machine shared with other jobs: wall times are under contention)", flush=True)
     cat0, cat1 = _prepared(load_mesh(tosca_path("cat0"))), _prepared(load_mesh(tosca_path("cat1")))
-    ring_pool.shutdown_pool()
+    pool.shutdown_pool()
     w, c = _clock()
-    ring_pool.compute_rings_parallel(cat0[0], cat0[3][:processes], cat0[2], PARAMS, graph=cat0[1],
+    compute_rings_parallel(cat0[0], cat0[3][:processes], cat0[2], PARAMS, graph=cat0[1],
                                      processes=processes)
     w2, c2 = _clock()
     print(f"  {'pool start-up + first call (2 pts)':<34s} {w2 - w:7.3f} s wall", flush=True)
     mesh, graph, radius, points = cat0
     for n in (10, 50, 100, 200, 400) if scan else ():
         serial = _median_run(lambda: compute_rings(mesh, points[:n], radius, PARAMS, graph=graph, processes=1), repeats)
-        par = _median_run(lambda: ring_pool.compute_rings_parallel(mesh, points[:n], radius, PARAMS, graph=graph,
+        par = _median_run(lambda: compute_rings_parallel(mesh, points[:n], radius, PARAMS, graph=graph,
                                                                    processes=processes), repeats)
         _line(f"5k, {n} centres (warm pool)", serial[1:], par[1:], _same(serial[0], par[0]))
     pairs = [("5k", cat0, cat1)]
@@ -197,8 +197,8 @@ def _two_shapes(first, second, processes: int):
         mesh, graph, radius, points = shape
         return compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=processes)
 
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as pool:
-        futures = [pool.submit(one, first), pool.submit(one, second)]
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="sirf-shape") as executor:
+        futures = [executor.submit(one, first), executor.submit(one, second)]
         return futures[0].result(), futures[1].result()
 
 
@@ -212,7 +212,7 @@ def main() -> None:
     parser.add_argument("--skip-scan", action="store_true", help="with --processes: only the 1000-point runs")
     args = parser.parse_args()
     if args.processes is not None:
-        processes_block(args.processes or ring_pool.default_processes(), args.repeats, args.skip_20k,
+        processes_block(args.processes or pool.default_processes(), args.repeats, args.skip_20k,
                         scan=not args.skip_scan)
         return
     base = tosca_path("cat0")

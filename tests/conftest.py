@@ -14,6 +14,13 @@ TOSCA = SHARED / "data" / "tosca_isometric_5k"
 ASSETS = REPO_ROOT / "sirf_viewer" / "assets"
 
 
+def pytest_collection_modifyitems(items: list) -> None:
+    """Tests that read ../shared/data (through ``tosca_dir``) carry the ``shared`` marker."""
+    for item in items:
+        if "tosca_dir" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.shared)
+
+
 @pytest.fixture(scope="session")
 def tosca_dir() -> Path:
     """The TOSCA 5k folder of ../shared; the test is skipped when it is absent."""

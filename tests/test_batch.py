@@ -88,6 +88,7 @@ def test_process_mesh_skips_a_cached_mesh_and_ignores_temp_files(dataset, tmp_pa
     assert not any(p.name.startswith(".tmp-") and "deadbeef" not in p.name for p in cache.iterdir())
 
 
+@pytest.mark.slow
 def test_run_resumes_and_records_failures(dataset, tmp_path):
     cache = tmp_path / "cache"
     params = BatchParams(n_points=5)

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.filterwarnings("ignore::sirf_viewer.engine.geometry.mesh.MeshWarning")
-
+from conftest import icosphere
 from sirf_viewer.cli import main
 
-from conftest import icosphere
+pytestmark = pytest.mark.filterwarnings("ignore::sirf_viewer.engine.geometry.mesh.MeshWarning")
 
 
 def _write_off(path, V, F):
@@ -131,6 +130,7 @@ def test_existing_output_survives_a_failure(meshes, tmp_path, capsys):
     assert out.read_text() == "keep me\n"
 
 
+@pytest.mark.slow
 def test_tosca_pair_refined_beats_raw(tosca_dir):
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.data.datasets import TOSCADataset
@@ -165,6 +165,7 @@ def test_eval_pair_selection_offset_and_bad_values(tosca_dir):
     assert side_arguments(0)["sides"].n_functions == 0 and side_arguments(None) == {}
 
 
+@pytest.mark.slow
 def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, monkeypatch):
     import csv
 

@@ -98,6 +98,7 @@ def test_demo_paths_finds_the_repository_assets():
     assert [p.resolve() for p in paths] == [(ASSETS / n).resolve() for n in demo.DEMO_FILES]
 
 
+@pytest.mark.slow
 def test_regeneration_is_byte_identical(tmp_path, monkeypatch):
     """With no assets anywhere, demo_paths makes them in the cache: the same bytes as assets/."""
     monkeypatch.setattr(demo, "_candidate_folders", lambda: [tmp_path / "nowhere"])
@@ -141,6 +142,7 @@ def training():
     return demo.make_training_shapes(n_shapes=2, seed=3)
 
 
+@pytest.mark.slow
 def test_training_shapes_are_valid(training):
     assert len(training) == 2
     for V, F in training:
@@ -154,6 +156,7 @@ def test_training_shapes_are_valid(training):
     assert extent0[0] > extent0[1] and extent1[1] > extent1[0]
 
 
+@pytest.mark.slow
 def test_training_shapes_are_deterministic(training):
     again = demo.make_training_shapes(n_shapes=1, seed=3)
     assert np.array_equal(again[0][0], training[0][0]) and np.array_equal(again[0][1], training[0][1])

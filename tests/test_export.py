@@ -94,6 +94,7 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess:
                           text=True, env=env, timeout=120)
 
 
+@pytest.mark.slow
 def test_sirf_render_writes_the_png_headless(tmp_path):
     from sirf_viewer.engine.data.demo import write_off
 

@@ -20,15 +20,15 @@ if not os.environ.get("DISPLAY"):
 os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
 
 pytest.importorskip("pytestqt")
-from PySide6.QtCore import QPoint, QSettings, Qt  # noqa: E402
-from PySide6.QtWidgets import QMessageBox  # noqa: E402
+from PySide6.QtCore import QPoint, QSettings, Qt
+from PySide6.QtWidgets import QMessageBox
 
-from conftest import icosphere  # noqa: E402
-from sirf_viewer.engine.data.demo import write_off  # noqa: E402
-from sirf_viewer.engine.progress import report  # noqa: E402
-from sirf_viewer.engine.api import viewer as bridge  # noqa: E402
-from sirf_viewer.gui.main_window import MainWindow  # noqa: E402
-from sirf_viewer.scene.layers import CORRECT_COLOR, NEUTRAL_COLOR, WRONG_COLOR  # noqa: E402
+from conftest import icosphere
+from sirf_viewer.engine.data.demo import write_off
+from sirf_viewer.engine.progress import report
+from sirf_viewer.engine.api import viewer as bridge
+from sirf_viewer.gui.main_window import MainWindow
+from sirf_viewer.scene.layers import CORRECT_COLOR, NEUTRAL_COLOR, WRONG_COLOR
 
 WAIT = 60_000  # ms; the machine is shared, engine jobs can be slow
 

@@ -57,6 +57,7 @@ def test_names_are_normalised_and_unknown_ones_refused():
         normalise_method("icp")
 
 
+@pytest.mark.slow
 def test_mirror_test_undoes_a_whole_shape_mirror_match():
     """Matches sent to the mirror image of the truth (demo quadruped, A is symmetric about z)
     come back to the right side; right matches stay."""
@@ -164,6 +165,7 @@ def test_memo_keeps_the_last_keys_and_shares_read_only_arrays():
     assert calls == [1, 2, 3, 10, 1]
 
 
+@pytest.mark.slow
 def test_methods_of_one_pair_code_each_shape_once_and_match_as_fresh_shapes():
     from pathlib import Path
 

@@ -189,17 +189,16 @@ def test_bad_input_is_refused():
         sisc.encode(d, np.zeros((2, 2, 16, 1)))
 
 
-def test_dictionary_gram_does_not_depend_on_threads():
+def test_learned_dictionary_does_not_depend_on_threads():
+    """The per-frequency Gram products of the dictionary update are split over threads: same atoms."""
     rng = np.random.default_rng(2)
-    xf = (rng.standard_normal((9, 6, 40)) + 1j * rng.standard_normal((9, 6, 40))).astype(np.complex64)
-    bf = (rng.standard_normal((9, 3, 40)) + 1j * rng.standard_normal((9, 3, 40))).astype(np.complex64)
-    one = sisc._gram(xf, bf, 1)
-    for n_threads in (2, 4, 20):
-        many = sisc._gram(xf, bf, n_threads)
-        np.testing.assert_array_equal(many[0], one[0])
-        np.testing.assert_array_equal(many[1], one[1])
-    np.testing.assert_allclose(one[0], xf @ xf.conj().transpose(0, 2, 1), rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(one[1], bf @ xf.conj().transpose(0, 2, 1), rtol=1e-5, atol=1e-4)
+    t = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    signals = np.sin(t[None, None, :, None] * rng.integers(1, 4, (40, 1, 1, 2)) + rng.random((40, 2, 1, 2)) * 6)
+    one = sisc.learn_dictionary(signals, n_bases=3, q=5, n_iter=3, seed=0, n_threads=1)
+    for n_threads in (2, 4):
+        many = sisc.learn_dictionary(signals, n_bases=3, q=5, n_iter=3, seed=0, n_threads=n_threads)
+        assert many.atoms.tobytes() == one.atoms.tobytes()
+        assert np.array_equal(many.history, one.history)
 
 
 def test_initial_dual_is_the_clipped_correlation():

@@ -19,7 +19,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from sirf_viewer.engine.data.demo import DEMO_SEED, write_demo_pair  # noqa: E402
+from sirf_viewer.engine.data.demo import DEMO_SEED, write_demo_pair
 
 
 def main(argv: list[str] | None = None) -> int:

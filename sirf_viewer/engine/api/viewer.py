@@ -108,7 +108,7 @@ def warm_up_rings(shape: LoadedShape, params: Optional[RingParams] = None,
     """Compute the geodesic diameter and the ring search structures once, so the first click is fast."""
     analysis = shape.analysis
     report(progress, "diameter", 0.0)
-    analysis.diameter
+    _ = analysis.diameter          # computed and cached by the facade
     analysis.rings(np.array([0]), params or RingParams())
     report(progress, "diameter", 1.0)
 
@@ -295,8 +295,7 @@ def find_ground_truth(path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh,
                       demo: Optional[tuple[str, str, str]] = None) -> Optional[GroundTruth]:
     """Ground truth found next to the files: the demo map, or ``corres/NAME.vts`` of a TOSCA folder."""
     if demo is not None and os.path.isfile(demo[2]):
-        same = lambda p, q: os.path.abspath(p) == os.path.abspath(q)  # noqa: E731
-        if same(path_a, demo[0]) and same(path_b, demo[1]):
+        if os.path.abspath(path_a) == os.path.abspath(demo[0]) and os.path.abspath(path_b) == os.path.abspath(demo[1]):
             return ground_truth_from_map(demo[2], mesh_a, mesh_b)
     vts = [Path(p).parent / "corres" / (Path(p).stem + ".vts") for p in (path_a, path_b)]
     if all(v.is_file() for v in vts):

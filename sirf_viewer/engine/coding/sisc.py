@@ -29,39 +29,8 @@ other points of the batch. Dictionary: alternating (a few warm-started code iter
 ADMM dictionary update with the support and norm constraint, as in the CCMOD
 method of Wohlberg 2016) for ``n_iter`` outer iterations.
 
-Coding speed (1000 TOSCA points x 8 dims, float32). Before: 30 iterations from a zero dual,
-5.1 s wall on the quiet machine with 2 threads. Now 15 iterations from the dual start, with
-``M b`` and ``M D`` precomputed (3-5% less per iteration). Measured side by side, one thread
-pinned to one core, load ~8 (benchmarks/results/bench_sisc_coding.txt and the old module run
-beside the new one): before 9.1-9.3 s CPU; now 4.8 s CPU at 15 iterations (6.2-6.5 s at 20,
-3.6 s at 10), i.e. 0.52 of before: about 2.7 s wall on the quiet 2-core machine (not measured
-quiet: the machine was shared all session).
-
-Iterations vs quality. Objective per point and dimension, excess over a 1000-iteration float64
-solution (96 TOSCA points, a dictionary learned on 1500 other TOSCA rings; bench_sisc.py),
-dual start / zero dual: 10 it +8.3% / +22.8%, 15 it +4.0% / +6.6%, 20 it +2.3% / +3.1%,
-30 it +1.2% / +1.4%. Raw nearest-neighbour SI-RF matching (cat0-cat1, david0-david11,
-horse0-horse6, mean fraction within 0.15, sirf_viewer/assets/default_dictionary.npz;
-benchmarks/results/sweep_code_iterations.txt) does not follow the objective, it gets slightly
-worse with more iterations (sparser codes): sirf.RECOMMENDED 0.801 / 0.796 / 0.792 / 0.791 at
-10 / 15 / 20 / 30 iterations, paper |FFT| 0.733 / 0.730 / 0.730 / 0.726. Hence 15.
-
-Tried and rejected by measurement (objective after 20-40 iterations on the same rings): FISTA
-(+20-50% at 40 iterations: the per-frequency Lipschitz bound is far from the average),
-fast ADMM with restart (Goldstein et al. 2014; +3-5%), decreasing-rho schedules (worse than a
-fixed rho = 2), other (rho, alpha) pairs (rho 1.5-3, alpha 1.6-1.95 at 20 iterations: +3.3% to
-+5.7%, rho = 2, alpha = 1.8 among the best), warm starts of the codes from the thresholded
-correlation A^T b (-0.1%). Per iteration (16 signals, one thread) about 55% of the time is the
-two length-80 real FFTs of the 80 atom channels (~140 us each), 20% the per-frequency products,
-17% element-wise updates; pyFFTW (contiguous or strided plans), numpy.fft (float64 only, 7x
-slower) and DFTs as matrix products (+30%) were not faster than scipy.fft at 16 signals per
-chunk; a contiguous last FFT axis makes the FFT alone ~10% faster but the per-frequency
-products would then need transposes (not tried in full). An early
-stop on the residuals was not used: it would make a point's codes depend on its chunk.
-
-Learning 8 x 80 atoms from 1500 rings, 25 iterations: 36 s wall on the quiet machine; 68 s
-CPU, 43 s wall at load 1.4-1.6. sporco 0.2.2 ConvBPDN on the same 200 signals and atoms:
-7.05 s CPU per dimension vs 0.42 s here, objective 870.1 vs 872.6 (ours within 0.3%).
+Measurements behind these choices (coding speed, iterations against quality, the solvers
+tried and rejected, learning time against sporco) are in docs/method.md, "Sparse coding".
 
 Input descriptors are standardised per channel (mean and standard deviation of
 that channel over all training ring samples) before coding: the 8 descriptors have

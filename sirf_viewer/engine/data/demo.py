@@ -354,7 +354,7 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
     """
     import pymeshlab
 
-    absolute = getattr(pymeshlab, "PureValue", None) or getattr(pymeshlab, "AbsoluteValue")
+    absolute = getattr(pymeshlab, "PureValue", None) or pymeshlab.AbsoluteValue
     step = grid_step or float(fig.radii.min()) / 1.5
     low = np.minimum(fig.starts - fig.radii[:, :1], fig.ends - fig.radii[:, 1:]).min(axis=0) - 3 * step
     high = np.maximum(fig.starts + fig.radii[:, :1], fig.ends + fig.radii[:, 1:]).max(axis=0) + 3 * step

@@ -15,21 +15,7 @@ solver, so the sampling costs no extra field): ``mean_y g(x, y)`` is replaced by
 area) of the geodesic Voronoi cell of source ``s``, and the result is normalised
 exactly as above, so the mean-1 property holds exactly for the estimate too.
 
-Measured accuracy (benchmarks/bench_descriptors.py: TOSCA cat0, 5000 vertices,
-fast marching, against the exact value from all 5000 sources; errors in units
-of the mean AGD, which is 1):
-
-========  ==========  =========
-sources   mean error  max error
-========  ==========  =========
-16        0.0084      0.031
-32        0.0065      0.021
-64        0.0026      0.015
-128       0.0012      0.0040
-256       0.0004      0.0024
-========  ==========  =========
-
-64 sources (the default) cost ~0.4 s CPU on a 5k mesh; the exact value ~31 s.
+The accuracy of the estimate against the exact value is in docs/method.md, "AGD".
 """
 
 from __future__ import annotations

@@ -32,12 +32,7 @@ like ``x exp(-x)`` with ``x = lambda_1 t``, at small t (below the resolution of
 the truncated spectrum) like ``t * mean(lambda)``; ``spectral_t0`` solves for the
 shift that makes both end residuals equal (see its docstring).
 
-Measured (benchmarks/bench_descriptors.py, TOSCA cat0/david0/horse0/centaur0/
-michael0, 100 eigenpairs, shape scaled by 2 and recomputed; error = mean
-||f - f'|| over the mean distance between vertices' descriptors): 1.6e-15 to
-1.8e-15 with the spectral t0, 0.70 to 1.18 with t0 = 0.01. With t0 kept fixed
-while the spectrum is scaled by 1.1**-2 (only the |FFT| absorbs the shift):
-0.04-0.06%; the derivative at the window ends is 0.2-0.3% of its peak.
+The scale invariance measured on TOSCA is in docs/method.md, "SI-HKS".
 """
 
 from __future__ import annotations

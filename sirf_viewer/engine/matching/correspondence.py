@@ -625,7 +625,7 @@ def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source
         targets = np.sort(np.random.default_rng(params.seed + 1).choice(n_target, params.max_target_samples,
                                                                          replace=False))
     sub_target = target_basis[targets]
-    for it, k in enumerate(sizes):
+    for it, _size in enumerate(sizes):
         mapping = targets[_map_from_functional(C, sub_basis, sub_target, params.adjoint)]
         report(progress, "refining", (it + 1) / (len(sizes) + 2))
         k_next = sizes[min(it + 1, len(sizes) - 1)]

@@ -26,7 +26,7 @@ class DistanceFields:
     ----------
     solver : GeodesicSolver
     method : "heat" or "fmm"
-        Heat is ~3x faster (error ~0.2% of the diameter, NOTES); fmm is the paper's.
+        Heat is ~3x faster (error ~0.2% of the diameter, measured on TOSCA); fmm is the paper's.
     """
 
     def __init__(self, solver: GeodesicSolver, method: Method = "heat") -> None:

@@ -596,7 +596,7 @@ def _vertex_subset(n_vertices: int, keep: np.ndarray, seed: int) -> np.ndarray:
 
 
 def refine_from_seeds(source: MatchShape, target: MatchShape, seed_src: np.ndarray, seed_tgt: np.ndarray,
-                      probe_src: np.ndarray, refine_params: RefineParams = RefineParams(k_final=60),
+                      probe_src: np.ndarray, refine_params: RefineParams = MatchOptions().refine,
                       progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_source_vertices,) int64 dense map from seed matches (cleaned ids).
 
