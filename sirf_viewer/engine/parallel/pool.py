@@ -39,11 +39,13 @@ import threading
 import warnings
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Callable, Optional
+from typing import Callable, Optional, TypeVar
 
 import numpy as np
 
 from sirf_viewer.engine.progress import ProgressCallback, report
+
+T = TypeVar("T")
 
 #: largest pool, whatever the number of cores
 MAX_PROCESSES = 8
@@ -283,8 +285,8 @@ def start_call(function: Callable, *args, processes: Optional[int] = None) -> Op
         return None
 
 
-def call_result(future: Future, what: str, progress: Optional[ProgressCallback] = None,
-                stage: str = "eigenpairs") -> Any:
+def call_result(future: "Future[T]", what: str, progress: Optional[ProgressCallback] = None,
+                stage: str = "eigenpairs") -> T:
     """The value of a :func:`start_call` job, waiting; ``what`` names it in errors.
 
     Calls ``progress(stage, 0.1)`` every :data:`POLL_SECONDS` so that a ``Cancelled`` raised
@@ -312,8 +314,8 @@ def call_result(future: Future, what: str, progress: Optional[ProgressCallback] 
     return value
 
 
-def call_in_worker(function: Callable, *args, what: str, progress: Optional[ProgressCallback] = None,
-                   stage: str = "eigenpairs", processes: Optional[int] = None) -> Any:
+def call_in_worker(function: Callable[..., T], *args, what: str, progress: Optional[ProgressCallback] = None,
+                   stage: str = "eigenpairs", processes: Optional[int] = None) -> T:
     """``function(*args)`` in a worker process when processes are in use, else in this one.
 
     The value is the same either way (the worker runs the same code on the same arrays). A
