@@ -187,6 +187,7 @@ def print_pair(k: int, n: int, a: str, b: str, records: list) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.data.datasets import TOSCADataset
     from sirf_viewer.engine.matching.dataset_eval import SHAPES_KEPT, evaluate_pairs, summarise
     from sirf_viewer.engine.matching.pipeline import MatchOptions
 
