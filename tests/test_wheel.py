@@ -80,5 +80,7 @@ def test_sirf_match_and_render_run_from_the_wheel(installed):
     assert len(pairs) == 200 and all(len(p) == 2 and p[0].isdigit() and p[1].isdigit() for p in pairs)
     render_env = dict(env, VTK_DEFAULT_OPENGL_WINDOW="vtkEGLRenderWindow")
     render_env.pop("DISPLAY", None)
-    _run([bin_dir / "sirf", "render", a, b, "--out", work / "shapes.png"], work, render_env)
-    assert (work / "shapes.png").stat().st_size > 10_000
+    # the correspondence view: a match with the shipped dictionary, lines against the shipped demo map
+    _run([bin_dir / "sirf", "render", a, b, "--view", "correspondence", "--points", "200", "--lines", "50",
+          "--out", work / "pair.png"], work, render_env)
+    assert (work / "pair.png").stat().st_size > 10_000
