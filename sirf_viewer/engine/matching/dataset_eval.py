@@ -56,18 +56,22 @@ class ShapeCache:
 
 def evaluate_pair(dataset: TOSCADataset, cache: ShapeCache, source_name: str, target_name: str,
                   runs: Sequence[tuple[str, str]], options: MatchOptions,
-                  dictionary: Optional[Dictionary] = None) -> list[dict]:
+                  dictionary: Optional[Dictionary] = None, keep_result: bool = False) -> list[dict]:
     """Match one pair for each ``(descriptor, method)`` of ``runs`` and score it.
 
     ``options`` gives everything but the descriptor and the method (the runs set those); the
-    dictionary is used for SI-RF runs only.
+    dictionary is used for SI-RF runs only. With a sparse ground truth (the TOSCA non-isometric
+    layout: 900 template points of ~5000 vertices, pairs across classes) only the ground-truth
+    points are scored (:func:`~.evaluation.score_matches` with the source's edge graph).
 
     Returns
     -------
     list of dict
-        One record per run: names, ``n``, ``within``, ``mean_error``, ``within_mirror``,
-        ``mean_error_mirror`` (fractions of the target's diameter), ``curve``, ``curve_mirror``
-        (lists over :data:`~.evaluation.DEFAULT_THRESHOLDS`), ``seconds`` and ``timings``.
+        One record per run: names, ``n`` (points scored), ``scored_at``, ``within``,
+        ``mean_error``, ``within_mirror``, ``mean_error_mirror`` (fractions of the target's
+        diameter), ``curve``, ``curve_mirror`` (lists over :data:`~.evaluation.DEFAULT_THRESHOLDS`),
+        ``seconds``, ``timings``, ``quality`` (the checked refinement's scores, when the method
+        reports them) and, with ``keep_result``, the :class:`~.pipeline.MatchResult` itself.
     """
     source, target = cache.get(source_name), cache.get(target_name)
     gt = dataset.ground_truth(source_name, target_name, source.mesh, target.mesh)
@@ -80,13 +84,18 @@ def evaluate_pair(dataset: TOSCADataset, cache: ShapeCache, source_name: str, ta
                               dictionary=dictionary if descriptor == "sirf" else None)
         seconds = time.perf_counter() - clock
         score = score_matches(fields, target.diameter, result.source_vertices, result.target_vertices,
-                              gt, gt_sym, source.mesh.vertices)
+                              gt, gt_sym, source.mesh.vertices, source_graph=source.solver.edge_graph)
         records.append({"source": source_name, "target": target_name, "descriptor": descriptor,
-                        "method": method, "n": int(result.source_vertices.size),
+                        "method": method, "n": int(np.isfinite(score["errors"]).sum()),
+                        "scored_at": score["scored_at"],
                         "within": score["within"], "mean_error": score["mean_error"],
                         "within_mirror": score["within_mirror"], "mean_error_mirror": score["mean_error_mirror"],
                         "curve": score["curve"].tolist(), "curve_mirror": score["curve_mirror"].tolist(),
                         "seconds": seconds, "timings": result.timings})
+        if result.quality is not None:
+            records[-1]["quality"] = result.quality
+        if keep_result:
+            records[-1]["result"] = result
     return records
 
 
