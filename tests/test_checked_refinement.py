@@ -118,7 +118,7 @@ def analysed_pair():
     """A bumpy shape and a vertex-permuted copy, analysed, with exact matches at FPS points."""
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.matching.correspondence import turning_sense
-    from sirf_viewer.engine.matching.pipeline import _orientation_scalar, point_distances
+    from sirf_viewer.engine.features.descriptors import AGD_COLUMN
 
     V, F = _bumpy(3)
     V2, F2, perm = _permuted(V, F)
@@ -128,8 +128,8 @@ def analysed_pair():
     tgt_points = farthest_point_sampling(target.mesh, 150, seed=1)
     near = nearest_points(target.edge_graph, tgt_points)
     matched = near[truth[src_points]]                         # the best seed the target points allow
-    d_src, d_tgt = point_distances(source, src_points), point_distances(target, tgt_points)
-    turns = [turning_sense(s.mesh.vertices, s.mesh.faces, _orientation_scalar(s), p)
+    d_src, d_tgt = source.point_distances(src_points), target.point_distances(tgt_points)
+    turns = [turning_sense(s.mesh.vertices, s.mesh.faces, s.vertex_descriptors()[:, AGD_COLUMN], p)
              for s, p in ((source, src_points), (target, tgt_points))]
     return source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, turns
 
