@@ -51,9 +51,11 @@ class ShapeAnalysis:
         self._locks_guard = threading.Lock()
         self._last_rings: Optional[tuple] = None
 
-    def _lock_for(self, key: Hashable) -> threading.Lock:
+    def _lock_for(self, key: Hashable) -> threading.RLock:
+        """The lock of one cache key (re-entrant: a memo computation may read the kept results
+        of its own kind, see :meth:`memo_items`)."""
         with self._locks_guard:
-            return self._locks.setdefault(key, threading.Lock())
+            return self._locks.setdefault(key, threading.RLock())
 
     def _cached(self, key: Hashable, compute: Callable[[], T]) -> T:
         """Return ``self._cache[key]``, computing it once (under a per-key lock)."""
@@ -91,6 +93,33 @@ class ShapeAnalysis:
         """The value :meth:`memo` keeps for ``(kind, key)``, or None (nothing is computed)."""
         with self._lock_for(("memo", kind)):
             return self._cache.get(("memo", kind), {}).get(key)
+
+    def memo_from_prefix(self, kind: str, key: tuple, compute: Callable[[], np.ndarray],
+                         take: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
+        """:meth:`memo` for results per point at ``key[0]`` (the points' int64 bytes): on a miss,
+        ``take(value, n)`` of a kept result of ``kind`` whose points begin with these ``n`` points
+        (the rest of the key equal), else ``compute()``.
+
+        FPS samples are nested (the first n of 1000 samples are the n samples), and a point's
+        SI-RF and distances do not depend on the other points: so refined matching's seeds
+        (``pipeline.REFINE_SAMPLES``) reuse what raw or spectral matching of the same pair
+        computed (distances bit for bit; SI-RF up to the float32 rounding of the coding's last
+        partial batch of 16 points, ~1e-6).
+        """
+        points, rest = key[0], key[1:]
+
+        def from_prefix() -> np.ndarray:
+            for other, value in self.memo_items(kind):
+                if other[1:] == rest and len(other[0]) > len(points) and other[0].startswith(points):
+                    return np.array(take(value, len(points) // 8))
+            return compute()
+
+        return self.memo(kind, key, from_prefix)
+
+    def memo_items(self, kind: str) -> list[tuple[Hashable, object]]:
+        """The ``(key, value)`` pairs :meth:`memo` keeps for ``kind``, oldest first."""
+        with self._lock_for(("memo", kind)):
+            return list(self._cache.get(("memo", kind), {}).items())
 
     def restore(self, key: Hashable, value: object) -> None:
         """Put a value computed elsewhere (a disk cache, :mod:`.shape_cache`) under a cache key
@@ -131,8 +160,10 @@ class ShapeAnalysis:
         (:func:`~sirf_viewer.engine.geometry.distances.point_distances`); kept (read-only) for the
         last two sets of points (:meth:`memo`)."""
         points = np.asarray(points, dtype=np.int64)
-        return self.memo("point distances", (points.tobytes(), method),
-                         lambda: point_distances(self.solver, points, method, progress=progress, stage=stage))
+        return self.memo_from_prefix("point distances", (points.tobytes(), method),
+                                     lambda: point_distances(self.solver, points, method, progress=progress,
+                                                             stage=stage),
+                                     lambda d, n: d[:n, :n])
 
     def laplacian(self):
         """``(L, M)``: cotan Laplacian and lumped mass (:func:`~.hks.laplacian`), built once."""

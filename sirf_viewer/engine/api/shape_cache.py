@@ -176,7 +176,7 @@ def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Opt
 
     if cache is None:
         return run()
-    n_samples, n_target = options.n_samples, options.target_samples
+    n_samples, n_target = options.sample_counts()
     roles = [(target, settings_for(target, min(n_target, target.mesh.n_vertices), dictionary, options))]
     if source is not target:
         roles.insert(0, (source, settings_for(source, min(n_samples, source.mesh.n_vertices), dictionary, options)))

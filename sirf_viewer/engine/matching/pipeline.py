@@ -87,6 +87,8 @@ class MatchShape(Protocol):
     def point_distances(self, points: np.ndarray, progress: Optional[ProgressCallback] = None,
                         stage: str = "matching") -> np.ndarray: ...
     def memo(self, kind: str, key: Hashable, compute: Callable[[], T], keep: int = 2) -> T: ...
+    def memo_from_prefix(self, kind: str, key: tuple, compute: Callable[[], np.ndarray],
+                         take: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray: ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,6 +118,9 @@ class MatchOptions:
         Side functions for raw SI-RF matching from FPS samples (:mod:`.symmetry`;
         ``SideParams(n_functions=0)`` gives the plain nearest neighbour, as do SI-HKS and explicit
         source vertices).
+    refine_samples : int, optional
+        ``method="refined"``: FPS points of each shape whose sparse matches seed the dense map
+        (default :data:`REFINE_SAMPLES`; at most ``n_samples``), see :func:`sample_counts`.
     """
 
     descriptor: str = "sirf"
@@ -129,6 +134,7 @@ class MatchOptions:
     sirf: SirfOptions = RECOMMENDED
     handedness_weight: float = HANDEDNESS_WEIGHT
     sides: SideParams = SideParams()
+    refine_samples: Optional[int] = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "descriptor", normalise_descriptor(self.descriptor))
@@ -136,10 +142,9 @@ class MatchOptions:
         if int(self.n_samples) != self.n_samples or self.n_samples < 3:
             raise MatchError(f"n_samples must be an integer of at least 3, got {self.n_samples}")
 
-    @property
-    def target_samples(self) -> int:
-        """Target candidates: ``n_target_samples`` or ``n_samples``."""
-        return int(self.n_target_samples or self.n_samples)
+    def sample_counts(self) -> tuple[int, int]:
+        """``(source points, target points)`` sampled by FPS (:func:`sample_counts`)."""
+        return sample_counts(self.method, self.n_samples, self.n_target_samples, self.refine_samples)
 
 
 @dataclass
@@ -237,9 +242,10 @@ def sirf_features_at(analysis: MatchShape, points: np.ndarray, dictionary: Optio
         check_dictionary(dictionary, ring_params)
     points = np.asarray(points, dtype=np.int64)
     options = sirf_options or RECOMMENDED
-    return analysis.memo("sirf", _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight),
-                         lambda: _sirf_features(analysis, points, dictionary, ring_params, progress, options,
-                                                float(handedness_weight)))
+    key = _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight)
+    return analysis.memo_from_prefix("sirf", key, lambda: _sirf_features(analysis, points, dictionary, ring_params,
+                                                                         progress, options, float(handedness_weight)),
+                                     lambda rows, n: rows[:n])
 
 
 def _feature_key(descriptor: str, points: np.ndarray, dictionary: Optional[Dictionary],
@@ -373,6 +379,34 @@ class MatchedPoints:
     target_turn: np.ndarray
 
 
+#: FPS points of each shape that seed a refined map (coarse to fine: the dense map comes from
+#: ZoomOut, which needs a few hundred good seeds, not a match at every sample). On 4 TOSCA pairs
+#: (cat10-cat7, david0-david11, michael13-michael2, victoria12-victoria7; features of the same
+#: 1000 FPS points, refined fraction within 0.15 / mean error): 1000 points 0.991 / 0.0220,
+#: 500 0.980 / 0.0264, 350 0.995 / 0.0206 (victoria12-victoria7 0.973, 0.928, 0.989: its mirror
+#: flips decide, not the number), at 1.6 s of matching CPU against 8.3 s; rings and coding
+#: shrink in proportion. docs/speed.md.
+REFINE_SAMPLES = 350
+
+
+def sample_counts(method: str, n_samples: int, n_target_samples: Optional[int] = None,
+                  refine_samples: Optional[int] = None) -> tuple[int, int]:
+    """``(source points, target points)`` that :func:`match_shapes` samples by FPS.
+
+    ``n_samples`` and ``n_target_samples`` (default ``n_samples``) for raw and spectral
+    matching; for ``"refined"`` both at most ``refine_samples`` (default :data:`REFINE_SAMPLES`)
+    unless ``n_target_samples`` is given.
+    """
+    n_source = int(n_samples)
+    n_target = int(n_target_samples or n_samples)
+    if normalise_method(method) == "refined":
+        cap = max(3, int(refine_samples or REFINE_SAMPLES))
+        n_source = min(n_source, cap)
+        if not n_target_samples:
+            n_target = min(n_target, cap)
+    return n_source, n_target
+
+
 def _one_blas_thread(function: Callable) -> Callable:
     """Run ``function`` with OpenBLAS on one thread (:func:`~sirf_viewer.engine.parallel.threads.single_threaded_blas`).
 
@@ -413,7 +447,7 @@ def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions =
     MatchResult
     """
     descriptor, method, seed = options.descriptor, options.method, options.seed
-    n_samples, n_target = options.n_samples, options.target_samples
+    n_samples, n_target = sample_counts(method, options.n_samples, options.n_target_samples, options.refine_samples)
     ring_params, sirf_options, handedness_weight = options.rings, options.sirf, options.handedness_weight
     spectral_params, refine_params, side_params = options.spectral, options.refine, options.sides
     if target.mesh.n_vertices < n_target:
