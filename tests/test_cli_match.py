@@ -104,8 +104,9 @@ def test_empty_and_out_of_range_source_vertices(meshes, tmp_path, capsys):
 
 def test_target_smaller_than_samples(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
+    # the tiny mesh has too few vertices for any descriptor: refused with the minimum stated
     _fails(["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"],
-           capsys, out, "fewer than")
+           capsys, out, "at least 100")
 
 
 def test_dictionary_that_does_not_fit(meshes, tmp_path, capsys):
@@ -180,4 +181,4 @@ def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, mon
     assert len(rows(tmp_path / "one")) == 4 and rows(tmp_path / "one") == rows(tmp_path / "two")
     assert "[3/3]" in capsys.readouterr().err
     assert main(args + ["--jobs", "0", "-o", str(tmp_path / "bad")]) == 2
-    assert "--jobs must be at least 1" in capsys.readouterr().err
+    assert "argument --jobs: must be a whole number in 1..256" in capsys.readouterr().err

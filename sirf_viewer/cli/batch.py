@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import CliError
+from . import _validate as v
 
 DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
 
@@ -24,21 +25,21 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "Failures are listed in CACHE_DIR/failures.csv and make the exit status 1.")
     parser.add_argument("dataset", metavar="DATASET_DIR", help="folder of mesh files")
     parser.add_argument("-o", "--output", metavar="CACHE_DIR", required=True, help="cache folder")
-    parser.add_argument("--points", type=int, default=1500, help="FPS points per mesh (default 1500)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--points", type=v.int_range(2), default=1500, help="FPS points per mesh (default 1500)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--dictionary", metavar="D", default=None,
                         help=f"SISC dictionary file (default {DEFAULT_DICTIONARY.name} from assets/)")
-    parser.add_argument("--code-iterations", type=int, default=20,
+    parser.add_argument("--code-iterations", type=v.positive_int, default=20,
                         help="ADMM iterations of the sparse coding (default 20)")
     parser.add_argument("--distances", choices=("dijkstra", "heat", "fmm"), default="dijkstra",
                         help="geodesic distances between the points: mesh-edge Dijkstra (default), "
                              "heat method or fast marching")
     parser.add_argument("--no-dictionary", action="store_true",
                         help="skip SI-RF (only SI-HKS and geometry are cached)")
-    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None, type=v.scheduler_address,
                         help="address of a running Dask scheduler, tcp://HOST:PORT (default: a local cluster)")
-    parser.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
-    parser.add_argument("--memory-limit", default="4GB", help="memory limit per local worker (default 4GB)")
+    parser.add_argument("--workers", type=v.int_range(1, 256), default=2, help="local worker processes (default 2)")
+    parser.add_argument("--memory-limit", default="4GB", type=v.memory_size, help="memory limit per local worker (default 4GB)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -46,11 +47,22 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine import batch
 
+    from sirf_viewer.engine.dictionary_io import load_dictionary
+
+    from ._io import check_output_folder
+    from ._validate import check_reachable
+
+    check_output_folder(args.output, [args.dataset, args.dictionary])
     dictionary = None
     if not args.no_dictionary:
         dictionary = args.dictionary or DEFAULT_DICTIONARY
         if not Path(dictionary).is_file():
             raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
+        load_dictionary(dictionary)      # a bad dictionary is refused here, not once per mesh
+    if args.scheduler is not None:
+        reason = check_reachable(args.scheduler, timeout=3.0)
+        if reason is not None:
+            raise CliError(f"--scheduler {args.scheduler}: cannot reach the Dask scheduler ({reason})")
     try:
         params = batch.make_params(args.points, args.seed, dictionary, args.code_iterations,
                                    distance_method=args.distances)

@@ -8,7 +8,8 @@ import json
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_path, check_output_file
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -19,12 +20,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "(paper eq. 2). Writes one .npz file.")
     parser.add_argument("mesh", help="mesh file (OFF, OBJ, PLY, STL)")
     parser.add_argument("-o", "--output", required=True, help="output .npz file")
-    parser.add_argument("--points", type=int, default=1000, help="number of FPS feature points (default 1000)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first FPS point (default 0)")
-    parser.add_argument("--radius", type=float, default=0.08,
+    parser.add_argument("--points", type=v.positive_int, default=1000, help="number of FPS feature points (default 1000)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of the first FPS point (default 0)")
+    parser.add_argument("--radius", type=v.radius_fraction, default=0.08,
                         help="outer ring radius as a fraction of the geodesic diameter (default 0.08)")
-    parser.add_argument("--rings", type=int, default=4, help="number of rings Nr (default 4)")
-    parser.add_argument("--samples", type=int, default=80, help="samples per ring Ns (default 80)")
+    parser.add_argument("--rings", type=v.positive_int, default=4, help="number of rings Nr (default 4)")
+    parser.add_argument("--samples", type=v.int_range(3), default=80, help="samples per ring Ns (default 80)")
     return parser
 
 
@@ -33,10 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES
     from sirf_viewer.engine.rings import RingParams
 
-    if not str(args.output).endswith(".npz"):
-        raise CliError(f"{args.output}: the output must be a .npz file")
-    if args.points < 1:
-        raise CliError(f"--points must be at least 1 (got {args.points})")
+    check_output_file(args.output, (".npz",), [args.mesh])
     try:
         params = RingParams(n_rings=args.rings, n_samples=args.samples, radius_fraction=args.radius)
     except ValueError as exc:

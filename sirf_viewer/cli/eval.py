@@ -23,7 +23,8 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_folder, atomic_path, check_output_folder
 
 THRESHOLD_SUMMARY = 0.15
 
@@ -44,12 +45,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--descriptors", default="sirf,sihks", help="comma list of sirf,sihks (default both)")
     parser.add_argument("--methods", default="raw,spectral,refined",
                         help="comma list of raw,spectral,refined (default all)")
-    parser.add_argument("--side-functions", type=int, default=None, metavar="K",
+    parser.add_argument("--side-functions", type=v.non_negative_int, default=None, metavar="K",
                         help="side functions for raw SI-RF (default 6; 0: the plain nearest neighbour)")
-    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+    parser.add_argument("--jobs", type=v.int_range(1, 256), default=1, metavar="N",
                         help="worker processes, each matching runs of consecutive pairs with its own "
                              "shape cache (default 1; the results do not depend on it)")
-    parser.add_argument("--cache-shapes", type=int, default=SHAPES_KEPT, metavar="N",
+    parser.add_argument("--cache-shapes", type=v.int_range(2), default=SHAPES_KEPT, metavar="N",
                         help=f"analysed shapes kept in memory between pairs (default {SHAPES_KEPT}, "
                              "about 60 MB each at 5k vertices; every shape of TOSCA's test pairs is "
                              "then analysed and coded once)")
@@ -61,14 +62,14 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", metavar="DATASET_DIR", help="folder with vtx_5k/ (TOSCA layout)")
     parser.add_argument("--pairs", default=None, metavar="PAIRS.txt",
                         help="pairs file (default DATASET_DIR/test_pairs.txt)")
-    parser.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th pair (default 1)")
-    parser.add_argument("--offset", type=int, default=0, metavar="N",
+    parser.add_argument("--every", type=v.positive_int, default=1, metavar="N", help="use every N-th pair (default 1)")
+    parser.add_argument("--offset", type=v.non_negative_int, default=0, metavar="N",
                         help="start at the N-th pair, 0-based (default 0; with --every 24 --offset 12: other pairs)")
-    parser.add_argument("--limit", type=int, default=None, metavar="N", help="use at most N pairs")
-    parser.add_argument("--samples", type=int, default=1000, help="FPS points per shape (default 1000)")
+    parser.add_argument("--limit", type=v.positive_int, default=None, metavar="N", help="use at most N pairs")
+    parser.add_argument("--samples", type=v.int_range(3), default=1000, help="FPS points per shape (default 1000)")
     parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
                         help="SISC dictionary for SI-RF (default: assets/default_dictionary.npz)")
-    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed (default 0)")
 
 
 def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Optional[int],
@@ -79,7 +80,11 @@ def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Opt
         raise CliError(f"--offset must not be negative (got {offset})")
     if limit is not None and limit < 1:
         raise CliError(f"--limit must be at least 1 (got {limit})")
-    pairs = dataset.pairs(pairs_file)[offset::every]
+    all_pairs = dataset.pairs(pairs_file)
+    pairs = all_pairs[offset::every]
+    if not pairs:
+        raise CliError(f"--offset {offset}: the pairs file has {len(all_pairs)} pair(s), numbered "
+                       f"0..{len(all_pairs) - 1}")
     if limit is not None:
         pairs = pairs[:limit]
     names = set(dataset.names())
@@ -333,6 +338,7 @@ def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]]) ->
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.datasets import TOSCADataset
 
+    check_output_folder(args.output, [args.dataset, args.pairs, args.dictionary])
     descriptors = parse_list(args.descriptors, ("sirf", "sihks"), "--descriptors")
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
     try:
@@ -359,7 +365,8 @@ def run(args: argparse.Namespace) -> int:
             "side_functions": args.side_functions,
             "seed": args.seed, "dictionary": args.dictionary, "threshold": THRESHOLD_SUMMARY,
             "errors": "geodesic error / target geodesic diameter"}
-    write_reports(args.output, records, summary, meta)
+    with atomic_folder(args.output) as staging:
+        write_reports(staging, records, summary, meta)
     for descriptor, methods_summary in summary.items():
         for method, s in methods_summary.items():
             print(f"{LABELS.get(descriptor, descriptor)} {method}: within 0.15 {s['within_0.15']:.3f}, "

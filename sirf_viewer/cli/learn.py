@@ -8,7 +8,8 @@ import sys
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_path, check_output_file
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -21,20 +22,20 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "(paper section 3.2). Writes one .npz dictionary file.")
     parser.add_argument("meshes", nargs="+", metavar="MESH", help="training mesh files")
     parser.add_argument("-o", "--output", required=True, help="output dictionary .npz")
-    parser.add_argument("--bases", type=int, default=80, help="atoms per dimension Nb (default 80)")
-    parser.add_argument("--q", type=int, default=DEFAULT_Q, help=f"atom length along the ring (default {DEFAULT_Q})")
-    parser.add_argument("--lam", type=float, default=DEFAULT_LAM,
+    parser.add_argument("--bases", type=v.positive_int, default=80, help="atoms per dimension Nb (default 80)")
+    parser.add_argument("--q", type=v.positive_int, default=DEFAULT_Q, help=f"atom length along the ring (default {DEFAULT_Q})")
+    parser.add_argument("--lam", type=v.positive_float, default=DEFAULT_LAM,
                         help=f"sparsity weight, standardised units, 0.5-scaled data term (default {DEFAULT_LAM})")
-    parser.add_argument("--iterations", type=int, default=DEFAULT_N_ITER,
+    parser.add_argument("--iterations", type=v.positive_int, default=DEFAULT_N_ITER,
                         help=f"outer learning iterations (default {DEFAULT_N_ITER})")
-    parser.add_argument("--seed", type=int, default=0, help="seed of FPS and of the atom initialisation (default 0)")
-    parser.add_argument("--points", type=int, default=500, help="FPS points per mesh (default 500)")
-    parser.add_argument("--max-train", type=int, default=None,
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of FPS and of the atom initialisation (default 0)")
+    parser.add_argument("--points", type=v.positive_int, default=500, help="FPS points per mesh (default 500)")
+    parser.add_argument("--max-train", type=v.positive_int, default=None,
                         help="keep at most this many training rings (random subset; default all)")
-    parser.add_argument("--radius", type=float, default=0.08,
+    parser.add_argument("--radius", type=v.radius_fraction, default=0.08,
                         help="outer ring radius as a fraction of the geodesic diameter (default 0.08)")
-    parser.add_argument("--rings", type=int, default=4, help="number of rings Nr (default 4)")
-    parser.add_argument("--samples", type=int, default=80, help="samples per ring Ns (default 80)")
+    parser.add_argument("--rings", type=v.positive_int, default=4, help="number of rings Nr (default 4)")
+    parser.add_argument("--samples", type=v.int_range(3), default=80, help="samples per ring Ns (default 80)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return parser
 
@@ -79,11 +80,9 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.rings import RingParams
     from sirf_viewer.engine.sisc import SiscError, learn_dictionary
 
-    if not str(args.output).endswith(".npz"):
-        raise CliError(f"{args.output}: the output must be a .npz file")
-    for name in ("bases", "q", "iterations", "points"):
-        if getattr(args, name) < 1:
-            raise CliError(f"--{name} must be at least 1 (got {getattr(args, name)})")
+    check_output_file(args.output, (".npz",), args.meshes)
+    if args.q > args.samples:
+        raise CliError(f"--q {args.q} is longer than a ring (--samples {args.samples})")
     try:
         params = RingParams(n_rings=args.rings, n_samples=args.samples, radius_fraction=args.radius)
     except ValueError as exc:
@@ -100,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     if progress is not None:
         print(file=sys.stderr)
+    if not (np.isfinite(dictionary.atoms).all() and np.isfinite(dictionary.mean).all()
+            and np.isfinite(dictionary.scale).all()):
+        raise CliError(f"{args.output}: not written: the learned atoms hold NaN or infinite values "
+                       f"(--lam {args.lam:g} is probably too large or too small)")
     metadata = {"meshes": meshes, "n_train": int(rings.shape[0]), "radius_fraction": args.radius,
                 "n_rings": args.rings, "n_samples": args.samples, "points_per_mesh": args.points,
                 "command": "sirf learn"}

@@ -14,7 +14,8 @@ from typing import Optional
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_path, check_output_file
 
 DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
 
@@ -34,11 +35,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="per-point feature (default sirf)")
     parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
                         help="raw nearest neighbour, spectral matching, or a refined dense map (default raw)")
-    parser.add_argument("--samples", type=int, default=1000,
+    parser.add_argument("--samples", type=v.int_range(3), default=1000,
                         help="FPS feature points on each shape (default 1000)")
     parser.add_argument("--source-vertices", default=None, metavar="FILE",
                         help="match exactly these source vertices (one 0-based file id per line)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
     return parser
 
 
@@ -82,8 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.mesh import MeshError
     from sirf_viewer.engine.pipeline import match_shapes
 
-    if args.samples < 3:
-        raise CliError(f"--samples must be at least 3 (got {args.samples})")
+    check_output_file(args.output, (), [args.source, args.target, args.dictionary, args.source_vertices])
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)
     source = ShapeAnalysis.from_file(args.source, seed=args.seed)
     target = ShapeAnalysis.from_file(args.target, seed=args.seed)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 
 from . import CliError
+from . import _validate as v
 
 VIEWS = ("shapes", "correspondence", "figure5")
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
@@ -39,30 +40,30 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--view", choices=VIEWS, default=None,
                         help="what to draw (default: figure5 with two shapes, shapes with one)")
     parser.add_argument("--size", type=_size, default=(800, 500), help="figure size at scale 1, WxH (default 800x500)")
-    parser.add_argument("--scale", type=float, default=1.0, help="resolution multiplier 1-4 (default 1)")
+    parser.add_argument("--scale", type=v.float_range(1.0, 4.0), default=1.0, help="resolution multiplier 1-4 (default 1)")
     parser.add_argument("--transparent", action="store_true", help="transparent background")
     parser.add_argument("--descriptor", default="SDF", help="shading for --view shapes (default SDF); "
                         "one of SDF, 'SI-HKS 1'..'SI-HKS 6', AGD, or 'none'")
     parser.add_argument("--cmap", default="viridis", help="matplotlib colormap (default viridis)")
-    parser.add_argument("--ring-vertex", type=int, action="append", default=[], metavar="ID",
+    parser.add_argument("--ring-vertex", type=v.non_negative_int, action="append", default=[], metavar="ID",
                         help="draw the rings of this vertex of A (0-based file id; repeatable)")
-    parser.add_argument("--feature-points", type=int, default=0, metavar="N",
+    parser.add_argument("--feature-points", type=v.non_negative_int, default=0, metavar="N",
                         help="draw N FPS feature points with their rings (default 0)")
-    parser.add_argument("--radius", type=float, default=0.08, help="ring radius / geodesic diameter (default 0.08)")
-    parser.add_argument("--rings", type=int, default=4, help="Nr (default 4)")
-    parser.add_argument("--samples", type=int, default=80, help="Ns (default 80)")
+    parser.add_argument("--radius", type=v.radius_fraction, default=0.08, help="ring radius / geodesic diameter (default 0.08)")
+    parser.add_argument("--rings", type=v.positive_int, default=4, help="Nr (default 4)")
+    parser.add_argument("--samples", type=v.int_range(3), default=80, help="Ns (default 80)")
     parser.add_argument("--feature", choices=("SI-RF", "SI-HKS"), default="SI-RF",
                         help="feature for --view correspondence (default SI-RF)")
     parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
                         help="matching method for --view correspondence (default raw)")
-    parser.add_argument("--points", type=int, default=1000, help="FPS points matched (default 1000)")
-    parser.add_argument("--lines", type=int, default=150, help="correspondence lines drawn (default 150)")
-    parser.add_argument("--threshold", type=float, default=0.15,
+    parser.add_argument("--points", type=v.int_range(3), default=1000, help="FPS points matched (default 1000)")
+    parser.add_argument("--lines", type=v.non_negative_int, default=150, help="correspondence lines drawn (default 150)")
+    parser.add_argument("--threshold", type=v.positive_float, default=0.15,
                         help="geodesic error (fraction of the diameter) drawn green (default 0.15)")
     parser.add_argument("--ground-truth", metavar="MAP", help="map file 'source target' (0-based), or "
                         "'A.vts,B.vts'; default: found next to the meshes (demo map, TOSCA corres/)")
     parser.add_argument("--dictionary", help="SI-RF dictionary .npz (default: assets/default_dictionary.npz)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of FPS and matching (default 0)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of FPS and matching (default 0)")
     return parser
 
 
@@ -70,12 +71,10 @@ def _check(args) -> str:
     view = args.view or ("figure5" if args.shape_b else "shapes")
     if view != "shapes" and not args.shape_b:
         raise CliError(f"--view {view} needs two shapes (A and B)")
-    if not 1.0 <= args.scale <= 4.0:
-        raise CliError(f"--scale must be between 1 and 4 (got {args.scale})")
-    if not str(args.out).lower().endswith(".png"):
-        raise CliError(f"{args.out}: the output must be a .png file")
-    if args.lines < 0 or args.points < 1:
-        raise CliError("--lines must be >= 0 and --points >= 1")
+    from ._io import check_output_file
+
+    gt_files = (args.ground_truth or "").split(",")
+    check_output_file(args.out, (".png",), [args.shape_a, args.shape_b, args.dictionary, *gt_files])
     return view
 
 

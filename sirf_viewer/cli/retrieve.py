@@ -11,7 +11,8 @@ from typing import Optional
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_folder, atomic_path, check_output_folder
 
 DESCRIPTOR_COUNT = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
@@ -42,12 +43,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="CSV 'file,class' (file as listed by sirf batch, or its base name); default: "
                              "sub-folder name, or the file name without trailing digits")
     parser.add_argument("-o", "--output", metavar="REPORT_DIR", required=True, help="report folder")
-    parser.add_argument("--sigma", type=float, default=None,
+    parser.add_argument("--sigma", type=v.positive_float, default=None,
                         help="spatial kernel width, fraction of the geodesic diameter (default 0.1)")
-    parser.add_argument("--power", type=float, default=1.0,
+    parser.add_argument("--power", type=v.positive_float, default=1.0,
                         help="SI-HKS: power applied to the normalised SS-BoF entries (default 1, Shape Google; "
                              "0.5: Hellinger)")
-    parser.add_argument("--sirf-power", type=float, default=DEFAULT_SIRF_POWER,
+    parser.add_argument("--sirf-power", type=v.positive_float, default=DEFAULT_SIRF_POWER,
                         help=f"SI-RF: the same power (default {DEFAULT_SIRF_POWER:g})")
     parser.add_argument("--sirf-words", choices=SIRF_WORDS, default=DEFAULT_SIRF_WORDS,
                         help="SI-RF word weights of a point: 'signed' (default): positive and negative code "
@@ -65,18 +66,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="signed/mass words of points whose rings failed: 'idw' (default): the inverse-"
                              "distance weighted mean of those of the --fill-neighbours geodesically nearest points "
                              "with valid rings; 'nearest': those of the nearest one; 'drop': the point takes no part")
-    parser.add_argument("--fill-neighbours", type=int, default=None,
+    parser.add_argument("--fill-neighbours", type=v.positive_int, default=None,
                         help="valid points an 'idw' fill averages (default 5)")
     parser.add_argument("--sirf-word-weights", choices=SIRF_WORD_WEIGHTS, default=DEFAULT_SIRF_WORD_WEIGHTS,
                         help="signed words in blocks: 'variation' (default): each word weighted by the coefficient "
                              "of variation of its share over the collection's shapes, to the power "
                              "--sirf-weight-power (learned without labels, like a vocabulary); 'none'")
-    parser.add_argument("--sirf-weight-power", type=float, default=None,
+    parser.add_argument("--sirf-weight-power", type=v.non_negative_float, default=None,
                         help="exponent of those word weights (default 2)")
     parser.add_argument("--no-balance", action="store_true",
                         help="pooled words: do not give the 8 descriptor dimensions equal weight")
-    parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the k-means vocabulary (default 0)")
+    parser.add_argument("--words", type=v.int_range(2, 4096), default=48, help="SI-HKS vocabulary size (default 48)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of the k-means vocabulary (default 0)")
     return parser
 
 
@@ -84,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine import batch, retrieval
     from sirf_viewer.engine.retrieval_metrics import evaluate_retrieval
 
+    check_output_folder(args.output, [args.cache, args.labels])
     sigma = retrieval.DEFAULT_SIGMA if args.sigma is None else args.sigma
     if not sigma > 0:
         raise CliError(f"--sigma must be positive (got {sigma})")
@@ -116,31 +118,32 @@ def run(args: argparse.Namespace) -> int:
     vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance,
                                  args.sirf_words, args.sirf_power, args.sirf_blocks, args.failed_rings,
                                  fill_neighbours, args.sirf_word_weights, weight_power)
+    with atomic_folder(args.output) as staging:      # the report appears whole or not at all
+        report_dir = Path(staging)
+        metrics, per_class, curves = {}, {}, {}
+        for method, X in vectors.items():
+            D = retrieval.l2_distance_matrix(X)
+            scores = evaluate_retrieval(D, labels)
+            metrics[method] = {k: (round(100.0 * v, 2) if np.isfinite(v) else None) for k, v in scores.mean().items()}
+            per_class[method] = scores.per_class()
+            curves[method] = (scores.recall, scores.precision)
+            write_distances(report_dir / f"distances_{method}.csv", files, D)
+        write_json(report_dir / "metrics.json", metrics)
+        write_per_class(report_dir / "per_class.csv", per_class)
+        settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
+                    "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
+                    "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
+                    "fill_neighbours": fill_neighbours, "sirf_word_weights": args.sirf_word_weights,
+                    "sirf_weight_power": weight_power,
+                    "balance_dimensions": not args.no_balance,
+                    "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
+                    "params": manifest.get("params", {}), "files": files, "labels": labels}
+        write_json(report_dir / "settings.json", settings)
+        table = table_text(metrics, settings)
+        with atomic_path(report_dir / "table.md") as tmp:
+            Path(tmp).write_text(table)
+        plot_precision_recall(report_dir / "precision_recall.png", curves)
     report_dir = Path(args.output)
-    report_dir.mkdir(parents=True, exist_ok=True)
-    metrics, per_class, curves = {}, {}, {}
-    for method, X in vectors.items():
-        D = retrieval.l2_distance_matrix(X)
-        scores = evaluate_retrieval(D, labels)
-        metrics[method] = {k: (round(100.0 * v, 2) if np.isfinite(v) else None) for k, v in scores.mean().items()}
-        per_class[method] = scores.per_class()
-        curves[method] = (scores.recall, scores.precision)
-        write_distances(report_dir / f"distances_{method}.csv", files, D)
-    write_json(report_dir / "metrics.json", metrics)
-    write_per_class(report_dir / "per_class.csv", per_class)
-    settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
-                "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
-                "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
-                "fill_neighbours": fill_neighbours, "sirf_word_weights": args.sirf_word_weights,
-                "sirf_weight_power": weight_power,
-                "balance_dimensions": not args.no_balance,
-                "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
-                "params": manifest.get("params", {}), "files": files, "labels": labels}
-    write_json(report_dir / "settings.json", settings)
-    table = table_text(metrics, settings)
-    with atomic_path(report_dir / "table.md") as tmp:
-        Path(tmp).write_text(table)
-    plot_precision_recall(report_dir / "precision_recall.png", curves)
     print(table)
     print(f"report -> {report_dir}")
     return 0

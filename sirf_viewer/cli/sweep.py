@@ -21,7 +21,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_folder, atomic_path, check_output_folder
 from .eval import ShapeCache, add_common_arguments, evaluate_pair, parse_list, select_pairs
 
 
@@ -33,25 +34,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
     add_common_arguments(parser)
     parser.set_defaults(every=24, limit=4, samples=500)
     parser.add_argument("-o", "--output", required=True, metavar="OUT_DIR", help="output folder")
-    parser.add_argument("--radii", default="0.01,0.03,0.05,0.08,0.10,0.12,0.15",
+    parser.add_argument("--radii", type=v.comma_list(v.radius_fraction), default="0.01,0.03,0.05,0.08,0.10,0.12,0.15",
                         help="outer ring radii, fractions of the diameter (Fig. 3)")
-    parser.add_argument("--bases", default="20,40,60,80,100,120,140,160", help="numbers of bases Nb (Fig. 4)")
+    parser.add_argument("--bases", type=v.comma_list(v.positive_int), default="20,40,60,80,100,120,140,160", help="numbers of bases Nb (Fig. 4)")
     parser.add_argument("--methods", default="raw,spectral", help="comma list of raw,spectral,refined")
-    parser.add_argument("--train-points", type=int, default=200, help="training ring descriptors per shape")
-    parser.add_argument("--learn-iterations", type=int, default=15, help="dictionary learning iterations")
+    parser.add_argument("--train-points", type=v.positive_int, default=200, help="training ring descriptors per shape")
+    parser.add_argument("--learn-iterations", type=v.positive_int, default=15, help="dictionary learning iterations")
     parser.add_argument("--skip", choices=("radius", "bases"), action="append", default=[],
                         help="skip one of the two studies")
     return parser
-
-
-def _floats(text: str, option: str) -> list[float]:
-    try:
-        values = [float(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise CliError(f"{option}: not a comma list of numbers: {text!r}") from None
-    if not values:
-        raise CliError(f"{option}: empty")
-    return values
 
 
 def training_descriptors(cache: ShapeCache, names: Sequence[str], n_points: int, ring_params: Any,
@@ -112,15 +103,13 @@ def plot_sweep(xs: Sequence[float], results: Sequence[dict], methods: Sequence[s
 
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.datasets import TOSCADataset
-    from sirf_viewer.engine.rings import RingParams
 
+    if args.dictionary is not None:
+        raise CliError(f"--dictionary {args.dictionary}: sweep learns a dictionary for every setting and "
+                       "uses no other; leave --dictionary out")
+    check_output_folder(args.output, [args.dataset, args.pairs])
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
-    radii = _floats(args.radii, "--radii")
-    bases = [int(b) for b in _floats(args.bases, "--bases")]
-    if any(not 0 < r < 0.5 for r in radii):
-        raise CliError("--radii must lie in (0, 0.5)")
-    if any(b < 1 for b in bases):
-        raise CliError("--bases must be positive")
+    radii, bases = list(args.radii), list(args.bases)
     try:
         dataset = TOSCADataset.open(args.dataset)
         pairs = select_pairs(dataset, args.pairs, args.every, args.limit, args.offset)
@@ -128,7 +117,18 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     train = sorted({a for a, _ in pairs})
     cache = ShapeCache(dataset, args.seed, size=max(6, len(train) + 2))
-    os.makedirs(args.output, exist_ok=True)
+    with atomic_folder(args.output) as staging:
+        _sweep(args, dataset, cache, pairs, train, methods, radii, bases, staging)
+    print(f"-> {args.output}")
+    return 0
+
+
+def _sweep(args: argparse.Namespace, dataset: Any, cache: ShapeCache, pairs: Sequence[tuple[str, str]],
+           train: Sequence[str], methods: Sequence[str], radii: Sequence[float], bases: Sequence[int],
+           staging: str) -> int:
+    """Both studies; the figures, sweep.json and sweep.csv go to the folder ``staging``."""
+    from sirf_viewer.engine.rings import RingParams
+
     report: dict = {"pairs": [list(p) for p in pairs], "train": train, "samples": args.samples}
     rows: list[list] = []
     try:
@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
                 rows += [["radius", r, m, results[-1][m]["within_0.15"], results[-1][m]["within_0.15_mirror_forgiven"]]
                          for m in methods]
             report["radius"] = {"x": radii, "results": results}
-            with atomic_path(os.path.join(args.output, "fig3_radius.png")) as tmp:
+            with atomic_path(os.path.join(staging, "fig3_radius.png")) as tmp:
                 plot_sweep(radii, results, methods, "outer ring radius / geodesic diameter",
                            "Fig. 3: accuracy vs ring radius (Nb = 80)", tmp)
         if "bases" not in args.skip:
@@ -152,17 +152,16 @@ def run(args: argparse.Namespace) -> int:
                 rows += [["bases", nb, m, results[-1][m]["within_0.15"], results[-1][m]["within_0.15_mirror_forgiven"]]
                          for m in methods]
             report["bases"] = {"x": bases, "results": results}
-            with atomic_path(os.path.join(args.output, "fig4_bases.png")) as tmp:
+            with atomic_path(os.path.join(staging, "fig4_bases.png")) as tmp:
                 plot_sweep(bases, results, methods, "number of bases Nb", "Fig. 4: accuracy vs Nb (radius 0.08)", tmp)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
-    with atomic_path(os.path.join(args.output, "sweep.json")) as tmp:
+    with atomic_path(os.path.join(staging, "sweep.json")) as tmp:
         with open(tmp, "w") as handle:
             json.dump(report, handle, indent=2)
-    with atomic_path(os.path.join(args.output, "sweep.csv")) as tmp:
+    with atomic_path(os.path.join(staging, "sweep.csv")) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(["study", "value", "method", "within_0.15", "within_0.15_mirror_forgiven"])
             writer.writerows(rows)
-    print(f"-> {args.output}")
     return 0

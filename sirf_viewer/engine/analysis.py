@@ -21,7 +21,7 @@ from typing import Callable, Hashable, Optional, TypeVar
 import numpy as np
 
 from .geodesic import GeodesicSolver, geodesic_diameter
-from .mesh import Mesh, load_mesh
+from .mesh import Mesh, check_analysable, load_mesh
 from .progress import ProgressCallback, report, substage
 
 T = TypeVar("T")
@@ -85,8 +85,14 @@ class ShapeAnalysis:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":
-        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input."""
-        return cls(load_mesh(path), seed=seed)
+        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input.
+
+        Also refuses meshes the descriptors cannot be computed on (too few vertices, flat):
+        see :func:`~sirf_viewer.engine.mesh.check_analysable`.
+        """
+        mesh = load_mesh(path)
+        check_analysable(mesh)
+        return cls(mesh, seed=seed)
 
     # ------------------------------------------------------------ geometry
 

@@ -37,7 +37,7 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 
-from .mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
+from .mesh import SUPPORTED_SUFFIXES, Mesh, check_analysable, load_mesh
 
 PIPELINE_VERSION = "retrieval-cache-5"
 MANIFEST_NAME = "manifest.json"
@@ -504,6 +504,7 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
     from .analysis import ShapeAnalysis
     from .retrieval import point_distances
 
+    check_analysable(mesh)           # too small or flat: the same one line as the other commands
     clock = _StepClock()
     shape = ShapeAnalysis(mesh, seed=params.seed)
     n_points = min(params.n_points, mesh.n_vertices)

@@ -100,28 +100,109 @@ def save_dictionary(path: str | os.PathLike, dictionary: Dictionary, metadata: d
             os.remove(tmp)
 
 
-def _read(path: str) -> tuple[dict, dict]:
+#: the largest total size of a dictionary's arrays, uncompressed, that is read by default
+MAX_DICTIONARY_BYTES = 1 << 30
+#: the largest metadata member (a JSON string) that is read
+MAX_METADATA_BYTES = 1 << 20
+
+
+def inspect_npz(path: str, max_bytes: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Shapes and dtypes of the arrays of an ``.npz`` file, read from the ``.npy`` headers only.
+
+    Nothing but the zip directory and each member's header is read: a file whose arrays would
+    take more than ``max_bytes`` in memory (a zip bomb, a lying header) is refused before any
+    array is inflated.
+
+    Returns
+    -------
+    dict
+        ``{name: (shape, dtype)}`` for every ``name.npy`` member.
+
+    Raises
+    ------
+    ValueError
+        (:class:`DictionaryError`) naming the file and the problem: not a zip archive (a plain
+        ``.npy`` is named as such), a member that is not an ``.npy`` array, object arrays, or
+        arrays larger than ``max_bytes`` in total.
+    """
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as handle:
+            magic = handle.read(6)
+        if magic == b"\x93NUMPY":
+            raise DictionaryError(f"{path}: a plain .npy array, not a .npz file (use the .npz written by sirf learn)")
+        raise DictionaryError(f"{path}: not a .npz file (not a zip archive)")
+    out: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+    total = 0
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            name = info.filename[:-4]
+            with archive.open(info) as member:
+                try:
+                    version = np.lib.format.read_magic(member)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(member)
+                except ValueError as exc:
+                    raise DictionaryError(f"{path}: member {info.filename} is not a .npy array ({exc})") from None
+            if dtype.hasobject:
+                raise DictionaryError(f"{path}: array {name!r} holds Python objects; refused (nothing is unpickled)")
+            n_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            total += max(n_bytes, int(info.file_size))
+            out[name] = (tuple(int(n) for n in shape), dtype)
+    if total > max_bytes:
+        raise DictionaryError(f"{path}: its arrays would take {total / 2**20:.0f} MiB in memory, more than the "
+                              f"limit of {max_bytes / 2**20:.0f} MiB; refused before reading them")
+    return out
+
+
+def _read(path: str, max_bytes: int | None = None) -> tuple[dict, dict]:
     if not os.path.exists(path):
         raise DictionaryError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise DictionaryError(f"{path}: is a folder, not a dictionary file")
+    limit = MAX_DICTIONARY_BYTES if max_bytes is None else int(max_bytes)
     try:
+        headers = inspect_npz(path, limit)
+        missing = [n for n in (*ARRAYS, "metadata") if n not in headers]
+        if missing:
+            raise DictionaryError(f"{path}: missing array(s) {', '.join(missing)}; not a SI-RF dictionary")
+        meta_shape, meta_dtype = headers["metadata"]
+        if meta_shape != () or meta_dtype.kind != "U" or meta_dtype.itemsize > MAX_METADATA_BYTES:
+            raise DictionaryError(f"{path}: the metadata is not a JSON string of at most "
+                                  f"{MAX_METADATA_BYTES // 2**10} KiB")
         with np.load(path, allow_pickle=False) as data:
-            names = set(data.files)
-            missing = [n for n in (*ARRAYS, "metadata") if n not in names]
-            if missing:
-                raise DictionaryError(f"{path}: missing array(s) {', '.join(missing)}; not a SI-RF dictionary")
-            arrays = {n: np.array(data[n]) for n in ARRAYS}
             text = str(data["metadata"][()])
+            meta = _parse_metadata(path, text)
+            _check_headers(path, headers, meta)
+            arrays = {n: np.array(data[n]) for n in ARRAYS}
     except DictionaryError:
         raise
     except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
         raise DictionaryError(f"{path}: corrupt or truncated dictionary file ({type(exc).__name__}: {exc})") from exc
+    return arrays, meta
+
+
+def _parse_metadata(path: str, text: str) -> dict:
     try:
         meta = json.loads(text)
     except json.JSONDecodeError as exc:
         raise DictionaryError(f"{path}: metadata is not valid JSON ({exc})") from exc
     if not isinstance(meta, dict):
         raise DictionaryError(f"{path}: metadata is not a JSON object")
-    return arrays, meta
+    return meta
+
+
+def _check_headers(path: str, headers: dict, meta: dict) -> None:
+    """The array shapes the metadata promises, checked on the headers before reading."""
+    keys = ("n_dims", "n_bases", "q", "n_rings")
+    try:
+        expected = tuple(int(meta[k]) for k in keys)
+    except (KeyError, TypeError, ValueError):
+        return                                   # _validate names the missing key
+    if headers["atoms"][0] != expected:
+        raise DictionaryError(f"{path}: array 'atoms' has shape {headers['atoms'][0]}, metadata says {expected}")
 
 
 def _validate(path: str, arrays: dict, meta: dict) -> None:
@@ -160,8 +241,11 @@ def _validate(path: str, arrays: dict, meta: dict) -> None:
         raise DictionaryError(f"{path}: lam={lam} and rho={rho} must be positive")
 
 
-def load_dictionary(path: str | os.PathLike) -> Dictionary:
+def load_dictionary(path: str | os.PathLike, max_bytes: int | None = None) -> Dictionary:
     """Read a dictionary written by :func:`save_dictionary`.
+
+    ``max_bytes``: the most memory its arrays may take (default :data:`MAX_DICTIONARY_BYTES`),
+    checked on the ``.npy`` headers inside the ``.npz`` before any array is read.
 
     Raises
     ------
@@ -170,7 +254,7 @@ def load_dictionary(path: str | os.PathLike) -> Dictionary:
         array, disagrees with its metadata, or holds NaN atoms.
     """
     path = os.fspath(path)
-    arrays, meta = _read(path)
+    arrays, meta = _read(path, max_bytes)
     _validate(path, arrays, meta)
     return Dictionary(atoms=arrays["atoms"].astype(np.float64), lam=float(meta["lam"]),
                       n_samples=int(meta["n_samples"]), mean=arrays["mean"].astype(np.float64),

@@ -12,7 +12,7 @@ import hashlib
 import os
 import warnings
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,6 +56,7 @@ class Mesh:
     source: str = "<memory>"
     repairs: tuple[str, ...] = ()
     _hash: list = field(default_factory=list, repr=False, compare=False)
+    _file_lookup: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
     @property
     def n_vertices(self) -> int:
@@ -76,7 +77,12 @@ class Mesh:
         return self._hash[0]
 
     def original_to_clean(self) -> np.ndarray:
-        """(n_original,) int64: cleaned id of each file vertex, -1 where it was removed."""
+        """(n_original,) int64: cleaned id of each file vertex, -1 where it was removed.
+
+        A file vertex merged into another one (same position) maps to the merged vertex.
+        """
+        if self._file_lookup is not None:
+            return self._file_lookup.copy()
         lookup = np.full(self.n_original, -1, dtype=np.int64)
         lookup[self.original_ids] = np.arange(self.n_vertices)
         return lookup
@@ -125,16 +131,26 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray, source: str = "<me
     if F.min() < 0 or F.max() >= V.shape[0]:
         bad = int(F.max()) if F.max() >= V.shape[0] else int(F.min())
         raise MeshError(f"{source}: a face refers to vertex {bad}, but the file has {V.shape[0]} vertices")
+    _check_coordinate_range(V, source)
     repairs: list[str] = []
+    n_file = int(V.shape[0])
+    V, F, origin = _merge_duplicate_vertices(V, F, repairs)
     F = _drop_bad_faces(V, F, repairs)
     if F.shape[0] == 0:
         raise MeshError(f"{source}: every face is degenerate")
     F = _fix_non_manifold(F, V, source, repair_non_manifold, repairs)
+    F, fan_origin = _split_non_manifold_vertices(F, V.shape[0], repairs)
+    V, origin_of_clean = V[fan_origin], fan_origin
     F = _largest_component(F, V.shape[0], repairs)
-    V_clean, F_clean, original_ids = _compact(V, F, repairs)
+    V_clean, F_clean, kept = _compact(V, F, repairs)
+    merged_id = origin_of_clean[kept]           # merged-vertex id of each cleaned vertex
+    lookup = np.full(fan_origin.size and int(fan_origin.max()) + 1, -1, dtype=np.int64)
+    lookup[merged_id[::-1]] = np.arange(merged_id.size)[::-1]   # the first fan copy represents a vertex
+    file_lookup = lookup[origin]
+    original_ids = _first_file_id(origin, merged_id)
     for line in repairs:
         warnings.warn(f"{source}: {line}", MeshWarning, stacklevel=2)
-    return Mesh(V_clean, F_clean, original_ids, int(V.shape[0]), source, tuple(repairs))
+    return Mesh(V_clean, F_clean, original_ids, n_file, source, tuple(repairs), _file_lookup=file_lookup)
 
 
 def load_mesh(path: str | os.PathLike, repair_non_manifold: bool = False) -> Mesh:
@@ -178,8 +194,9 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
         text = raw.decode("ascii")
     except UnicodeDecodeError as exc:
         raise MeshError(f"{path}: not an ASCII OFF file (binary OFF is not supported)") from exc
-    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-    tokens = " ".join(ln for ln in lines if ln).split()
+    rows = [ln.split("#", 1)[0].split() for ln in text.splitlines()]
+    rows = [r for r in rows if r]
+    tokens = [t for r in rows for t in r]
     if not tokens:
         raise MeshError(f"{path}: the file is empty")
     head = tokens[0].upper()
@@ -192,50 +209,112 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
         raise MeshError(f"{path}: not an OFF file (it does not start with an OFF header)")
     if len(tokens) < pos + 3:
         raise MeshError(f"{path}: the OFF header is truncated")
-    n_v, n_f = int(tokens[pos]), int(tokens[pos + 1])
+    counts = tokens[pos:pos + 3]
+    if not all(t.isdigit() for t in counts):
+        raise MeshError(f"{path}: the OFF header counts {' '.join(counts)!r} are not whole numbers")
+    n_v, n_f = int(counts[0]), int(counts[1])
     pos += 3
-    per_vertex = 3 + (3 if "N" in head else 0) + (3 if head.startswith("C") else 0)
-    # COFF colours may have 3 or 4 components; infer from the token count when colours exist
-    if head.startswith("C"):
-        remaining = len(tokens) - pos
-        for cand in (per_vertex, per_vertex + 1):
-            if remaining >= n_v * cand:
-                per_vertex = cand
-                break
-    need = n_v * per_vertex
-    if len(tokens) < pos + need:
+    per_vertex = 3 + (3 if "N" in head else 0)
+    # COFF colours have 3 (RGB) or 4 (RGBA) components: take the layout whose face section parses
+    candidates = (per_vertex + 3, per_vertex + 4) if head.startswith("C") else (per_vertex,)
+    if len(tokens) < pos + n_v * candidates[0]:
         raise MeshError(f"{path}: truncated: the header promises {n_v} vertices")
-    V = np.array(tokens[pos:pos + need], dtype=np.float64).reshape(n_v, per_vertex)[:, :3]
-    pos += need
-    rest = np.array(tokens[pos:], dtype=np.float64) if pos < len(tokens) else np.zeros(0)
-    faces = _parse_off_faces(rest, n_f, path)
-    return V, faces
+    ends = np.cumsum([len(r) for r in rows])
+    boundaries = {int(e): k + 1 for k, e in enumerate(ends)}     # token offset -> first row after it
+    first_error: MeshError | None = None
+    for per in candidates:
+        need = n_v * per
+        if len(tokens) < pos + need:
+            break
+        start_row = boundaries.get(pos + need)
+        try:
+            faces = _parse_off_faces(tokens[pos + need:], n_f, path,
+                                     None if start_row is None else rows[start_row:])
+        except MeshError as exc:
+            first_error = first_error or exc
+            continue
+        try:
+            V = np.array(tokens[pos:pos + need], dtype=np.float64).reshape(n_v, per)[:, :3]
+        except ValueError as exc:
+            raise MeshError(f"{path}: a vertex coordinate is not a number ({exc})") from exc
+        return V, faces
+    assert first_error is not None
+    raise first_error
 
 
-def _parse_off_faces(rest: np.ndarray, n_f: int, path: str) -> list | np.ndarray:
+def _parse_off_faces(tokens: list[str], n_f: int, path: str, rows: list[list[str]] | None = None
+                     ) -> list | np.ndarray:
+    """Faces from the tokens after the vertices: ``count i1 .. icount`` each.
+
+    ``rows``: the same tokens split by line, when the faces start on a line of their own;
+    then a face line may end with a colour (3 or 4 numbers), which is ignored. Refuses indices
+    that are not whole numbers and a face section longer than the header says.
+    """
     if n_f == 0:
+        if tokens:
+            raise MeshError(f"{path}: the header promises 0 faces, but the file has {len(tokens)} more values")
         return np.zeros((0, 3), dtype=np.int64)
-    # fast path: all triangles without colour
-    if rest.size == 4 * n_f and np.all(rest[0::4] == 3):
-        return rest.reshape(n_f, 4)[:, 1:].astype(np.int64)
+    if len(tokens) == 4 * n_f and all(t == "3" for t in tokens[0::4]):   # fast path: plain triangles
+        return _face_integers(tokens, path, 0).reshape(n_f, 4)[:, 1:]
+    if rows is not None and len(rows) >= n_f and _rows_are_faces(rows):
+        if len(rows) > n_f:
+            raise MeshError(f"{path}: the header promises {n_f} faces, but the file has {len(rows)} face "
+                            "lines; fix the face count")
+        return [_face_integers(r[1:1 + int(r[0])], path, k) for k, r in enumerate(rows)]
     faces, pos = [], 0
     for k in range(n_f):
-        if pos >= rest.size:
+        if pos >= len(tokens):
             raise MeshError(f"{path}: truncated: the header promises {n_f} faces, found {k}")
-        count = int(rest[pos])
-        if count < 3 or pos + 1 + count > rest.size:
+        count = int(_face_integers(tokens[pos:pos + 1], path, k)[0])
+        if count < 3 or pos + 1 + count > len(tokens):
             raise MeshError(f"{path}: face {k} is malformed")
-        faces.append(rest[pos + 1:pos + 1 + count].astype(np.int64))
+        faces.append(_face_integers(tokens[pos + 1:pos + 1 + count], path, k))
         pos += 1 + count
-        # skip optional per-face colour: anything until the next plausible count is ambiguous,
-        # so colours are supported only when every face has the same number of extra values
+    if pos < len(tokens):
+        raise MeshError(f"{path}: the header promises {n_f} faces, but more data follows them "
+                        f"({len(tokens) - pos} values); fix the face count")
     return faces
 
 
-def _read_with_meshio(path: str) -> tuple[np.ndarray, list]:
-    import meshio
+def _rows_are_faces(rows: list[list[str]]) -> bool:
+    """Every line is ``count`` indices, optionally followed by a colour of 3 or 4 numbers."""
+    for r in rows:
+        if not r[0].isdigit():
+            return False
+        extra = len(r) - 1 - int(r[0])
+        if int(r[0]) < 3 or extra not in (0, 3, 4):
+            return False
+    return True
 
-    data = meshio.read(path)
+
+def _face_integers(tokens: list[str], path: str, face: int) -> np.ndarray:
+    bad = next((t for t in tokens if not t.lstrip("+-").isdigit()), None)
+    if bad is not None:
+        raise MeshError(f"{path}: face {face} has the index {bad!r}, which is not a whole number")
+    return np.array(tokens, dtype=np.int64)
+
+
+def _meshio_read(path: str):
+    """``meshio``'s reader of the file's format, called directly.
+
+    ``meshio.read`` prints the reader's error and calls ``sys.exit(1)`` when a file does not
+    parse (an STL without facets, a PLY with a bad header): that would end the program past
+    every error handler (and kill a Dask worker). The format's own reader raises instead;
+    a ``SystemExit`` from anywhere inside meshio is turned into a :class:`MeshError` too.
+    """
+    import importlib
+
+    suffix = os.path.splitext(path)[1].lower()
+    module = importlib.import_module(f"meshio.{ {'.ply': 'ply', '.stl': 'stl', '.obj': 'obj'}[suffix] }")
+    try:
+        return module.read(path)
+    except SystemExit as exc:
+        raise MeshError(f"{path}: cannot read the file as {suffix[1:].upper()} (meshio gave up, status {exc.code})"
+                        ) from None
+
+
+def _read_with_meshio(path: str) -> tuple[np.ndarray, list]:
+    data = _meshio_read(path)
     V = np.asarray(data.points, dtype=np.float64)
     if V.ndim == 2 and V.shape[1] == 2:
         V = np.column_stack([V, np.zeros(len(V))])
@@ -331,6 +410,100 @@ def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool,
             keep[face_of_edge[row]] = False
     repairs.append(f"removed {int((~keep).sum())} face(s) at {n_edges} non-manifold edge(s)")
     return F[keep]
+
+
+#: the largest coordinate magnitude accepted: areas (squares) and the Laplacian's entries stay finite
+MAX_COORDINATE = 1e30
+#: fewest vertices a mesh needs for the per-vertex descriptors (100 Laplace-Beltrami eigenpairs)
+MIN_VERTICES = 100
+#: thinnest extent (fraction of the largest) of a shape whose shape diameter function can be measured
+MIN_THICKNESS = 1e-6
+
+
+def check_analysable(mesh: Mesh) -> None:
+    """Raise :class:`MeshError` unless ``mesh`` can get the per-vertex descriptors.
+
+    The descriptors need :data:`MIN_VERTICES` vertices (100 eigenpairs of the Laplacian) and
+    a surface with some volume (the shape diameter function casts rays through the inside):
+    a mesh thinner than :data:`MIN_THICKNESS` of its size in every direction is flat.
+    """
+    if mesh.n_vertices < MIN_VERTICES:
+        raise MeshError(f"{mesh.source}: {mesh.n_vertices} vertices after cleaning; the descriptors need "
+                        f"at least {MIN_VERTICES} (100 Laplace-Beltrami eigenpairs)")
+    centred = mesh.vertices - mesh.vertices.mean(axis=0)
+    extents = np.linalg.svd(centred[:: max(1, mesh.n_vertices // 20000)], compute_uv=False)
+    if not extents[0] > 0 or extents[-1] < MIN_THICKNESS * extents[0]:
+        ratio = extents[-1] / extents[0] if extents[0] > 0 else 0.0
+        raise MeshError(f"{mesh.source}: the mesh is flat (thickness {ratio:.1e} of its size, limit "
+                        f"{MIN_THICKNESS:g}); the shape diameter function needs a surface around a volume")
+
+
+def _check_coordinate_range(V: np.ndarray, source: str) -> None:
+    big = float(np.abs(V).max())
+    if big > MAX_COORDINATE:
+        raise MeshError(f"{source}: coordinates as large as {big:.1e} (limit {MAX_COORDINATE:.0e}): areas and "
+                        "distances would overflow; rescale the mesh")
+    extent = float(np.ptp(V, axis=0).max())
+    if 0 < extent < 1 / MAX_COORDINATE:
+        raise MeshError(f"{source}: the mesh spans only {extent:.1e} units (limit {1 / MAX_COORDINATE:.0e}): "
+                        "every coordinate difference underflows; rescale the mesh")
+
+
+def _merge_duplicate_vertices(V: np.ndarray, F: np.ndarray, repairs: list[str]
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge vertices at exactly the same position, in order of first occurrence.
+
+    Returns the merged vertices, the faces on them and ``origin`` ((n_file,) int64: the merged
+    id of each file vertex). A file without duplicates comes back unchanged.
+    """
+    _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    if first.size == V.shape[0]:
+        return V, F, np.arange(V.shape[0], dtype=np.int64)
+    order = np.argsort(first)                      # merged ids in order of first occurrence
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    origin = rank[inverse].astype(np.int64)
+    repairs.append(f"merged {V.shape[0] - first.size} duplicate vertex(es) (same position as another)")
+    return V[np.sort(first)], origin[F], origin
+
+
+def _split_non_manifold_vertices(F: np.ndarray, n_vertices: int, repairs: list[str]
+                                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Give each fan of faces around a non-manifold vertex (a bowtie) its own copy of the vertex.
+
+    Returns the faces and ``origin`` ((n_new,) int64: the vertex each new vertex copies; the
+    identity on the first ``n_vertices``). No face is removed.
+    """
+    m = F.shape[0]
+    corner_vertex = F.reshape(-1)
+    nxt, prv = F[:, [1, 2, 0]].reshape(-1), F[:, [2, 0, 1]].reshape(-1)
+    keys = np.concatenate([np.c_[corner_vertex, nxt], np.c_[corner_vertex, prv]])
+    _, key_id = np.unique(keys, axis=0, return_inverse=True)
+    key_id = key_id.reshape(-1)
+    corners = np.tile(np.arange(3 * m), 2)
+    n_keys = int(key_id.max()) + 1
+    incidence = sp.csr_matrix((np.ones(corners.size), (corners, 3 * m + key_id)), shape=(3 * m + n_keys,) * 2)
+    _, labels = connected_components(incidence, directed=False)
+    fans, fan_of_corner = np.unique(np.c_[corner_vertex, labels[:3 * m]], axis=0, return_inverse=True)
+    fan_of_corner = fan_of_corner.reshape(-1)
+    extra = np.ones(fans.shape[0], dtype=bool)
+    extra[np.unique(fans[:, 0], return_index=True)[1]] = False      # the first fan keeps the vertex
+    if not extra.any():
+        return F, np.arange(n_vertices, dtype=np.int64)
+    new_id = fans[:, 0].copy()
+    new_id[extra] = n_vertices + np.arange(int(extra.sum()))
+    origin = np.concatenate([np.arange(n_vertices), fans[extra, 0]]).astype(np.int64)
+    repairs.append(f"split {len(np.unique(fans[extra, 0]))} non-manifold vertex(es) where separate fans of "
+                   "faces meet (a bowtie); each fan got its own copy")
+    return new_id[fan_of_corner].reshape(m, 3), origin
+
+
+def _first_file_id(origin: np.ndarray, merged_id: np.ndarray) -> np.ndarray:
+    """(n_clean,) int64: the smallest file vertex id merged into each cleaned vertex."""
+    first = np.full(int(origin.max()) + 1, -1, dtype=np.int64)
+    first[origin[::-1]] = np.arange(origin.size, dtype=np.int64)[::-1]
+    return first[merged_id]
 
 
 def _largest_component(F: np.ndarray, n_vertices: int, repairs: list[str]) -> np.ndarray:
