@@ -114,20 +114,22 @@ def test_hostile_mesh_is_one_line_and_leaves_nothing(hostile, digests, tmp_path,
     assert _digest(hostile[name]) == digests[name]
 
 
-@pytest.mark.parametrize("name", sorted(n for n in hf.REFUSED if n.endswith(".off")))
-def test_batch_records_a_hostile_mesh_as_one_failure_line(hostile, tmp_path, capsys, name):
-    """batch goes on past a bad mesh: exit 1, the same one-line reason in failures.csv."""
+def test_batch_records_each_hostile_mesh_as_one_failure_line(hostile, tmp_path, capsys):
+    """batch goes on past bad meshes: exit 1, each file's one-line reason in failures.csv."""
     data = tmp_path / "data"
     data.mkdir()
-    (data / name).write_bytes(hostile[name].read_bytes())
+    names = sorted(n for n in hf.REFUSED if n.endswith(".off"))
+    for name in names:
+        (data / name).write_bytes(hostile[name].read_bytes())
     cache = tmp_path / "cache"
     code = main(["batch", str(data), "-o", str(cache), "--no-dictionary", "--points", "10", "--workers", "1",
                  "--no-progress"])
     assert code == 1
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    failures = (cache / "failures.csv").read_text()
-    assert name in failures and hf.REFUSED[name].lower() in failures.lower()
+    assert "Traceback" not in capsys.readouterr().err
+    rows = {line.split(",", 1)[0]: line for line in (cache / "failures.csv").read_text().splitlines()[1:]}
+    for name in names:
+        row = next(r for f, r in rows.items() if f.endswith(name))
+        assert hf.REFUSED[name].lower() in row.lower(), row
 
 
 def test_learn_never_writes_a_dictionary_with_nan_atoms(hostile, tmp_path, capsys):

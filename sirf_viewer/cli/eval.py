@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections import OrderedDict
 from typing import Any, Optional, Sequence
 
@@ -93,6 +94,17 @@ def select_pairs(dataset: Any, pairs_file: Optional[str], every: int, limit: Opt
             if name not in names:
                 raise CliError(f"{dataset.mesh_dir}: the pairs file names shape {name!r}, which has no mesh")
     return pairs
+
+
+def check_pair_meshes(dataset: Any, pairs: Sequence[tuple[str, str]]) -> None:
+    """Load every mesh of ``pairs`` once (and drop it): a bad mesh is refused before any pair is
+    computed, with the loader's one line naming the file."""
+    from sirf_viewer.engine.mesh import check_analysable, load_mesh
+
+    for name in sorted({n for pair in pairs for n in pair}):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")        # repairs are reported when the shape is used
+            check_analysable(load_mesh(dataset.mesh_path(name)))
 
 
 def parse_list(text: str, allowed: Sequence[str], option: str) -> list[str]:
@@ -347,6 +359,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     dictionary = load_optional_dictionary(args.dictionary, descriptors)
+    check_pair_meshes(dataset, pairs)
     match_kwargs = side_arguments(args.side_functions)
     runs = [(d, m) for d in descriptors for m in methods]
     if args.cache_shapes < 2:

@@ -23,7 +23,7 @@ import numpy as np
 from . import CliError
 from . import _validate as v
 from ._io import atomic_folder, atomic_path, check_output_folder
-from .eval import ShapeCache, add_common_arguments, evaluate_pair, parse_list, select_pairs
+from .eval import ShapeCache, add_common_arguments, check_pair_meshes, evaluate_pair, parse_list, select_pairs
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -115,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         pairs = select_pairs(dataset, args.pairs, args.every, args.limit, args.offset)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
+    check_pair_meshes(dataset, pairs)
     train = sorted({a for a, _ in pairs})
     cache = ShapeCache(dataset, args.seed, size=max(6, len(train) + 2))
     with atomic_folder(args.output) as staging:
