@@ -52,9 +52,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:      # --help, or a bad option (one line already printed)
         return exc.code if isinstance(exc.code, int) else 2
-    from sirf_viewer.engine import ring_pool
+    from sirf_viewer.engine.parallel import pool
 
-    ring_pool.use_processes_by_default()   # the console script's main module is import-safe
+    pool.use_processes_by_default()   # the console script's main module is import-safe
 
     try:
         with warnings.catch_warnings():

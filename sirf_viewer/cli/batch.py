@@ -12,7 +12,10 @@ import numpy as np
 from . import CliError
 from . import _validate as v
 
-DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
+from sirf_viewer.engine.data.package_files import asset_path
+
+DEFAULT_DICTIONARY = asset_path(_DEFAULT_NAME)   # shipped inside the package
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -28,7 +31,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--points", type=v.int_range(2), default=1500, help="FPS points per mesh (default 1500)")
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--dictionary", metavar="D", default=None,
-                        help=f"SISC dictionary file (default {DEFAULT_DICTIONARY.name} from assets/)")
+                        help=f"SISC dictionary file (default: the shipped {DEFAULT_DICTIONARY.name})")
     parser.add_argument("--code-iterations", type=v.positive_int, default=20,
                         help="ADMM iterations of the sparse coding (default 20)")
     parser.add_argument("--distances", choices=("dijkstra", "heat", "fmm"), default="dijkstra",
@@ -45,9 +48,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine import batch
+    from sirf_viewer.engine.retrieval import batch
 
-    from sirf_viewer.engine.dictionary_io import load_dictionary
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
     from ._io import check_output_folder
     from ._validate import check_reachable

@@ -30,9 +30,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.descriptors import DESCRIPTOR_NAMES
-    from sirf_viewer.engine.rings import RingParams
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.features.descriptors import DESCRIPTOR_NAMES
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
     check_output_file(args.output, (".npz",), [args.mesh])
     try:

@@ -13,7 +13,7 @@ from ._io import atomic_path, check_output_file
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
-    from sirf_viewer.engine.sisc import DEFAULT_LAM, DEFAULT_N_ITER, DEFAULT_Q
+    from sirf_viewer.engine.coding.sisc import DEFAULT_LAM, DEFAULT_N_ITER, DEFAULT_Q
 
     parser = sub.add_parser(
         "learn", help="learn SISC dictionaries from the ring descriptors of meshes",
@@ -55,7 +55,7 @@ def _progress(quiet: bool):
 
 
 def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[dict]]:
-    from sirf_viewer.engine.analysis import ShapeAnalysis
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
 
     parts, meshes = [], []
     for path in args.meshes:
@@ -76,9 +76,9 @@ def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.dictionary_io import save_dictionary
-    from sirf_viewer.engine.rings import RingParams
-    from sirf_viewer.engine.sisc import SiscError, learn_dictionary
+    from sirf_viewer.engine.coding.dictionary_file import save_dictionary
+    from sirf_viewer.engine.rings.iso_rings import RingParams
+    from sirf_viewer.engine.coding.sisc import SiscError, learn_dictionary
 
     check_output_file(args.output, (".npz",), args.meshes)
     if args.q > args.samples:

@@ -17,7 +17,10 @@ from . import CliError
 from . import _validate as v
 from ._io import atomic_path, check_output_file
 
-DEFAULT_DICTIONARY = Path(__file__).resolve().parents[2] / "assets" / "default_dictionary.npz"
+from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
+from sirf_viewer.engine.data.package_files import asset_path
+
+DEFAULT_DICTIONARY = asset_path(_DEFAULT_NAME)   # shipped inside the package
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -30,7 +33,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("target", metavar="TGT", help="target mesh")
     parser.add_argument("-o", "--output", required=True, metavar="MAP.txt", help="output map file")
     parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
-                        help="SISC dictionary for SI-RF (default: assets/default_dictionary.npz)")
+                        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)")
     parser.add_argument("--descriptor", choices=("sirf", "sihks"), default="sirf",
                         help="per-point feature (default sirf)")
     parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
@@ -69,7 +72,7 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
     """The dictionary to use (loaded), or None for SI-HKS; CliError when none can be found."""
     if descriptor != "sirf":
         return None
-    from sirf_viewer.engine.dictionary_io import load_dictionary
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
     if path is None:
         if not DEFAULT_DICTIONARY.is_file():
@@ -79,9 +82,9 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.analysis import ShapeAnalysis
-    from sirf_viewer.engine.mesh import MeshError
-    from sirf_viewer.engine.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.geometry.mesh import MeshError
+    from sirf_viewer.engine.matching.pipeline import match_shapes
 
     check_output_file(args.output, (), [args.source, args.target, args.dictionary, args.source_vertices])
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)

@@ -62,7 +62,7 @@ def training_descriptors(cache: ShapeCache, names: Sequence[str], n_points: int,
 
 def run_setting(dataset: Any, cache: ShapeCache, pairs: Sequence[tuple[str, str]], train: Sequence[str],
                 ring_params: Any, n_bases: int, methods: Sequence[str], args: argparse.Namespace) -> dict:
-    from sirf_viewer.engine.sisc import learn_dictionary
+    from sirf_viewer.engine.coding.sisc import learn_dictionary
 
     data = training_descriptors(cache, train, args.train_points, ring_params, args.seed)
     dictionary = learn_dictionary(data, n_bases=n_bases, n_iter=args.learn_iterations, seed=args.seed)
@@ -102,7 +102,7 @@ def plot_sweep(xs: Sequence[float], results: Sequence[dict], methods: Sequence[s
 
 
 def run(args: argparse.Namespace) -> int:
-    from sirf_viewer.engine.datasets import TOSCADataset
+    from sirf_viewer.engine.data.datasets import TOSCADataset
 
     if args.dictionary is not None:
         raise CliError(f"--dictionary {args.dictionary}: sweep learns a dictionary for every setting and "
@@ -128,7 +128,7 @@ def _sweep(args: argparse.Namespace, dataset: Any, cache: ShapeCache, pairs: Seq
            train: Sequence[str], methods: Sequence[str], radii: Sequence[float], bases: Sequence[int],
            staging: str) -> int:
     """Both studies; the figures, sweep.json and sweep.csv go to the folder ``staging``."""
-    from sirf_viewer.engine.rings import RingParams
+    from sirf_viewer.engine.rings.iso_rings import RingParams
 
     report: dict = {"pairs": [list(p) for p in pairs], "train": train, "samples": args.samples}
     rows: list[list] = []
