@@ -110,7 +110,7 @@ def test_empty_file(tmp_path):
 
 @pytest.mark.parametrize("text, problem", [
     ("OFF\n4 4 0\n0 0 0\n1 0 0\n", "truncated"),
-    ("OFF\nfour four zero\n", "cannot read"),
+    ("OFF\nfour four zero\n", "not whole numbers"),
     ("\x00\x01\x02garbage", "not an OFF file"),
 ])
 def test_unreadable_off(tmp_path, text, problem):
