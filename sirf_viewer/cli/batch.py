@@ -61,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
         dictionary = args.dictionary or DEFAULT_DICTIONARY
         if not Path(dictionary).is_file():
             raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
-        load_dictionary(dictionary)      # a bad dictionary is refused here, not once per mesh
+        from ._memory import dictionary_limit
+
+        load_dictionary(dictionary, max_bytes=dictionary_limit())   # refused here, not once per mesh
     if args.scheduler is not None:
         reason = check_reachable(args.scheduler, timeout=3.0)
         if reason is not None:

@@ -9,7 +9,9 @@ import numpy as np
 
 from . import CliError
 from . import _validate as v
+from . import _memory as memory
 from ._io import atomic_path, check_output_file
+from ._progress import progress_bar
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -35,6 +37,12 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.rings.iso_rings import RingParams
 
     check_output_file(args.output, (".npz",), [args.mesh])
+    options = f"--points {args.points} x --rings {args.rings} x --samples {args.samples}"
+    memory.require(memory.rings_bytes(args.points, args.rings, args.samples), options)
+    header_vertices = memory.count_vertices(args.mesh)
+    if header_vertices is not None and header_vertices < 10 ** 9:
+        memory.require(memory.mesh_bytes(header_vertices) + memory.rings_bytes(args.points, args.rings, args.samples),
+                       f"{args.mesh} ({header_vertices} vertices) with {options}")
     try:
         params = RingParams(n_rings=args.rings, n_samples=args.samples, radius_fraction=args.radius)
     except ValueError as exc:
@@ -42,9 +50,14 @@ def run(args: argparse.Namespace) -> int:
     shape = ShapeAnalysis.from_file(args.mesh, seed=args.seed)
     if args.points > shape.mesh.n_vertices:
         raise CliError(f"{args.mesh}: --points {args.points} is more than the mesh's {shape.mesh.n_vertices} vertices")
-    centers = shape.feature_points(args.points, seed=args.seed)
-    descriptors = shape.ring_descriptors(centers, params)
+    memory.require(memory.mesh_bytes(shape.mesh.n_vertices) + memory.rings_bytes(args.points, args.rings, args.samples),
+                   f"{args.mesh} ({shape.mesh.n_vertices} vertices) with {options}")
+    progress = progress_bar()
+    centers = shape.feature_points(args.points, seed=args.seed, progress=progress)
+    descriptors = shape.ring_descriptors(centers, params, progress=progress)
     rings = shape.rings(centers, params)
+    if progress is not None:
+        progress.close()
     meta = {"mesh": str(args.mesh), "content_hash": shape.mesh.content_hash, "points": args.points,
             "seed": args.seed, "radius_fraction": args.radius, "n_rings": args.rings,
             "n_samples": args.samples, "geodesic_diameter": shape.diameter,

@@ -351,6 +351,9 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.data.datasets import TOSCADataset
 
     check_output_folder(args.output, [args.dataset, args.pairs, args.dictionary])
+    from . import _memory as memory
+
+    memory.require(2 * memory.codes_bytes(args.samples, 8, 80, 80), f"--samples {args.samples}")
     descriptors = parse_list(args.descriptors, ("sirf", "sihks"), "--descriptors")
     methods = parse_list(args.methods, ("raw", "spectral", "refined"), "--methods")
     try:

@@ -81,6 +81,14 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.coding.sisc import SiscError, learn_dictionary
 
     check_output_file(args.output, (".npz",), args.meshes)
+    from . import _memory as memory
+
+    n_rings_total = args.points * len(args.meshes)
+    n_train = min(n_rings_total, args.max_train or n_rings_total)
+    memory.require(memory.rings_bytes(n_rings_total, args.rings, args.samples)
+                   + memory.codes_bytes(n_train, 8, args.bases, args.samples),
+                   f"--points {args.points} x {len(args.meshes)} meshes x --rings {args.rings} x "
+                   f"--samples {args.samples} x --bases {args.bases}")
     if args.q > args.samples:
         raise CliError(f"--q {args.q} is longer than a ring (--samples {args.samples})")
     try:

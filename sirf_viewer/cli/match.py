@@ -78,7 +78,9 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
         if not DEFAULT_DICTIONARY.is_file():
             raise CliError(f"no --dictionary given and the default {DEFAULT_DICTIONARY} is missing")
         path = str(DEFAULT_DICTIONARY)
-    return load_dictionary(path)
+    from ._memory import dictionary_limit
+
+    return load_dictionary(path, max_bytes=dictionary_limit())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.matching.pipeline import match_shapes
 
     check_output_file(args.output, (), [args.source, args.target, args.dictionary, args.source_vertices])
+    from . import _memory as memory
+
+    memory.require(2 * memory.codes_bytes(args.samples, 8, 80, 80), f"--samples {args.samples}")
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)
     source = ShapeAnalysis.from_file(args.source, seed=args.seed)
     target = ShapeAnalysis.from_file(args.target, seed=args.seed)

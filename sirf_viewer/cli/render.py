@@ -75,6 +75,15 @@ def _check(args) -> str:
 
     gt_files = (args.ground_truth or "").split(",")
     check_output_file(args.out, (".png",), [args.shape_a, args.shape_b, args.dictionary, *gt_files])
+    from . import _memory as memory
+
+    memory.require(memory.render_bytes(args.size[0], args.size[1], args.scale),
+                   f"--size {args.size[0]}x{args.size[1]} --scale {args.scale:g}")
+    if args.feature_points:
+        memory.require(memory.rings_bytes(args.feature_points, args.rings, args.samples),
+                       f"--feature-points {args.feature_points} x --rings {args.rings} x --samples {args.samples}")
+    if view != "shapes":
+        memory.require(2 * memory.codes_bytes(args.points, 8, 80, 80), f"--points {args.points}")
     return view
 
 
@@ -180,7 +189,9 @@ def _run(args: argparse.Namespace) -> int:
         views = _shapes_views(args, a, b)
         shape = (1, len(views))
     else:
-        dictionary = calls.load_dictionary(args.dictionary) if args.dictionary else None
+        from .match import resolve_dictionary
+
+        dictionary = resolve_dictionary(args.dictionary, "sirf") if args.dictionary else None
         gt = _ground_truth(args, a, b)
         panels = [(args.feature, args.method)] if view_kind == "correspondence" else list(FIG5_PANELS)
         views = []
