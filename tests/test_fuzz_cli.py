@@ -341,3 +341,60 @@ def test_accepted_odd_files_run_like_clean_meshes(hostile, tmp_path, capsys, com
     assert main(argv) == 0, capsys.readouterr().err
     assert out.exists()
     assert "Traceback" not in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ memory
+
+MEMORY_CASES = [
+    ("describe {good} -o {out}/a.npz --samples 10000000", "--samples 10000000"),
+    ("describe {good} -o {out}/a.npz --rings 1000000", "--rings 1000000"),
+    ("describe {good} -o {out}/a.npz --points 600 --rings 64 --samples 4000", "--samples 4000"),
+    ("learn {good} -o {out}/a.npz --bases 100000", "--bases 100000"),
+    ("match {good} {good} -o {out}/m.txt --samples 5000000", "--samples 5000000"),
+    ("render {good} -o {out}/f.png --size 8192x8192 --scale 4", "--size 8192x8192 --scale 4"),
+    ("render {good} -o {out}/f.png --feature-points 50 --samples 10000000", "--samples 10000000"),
+    ("eval {out} -o {out}/r --samples 9000000", "--samples 9000000"),
+]
+
+
+@pytest.mark.parametrize("template, options", MEMORY_CASES)
+def test_options_that_cannot_fit_are_refused_before_allocating(hostile, tmp_path, capsys, monkeypatch,
+                                                               template, options):
+    monkeypatch.setenv("SIRF_MEMORY_LIMIT", "4GiB")
+    argv = template.format(good=hostile["good.off"], out=tmp_path).split()
+    assert main(argv) == 2
+    line = _assert_one_line(capsys, argv[0], [options, "SIRF_MEMORY_LIMIT=4GiB", "of memory"])
+    assert "GiB" in line or "TiB" in line
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()]
+
+
+def test_the_budget_follows_the_address_space_limit(hostile, tmp_path):
+    """A subprocess under ulimit -v: the line names that limit (no MemoryError traceback)."""
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (6 * 2**30, resource.RLIM_INFINITY)); "
+            "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.run([sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--samples", "1000000",
+                           "-o", str(tmp_path / "a.npz")], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_MEMORY_LIMIT=""))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "ulimit -v" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_zip_bomb_dictionary_is_refused_from_its_headers(tmp_path, capsys, monkeypatch, hostile):
+    """64 MiB of zeros in a 64 kB file: refused by the header sizes under a 16 MiB budget."""
+    bomb = hf.zip_bomb_dictionary(tmp_path / "bomb.npz", n_bytes=64 * 2 ** 20)
+    assert bomb.stat().st_size < 2 ** 20
+    monkeypatch.setenv("SIRF_MEMORY_LIMIT", "16MiB")
+    good = str(hostile["good.off"])
+    assert main(["match", good, good, "--dictionary", str(bomb), "--samples", "10", "-o", str(tmp_path / "m.txt")]) == 2
+    _assert_one_line(capsys, "match", ["bomb.npz", "64 MiB", "refused before reading"])
+
+
+# ---------------------------------------------------------------- progress
+
+
+def test_describe_shows_progress_per_stage(hostile, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SIRF_PROGRESS", "1")
+    assert main(["describe", str(hostile["good.off"]), "--points", "20", "-o", str(tmp_path / "d.npz")]) == 0
+    err = capsys.readouterr().err
+    for stage in ("farthest point sampling", "eigenpairs", "rings"):
+        assert stage in err, err

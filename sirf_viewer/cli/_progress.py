@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from typing import Callable, Optional
 
 
@@ -23,31 +24,42 @@ def progress_enabled(quiet: bool = False) -> bool:
 
 
 class ProgressBars:
-    """A ``progress(stage, fraction)`` callback drawing one tqdm bar per stage on stderr."""
+    """A ``progress(stage, fraction)`` callback drawing a tqdm bar on stderr.
+
+    The engine's fraction is of the whole call (its sub-steps are mapped onto parts of
+    [0, 1]); the bar shows the furthest fraction reported and the name of the stage running.
+    Thread-safe: the engine reports from worker threads (the two shapes of a match at once).
+    Use one instance per engine call.
+    """
 
     def __init__(self, prefix: str = "") -> None:
         self.prefix = prefix
         self._bar = None
         self._stage: Optional[str] = None
+        self._lock = threading.Lock()
 
     def __call__(self, stage: str, fraction: float) -> None:
         from tqdm import tqdm
 
-        if stage != self._stage:
-            self.close()
-            self._stage = stage
-            self._bar = tqdm(total=1000, desc=f"{self.prefix}{stage}", file=sys.stderr, leave=True,
-                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} elapsed, {remaining} left",
-                             dynamic_ncols=True)
         target = int(round(1000 * min(1.0, max(0.0, fraction))))
-        if self._bar is not None and target > self._bar.n:
-            self._bar.update(target - self._bar.n)
+        with self._lock:
+            if self._bar is None:
+                self._bar = tqdm(total=1000, desc=f"{self.prefix}{stage}", file=sys.stderr, leave=True,
+                                 dynamic_ncols=True,
+                                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} elapsed, {remaining} left")
+            elif stage != self._stage:
+                self._bar.set_description_str(f"{self.prefix}{stage}", refresh=False)
+            self._stage = stage
+            if target > self._bar.n:
+                self._bar.update(target - self._bar.n)
+            else:
+                self._bar.refresh()
 
     def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
-            self._stage = None
+        with self._lock:
+            if self._bar is not None:
+                self._bar.close()
+                self._bar = None
 
 
 def progress_bar(quiet: bool = False, prefix: str = "") -> Optional[Callable[[str, float], None]]:

@@ -52,12 +52,15 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.mesh}: --points {args.points} is more than the mesh's {shape.mesh.n_vertices} vertices")
     memory.require(memory.mesh_bytes(shape.mesh.n_vertices) + memory.rings_bytes(args.points, args.rings, args.samples),
                    f"{args.mesh} ({shape.mesh.n_vertices} vertices) with {options}")
-    progress = progress_bar()
-    centers = shape.feature_points(args.points, seed=args.seed, progress=progress)
-    descriptors = shape.ring_descriptors(centers, params, progress=progress)
+    for step in ("points", "descriptors"):
+        bars = progress_bar()
+        if step == "points":
+            centers = shape.feature_points(args.points, seed=args.seed, progress=bars)
+        else:
+            descriptors = shape.ring_descriptors(centers, params, progress=bars)
+        if bars is not None:
+            bars.close()
     rings = shape.rings(centers, params)
-    if progress is not None:
-        progress.close()
     meta = {"mesh": str(args.mesh), "content_hash": shape.mesh.content_hash, "points": args.points,
             "seed": args.seed, "radius_fraction": args.radius, "n_rings": args.rings,
             "n_samples": args.samples, "geodesic_diameter": shape.diameter,

@@ -10,6 +10,7 @@ import numpy as np
 from . import CliError
 from . import _validate as v
 from ._io import atomic_path, check_output_file
+from ._progress import progress_bar
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -62,7 +63,10 @@ def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[
         shape = ShapeAnalysis.from_file(path, seed=args.seed)
         n = min(args.points, shape.mesh.n_vertices)
         centers = shape.feature_points(n, seed=args.seed)
-        descriptors = shape.ring_descriptors(centers, params)
+        bars = progress_bar(args.quiet, prefix=f"{path}: ")
+        descriptors = shape.ring_descriptors(centers, params, progress=bars)
+        if bars is not None:
+            bars.close()
         usable = np.all(np.isfinite(descriptors), axis=(1, 2, 3))
         parts.append(descriptors[usable])
         meshes.append({"path": str(path), "content_hash": shape.mesh.content_hash, "points": int(n),

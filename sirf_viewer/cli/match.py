@@ -16,6 +16,7 @@ import numpy as np
 from . import CliError
 from . import _validate as v
 from ._io import atomic_path, check_output_file
+from ._progress import progress_bar
 
 from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
 from sirf_viewer.engine.data.package_files import asset_path
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = match_shapes(source, target, dictionary=dictionary, descriptor=args.descriptor,
                               method=args.method, n_samples=args.samples, source_vertices=clean_ids,
-                              seed=args.seed)
+                              seed=args.seed, progress=progress_bar())
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)
