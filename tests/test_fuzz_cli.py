@@ -346,8 +346,8 @@ def test_accepted_odd_files_run_like_clean_meshes(hostile, tmp_path, capsys, com
 # ------------------------------------------------------------------ memory
 
 MEMORY_CASES = [
-    ("describe {good} -o {out}/a.npz --samples 10000000", "--samples 10000000"),
-    ("describe {good} -o {out}/a.npz --rings 1000000", "--rings 1000000"),
+    ("describe {good} -o {out}/a.npz --points 100 --samples 10000000", "--samples 10000000"),
+    ("describe {good} -o {out}/a.npz --points 100 --rings 1000000", "--rings 1000000"),
     ("describe {good} -o {out}/a.npz --points 600 --rings 64 --samples 4000", "--samples 4000"),
     ("learn {good} -o {out}/a.npz --bases 100000", "--bases 100000"),
     ("match {good} {good} -o {out}/m.txt --samples 5000000", "--samples 5000000"),
@@ -372,7 +372,7 @@ def test_the_budget_follows_the_address_space_limit(hostile, tmp_path):
     """A subprocess under ulimit -v: the line names that limit (no MemoryError traceback)."""
     code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (6 * 2**30, resource.RLIM_INFINITY)); "
             "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))")
-    proc = subprocess.run([sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--samples", "1000000",
+    proc = subprocess.run([sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--points", "100", "--samples", "1000000",
                            "-o", str(tmp_path / "a.npz")], capture_output=True, text=True, timeout=120,
                           env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_MEMORY_LIMIT=""))
     assert proc.returncode == 2, proc.stderr

@@ -29,7 +29,7 @@ from . import CliError
 
 AVAILABLE_FRACTION = 0.8
 PROCESS_BASE = 400 * 2 ** 20
-BYTES_PER_VERTEX = 40_000
+BYTES_PER_VERTEX = 16_000
 BYTES_PER_RING_SAMPLE = 400
 BYTES_PER_CODE = 8
 RENDER_BASE = 350 * 2 ** 20
@@ -156,21 +156,3 @@ def render_bytes(width: int, height: int, scale: float) -> int:
 def dictionary_limit() -> int:
     """The most memory a dictionary file's arrays may take: the budget, at most 1 GiB."""
     return min(2 ** 30, budget()[0])
-
-
-def count_vertices(path: str) -> Optional[int]:
-    """The vertex count an OFF header promises (None for other formats or unreadable headers).
-
-    Lets a command refuse a mesh too large for the options before reading it whole.
-    """
-    if not path.lower().endswith(".off"):
-        return None
-    try:
-        with open(path, "rb") as handle:
-            head = handle.read(4096).decode("ascii", "replace")
-    except OSError:
-        return None
-    tokens = " ".join(ln.split("#", 1)[0] for ln in head.splitlines()).split()
-    if tokens and tokens[0].upper().endswith("OFF"):
-        tokens = tokens[1:]
-    return int(tokens[0]) if tokens and tokens[0].isdigit() else None

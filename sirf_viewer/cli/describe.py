@@ -38,11 +38,6 @@ def run(args: argparse.Namespace) -> int:
 
     check_output_file(args.output, (".npz",), [args.mesh])
     options = f"--points {args.points} x --rings {args.rings} x --samples {args.samples}"
-    memory.require(memory.rings_bytes(args.points, args.rings, args.samples), options)
-    header_vertices = memory.count_vertices(args.mesh)
-    if header_vertices is not None and header_vertices < 10 ** 9:
-        memory.require(memory.mesh_bytes(header_vertices) + memory.rings_bytes(args.points, args.rings, args.samples),
-                       f"{args.mesh} ({header_vertices} vertices) with {options}")
     try:
         params = RingParams(n_rings=args.rings, n_samples=args.samples, radius_fraction=args.radius)
     except ValueError as exc:
@@ -50,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     shape = ShapeAnalysis.from_file(args.mesh, seed=args.seed)
     if args.points > shape.mesh.n_vertices:
         raise CliError(f"{args.mesh}: --points {args.points} is more than the mesh's {shape.mesh.n_vertices} vertices")
+    memory.require(memory.rings_bytes(args.points, args.rings, args.samples), options)
     memory.require(memory.mesh_bytes(shape.mesh.n_vertices) + memory.rings_bytes(args.points, args.rings, args.samples),
                    f"{args.mesh} ({shape.mesh.n_vertices} vertices) with {options}")
     for step in ("points", "descriptors"):
