@@ -44,6 +44,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--source-vertices", default=None, metavar="FILE",
                         help="match exactly these source vertices (one 0-based file id per line)")
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--cache", default=None, metavar="DIR",
+                        help="per-shape cache folder (created): each shape's descriptors, eigenpairs, SI-RF "
+                             "features and point distances are read from it when there and written to it "
+                             "otherwise, so a template matched against many shapes is analysed once")
     parser.add_argument("-v", "--verbose", action="store_true",
                         help="also print the refinement check (criterion, each candidate's score, the map kept)")
     return parser
@@ -98,7 +102,7 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.geometry.mesh import MeshError
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
 
     check_output_file(args.output, (), [args.source, args.target, args.dictionary, args.source_vertices])
     from . import _memory as memory
@@ -117,10 +121,11 @@ def run(args: argparse.Namespace) -> int:
     if clean_ids is None and source.mesh.n_vertices < args.samples:
         raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
                        f"fewer than --samples {args.samples}")
+    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     try:
-        result = match_shapes(source, target, dictionary=dictionary, descriptor=args.descriptor,
-                              method=args.method, n_samples=args.samples, source_vertices=clean_ids,
-                              seed=args.seed, progress=progress_bar())
+        result = match_shapes_cached(source, target, cache, dictionary=dictionary, descriptor=args.descriptor,
+                                     method=args.method, n_samples=args.samples, source_vertices=clean_ids,
+                                     seed=args.seed, progress=progress_bar())
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)
@@ -130,9 +135,24 @@ def run(args: argparse.Namespace) -> int:
     with atomic_path(args.output) as tmp:
         np.savetxt(tmp, np.column_stack([src_file, tgt_file]), fmt="%d")
     timing = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
+    cached = "" if cache is None else "; cache " + ", ".join(sorted(cache.last_status.values()))
     print(f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
-          f"{timing}) -> {args.output}")
+          f"{timing}{cached}) -> {args.output}")
     if getattr(args, "verbose", False):
         for line in describe_quality(result.quality):
             print(line)
     return 0
+
+
+def check_cache_folder(path: str) -> str:
+    """``path`` made a writable folder (created when missing); CliError when it cannot be."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise CliError(f"{path}: --cache must be a folder, and this is a file")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"{path}: cannot create the cache folder ({exc.strerror or exc})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CliError(f"{path}: the cache folder is not writable")
+    return str(folder)
