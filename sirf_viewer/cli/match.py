@@ -14,7 +14,9 @@ from typing import Optional
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_path, check_output_file
+from ._progress import progress_bar
 
 from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
 from sirf_viewer.engine.data.package_files import asset_path
@@ -37,11 +39,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="per-point feature (default sirf)")
     parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
                         help="raw nearest neighbour, spectral matching, or a refined dense map (default raw)")
-    parser.add_argument("--samples", type=int, default=1000,
+    parser.add_argument("--samples", type=v.int_range(3), default=1000,
                         help="FPS feature points on each shape (default 1000)")
     parser.add_argument("--source-vertices", default=None, metavar="FILE",
                         help="match exactly these source vertices (one 0-based file id per line)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--cache", default=None, metavar="DIR",
                         help="per-shape cache folder (created): each shape's descriptors, eigenpairs, SI-RF "
                              "features and point distances are read from it when there and written to it "
@@ -92,7 +94,9 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
         if not DEFAULT_DICTIONARY.is_file():
             raise CliError(f"no --dictionary given and the default {DEFAULT_DICTIONARY} is missing")
         path = str(DEFAULT_DICTIONARY)
-    return load_dictionary(path)
+    from ._memory import dictionary_limit
+
+    return load_dictionary(path, max_bytes=dictionary_limit())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -101,9 +105,10 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
     from sirf_viewer.engine.matching.pipeline import MatchOptions
 
-    if args.samples < 3:
-        raise CliError(f"--samples must be at least 3 (got {args.samples})")
-    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
+    check_output_file(args.output, (), [args.source, args.target, args.dictionary, args.source_vertices])
+    from . import _memory as memory
+
+    memory.require(2 * memory.codes_bytes(args.samples, 8, 80, 80), f"--samples {args.samples}")
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)
     source = ShapeAnalysis.from_file(args.source, seed=args.seed)
     target = ShapeAnalysis.from_file(args.target, seed=args.seed)
@@ -117,11 +122,12 @@ def run(args: argparse.Namespace) -> int:
     if clean_ids is None and source.mesh.n_vertices < args.samples:
         raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
                        f"fewer than --samples {args.samples}")
+    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     try:
         options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples,
                                seed=args.seed)
         result = match_shapes_cached(source, target, cache, options, dictionary=dictionary,
-                                     source_vertices=clean_ids)
+                                     source_vertices=clean_ids, progress=progress_bar())
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)

@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 
 from . import CliError
+from . import _validate as v
+from ._progress import progress_bar
 
 VIEWS = ("shapes", "correspondence", "figure5")
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
@@ -40,30 +42,30 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="what to draw (default: shapes, i.e. A and B side by side, shaded; "
                              "correspondence and figure5 run matches first: figure5 runs four)")
     parser.add_argument("--size", type=_size, default=(800, 500), help="figure size at scale 1, WxH (default 800x500)")
-    parser.add_argument("--scale", type=float, default=1.0, help="resolution multiplier 1-4 (default 1)")
+    parser.add_argument("--scale", type=v.float_range(1.0, 4.0), default=1.0, help="resolution multiplier 1-4 (default 1)")
     parser.add_argument("--transparent", action="store_true", help="transparent background")
     parser.add_argument("--descriptor", default="SDF", help="shading for --view shapes (default SDF); "
                         "one of SDF, 'SI-HKS 1'..'SI-HKS 6', AGD, or 'none'")
     parser.add_argument("--cmap", default="viridis", help="matplotlib colormap (default viridis)")
-    parser.add_argument("--ring-vertex", type=int, action="append", default=[], metavar="ID",
+    parser.add_argument("--ring-vertex", type=v.non_negative_int, action="append", default=[], metavar="ID",
                         help="draw the rings of this vertex of A (0-based file id; repeatable)")
-    parser.add_argument("--feature-points", type=int, default=0, metavar="N",
+    parser.add_argument("--feature-points", type=v.non_negative_int, default=0, metavar="N",
                         help="draw N FPS feature points with their rings (default 0)")
-    parser.add_argument("--radius", type=float, default=0.08, help="ring radius / geodesic diameter (default 0.08)")
-    parser.add_argument("--rings", type=int, default=4, help="Nr (default 4)")
-    parser.add_argument("--samples", type=int, default=80, help="Ns (default 80)")
+    parser.add_argument("--radius", type=v.radius_fraction, default=0.08, help="ring radius / geodesic diameter (default 0.08)")
+    parser.add_argument("--rings", type=v.positive_int, default=4, help="Nr (default 4)")
+    parser.add_argument("--samples", type=v.int_range(3), default=80, help="Ns (default 80)")
     parser.add_argument("--feature", choices=("SI-RF", "SI-HKS"), default="SI-RF",
                         help="feature for --view correspondence (default SI-RF)")
     parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
                         help="matching method for --view correspondence (default raw)")
-    parser.add_argument("--points", type=int, default=1000, help="FPS points matched (default 1000)")
-    parser.add_argument("--lines", type=int, default=150, help="correspondence lines drawn (default 150)")
-    parser.add_argument("--threshold", type=float, default=0.15,
+    parser.add_argument("--points", type=v.int_range(3), default=1000, help="FPS points matched (default 1000)")
+    parser.add_argument("--lines", type=v.non_negative_int, default=150, help="correspondence lines drawn (default 150)")
+    parser.add_argument("--threshold", type=v.positive_float, default=0.15,
                         help="geodesic error (fraction of the diameter) drawn green (default 0.15)")
     parser.add_argument("--ground-truth", metavar="MAP", help="map file 'source target' (0-based), or "
                         "'A.vts,B.vts'; default: found next to the meshes (demo map, TOSCA corres/)")
     parser.add_argument("--dictionary", help="SI-RF dictionary .npz (default: the shipped default_dictionary.npz)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of FPS and matching (default 0)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of FPS and matching (default 0)")
     return parser
 
 
@@ -71,12 +73,19 @@ def _check(args) -> str:
     view = args.view
     if view != "shapes" and not args.shape_b:
         raise CliError(f"--view {view} needs two shapes (A and B)")
-    if not 1.0 <= args.scale <= 4.0:
-        raise CliError(f"--scale must be between 1 and 4 (got {args.scale})")
-    if not str(args.out).lower().endswith(".png"):
-        raise CliError(f"{args.out}: the output must be a .png file")
-    if args.lines < 0 or args.points < 1:
-        raise CliError("--lines must be >= 0 and --points >= 1")
+    from ._io import check_output_file
+
+    gt_files = (args.ground_truth or "").split(",")
+    check_output_file(args.out, (".png",), [args.shape_a, args.shape_b, args.dictionary, *gt_files])
+    from . import _memory as memory
+
+    memory.require(memory.render_bytes(args.size[0], args.size[1], args.scale),
+                   f"--size {args.size[0]}x{args.size[1]} --scale {args.scale:g}")
+    if args.feature_points:
+        memory.require(memory.rings_bytes(args.feature_points, args.rings, args.samples),
+                       f"--feature-points {args.feature_points} x --rings {args.rings} x --samples {args.samples}")
+    if view != "shapes":
+        memory.require(2 * memory.codes_bytes(args.points, 8, 80, 80), f"--points {args.points}")
     return view
 
 
@@ -103,20 +112,20 @@ def _shapes_views(args, a, b):
     for shape, ring_ids in ((a, args.ring_vertex), (b, [])):
         if shape is None:
             continue
-        values = None if column is None else calls.shading_values(shape)[:, column]
+        values = None if column is None else calls.shading_values(shape, progress=progress_bar())[:, column]
         view = scene.shape_view(shape.mesh, values, title=args.descriptor if column is not None else None,
                                 cmap=args.cmap)
         view.layers[0].scalar_bar_title = None if column is None else f"{args.descriptor} ({len(views) + 1})"
         tube = tube_radius_for(shape.mesh.vertices)
         if ring_ids:
             centers = shape.mesh.clean_ids(ring_ids)
-            rings = calls.compute_ring_set(shape, centers, params)
+            rings = calls.compute_ring_set(shape, centers, params, progress=progress_bar())
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/click"):
                 view.put(layer)
             view.put(scene.point_layer(shape.mesh.vertices[centers], "pick",
                                        radius=0.006 * bbox_diagonal(shape.mesh.vertices)))
         if args.feature_points:
-            rings = calls.feature_rings(shape, args.feature_points, params, seed=args.seed)
+            rings = calls.feature_rings(shape, args.feature_points, params, seed=args.seed, progress=progress_bar())
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/fps"):
                 view.put(layer)
             view.put(scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
@@ -143,7 +152,7 @@ def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
 
     settings = calls.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
                                    dictionary=args.dictionary or "")
-    result = calls.run_match(a, b, settings, dictionary)
+    result = calls.run_match(a, b, settings, dictionary, progress=progress_bar())
     errors = None
     if gt is not None:
         errors = calls.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh)
@@ -182,7 +191,9 @@ def _run(args: argparse.Namespace) -> int:
         views = _shapes_views(args, a, b)
         shape = (1, len(views))
     else:
-        dictionary = calls.load_dictionary(args.dictionary) if args.dictionary else None
+        from .match import resolve_dictionary
+
+        dictionary = resolve_dictionary(args.dictionary, "sirf") if args.dictionary else None
         gt = _ground_truth(args, a, b)
         panels = [(args.feature, args.method)] if view_kind == "correspondence" else list(FIG5_PANELS)
         views = []

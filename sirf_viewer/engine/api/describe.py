@@ -17,7 +17,7 @@ from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 from sirf_viewer.engine.coding.sirf import RECOMMENDED, sirf_features
 from sirf_viewer.engine.coding.sisc import encode_chunks
 from sirf_viewer.engine.features.descriptors import SIHKS_COLUMNS
-from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.geometry.mesh import Mesh, check_analysable
 from sirf_viewer.engine.retrieval.batch import BatchParams
 from sirf_viewer.engine.retrieval.ssbof import pooled_codes, signed_code_sums
 
@@ -74,6 +74,7 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         ``sirf_options`` (JSON of those options). Points whose rings failed keep their
         (meaningless) SI-RF row; use ``ring_ok``.
     """
+    check_analysable(mesh)           # too small or flat: the same one line as the other commands
     clock = _StepClock()
     shape = ShapeAnalysis(mesh, seed=params.seed)
     n_points = min(params.n_points, mesh.n_vertices)

@@ -24,7 +24,7 @@ import numpy as np
 
 from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
-from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh
+from sirf_viewer.engine.geometry.mesh import Mesh, check_analysable, load_mesh
 from sirf_viewer.engine.geometry.ops import total_area
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 
@@ -134,8 +134,14 @@ class ShapeAnalysis:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":
-        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input."""
-        return cls(load_mesh(path), seed=seed)
+        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input.
+
+        Also refuses meshes the descriptors cannot be computed on (too few vertices, flat):
+        see :func:`~sirf_viewer.engine.geometry.mesh.check_analysable`.
+        """
+        mesh = load_mesh(path)
+        check_analysable(mesh)
+        return cls(mesh, seed=seed)
 
     # ------------------------------------------------------------ geometry
 
