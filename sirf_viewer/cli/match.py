@@ -109,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from . import _memory as memory
 
     memory.require(2 * memory.codes_bytes(args.samples, 8, 80, 80), f"--samples {args.samples}")
+    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)
     source = ShapeAnalysis.from_file(args.source, seed=args.seed)
     target = ShapeAnalysis.from_file(args.target, seed=args.seed)
@@ -122,7 +123,6 @@ def run(args: argparse.Namespace) -> int:
     if clean_ids is None and source.mesh.n_vertices < args.samples:
         raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
                        f"fewer than --samples {args.samples}")
-    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     try:
         options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples,
                                seed=args.seed)
