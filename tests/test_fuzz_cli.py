@@ -398,3 +398,77 @@ def test_describe_shows_progress_per_stage(hostile, tmp_path, capsys, monkeypatc
     err = capsys.readouterr().err
     for stage in ("farthest point sampling", "eigenpairs", "rings"):
         assert stage in err, err
+
+
+# ------------------------------------------------- atomic reports, limits
+
+
+def test_retrieve_writes_its_report_folder_whole_or_not_at_all(tmp_path, capsys, monkeypatch):
+    """A failure while the report is written (here: the plot) leaves no report folder and no temp."""
+    from test_retrieval import synthetic_cache
+
+    from sirf_viewer.cli import retrieve
+
+    names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
+    cache = synthetic_cache(tmp_path, names, np.random.default_rng(1))
+
+    def broken_plot(path, curves):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(retrieve, "plot_precision_recall", broken_plot)
+    report = tmp_path / "report"
+    assert main(["retrieve", str(cache), "-o", str(report), "--words", "3"]) == 2
+    line = _assert_one_line(capsys, "retrieve", ["report", "No space left"])
+    assert "Traceback" not in line
+    assert not report.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_a_file_size_limit_is_one_line_and_leaves_no_temp(hostile, tmp_path):
+    """Under ulimit -f (RLIMIT_FSIZE) the write fails with EFBIG: one line, no partial file."""
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); "
+            "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))")
+    out = tmp_path / "d.npz"
+    proc = subprocess.run([sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--points", "30",
+                           "-o", str(out)], capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_PROGRESS="0"))
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "d.npz" in lines[0] and "file-size limit" in lines[0], proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_unreachable_scheduler_is_one_line_within_seconds(hostile, tmp_path, capsys):
+    import socket
+    import time
+
+    with socket.socket() as probe:          # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "good.off").write_bytes(hostile["good.off"].read_bytes())
+    clock = time.monotonic()
+    assert main(["batch", str(data), "-o", str(tmp_path / "cache"), "--no-dictionary",
+                 "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    assert time.monotonic() - clock < 10
+    _assert_one_line(capsys, "batch", ["--scheduler", "cannot reach"])
+
+
+def test_learn_refuses_to_write_nan_atoms(hostile, tmp_path, capsys, monkeypatch):
+    """Whatever the learning gives, a dictionary with NaN atoms is never written."""
+    from sirf_viewer.engine.coding import sisc
+
+    real = sisc.learn_dictionary
+
+    def poisoned(*args, **kwargs):
+        dictionary = real(*args, **kwargs)
+        dictionary.atoms[0, 0, 0, 0] = np.nan
+        return dictionary
+
+    monkeypatch.setattr(sisc, "learn_dictionary", poisoned)
+    out = tmp_path / "d.npz"
+    assert main(["learn", str(hostile["good.off"]), "--points", "20", "--iterations", "1", "--bases", "4",
+                 "--quiet", "-o", str(out)]) == 2
+    _assert_one_line(capsys, "learn", ["d.npz", "NaN"])
+    assert list(tmp_path.iterdir()) == []
