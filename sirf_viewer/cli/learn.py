@@ -59,8 +59,8 @@ def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[
     from sirf_viewer.engine.api.shape import ShapeAnalysis
 
     parts, meshes = [], []
-    for path in args.meshes:
-        shape = ShapeAnalysis.from_file(path, seed=args.seed)
+    shapes = [ShapeAnalysis.from_file(path, seed=args.seed) for path in args.meshes]   # all checked first
+    for path, shape in zip(args.meshes, shapes):
         n = min(args.points, shape.mesh.n_vertices)
         centers = shape.feature_points(n, seed=args.seed)
         bars = progress_bar(args.quiet, prefix=f"{path}: ")
