@@ -33,18 +33,18 @@ def test_fps_samples_are_nested(shape_and_dictionary):
 def test_subset_features_and_distances_equal_a_fresh_computation(shape_and_dictionary, monkeypatch):
     from sirf_viewer.engine.api import shape as shape_module
     from sirf_viewer.engine.api.shape import ShapeAnalysis
-    from sirf_viewer.engine.matching.pipeline import feature_points, point_distances, sirf_features_at
+    from sirf_viewer.engine.matching.pipeline import feature_points, sirf_features_at
 
     mesh, dictionary = shape_and_dictionary
     fresh = ShapeAnalysis(mesh)
     points = feature_points(fresh, 25)
     expected_f = sirf_features_at(fresh, points, dictionary)
-    expected_d = point_distances(fresh, points)
+    expected_d = fresh.point_distances(points)
 
     warm = ShapeAnalysis(mesh)
     many = feature_points(warm, 60)
     sirf_features_at(warm, many, dictionary)
-    point_distances(warm, many)
+    warm.point_distances(many)
 
     def no_rings(*args, **kwargs):
         raise AssertionError("the subset must come from the kept 60-point result")
@@ -52,7 +52,7 @@ def test_subset_features_and_distances_equal_a_fresh_computation(shape_and_dicti
     monkeypatch.setattr(shape_module.ShapeAnalysis, "rings", no_rings)
     # the coding batches 16 points: a last, partial batch rounds differently in float32
     np.testing.assert_allclose(sirf_features_at(warm, many[:25], dictionary), expected_f, rtol=1e-3, atol=1e-5)
-    np.testing.assert_array_equal(point_distances(warm, many[:25]), expected_d)
+    np.testing.assert_array_equal(warm.point_distances(many[:25]), expected_d)
     with pytest.raises(AssertionError, match="kept 60-point"):       # not a prefix: computed
         sirf_features_at(warm, many[1:26], dictionary)
 
