@@ -62,6 +62,7 @@ def test_refined_samples_are_capped():
 
     assert sample_counts("raw", 1000) == (1000, 1000)
     assert sample_counts("spectral", 1000, 600) == (1000, 600)
-    assert sample_counts("refined", 1000) == (REFINE_SAMPLES, REFINE_SAMPLES)
+    assert sample_counts("refined", 2000) == (REFINE_SAMPLES, REFINE_SAMPLES)
     assert sample_counts("refined", 1000, refine_samples=500) == (500, 500)
+    assert sample_counts("refined", 1000, 800, refine_samples=500) == (500, 800)
     assert sample_counts("refined", 100) == (100, 100)

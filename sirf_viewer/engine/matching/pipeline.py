@@ -379,14 +379,14 @@ class MatchedPoints:
     target_turn: np.ndarray
 
 
-#: FPS points of each shape that seed a refined map (coarse to fine: the dense map comes from
-#: ZoomOut, which needs a few hundred good seeds, not a match at every sample). On 4 TOSCA pairs
-#: (cat10-cat7, david0-david11, michael13-michael2, victoria12-victoria7; features of the same
-#: 1000 FPS points, refined fraction within 0.15 / mean error): 1000 points 0.991 / 0.0220,
-#: 500 0.980 / 0.0264, 350 0.995 / 0.0206 (victoria12-victoria7 0.973, 0.928, 0.989: its mirror
-#: flips decide, not the number), at 1.6 s of matching CPU against 8.3 s; rings and coding
-#: shrink in proportion. docs/speed.md.
-REFINE_SAMPLES = 350
+#: FPS points of each shape that seed a refined map (at most ``n_samples``). Fewer is coarse to
+#: fine (ZoomOut needs a few hundred good seeds) and cheaper, but not free: with the checked
+#: refinement, cat0 -> cat1 refined (fraction within 0.15 / mean error) was 1.000 / 0.0175 from
+#: 1000 points, 0.988 / 0.0337 from 700, 0.989 / 0.0355 from 500, 0.992 / 0.0389 from 350, and
+#: victoria12 -> victoria7 0.961 / 0.0454 from 500, 0.978 / 0.0532 from 700 (an earlier
+#: refinement on 4 pairs had shown no loss at 350). So the default keeps 1000; ``refine_samples``
+#: trades accuracy for time (docs/speed.md).
+REFINE_SAMPLES = 1000
 
 
 def sample_counts(method: str, n_samples: int, n_target_samples: Optional[int] = None,
