@@ -119,7 +119,8 @@ class RunFigures:
     stderr: str
 
 
-def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: float = 0.05) -> RunFigures:
+def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: float = 0.05,
+                 cwd: Optional[str] = None) -> RunFigures:
     """Run ``command`` and measure its whole process tree (wall, CPU, peak summed RSS).
 
     The CPU is the larger of the sampled tree CPU and the kernel's ``RUSAGE_CHILDREN`` account
@@ -127,7 +128,8 @@ def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: f
     """
     before = os.times()
     clock = time.perf_counter()
-    proc = subprocess.Popen(list(command), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(list(command), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            cwd=cwd)
     monitor = TreeMonitor(proc.pid, interval, pss=True)
     with monitor:
         out, err = proc.communicate()

@@ -427,7 +427,8 @@ def main() -> int:
                         command = sirf_command() + ["match", str(src), str(tgt), "-o", str(out_map),
                                                     "--method", method, "--samples", str(args.samples)]
                         command += args.sirf_args.split() if code is None else []
-                        run = run_measured(command, env=child_env(code=code))
+                        # from the work folder: `python -c` puts the current folder first on sys.path
+                        run = run_measured(command, env=child_env(code=code), cwd=str(work))
                         if run.returncode != 0:
                             print(run.stderr, file=sys.stderr)
                             return 1
