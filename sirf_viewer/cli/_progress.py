@@ -7,10 +7,11 @@ tqdm bar per stage on stderr. Bars are drawn when stderr is a terminal, or alway
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
-from typing import Callable, Optional
+from typing import Iterator, Optional
 
 
 def progress_enabled(quiet: bool = False) -> bool:
@@ -32,11 +33,23 @@ class ProgressBars:
     Use one instance per engine call.
     """
 
+    #: seconds between redraws while the engine reports nothing (a long eigenpair solve): the
+    #: elapsed time keeps moving, so a user sees the command is alive
+    TICK = 1.0
+
     def __init__(self, prefix: str = "") -> None:
         self.prefix = prefix
         self._bar = None
         self._stage: Optional[str] = None
         self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._ticker: Optional[threading.Thread] = None
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.TICK):
+            with self._lock:
+                if self._bar is not None:
+                    self._bar.refresh()
 
     def __call__(self, stage: str, fraction: float) -> None:
         from tqdm import tqdm
@@ -47,6 +60,8 @@ class ProgressBars:
                 self._bar = tqdm(total=1000, desc=f"{self.prefix}{stage}", file=sys.stderr, leave=True,
                                  dynamic_ncols=True,
                                  bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} elapsed, {remaining} left")
+                self._ticker = threading.Thread(target=self._tick, name="progress-tick", daemon=True)
+                self._ticker.start()
             elif stage != self._stage:
                 self._bar.set_description_str(f"{self.prefix}{stage}", refresh=False)
             self._stage = stage
@@ -56,12 +71,27 @@ class ProgressBars:
                 self._bar.refresh()
 
     def close(self) -> None:
+        self._stop.set()
+        if self._ticker is not None:
+            self._ticker.join()
+            self._ticker = None
         with self._lock:
             if self._bar is not None:
                 self._bar.close()
                 self._bar = None
 
 
-def progress_bar(quiet: bool = False, prefix: str = "") -> Optional[Callable[[str, float], None]]:
-    """A :class:`ProgressBars` callback, or None when bars are off (see :func:`progress_enabled`)."""
-    return ProgressBars(prefix) if progress_enabled(quiet) else None
+@contextlib.contextmanager
+def progress_bar(quiet: bool = False, prefix: str = "") -> Iterator[Optional[ProgressBars]]:
+    """A :class:`ProgressBars` callback for one engine call (closed on exit), or None when bars
+    are off (see :func:`progress_enabled`)::
+
+        with progress_bar() as bars:
+            shape.ring_descriptors(centers, params, progress=bars)
+    """
+    bars = ProgressBars(prefix) if progress_enabled(quiet) else None
+    try:
+        yield bars
+    finally:
+        if bars is not None:
+            bars.close()

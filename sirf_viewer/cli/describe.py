@@ -48,14 +48,10 @@ def run(args: argparse.Namespace) -> int:
     memory.require(memory.rings_bytes(args.points, args.rings, args.samples), options)
     memory.require(memory.mesh_bytes(shape.mesh.n_vertices) + memory.rings_bytes(args.points, args.rings, args.samples),
                    f"{args.mesh} ({shape.mesh.n_vertices} vertices) with {options}")
-    for step in ("points", "descriptors"):
-        bars = progress_bar()
-        if step == "points":
-            centers = shape.feature_points(args.points, seed=args.seed, progress=bars)
-        else:
-            descriptors = shape.ring_descriptors(centers, params, progress=bars)
-        if bars is not None:
-            bars.close()
+    with progress_bar() as bars:
+        centers = shape.feature_points(args.points, seed=args.seed, progress=bars)
+    with progress_bar() as bars:
+        descriptors = shape.ring_descriptors(centers, params, progress=bars)
     rings = shape.rings(centers, params)
     meta = {"mesh": str(args.mesh), "content_hash": shape.mesh.content_hash, "points": args.points,
             "seed": args.seed, "radius_fraction": args.radius, "n_rings": args.rings,

@@ -63,10 +63,8 @@ def _training_rings(args: argparse.Namespace, params) -> tuple[np.ndarray, list[
     for path, shape in zip(args.meshes, shapes):
         n = min(args.points, shape.mesh.n_vertices)
         centers = shape.feature_points(n, seed=args.seed)
-        bars = progress_bar(args.quiet, prefix=f"{path}: ")
-        descriptors = shape.ring_descriptors(centers, params, progress=bars)
-        if bars is not None:
-            bars.close()
+        with progress_bar(args.quiet, prefix=f"{path}: ") as bars:
+            descriptors = shape.ring_descriptors(centers, params, progress=bars)
         usable = np.all(np.isfinite(descriptors), axis=(1, 2, 3))
         parts.append(descriptors[usable])
         meshes.append({"path": str(path), "content_hash": shape.mesh.content_hash, "points": int(n),

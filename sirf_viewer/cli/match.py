@@ -123,9 +123,10 @@ def run(args: argparse.Namespace) -> int:
                        f"fewer than --samples {args.samples}")
     cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     try:
-        result = match_shapes_cached(source, target, cache, dictionary=dictionary, descriptor=args.descriptor,
-                                     method=args.method, n_samples=args.samples, source_vertices=clean_ids,
-                                     seed=args.seed, progress=progress_bar())
+        with progress_bar() as bars:
+            result = match_shapes_cached(source, target, cache, dictionary=dictionary, descriptor=args.descriptor,
+                                         method=args.method, n_samples=args.samples, source_vertices=clean_ids,
+                                         seed=args.seed, progress=bars)
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)

@@ -112,20 +112,25 @@ def _shapes_views(args, a, b):
     for shape, ring_ids in ((a, args.ring_vertex), (b, [])):
         if shape is None:
             continue
-        values = None if column is None else calls.shading_values(shape, progress=progress_bar())[:, column]
+        values = None
+        if column is not None:
+            with progress_bar() as bars:
+                values = calls.shading_values(shape, progress=bars)[:, column]
         view = scene.shape_view(shape.mesh, values, title=args.descriptor if column is not None else None,
                                 cmap=args.cmap)
         view.layers[0].scalar_bar_title = None if column is None else f"{args.descriptor} ({len(views) + 1})"
         tube = tube_radius_for(shape.mesh.vertices)
         if ring_ids:
             centers = shape.mesh.clean_ids(ring_ids)
-            rings = calls.compute_ring_set(shape, centers, params, progress=progress_bar())
+            with progress_bar() as bars:
+                rings = calls.compute_ring_set(shape, centers, params, progress=bars)
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/click"):
                 view.put(layer)
             view.put(scene.point_layer(shape.mesh.vertices[centers], "pick",
                                        radius=0.006 * bbox_diagonal(shape.mesh.vertices)))
         if args.feature_points:
-            rings = calls.feature_rings(shape, args.feature_points, params, seed=args.seed, progress=progress_bar())
+            with progress_bar() as bars:
+                rings = calls.feature_rings(shape, args.feature_points, params, seed=args.seed, progress=bars)
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/fps"):
                 view.put(layer)
             view.put(scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
@@ -152,7 +157,8 @@ def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
 
     settings = calls.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
                                    dictionary=args.dictionary or "")
-    result = calls.run_match(a, b, settings, dictionary, progress=progress_bar())
+    with progress_bar() as bars:
+        result = calls.run_match(a, b, settings, dictionary, progress=bars)
     errors = None
     if gt is not None:
         errors = calls.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh)
