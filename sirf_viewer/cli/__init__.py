@@ -30,13 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="sirf", description="Shift-Invariant Ring Feature (SI-RF) for 3D shapes")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
-    for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"sirf_viewer.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"sirf_viewer.cli.{name}":
-                continue  # command not built yet
-            raise
+    for name in COMMANDS:   # a command module that fails to import is a bug: let it raise
+        module = importlib.import_module(f"sirf_viewer.cli.{name}")
         module.add_parser(sub).set_defaults(_run=module.run)
     return parser
 

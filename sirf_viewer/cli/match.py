@@ -103,11 +103,13 @@ def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.geometry.mesh import MeshError
     from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     check_output_file(args.output, (), [args.source, args.target, args.dictionary, args.source_vertices])
     from . import _memory as memory
 
     memory.require(2 * memory.codes_bytes(args.samples, 8, 80, 80), f"--samples {args.samples}")
+    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     dictionary = resolve_dictionary(args.dictionary, args.descriptor)
     source = ShapeAnalysis.from_file(args.source, seed=args.seed)
     target = ShapeAnalysis.from_file(args.target, seed=args.seed)
@@ -121,12 +123,12 @@ def run(args: argparse.Namespace) -> int:
     if clean_ids is None and source.mesh.n_vertices < args.samples:
         raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
                        f"fewer than --samples {args.samples}")
-    cache = None if args.cache is None else DiskShapeCache(check_cache_folder(args.cache))
     try:
+        options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples,
+                               seed=args.seed)
         with progress_bar() as bars:
-            result = match_shapes_cached(source, target, cache, dictionary=dictionary, descriptor=args.descriptor,
-                                         method=args.method, n_samples=args.samples, source_vertices=clean_ids,
-                                         seed=args.seed, progress=bars)
+            result = match_shapes_cached(source, target, cache, options, dictionary=dictionary,
+                                         source_vertices=clean_ids, progress=bars)
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)
