@@ -472,3 +472,21 @@ def test_learn_refuses_to_write_nan_atoms(hostile, tmp_path, capsys, monkeypatch
                  "--quiet", "-o", str(out)]) == 2
     _assert_one_line(capsys, "learn", ["d.npz", "NaN"])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_batch_refuses_points_that_cannot_fit_in_a_worker(hostile, tmp_path, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "good.off").write_bytes(hostile["good.off"].read_bytes())
+    assert main(["batch", str(data), "-o", str(tmp_path / "cache"), "--points", "100000",
+                 "--memory-limit", "4GB"]) == 2
+    _assert_one_line(capsys, "batch", ["--points 100000", "--memory-limit 4GB"])
+    assert not (tmp_path / "cache").exists()
+
+
+def test_sweep_refuses_training_that_cannot_fit(hostile, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SIRF_MEMORY_LIMIT", "4GiB")
+    data = _tosca(tmp_path / "data", hostile["good.off"], hostile["good.off"])
+    assert main(["sweep", str(data), "--every", "1", "--train-points", "5000000", "-o", str(tmp_path / "r")]) == 2
+    _assert_one_line(capsys, "sweep", ["--train-points 5000000", "SIRF_MEMORY_LIMIT=4GiB"])
+    assert not (tmp_path / "r").exists()

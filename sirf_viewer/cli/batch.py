@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from ._validate import check_reachable
 
     check_output_folder(args.output, [args.dataset, args.dictionary])
+    _check_memory(args)
     dictionary = None
     if not args.no_dictionary:
         dictionary = args.dictionary or DEFAULT_DICTIONARY
@@ -102,6 +103,28 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
     print_summary(summary, args.output)
     return 1 if summary.failed else 0
+
+
+def _check_memory(args: argparse.Namespace) -> None:
+    """Refuse a --points whose per-shape arrays cannot fit in one worker.
+
+    A shape's point-to-point distances are a (points, points) float64 matrix while computed,
+    its SI-RF rows points x 5176 values and its codes a few more per point: the estimate is
+    ``points**2 x 8 B + points x 80 kB``, against ``--memory-limit`` (a cap Dask enforces, not
+    an allocation, so workers x limit may exceed the machine) or, for ``auto`` and an external
+    scheduler, against this machine's budget.
+    """
+    from . import _memory as memory
+
+    need = 8 * args.points ** 2 + 80_000 * args.points
+    what = f"--points {args.points} (a {args.points} x {args.points} distance matrix per shape)"
+    limit = memory.parse_size(args.memory_limit) if args.memory_limit != "auto" else None
+    if args.scheduler is None and limit is not None:
+        if need > limit:
+            raise CliError(f"{what} needs about {memory.human(need)} per worker, more than "
+                           f"--memory-limit {args.memory_limit}; use fewer points or a larger limit")
+    else:
+        memory.require(need, what)
 
 
 def print_summary(summary, cache_dir) -> None:

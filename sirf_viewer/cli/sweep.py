@@ -125,8 +125,15 @@ def run(args: argparse.Namespace) -> int:
         pairs = select_pairs(dataset, args.pairs, args.every, args.limit, args.offset)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
-    check_pair_meshes(dataset, pairs)
     train = sorted({a for a, _ in pairs})
+    from . import _memory as memory
+
+    n_train = args.train_points * len(train)
+    memory.require(2 * memory.codes_bytes(args.samples, 8, max(bases), 80)
+                   + memory.rings_bytes(n_train, 4, 80) + memory.codes_bytes(n_train, 8, max(bases), 80),
+                   f"--samples {args.samples}, --train-points {args.train_points} x {len(train)} training shapes, "
+                   f"--bases up to {max(bases)}")
+    check_pair_meshes(dataset, pairs)
     cache = ShapeCache(dataset, ShapeAnalysis.from_file, args.seed, size=max(6, len(train) + 2))
     with atomic_folder(args.output) as staging:
         _sweep(args, dataset, cache, pairs, train, methods, radii, bases, staging)
