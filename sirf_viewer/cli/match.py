@@ -126,8 +126,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples,
                                seed=args.seed)
-        result = match_shapes_cached(source, target, cache, options, dictionary=dictionary,
-                                     source_vertices=clean_ids, progress=progress_bar())
+        with progress_bar() as bars:
+            result = match_shapes_cached(source, target, cache, options, dictionary=dictionary,
+                                         source_vertices=clean_ids, progress=bars)
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)
