@@ -6,15 +6,16 @@ import argparse
 import csv
 import json
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from . import CliError
-from ._io import atomic_path
+from . import _validate as v
+from ._io import atomic_folder, atomic_path, check_output_folder
 
-DESCRIPTOR_COUNT = ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
+# the choices and defaults of engine/retrieval/collection.py (RetrievalOptions), repeated so that
+# parsing the command line does not import the engine
 SIRF_WORDS = ("signed", "mass", "pooled")
 DEFAULT_SIRF_WORDS = "signed"
 DEFAULT_SIRF_POWER = 0.5
@@ -42,12 +43,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="CSV 'file,class' (file as listed by sirf batch, or its base name); default: "
                              "sub-folder name, or the file name without trailing digits")
     parser.add_argument("-o", "--output", metavar="REPORT_DIR", required=True, help="report folder")
-    parser.add_argument("--sigma", type=float, default=None,
+    parser.add_argument("--sigma", type=v.positive_float, default=None,
                         help="spatial kernel width, fraction of the geodesic diameter (default 0.1)")
-    parser.add_argument("--power", type=float, default=1.0,
+    parser.add_argument("--power", type=v.positive_float, default=1.0,
                         help="SI-HKS: power applied to the normalised SS-BoF entries (default 1, Shape Google; "
                              "0.5: Hellinger)")
-    parser.add_argument("--sirf-power", type=float, default=DEFAULT_SIRF_POWER,
+    parser.add_argument("--sirf-power", type=v.positive_float, default=DEFAULT_SIRF_POWER,
                         help=f"SI-RF: the same power (default {DEFAULT_SIRF_POWER:g})")
     parser.add_argument("--sirf-words", choices=SIRF_WORDS, default=DEFAULT_SIRF_WORDS,
                         help="SI-RF word weights of a point: 'signed' (default): positive and negative code "
@@ -65,26 +66,28 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         help="signed/mass words of points whose rings failed: 'idw' (default): the inverse-"
                              "distance weighted mean of those of the --fill-neighbours geodesically nearest points "
                              "with valid rings; 'nearest': those of the nearest one; 'drop': the point takes no part")
-    parser.add_argument("--fill-neighbours", type=int, default=None,
+    parser.add_argument("--fill-neighbours", type=v.positive_int, default=None,
                         help="valid points an 'idw' fill averages (default 5)")
     parser.add_argument("--sirf-word-weights", choices=SIRF_WORD_WEIGHTS, default=DEFAULT_SIRF_WORD_WEIGHTS,
                         help="signed words in blocks: 'variation' (default): each word weighted by the coefficient "
                              "of variation of its share over the collection's shapes, to the power "
                              "--sirf-weight-power (learned without labels, like a vocabulary); 'none'")
-    parser.add_argument("--sirf-weight-power", type=float, default=None,
+    parser.add_argument("--sirf-weight-power", type=v.non_negative_float, default=None,
                         help="exponent of those word weights (default 2)")
     parser.add_argument("--no-balance", action="store_true",
                         help="pooled words: do not give the 8 descriptor dimensions equal weight")
-    parser.add_argument("--words", type=int, default=48, help="SI-HKS vocabulary size (default 48)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the k-means vocabulary (default 0)")
+    parser.add_argument("--words", type=v.int_range(2, 4096), default=48, help="SI-HKS vocabulary size (default 48)")
+    parser.add_argument("--seed", type=v.seed, default=0, help="seed of the k-means vocabulary (default 0)")
     return parser
 
 
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.retrieval import batch
     from sirf_viewer.engine.retrieval import ssbof as retrieval
+    from sirf_viewer.engine.retrieval.collection import RetrievalOptions, load_entries, shape_vectors
     from sirf_viewer.engine.retrieval.metrics import evaluate_retrieval
 
+    check_output_folder(args.output, [args.cache, args.labels])
     sigma = retrieval.DEFAULT_SIGMA if args.sigma is None else args.sigma
     if not sigma > 0:
         raise CliError(f"--sigma must be positive (got {sigma})")
@@ -114,34 +117,46 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--fill-neighbours must be at least 1 (got {fill_neighbours})")
     if not weight_power >= 0:
         raise CliError(f"--sirf-weight-power must be non-negative (got {weight_power})")
-    vectors = global_descriptors(caches, sigma, args.words, args.seed, args.power, not args.no_balance,
-                                 args.sirf_words, args.sirf_power, args.sirf_blocks, args.failed_rings,
-                                 fill_neighbours, args.sirf_word_weights, weight_power)
+    options = RetrievalOptions(sigma=sigma, n_words=args.words, seed=args.seed, power=args.power,
+                               balance=not args.no_balance, sirf_words=args.sirf_words, sirf_power=args.sirf_power,
+                               sirf_blocks=args.sirf_blocks, failed_rings=args.failed_rings,
+                               fill_neighbours=fill_neighbours, sirf_word_weights=args.sirf_word_weights,
+                               sirf_weight_power=weight_power)
+    try:
+        vectors = shape_vectors(load_entries(caches), options)
+    except batch.CacheEntryError as exc:     # a corrupt entry: named in one line
+        raise CliError(str(exc)) from exc
+    except retrieval.RetrievalInputError as exc:
+        hint = " (--sirf-words pooled reads the older cache; --no-balance skips the dimensions)"
+        raise CliError(f"{args.cache}: {exc}{hint}") from exc
+    if "sirf" not in vectors:
+        print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
+    with atomic_folder(args.output) as staging:      # the report appears whole or not at all
+        report_dir = Path(staging)
+        metrics, per_class, curves = {}, {}, {}
+        for method, X in vectors.items():
+            D = retrieval.l2_distance_matrix(X)
+            scores = evaluate_retrieval(D, labels)
+            metrics[method] = {k: (round(100.0 * v, 2) if np.isfinite(v) else None) for k, v in scores.mean().items()}
+            per_class[method] = scores.per_class()
+            curves[method] = (scores.recall, scores.precision)
+            write_distances(report_dir / f"distances_{method}.csv", files, D)
+        write_json(report_dir / "metrics.json", metrics)
+        write_per_class(report_dir / "per_class.csv", per_class)
+        settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
+                    "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
+                    "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
+                    "fill_neighbours": fill_neighbours, "sirf_word_weights": args.sirf_word_weights,
+                    "sirf_weight_power": weight_power,
+                    "balance_dimensions": not args.no_balance,
+                    "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
+                    "params": manifest.get("params", {}), "files": files, "labels": labels}
+        write_json(report_dir / "settings.json", settings)
+        table = table_text(metrics, settings)
+        with atomic_path(report_dir / "table.md") as tmp:
+            Path(tmp).write_text(table)
+        plot_precision_recall(report_dir / "precision_recall.png", curves)
     report_dir = Path(args.output)
-    report_dir.mkdir(parents=True, exist_ok=True)
-    metrics, per_class, curves = {}, {}, {}
-    for method, X in vectors.items():
-        D = retrieval.l2_distance_matrix(X)
-        scores = evaluate_retrieval(D, labels)
-        metrics[method] = {k: (round(100.0 * v, 2) if np.isfinite(v) else None) for k, v in scores.mean().items()}
-        per_class[method] = scores.per_class()
-        curves[method] = (scores.recall, scores.precision)
-        write_distances(report_dir / f"distances_{method}.csv", files, D)
-    write_json(report_dir / "metrics.json", metrics)
-    write_per_class(report_dir / "per_class.csv", per_class)
-    settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
-                "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
-                "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
-                "fill_neighbours": fill_neighbours, "sirf_word_weights": args.sirf_word_weights,
-                "sirf_weight_power": weight_power,
-                "balance_dimensions": not args.no_balance,
-                "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
-                "params": manifest.get("params", {}), "files": files, "labels": labels}
-    write_json(report_dir / "settings.json", settings)
-    table = table_text(metrics, settings)
-    with atomic_path(report_dir / "table.md") as tmp:
-        Path(tmp).write_text(table)
-    plot_precision_recall(report_dir / "precision_recall.png", curves)
     print(table)
     print(f"report -> {report_dir}")
     return 0
@@ -191,99 +206,6 @@ def read_labels(path: str, files: list[str]) -> list:
         label = table.get(f, table.get(Path(f).name, table.get(Path(f).stem)))
         out.append(label)
     return out
-
-
-def global_descriptors(caches: list[Path], sigma: float, n_words: int, seed: int, power: float = 1.0,
-                       balance: bool = True, sirf_words: str = DEFAULT_SIRF_WORDS,
-                       sirf_power: float = DEFAULT_SIRF_POWER, sirf_blocks: str = DEFAULT_SIRF_BLOCKS,
-                       failed_rings: str = DEFAULT_FAILED_RINGS, fill_neighbours: Optional[int] = None,
-                       sirf_word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
-                       sirf_weight_power: Optional[float] = None) -> dict[str, np.ndarray]:
-    """SS-BoF vectors for each method the cache supports: {"sirf": (n, D1), "sihks": (n, D2)}.
-
-    ``sirf_words``: ``"signed"`` or ``"mass"`` (``signed_code_sums``, split by sign or added
-    up) or ``"pooled"`` (:func:`retrieval.sirf_descriptors` on ``code_words``). Signed and
-    mass words: ``failed_rings="idw"`` gives points whose rings failed the inverse-distance
-    weighted mean of the sums of their ``fill_neighbours`` nearest valid points (default
-    :data:`retrieval.DEFAULT_FILL_NEIGHBOURS`), ``"nearest"`` the sums of the nearest one
-    (:func:`retrieval.fill_failed_points`), ``"drop"`` a zero row; and
-    ``sirf_blocks="dimension-sign"`` makes one SS-BoF per descriptor dimension and sign
-    (``"dimension"``: per dimension; :func:`retrieval.sirf_block_descriptors`), ``"none"``
-    one SS-BoF with per-dimension weights (:func:`retrieval.sirf_mass_descriptors`).
-    ``sirf_word_weights="variation"`` weights signed words in blocks by
-    :func:`retrieval.word_variation_weights` (exponent ``sirf_weight_power``, default
-    :data:`retrieval.DEFAULT_WORD_WEIGHT_POWER`); the other SI-RF variants ignore it.
-    ``power`` is SI-HKS's, ``sirf_power`` SI-RF's (:func:`retrieval.ss_bof`).
-    """
-    from sirf_viewer.engine.retrieval import ssbof as retrieval
-
-    wanted = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
-    entries = []
-    from sirf_viewer.engine.retrieval.batch import CacheEntryError, load_cache_entry
-
-    for path in caches:
-        try:
-            data = load_cache_entry(path, wanted)
-        except CacheEntryError as exc:
-            raise CliError(str(exc)) from exc
-        if "sihks" not in data or "point_distances" not in data:
-            raise CliError(f"{path}: not a retrieval cache entry (run 'sirf batch' again)")
-        entries.append({name: data[name] for name in wanted if name in data})
-    distances = [e["point_distances"].astype(np.float64) for e in entries]
-    out = {}
-    n_dims = len(DESCRIPTOR_COUNT)
-    has_codes = all("code_words" in e for e in entries)
-    if sirf_words in ("signed", "mass") and all("signed_code_sums" in e and "ring_ok" in e for e in entries):
-        sums = [e["signed_code_sums"].astype(np.float64) for e in entries]
-        valid = [e["ring_ok"] for e in entries]
-        try:
-            out["sirf"] = _signed_word_descriptors(sums, distances, valid, sigma, n_dims, sirf_words, sirf_power,
-                                                   sirf_blocks, failed_rings, fill_neighbours, sirf_word_weights,
-                                                   sirf_weight_power)
-        except retrieval.RetrievalInputError as exc:
-            raise CliError(f"{caches[0].parent}: {exc}") from exc
-    elif sirf_words in ("signed", "mass") and has_codes:
-        raise CliError(f"{caches[0].parent}: the cache has no signed_code_sums (written by an older 'sirf batch'): "
-                       "run 'sirf batch' again, or use --sirf-words pooled")
-    elif has_codes:
-        try:
-            out["sirf"] = retrieval.sirf_descriptors([e["code_words"] for e in entries], distances, sigma,
-                                                     n_dims=n_dims if balance else None, power=sirf_power)
-        except retrieval.RetrievalInputError as exc:
-            raise CliError(f"{caches[0].parent}: {exc} (use --no-balance)") from exc
-    if "sirf" not in out:
-        print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
-    out["sihks"], _ = retrieval.sihks_descriptors([e["sihks"] for e in entries], distances,
-                                                  n_words=n_words, sigma=sigma, seed=seed, power=power)
-    return out
-
-
-def _signed_word_descriptors(sums: list, distances: list, valid: list, sigma: float, n_dims: int, words: str,
-                             power: float, blocks: str, failed_rings: str, fill_neighbours: Optional[int] = None,
-                             word_weights: str = DEFAULT_SIRF_WORD_WEIGHTS,
-                             weight_power: Optional[float] = None) -> np.ndarray:
-    """SI-RF SS-BoF of signed or mass words (see :func:`global_descriptors`)."""
-    from sirf_viewer.engine.retrieval import ssbof as retrieval
-
-    if failed_rings not in FAILED_RINGS:
-        raise CliError(f"unknown failed-ring handling {failed_rings!r} (use one of {', '.join(FAILED_RINGS)})")
-    k = 1 if failed_rings == "nearest" else (fill_neighbours or retrieval.DEFAULT_FILL_NEIGHBOURS)
-    if blocks != "none" and words == "signed":
-        return retrieval.sirf_block_descriptors(
-            sums, distances, valid, sigma, n_dims=n_dims, power=power, blocks=blocks,
-            fill_failed=failed_rings != "drop", n_neighbours=k, word_weights=word_weights,
-            weight_power=retrieval.DEFAULT_WORD_WEIGHT_POWER if weight_power is None else weight_power)
-    if failed_rings != "drop":
-        sums = [retrieval.fill_failed_points(S, D, ok, k) for S, D, ok in zip(sums, distances, valid)]
-        valid = [np.ones(S.shape[0], bool) for S in sums]
-    if words == "mass":
-        sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
-    if blocks != "none":  # mass words, one block per dimension
-        thetas = [np.where(np.asarray(ok, bool)[:, None], S, 0.0) for S, ok in zip(sums, valid)]
-        return np.array([retrieval.block_ss_bof(T, D, n_dims, sigma, power) for T, D in zip(thetas, distances)])
-    vectors, _ = retrieval.sirf_mass_descriptors(sums, distances, valid, sigma,
-                                                 n_dims=2 * n_dims if words == "signed" else n_dims, power=power)
-    return vectors
 
 
 def table_text(metrics: dict, settings: dict) -> str:
