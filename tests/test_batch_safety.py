@@ -183,19 +183,14 @@ def test_a_mesh_that_kills_its_worker_fails_and_the_batch_goes_on(dataset, tmp_p
     assert "Traceback" not in capfd.readouterr().err
 
 
-def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capfd):  # noqa: F811
+def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capfd, monkeypatch):  # noqa: F811
     from sirf_viewer.cli import main
+    from sirf_viewer.engine.api import describe
 
     cache = tmp_path / "cache"
-    from sirf_viewer.engine.retrieval import batch as engine_batch
-
-    original = engine_batch.describe_for_retrieval
-    engine_batch.describe_for_retrieval = summary_compute
-    try:
-        code = main(["batch", str(dataset), "-o", str(cache), "--workers", "1", "--memory-limit", "1GB",
-                     "--no-dictionary", "--no-progress"])
-    finally:
-        engine_batch.describe_for_retrieval = original
+    monkeypatch.setattr(describe, "describe_for_retrieval", summary_compute)
+    code = main(["batch", str(dataset), "-o", str(cache), "--workers", "1", "--memory-limit", "1GB",
+                 "--no-dictionary", "--no-progress"])
     err = capfd.readouterr().err
     assert code == 1 and "Traceback" not in err
     assert sorted(line.split(":")[1].strip() for line in err.splitlines() if line.startswith("failed:")) == \

@@ -172,8 +172,8 @@ def usable_shapes(manifest: dict, cache: Path) -> tuple[list[str], list[Path]]:
             continue
         try:   # a name outside the cache folder, or an entry whose size or checksum changed: one line
             path = batch.confined_entry(cache, shape.get("cache", ""))
-            if path.is_file():
-                batch.verify_entry(path, shape.get("size"), shape.get("sha256"), load=not shape.get("sha256"))
+            if path.is_file() and (shape.get("size") or shape.get("sha256")):   # the load test comes later
+                batch.verify_entry(path, shape.get("size"), shape.get("sha256"), load=False)
         except batch.CacheEntryError as exc:
             raise CliError(str(exc)) from exc
         if path.is_file():
