@@ -108,22 +108,27 @@ class Driver:
             time.sleep(0.001)
         return False
 
-    def front_points(self, key_or_plotter, vertices: np.ndarray, n: int, seed: int = 0):
-        """Widget positions of ``n`` vertices facing the camera (picked among the front 10%)."""
+    def front_points(self, plotter, vertices: np.ndarray, n: int, seed: int = 0, pick=None):
+        """Widget positions of ``n`` vertices facing the camera (among the front 10%), each on the
+        surface at its pixel when ``pick(x, y)`` (display pixels -> vertex or None) is given."""
         from PySide6.QtCore import QPoint
 
         from sirf_viewer.scene.picking import world_to_display
 
-        plotter = key_or_plotter
         cam = np.asarray(plotter.camera.position) - np.asarray(plotter.camera.focal_point)
         depth = vertices @ (cam / np.linalg.norm(cam))
         front = np.argsort(-depth)[: max(n, len(vertices) // 10)]
         rng = np.random.default_rng(seed)
+        ratio = plotter.devicePixelRatioF()
         points = []
-        for v in rng.choice(front, size=n, replace=False):
+        for v in rng.permutation(front):
             x, y, _ = world_to_display(plotter.renderer, vertices[v])
-            ratio = plotter.devicePixelRatioF()
-            points.append(QPoint(int(round(x / ratio)), int(round(plotter.height() - 1 - y / ratio))))
+            pos = QPoint(int(round(x / ratio)), int(round(plotter.height() - 1 - y / ratio)))
+            if pick is not None and pick(pos.x() * ratio, (plotter.height() - 1 - pos.y()) * ratio) is None:
+                continue      # a silhouette pixel that misses the surface
+            points.append(pos)
+            if len(points) == n:
+                break
         return points
 
     def measure(self, name: str, action, timeout: float = 60.0) -> float | None:
@@ -164,7 +169,8 @@ def bench_size(driver: Driver, path_a: str, path_b: str, clicks: int, with_match
     V = w.shape("A").mesh.vertices
     cpu0, wall0 = cpu_seconds(), time.monotonic()
     times = []
-    for pos in driver.front_points(plotter, V, clicks):
+    pick = lambda x, y: w.pick("A", x, y)  # noqa: E731
+    for pos in driver.front_points(plotter, V, clicks, pick=pick):
         times.append(driver.measure("click_to_rings", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton,
                                                                                     Qt.NoModifier, p)))
         driver.pump(0.05)
@@ -172,7 +178,7 @@ def bench_size(driver: Driver, path_a: str, path_b: str, clicks: int, with_match
     out["click_cpu_s"] = round(cpu_seconds() - cpu0, 3)
     out["click_wall_s"] = round(time.monotonic() - wall0, 3)
     hovers = []
-    for pos in driver.front_points(plotter, V, clicks, seed=1):
+    for pos in driver.front_points(plotter, V, clicks, seed=1, pick=pick):
         hovers.append(driver.measure("hover_readout", lambda p=pos: hover(plotter, p), timeout=5))
         driver.pump(0.03)
     out["hover_readout_s"] = _stats(hovers)
@@ -200,7 +206,11 @@ def bench_match(driver: Driver, clicks: int) -> dict:
     plotter = w.corr_plotter
     V = w.shape("A").mesh.vertices
     times = []
-    for pos in driver.front_points(plotter, V, clicks, seed=2):
+    def pick(x, y):                       # only clicks that land on A select a match
+        side, vertex = w._pick_correspondence(x, y)
+        return vertex if side == "A" else None
+
+    for pos in driver.front_points(plotter, V, clicks, seed=2, pick=pick):
         times.append(driver.measure("distance_shading", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton,
                                                                                       Qt.NoModifier, p), 30))
         driver.pump(0.05)
@@ -209,14 +219,15 @@ def bench_match(driver: Driver, clicks: int) -> dict:
 
 
 def bench_idle(driver: Driver, seconds: float) -> dict:
-    from PySide6.QtCore import QTimer
+    from PySide6.QtCore import QEventLoop, QTimer
 
     driver.wait(lambda: not (driver.window.compute.busy or driver.window.interactive.busy
                              or driver.window.loader.busy), 600)
     driver.pump(1.0)
     cpu0, wall0 = cpu_seconds(), time.monotonic()
-    QTimer.singleShot(int(seconds * 1000), driver.app.quit)
-    driver.app.exec()
+    loop = QEventLoop()          # a local loop: QApplication.exec() returning would stop the worker threads
+    QTimer.singleShot(int(seconds * 1000), loop.quit)
+    loop.exec()
     cpu, wall = cpu_seconds() - cpu0, time.monotonic() - wall0
     return {"idle_cpu_percent": round(100.0 * cpu / wall, 2), "idle_wall_s": round(wall, 2),
             "idle_cpu_s": round(cpu, 3)}
@@ -235,6 +246,11 @@ def bench_load_during_match(driver: Driver, other_b: str) -> dict:
     w.open_file("B", other_b)
     ok = driver.wait(lambda: w.shape("B") is not old, 300)
     seconds = time.perf_counter() - t0 if ok else None
+    if not ok:                                   # show where every thread is
+        import faulthandler
+
+        print("load during match: not done after 300 s; loader jobs", w.loader.pending(), file=sys.stderr)
+        faulthandler.dump_traceback(all_threads=True)
     cancelled = driver.wait(lambda: not w.compute_jobs, 120)
     return {"load_during_match_s": None if seconds is None else round(seconds, 3), "match_was_running": running,
             "obsolete_match_cancelled_within_120s": cancelled}

@@ -633,3 +633,45 @@ def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_p
     second = ExportDialog(pair, settings=window_settings, name_for=pair.default_export_name)
     assert os.path.dirname(second.path.text()) == str(tmp_path / "figs")
     assert second.scale.value() == 3.0 and second.transparent.isChecked() and second.what.currentData() == "B"
+
+
+def test_shading_controls_descriptor_and_colormap(qtbot, pair):
+    window = pair
+    for key in "AB":
+        n = window.shape(key).mesh.n_vertices
+        window._on_values(key, window.shape(key), np.column_stack([np.arange(n) * (c + 1.0) for c in range(8)]))
+    combo = window.panel.descriptor
+    combo.setFocus()
+    QTest.keyClick(combo, Qt.Key_End)                          # the last descriptor (AGD)
+    assert combo.currentIndex() == combo.count() - 1
+    plotter = window.views["A"].plotter
+    shown = np.asarray(plotter.actors["shape"].mapper.dataset.point_data["values"])
+    assert np.allclose(shown, np.arange(shown.size) * 8.0)
+    assert color_bar_title(plotter) == f"{combo.currentText()} (A)"
+    before = plotter.actors["shape"].mapper.lookup_table.GetTableValue(0)
+    window.panel.colormap.setFocus()
+    QTest.keyClick(window.panel.colormap, Qt.Key_Down)          # viridis -> plasma
+    assert window.model.shading.cmap == "plasma"
+    assert plotter.actors["shape"].mapper.lookup_table.GetTableValue(0) != before
+
+
+def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monkeypatch, mesh_files):
+    window = make_window(qtbot, tmp_path, auto_shading=False)
+    window.actions_by_text["Open demo pair"].trigger()
+    wait_loaded(qtbot, window, "A", "B")
+    assert os.path.basename(window.shape("A").path) == "demo_a.off" and window.ground_truth is not None
+    n = window.shape("A").mesh.n_vertices
+    for name in ("a.vts", "b.vts"):
+        np.savetxt(tmp_path / name, np.arange(1, n + 1, 7), fmt="%d")    # .vts files are 1-based
+    answers = [str(tmp_path / "a.vts"), str(tmp_path / "b.vts")]
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (answers.pop(0), "")))
+    window.actions_by_text["Load ground truth (.vts pair)..."].trigger()
+    assert window.ground_truth.source.size == len(range(1, n + 1, 7)) and "a.vts" in window.ground_truth.label
+    old = window.shape("B")
+    view_b = window.views["B"]
+    window.drop_files([mesh_files["a"]], view_b.mapToGlobal(view_b.rect().center()))
+    qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=WAIT)
+    assert window.shape("B").path == mesh_files["a"] and window.shape("A").path.endswith("demo_a.off")
+    window.actions_by_text["Quit"].trigger()
+    qtbot.waitUntil(lambda: not window.isVisible(), timeout=5000)
+    assert window.compute._thread.isFinished() and window.interactive._thread.isFinished()

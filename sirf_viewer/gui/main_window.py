@@ -4,10 +4,10 @@ The window holds no viewer state of its own: the model has it and emits events; 
 here (``_on_*``) draw what changed, and only that -- a click redraws the ring actors of one view,
 a threshold change the line colours. Every view renders on demand (no auto-update timers).
 
-Threads: three :class:`~sirf_viewer.gui.worker.TaskRunner` threads so nothing quick waits behind
+Threads: four :class:`~sirf_viewer.gui.worker.TaskRunner` threads so nothing quick waits behind
 something slow: ``compute`` (learning, matching, match errors), ``loader`` (reading meshes and their
-per-vertex descriptors) and ``interactive`` (rings of clicks and feature points, the feature field of a
-match). A load cancels the compute jobs it makes obsolete. Results come back by signal; only this
+per-vertex descriptors), ``interactive`` (rings of clicks and feature points) and ``features`` (the
+feature field of the match shown). A load cancels the compute jobs it makes obsolete. Results come back by signal; only this
 (GUI) thread touches a plotter.
 """
 
@@ -95,9 +95,12 @@ class MainWindow(QMainWindow):
         if cache_dir is None:
             cache_dir = os.path.join(QStandardPaths.writableLocation(QStandardPaths.CacheLocation), "results")
         self.cache = ResultCache(cache_dir or None)
+        #: per-shape disk cache of the engine (eigenpairs, descriptors, features), next to the results
+        self.shape_cache_dir = os.path.join(cache_dir, "shapes") if cache_dir else None
         self.compute = TaskRunner("sirf-compute", self)
         self.loader = TaskRunner("sirf-load", self)
         self.interactive = TaskRunner("sirf-interactive", self)
+        self.features = TaskRunner("sirf-features", self)
         self.model = ViewerModel(bridge.descriptor_names())
         self.demo = bridge.demo_files()
         self.dictionary: Any = None
@@ -869,12 +872,13 @@ class MainWindow(QMainWindow):
         if cached is not None and (gt is None or cached_errors is not None):
             finish((cached, cached_errors))
             return None
-        cache = self.cache
+        cache, shape_cache = self.cache, self.shape_cache_dir
 
         def job(progress):
             result = cache.get(key)
             if result is None:
-                result = bridge.run_match(a, b, settings, dictionary, progress)
+                extra = {"shape_cache": shape_cache} if shape_cache else {}
+                result = bridge.run_match(a, b, settings, dictionary, progress, **extra)
             errors = None
             if gt is not None:
                 errors = bridge.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh, progress)
@@ -914,7 +918,8 @@ class MainWindow(QMainWindow):
         self.corr_plotter.render()
         a, b = mv.shapes
         dictionary = self.dictionary
-        self.interactive.submit(
+        self.features.cancel()                 # the field of a match no longer shown
+        self.features.submit(
             lambda progress: bridge.match_feature_field(a, b, mv.settings, dictionary, progress),
             done=lambda field: self.model.set_feature_field(mv, field),
             error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000))
@@ -1172,7 +1177,7 @@ class MainWindow(QMainWindow):
             return
         self._shut = True
         self.model.events.disconnect_all()
-        for runner in (self.compute, self.loader, self.interactive):
+        for runner in (self.compute, self.loader, self.interactive, self.features):
             runner.shutdown()
         for view in list(self.views.values()) + [self.corr_view]:
             view.close_plotter()

@@ -32,6 +32,13 @@ HOVER_DELAY_MS = 15     # hover picks are coalesced: at most one per event-loop 
 class _MouseFilter(QObject):
     """Turns the interactor's Qt mouse events into click / hover signals (never consumes them)."""
 
+    def _skip_interactor_render(self) -> None:
+        """VTK's trackball style renders when a button is released (``StopState``); for a click the
+        window renders anyway once the result is drawn, so that render is skipped."""
+        iren = self.view.plotter.iren.interactor
+        iren.EnableRenderOff()
+        QTimer.singleShot(0, iren.EnableRenderOn)
+
     def __init__(self, view: View3D) -> None:
         super().__init__(view)
         self.view = view
@@ -39,11 +46,12 @@ class _MouseFilter(QObject):
 
     def eventFilter(self, obj, event) -> bool:
         kind = event.type()
-        if kind == QEvent.MouseButtonPress and event.button() == Qt.LeftButton:
+        if kind in (QEvent.MouseButtonPress, QEvent.MouseButtonDblClick) and event.button() == Qt.LeftButton:
             self._press = event.position().toPoint()
         elif kind == QEvent.MouseButtonRelease and event.button() == Qt.LeftButton and self._press is not None:
             pos = event.position().toPoint()
             if (pos - self._press).manhattanLength() <= CLICK_SLOP:
+                self._skip_interactor_render()
                 self.view.emit_click(pos, time.perf_counter())
             self._press = None
         elif kind == QEvent.MouseMove and event.buttons() == Qt.NoButton:

@@ -288,14 +288,19 @@ def match_feature_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings,
 
 
 def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Any = None,
-              progress: Optional[ProgressCallback] = None):
-    """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``."""
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+              progress: Optional[ProgressCallback] = None, shape_cache: Optional[str] = None):
+    """``engine.pipeline.match_shapes`` on the two shapes; returns its ``MatchResult``.
+
+    ``shape_cache``: a folder for the per-shape disk cache (:mod:`.shape_cache`): a shape matched
+    before (any partner, same settings) skips its eigenpairs, descriptors and features. None: no cache.
+    """
+    from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
 
     dictionary = resolve_dictionary(settings, dictionary, progress)
-    return match_shapes(a.analysis, b.analysis, dictionary=dictionary, descriptor=settings.descriptor,
-                        method=settings.method, n_samples=settings.n_samples, seed=settings.seed,
-                        progress=progress)
+    cache = DiskShapeCache(shape_cache) if shape_cache else None
+    return match_shapes_cached(a.analysis, b.analysis, cache, dictionary=dictionary,
+                               descriptor=settings.descriptor, method=settings.method,
+                               n_samples=settings.n_samples, seed=settings.seed, progress=progress)
 
 
 def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300, ring_params=None,
