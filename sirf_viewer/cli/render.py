@@ -93,10 +93,10 @@ def _shapes_views(args, a, b):
     import numpy as np
 
     from sirf_viewer import scene
-    from sirf_viewer.engine.api import viewer as calls
+    from sirf_viewer.engine.api import viewer
     from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 
-    names = calls.descriptor_names()
+    names = viewer.descriptor_names()
     column = None
     if args.descriptor.lower() != "none":
         if args.descriptor not in names:
@@ -105,7 +105,7 @@ def _shapes_views(args, a, b):
     params = None
     if args.ring_vertex or args.feature_points:
         try:
-            params = calls.ring_params(args.rings, args.samples, args.radius)
+            params = viewer.ring_params(args.rings, args.samples, args.radius)
         except ValueError as exc:
             raise CliError(str(exc)) from exc
     views = []
@@ -115,7 +115,7 @@ def _shapes_views(args, a, b):
         values = None
         if column is not None:
             with progress_bar() as bars:
-                values = calls.shading_values(shape, progress=bars)[:, column]
+                values = viewer.shading_values(shape, progress=bars)[:, column]
         view = scene.shape_view(shape.mesh, values, title=args.descriptor if column is not None else None,
                                 cmap=args.cmap)
         view.layers[0].scalar_bar_title = None if column is None else f"{args.descriptor} ({len(views) + 1})"
@@ -123,14 +123,14 @@ def _shapes_views(args, a, b):
         if ring_ids:
             centers = shape.mesh.clean_ids(ring_ids)
             with progress_bar() as bars:
-                rings = calls.compute_ring_set(shape, centers, params, progress=bars)
+                rings = viewer.compute_ring_set(shape, centers, params, progress=bars)
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/click"):
                 view.put(layer)
             view.put(scene.point_layer(shape.mesh.vertices[centers], "pick",
                                        radius=0.006 * bbox_diagonal(shape.mesh.vertices)))
         if args.feature_points:
             with progress_bar() as bars:
-                rings = calls.feature_rings(shape, args.feature_points, params, seed=args.seed, progress=bars)
+                rings = viewer.feature_rings(shape, args.feature_points, params, seed=args.seed, progress=bars)
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/fps"):
                 view.put(layer)
             view.put(scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
@@ -141,27 +141,27 @@ def _shapes_views(args, a, b):
 
 
 def _ground_truth(args, a, b):
-    from sirf_viewer.engine.api import viewer as calls
+    from sirf_viewer.engine.api import viewer
 
     if args.ground_truth:
         if "," in args.ground_truth:
             va, vb = args.ground_truth.split(",", 1)
-            return calls.ground_truth_from_vts(va, vb, a.mesh, b.mesh)
-        return calls.ground_truth_from_map(args.ground_truth, a.mesh, b.mesh)
-    return calls.find_ground_truth(a.path, b.path, a.mesh, b.mesh, calls.demo_files())
+            return viewer.ground_truth_from_vts(va, vb, a.mesh, b.mesh)
+        return viewer.ground_truth_from_map(args.ground_truth, a.mesh, b.mesh)
+    return viewer.find_ground_truth(a.path, b.path, a.mesh, b.mesh, viewer.demo_files())
 
 
 def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
     from sirf_viewer import scene
-    from sirf_viewer.engine.api import viewer as calls
+    from sirf_viewer.engine.api import viewer
 
-    settings = calls.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
+    settings = viewer.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
                                    dictionary=args.dictionary or "")
     with progress_bar() as bars:
-        result = calls.run_match(a, b, settings, dictionary, progress=bars)
+        result = viewer.run_match(a, b, settings, dictionary, progress=bars)
     errors = None
     if gt is not None:
-        errors = calls.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh)
+        errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh)
     title = f"{descriptor} {method}"
     if errors is not None:
         title += f"  {float((errors <= args.threshold).mean()):.1%} correct"
@@ -187,11 +187,11 @@ def _run(args: argparse.Namespace) -> int:
     from sirf_viewer.scene.export import use_egl_if_headless
 
     use_egl_if_headless()
-    from sirf_viewer.engine.api import viewer as calls
+    from sirf_viewer.engine.api import viewer
     from sirf_viewer.scene.export import export_png
 
-    a = calls.load_shape(args.shape_a)
-    b = calls.load_shape(args.shape_b) if args.shape_b else None
+    a = viewer.load_shape(args.shape_a)
+    b = viewer.load_shape(args.shape_b) if args.shape_b else None
     shape = (1, 1)
     if view_kind == "shapes":
         views = _shapes_views(args, a, b)
