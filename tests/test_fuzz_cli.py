@@ -141,7 +141,6 @@ def test_learn_never_writes_a_dictionary_with_nan_atoms(hostile, tmp_path, capsy
 
 # ------------------------------------------------------------------ options
 
-GOOD = "{good}"
 OPTION_CASES = [
     # (argv with {good}, {out}, the option named in the line)
     ("describe {good} -o {out}/a.npz --seed -1", "--seed"),
