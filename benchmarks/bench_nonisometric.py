@@ -41,17 +41,20 @@ DAMAGE = 0.02   # refined below its seed by more than this: the refinement damag
 
 def dataset_pairs(args: argparse.Namespace, dictionary) -> list[dict]:
     """One row per pair of the TOSCA-layout data set: scores per method, times."""
-    from sirf_viewer.cli.eval import ShapeCache, evaluate_pair, select_pairs
+    from sirf_viewer.cli.eval import select_pairs
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.dataset_eval import ShapeCache, evaluate_pair
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     ds = TOSCADataset.open(args.dataset)
     pairs = select_pairs(ds, None, args.every, args.limit, args.offset)
-    cache = ShapeCache(ds, 0, size=24)
+    cache = ShapeCache(ds, ShapeAnalysis.from_file, 0, size=24)
     rows = []
     for k, (a, b) in enumerate(pairs):
         cpu = time.process_time()
-        records = evaluate_pair(ds, cache, a, b, [("sirf", m) for m in METHODS], args.samples, dictionary, 0,
-                                keep_result=bool(args.dump))
+        records = evaluate_pair(ds, cache, a, b, [("sirf", m) for m in METHODS], MatchOptions(n_samples=args.samples),
+                                dictionary, keep_result=bool(args.dump))
         if args.dump:
             dump(Path(args.dump) / f"{a}__{b}.npz", records)
         rows.append(pair_row(a, b, records, time.process_time() - cpu))
@@ -73,7 +76,7 @@ def cat_lion_row(args: argparse.Namespace, dictionary) -> dict:
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.data.datasets import load_vertex_map, vts_pairs_to_clean
     from sirf_viewer.engine.matching.evaluation import DistanceFields, score_matches
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    from sirf_viewer.engine.matching.pipeline import MatchOptions, match_shapes
 
     lion = ShapeAnalysis.from_file(CAT_LION / "lion-00.off")
     cat = ShapeAnalysis.from_file(CAT_LION / "cat-00.off")
@@ -84,7 +87,7 @@ def cat_lion_row(args: argparse.Namespace, dictionary) -> dict:
     cpu = time.process_time()
     for method in METHODS:
         clock = time.perf_counter()
-        result = match_shapes(lion, cat, dictionary=dictionary, method=method, n_samples=args.samples)
+        result = match_shapes(lion, cat, MatchOptions(method=method, n_samples=args.samples), dictionary=dictionary)
         seconds = time.perf_counter() - clock
         score = score_matches(fields, cat.diameter, result.source_vertices, result.target_vertices, gt, None,
                               lion.mesh.vertices, source_graph=lion.solver.edge_graph)

@@ -29,10 +29,11 @@ def shapes():
 def _match(shapes, cache, method="refined"):
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.api.shape_cache import match_shapes_cached
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     source, target, dictionary = shapes
-    return match_shapes_cached(ShapeAnalysis(source), ShapeAnalysis(target), cache, dictionary=dictionary,
-                               method=method, n_samples=40)
+    return match_shapes_cached(ShapeAnalysis(source), ShapeAnalysis(target), cache,
+                               MatchOptions(method=method, n_samples=40), dictionary=dictionary)
 
 
 def test_second_match_hits_the_cache_and_gives_the_same_map(shapes, tmp_path, monkeypatch):
@@ -82,14 +83,15 @@ def test_a_corrupted_entry_is_recomputed(shapes, tmp_path):
 def test_other_settings_do_not_share_an_entry(shapes, tmp_path):
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.api.shape_cache import DiskShapeCache, settings_for
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     source = ShapeAnalysis(shapes[0])
     cache = DiskShapeCache(tmp_path)
     base = cache.path(source, settings_for(source, 40, shapes[2]))
     assert cache.path(source, settings_for(source, 41, shapes[2])) != base
-    assert cache.path(source, settings_for(source, 40, shapes[2], seed=1)) != base
+    assert cache.path(source, settings_for(source, 40, shapes[2], MatchOptions(seed=1))) != base
     assert cache.path(source, settings_for(source, 40, None)) != base
-    assert cache.path(source, settings_for(source, 40, shapes[2], handedness_weight=0.0)) != base
+    assert cache.path(source, settings_for(source, 40, shapes[2], MatchOptions(handedness_weight=0.0))) != base
     assert cache.path(ShapeAnalysis(shapes[1]), settings_for(source, 40, shapes[2])) != base
 
 

@@ -11,11 +11,10 @@ from PySide6.QtCore import QSignalBlocker, QTimer, Signal
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout,
                                QLabel, QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
 
+from sirf_viewer.engine.api.viewer import MATCH_DESCRIPTORS, MATCH_METHODS
 from sirf_viewer.model import RANGE_MODES
 
 DEBOUNCE_MS = 250
-
-from sirf_viewer.engine.api.viewer import MATCH_DESCRIPTORS, MATCH_METHODS
 
 COLORMAPS = ("viridis", "plasma", "inferno", "magma", "cividis", "coolwarm", "jet", "turbo", "RdYlBu_r")
 STAGES = ("descriptors", "dictionary", "coding", "matching")
