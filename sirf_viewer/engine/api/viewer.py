@@ -283,12 +283,19 @@ def match_feature_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings,
 
 
 def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Optional[Dictionary] = None,
-              progress: Optional[ProgressCallback] = None) -> MatchResult:
-    """:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` on the two shapes."""
+              progress: Optional[ProgressCallback] = None, shape_cache: Optional[str] = None) -> MatchResult:
+    """:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` on the two shapes.
+
+    ``shape_cache``: a folder for the per-shape disk cache (:mod:`.shape_cache`): a shape matched
+    before (any partner, same settings) skips its eigenpairs, descriptors and features. None: no cache.
+    """
+    from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
+
     dictionary = resolve_dictionary(settings, dictionary, progress)
     options = MatchOptions(descriptor=settings.descriptor, method=settings.method, n_samples=settings.n_samples,
                            seed=settings.seed)
-    return match_shapes(a.analysis, b.analysis, options, dictionary=dictionary, progress=progress)
+    cache = DiskShapeCache(shape_cache) if shape_cache else None
+    return match_shapes_cached(a.analysis, b.analysis, cache, options, dictionary=dictionary, progress=progress)
 
 
 def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300,
