@@ -152,6 +152,7 @@ def test_irregular_meshes_rings_are_aligned_and_flag_failures(irregular):
 
 
 @pytest.mark.shared
+@pytest.mark.slow
 def test_crash_mesh_rings_in_one_process():
     """The SHREC'07 mesh on which potpourri3d's tracer segfaults: rings at the crashing vertices
     and 300 FPS points, serially, in a child process (a crash would show as its exit status)."""
