@@ -64,13 +64,16 @@ def survivors(children: list, grace: float = 5.0) -> list:
     return alive
 
 
-def describe_args(mesh, tmp_path):
-    return ["describe", mesh, "--points", "400", "-o", tmp_path / "out.npz"]
+def command_args(command, mesh, tmp_path):
+    if command == "describe":
+        return ["describe", mesh, "--points", "400", "-o", tmp_path / "out.npz"]
+    return ["match", mesh, mesh, "--samples", "400", "-o", tmp_path / "out.txt"]
 
 
+@pytest.mark.parametrize("command", ["describe", "match"])
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
-def test_no_child_survives_a_killed_describe(big_sphere, tmp_path, sig):
-    process = start(describe_args(big_sphere, tmp_path), tmp_path)
+def test_no_child_survives_a_killed_command(big_sphere, tmp_path, sig, command):
+    process = start(command_args(command, big_sphere, tmp_path), tmp_path)
     children = wait_for_children(process)
     process.send_signal(sig)
     status = process.wait(timeout=60)
@@ -78,9 +81,9 @@ def test_no_child_survives_a_killed_describe(big_sphere, tmp_path, sig):
     assert not alive, f"still running 5 s after {sig.name}: {[' '.join(c.cmdline())[:120] for c in alive]}"
     if sig == signal.SIGTERM:
         lines = (tmp_path / "stderr.txt").read_text().strip().splitlines()
-        assert status == 143 and lines[-1] == "sirf describe: terminated", lines[-3:]
+        assert status == 143 and lines[-1] == f"sirf {command}: terminated", lines[-3:]
         assert "Traceback" not in "\n".join(lines)
-    assert not (tmp_path / "out.npz").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("out.")]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
 
 

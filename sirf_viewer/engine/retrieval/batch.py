@@ -563,7 +563,8 @@ def local_cluster(n_workers: int, memory_limit):
     The scheduler and workers listen on 127.0.0.1 over TLS with mutual authentication by
     certificates made for this cluster (``Security.temporary()``, held in this process's
     memory): another local user's or process's client cannot connect, submit code or read
-    results. Dask's own log lines are silenced (failures go to ``failures.csv``); a mesh whose
+    results. The scheduler's HTTP endpoints (health, metrics and, with bokeh, the read-only
+    dashboard; they take no code) listen on a free port of 127.0.0.1 only. Dask's own log lines are silenced (failures go to ``failures.csv``); a mesh whose
     task kills its worker more than :data:`WORKER_DEATHS_PER_MESH` times is recorded as failed,
     and only that mesh (a worker holds one task at a time).
     """
@@ -582,7 +583,7 @@ def local_cluster(n_workers: int, memory_limit):
     with dask.config.set(settings):
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
                             host="127.0.0.1", protocol="tls", security=Security.temporary(),
-                            dashboard_address=None, worker_dashboard_address=None,
+                            dashboard_address="127.0.0.1:0", worker_dashboard_address=None,
                             silence_logs=logging.CRITICAL)
 
 
