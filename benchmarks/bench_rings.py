@@ -101,7 +101,7 @@ def click_block(mesh) -> None:
     solver = GeodesicSolver(mesh)
     graph = timed("cold: edge graph", lambda: solver.edge_graph)
     radius = PARAMS.radius_fraction * timed("cold: geodesic diameter (once per mesh)", geodesic_diameter, solver)
-    index = timed("cold: patch_index (edge tables)", patch_index, mesh, graph)
+    timed("cold: patch_index (edge tables)", patch_index, mesh, graph)
     rng = np.random.default_rng(1)
     clicks = rng.integers(mesh.n_vertices, size=21)
     timed("first click: rings of 1 vertex", compute_rings, mesh, clicks[:1], radius, PARAMS, graph=graph)

@@ -17,8 +17,8 @@ import numpy as np
 from sirf_viewer.engine.api.shape import ShapeAnalysis
 from sirf_viewer.engine.coding.sisc import Dictionary
 from sirf_viewer.engine.geometry.mesh import Mesh
-from sirf_viewer.engine.matching.pipeline import (MatchOptions, MatchResult, feature_points, match_shapes,
-                                                  sihks_features, sirf_features_at)
+from sirf_viewer.engine.matching.pipeline import (MatchOptions, MatchResult, feature_points, sihks_features,
+                                                  sirf_features_at)
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.rings.iso_rings import RingParams
 
