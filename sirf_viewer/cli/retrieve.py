@@ -124,6 +124,8 @@ def run(args: argparse.Namespace) -> int:
                                sirf_weight_power=weight_power)
     try:
         vectors = shape_vectors(load_entries(caches), options)
+    except batch.CacheEntryError as exc:     # a corrupt entry: named in one line
+        raise CliError(str(exc)) from exc
     except retrieval.RetrievalInputError as exc:
         hint = " (--sirf-words pooled reads the older cache; --no-balance skips the dimensions)"
         raise CliError(f"{args.cache}: {exc}{hint}") from exc
@@ -162,10 +164,19 @@ def run(args: argparse.Namespace) -> int:
 
 def usable_shapes(manifest: dict, cache: Path) -> tuple[list[str], list[Path]]:
     """Files of the last batch run whose cache file exists, in manifest order."""
+    from sirf_viewer.engine.retrieval import batch
+
     files, caches = [], []
     for shape in manifest.get("shapes", []):
-        path = cache / shape.get("cache", "")
-        if shape.get("status") in ("done", "cached") and path.is_file():
+        if shape.get("status") not in ("done", "cached"):
+            continue
+        try:   # a name outside the cache folder, or an entry whose size or checksum changed: one line
+            path = batch.confined_entry(cache, shape.get("cache", ""))
+            if path.is_file() and (shape.get("size") or shape.get("sha256")):   # the load test comes later
+                batch.verify_entry(path, shape.get("size"), shape.get("sha256"), load=False)
+        except batch.CacheEntryError as exc:
+            raise CliError(str(exc)) from exc
+        if path.is_file():
             files.append(shape["file"])
             caches.append(path)
     n_failed = sum(s.get("status") == "failed" for s in manifest.get("shapes", []))

@@ -22,6 +22,7 @@ from sirf_viewer.engine.data.datasets import TOSCADataset
 from sirf_viewer.engine.matching.evaluation import DistanceFields, score_matches
 from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchShape, match_shapes
 from sirf_viewer.engine.parallel import pool, threads
+from sirf_viewer.engine.parallel.lifeline import kill_executor, watch_parent
 
 #: shapes kept between pairs: TOSCA's 284 test pairs touch each of the 76 shapes while at most
 #: 24 others were used since (measured: 76 loads with 24 kept, 92 with 16, 276 with 6)
@@ -164,9 +165,15 @@ _JOB: dict = {}
 
 
 def _job_start(dataset_dir: str, load: ShapeLoader, cache_shapes: int, dictionary: Optional[Dictionary],
-               runs: list, options: MatchOptions, serial: bool = False) -> None:
-    """Set up this process to evaluate pairs (the state of :func:`_job_pairs`)."""
+               runs: list, options: MatchOptions, serial: bool = False, parent_pid: Optional[int] = None) -> None:
+    """Set up this process to evaluate pairs (the state of :func:`_job_pairs`).
+
+    In a job process (``serial``), ``parent_pid`` is the process that started the jobs: the job
+    ends when it does (:func:`~sirf_viewer.engine.parallel.lifeline.watch_parent`).
+    """
     if serial:   # a job process: the jobs are the parallelism
+        if parent_pid is not None:
+            watch_parent(parent_pid)
         pool.stay_serial("a job process of evaluate_pairs")
         threads.set_default_threads(1)
     dataset = TOSCADataset.open(dataset_dir)
@@ -213,12 +220,13 @@ def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]],
     from concurrent.futures import ProcessPoolExecutor
 
     start = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
-                             initializer=_job_start, initargs=context + (True,)) as executor:
+    executor = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
+                                   initializer=_job_start, initargs=context + (True, os.getpid()))
+    try:
         futures = [executor.submit(_job_pairs, block) for block in _blocks(pairs, PAIRS_PER_TASK)]
-        try:
-            return _collect((future.result() for future in futures), pairs, on_pair)
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
+        records = _collect((future.result() for future in futures), pairs, on_pair)
+    except BaseException:        # an error or an interrupt: the other jobs' results are not wanted
+        kill_executor(executor)
+        raise
+    executor.shutdown(wait=True)
+    return records

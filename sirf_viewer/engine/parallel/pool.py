@@ -43,6 +43,7 @@ from typing import Callable, Optional, TypeVar
 
 import numpy as np
 
+from sirf_viewer.engine.parallel.lifeline import kill_executor, watch_parent
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 T = TypeVar("T")
@@ -214,7 +215,7 @@ def _get_pool(processes: int) -> ProcessPoolExecutor:
             _POOL = None
         if _POOL is None:
             _POOL = ProcessPoolExecutor(max_workers=processes, mp_context=_context(),
-                                        initializer=_mark_worker)
+                                        initializer=_mark_worker, initargs=(os.getpid(),))
             _POOL_SIZE = processes
         return _POOL
 
@@ -253,6 +254,15 @@ def shutdown_pool() -> None:
         pool, _POOL, _POOL_SIZE = _POOL, None, 0
     if pool is not None:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def kill_pool() -> None:
+    """Kill the worker processes at once, without waiting (for a process about to exit on a signal)."""
+    global _POOL, _POOL_SIZE
+    with _POOL_LOCK:
+        pool, _POOL, _POOL_SIZE = _POOL, None, 0
+    if pool is not None:
+        kill_executor(pool)
 
 
 def pool_size() -> int:
@@ -434,9 +444,12 @@ def _chunk_result(future: Future, where: str) -> tuple:
 
 # --------------------------------------------------------------------------- worker side
 
-def _mark_worker() -> None:
+def _mark_worker(parent_pid: Optional[int] = None) -> None:
+    """Worker initializer: no pool of its own, and it dies with ``parent_pid`` (:mod:`.lifeline`)."""
     global _IN_WORKER
     _IN_WORKER = True
+    if parent_pid is not None:
+        watch_parent(parent_pid)
 
 
 def worker_cpu_seconds() -> float:

@@ -92,14 +92,17 @@ def load_entries(paths: Sequence[str | os.PathLike]) -> list[dict]:
     ------
     RetrievalInputError
         An entry without SI-HKS or point distances (names the file).
+    CacheEntryError
+        An entry that is not a readable ``.npz`` of plain arrays (names the file).
     """
+    from sirf_viewer.engine.retrieval.batch import load_cache_entry
+
     entries = []
     for path in paths:
-        with np.load(path, allow_pickle=False) as data:
-            names = set(data.files)
-            if "sihks" not in names or "point_distances" not in names:
-                raise RetrievalInputError(f"{path}: not a retrieval cache entry (no sihks / point_distances)")
-            entries.append({name: data[name] for name in ENTRY_ARRAYS if name in names})
+        data = load_cache_entry(path, ENTRY_ARRAYS + ("sihks", "point_distances"))
+        if "sihks" not in data or "point_distances" not in data:
+            raise RetrievalInputError(f"{path}: not a retrieval cache entry (no sihks / point_distances)")
+        entries.append({name: data[name] for name in ENTRY_ARRAYS if name in data})
     return entries
 
 
