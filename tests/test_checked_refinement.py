@@ -175,3 +175,19 @@ def test_checked_refinement_keeps_a_good_refinement(analysed_pair):
     assert quality["scores"][quality["kept"]] == min(quality["scores"].values())
     seed_map = tgt_points[matched][nearest_points(source.edge_graph, src_points)]
     assert np.mean(dense == truth) > 0.9 > np.mean(seed_map == truth)
+
+
+def test_distortion_slack_forgives_snapping_only(bumpy):
+    """A map whose true images lie off the points by ``r``: with the snapping distance as slack it
+    costs less than without, never below 0, and zero slack changes nothing."""
+    *_, dist = bumpy
+    rng = np.random.default_rng(5)
+    n = dist.shape[0]
+    matched = np.arange(n)
+    wrong = rng.random(n) < 0.3
+    matched[wrong] = rng.integers(0, n, int(wrong.sum()))
+    plain = map_distortion(dist, dist, matched)
+    assert map_distortion(dist, dist, matched, slack=np.zeros(n)) == pytest.approx(plain)
+    small = map_distortion(dist, dist, matched, slack=np.full(n, 0.01 * dist.max()))
+    assert 0.0 < small < plain
+    assert map_distortion(dist, dist, matched, slack=np.full(n, dist.max())) == 0.0

@@ -760,26 +760,28 @@ def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
 # ------------------------------------------------------------ checked refinement
 
 
-def nearest_points(graph: sp.spmatrix, points: np.ndarray) -> np.ndarray:
+def nearest_points(graph: sp.spmatrix, points: np.ndarray, return_distance: bool = False):
     """(n_vertices,) int64: for every vertex, the row of ``points`` nearest to it along the edges.
 
     One multi-source Dijkstra (scipy) over ``graph``, the mesh's edge lengths
-    ``(n_vertices, n_vertices)``; ``points`` are (m,) int64 vertex ids.
+    ``(n_vertices, n_vertices)``; ``points`` are (m,) int64 vertex ids. With
+    ``return_distance`` also the (n_vertices,) float64 distance to that point (mesh units).
     """
     from scipy.sparse.csgraph import dijkstra
 
     points = np.asarray(points, dtype=np.int64).reshape(-1)
     if points.size == 0:
         raise CorrespondenceError("no points")
-    _, _, nearest = dijkstra(graph, directed=False, indices=points, min_only=True, return_predecessors=True)
+    dist, _, nearest = dijkstra(graph, directed=False, indices=points, min_only=True, return_predecessors=True)
     row = np.full(int(points.max()) + 1, -1, dtype=np.int64)
     row[points] = np.arange(points.size)
-    out = np.where(nearest >= 0, row[np.maximum(nearest, 0)], 0)
-    return out.astype(np.int64)
+    out = np.where(nearest >= 0, row[np.maximum(nearest, 0)], 0).astype(np.int64)
+    return (out, np.asarray(dist, dtype=np.float64)) if return_distance else out
 
 
 def map_distortion(source_dist: np.ndarray, target_dist: np.ndarray, matched: np.ndarray,
-                   local: float = 0.0) -> float:
+                   local: float = 0.0, slack: Optional[np.ndarray] = None,
+                   scales: Optional[tuple[float, float]] = None) -> float:
     """Mean metric distortion of a map between two point sets (ground-truth free; lower is better).
 
     ``mean |ds(i, j) - dt(m_i, m_j)| / mean ds(i, j)`` over the source point pairs, each
@@ -798,6 +800,14 @@ def map_distortion(source_dist: np.ndarray, target_dist: np.ndarray, matched: np
         Row of the target points matched to each source point.
     local : float
         If > 0, only pairs closer than this fraction of the source diameter count.
+    slack : (n,) float, optional
+        For a map whose images were snapped to the target points: each image's distance to
+        its point (target mesh units). A pair's disagreement is reduced by the two slacks (down
+        to 0), so that snapping alone costs nothing and a dense map is not judged worse than
+        a map onto the points themselves for landing between them.
+    scales : (float, float), optional
+        The source and target lengths the distances are divided by (default: the largest
+        entry of each matrix); give the whole shapes' when the matrices hold a subset.
 
     Returns
     -------
@@ -808,15 +818,20 @@ def map_distortion(source_dist: np.ndarray, target_dist: np.ndarray, matched: np
     matched = np.asarray(matched, dtype=np.int64).reshape(-1)
     if ds.shape != (matched.size, matched.size):
         raise CorrespondenceError(f"source distances {ds.shape} do not fit {matched.size} matches")
-    ds = ds / max(float(ds.max()), 1e-300)
-    dt = dt / max(float(dt.max()), 1e-300)
+    s_src, s_tgt = scales if scales is not None else (float(ds.max()), float(dt.max()))
+    ds = ds / max(float(s_src), 1e-300)
+    dt = dt / max(float(s_tgt), 1e-300)
     mapped = dt[np.ix_(matched, matched)]
+    error = np.abs(ds - mapped)
+    if slack is not None:
+        r = np.asarray(slack, dtype=np.float64).reshape(-1) / max(float(s_tgt), 1e-300)
+        error = np.maximum(error - (r[:, None] + r[None, :]), 0.0)
     weight = np.triu(np.ones_like(ds, dtype=bool), 1)
     if local > 0:
         weight &= ds < local
     if not weight.any():
         raise CorrespondenceError("no point pairs to measure the distortion on")
-    return float(np.abs(ds - mapped)[weight].mean() / ds[weight].mean())
+    return float(error[weight].mean() / ds[weight].mean())
 
 
 def refine_bijective(source_basis: np.ndarray, target_basis: np.ndarray, seed_source: np.ndarray,

@@ -577,8 +577,11 @@ def checked_refinement(source: Any, target: Any, sparse_src: np.ndarray, tgt_poi
     (each vertex takes the match of its nearest matched point along the edges,
     :func:`~.correspondence.nearest_points`), and the refined maps of
     :func:`refined_candidates`. Each is scored by its metric distortion on the sparse points
-    (:func:`~.correspondence.map_distortion`: a dense map is read at the source points and
-    each image snapped to its nearest target point); the refined map with the lowest score is
+    (:func:`~.correspondence.map_distortion`) on :data:`QUALITY_POINTS` of the sparse source
+    points: the seed with the distances among its target points, a dense map with edge-graph
+    distances among its images (exact, not snapped to the target points: snapping alone costs a
+    dense map as much as the difference between a good refinement and its seed on TOSCA
+    isometric pairs, e.g. cat10 -> cat7); the refined map with the lowest score is
     returned unless it scores worse than the seed (on a tie the dense map wins: it is the
     same at the points and smooth between them), else the seed.
 
@@ -599,13 +602,21 @@ def checked_refinement(source: Any, target: Any, sparse_src: np.ndarray, tgt_poi
     """
     report(progress, "refining", 0.0)
     sparse_tgt = tgt_points[matched]
-    near_t = nearest_points(target.edge_graph, tgt_points)
+    probe = np.sort(np.random.default_rng(0).choice(sparse_src.size, min(QUALITY_POINTS, sparse_src.size),
+                                                    replace=False))
+    ds = d_src[np.ix_(probe, probe)]
+    scales = (float(d_src.max()), float(d_tgt.max()))
 
     def score(dense: np.ndarray) -> float:
-        return map_distortion(d_src, d_tgt, near_t[dense[sparse_src]])
+        from scipy.sparse.csgraph import dijkstra
+
+        images = dense[sparse_src[probe]]
+        distinct, rows = np.unique(images, return_inverse=True)
+        dt = dijkstra(target.edge_graph, directed=False, indices=distinct)[:, distinct]
+        return map_distortion(ds, 0.5 * (dt + dt.T), rows.reshape(-1), scales=scales)
 
     candidates = {"seed": sparse_tgt[nearest_points(source.edge_graph, sparse_src)]}
-    scores = {"seed": map_distortion(d_src, d_tgt, matched)}
+    scores = {"seed": map_distortion(ds, d_tgt, matched[probe], scales=scales)}
     refined = refined_candidates(source, target, sparse_src, sparse_tgt, matched, confidence, d_src, turn_src,
                                  turn_tgt, refine_params, score, substage(progress, 0.0, 0.95))
     for name, dense in refined.items():
@@ -616,9 +627,14 @@ def checked_refinement(source: Any, target: Any, sparse_src: np.ndarray, tgt_poi
     return candidates[kept], {"criterion": QUALITY_CRITERION, "scores": scores, "kept": kept}
 
 
+#: Source points (a seeded subset of the sparse points) :func:`checked_refinement` measures the
+#: distortion on: one edge-graph Dijkstra per image of a dense map (~0.3 s per candidate at 5k)
+QUALITY_POINTS = 300
+
 #: What :func:`checked_refinement` measures (reported in ``MatchResult.quality``)
 QUALITY_CRITERION = ("metric distortion on the sparse points: mean |d_S(i,j) - d_T(m(i),m(j))| / mean d_S(i,j), "
-                     "distances divided by the largest; lower is better")
+                     "on 300 sparse points, distances divided by the largest among the sparse points; "
+                     "lower is better")
 
 
 def refined_candidates(source: Any, target: Any, sparse_src: np.ndarray, sparse_tgt: np.ndarray,
