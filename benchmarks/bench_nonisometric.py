@@ -50,7 +50,7 @@ def dataset_pairs(args: argparse.Namespace, dictionary) -> list[dict]:
     rows = []
     for k, (a, b) in enumerate(pairs):
         cpu = time.process_time()
-        records = evaluate_pair(ds, cache, a, b, [("sirf", m) for m in METHODS], args.samples, dictionary, 0,
+        records = evaluate_pair(ds, cache, a, b, [("sirf", m) for m in args.methods], args.samples, dictionary, 0,
                                 keep_result=bool(args.dump))
         if args.dump:
             dump(Path(args.dump) / f"{a}__{b}.npz", records)
@@ -63,7 +63,7 @@ def dump(path: Path, records: list[dict]) -> None:
     """The matches of one pair (for offline experiments with the refinement)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     by = {r["method"]: r.pop("result") for r in records}
-    np.savez(path, raw_target=by["raw"].sparse_target, sparse_source=by["refined"].sparse_source,
+    np.savez(path, raw_target=by["raw"].sparse_target if "raw" in by else np.zeros(0, np.int64), sparse_source=by["refined"].sparse_source,
              sparse_target=by["refined"].sparse_target, confidence=by["refined"].confidence,
              dense_source=by["refined"].source_vertices, dense_target=by["refined"].target_vertices)
 
@@ -115,7 +115,7 @@ def pair_row(a: str, b: str, records: list[dict], cpu: float) -> dict:
 
 def print_row(k: int, n: int, row: dict) -> None:
     parts = [f"{m} {row[m]['within']:.3f}/{row[m]['mean_error']:.3f} (mf {row[m]['within_mirror']:.3f})"
-             for m in METHODS]
+             for m in METHODS if m in row]
     refine = row["refined"]["timings"].get("refining", float("nan"))
     print(f"[{k}/{n}] {row['source']}-{row['target']}: " + "; ".join(parts)
           + f"; refined-seed {row['refined_minus_seed']:+.3f}; refining {refine:.1f} s, "
@@ -129,7 +129,7 @@ def shape_class(name: str) -> str:
 
 def summary(rows: list[dict]) -> dict:
     out: dict = {"n_pairs": len(rows)}
-    for m in METHODS:
+    for m in [m for m in METHODS if m in rows[0]]:
         out[m] = {key: float(np.nanmean([r[m][key] for r in rows]))
                   for key in ("within", "mean_error", "within_mirror", "mean_error_mirror", "seconds")}
     out["damaged_pairs"] = int(sum(r["damaged"] for r in rows))
@@ -141,7 +141,7 @@ def summary(rows: list[dict]) -> dict:
 def print_summary(title: str, s: dict) -> None:
     print(f"\n{title}: {s['n_pairs']} pairs")
     print(f"{'method':9s} {'<=0.15':>7s} {'mean err':>9s} {'<=0.15 mf':>10s} {'mean mf':>8s} {'s/call':>7s}")
-    for m in METHODS:
+    for m in [m for m in METHODS if m in s]:
         v = s[m]
         print(f"{m:9s} {v['within']:7.3f} {v['mean_error']:9.4f} {v['within_mirror']:10.3f} "
               f"{v['mean_error_mirror']:8.4f} {v['seconds']:7.1f}")
@@ -161,11 +161,14 @@ def main() -> int:
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--dictionary", default=None)
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help="comma list of raw,spectral,refined (default all; refined minus seed needs spectral)")
     parser.add_argument("--no-cat-lion", action="store_true", help="skip the cat / lion pair")
     parser.add_argument("--no-dataset", action="store_true", help="only the cat / lion pair")
     parser.add_argument("--json", default=None, help="also write per-pair rows and the summary here")
     parser.add_argument("--dump", default=None, metavar="DIR", help="save each pair's matches here (npz)")
     args = parser.parse_args()
+    args.methods = [m for m in METHODS if m in args.methods.split(",")]
     dictionary = resolve_dictionary(args.dictionary, "sirf")
     load = os.getloadavg()
     out: dict = {"dataset": args.dataset, "every": args.every, "load_at_start": load}
@@ -180,8 +183,8 @@ def main() -> int:
         for cls in sorted({shape_class(r["target"]) for r in rows}):
             sub = [r for r in rows if shape_class(r["target"]) == cls]
             s = summary(sub)
-            print(f"  {cls:10s} {len(sub):3d} pairs: raw {s['raw']['within']:.3f}, spectral {s['spectral']['within']:.3f}, "
-                  f"refined {s['refined']['within']:.3f} / {s['refined']['mean_error']:.4f}")
+            print(f"  {cls:10s} {len(sub):3d} pairs: " + ", ".join(
+                f"{m} {s[m]['within']:.3f} / {s[m]['mean_error']:.4f}" for m in METHODS if m in s))
     if not args.no_cat_lion and (CAT_LION / "lion2cat").is_file():
         row = cat_lion_row(args, dictionary)
         print_row(1, 1, row)
