@@ -1,9 +1,11 @@
-"""``ShapeAnalysis``: a thin cached facade over the engine for one mesh.
+"""``ShapeAnalysis``: the one cached facade over the engine for one mesh.
 
-The GUI, the CLI and the benchmarks all go through this class, so every costly
-per-mesh quantity (geodesic solvers, diameter, eigenpairs, per-vertex
-descriptors, FPS points) is computed once and shared. Every method is a call
-of a pure engine function; the facade only caches.
+The GUI, the CLI, the viewer calls (:mod:`.viewer`) and the benchmarks all go through this
+class, so every costly per-mesh quantity (geodesic solver, diameter, eigenpairs, per-vertex
+descriptors, FPS points, rings, distances among points) is computed once and shared. Every
+method is a call of a pure engine function; the facade only caches. It is what
+:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` asks of a shape
+(:class:`~sirf_viewer.engine.matching.pipeline.MatchShape`).
 
 Thread safety: each cached quantity is filled under its own lock, so one
 instance can be shared by a compute thread and an interactive thread: a click
@@ -20,8 +22,10 @@ from typing import Callable, Hashable, Optional, TypeVar
 
 import numpy as np
 
+from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
-from sirf_viewer.engine.geometry.mesh import Mesh, load_mesh
+from sirf_viewer.engine.geometry.mesh import Mesh, check_analysable, load_mesh
+from sirf_viewer.engine.geometry.ops import total_area
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 
 T = TypeVar("T")
@@ -47,9 +51,11 @@ class ShapeAnalysis:
         self._locks_guard = threading.Lock()
         self._last_rings: Optional[tuple] = None
 
-    def _lock_for(self, key: Hashable) -> threading.Lock:
+    def _lock_for(self, key: Hashable) -> threading.RLock:
+        """The lock of one cache key (re-entrant: a memo computation may read the kept results
+        of its own kind, see :meth:`memo_items`)."""
         with self._locks_guard:
-            return self._locks.setdefault(key, threading.Lock())
+            return self._locks.setdefault(key, threading.RLock())
 
     def _cached(self, key: Hashable, compute: Callable[[], T]) -> T:
         """Return ``self._cache[key]``, computing it once (under a per-key lock)."""
@@ -88,6 +94,33 @@ class ShapeAnalysis:
         with self._lock_for(("memo", kind)):
             return self._cache.get(("memo", kind), {}).get(key)
 
+    def memo_from_prefix(self, kind: str, key: tuple, compute: Callable[[], np.ndarray],
+                         take: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
+        """:meth:`memo` for results per point at ``key[0]`` (the points' int64 bytes): on a miss,
+        ``take(value, n)`` of a kept result of ``kind`` whose points begin with these ``n`` points
+        (the rest of the key equal), else ``compute()``.
+
+        FPS samples are nested (the first n of 1000 samples are the n samples), and a point's
+        SI-RF and distances do not depend on the other points: so refined matching's seeds
+        (``pipeline.REFINE_SAMPLES``) reuse what raw or spectral matching of the same pair
+        computed (distances bit for bit; SI-RF up to the float32 rounding of the coding's last
+        partial batch of 16 points, ~1e-6).
+        """
+        points, rest = key[0], key[1:]
+
+        def from_prefix() -> np.ndarray:
+            for other, value in self.memo_items(kind):
+                if other[1:] == rest and len(other[0]) > len(points) and other[0].startswith(points):
+                    return np.array(take(value, len(points) // 8))
+            return compute()
+
+        return self.memo(kind, key, from_prefix)
+
+    def memo_items(self, kind: str) -> list[tuple[Hashable, object]]:
+        """The ``(key, value)`` pairs :meth:`memo` keeps for ``kind``, oldest first."""
+        with self._lock_for(("memo", kind)):
+            return list(self._cache.get(("memo", kind), {}).items())
+
     def restore(self, key: Hashable, value: object) -> None:
         """Put a value computed elsewhere (a disk cache, :mod:`.shape_cache`) under a cache key
         of this facade (``"diameter"``, ``"eig"``, ``"descriptors"``, ``"handedness"``,
@@ -101,8 +134,14 @@ class ShapeAnalysis:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, seed: int = 0) -> "ShapeAnalysis":
-        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input."""
-        return cls(load_mesh(path), seed=seed)
+        """Load ``path`` (OFF/OBJ/PLY/STL) and wrap it; raises ``MeshError`` on bad input.
+
+        Also refuses meshes the descriptors cannot be computed on (too few vertices, flat):
+        see :func:`~sirf_viewer.engine.geometry.mesh.check_analysable`.
+        """
+        mesh = load_mesh(path)
+        check_analysable(mesh)
+        return cls(mesh, seed=seed)
 
     # ------------------------------------------------------------ geometry
 
@@ -119,8 +158,18 @@ class ShapeAnalysis:
     @property
     def area(self) -> float:
         """Total surface area, squared mesh units."""
-        V, F = self.mesh.vertices, self.mesh.faces
-        return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
+        return total_area(self.mesh.vertices, self.mesh.faces)
+
+    def point_distances(self, points: np.ndarray, progress: Optional[ProgressCallback] = None,
+                        stage: str = "matching", method: str = "dijkstra") -> np.ndarray:
+        """(n, n) float64 symmetric geodesic distances among ``points``, mesh units
+        (:func:`~sirf_viewer.engine.geometry.distances.point_distances`); kept (read-only) for the
+        last two sets of points (:meth:`memo`)."""
+        points = np.asarray(points, dtype=np.int64)
+        return self.memo_from_prefix("point distances", (points.tobytes(), method),
+                                     lambda: point_distances(self.solver, points, method, progress=progress,
+                                                             stage=stage),
+                                     lambda d, n: d[:n, :n])
 
     def laplacian(self):
         """``(L, M)``: cotan Laplacian and lumped mass (:func:`~.hks.laplacian`), built once."""

@@ -25,16 +25,18 @@ The CLI uses it as ``sirf match --cache DIR``; the app can call :func:`match_sha
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import numpy as np
 
 from sirf_viewer.engine.api.shape import ShapeAnalysis
+from sirf_viewer.engine.coding.sisc import Dictionary
+from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes
+from sirf_viewer.engine.progress import ProgressCallback
 
 #: Bump when the layout or meaning of an entry changes.
 CACHE_VERSION = 1
@@ -42,7 +44,7 @@ TEMP_PREFIX = ".tmp-"
 N_EIGENPAIRS = 100   # what the descriptors use (the refinement and the side functions use the first 60)
 
 
-def dictionary_hash(dictionary: Any) -> str:
+def dictionary_hash(dictionary: Optional[Dictionary]) -> str:
     """SHA-256 prefix (16 hex) of a SISC dictionary's content ("none" for None)."""
     if dictionary is None:
         return "none"
@@ -89,35 +91,13 @@ class CacheSettings:
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _match_arguments(**kwargs: Any) -> dict:
-    """``match_shapes``'s keyword arguments with its defaults filled in."""
-    from sirf_viewer.engine.matching.pipeline import match_shapes
-
-    signature = inspect.signature(match_shapes)
-    bound = signature.bind_partial(None, None, **kwargs)
-    bound.apply_defaults()
-    out = dict(bound.arguments)
-    out.pop("source", None)
-    out.pop("target", None)
-    return out
-
-
-def settings_for(analysis: ShapeAnalysis, n_points: int, dictionary: Any = None, **match_kwargs: Any
-                 ) -> CacheSettings:
-    """The :class:`CacheSettings` of one shape of ``match_shapes(..., **match_kwargs)``.
-
-    ``match_kwargs`` are ``match_shapes``'s (``seed``, ``ring_params``, ``sirf_options``,
-    ``handedness_weight``, ``spectral_params``; its defaults otherwise).
-    """
-    from sirf_viewer.engine.coding.sirf import RECOMMENDED
-    from sirf_viewer.engine.rings import RingParams
-
-    args = _match_arguments(**match_kwargs)
-    matching = (("rings", repr(args.get("ring_params") or RingParams())),
-                ("sirf", repr(args.get("sirf_options") or RECOMMENDED)),
-                ("handedness", repr(float(args["handedness_weight"]))),
-                ("spectral", repr(args["spectral_params"])))
-    return CacheSettings(int(n_points), int(args["seed"]), int(analysis.seed), dictionary_hash(dictionary), matching)
+def settings_for(analysis: ShapeAnalysis, n_points: int, dictionary: Optional[Dictionary] = None,
+                 options: MatchOptions = MatchOptions()) -> CacheSettings:
+    """The :class:`CacheSettings` of one shape of ``match_shapes(..., options)``: the seed, ring
+    parameters, SI-RF options, handedness weight and spectral parameters of ``options``."""
+    matching = (("rings", repr(options.rings)), ("sirf", repr(options.sirf)),
+                ("handedness", repr(float(options.handedness_weight))), ("spectral", repr(options.spectral)))
+    return CacheSettings(int(n_points), int(options.seed), int(analysis.seed), dictionary_hash(dictionary), matching)
 
 
 class DiskShapeCache:
@@ -142,7 +122,7 @@ class DiskShapeCache:
 
     # ------------------------------------------------------------------ reading
 
-    def load(self, analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Any = None) -> bool:
+    def load(self, analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Optional[Dictionary] = None) -> bool:
         """Fill ``analysis``'s caches from the entry; False (and nothing filled) on a miss.
 
         ``dictionary`` is the object the match will use (the feature memo is keyed by it).
@@ -163,7 +143,7 @@ class DiskShapeCache:
 
     # ------------------------------------------------------------------ writing
 
-    def save(self, analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Any = None,
+    def save(self, analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Optional[Dictionary] = None,
              overwrite: bool = False) -> Optional[Path]:
         """Write what ``analysis`` holds for ``settings`` (atomically); the path, or None when
         the per-shape arrays are not all computed yet or the entry loaded last already holds
@@ -181,28 +161,28 @@ class DiskShapeCache:
 
 
 def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Optional[DiskShapeCache],
-                        dictionary: Any = None, **match_kwargs: Any):
+                        options: MatchOptions = MatchOptions(), *, dictionary: Optional[Dictionary] = None,
+                        source_vertices: Optional[np.ndarray] = None,
+                        progress: Optional[ProgressCallback] = None) -> MatchResult:
     """:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` with each shape's work read from
     and written to ``cache`` (None: no cache). Same arguments and the same result.
 
     The source is cached only when its points are the FPS samples (no ``source_vertices``, or
     ``method="refined"``); its per-mesh arrays are always reused when cached.
     """
-    from sirf_viewer.engine.matching.pipeline import match_shapes
+    def run() -> MatchResult:
+        return match_shapes(source, target, options, dictionary=dictionary, source_vertices=source_vertices,
+                            progress=progress)
 
     if cache is None:
-        return match_shapes(source, target, dictionary=dictionary, **match_kwargs)
-    args = _match_arguments(**match_kwargs)
-    n_samples = int(args["n_samples"])
-    n_target = int(args.get("n_target_samples") or n_samples)
-    shared = {k: match_kwargs[k] for k in ("seed", "ring_params", "sirf_options", "handedness_weight",
-                                           "spectral_params") if k in match_kwargs}
-    roles = [(target, settings_for(target, min(n_target, target.mesh.n_vertices), dictionary, **shared))]
+        return run()
+    n_samples, n_target = options.sample_counts()
+    roles = [(target, settings_for(target, min(n_target, target.mesh.n_vertices), dictionary, options))]
     if source is not target:
-        roles.insert(0, (source, settings_for(source, min(n_samples, source.mesh.n_vertices), dictionary, **shared)))
+        roles.insert(0, (source, settings_for(source, min(n_samples, source.mesh.n_vertices), dictionary, options)))
     for analysis, settings in roles:
         cache.load(analysis, settings, dictionary)
-    result = match_shapes(source, target, dictionary=dictionary, **match_kwargs)
+    result = run()
     for analysis, settings in roles:
         cache.save(analysis, settings, dictionary)
     return result
@@ -212,10 +192,21 @@ def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Opt
 
 
 def _write_npz_atomic(path: Path, arrays: dict) -> None:
-    """``sirf batch``'s atomic write (:func:`~sirf_viewer.engine.retrieval.batch.write_npz_atomic`)."""
-    from sirf_viewer.engine.retrieval.batch import write_npz_atomic
+    """Write ``arrays`` to ``path`` as ``sirf batch`` writes its entries (retrieval.batch's
+    ``write_npz_atomic``, not imported: engine.retrieval imports this package): under a temporary
+    name in the same folder, flushed to disk, then renamed over ``path``."""
+    import uuid
 
-    write_npz_atomic(path, arrays)
+    tmp = path.with_name(f"{TEMP_PREFIX}{path.stem}-{uuid.uuid4().hex[:8]}.npz")
+    try:
+        with open(tmp, "wb") as handle:
+            np.savez(handle, **arrays)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def _read_entry(path: Path, analysis: ShapeAnalysis, settings: CacheSettings) -> dict:
@@ -246,17 +237,16 @@ def _read_entry(path: Path, analysis: ShapeAnalysis, settings: CacheSettings) ->
     return arrays
 
 
-def _keys(points: np.ndarray, settings: CacheSettings, dictionary: Any) -> dict:
+def _keys(points: np.ndarray, settings: CacheSettings, dictionary: Optional[Dictionary]) -> dict:
     """The facade memo keys of the pipeline's per-shape results at ``points``."""
     from sirf_viewer.engine.matching import pipeline as pl
 
-    args = _match_arguments(seed=settings.fps_seed)
     weight = float(_setting(settings, "handedness"))  # the repr of a float
     feature_key = pl._feature_key("sirf", points, dictionary, None, None, weight)
-    spectral = args["spectral_params"]
+    spectral = MatchOptions().spectral
     n_hand = pl._handedness_columns("sirf", weight)
     return {"features": feature_key,
-            "distances": (np.asarray(points, dtype=np.int64).tobytes(), "graph"),
+            "distances": (np.asarray(points, dtype=np.int64).tobytes(), "dijkstra"),
             "symmetry": feature_key + (int(n_hand), spectral, pl.SYMMETRY_EXCLUDE_RADIUS, int(settings.fps_seed))}
 
 
@@ -273,10 +263,10 @@ def _default_options(settings: CacheSettings) -> bool:
 
     return (_setting(settings, "rings") == repr(RingParams())
             and _setting(settings, "sirf") == repr(RECOMMENDED)
-            and _setting(settings, "spectral") == repr(_match_arguments()["spectral_params"]))
+            and _setting(settings, "spectral") == repr(MatchOptions().spectral))
 
 
-def _collect(analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Any) -> Optional[dict]:
+def _collect(analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Optional[Dictionary]) -> Optional[dict]:
     """The arrays to store, or None when a per-mesh one is missing."""
     eig = analysis.cached_value("eig")
     points = analysis.cached_value(("fps", settings.n_points, settings.fps_seed))
@@ -297,7 +287,7 @@ def _collect(analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Any) 
     return arrays
 
 
-def _restore(analysis: ShapeAnalysis, arrays: dict, settings: CacheSettings, dictionary: Any) -> None:
+def _restore(analysis: ShapeAnalysis, arrays: dict, settings: CacheSettings, dictionary: Optional[Dictionary]) -> None:
     """Put an entry's arrays into the facade's caches and memos."""
     points = np.asarray(arrays["points"], dtype=np.int64)
     analysis.restore("eig", (np.asarray(arrays["evals"]), np.asarray(arrays["evecs"])))

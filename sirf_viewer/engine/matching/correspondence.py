@@ -26,6 +26,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.spatial import cKDTree
 
+from sirf_viewer.engine.geometry.ops import face_areas, outward_sign, vertex_normals
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 BRUTE_FORCE_MIN_DIM = 16  # above this many feature dimensions, BLAS brute force beats a KD-tree
@@ -485,19 +486,6 @@ def _greedy_discretise(scores: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray
 # --------------------------------------------------------------- orientation term
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n_vertices, 3) float64 unit area-weighted normals, oriented outwards (positive volume)."""
-    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
-    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    normals = np.zeros_like(V)
-    for corner in range(3):
-        np.add.at(normals, F[:, corner], cross)
-    volume = np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0
-    if volume < 0:
-        normals = -normals
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-
-
 def vertex_gradients(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray) -> np.ndarray:
     """(n_vertices, 3) float64 area-weighted sum of the per-face gradients of ``scalar`` (n_vertices,)
     around each vertex (:func:`~.handedness.face_gradients`; only its direction is used here)."""
@@ -637,7 +625,7 @@ def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source
         targets = np.sort(np.random.default_rng(params.seed + 1).choice(n_target, params.max_target_samples,
                                                                          replace=False))
     sub_target = target_basis[targets]
-    for it, k in enumerate(sizes):
+    for it, _size in enumerate(sizes):
         mapping = targets[_map_from_functional(C, sub_basis, sub_target, params.adjoint)]
         report(progress, "refining", (it + 1) / (len(sizes) + 2))
         k_next = sizes[min(it + 1, len(sizes) - 1)]
@@ -671,10 +659,50 @@ def _fit_map(source: np.ndarray, mapped_target: np.ndarray, mass: Optional[np.nd
 def _nearest_embedding(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """(n_query,) int64 nearest row of ``reference`` for each row of ``query``.
 
-    float32 BLAS brute force (faster than a KD-tree in more than ~16 dimensions).
+    float32 BLAS brute force (faster than a KD-tree in more than ~16 dimensions); for more than
+    :data:`TWO_LEVEL_MIN_REFERENCE` reference rows, :func:`_nearest_two_level`.
     """
+    query, reference = query.astype(np.float32), reference.astype(np.float32)
+    if reference.shape[0] > TWO_LEVEL_MIN_REFERENCE and query.shape[0] > TWO_LEVEL_MIN_REFERENCE // 4:
+        return _nearest_two_level(query, reference)
     chunk = max(64, int(2e7 // max(1, reference.shape[0])))
-    return nearest_features(query.astype(np.float32), reference.astype(np.float32), k=1, chunk=chunk)[0][:, 0]
+    return nearest_features(query, reference, k=1, chunk=chunk)[0][:, 0]
+
+
+#: reference rows from which :func:`_nearest_embedding` searches in two levels (the dense maps of
+#: meshes above ~30k vertices: at 80k the brute force is 80k x 80k x 60 multiply-adds per map)
+TWO_LEVEL_MIN_REFERENCE = 30000
+TWO_LEVEL_CENTRES = 4000   # reference rows that stand for the others (a seeded random subset)
+TWO_LEVEL_PROBES = 12      # nearest centres per query whose members are searched exactly
+
+
+def _nearest_two_level(query: np.ndarray, reference: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(n_query,) int64 nearest ``reference`` row, searched among the members of the query's
+    :data:`TWO_LEVEL_PROBES` nearest centres.
+
+    Every reference row joins its nearest of :data:`TWO_LEVEL_CENTRES` random centres; a query
+    compares itself exactly with the members of its nearest centres (about ``PROBES x n /
+    CENTRES`` rows instead of ``n``). The nearest row is missed only when it belongs to none
+    of those centres, which the embeddings' smoothness (spectral coordinates of neighbouring
+    vertices are close) makes rare; cost ~(2 x CENTRES + PROBES x n / CENTRES) products per
+    query instead of n.
+    """
+    n_ref = reference.shape[0]
+    rng = np.random.default_rng(seed)
+    centres = np.sort(rng.choice(n_ref, min(TWO_LEVEL_CENTRES, n_ref), replace=False))
+    owner = nearest_features(reference, reference[centres], k=1)[0][:, 0]           # (n_ref,)
+    order = np.argsort(owner, kind="stable")
+    starts = np.searchsorted(owner[order], np.arange(centres.size + 1))
+    probes = nearest_features(query, reference[centres], k=min(TWO_LEVEL_PROBES, centres.size))[0]
+    ref_sq = np.einsum("ij,ij->i", reference, reference)
+    out = np.empty(query.shape[0], dtype=np.int64)
+    for q in range(0, query.shape[0], 256):
+        block = probes[q:q + 256]
+        for row, chosen in enumerate(block):
+            members = np.concatenate([order[starts[c]:starts[c + 1]] for c in chosen])
+            d2 = ref_sq[members] - 2.0 * (reference[members] @ query[q + row])
+            out[q + row] = members[int(np.argmin(d2))]
+    return out
 
 
 def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
@@ -717,14 +745,14 @@ def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, targe
     """
     Vs, Fs = np.asarray(source_vertices, dtype=np.float64), np.asarray(source_faces, dtype=np.int64)
     Vt = np.asarray(target_vertices, dtype=np.float64)
-    source_sign = 1.0 if _signed_volume(Vs, Fs) >= 0 else -1.0
+    source_sign = outward_sign(Vs, Fs)
     normals_t = vertex_normals(Vt, target_faces)
     mapped = np.asarray(mapping, dtype=np.int64)[Fs]                          # (m_s, 3)
     Y = Vt[mapped]
     image_normal = np.cross(Y[:, 1] - Y[:, 0], Y[:, 2] - Y[:, 0]) * source_sign
     reference = normals_t[mapped].sum(axis=1)
     face_sign = np.sign(np.einsum("ij,ij->i", image_normal, reference))
-    area = 0.5 * np.linalg.norm(np.cross(Vs[Fs[:, 1]] - Vs[Fs[:, 0]], Vs[Fs[:, 2]] - Vs[Fs[:, 0]]), axis=1)
+    area = face_areas(Vs, Fs)
     n = Vs.shape[0]
     total = np.zeros(n)
     weight = np.zeros(n)
@@ -750,11 +778,6 @@ def map_coverage(mapping: np.ndarray, n_target: int) -> float:
     if n_target <= 0:
         raise CorrespondenceError(f"n_target must be positive, got {n_target}")
     return float(np.unique(mapping).size) / float(n_target)
-
-
-def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
-    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return float(np.einsum("ij,ij->", V[F[:, 0]], cross) / 6.0)
 
 
 # ------------------------------------------------------------ checked refinement
@@ -888,7 +911,7 @@ def refine_bijective(source_basis: np.ndarray, target_basis: np.ndarray, seed_so
     s_ref = _subset(source_basis.shape[0], params.max_target_samples, rng)
     t_ref = _subset(target_basis.shape[0], params.max_target_samples, rng)
     w = float(bijectivity)
-    for it, k in enumerate(sizes):
+    for it, _size in enumerate(sizes):
         forward = t_ref[_stacked_query(source_basis[s_query], target_basis[t_ref], C, D, w,
                                        _rows(source_extra, s_query), _rows(target_extra, t_ref))]
         backward = s_ref[_stacked_query(target_basis[t_query], source_basis[s_ref], D, C, w,
