@@ -48,7 +48,8 @@ from .worker import TaskRunner
 MESH_FILTER = "Meshes (*.off *.obj *.ply *.stl);;All files (*)"
 MAX_RECENT = 8
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
-MARKER_DELAY_MS = 120   # the pick marker alone is drawn only if the rings take longer than this
+MARKER_DELAY_MS = 400   # the pick marker alone is drawn only if the rings take longer than this (a
+#                         frame costs 0.1-0.2 s at 80k vertices: an extra one would delay the rings)
 
 
 def _picker(plotter, name: str) -> SurfacePicker | None:

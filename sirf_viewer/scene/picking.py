@@ -1,11 +1,12 @@
 """Pick what the user sees: the front surface under a pixel, then the nearest vertex of that face.
 
 A point picker (``vtkPointPicker``) returns the vertex closest to the pick *ray*, which is often a
-vertex on the far side of the shape. :class:`SurfacePicker` casts the ray through a
-``vtkCellPicker`` that tests the triangles of one actor (through a static cell locator, so it
-stays fast at 100k faces) and keeps the first hit along the ray, i.e. the visible surface; the
-picked vertex is the corner of the hit triangle nearest to the hit point. Plain VTK: works in
-the Qt window and in an off-screen plotter alike.
+vertex on the far side of the shape. :class:`SurfacePicker` casts the camera ray through the pixel
+(near to far clipping plane) into a ``vtkStaticCellLocator`` of the shape's triangles, which
+returns the first triangle along the ray, i.e. the visible surface; the picked vertex is the
+corner of that triangle nearest to the hit point. (A ``vtkCellPicker`` gives the same hit but
+tested every triangle: 0.1 s per pick at 150k faces, against well under a millisecond.) Plain
+VTK: works in the Qt window and in an off-screen plotter alike.
 """
 
 from __future__ import annotations
@@ -38,7 +39,6 @@ class SurfacePicker:
 
     def __init__(self, renderer, actor) -> None:
         from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
-        from vtkmodules.vtkRenderingCore import vtkCellPicker
 
         self.renderer = renderer
         self.actor = actor
@@ -51,25 +51,34 @@ class SurfacePicker:
         locator = vtkStaticCellLocator()
         locator.SetDataSet(dataset)
         locator.BuildLocator()
-        picker = vtkCellPicker()
-        picker.SetTolerance(1e-6)
-        picker.AddLocator(locator)
-        picker.PickFromListOn()
-        picker.AddPickList(actor)
-        self._picker = picker
         self._locator = locator
 
-    def pick(self, x: float, y: float) -> Pick | None:
+    def pick(self, x: float, y: float) -> Optional[Pick]:
         """The front surface at display pixel ``(x, y)`` (VTK convention: origin bottom-left), or None."""
-        if not self._picker.Pick(float(x), float(y), 0.0, self.renderer):
+        from vtkmodules.vtkCommonCore import reference
+
+        near, far = self._ray(float(x), float(y))
+        t, point, pcoords = reference(0.0), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        sub_id, cell = reference(0), reference(-1)
+        if not self._locator.IntersectWithLine(near, far, 1e-9, t, point, pcoords, sub_id, cell):
             return None
-        face = int(self._picker.GetCellId())
+        face = int(cell)
         if face < 0 or face >= len(self._faces):
             return None
-        point = np.asarray(self._picker.GetPickPosition(), dtype=np.float64)
+        point = np.asarray(point, dtype=np.float64)
         corners = self._faces[face]
         d = np.linalg.norm(self._points[corners] - point, axis=1)
         return Pick(vertex=int(corners[int(np.argmin(d))]), face=face, point=point)
+
+    def _ray(self, x: float, y: float) -> tuple[list, list]:
+        """World points of pixel ``(x, y)`` on the near and far clipping planes (actor at identity)."""
+        ends = []
+        for z in (0.0, 1.0):
+            self.renderer.SetDisplayPoint(x, y, z)
+            self.renderer.DisplayToWorld()
+            w = self.renderer.GetWorldPoint()
+            ends.append([w[0] / w[3], w[1] / w[3], w[2] / w[3]])
+        return ends[0], ends[1]
 
 
 def _points_of(dataset) -> np.ndarray:
