@@ -207,7 +207,7 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     assert mv.settings.dictionary.startswith("learned:") and mv.errors.shape == (120,)
     assert "lines" in window.corr_plotter.actors
     labels = legend_labels(window.corr_plotter)
-    assert any("correct" in t for t in labels) and any("selected" in t for t in labels)
+    assert any("correct" in t for t in labels) and any("wrong" in t for t in labels)
     qtbot.waitUntil(lambda: mv.field is not None, timeout=WAIT)   # feature field computed once, in the background
     qtbot.wait(100)
     a = window.shape("A").mesh
@@ -218,6 +218,7 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     assert window.perf["distance_shading"] < 5.0
     colours = np.asarray(window.corr_plotter.actors["pick/line"].mapper.dataset.cell_data["colors"])
     assert (colours == rgb(SELECTED_COLOR)).all()               # bug 10: "selected", not red
+    assert "selected match" in legend_labels(window.corr_plotter)      # ... and the legend says so
     shaded = window.corr_plotter.actors["shape/b"].mapper.dataset.point_data["values"]
     assert np.allclose(shaded, mv.distance_b)
     assert color_bar_title(window.corr_plotter, "shape/b") == "feature distance"

@@ -218,7 +218,8 @@ def correspondence_legend(with_errors: bool, threshold: float, selected: bool) -
         entries = [(f"correct (error <= {threshold:g})", CORRECT_COLOR), (f"wrong (error > {threshold:g})", WRONG_COLOR)]
     else:
         entries = [("match (no ground truth)", NEUTRAL_COLOR)]
-    entries.append(("selected match" if selected else "selected match (click on A)", SELECTED_COLOR))
+    if selected:
+        entries.append(("selected match", SELECTED_COLOR))
     return LegendLayer(name="legend", entries=entries)
 
 
