@@ -307,7 +307,7 @@ class MainWindow(QMainWindow):
 
     def _on_loaded(self, key: str, shape: bridge.LoadedShape) -> None:
         old = self.shape(key)
-        for job, (kind, shapes) in list(self.compute_jobs.items()):
+        for job, (_kind, shapes) in list(self.compute_jobs.items()):
             if old is not None and old in shapes:       # a match or learning of the replaced shape
                 self.compute.cancel(job)
         self.model.set_shape(key, shape)

@@ -53,7 +53,7 @@ class SurfacePicker:
         locator.BuildLocator()
         self._locator = locator
 
-    def pick(self, x: float, y: float) -> Optional[Pick]:
+    def pick(self, x: float, y: float) -> Pick | None:
         """The front surface at display pixel ``(x, y)`` (VTK convention: origin bottom-left), or None."""
         from vtkmodules.vtkCommonCore import reference
 
