@@ -48,7 +48,8 @@ from .worker import TaskRunner
 MESH_FILTER = "Meshes (*.off *.obj *.ply *.stl);;All files (*)"
 MAX_RECENT = 8
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
-MARKER_DELAY_MS = 120   # the pick marker alone is drawn only if the rings take longer than this
+MARKER_DELAY_MS = 400   # the pick marker alone is drawn only if the rings take longer than this (a
+#                         frame costs 0.1-0.2 s at 80k vertices: an extra one would delay the rings)
 
 
 def _picker(plotter, name: str) -> SurfacePicker | None:
@@ -306,7 +307,7 @@ class MainWindow(QMainWindow):
 
     def _on_loaded(self, key: str, shape: bridge.LoadedShape) -> None:
         old = self.shape(key)
-        for job, (kind, shapes) in list(self.compute_jobs.items()):
+        for job, (_kind, shapes) in list(self.compute_jobs.items()):
             if old is not None and old in shapes:       # a match or learning of the replaced shape
                 self.compute.cancel(job)
         self.model.set_shape(key, shape)
