@@ -35,12 +35,12 @@ import numpy as np
 
 from sirf_viewer.engine.api.shape import ShapeAnalysis
 from sirf_viewer.engine.coding.sisc import Dictionary
+from sirf_viewer.engine.data.npz_file import write_npz_atomic
 from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes
 from sirf_viewer.engine.progress import ProgressCallback
 
 #: Bump when the layout or meaning of an entry changes.
 CACHE_VERSION = 1
-TEMP_PREFIX = ".tmp-"
 N_EIGENPAIRS = 100   # what the descriptors use (the refinement and the side functions use the first 60)
 
 
@@ -156,7 +156,7 @@ class DiskShapeCache:
         if not overwrite and path.is_file() and loaded is not None and loaded >= set(arrays):
             return None
         self.folder.mkdir(parents=True, exist_ok=True)
-        _write_npz_atomic(path, arrays)
+        write_npz_atomic(path, arrays)
         return path
 
 
@@ -189,24 +189,6 @@ def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Opt
 
 
 # ---------------------------------------------------------------------- entries
-
-
-def _write_npz_atomic(path: Path, arrays: dict) -> None:
-    """Write ``arrays`` to ``path`` as ``sirf batch`` writes its entries (retrieval.batch's
-    ``write_npz_atomic``, not imported: engine.retrieval imports this package): under a temporary
-    name in the same folder, flushed to disk, then renamed over ``path``."""
-    import uuid
-
-    tmp = path.with_name(f"{TEMP_PREFIX}{path.stem}-{uuid.uuid4().hex[:8]}.npz")
-    try:
-        with open(tmp, "wb") as handle:
-            np.savez(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _read_entry(path: Path, analysis: ShapeAnalysis, settings: CacheSettings) -> dict:

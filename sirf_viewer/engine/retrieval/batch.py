@@ -58,12 +58,12 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 
+from sirf_viewer.engine.data.npz_file import TEMP_PREFIX, write_npz_atomic
 from sirf_viewer.engine.geometry.mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
 PIPELINE_VERSION = "retrieval-cache-6"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
-TEMP_PREFIX = ".tmp-"
 MANIFEST_INTERVAL = 5.0  # s between rewrites of the manifest during a run
 DISTANCE_METHODS = ("dijkstra", "heat", "fmm")
 LOCK_FOLDER = ".locks"
@@ -233,21 +233,6 @@ def find_meshes(folder: str | os.PathLike) -> list[Path]:
 def cache_name(content_hash: str, params: BatchParams) -> str:
     """File name of a mesh's cache entry: ``<content hash>-<params key>.npz``."""
     return f"{content_hash}-{params.key()}.npz"
-
-
-def write_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
-    """Write ``arrays`` to ``path`` (.npz) under a temporary name in the same folder, then rename."""
-    path = Path(path)
-    tmp = path.with_name(f"{TEMP_PREFIX}{path.stem}-{uuid.uuid4().hex[:8]}.npz")
-    try:
-        with open(tmp, "wb") as handle:
-            np.savez(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def load_cache_entry(path: str | os.PathLike, names: Optional[Iterable[str]] = None) -> dict:
