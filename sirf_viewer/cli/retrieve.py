@@ -9,21 +9,19 @@ from pathlib import Path
 
 import numpy as np
 
+from sirf_viewer.engine.retrieval.choices import FAILED_RINGS, SIRF_BLOCKS, SIRF_WORD_WEIGHTS, SIRF_WORDS
+
 from . import CliError
 from . import _validate as v
 from ._io import atomic_folder, atomic_path, check_output_folder
 
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
-# the choices and defaults of engine/retrieval/collection.py (RetrievalOptions), repeated so that
-# parsing the command line does not import the engine
-SIRF_WORDS = ("signed", "mass", "pooled")
+# the defaults of engine/retrieval/collection.py (RetrievalOptions), repeated so that parsing the
+# command line does not import the engine; the choices come from a module that imports nothing
 DEFAULT_SIRF_WORDS = "signed"
 DEFAULT_SIRF_POWER = 0.5
-SIRF_BLOCKS = ("dimension-sign", "dimension", "none")
 DEFAULT_SIRF_BLOCKS = "dimension-sign"
-FAILED_RINGS = ("idw", "nearest", "drop")
 DEFAULT_FAILED_RINGS = "idw"
-SIRF_WORD_WEIGHTS = ("variation", "none")
 DEFAULT_SIRF_WORD_WEIGHTS = "variation"
 BLOCK_TITLES = {"dimension-sign": ", one block per dimension and sign", "dimension": ", one block per dimension"}
 PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for reference only

@@ -15,15 +15,12 @@ from typing import Sequence
 import numpy as np
 
 from sirf_viewer.engine.features.descriptors import DESCRIPTOR_NAMES
+from sirf_viewer.engine.retrieval.choices import FAILED_RINGS, SIRF_BLOCKS, SIRF_WORD_WEIGHTS, SIRF_WORDS
 from sirf_viewer.engine.retrieval.ssbof import (DEFAULT_FILL_NEIGHBOURS, DEFAULT_SIGMA, DEFAULT_WORD_WEIGHT_POWER,
                                                 RetrievalInputError, block_ss_bof, fill_failed_points,
                                                 sihks_descriptors, sirf_block_descriptors, sirf_descriptors,
                                                 sirf_mass_descriptors)
 
-SIRF_WORDS = ("signed", "mass", "pooled")
-SIRF_BLOCKS = ("dimension-sign", "dimension", "none")
-FAILED_RINGS = ("idw", "nearest", "drop")
-SIRF_WORD_WEIGHTS = ("variation", "none")
 #: what :func:`load_entries` reads of a cache entry
 ENTRY_ARRAYS = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
 
