@@ -12,10 +12,7 @@ import numpy as np
 from . import CliError
 from . import _validate as v
 
-from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
-from sirf_viewer.engine.data.package_files import asset_path
-
-DEFAULT_DICTIONARY = asset_path(_DEFAULT_NAME)   # shipped inside the package
+from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY, asset_path, default_dictionary_path
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -31,7 +28,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     parser.add_argument("--points", type=v.int_range(2), default=1500, help="FPS points per mesh (default 1500)")
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--dictionary", metavar="D", default=None,
-                        help=f"SISC dictionary file (default: the shipped {DEFAULT_DICTIONARY.name})")
+                        help=f"SISC dictionary file (default: the shipped {DEFAULT_DICTIONARY})")
     parser.add_argument("--code-iterations", type=v.positive_int, default=20,
                         help="ADMM iterations of the sparse coding (default 20)")
     parser.add_argument("--distances", choices=("dijkstra", "heat", "fmm"), default="dijkstra",
@@ -60,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     _check_memory(args)
     dictionary = None
     if not args.no_dictionary:
-        dictionary = args.dictionary or DEFAULT_DICTIONARY
+        dictionary = args.dictionary or default_dictionary_path() or asset_path(DEFAULT_DICTIONARY)
         if not Path(dictionary).is_file():
             raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
         from ._memory import dictionary_limit

@@ -18,10 +18,7 @@ from . import _validate as v
 from ._io import atomic_path, check_output_file
 from ._progress import progress_bar
 
-from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY as _DEFAULT_NAME
-from sirf_viewer.engine.data.package_files import asset_path
-
-DEFAULT_DICTIONARY = asset_path(_DEFAULT_NAME)   # shipped inside the package
+from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY, asset_path, default_dictionary_path
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -91,9 +88,10 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
     if path is None:
-        if not DEFAULT_DICTIONARY.is_file():
-            raise CliError(f"no --dictionary given and the default {DEFAULT_DICTIONARY} is missing")
-        path = str(DEFAULT_DICTIONARY)
+        default = default_dictionary_path()     # shipped inside the package
+        if default is None:
+            raise CliError(f"no --dictionary given and the default {asset_path(DEFAULT_DICTIONARY)} is missing")
+        path = str(default)
     from ._memory import dictionary_limit
 
     return load_dictionary(path, max_bytes=dictionary_limit())
