@@ -61,7 +61,7 @@ import numpy as np
 from sirf_viewer.engine.data.npz_file import TEMP_PREFIX, write_npz_atomic
 from sirf_viewer.engine.geometry.mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
-PIPELINE_VERSION = "retrieval-cache-6"
+CACHE_VERSION = "retrieval-cache-6"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 MANIFEST_INTERVAL = 5.0  # s between rewrites of the manifest during a run
@@ -117,9 +117,9 @@ class BatchParams:
     def key(self) -> str:
         """12 hex characters identifying everything that changes the cached arrays.
 
-        The dictionary enters by content, not path; ``PIPELINE_VERSION`` is part of the key.
+        The dictionary enters by content, not path; ``CACHE_VERSION`` is part of the key.
         """
-        fields = {"version": PIPELINE_VERSION, "n_points": self.n_points, "seed": self.seed,
+        fields = {"version": CACHE_VERSION, "n_points": self.n_points, "seed": self.seed,
                   "dictionary": self.dictionary_hash,
                   "code_iterations": self.code_iterations, "distances": self.distance_method, "extra": [list(x) for x in self.extra]}
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
