@@ -55,26 +55,16 @@ def human(n_bytes: float) -> str:
     return f"{n_bytes / 2 ** 10:.0f} KiB"
 
 
-def _meminfo(key: str) -> Optional[int]:
+def _proc_field(path: str, key: str) -> Optional[int]:
+    """The ``key:`` field of a /proc file such as /proc/meminfo (a size in kB), in bytes; None if absent."""
     try:
-        with open("/proc/meminfo") as handle:
+        with open(path) as handle:
             for line in handle:
                 if line.startswith(key + ":"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
     return None
-
-
-def _self_status(key: str) -> int:
-    try:
-        with open("/proc/self/status") as handle:
-            for line in handle:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
 
 
 def _cgroup_room() -> Optional[int]:
@@ -104,7 +94,7 @@ def budget() -> tuple[int, str]:
         if size is None:
             raise CliError(f"SIRF_MEMORY_LIMIT={env!r} is not a memory size (like 8GB)")
         limits.append((size, f"SIRF_MEMORY_LIMIT={env}"))
-    available = _meminfo("MemAvailable")
+    available = _proc_field("/proc/meminfo", "MemAvailable")
     if available:
         limits.append((int(AVAILABLE_FRACTION * available),
                        f"{AVAILABLE_FRACTION:.0%} of the available memory ({human(available)})"))
@@ -113,7 +103,7 @@ def budget() -> tuple[int, str]:
     for name, key, label in (("RLIMIT_AS", "VmSize", "ulimit -v"), ("RLIMIT_DATA", "VmData", "ulimit -d")):
         soft = resource.getrlimit(getattr(resource, name))[0]
         if soft != resource.RLIM_INFINITY:
-            limits.append((max(0, soft - _self_status(key)), f"the room left under {label} ({human(soft)})"))
+            limits.append((max(0, soft - (_proc_field("/proc/self/status", key) or 0)), f"the room left under {label} ({human(soft)})"))
     room = _cgroup_room()
     if room is not None:
         limits.append((room, f"the room left in this cgroup's memory.max ({human(room)})"))
