@@ -104,13 +104,16 @@ def test_perfect_ranking_with_a_deep_class():
 
 
 def test_precision_recall_by_hand():
-    from sirf_viewer.engine.retrieval.metrics import _interpolated_precision
-
-    # hits at ranks 2 and 4: precision 1/2 at recall 1/2 and 2/4 at recall 1
-    hits = np.array([False, True, False, True, False])
-    assert np.allclose(_interpolated_precision(hits, 2), 0.5)
-    hits = np.array([True, False, False, True, True])  # P = 1, 2/4, 3/5 at R = 1/3, 2/3, 1
-    curve = _interpolated_precision(hits, 3)
+    # every query of class A sees A's at ranks 2 and 4 (x, y, z are alone: not evaluated), so the
+    # averaged curve is that of one query: precision 1/2 at recall 1/2 and 2/4 at recall 1
+    labels = ["A", "x", "A", "y", "A", "z"]
+    D = distances_from_rankings({0: [1, 2, 3, 4, 5], 2: [1, 0, 3, 4, 5], 4: [1, 0, 3, 2, 5]}, 6)
+    assert np.allclose(evaluate_retrieval(D, labels).precision, 0.5)
+    # every A sees A, x, y, A, A: P = 1, 2/4, 3/5 at R = 1/3, 2/3, 1
+    labels = ["A", "A", "A", "A", "x", "y"]
+    D = distances_from_rankings({0: [1, 4, 5, 2, 3], 1: [0, 4, 5, 2, 3], 2: [0, 4, 5, 1, 3],
+                                 3: [0, 4, 5, 1, 2]}, 6)
+    curve = evaluate_retrieval(D, labels).precision
     levels = np.linspace(0.05, 1, 20)
     assert np.allclose(curve[levels <= 1 / 3 + 1e-9], 1.0)
     assert np.allclose(curve[levels > 1 / 3 + 1e-9], 3 / 5)  # max precision at recall >= r

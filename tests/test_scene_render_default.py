@@ -15,12 +15,12 @@ def test_render_defaults_to_shapes_and_says_so():
     from sirf_viewer.cli import render
 
     parser = argparse.ArgumentParser()
-    render.add_parser(parser.add_subparsers())
+    render_parser = render.add_parser(parser.add_subparsers())
     args = parser.parse_args(["render", "a.off", "b.off", "--out", "x.png"])
     assert args.view == "shapes"
-    helptext = [a.help for a in parser._subparsers._group_actions[0].choices["render"]._actions
-                if "--view" in a.option_strings][0]
-    assert "default: shapes" in helptext and "figure5" in helptext
+    helptext = " ".join(render_parser.format_help().split())     # undo argparse's line wrapping
+    view_help = helptext.split("--view {shapes,correspondence,figure5} ")[-1].split(" --")[0]  # its own entry
+    assert "default: shapes" in view_help and "figure5" in view_help
 
 
 def test_render_of_two_shapes_writes_both_side_by_side(tmp_path):
