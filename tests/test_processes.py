@@ -15,7 +15,10 @@ from conftest import REPO_ROOT, icosphere
 
 pytestmark = pytest.mark.slow
 
-ENTRY = "import sys; from sirf_viewer.cli import main; sys.exit(main())"
+# SIGINT as in a terminal: a job a shell starts in the background inherits SIGINT ignored, and then
+# Python installs no KeyboardInterrupt handler (the SIGINT test would see the command run to its end)
+ENTRY = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+         "from sirf_viewer.cli import main; sys.exit(main())")
 
 
 @pytest.fixture(scope="module")
