@@ -91,19 +91,19 @@ class TreeMonitor:
         now = self.sample()
         with self._lock:
             peak, self._peak = self._peak, now
-        return peak / 2 ** 20
+        return peak / 2**20
 
     @property
     def peak_mb(self) -> float:
         """Peak summed RSS (MB) since the last :meth:`take_peak` (or the start)."""
         with self._lock:
-            return self._peak / 2 ** 20
+            return self._peak / 2**20
 
     @property
     def peak_pss_mb(self) -> float:
         """Peak summed PSS (MB) since the start (0 unless ``pss=True``)."""
         with self._lock:
-            return self._peak_pss / 2 ** 20
+            return self._peak_pss / 2**20
 
 
 @dataclass
@@ -119,8 +119,9 @@ class RunFigures:
     stderr: str
 
 
-def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: float = 0.05,
-                 cwd: Optional[str] = None) -> RunFigures:
+def run_measured(
+    command: Sequence[str], env: Optional[dict] = None, interval: float = 0.05, cwd: Optional[str] = None
+) -> RunFigures:
     """Run ``command`` and measure its whole process tree (wall, CPU, peak summed RSS).
 
     The CPU is the larger of the sampled tree CPU and the kernel's ``RUSAGE_CHILDREN`` account
@@ -128,13 +129,11 @@ def run_measured(command: Sequence[str], env: Optional[dict] = None, interval: f
     """
     before = os.times()
     clock = time.perf_counter()
-    proc = subprocess.Popen(list(command), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            cwd=cwd)
+    proc = subprocess.Popen(list(command), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
     monitor = TreeMonitor(proc.pid, interval, pss=True)
     with monitor:
         out, err = proc.communicate()
     wall = time.perf_counter() - clock
     after = os.times()
     reaped = (after.children_user - before.children_user) + (after.children_system - before.children_system)
-    return RunFigures(wall, max(reaped, monitor.cpu()), monitor.peak_mb, monitor.peak_pss_mb, proc.returncode,
-                      out, err)
+    return RunFigures(wall, max(reaped, monitor.cpu()), monitor.peak_mb, monitor.peak_pss_mb, proc.returncode, out, err)

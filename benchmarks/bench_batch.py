@@ -44,8 +44,12 @@ def main(argv=None) -> int:
     parser.add_argument("--dictionary", type=Path, default=DEFAULT_DICTIONARY)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--memory-limit", default="4GB")
-    parser.add_argument("--cache-root", type=Path, default=None,
-                        help="where the caches go (default: a temporary folder, removed at the end)")
+    parser.add_argument(
+        "--cache-root",
+        type=Path,
+        default=None,
+        help="where the caches go (default: a temporary folder, removed at the end)",
+    )
     parser.add_argument("--keep", action="store_true", help="keep the caches")
     parser.add_argument("--no-retrieve", action="store_true", help="do not run sirf retrieve on the last cache")
     args = parser.parse_args(argv)
@@ -62,16 +66,25 @@ def main(argv=None) -> int:
         print(f"no dictionary at {args.dictionary}: SI-RF is skipped", file=sys.stderr)
     params = batch.make_params(args.points, 0, dictionary)
     root = args.cache_root or Path(tempfile.mkdtemp(prefix="bench-batch-"))
-    print(f"{len(files)} shapes from {args.data}, {args.points} points, dictionary {dictionary}, "
-          f"{params.code_iterations} code iterations, {params.distance_method} point distances")
+    print(
+        f"{len(files)} shapes from {args.data}, {args.points} points, dictionary {dictionary}, "
+        f"{params.code_iterations} code iterations, {params.distance_method} point distances"
+    )
     walls = {}
     last_cache = None
     for n_workers in args.workers:
         cache = root / f"cache-{n_workers}w"
         if cache.exists():
             shutil.rmtree(cache)  # a fresh cache: every shape is computed
-        summary = batch.run_batch(args.data, cache, params, describe.describe_for_retrieval,
-                                  n_workers=n_workers, memory_limit=args.memory_limit, files=files)
+        summary = batch.run_batch(
+            args.data,
+            cache,
+            params,
+            describe.describe_for_retrieval,
+            n_workers=n_workers,
+            memory_limit=args.memory_limit,
+            files=files,
+        )
         walls[n_workers] = summary.wall_seconds
         describe(n_workers, summary, cache)
         last_cache = cache
@@ -87,8 +100,10 @@ def main(argv=None) -> int:
         retrieve_wall = time.perf_counter() - start
         print(f"sirf retrieve: {retrieve_wall:.1f} s wall; report in {root / 'report'}")
         n_last = args.workers[-1]
-        print(f"total batch ({n_last} worker(s)) + retrieve: {walls[n_last] + retrieve_wall:.1f} s "
-              f"= {(walls[n_last] + retrieve_wall) / 60:.1f} min for {len(files)} shapes")
+        print(
+            f"total batch ({n_last} worker(s)) + retrieve: {walls[n_last] + retrieve_wall:.1f} s "
+            f"= {(walls[n_last] + retrieve_wall) / 60:.1f} min for {len(files)} shapes"
+        )
     if args.cache_root is None and not args.keep:
         shutil.rmtree(root, ignore_errors=True)
     return 0

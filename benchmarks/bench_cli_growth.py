@@ -35,8 +35,20 @@ def write_off(path: Path, mesh) -> None:
 
 def run(mesh_path: Path, points: int, out: Path, env: dict) -> RunFigures:
     """``sirf describe`` in a fresh process, measured over its whole process tree."""
-    figures = run_measured([sys.executable, "-c", "import sys; from sirf_viewer.cli import main; sys.exit(main())",
-                            "describe", str(mesh_path), "--points", str(points), "-o", str(out)], env=env)
+    figures = run_measured(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from sirf_viewer.cli import main; sys.exit(main())",
+            "describe",
+            str(mesh_path),
+            "--points",
+            str(points),
+            "-o",
+            str(out),
+        ],
+        env=env,
+    )
     if figures.returncode != 0:
         print(figures.stderr[-2000:], file=sys.stderr)
     return figures
@@ -58,16 +70,20 @@ def main() -> int:
             write_off(path, mesh)
             f = run(path, args.points, Path(tmp) / "out.npz", env)
             rows.append((mesh.n_vertices, f.wall, f.cpu, f.peak_pss_mb))
-            print(f"{mesh.n_vertices:>7} vertices: wall {f.wall:7.1f} s, cpu {f.cpu:7.1f} s, peak memory "
-                  f"{f.peak_pss_mb:7.0f} MB PSS ({f.peak_mb:.0f} MB RSS) of the process tree, exit {f.returncode}",
-                  flush=True)
+            print(
+                f"{mesh.n_vertices:>7} vertices: wall {f.wall:7.1f} s, cpu {f.cpu:7.1f} s, peak memory "
+                f"{f.peak_pss_mb:7.0f} MB PSS ({f.peak_mb:.0f} MB RSS) of the process tree, exit {f.returncode}",
+                flush=True,
+            )
     if len(rows) >= 2:
         n, wall, cpu, peak = (np.array(c, float) for c in zip(*rows))
         a_wall = np.polyfit(np.log(n), np.log(wall), 1)[0]
         a_cpu = np.polyfit(np.log(n), np.log(cpu), 1)[0]
         slope, base = np.polyfit(n, peak, 1)
-        print(f"time ~ n^{a_wall:.2f} (wall), n^{a_cpu:.2f} (cpu); memory ~ {base:.0f} MiB + "
-              f"{slope * 1024 * 1024 / 1e3:.1f} kB per vertex")
+        print(
+            f"time ~ n^{a_wall:.2f} (wall), n^{a_cpu:.2f} (cpu); memory ~ {base:.0f} MiB + "
+            f"{slope * 1024 * 1024 / 1e3:.1f} kB per vertex"
+        )
     return 0
 
 

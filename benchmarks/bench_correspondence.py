@@ -48,28 +48,47 @@ def accuracy(args: argparse.Namespace) -> dict:
     records = []
     for k, (a, b) in enumerate(pairs):
         cpu = time.process_time()
-        recs = evaluate_pair(ds, cache, a, b, [(d, m) for d in descriptors for m in methods],
-                             MatchOptions(n_samples=args.samples), dictionary)
+        recs = evaluate_pair(
+            ds,
+            cache,
+            a,
+            b,
+            [(d, m) for d in descriptors for m in methods],
+            MatchOptions(n_samples=args.samples),
+            dictionary,
+        )
         records.extend(recs)
-        print(f"[{k + 1}/{len(pairs)}] {a}-{b} (cpu {time.process_time() - cpu:.0f} s): "
-              + "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f}/{r['within_mirror']:.3f} "
-                          f"{r['mean_error']:.3f} {r['seconds']:.1f}s" for r in recs), flush=True)
+        print(
+            f"[{k + 1}/{len(pairs)}] {a}-{b} (cpu {time.process_time() - cpu:.0f} s): "
+            + "; ".join(
+                f"{r['descriptor']}/{r['method']} {r['within']:.3f}/{r['within_mirror']:.3f} "
+                f"{r['mean_error']:.3f} {r['seconds']:.1f}s"
+                for r in recs
+            ),
+            flush=True,
+        )
     summary = summarise(records)
     print(f"\n{len(pairs)} pairs (every {args.every}th of test_pairs.txt), {args.samples} FPS points")
-    print(f"{'descriptor':10s} {'method':9s} {'<=0.15':>7s} {'mean err':>9s} {'<=0.15 mf':>10s} "
-          f"{'mean mf':>8s} {'s/pair':>7s}")
+    print(
+        f"{'descriptor':10s} {'method':9s} {'<=0.15':>7s} {'mean err':>9s} {'<=0.15 mf':>10s} "
+        f"{'mean mf':>8s} {'s/pair':>7s}"
+    )
     for d, methods_summary in summary.items():
         for m, s in methods_summary.items():
-            print(f"{d:10s} {m:9s} {s['within_0.15']:7.3f} {s['mean_error']:9.4f} "
-                  f"{s['within_0.15_mirror_forgiven']:10.3f} {s['mean_error_mirror_forgiven']:8.4f} "
-                  f"{s['mean_seconds_per_pair']:7.1f}")
+            print(
+                f"{d:10s} {m:9s} {s['within_0.15']:7.3f} {s['mean_error']:9.4f} "
+                f"{s['within_0.15_mirror_forgiven']:10.3f} {s['mean_error_mirror_forgiven']:8.4f} "
+                f"{s['mean_seconds_per_pair']:7.1f}"
+            )
     stage = {}
     for r in records:
         for key, value in r["timings"].items():
             stage.setdefault((r["descriptor"], r["method"], key), []).append(value)
     print("mean stage seconds:", {"/".join(k): round(float(np.mean(v)), 2) for k, v in stage.items()})
-    return {d: {m: {k: v for k, v in s.items() if not k.startswith("curve")} for m, s in ms.items()}
-            for d, ms in summary.items()}
+    return {
+        d: {m: {k: v for k, v in s.items() if not k.startswith("curve")} for m, s in ms.items()}
+        for d, ms in summary.items()
+    }
 
 
 def subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -116,10 +135,14 @@ def scaling(args: argparse.Namespace) -> dict:
             V, F = mesh.vertices, mesh.faces
             for _ in range(level):
                 V, F = subdivide(V, F)
-            shapes.append(ShapeAnalysis(mesh_from_arrays(V, F, source=f"{Path(mesh.source).stem}x{4 ** level}")))
+            shapes.append(ShapeAnalysis(mesh_from_arrays(V, F, source=f"{Path(mesh.source).stem}x{4**level}")))
         clock, cpu = time.perf_counter(), time.process_time()
-        result = match_shapes(shapes[0], shapes[1], MatchOptions(descriptor=descriptor, method="refined",
-                                                                 n_samples=args.samples), dictionary=dictionary)
+        result = match_shapes(
+            shapes[0],
+            shapes[1],
+            MatchOptions(descriptor=descriptor, method="refined", n_samples=args.samples),
+            dictionary=dictionary,
+        )
         wall, cpu = time.perf_counter() - clock, time.process_time() - cpu
         dense = np.empty(shapes[0].mesh.n_vertices, dtype=np.int64)
         dense[result.source_vertices] = result.target_vertices
@@ -127,25 +150,35 @@ def scaling(args: argparse.Namespace) -> dict:
         scored = score_matches(base_target.solver, base_target.diameter, probe, predicted, gt)
         n = shapes[0].mesh.n_vertices
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-        out[n] = {"wall": wall, "cpu": cpu, "within_0.15": scored["within"], "mean_error": scored["mean_error"],
-                  "peak_rss_mb_so_far": peak, **{k: round(v, 2) for k, v in result.timings.items()}}
-        print(f"{n:6d} vertices: refined {descriptor} {wall:.1f} s wall, {cpu:.1f} s cpu; within 0.15 "
-              f"{scored['within']:.3f}, mean error {scored['mean_error']:.4f}; peak RSS so far {peak:.0f} MB; "
-              f"stages {result.timings}", flush=True)
+        out[n] = {
+            "wall": wall,
+            "cpu": cpu,
+            "within_0.15": scored["within"],
+            "mean_error": scored["mean_error"],
+            "peak_rss_mb_so_far": peak,
+            **{k: round(v, 2) for k, v in result.timings.items()},
+        }
+        print(
+            f"{n:6d} vertices: refined {descriptor} {wall:.1f} s wall, {cpu:.1f} s cpu; within 0.15 "
+            f"{scored['within']:.3f}, mean error {scored['mean_error']:.4f}; peak RSS so far {peak:.0f} MB; "
+            f"stages {result.timings}",
+            flush=True,
+        )
     return out
 
 
 def main() -> int:
     from sirf_viewer.engine.parallel import pool
 
-    pool.use_processes_by_default()   # rings in worker processes, as the sirf command
+    pool.use_processes_by_default()  # rings in worker processes, as the sirf command
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(TOSCA))
     parser.add_argument("--every", type=int, default=12)
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--samples", type=int, default=1000)
-    parser.add_argument("--descriptors", default="sihks,sirf",
-                        help="comma list; --scaling uses the first (e.g. --descriptors sirf)")
+    parser.add_argument(
+        "--descriptors", default="sihks,sirf", help="comma list; --scaling uses the first (e.g. --descriptors sirf)"
+    )
     parser.add_argument("--methods", default="raw,spectral,refined")
     parser.add_argument("--dictionary", default=None)
     parser.add_argument("--scaling", action="store_true", help="time refined at 5k/20k/80k instead")

@@ -50,7 +50,7 @@ def subdivide(mesh: Mesh, iterations: int) -> Mesh:
     ms.add_mesh(pymeshlab.Mesh(mesh.vertices, mesh.faces))
     ms.meshing_surface_subdivision_midpoint(iterations=iterations, threshold=pymeshlab.PercentageValue(0.0))
     m = ms.current_mesh()
-    return mesh_from_arrays(m.vertex_matrix(), m.face_matrix(), source=f"{mesh.source} x{4 ** iterations}")
+    return mesh_from_arrays(m.vertex_matrix(), m.face_matrix(), source=f"{mesh.source} x{4**iterations}")
 
 
 def spread_error(a: np.ndarray, b: np.ndarray) -> float:
@@ -66,8 +66,10 @@ def bench_speed(meshes: list[Mesh]) -> None:
         _, c2, w2 = timed(hks.si_hks, evals, evecs)
         _, c3, w3 = timed(shape_diameter, mesh)
         _, c4, w4 = timed(average_geodesic_distance, mesh, GeodesicSolver(mesh), 64)
-        print(f"{mesh.n_vertices:>9} {c1:>8.2f} / {w1:<7.2f} {c2:>6.2f} / {w2:<5.2f} {c3:>6.2f} / {w3:<5.2f} "
-              f"{c4:>6.2f} / {w4:<5.2f}")
+        print(
+            f"{mesh.n_vertices:>9} {c1:>8.2f} / {w1:<7.2f} {c2:>6.2f} / {w2:<5.2f} {c3:>6.2f} / {w3:<5.2f} "
+            f"{c4:>6.2f} / {w4:<5.2f}"
+        )
 
 
 def bench_agd(mesh: Mesh) -> None:
@@ -88,34 +90,39 @@ def bench_agd(mesh: Mesh) -> None:
 
 def bench_si_hks(names: list[str]) -> None:
     print("\n== SI-HKS under scaling (error relative to the spread between vertices)")
-    print("adaptive: t0 recomputed from each mesh's own spectrum; frozen: the original's t0 kept "
-          "(only the |FFT| can absorb the shift)")
-    header = (f"{'shape':>10} {'t0=0.01 x2':>11} {'notes t0 x2':>12} {'ours x2':>9} "
-              f"{'ours frz x1.1':>14} {'notes frz x1.1':>15} {'ours frz x2':>12} {'notes frz x2':>13} "
-              f"{'ends/peak':>10}")
+    print(
+        "adaptive: t0 recomputed from each mesh's own spectrum; frozen: the original's t0 kept "
+        "(only the |FFT| can absorb the shift)"
+    )
+    header = (
+        f"{'shape':>10} {'t0=0.01 x2':>11} {'notes t0 x2':>12} {'ours x2':>9} "
+        f"{'ours frz x1.1':>14} {'notes frz x1.1':>15} {'ours frz x2':>12} {'notes frz x2':>13} "
+        f"{'ends/peak':>10}"
+    )
     print(header)
     for name in names:
         mesh = load_mesh(TOSCA / f"{name}.off")
         evals, evecs = hks.eigenpairs(mesh, 100)
         big = mesh_from_arrays(mesh.vertices * 2.0, mesh.faces)
         evals2, evecs2 = hks.eigenpairs(big, 100)
-        notes = lambda ev: 1.0 / (np.sqrt(ev[1] * ev[-1]) * 2 ** 10.5)  # noqa: E731
+        notes = lambda ev: 1.0 / (np.sqrt(ev[1] * ev[-1]) * 2**10.5)  # noqa: E731
         ours0 = hks.spectral_t0(evals, evecs)
         ref = hks.si_hks(evals, evecs)
         fixed = spread_error(hks.si_hks(evals, evecs, t0=0.01), hks.si_hks(evals2, evecs2, t0=0.01))
-        notes_x2 = spread_error(hks.si_hks(evals, evecs, t0=notes(evals)),
-                                hks.si_hks(evals2, evecs2, t0=notes(evals2)))
+        notes_x2 = spread_error(hks.si_hks(evals, evecs, t0=notes(evals)), hks.si_hks(evals2, evecs2, t0=notes(evals2)))
         ours_x2 = spread_error(ref, hks.si_hks(evals2, evecs2))
         n_ref = hks.si_hks(evals, evecs, t0=notes(evals))
 
         def frozen(t0, base, f):
-            return spread_error(base, hks.si_hks(evals / f ** 2, evecs / f, t0=t0))
+            return spread_error(base, hks.si_hks(evals / f**2, evecs / f, t0=t0))
 
-        g = np.abs(hks.log_derivative(evals, evecs ** 2, ours0 * 2.0 ** hks.tau_grid()))
+        g = np.abs(hks.log_derivative(evals, evecs**2, ours0 * 2.0 ** hks.tau_grid()))
         ends = max(np.percentile(g[:, 0], 99), np.percentile(g[:, -1], 99)) / g.max(axis=1).mean()
-        print(f"{name:>10} {fixed:>11.4f} {notes_x2:>12.2e} {ours_x2:>9.2e} {frozen(ours0, ref, 1.1):>14.4f} "
-              f"{frozen(notes(evals), n_ref, 1.1):>15.4f} {frozen(ours0, ref, 2.0):>12.4f} "
-              f"{frozen(notes(evals), n_ref, 2.0):>13.4f} {ends:>10.4f}")
+        print(
+            f"{name:>10} {fixed:>11.4f} {notes_x2:>12.2e} {ours_x2:>9.2e} {frozen(ours0, ref, 1.1):>14.4f} "
+            f"{frozen(notes(evals), n_ref, 1.1):>15.4f} {frozen(ours0, ref, 2.0):>12.4f} "
+            f"{frozen(notes(evals), n_ref, 2.0):>13.4f} {ends:>10.4f}"
+        )
 
 
 def main(argv=None) -> int:

@@ -88,8 +88,13 @@ def measure(mesh_path: str, size: str) -> dict:
     wall, cpu = np.median(np.array(clicks), axis=0)
     st.rows.append(("click: rings of 1 vertex (median of 20)", float(wall), float(cpu)))
     status = {int(s): int((rings.status == s).sum()) for s in np.unique(rings.status)}
-    return {"size": size, "n_vertices": mesh.n_vertices, "rows": st.rows,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "ring_status": status}
+    return {
+        "size": size,
+        "n_vertices": mesh.n_vertices,
+        "rows": st.rows,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "ring_status": status,
+    }
 
 
 def main() -> None:
@@ -105,8 +110,9 @@ def main() -> None:
         sys.exit(f"bench_engine: {args.mesh}: no such mesh (needs ../shared/data)")
     results = []
     for size in args.sizes:
-        out = subprocess.run([sys.executable, __file__, "--mesh", args.mesh, "--child", size],
-                             check=True, capture_output=True, text=True).stdout
+        out = subprocess.run(
+            [sys.executable, __file__, "--mesh", args.mesh, "--child", size], check=True, capture_output=True, text=True
+        ).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
     names = [row[0] for row in results[0]["rows"]]
     print("wall-clock seconds (CPU seconds of the process in brackets)")
@@ -117,8 +123,11 @@ def main() -> None:
         cells = [f"{r['rows'][k][1]:.3f} s ({r['rows'][k][2]:.3f} s CPU)" for r in results]
         print(f"| {name} | " + " | ".join(cells) + " |")
     print("| peak memory (process RSS) | " + " | ".join(f"{r['peak_rss_mb']:.0f} MB" for r in results) + " |")
-    print("| ring status counts (0=OK,1=multi-piece kept,2=boundary,3=failed) | "
-          + " | ".join(str(r["ring_status"]) for r in results) + " |")
+    print(
+        "| ring status counts (0=OK,1=multi-piece kept,2=boundary,3=failed) | "
+        + " | ".join(str(r["ring_status"]) for r in results)
+        + " |"
+    )
 
 
 if __name__ == "__main__":

@@ -67,8 +67,12 @@ def hover(widget, pos) -> None:
     from PySide6.QtGui import QMouseEvent
     from PySide6.QtWidgets import QApplication
 
-    QApplication.sendEvent(widget, QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)),
-                                               Qt.NoButton, Qt.NoButton, Qt.NoModifier))
+    QApplication.sendEvent(
+        widget,
+        QMouseEvent(
+            QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)), Qt.NoButton, Qt.NoButton, Qt.NoModifier
+        ),
+    )
 
 
 def cpu_seconds() -> float:
@@ -125,7 +129,7 @@ class Driver:
             x, y, _ = world_to_display(plotter.renderer, vertices[v])
             pos = QPoint(int(round(x / ratio)), int(round(plotter.height() - 1 - y / ratio)))
             if pick is not None and pick(pos.x() * ratio, (plotter.height() - 1 - pos.y()) * ratio) is None:
-                continue      # a silhouette pixel that misses the surface
+                continue  # a silhouette pixel that misses the surface
             points.append(pos)
             if len(points) == n:
                 break
@@ -148,8 +152,12 @@ def _stats(values: list) -> dict:
     got = [v for v in values if v is not None]
     if not got:
         return {"n": 0}
-    return {"median": round(float(np.median(got)), 4), "max": round(float(np.max(got)), 4), "n": len(got),
-            "missed": len(values) - len(got)}
+    return {
+        "median": round(float(np.median(got)), 4),
+        "max": round(float(np.max(got)), 4),
+        "n": len(got),
+        "missed": len(values) - len(got),
+    }
 
 
 def bench_size(driver: Driver, path_a: str, path_b: str, clicks: int, with_match: bool) -> dict:
@@ -171,8 +179,9 @@ def bench_size(driver: Driver, path_a: str, path_b: str, clicks: int, with_match
     times = []
     pick = lambda x, y: w.pick("A", x, y)  # noqa: E731
     for pos in driver.front_points(plotter, V, clicks, pick=pick):
-        times.append(driver.measure("click_to_rings", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton,
-                                                                                    Qt.NoModifier, p)))
+        times.append(
+            driver.measure("click_to_rings", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton, Qt.NoModifier, p))
+        )
         driver.pump(0.05)
     out["click_to_rings_s"] = _stats(times)
     out["click_cpu_s"] = round(cpu_seconds() - cpu0, 3)
@@ -206,13 +215,17 @@ def bench_match(driver: Driver, clicks: int) -> dict:
     plotter = w.corr_plotter
     V = w.shape("A").mesh.vertices
     times = []
-    def pick(x, y):                       # only clicks that land on A select a match
+
+    def pick(x, y):  # only clicks that land on A select a match
         side, vertex = w._pick_correspondence(x, y)
         return vertex if side == "A" else None
 
     for pos in driver.front_points(plotter, V, clicks, seed=2, pick=pick):
-        times.append(driver.measure("distance_shading", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton,
-                                                                                      Qt.NoModifier, p), 30))
+        times.append(
+            driver.measure(
+                "distance_shading", lambda p=pos: QTest.mouseClick(plotter, Qt.LeftButton, Qt.NoModifier, p), 30
+            )
+        )
         driver.pump(0.05)
     out["feature_distance_shading_s"] = _stats(times)
     return out
@@ -221,16 +234,20 @@ def bench_match(driver: Driver, clicks: int) -> dict:
 def bench_idle(driver: Driver, seconds: float) -> dict:
     from PySide6.QtCore import QEventLoop, QTimer
 
-    driver.wait(lambda: not (driver.window.compute.busy or driver.window.interactive.busy
-                             or driver.window.loader.busy), 600)
+    driver.wait(
+        lambda: not (driver.window.compute.busy or driver.window.interactive.busy or driver.window.loader.busy), 600
+    )
     driver.pump(1.0)
     cpu0, wall0 = cpu_seconds(), time.monotonic()
-    loop = QEventLoop()          # a local loop: QApplication.exec() returning would stop the worker threads
+    loop = QEventLoop()  # a local loop: QApplication.exec() returning would stop the worker threads
     QTimer.singleShot(int(seconds * 1000), loop.quit)
     loop.exec()
     cpu, wall = cpu_seconds() - cpu0, time.monotonic() - wall0
-    return {"idle_cpu_percent": round(100.0 * cpu / wall, 2), "idle_wall_s": round(wall, 2),
-            "idle_cpu_s": round(cpu, 3)}
+    return {
+        "idle_cpu_percent": round(100.0 * cpu / wall, 2),
+        "idle_wall_s": round(wall, 2),
+        "idle_cpu_s": round(cpu, 3),
+    }
 
 
 def bench_load_during_match(driver: Driver, other_b: str) -> dict:
@@ -246,14 +263,17 @@ def bench_load_during_match(driver: Driver, other_b: str) -> dict:
     w.open_file("B", other_b)
     ok = driver.wait(lambda: w.shape("B") is not old, 300)
     seconds = time.perf_counter() - t0 if ok else None
-    if not ok:                                   # show where every thread is
+    if not ok:  # show where every thread is
         import faulthandler
 
         print("load during match: not done after 300 s; loader jobs", w.loader.pending(), file=sys.stderr)
         faulthandler.dump_traceback(all_threads=True)
     cancelled = driver.wait(lambda: not w.compute_jobs, 120)
-    return {"load_during_match_s": None if seconds is None else round(seconds, 3), "match_was_running": running,
-            "obsolete_match_cancelled_within_120s": cancelled}
+    return {
+        "load_during_match_s": None if seconds is None else round(seconds, 3),
+        "match_was_running": running,
+        "obsolete_match_cancelled_within_120s": cancelled,
+    }
 
 
 def main() -> int:

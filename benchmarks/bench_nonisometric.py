@@ -36,7 +36,7 @@ DATA = REPO.parent / "shared" / "data"
 DEV = DATA / "tosca_nonisometric_dev"
 CAT_LION = DATA / "cat_lion"
 METHODS = ("raw", "spectral", "refined")
-DAMAGE = 0.02   # refined below its seed by more than this: the refinement damaged the map
+DAMAGE = 0.02  # refined below its seed by more than this: the refinement damaged the map
 
 
 def dataset_pairs(args: argparse.Namespace, dictionary) -> list[dict]:
@@ -53,8 +53,16 @@ def dataset_pairs(args: argparse.Namespace, dictionary) -> list[dict]:
     rows = []
     for k, (a, b) in enumerate(pairs):
         cpu = time.process_time()
-        records = evaluate_pair(ds, cache, a, b, [("sirf", m) for m in args.methods], MatchOptions(n_samples=args.samples),
-                                dictionary, keep_result=bool(args.dump))
+        records = evaluate_pair(
+            ds,
+            cache,
+            a,
+            b,
+            [("sirf", m) for m in args.methods],
+            MatchOptions(n_samples=args.samples),
+            dictionary,
+            keep_result=bool(args.dump),
+        )
         if args.dump:
             dump(Path(args.dump) / f"{a}__{b}.npz", records)
         rows.append(pair_row(a, b, records, time.process_time() - cpu))
@@ -66,9 +74,15 @@ def dump(path: Path, records: list[dict]) -> None:
     """The matches of one pair (for offline experiments with the refinement)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     by = {r["method"]: r.pop("result") for r in records}
-    np.savez(path, raw_target=by["raw"].sparse_target if "raw" in by else np.zeros(0, np.int64), sparse_source=by["refined"].sparse_source,
-             sparse_target=by["refined"].sparse_target, confidence=by["refined"].confidence,
-             dense_source=by["refined"].source_vertices, dense_target=by["refined"].target_vertices)
+    np.savez(
+        path,
+        raw_target=by["raw"].sparse_target if "raw" in by else np.zeros(0, np.int64),
+        sparse_source=by["refined"].sparse_source,
+        sparse_target=by["refined"].sparse_target,
+        confidence=by["refined"].confidence,
+        dense_source=by["refined"].source_vertices,
+        dense_target=by["refined"].target_vertices,
+    )
 
 
 def cat_lion_row(args: argparse.Namespace, dictionary) -> dict:
@@ -89,11 +103,28 @@ def cat_lion_row(args: argparse.Namespace, dictionary) -> dict:
         clock = time.perf_counter()
         result = match_shapes(lion, cat, MatchOptions(method=method, n_samples=args.samples), dictionary=dictionary)
         seconds = time.perf_counter() - clock
-        score = score_matches(fields, cat.diameter, result.source_vertices, result.target_vertices, gt, None,
-                              lion.mesh.vertices, source_graph=lion.solver.edge_graph)
-        records.append({"method": method, "within": score["within"], "mean_error": score["mean_error"],
-                        "within_mirror": float("nan"), "mean_error_mirror": float("nan"),
-                        "seconds": seconds, "timings": result.timings, "result": result})
+        score = score_matches(
+            fields,
+            cat.diameter,
+            result.source_vertices,
+            result.target_vertices,
+            gt,
+            None,
+            lion.mesh.vertices,
+            source_graph=lion.solver.edge_graph,
+        )
+        records.append(
+            {
+                "method": method,
+                "within": score["within"],
+                "mean_error": score["mean_error"],
+                "within_mirror": float("nan"),
+                "mean_error_mirror": float("nan"),
+                "seconds": seconds,
+                "timings": result.timings,
+                "result": result,
+            }
+        )
         if getattr(result, "quality", None) is not None:
             records[-1]["quality"] = result.quality
     if args.dump:
@@ -105,9 +136,14 @@ def pair_row(a: str, b: str, records: list[dict], cpu: float) -> dict:
     row: dict = {"source": a, "target": b, "cpu_seconds": cpu}
     for r in records:
         m = r["method"]
-        row[m] = {"within": r["within"], "mean_error": r["mean_error"], "within_mirror": r["within_mirror"],
-                  "mean_error_mirror": r["mean_error_mirror"], "seconds": r["seconds"],
-                  "timings": {k: round(float(v), 3) for k, v in r["timings"].items()}}
+        row[m] = {
+            "within": r["within"],
+            "mean_error": r["mean_error"],
+            "within_mirror": r["within_mirror"],
+            "mean_error_mirror": r["mean_error_mirror"],
+            "seconds": r["seconds"],
+            "timings": {k: round(float(v), 3) for k, v in r["timings"].items()},
+        }
         quality = r.get("quality")
         if quality:
             row[m]["quality"] = quality
@@ -117,24 +153,33 @@ def pair_row(a: str, b: str, records: list[dict], cpu: float) -> dict:
 
 
 def print_row(k: int, n: int, row: dict) -> None:
-    parts = [f"{m} {row[m]['within']:.3f}/{row[m]['mean_error']:.3f} (mf {row[m]['within_mirror']:.3f})"
-             for m in METHODS if m in row]
+    parts = [
+        f"{m} {row[m]['within']:.3f}/{row[m]['mean_error']:.3f} (mf {row[m]['within_mirror']:.3f})"
+        for m in METHODS
+        if m in row
+    ]
     refine = row["refined"]["timings"].get("refining", float("nan"))
-    print(f"[{k}/{n}] {row['source']}-{row['target']}: " + "; ".join(parts)
-          + f"; refined-seed {row['refined_minus_seed']:+.3f}; refining {refine:.1f} s, "
-            f"refined pair {row['refined']['seconds']:.1f} s; cpu {row['cpu_seconds']:.0f} s", flush=True)
+    print(
+        f"[{k}/{n}] {row['source']}-{row['target']}: "
+        + "; ".join(parts)
+        + f"; refined-seed {row['refined_minus_seed']:+.3f}; refining {refine:.1f} s, "
+        f"refined pair {row['refined']['seconds']:.1f} s; cpu {row['cpu_seconds']:.0f} s",
+        flush=True,
+    )
 
 
 def shape_class(name: str) -> str:
-    """"8_man_01" -> "man", "cat10" -> "cat"."""
+    """ "8_man_01" -> "man", "cat10" -> "cat"."""
     return re.sub(r"^\d+_|_?\d+$", "", name)
 
 
 def summary(rows: list[dict]) -> dict:
     out: dict = {"n_pairs": len(rows)}
     for m in [m for m in METHODS if m in rows[0]]:
-        out[m] = {key: float(np.nanmean([r[m][key] for r in rows]))
-                  for key in ("within", "mean_error", "within_mirror", "mean_error_mirror", "seconds")}
+        out[m] = {
+            key: float(np.nanmean([r[m][key] for r in rows]))
+            for key in ("within", "mean_error", "within_mirror", "mean_error_mirror", "seconds")
+        }
     out["damaged_pairs"] = int(sum(r["damaged"] for r in rows))
     out["refined_minus_seed_min"] = float(min(r["refined_minus_seed"] for r in rows))
     out["refining_seconds_mean"] = float(np.mean([r["refined"]["timings"].get("refining", np.nan) for r in rows]))
@@ -146,17 +191,21 @@ def print_summary(title: str, s: dict) -> None:
     print(f"{'method':9s} {'<=0.15':>7s} {'mean err':>9s} {'<=0.15 mf':>10s} {'mean mf':>8s} {'s/call':>7s}")
     for m in [m for m in METHODS if m in s]:
         v = s[m]
-        print(f"{m:9s} {v['within']:7.3f} {v['mean_error']:9.4f} {v['within_mirror']:10.3f} "
-              f"{v['mean_error_mirror']:8.4f} {v['seconds']:7.1f}")
-    print(f"refined worse than its seed by > {DAMAGE}: {s['damaged_pairs']} of {s['n_pairs']} pairs "
-          f"(worst difference {s['refined_minus_seed_min']:+.3f}); refining stage {s['refining_seconds_mean']:.1f} s")
+        print(
+            f"{m:9s} {v['within']:7.3f} {v['mean_error']:9.4f} {v['within_mirror']:10.3f} "
+            f"{v['mean_error_mirror']:8.4f} {v['seconds']:7.1f}"
+        )
+    print(
+        f"refined worse than its seed by > {DAMAGE}: {s['damaged_pairs']} of {s['n_pairs']} pairs "
+        f"(worst difference {s['refined_minus_seed_min']:+.3f}); refining stage {s['refining_seconds_mean']:.1f} s"
+    )
 
 
 def main() -> int:
     from sirf_viewer.cli.match import resolve_dictionary
     from sirf_viewer.engine.parallel import pool
 
-    pool.use_processes_by_default()   # rings in worker processes, as the sirf command
+    pool.use_processes_by_default()  # rings in worker processes, as the sirf command
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default=str(DEV))
     parser.add_argument("--every", type=int, default=1)
@@ -164,8 +213,11 @@ def main() -> int:
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--dictionary", default=None)
-    parser.add_argument("--methods", default=",".join(METHODS),
-                        help="comma list of raw,spectral,refined (default all; refined minus seed needs spectral)")
+    parser.add_argument(
+        "--methods",
+        default=",".join(METHODS),
+        help="comma list of raw,spectral,refined (default all; refined minus seed needs spectral)",
+    )
     parser.add_argument("--no-cat-lion", action="store_true", help="skip the cat / lion pair")
     parser.add_argument("--no-dataset", action="store_true", help="only the cat / lion pair")
     parser.add_argument("--json", default=None, help="also write per-pair rows and the summary here")
@@ -186,8 +238,10 @@ def main() -> int:
         for cls in sorted({shape_class(r["target"]) for r in rows}):
             sub = [r for r in rows if shape_class(r["target"]) == cls]
             s = summary(sub)
-            print(f"  {cls:10s} {len(sub):3d} pairs: " + ", ".join(
-                f"{m} {s[m]['within']:.3f} / {s[m]['mean_error']:.4f}" for m in METHODS if m in s))
+            print(
+                f"  {cls:10s} {len(sub):3d} pairs: "
+                + ", ".join(f"{m} {s[m]['within']:.3f} / {s[m]['mean_error']:.4f}" for m in METHODS if m in s)
+            )
     if not args.no_cat_lion and (CAT_LION / "lion2cat").is_file():
         row = cat_lion_row(args, dictionary)
         print_row(1, 1, row)

@@ -57,7 +57,7 @@ TOSCA = SHARED / "data" / "tosca_isometric_5k"
 LEVELS = {"5k": 0, "20k": 1, "80k": 2}
 PYFM_EIGENPAIRS = 150
 PYFM_K = 35
-PYFM_ZOOMOUT = (16, 5)         # 16 steps of 5: 35 -> 115 dimensions
+PYFM_ZOOMOUT = (16, 5)  # 16 steps of 5: 35 -> 115 dimensions
 
 
 def load_average() -> str:
@@ -94,7 +94,7 @@ def pair_files(pair: tuple[str, str], level: int, workdir: Path) -> tuple[Path, 
         return paths[0], paths[1]
     out = []
     for name, path in zip(pair, paths):
-        target = workdir / f"{name}_x{4 ** level}.off"
+        target = workdir / f"{name}_x{4**level}.off"
         if not target.is_file():
             mesh = load_mesh(path)
             if mesh.n_vertices != mesh.n_original:
@@ -166,8 +166,9 @@ class StageClock:
         cpu, clock = self.monitor.cpu(), time.perf_counter()
         value = function(*args, **kwargs)
         wall = time.perf_counter() - clock
-        self.rows.append({"stage": name, "wall": wall, "cpu": self.monitor.cpu() - cpu,
-                          "peak_mb": self.monitor.take_peak()})
+        self.rows.append(
+            {"stage": name, "wall": wall, "cpu": self.monitor.cpu() - cpu, "peak_mb": self.monitor.take_peak()}
+        )
         return value
 
 
@@ -187,9 +188,9 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
 
     from sirf_viewer.engine.parallel.threads import single_threaded_blas
 
-    pool.use_processes_by_default()      # as the sirf command
+    pool.use_processes_by_default()  # as the sirf command
     params = DescriptorParams()
-    with TreeMonitor() as monitor, single_threaded_blas():     # as match_shapes
+    with TreeMonitor() as monitor, single_threaded_blas():  # as match_shapes
         clock = StageClock(monitor)
         dictionary = clock.run("load", resolve_dictionary, None, "sirf")
         shapes = clock.run("load", lambda: [ShapeAnalysis.from_file(p) for p in (src, tgt)])
@@ -203,31 +204,54 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         points = clock.run("FPS", lambda: [pl.feature_points(s, n) for s, n in zip(shapes, counts)])
         eig = clock.run("eigenpairs", each, lambda s: s.eigenpairs(params.n_eigenpairs))
         desc = [np.empty((s.mesh.n_vertices, 8)) for s in shapes]
-        clock.run("SDF", each, lambda s: desc[shapes.index(s)].__setitem__(
-            (slice(None), 0), sdf_normalized(s.mesh, shape_diameter(s.mesh, n_rays=params.n_rays,
-                                                                     cone_degrees=params.cone_degrees,
-                                                                     seed=s.seed), params.sdf_normalization)))
-        clock.run("SI-HKS", lambda: [desc[i].__setitem__((slice(None), slice(1, 7)), si_hks(
-            *eig[i], n_frequencies=6, include_dc=params.include_dc)) for i in range(2)])
+        clock.run(
+            "SDF",
+            each,
+            lambda s: desc[shapes.index(s)].__setitem__(
+                (slice(None), 0),
+                sdf_normalized(
+                    s.mesh,
+                    shape_diameter(s.mesh, n_rays=params.n_rays, cone_degrees=params.cone_degrees, seed=s.seed),
+                    params.sdf_normalization,
+                ),
+            ),
+        )
+        clock.run(
+            "SI-HKS",
+            lambda: [
+                desc[i].__setitem__(
+                    (slice(None), slice(1, 7)), si_hks(*eig[i], n_frequencies=6, include_dc=params.include_dc)
+                )
+                for i in range(2)
+            ],
+        )
 
         def agd(s):
-            future = agd_jobs.start_agd_in_worker(s.mesh, s.solver.edge_graph, params.agd_sources, s.seed,
-                                                   params.agd_method, params.agd_weighting)
+            future = agd_jobs.start_agd_in_worker(
+                s.mesh, s.solver.edge_graph, params.agd_sources, s.seed, params.agd_method, params.agd_weighting
+            )
             value = None if future is None else agd_jobs.agd_result(future, s.mesh)
             if value is None:
                 from sirf_viewer.engine.features.agd import average_geodesic_distance
 
-                value = average_geodesic_distance(s.mesh, s.solver, params.agd_sources, s.seed,
-                                                  method=params.agd_method, weighting=params.agd_weighting)
+                value = average_geodesic_distance(
+                    s.mesh,
+                    s.solver,
+                    params.agd_sources,
+                    s.seed,
+                    method=params.agd_method,
+                    weighting=params.agd_weighting,
+                )
             desc[shapes.index(s)][:, 7] = value
 
         clock.run("AGD", each, agd)
-        for s, d in zip(shapes, desc):   # what vertex_descriptors() would have cached
+        for s, d in zip(shapes, desc):  # what vertex_descriptors() would have cached
             s._cache["descriptors"] = d
         clock.run("handedness fields", each, lambda s: s.handedness())
         clock.run("rings", lambda: [s.rings(p) for s, p in zip(shapes, points)])
-        rds = clock.run("ring descriptors", lambda: [fill_failed_rings(s.ring_descriptors(p))[0]
-                                                    for s, p in zip(shapes, points)])
+        rds = clock.run(
+            "ring descriptors", lambda: [fill_failed_rings(s.ring_descriptors(p))[0] for s, p in zip(shapes, points)]
+        )
         coding = {"wall": 0.0, "cpu": 0.0, "peak_mb": 0.0}
         feature_rows = {"wall": 0.0, "cpu": 0.0, "peak_mb": 0.0}
         feats = []
@@ -236,10 +260,11 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
             rd = np.where(bad[:, None, None, None], 0.0, rd)
             blocks = []
             for start in range(0, rd.shape[0], pl.CODING_CHUNK):
-                part = rd[start:start + pl.CODING_CHUNK]
+                part = rd[start : start + pl.CODING_CHUNK]
                 codes = clock.run("coding", encode, dictionary, part)
-                blocks.append(clock.run("SI-RF", sirf_features, codes, RECOMMENDED, dictionary=dictionary,
-                                        ring_descriptors=part))
+                blocks.append(
+                    clock.run("SI-RF", sirf_features, codes, RECOMMENDED, dictionary=dictionary, ring_descriptors=part)
+                )
                 del codes
                 for row, total in ((clock.rows[-2], coding), (clock.rows[-1], feature_rows)):
                     total["wall"] += row["wall"]
@@ -252,7 +277,7 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
             f = np.concatenate([f, hand.astype(np.float32)], axis=1)
             f[bad] = np.nan
             key = pl._feature_key("sirf", p, dictionary, None, None, pl.HANDEDNESS_WEIGHT)
-            s.memo("sirf", key, lambda f=f: f)        # what sirf_features_at() would have kept
+            s.memo("sirf", key, lambda f=f: f)  # what sirf_features_at() would have kept
             feats.append(f)
         clock.rows.append({"stage": "coding", **coding})
         clock.rows.append({"stage": "SI-RF", **feature_rows})
@@ -263,21 +288,39 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
             s, p = shapes[i], points[i]
             turn = turning_sense(s.mesh.vertices, s.mesh.faces, pl._orientation_scalar(s), p)
             key = pl._feature_key("sirf", p, dictionary, None, None, pl.HANDEDNESS_WEIGHT)
-            return pl._shape_symmetry(s, key, feats[i], pl._handedness_columns("sirf", pl.HANDEDNESS_WEIGHT),
-                                      s.point_distances(p), turn, SpectralParams(n_candidates=10, sigma=0.05), 0)
+            return pl._shape_symmetry(
+                s,
+                key,
+                feats[i],
+                pl._handedness_columns("sirf", pl.HANDEDNESS_WEIGHT),
+                s.point_distances(p),
+                turn,
+                SpectralParams(n_candidates=10, sigma=0.05),
+                0,
+            )
 
         clock.run("self-symmetries (sides)", lambda: [symmetry(i) for i in range(2)])
         results = {}
         for method in ("raw", "spectral", "refined"):
-            sizes = {"n_samples": samples} if method == "refined" else {"n_samples": counts[0],
-                                                                         "n_target_samples": counts[1]}
-            results[method] = clock.run(method if method != "refined" else "refinement", pl.match_shapes,
-                                        shapes[0], shapes[1], pl.MatchOptions(method=method, **sizes),
-                                        dictionary=dictionary)
+            sizes = (
+                {"n_samples": samples}
+                if method == "refined"
+                else {"n_samples": counts[0], "n_target_samples": counts[1]}
+            )
+            results[method] = clock.run(
+                method if method != "refined" else "refinement",
+                pl.match_shapes,
+                shapes[0],
+                shapes[1],
+                pl.MatchOptions(method=method, **sizes),
+                dictionary=dictionary,
+            )
         refined_row = clock.rows[-1]
         spectral_wall = clock.rows[-2]["wall"]
-        refined_row["note"] = (f"refined call {refined_row['wall']:.2f} s, its refining "
-                               f"{results['refined'].timings.get('refining', float('nan')):.2f} s")
+        refined_row["note"] = (
+            f"refined call {refined_row['wall']:.2f} s, its refining "
+            f"{results['refined'].timings.get('refining', float('nan')):.2f} s"
+        )
         share = results["refined"].timings.get("refining", refined_row["wall"]) / max(refined_row["wall"], 1e-9)
         refined_row["wall"] *= share
         refined_row["cpu"] *= share
@@ -291,9 +334,13 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
 
         clock.run("writing", write)
         total_peak = max(r["peak_mb"] for r in clock.rows)
-    return {"rows": clock.rows, "peak_mb": total_peak, "n_vertices": [s.mesh.n_vertices for s in shapes],
-            "n_points": list(counts),
-            "timings": {m: r.timings for m, r in results.items()}}
+    return {
+        "rows": clock.rows,
+        "peak_mb": total_peak,
+        "n_vertices": [s.mesh.n_vertices for s in shapes],
+        "n_points": list(counts),
+        "timings": {m: r.timings for m, r in results.items()},
+    }
 
 
 # ----------------------------------------------------------------------------- pyFM (child process)
@@ -339,15 +386,21 @@ def sirf_command() -> list[str]:
 
 def print_stage_table(size: str, figures: dict, e2e_refined: Optional[dict]) -> list[str]:
     rows = figures["rows"]
-    lines = [f"### {size}: stages one after the other ({figures['n_vertices'][0]} / {figures['n_vertices'][1]} "
-             f"vertices, {figures['n_points'][0]} / {figures['n_points'][1]} FPS points as refined matching "
-             f"samples them; {figures['load']})", "",
-             "| stage (both shapes) | wall s | CPU s (tree) | peak MB (tree) |", "|---|---|---|---|"]
+    lines = [
+        f"### {size}: stages one after the other ({figures['n_vertices'][0]} / {figures['n_vertices'][1]} "
+        f"vertices, {figures['n_points'][0]} / {figures['n_points'][1]} FPS points as refined matching "
+        f"samples them; {figures['load']})",
+        "",
+        "| stage (both shapes) | wall s | CPU s (tree) | peak MB (tree) |",
+        "|---|---|---|---|",
+    ]
     for r in rows:
         note = f" ({r['note']})" if r.get("note") else ""
         lines.append(f"| {r['stage']}{note} | {r['wall']:.2f} | {r['cpu']:.2f} | {r['peak_mb']:.0f} |")
-    lines.append(f"| **sum** | **{sum(r['wall'] for r in rows):.2f}** | **{sum(r['cpu'] for r in rows):.2f}** | "
-                 f"**{figures['peak_mb']:.0f}** |")
+    lines.append(
+        f"| **sum** | **{sum(r['wall'] for r in rows):.2f}** | **{sum(r['cpu'] for r in rows):.2f}** | "
+        f"**{figures['peak_mb']:.0f}** |"
+    )
     lines.append("")
     return lines
 
@@ -355,8 +408,13 @@ def print_stage_table(size: str, figures: dict, e2e_refined: Optional[dict]) -> 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="5k,20k", help="comma list of 5k, 20k, 80k (default 5k,20k)")
-    parser.add_argument("--pair", nargs=2, default=("cat0", "cat1"), metavar=("SRC", "TGT"),
-                        help="TOSCA 5k shape names (default cat0 cat1)")
+    parser.add_argument(
+        "--pair",
+        nargs=2,
+        default=("cat0", "cat1"),
+        metavar=("SRC", "TGT"),
+        help="TOSCA 5k shape names (default cat0 cat1)",
+    )
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--methods", default="refined", help="end-to-end sirf match methods (comma list)")
     parser.add_argument("--repeat", type=int, default=1, help="end-to-end runs per method (and of pyFM)")
@@ -365,9 +423,14 @@ def main() -> int:
     parser.add_argument("--no-pyfm", dest="pyfm", action="store_false")
     parser.add_argument("--pyfm-threads", type=int, default=1, help="BLAS threads for pyFM (default 1)")
     parser.add_argument("--sirf-args", default="", help="extra arguments for sirf match (e.g. '--cache DIR')")
-    parser.add_argument("--code", action="append", default=[], metavar="DIR",
-                        help="also run the end-to-end sirf match with this checkout's sirf_viewer (e.g. an older "
-                             "release unpacked with git archive), alternating with this one; repeatable")
+    parser.add_argument(
+        "--code",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="also run the end-to-end sirf match with this checkout's sirf_viewer (e.g. an older "
+        "release unpacked with git archive), alternating with this one; repeatable",
+    )
     parser.add_argument("--workdir", default=None, help="where subdivided meshes and maps go (default: a temp dir)")
     parser.add_argument("--markdown", default=None, help="also append the tables to this file")
     parser.add_argument("--_stages", nargs=4, help=argparse.SUPPRESS)
@@ -385,6 +448,7 @@ def main() -> int:
         return 0
     try:
         import pyFM  # noqa: F401
+
         have_pyfm = True
     except ImportError:
         have_pyfm = False
@@ -395,8 +459,12 @@ def main() -> int:
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="sirf-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     scorer = Scorer(tuple(args.pair))
-    out: list[str] = [f"## bench_pair.py {' '.join(args.pair)} {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
-                      "", f"`python benchmarks/bench_pair.py {' '.join(sys.argv[1:])}`", ""]
+    out: list[str] = [
+        f"## bench_pair.py {' '.join(args.pair)} {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+        "",
+        f"`python benchmarks/bench_pair.py {' '.join(sys.argv[1:])}`",
+        "",
+    ]
 
     def emit(lines: list[str]) -> None:
         print("\n".join(lines), flush=True)
@@ -407,25 +475,39 @@ def main() -> int:
         target_positions = read_off_vertices(tgt)
         if args.stages:
             load = load_average()
-            run = run_measured(child_command("--_stages", str(src), str(tgt), str(work / f"stages_{size}.txt"),
-                                             str(args.samples)), env=child_env())
+            run = run_measured(
+                child_command("--_stages", str(src), str(tgt), str(work / f"stages_{size}.txt"), str(args.samples)),
+                env=child_env(),
+            )
             if run.returncode != 0:
                 print(run.stderr, file=sys.stderr)
                 return 1
             figures = json.loads(run.stdout.split("JSON ", 1)[1])
             figures["load"] = load
             emit(print_stage_table(size, figures, None))
-        summary = [f"### {size}: end to end, whole process tree ({load_average()} at the start)", "",
-                   "| run | wall s | CPU s | peak MB (RSS sum) | peak MB (PSS sum) | within 0.15 | mean error |",
-                   "|---|---|---|---|---|---|---|"]
+        summary = [
+            f"### {size}: end to end, whole process tree ({load_average()} at the start)",
+            "",
+            "| run | wall s | CPU s | peak MB (RSS sum) | peak MB (PSS sum) | within 0.15 | mean error |",
+            "|---|---|---|---|---|---|---|",
+        ]
         if args.cli:
             for method in args.methods.split(","):
                 for k in range(args.repeat):
                     for code in [None] + args.code:
                         label = "" if code is None else f" [{code}]"
                         out_map = work / f"map_{size}_{method}.txt"
-                        command = sirf_command() + ["match", str(src), str(tgt), "-o", str(out_map),
-                                                    "--method", method, "--samples", str(args.samples)]
+                        command = sirf_command() + [
+                            "match",
+                            str(src),
+                            str(tgt),
+                            "-o",
+                            str(out_map),
+                            "--method",
+                            method,
+                            "--samples",
+                            str(args.samples),
+                        ]
                         command += args.sirf_args.split() if code is None else []
                         # from the work folder: `python -c` puts the current folder first on sys.path
                         run = run_measured(command, env=child_env(code=code), cwd=str(work))
@@ -434,23 +516,28 @@ def main() -> int:
                             return 1
                         pairs = np.loadtxt(out_map, dtype=np.int64).reshape(-1, 2)
                         acc = scorer.score(pairs[:, 0], pairs[:, 1], target_positions)
-                        summary.append(f"| sirf match --method {method}{label} (run {k + 1}) | {run.wall:.2f} | {run.cpu:.2f} | "
-                                       f"{run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | {acc['mean_error']:.4f} |")
+                        summary.append(
+                            f"| sirf match --method {method}{label} (run {k + 1}) | {run.wall:.2f} | {run.cpu:.2f} | "
+                            f"{run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | {acc['mean_error']:.4f} |"
+                        )
                         print(summary[-1], "  ", run.stdout.strip().splitlines()[-1][-160:], flush=True)
         if args.pyfm and have_pyfm:
             for k in range(args.repeat):
                 out_map = work / f"map_{size}_pyfm.txt"
-                run = run_measured(child_command("--_pyfm", str(src), str(tgt), str(out_map)),
-                                   env=child_env(args.pyfm_threads))
+                run = run_measured(
+                    child_command("--_pyfm", str(src), str(tgt), str(out_map)), env=child_env(args.pyfm_threads)
+                )
                 if run.returncode != 0:
                     print(run.stderr[-2000:], file=sys.stderr)
                     summary.append(f"| pyFM (run {k + 1}) | failed | | | | | |")
                     continue
                 pairs = np.loadtxt(out_map, dtype=np.int64).reshape(-1, 2)
                 acc = scorer.score(pairs[:, 0], pairs[:, 1], target_positions)
-                summary.append(f"| pyFM WKS + orientation + ZoomOut, {args.pyfm_threads} BLAS thread(s) (run {k + 1}) "
-                               f"| {run.wall:.2f} | {run.cpu:.2f} | {run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | "
-                               f"{acc['mean_error']:.4f} |")
+                summary.append(
+                    f"| pyFM WKS + orientation + ZoomOut, {args.pyfm_threads} BLAS thread(s) (run {k + 1}) "
+                    f"| {run.wall:.2f} | {run.cpu:.2f} | {run.peak_mb:.0f} | {run.peak_pss_mb:.0f} | {acc['within']:.3f} | "
+                    f"{acc['mean_error']:.4f} |"
+                )
                 print(summary[-1], flush=True)
         elif args.pyfm:
             summary.append("| pyFM | not installed (pip install .[bench]) | | | | | |")

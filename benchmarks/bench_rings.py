@@ -63,7 +63,7 @@ def alignment(mesh, rings) -> str:
     for k in np.flatnonzero(rings.ok):
         e1, e2, _ = center_frame(mesh, index, int(rings.centers[k]))
         rel = rings.positions[k] - mesh.vertices[rings.centers[k]]
-        angle = np.arctan2(rel @ e2, rel @ e1)                               # (Nr, Ns)
+        angle = np.arctan2(rel @ e2, rel @ e1)  # (Nr, Ns)
         turns = np.angle(np.exp(1j * (np.roll(angle, -1, axis=1) - angle))).sum(axis=1) / (2 * np.pi)
         if not np.allclose(turns, 1.0):
             continue
@@ -71,9 +71,11 @@ def alignment(mesh, rings) -> str:
         gaps.append(np.abs(np.angle(np.exp(1j * (angle[0] - angle[-1])))))
         first.append(gaps[-1][0])
     gaps, first = np.degrees(np.concatenate(gaps)), np.degrees(first)
-    return (f"ring 1 vs ring {rings.radii.size}, {used} of {int(rings.ok.sum())} valid points: "
-            f"start sample median {np.median(first):.1f} deg, 95% {np.quantile(first, 0.95):.1f} deg; "
-            f"all samples median {np.median(gaps):.1f} deg, 95% {np.quantile(gaps, 0.95):.1f} deg")
+    return (
+        f"ring 1 vs ring {rings.radii.size}, {used} of {int(rings.ok.sum())} valid points: "
+        f"start sample median {np.median(first):.1f} deg, 95% {np.quantile(first, 0.95):.1f} deg; "
+        f"all samples median {np.median(gaps):.1f} deg, 95% {np.quantile(gaps, 0.95):.1f} deg"
+    )
 
 
 def status_counts(rings) -> str:
@@ -111,8 +113,11 @@ def click_block(mesh) -> None:
         compute_rings(mesh, [int(c)], radius, PARAMS, graph=graph)
         wall.append(time.perf_counter() - w)
         cpu.append(time.process_time() - p)
-    print(f"  {'warm click: rings of 1 vertex (median of 20)':<52s} {np.median(wall):8.3f} s wall "
-          f"{np.median(cpu):8.3f} s cpu (max {max(wall):.3f} s wall)", flush=True)
+    print(
+        f"  {'warm click: rings of 1 vertex (median of 20)':<52s} {np.median(wall):8.3f} s wall "
+        f"{np.median(cpu):8.3f} s cpu (max {max(wall):.3f} s wall)",
+        flush=True,
+    )
 
 
 # ------------------------------------------------------------------ --processes
@@ -136,9 +141,12 @@ def _median_run(fn, repeats: int):
 
 
 def _same(a, b) -> bool:
-    return all(getattr(a, k).dtype == getattr(b, k).dtype and getattr(a, k).shape == getattr(b, k).shape
-               and getattr(a, k).tobytes() == getattr(b, k).tobytes()
-               for k in ("centers", "radii", "positions", "faces", "barycentric", "status"))
+    return all(
+        getattr(a, k).dtype == getattr(b, k).dtype
+        and getattr(a, k).shape == getattr(b, k).shape
+        and getattr(a, k).tobytes() == getattr(b, k).tobytes()
+        for k in ("centers", "radii", "positions", "faces", "barycentric", "status")
+    )
 
 
 def _prepared(mesh):
@@ -150,36 +158,48 @@ def _prepared(mesh):
 
 
 def _line(label: str, serial: tuple, parallel: tuple, same: bool) -> None:
-    print(f"  {label:<34s} serial {serial[0]:7.3f} s wall {serial[1]:7.3f} s cpu | parallel "
-          f"{parallel[0]:7.3f} s wall {parallel[1]:7.3f} s cpu | x{serial[0] / parallel[0]:4.2f} wall"
-          f"{'' if same else '  RESULTS DIFFER'}", flush=True)
+    print(
+        f"  {label:<34s} serial {serial[0]:7.3f} s wall {serial[1]:7.3f} s cpu | parallel "
+        f"{parallel[0]:7.3f} s wall {parallel[1]:7.3f} s cpu | x{serial[0] / parallel[0]:4.2f} wall"
+        f"{'' if same else '  RESULTS DIFFER'}",
+        flush=True,
+    )
 
 
 def processes_block(processes: int, repeats: int, skip_20k: bool, scan: bool = True) -> None:
-    print(f"rings in {processes} worker processes vs serial, median of {repeats} "
-          f"(machine shared with other jobs: wall times are under contention)", flush=True)
+    print(
+        f"rings in {processes} worker processes vs serial, median of {repeats} "
+        f"(machine shared with other jobs: wall times are under contention)",
+        flush=True,
+    )
     cat0, cat1 = _prepared(load_mesh(tosca_path("cat0"))), _prepared(load_mesh(tosca_path("cat1")))
     pool.shutdown_pool()
     w, c = _clock()
-    compute_rings_parallel(cat0[0], cat0[3][:processes], cat0[2], PARAMS, graph=cat0[1],
-                                     processes=processes)
+    compute_rings_parallel(cat0[0], cat0[3][:processes], cat0[2], PARAMS, graph=cat0[1], processes=processes)
     w2, c2 = _clock()
     print(f"  {'pool start-up + first call (2 pts)':<34s} {w2 - w:7.3f} s wall", flush=True)
     mesh, graph, radius, points = cat0
     for n in (10, 50, 100, 200, 400) if scan else ():
         serial = _median_run(lambda: compute_rings(mesh, points[:n], radius, PARAMS, graph=graph, processes=1), repeats)
-        par = _median_run(lambda: compute_rings_parallel(mesh, points[:n], radius, PARAMS, graph=graph,
-                                                                   processes=processes), repeats)
+        par = _median_run(
+            lambda: compute_rings_parallel(mesh, points[:n], radius, PARAMS, graph=graph, processes=processes), repeats
+        )
         _line(f"5k, {n} centres (warm pool)", serial[1:], par[1:], _same(serial[0], par[0]))
     pairs = [("5k", cat0, cat1)]
     if not skip_20k:
-        pairs.append(("20k", _prepared(subdivided_mesh(tosca_path("cat0"), 20000)),
-                      _prepared(subdivided_mesh(tosca_path("cat1"), 20000))))
+        pairs.append(
+            (
+                "20k",
+                _prepared(subdivided_mesh(tosca_path("cat0"), 20000)),
+                _prepared(subdivided_mesh(tosca_path("cat1"), 20000)),
+            )
+        )
     for size, first, second in pairs:
         mesh, graph, radius, points = first
         serial = _median_run(lambda: compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=1), repeats)
-        par = _median_run(lambda: compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=processes),
-                          repeats)
+        par = _median_run(
+            lambda: compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=processes), repeats
+        )
         _line(f"{size}, 1000 centres, one shape", serial[1:], par[1:], _same(serial[0], par[0]))
         serial = _median_run(lambda: _two_shapes(first, second, 1), repeats)
         par = _median_run(lambda: _two_shapes(first, second, processes), repeats)
@@ -204,14 +224,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="*", default=["cat0", "david0", "horse0", "michael0", "wolf0", "centaur0"])
     parser.add_argument("--skip-20k", action="store_true")
-    parser.add_argument("--processes", nargs="?", type=int, const=0, default=None,
-                        help="compare serial with N worker processes (default: all cores)")
+    parser.add_argument(
+        "--processes",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        help="compare serial with N worker processes (default: all cores)",
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-scan", action="store_true", help="with --processes: only the 1000-point runs")
     args = parser.parse_args()
     if args.processes is not None:
-        processes_block(args.processes or pool.default_processes(), args.repeats, args.skip_20k,
-                        scan=not args.skip_scan)
+        processes_block(
+            args.processes or pool.default_processes(), args.repeats, args.skip_20k, scan=not args.skip_scan
+        )
         return
     base = tosca_path("cat0")
     rings_block("cat0 (5k)", load_mesh(base))

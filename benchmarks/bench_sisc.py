@@ -48,13 +48,16 @@ def rings(n: int, seed: int, cache: str) -> tuple[np.ndarray, str]:
                 rd = d["rd"]
             parts.append(rd[np.all(np.isfinite(rd), axis=(1, 2, 3))])
         x = np.concatenate(parts)
-        return x[np.random.default_rng(seed).choice(len(x), n, replace=len(x) < n)], f"TOSCA rings ({len(files)} shapes)"
+        return x[
+            np.random.default_rng(seed).choice(len(x), n, replace=len(x) < n)
+        ], f"TOSCA rings ({len(files)} shapes)"
     rng = np.random.default_rng(seed)
     k = np.arange(80)
     x = rng.standard_normal((n, 1, 1, 8))
     for h in range(1, 5):
         x = x + rng.standard_normal((n, 4, 1, 8)) / h * np.cos(
-            2 * np.pi * h * k[None, None, :, None] / 80 + rng.uniform(0, 6.3, (n, 4, 1, 8)))
+            2 * np.pi * h * k[None, None, :, None] / 80 + rng.uniform(0, 6.3, (n, 4, 1, 8))
+        )
     return x + 0.05 * rng.standard_normal(x.shape), "synthetic smooth rings"
 
 
@@ -72,23 +75,30 @@ def real_rings(name: str, n_points: int = 1000) -> np.ndarray:
     return rd[np.all(np.isfinite(rd), axis=(1, 2, 3))]
 
 
-def objective_vs_iterations(d: sisc.Dictionary, rd: np.ndarray, iterations=(10, 20, 30, 40, 60, 100, 200),
-                            n_threads=None) -> None:
+def objective_vs_iterations(
+    d: sisc.Dictionary, rd: np.ndarray, iterations=(10, 20, 30, 40, 60, 100, 200), n_threads=None
+) -> None:
     """Print the mean objective per (point, dim) after n iterations and its excess over a reference."""
     xn = sisc.normalise(d, rd)
 
     def mean_objective(codes: np.ndarray) -> float:
-        return sum(sisc.objective(d.atoms[l], codes[:, l].astype(np.float64), xn[..., l], d.lam)
-                   for l in range(d.n_dims)) / (len(rd) * d.n_dims)
+        return sum(
+            sisc.objective(d.atoms[l], codes[:, l].astype(np.float64), xn[..., l], d.lam) for l in range(d.n_dims)
+        ) / (len(rd) * d.n_dims)
 
     ref = mean_objective(sisc.encode(d, rd, n_iter=1000, precision="double", n_threads=n_threads))
     zero = mean_objective(np.zeros((len(rd), d.n_dims, d.n_bases, d.n_samples), np.float32))
-    print(f"objective per (point, dim), {len(rd)} points: codes 0 -> {zero:.4f}, 1000 iterations (float64) -> {ref:.4f}")
+    print(
+        f"objective per (point, dim), {len(rd)} points: codes 0 -> {zero:.4f}, 1000 iterations (float64) -> {ref:.4f}"
+    )
     for n_iter in iterations:
         codes, wall, cpu = timed(sisc.encode, d, rd, n_iter=n_iter, n_threads=n_threads)
         value = mean_objective(codes)
-        print(f"  {n_iter:4d} iterations: {value:.4f} (+{100 * (value / ref - 1):5.2f}% over the reference)  "
-              f"nonzeros {(codes != 0).sum(axis=(2, 3)).mean():4.0f}  {cpu:5.2f} s cpu {wall:5.2f} s wall", flush=True)
+        print(
+            f"  {n_iter:4d} iterations: {value:.4f} (+{100 * (value / ref - 1):5.2f}% over the reference)  "
+            f"nonzeros {(codes != 0).sum(axis=(2, 3)).mean():4.0f}  {cpu:5.2f} s cpu {wall:5.2f} s wall",
+            flush=True,
+        )
 
 
 def chunk_sizes(d: sisc.Dictionary, rd: np.ndarray, sizes=(8, 16, 32, 64)) -> None:
@@ -98,8 +108,10 @@ def chunk_sizes(d: sisc.Dictionary, rd: np.ndarray, sizes=(8, 16, 32, 64)) -> No
         for size in sizes:
             sisc.CHUNK = size
             _, wall, cpu = timed(sisc.encode, d, rd, n_threads=1)
-            print(f"  chunk {size:3d}: {cpu:6.2f} s cpu {wall:6.2f} s wall ({len(rd)} points x {d.n_dims} dims)",
-                  flush=True)
+            print(
+                f"  chunk {size:3d}: {cpu:6.2f} s cpu {wall:6.2f} s wall ({len(rd)} points x {d.n_dims} dims)",
+                flush=True,
+            )
     finally:
         sisc.CHUNK = saved
 
@@ -109,7 +121,8 @@ def zero_dual():
     """Code from a zero dual (the coding before the dual warm start)."""
     saved = sisc._CodeSolver.initial_dual
     sisc._CodeSolver.initial_dual = lambda self, bf: np.zeros(
-        (self.n_samples, self.D.shape[2], bf.shape[2]), self.dtype)
+        (self.n_samples, self.D.shape[2], bf.shape[2]), self.dtype
+    )
     try:
         yield
     finally:
@@ -119,8 +132,9 @@ def zero_dual():
 def mean_objective(d: sisc.Dictionary, rd: np.ndarray, codes: np.ndarray) -> float:
     """Objective per (point, dimension) of codes of raw rings rd."""
     xn = sisc.normalise(d, rd)
-    return sum(sisc.objective(d.atoms[l], codes[:, l].astype(np.float64), xn[..., l], d.lam)
-               for l in range(d.n_dims)) / (len(rd) * d.n_dims)
+    return sum(
+        sisc.objective(d.atoms[l], codes[:, l].astype(np.float64), xn[..., l], d.lam) for l in range(d.n_dims)
+    ) / (len(rd) * d.n_dims)
 
 
 def coding_table(d: sisc.Dictionary, rd: np.ndarray, iterations, n_ref: int, n_threads=None) -> None:
@@ -128,18 +142,25 @@ def coding_table(d: sisc.Dictionary, rd: np.ndarray, iterations, n_ref: int, n_t
     sub = rd[:n_ref]
     _, wall, cpu = timed(sisc.encode, d, sub, n_iter=1000, precision="double", n_threads=n_threads)
     ref = mean_objective(d, sub, _)
-    print(f"reference: {n_ref} points coded with 1000 float64 iterations ({cpu:.0f} s cpu), objective per "
-          f"(point, dim) {ref:.4f}; codes 0: {mean_objective(d, sub, np.zeros_like(_)):.4f}")
-    print(f"coding {len(rd)} points x {d.n_dims} dims, float32, threads {n_threads or sisc.default_threads()} "
-          f"(default n_iter={sisc.DEFAULT_CODE_ITER}, dual warm start):")
+    print(
+        f"reference: {n_ref} points coded with 1000 float64 iterations ({cpu:.0f} s cpu), objective per "
+        f"(point, dim) {ref:.4f}; codes 0: {mean_objective(d, sub, np.zeros_like(_)):.4f}"
+    )
+    print(
+        f"coding {len(rd)} points x {d.n_dims} dims, float32, threads {n_threads or sisc.default_threads()} "
+        f"(default n_iter={sisc.DEFAULT_CODE_ITER}, dual warm start):"
+    )
     print(f"  {'n_iter':>6s} {'start':>9s} {'cpu s':>7s} {'wall s':>7s} {'objective':>9s} {'gap':>7s} {'nonzeros':>8s}")
     for n_iter in iterations:
         for start in ("dual", "zero dual"):
-            with (zero_dual() if start == "zero dual" else nullcontext()):
+            with zero_dual() if start == "zero dual" else nullcontext():
                 codes, wall, cpu = timed(sisc.encode, d, rd, n_iter=n_iter, n_threads=n_threads)
             value = mean_objective(d, sub, codes[:n_ref])
-            print(f"  {n_iter:6d} {start:>9s} {cpu:7.2f} {wall:7.2f} {value:9.4f} {100 * (value / ref - 1):+6.2f}% "
-                  f"{(codes != 0).sum(axis=(2, 3)).mean():8.0f}", flush=True)
+            print(
+                f"  {n_iter:6d} {start:>9s} {cpu:7.2f} {wall:7.2f} {value:9.4f} {100 * (value / ref - 1):+6.2f}% "
+                f"{(codes != 0).sum(axis=(2, 3)).mean():8.0f}",
+                flush=True,
+            )
 
 
 def timed(fn, *a, **kw):
@@ -152,10 +173,9 @@ def sporco_code(atoms: np.ndarray, signals: np.ndarray, lam: float, n_iter: int)
     """sporco ConvBPDN on one dimension. atoms (B, q, R), signals (n, R, Ns) normalised."""
     from sporco.admm import cbpdn
 
-    D = atoms.transpose(1, 2, 0)                   # (q, R, B)
-    S = signals.transpose(2, 1, 0)                 # (Ns, R, n)
-    opt = cbpdn.ConvBPDN.Options({"Verbose": False, "MaxMainIter": n_iter, "RelStopTol": 0.0,
-                                  "AuxVarObj": True})
+    D = atoms.transpose(1, 2, 0)  # (q, R, B)
+    S = signals.transpose(2, 1, 0)  # (Ns, R, n)
+    opt = cbpdn.ConvBPDN.Options({"Verbose": False, "MaxMainIter": n_iter, "RelStopTol": 0.0, "AuxVarObj": True})
     solver = cbpdn.ConvBPDN(D, S, lam, opt, dimK=1, dimN=1)
     solver.solve()
     return solver.getitstat().ObjFun[-1]
@@ -180,15 +200,23 @@ def main() -> None:
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
     parser.add_argument("--real", action="store_true", help="objective vs iterations on cat0 rings")
     parser.add_argument("--chunks", action="store_true", help="coding time per chunk size")
-    parser.add_argument("--skip-learn", action="store_true",
-                        help="do not learn: code with sirf_viewer/assets/default_dictionary.npz")
-    parser.add_argument("--iterations", type=int, nargs="+", default=[10, 15, 20, 30, 40],
-                        help="code iteration counts of the coding table")
+    parser.add_argument(
+        "--skip-learn", action="store_true", help="do not learn: code with sirf_viewer/assets/default_dictionary.npz"
+    )
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        nargs="+",
+        default=[10, 15, 20, 30, 40],
+        help="code iteration counts of the coding table",
+    )
     parser.add_argument("--ref-points", type=int, default=96, help="points of the converged reference")
     parser.add_argument("--no-sporco", action="store_true", help="skip the comparison with sporco")
     args = parser.parse_args()
-    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, cpu affinity "
-          f"{sorted(os.sched_getaffinity(0))}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    print(
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, cpu affinity "
+        f"{sorted(os.sched_getaffinity(0))}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+    )
     if args.real or args.chunks:
         from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
@@ -208,13 +236,18 @@ def main() -> None:
         print(f"dictionary: sirf_viewer/assets/default_dictionary.npz (q={d.q}, lam={d.lam}), not learned here")
     else:
         d, wall, cpu = timed(sisc.learn_dictionary, train, n_threads=args.threads)
-        print(f"learn 8 dims x 80 atoms (q={d.q}, lam={d.lam}, {d.params['n_iter']} iterations), 1500 rings: "
-              f"{wall:6.1f} s wall {cpu:6.1f} s cpu   objective first -> last (mean over dims): "
-              f"{d.history[:, 0].mean():.3f} -> {d.history[:, -1].mean():.3f}", flush=True)
+        print(
+            f"learn 8 dims x 80 atoms (q={d.q}, lam={d.lam}, {d.params['n_iter']} iterations), 1500 rings: "
+            f"{wall:6.1f} s wall {cpu:6.1f} s cpu   objective first -> last (mean over dims): "
+            f"{d.history[:, 0].mean():.3f} -> {d.history[:, -1].mean():.3f}",
+            flush=True,
+        )
     codes, wall, cpu = timed(sisc.encode, d, test, n_threads=args.threads)
-    print(f"encode 1000 points x 8 dims (default: {sisc.DEFAULT_CODE_ITER} ADMM iterations): {wall:6.2f} s wall "
-          f"{cpu:6.2f} s cpu   nonzeros per (point, dim): {(codes != 0).sum(axis=(2, 3)).mean():.0f} of {80 * 80}",
-          flush=True)
+    print(
+        f"encode 1000 points x 8 dims (default: {sisc.DEFAULT_CODE_ITER} ADMM iterations): {wall:6.2f} s wall "
+        f"{cpu:6.2f} s cpu   nonzeros per (point, dim): {(codes != 0).sum(axis=(2, 3)).mean():.0f} of {80 * 80}",
+        flush=True,
+    )
     coding_table(d, test, args.iterations, args.ref_points, args.threads)
     if args.no_sporco:
         return

@@ -64,16 +64,22 @@ VARIANTS = {
     "8 freq sqrt+block + orient 1": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=1.0),
     "8 freq sqrt+block + orient 2": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=2.0),
     "8 freq sqrt+block + orient 0.25": SirfOptions(n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.25),
-    "8 freq sqrt+block + orient 0.5 w<=3": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
-                                                       orientation_weight=0.5, orientation_freqs=3),
-    "8 freq sqrt+block + orient 0.5 w=1": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
-                                                      orientation_weight=0.5, orientation_freqs=1),
+    "8 freq sqrt+block + orient 0.5 w<=3": SirfOptions(
+        n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.5, orientation_freqs=3
+    ),
+    "8 freq sqrt+block + orient 0.5 w=1": SirfOptions(
+        n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.5, orientation_freqs=1
+    ),
 }
 #: variants whose orientation terms use the raw ring descriptors instead of the reconstruction
-RAW_RINGS = {"raw rings: 8 freq sqrt+block + orient 0.5": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
-                                                                     orientation_weight=0.5),
-             "raw rings: 8 freq sqrt+block + orient 0.25": SirfOptions(n_freq=8, power=0.5, block_normalise=True,
-                                                                      orientation_weight=0.25)}
+RAW_RINGS = {
+    "raw rings: 8 freq sqrt+block + orient 0.5": SirfOptions(
+        n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.5
+    ),
+    "raw rings: 8 freq sqrt+block + orient 0.25": SirfOptions(
+        n_freq=8, power=0.5, block_normalise=True, orientation_weight=0.25
+    ),
+}
 
 
 def shape_data(name: str, cache: Path) -> dict:
@@ -119,8 +125,15 @@ class PairScorer:
 
         sq = (f_src.astype(np.float64) ** 2).sum(1)[:, None] + (f_tgt.astype(np.float64) ** 2).sum(1)[None]
         nearest = np.argmin(sq - 2.0 * f_src.astype(np.float64) @ f_tgt.T.astype(np.float64), axis=1)
-        out = score_matches(self.fields, self.diameter, self.src_points, self.tgt_points[nearest], self.gt,
-                            self.gt_sym, source_positions=self.src_mesh.vertices)
+        out = score_matches(
+            self.fields,
+            self.diameter,
+            self.src_points,
+            self.tgt_points[nearest],
+            self.gt,
+            self.gt_sym,
+            source_positions=self.src_mesh.vertices,
+        )
         return out["within"], out["within_mirror"]
 
 
@@ -130,15 +143,27 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--train", nargs="+", default=["cat2", "david1", "horse5"])
     parser.add_argument("--grid", nargs="+", default=DEFAULT_GRID, help="q:lam items")
     parser.add_argument("--iterations", type=int, default=sisc.DEFAULT_N_ITER, help="outer learning iterations")
-    parser.add_argument("--code-iterations", type=int, nargs="+", default=[sisc.DEFAULT_CODE_ITER],
-                        help="ADMM iterations of the coding; several values: one table row each")
+    parser.add_argument(
+        "--code-iterations",
+        type=int,
+        nargs="+",
+        default=[sisc.DEFAULT_CODE_ITER],
+        help="ADMM iterations of the coding; several values: one table row each",
+    )
     parser.add_argument("--n-train", type=int, default=1500)
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
-    parser.add_argument("--variants", nargs="+", default=["paper", "block", "recommended"],
-                        help=f"any of {sorted(TABLE_VARIANTS)}, or 'all' for every variant of VARIANTS")
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=["paper", "block", "recommended"],
+        help=f"any of {sorted(TABLE_VARIANTS)}, or 'all' for every variant of VARIANTS",
+    )
     parser.add_argument("--save-codes", action="store_true", help="keep the codes in the cache folder")
-    parser.add_argument("--dictionary", default=None,
-                        help="score this dictionary file instead of learning the --grid (e.g. sirf_viewer/assets/default_dictionary.npz)")
+    parser.add_argument(
+        "--dictionary",
+        default=None,
+        help="score this dictionary file instead of learning the --grid (e.g. sirf_viewer/assets/default_dictionary.npz)",
+    )
     return parser.parse_args()
 
 
@@ -152,8 +177,19 @@ def chosen_variants(names: list[str]) -> list[tuple[str, SirfOptions, bool]]:
     return [(*TABLE_VARIANTS[n], False) for n in names]
 
 
-def score_setting(d: sisc.Dictionary, q: int, lam: float, learn: tuple, code_iter: int, data: dict, pairs: list,
-                  scorers: dict, variants: list, cache: Path, save_codes: bool) -> tuple:
+def score_setting(
+    d: sisc.Dictionary,
+    q: int,
+    lam: float,
+    learn: tuple,
+    code_iter: int,
+    data: dict,
+    pairs: list,
+    scorers: dict,
+    variants: list,
+    cache: Path,
+    save_codes: bool,
+) -> tuple:
     """Code the pair shapes with ``code_iter`` iterations, print and return one table row."""
     codes, code_cpu, code_wall = {}, 0.0, 0.0
     for n in sorted({n for p in pairs for n in p}):
@@ -165,9 +201,11 @@ def score_setting(d: sisc.Dictionary, q: int, lam: float, learn: tuple, code_ite
         if save_codes:
             np.save(cache / f"codes_q{q}_lam{lam}_it{code_iter}_{n}.npy", codes[n])
     nnz = np.mean([(c != 0).sum(axis=(2, 3)).mean() for c in codes.values()])
-    print(f"\nq={q} lam={lam}: learn {learn[0]:.0f} s cpu {learn[1]:.0f} s wall; {code_iter} code iterations: "
-          f"{code_cpu / len(codes):.1f} s cpu {code_wall / len(codes):.1f} s wall per 1000 points, {nnz:.0f} nonzeros "
-          f"per (point, dim), final learning objective {d.history[:, -1].mean():.3f}")
+    print(
+        f"\nq={q} lam={lam}: learn {learn[0]:.0f} s cpu {learn[1]:.0f} s wall; {code_iter} code iterations: "
+        f"{code_cpu / len(codes):.1f} s cpu {code_wall / len(codes):.1f} s wall per 1000 points, {nnz:.0f} nonzeros "
+        f"per (point, dim), final learning objective {d.history[:, -1].mean():.3f}"
+    )
     scores = []
     for label, opts, raw in variants:
         dim = feature_dimension(8, 80, 80, opts)
@@ -179,8 +217,11 @@ def score_setting(d: sisc.Dictionary, q: int, lam: float, learn: tuple, code_ite
         res = np.array(res)
         scores.append((res[:, 0].mean(), res[:, 1].mean()))
         per = " ".join(f"{a:.3f}/{b:.3f}" for a, b in res)
-        print(f"  {label:<34s} D={dim:6d}  mean {res[:, 0].mean():.3f} (mirror forgiven {res[:, 1].mean():.3f})"
-              f"  per pair {per}", flush=True)
+        print(
+            f"  {label:<34s} D={dim:6d}  mean {res[:, 0].mean():.3f} (mirror forgiven {res[:, 1].mean():.3f})"
+            f"  per pair {per}",
+            flush=True,
+        )
     return q, lam, code_iter, learn, code_cpu / len(codes), code_wall / len(codes), nnz, scores
 
 
@@ -196,10 +237,15 @@ def main() -> None:
     train = train[np.random.default_rng(0).choice(len(train), min(args.n_train, len(train)), replace=False)]
     scorers = {p: PairScorer(p[0], p[1], data[p[0]], data[p[1]]) for p in pairs}
     variants = chosen_variants(args.variants)
-    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average {os.getloadavg()[0]:.1f}; "
-          f"cpu affinity {sorted(os.sched_getaffinity(0))}; sisc threads {sisc.default_threads()}")
-    print(f"training rings: {train.shape} from {args.train}; pairs: {args.pairs}; {args.iterations} learning "
-          f"iterations, {args.code_iterations} code iterations, 80 atoms, seed 0", flush=True)
+    print(
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average {os.getloadavg()[0]:.1f}; "
+        f"cpu affinity {sorted(os.sched_getaffinity(0))}; sisc threads {sisc.default_threads()}"
+    )
+    print(
+        f"training rings: {train.shape} from {args.train}; pairs: {args.pairs}; {args.iterations} learning "
+        f"iterations, {args.code_iterations} code iterations, 80 atoms, seed 0",
+        flush=True,
+    )
     rows = []
     if args.dictionary:
         from sirf_viewer.engine.coding.dictionary_file import load_dictionary
@@ -207,8 +253,11 @@ def main() -> None:
         d = load_dictionary(args.dictionary)
         print(f"dictionary {args.dictionary}: q={d.q} lam={d.lam} (not learned here: learn times 0)")
         for code_iter in args.code_iterations:
-            rows.append(score_setting(d, d.q, d.lam, (0.0, 0.0), code_iter, data, pairs, scorers, variants, cache,
-                                      args.save_codes))
+            rows.append(
+                score_setting(
+                    d, d.q, d.lam, (0.0, 0.0), code_iter, data, pairs, scorers, variants, cache, args.save_codes
+                )
+            )
         args.grid = []
     for item in args.grid:
         q, lam = int(item.split(":")[0]), float(item.split(":")[1])
@@ -216,25 +265,32 @@ def main() -> None:
         d = sisc.learn_dictionary(train, n_bases=80, q=q, lam=lam, n_iter=args.iterations, seed=0)
         learn = (time.process_time() - cpu, time.perf_counter() - wall)
         for code_iter in args.code_iterations:
-            rows.append(score_setting(d, q, lam, learn, code_iter, data, pairs, scorers, variants, cache,
-                                      args.save_codes))
+            rows.append(
+                score_setting(d, q, lam, learn, code_iter, data, pairs, scorers, variants, cache, args.save_codes)
+            )
     print_table(rows, [label for label, _, _ in variants])
 
 
 def print_table(rows: list, labels: list[str]) -> None:
     """The (q, lam) table: times, nonzeros, raw within 0.15 (direct / mirror forgiven) per variant."""
-    print("\nraw nearest-neighbour matching, mean over the pairs of the fraction within 0.15 of the "
-          "diameter: direct / mirror forgiven")
+    print(
+        "\nraw nearest-neighbour matching, mean over the pairs of the fraction within 0.15 of the "
+        "diameter: direct / mirror forgiven"
+    )
     for k, label in enumerate(labels):
         print(f"  [{k + 1}] {label}")
-    head = (f"{'q':>3s} {'lam':>5s} {'it':>3s} | {'learn cpu':>9s} {'wall':>5s} | {'code cpu':>8s} {'wall':>5s} | "
-            f"{'nnz':>5s} | " + " | ".join(f"{f'[{k + 1}]':^13s}" for k in range(len(labels))))
+    head = (
+        f"{'q':>3s} {'lam':>5s} {'it':>3s} | {'learn cpu':>9s} {'wall':>5s} | {'code cpu':>8s} {'wall':>5s} | "
+        f"{'nnz':>5s} | " + " | ".join(f"{f'[{k + 1}]':^13s}" for k in range(len(labels)))
+    )
     print(head)
     print("-" * len(head))
     for q, lam, code_iter, learn, code_cpu, code_wall, nnz, scores in rows:
         cells = " | ".join(f"{a:.3f} / {b:.3f}" for a, b in scores)
-        print(f"{q:3d} {lam:5.2f} {code_iter:3d} | {learn[0]:8.0f}s {learn[1]:4.0f}s | {code_cpu:7.1f}s {code_wall:4.1f}s | "
-              f"{nnz:5.0f} | {cells}")
+        print(
+            f"{q:3d} {lam:5.2f} {code_iter:3d} | {learn[0]:8.0f}s {learn[1]:4.0f}s | {code_cpu:7.1f}s {code_wall:4.1f}s | "
+            f"{nnz:5.0f} | {cells}"
+        )
 
 
 if __name__ == "__main__":

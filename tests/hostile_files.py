@@ -25,11 +25,13 @@ def generator(name: str):
     def register(func):
         GENERATORS[name] = func
         return func
+
     return register
 
 
-def write_off(path: Path, V, F, header: str = "OFF", counts: tuple[int, int] | None = None,
-              colours=None, fmt: str = "%.17g") -> Path:
+def write_off(
+    path: Path, V, F, header: str = "OFF", counts: tuple[int, int] | None = None, colours=None, fmt: str = "%.17g"
+) -> Path:
     n_v, n_f = counts if counts is not None else (len(V), len(F))
     lines = [header, f"{n_v} {n_f} 0"]
     for k, v in enumerate(np.asarray(V)):
@@ -56,10 +58,10 @@ def bowtie(folder: Path) -> Path:
     V, F = sphere(2)
     top = int(np.argmax(V[:, 2]))
     V2 = V.copy()
-    V2[:, 2] = -V2[:, 2] + 2 * V[top, 2]          # mirror so the spheres touch at the top vertex
+    V2[:, 2] = -V2[:, 2] + 2 * V[top, 2]  # mirror so the spheres touch at the top vertex
     bottom2 = int(np.argmin(V2[:, 2]))
     remap = np.arange(len(V)) + len(V)
-    remap[bottom2] = top                           # share the vertex
+    remap[bottom2] = top  # share the vertex
     F2 = remap[F][:, ::-1]
     VV = np.vstack([V, V2])
     return write_off(folder / "bowtie.off", VV, np.vstack([F, F2]))
@@ -184,7 +186,7 @@ def negative_index(folder: Path) -> Path:
 @generator("huge_header.off")
 def huge_header(folder: Path) -> Path:
     V, F = sphere(2)
-    return write_off(folder / "huge_header.off", V, F, counts=(10 ** 12, 10 ** 12))
+    return write_off(folder / "huge_header.off", V, F, counts=(10**12, 10**12))
 
 
 # ------------------------------------------------------------ broken files
@@ -304,7 +306,7 @@ def write_all(folder: Path) -> dict[str, Path]:
 # ------------------------------------------------------------- dictionaries
 
 
-def zip_bomb_dictionary(path: Path, n_bytes: int = 64 * 1024 ** 2, metadata: str | None = None) -> Path:
+def zip_bomb_dictionary(path: Path, n_bytes: int = 64 * 1024**2, metadata: str | None = None) -> Path:
     """A small .npz whose ``atoms`` array inflates to ``n_bytes`` of zeros (deflate, streamed).
 
     ``metadata`` (JSON text) defaults to a dictionary header that agrees with the array's shape,
@@ -315,8 +317,19 @@ def zip_bomb_dictionary(path: Path, n_bytes: int = 64 * 1024 ** 2, metadata: str
     if metadata is None:
         import json
 
-        metadata = json.dumps({"format": "sirf-dictionary", "format_version": 1, "lam": 0.1, "rho": 1.0,
-                               "n_samples": 80, "n_dims": 8, "n_bases": n_bases, "q": 16, "n_rings": 4})
+        metadata = json.dumps(
+            {
+                "format": "sirf-dictionary",
+                "format_version": 1,
+                "lam": 0.1,
+                "rho": 1.0,
+                "n_samples": 80,
+                "n_dims": 8,
+                "n_bases": n_bases,
+                "q": 16,
+                "n_rings": 4,
+            }
+        )
     header = io.BytesIO()
     np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": shape})
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:

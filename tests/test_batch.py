@@ -14,7 +14,13 @@ from conftest import icosphere
 from sirf_viewer.engine.api import describe
 from sirf_viewer.engine.retrieval import batch
 from sirf_viewer.engine.retrieval.batch import (
-    BatchError, BatchParams, find_meshes, load_cache_entry, make_params, process_mesh, read_manifest,
+    BatchError,
+    BatchParams,
+    find_meshes,
+    load_cache_entry,
+    make_params,
+    process_mesh,
+    read_manifest,
     run_batch,
 )
 from sirf_viewer.engine.geometry.mesh import load_mesh
@@ -24,8 +30,11 @@ def summary_compute(mesh, params):
     """A cheap per-mesh function: fails on purpose for meshes with 'bad' in their source."""
     if "explode" in mesh.source:
         raise RuntimeError("synthetic failure")
-    return {"centroid": mesh.vertices.mean(axis=0), "n_vertices": np.array(mesh.n_vertices),
-            "n_points": np.array(params.n_points)}
+    return {
+        "centroid": mesh.vertices.mean(axis=0),
+        "n_vertices": np.array(mesh.n_vertices),
+        "n_points": np.array(params.n_points),
+    }
 
 
 def never_compute(mesh, params):
@@ -94,11 +103,23 @@ def test_run_resumes_and_records_failures(dataset, tmp_path):
     cache = tmp_path / "cache"
     params = BatchParams(n_points=5)
     seen = []
-    summary = run_batch(dataset, cache, params, summary_compute, n_workers=2, memory_limit="1GB",
-                        on_result=lambda r, total: seen.append((r.file, total)))
+    summary = run_batch(
+        dataset,
+        cache,
+        params,
+        summary_compute,
+        n_workers=2,
+        memory_limit="1GB",
+        on_result=lambda r, total: seen.append((r.file, total)),
+    )
     status = {r.file: r.status for r in summary.results}
-    assert status == {"ball0.off": "done", "ball1.off": "done", "broken1.off": "failed",
-                      "sub/egg0.off": "done", "sub/explode0.off": "failed"}
+    assert status == {
+        "ball0.off": "done",
+        "ball1.off": "done",
+        "broken1.off": "failed",
+        "sub/egg0.off": "done",
+        "sub/explode0.off": "failed",
+    }
     assert sorted(f for f, _ in seen) == sorted(status) and {t for _, t in seen} == {5}
     errors = {r.file: r.error for r in summary.failed}
     assert "broken1.off" in errors["broken1.off"] and "MeshError" in errors["broken1.off"]
@@ -135,8 +156,21 @@ def test_cli_batch_exit_status_and_outputs(dataset, tmp_path, monkeypatch, capsy
 
     monkeypatch.setattr(describe, "describe_for_retrieval", summary_compute)
     cache = tmp_path / "cli-cache"
-    code = main(["batch", str(dataset), "-o", str(cache), "--points", "9", "--workers", "1",
-                 "--memory-limit", "1GB", "--no-dictionary"])
+    code = main(
+        [
+            "batch",
+            str(dataset),
+            "-o",
+            str(cache),
+            "--points",
+            "9",
+            "--workers",
+            "1",
+            "--memory-limit",
+            "1GB",
+            "--no-dictionary",
+        ]
+    )
     out = capsys.readouterr()
     assert code == 1  # two meshes failed
     assert "failed: 2" in out.out and "broken1.off" in out.err
@@ -148,12 +182,19 @@ def test_cli_batch_exit_status_and_outputs(dataset, tmp_path, monkeypatch, capsy
 def test_run_on_an_existing_scheduler(dataset, tmp_path):
     from distributed import LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, memory_limit="1GB") as cluster:
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None, memory_limit="1GB"
+    ) as cluster:
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         files = [dataset / "ball0.off", dataset / "sub" / "egg0.off"]
-        summary = run_batch(dataset, tmp_path / "cache", BatchParams(n_points=3), summary_compute,
-                            scheduler=cluster.scheduler_address, files=files)
+        summary = run_batch(
+            dataset,
+            tmp_path / "cache",
+            BatchParams(n_points=3),
+            summary_compute,
+            scheduler=cluster.scheduler_address,
+            files=files,
+        )
         assert [r.status for r in summary.results] == ["done", "done"]
         assert len(cluster.workers) == 1  # the cluster is the caller's: left running
 

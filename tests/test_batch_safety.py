@@ -42,16 +42,15 @@ def corrupt(path, how: str) -> None:
         path.write_bytes(pickle.dumps({"centroid": np.zeros(3)}))
     elif how == "object-array":
         np.savez(path, source_file=np.array("x"), params_json=np.array("{}"), x=np.array([{}], dtype=object))
-    elif how == "single-array":                                  # a plain .npy under the entry's name
+    elif how == "single-array":  # a plain .npy under the entry's name
         with open(path, "wb") as handle:
             np.save(handle, np.zeros(3))
-    elif how == "one-byte":                                       # inside the members: CRC or header
+    elif how == "one-byte":  # inside the members: CRC or header
         k = len(data) // 2
-        path.write_bytes(data[:k] + bytes([data[k] ^ 1]) + data[k + 1:])
+        path.write_bytes(data[:k] + bytes([data[k] ^ 1]) + data[k + 1 :])
 
 
-@pytest.mark.parametrize("how", ["truncated", "random", "empty", "pickled", "object-array", "single-array",
-                                 "one-byte"])
+@pytest.mark.parametrize("how", ["truncated", "random", "empty", "pickled", "object-array", "single-array", "one-byte"])
 def test_a_corrupt_entry_is_recomputed(dataset, tmp_path, how):  # noqa: F811
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -63,7 +62,7 @@ def test_a_corrupt_entry_is_recomputed(dataset, tmp_path, how):  # noqa: F811
     corrupt(cache / first.cache, how)
     again = process_mesh(str(mesh_path), "ball0.off", str(cache), params, summary_compute)
     assert again.status == "done", again
-    assert (cache / first.cache).read_bytes() == good        # the same (deterministic) entry again
+    assert (cache / first.cache).read_bytes() == good  # the same (deterministic) entry again
     assert process_mesh(str(mesh_path), "ball0.off", str(cache), params, never_compute).status == "cached"
 
 
@@ -83,25 +82,31 @@ def test_batch_recomputes_and_retrieve_names_a_corrupt_entry(dataset, tmp_path, 
     manifest = json.loads((cache / "manifest.json").read_text())
     entry = {s["file"]: s for s in manifest["shapes"]}["ball1.off"]
     assert entry["size"] > 0 and len(entry["sha256"]) == 64
-    corrupt(cache / entry["cache"], "one-byte")                  # same size, other bytes
+    corrupt(cache / entry["cache"], "one-byte")  # same size, other bytes
     code, lines = run_cli(["retrieve", cache, "-o", tmp_path / "report"], capfd)
     assert code == 2 and len(lines) == 1 and entry["cache"] in lines[0] and "corrupt" in lines[0], lines
     assert not (tmp_path / "report").exists()
     corrupt(cache / entry["cache"], "truncated")
     summary = run_batch(dataset, cache, params, summary_compute, n_workers=1, memory_limit="1GB", files=files)
-    assert {r.file: r.status for r in summary.results} == {"ball0.off": "cached", "ball1.off": "done",
-                                                           "sub/egg0.off": "cached"}
-    batch.verify_entry(cache / entry["cache"], entry["size"], entry["sha256"])   # the same entry again
+    assert {r.file: r.status for r in summary.results} == {
+        "ball0.off": "cached",
+        "ball1.off": "done",
+        "sub/egg0.off": "cached",
+    }
+    batch.verify_entry(cache / entry["cache"], entry["size"], entry["sha256"])  # the same entry again
 
 
-@pytest.mark.parametrize("manifest, message", [
-    ([{"file": "a.off"}], "a JSON list"),
-    ({"shapes": "ball0.off"}, "'shapes' is a str"),
-    ({"shapes": [{"file": "a.off", "status": "done", "cache": "../../etc/passwd"}]}, "refused"),
-    ({"shapes": [{"file": "a.off", "status": "done", "cache": "/etc/passwd"}]}, "refused"),
-    ({"shapes": [{"file": "a.off", "status": "done", "cache": "sub/x.npz"}]}, "refused"),
-    ({"shapes": [{"file": "a.off", "status": "done", "cache": 7}]}, "not an object with string"),
-])
+@pytest.mark.parametrize(
+    "manifest, message",
+    [
+        ([{"file": "a.off"}], "a JSON list"),
+        ({"shapes": "ball0.off"}, "'shapes' is a str"),
+        ({"shapes": [{"file": "a.off", "status": "done", "cache": "../../etc/passwd"}]}, "refused"),
+        ({"shapes": [{"file": "a.off", "status": "done", "cache": "/etc/passwd"}]}, "refused"),
+        ({"shapes": [{"file": "a.off", "status": "done", "cache": "sub/x.npz"}]}, "refused"),
+        ({"shapes": [{"file": "a.off", "status": "done", "cache": 7}]}, "not an object with string"),
+    ],
+)
 def test_retrieve_refuses_a_hostile_manifest_in_one_line(tmp_path, capfd, manifest, message):
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -122,11 +127,11 @@ def test_stale_temp_files_of_a_killed_writer_are_cleaned(dataset, tmp_path):  # 
     old_manifest_tmp.write_text("{")
     new_manifest_tmp.write_text("{")
     os.utime(old_manifest_tmp, (time.time() - 2 * batch.STALE_TEMP_SECONDS,) * 2)
-    with batch.entry_lock(cache, name) as mine:                 # a live writer keeps its file
+    with batch.entry_lock(cache, name) as mine:  # a live writer keeps its file
         assert mine
         assert batch.clean_stale_temp_files(cache) == [old_manifest_tmp.name]
     assert batch.clean_stale_temp_files(cache) == [entry_tmp.name]
-    assert new_manifest_tmp.exists()                            # maybe another run's, just written
+    assert new_manifest_tmp.exists()  # maybe another run's, just written
 
 
 def test_a_locked_entry_is_left_to_its_writer(dataset, tmp_path):  # noqa: F811
@@ -144,13 +149,14 @@ def test_a_locked_entry_is_left_to_its_writer(dataset, tmp_path):  # noqa: F811
     other = batch.cache_name(load_mesh(dataset / "ball1.off").content_hash, params)
     taken, release = threading.Event(), threading.Event()
 
-    def writer():   # the other run: holds the entry's lock while it computes and writes it
+    def writer():  # the other run: holds the entry's lock while it computes and writes it
         with batch.entry_lock(cache, other):
             taken.set()
             release.wait(60)
             arrays = summary_compute(load_mesh(dataset / "ball1.off"), params)
-            batch.write_npz_atomic(cache / other, dict(arrays, source_file=np.array("ball1.off"),
-                                                       params_json=np.array("{}")))
+            batch.write_npz_atomic(
+                cache / other, dict(arrays, source_file=np.array("ball1.off"), params_json=np.array("{}"))
+            )
 
     thread = threading.Thread(target=writer)
     thread.start()
@@ -158,20 +164,31 @@ def test_a_locked_entry_is_left_to_its_writer(dataset, tmp_path):  # noqa: F811
     timer = threading.Timer(3.0, release.set)
     timer.start()
     try:
-        summary = run_batch(dataset, cache, params, summary_compute, n_workers=1,
-                            memory_limit="1GB", files=[path, dataset / "ball1.off", dataset / "sub" / "egg0.off"])
+        summary = run_batch(
+            dataset,
+            cache,
+            params,
+            summary_compute,
+            n_workers=1,
+            memory_limit="1GB",
+            files=[path, dataset / "ball1.off", dataset / "sub" / "egg0.off"],
+        )
     finally:
         release.set()
         thread.join()
-    assert {r.file: r.status for r in summary.results} == {"ball0.off": "cached", "ball1.off": "cached",
-                                                           "sub/egg0.off": "done"}
+    assert {r.file: r.status for r in summary.results} == {
+        "ball0.off": "cached",
+        "ball1.off": "cached",
+        "sub/egg0.off": "done",
+    }
 
 
 def test_a_mesh_that_kills_its_worker_fails_and_the_batch_goes_on(dataset, tmp_path, capfd):  # noqa: F811
     cache = tmp_path / "cache"
     files = [dataset / "ball0.off", dataset / "sub" / "explode0.off", dataset / "sub" / "egg0.off"]
-    summary = run_batch(dataset, cache, BatchParams(n_points=5), killing_compute, n_workers=1,
-                        memory_limit="1GB", files=files)
+    summary = run_batch(
+        dataset, cache, BatchParams(n_points=5), killing_compute, n_workers=1, memory_limit="1GB", files=files
+    )
     status = {r.file: r.status for r in summary.results}
     assert status.pop("sub/explode0.off") == "failed"
     # a finished mesh whose result died with a worker is run again and found cached
@@ -189,15 +206,31 @@ def test_failure_tracebacks_go_to_the_failures_file(dataset, tmp_path, capfd, mo
 
     cache = tmp_path / "cache"
     monkeypatch.setattr(describe, "describe_for_retrieval", summary_compute)
-    code = main(["batch", str(dataset), "-o", str(cache), "--workers", "1", "--memory-limit", "1GB",
-                 "--no-dictionary", "--no-progress"])
+    code = main(
+        [
+            "batch",
+            str(dataset),
+            "-o",
+            str(cache),
+            "--workers",
+            "1",
+            "--memory-limit",
+            "1GB",
+            "--no-dictionary",
+            "--no-progress",
+        ]
+    )
     err = capfd.readouterr().err
     assert code == 1 and "Traceback" not in err
-    assert sorted(line.split(":")[1].strip() for line in err.splitlines() if line.startswith("failed:")) == \
-        ["broken1.off", "sub/explode0.off"]
+    assert sorted(line.split(":")[1].strip() for line in err.splitlines() if line.startswith("failed:")) == [
+        "broken1.off",
+        "sub/explode0.off",
+    ]
     with open(cache / "failures.csv", newline="") as handle:
         rows = {r["file"]: r for r in csv.DictReader(handle)}
-    assert "Traceback" in rows["sub/explode0.off"]["detail"] and "synthetic failure" in rows["sub/explode0.off"]["detail"]
+    assert (
+        "Traceback" in rows["sub/explode0.off"]["detail"] and "synthetic failure" in rows["sub/explode0.off"]["detail"]
+    )
 
 
 @pytest.mark.parametrize("limit", ["1MB", "abc"])
@@ -217,23 +250,25 @@ def test_the_local_cluster_refuses_clients_without_its_credentials():
     try:
         address = cluster.scheduler_address
         assert address.startswith("tls://127.0.0.1:")
-        with Client(cluster) as client:                         # the run's own client works
+        with Client(cluster) as client:  # the run's own client works
             assert client.submit(sum, [1, 2, 3]).result(timeout=60) == 6
         known = set(cluster.scheduler.clients)
-        attempts = [dict(address=address.replace("tls://", "tcp://")),              # plain TCP
-                    dict(address=address),                                         # no TLS settings
-                    dict(address=address, security=Security.temporary())]          # another CA's certificates
+        attempts = [
+            dict(address=address.replace("tls://", "tcp://")),  # plain TCP
+            dict(address=address),  # no TLS settings
+            dict(address=address, security=Security.temporary()),
+        ]  # another CA's certificates
         for attempt in attempts:
             with pytest.raises(Exception):  # noqa: B017 - whatever the client raises, it must not connect
                 Client(timeout="5s", **attempt)
-        assert set(cluster.scheduler.clients) == known          # no intruder ever registered
-        host, port = address[len("tls://"):].rsplit(":", 1)
+        assert set(cluster.scheduler.clients) == known  # no intruder ever registered
+        host, port = address[len("tls://") :].rsplit(":", 1)
         context = ssl.create_default_context()
         context.check_hostname, context.verify_mode = False, ssl.CERT_NONE
-        with socket.create_connection((host, int(port)), timeout=10) as raw:   # TLS, no client certificate
+        with socket.create_connection((host, int(port)), timeout=10) as raw:  # TLS, no client certificate
             with pytest.raises(OSError):
                 with context.wrap_socket(raw) as tls:
                     tls.sendall(b"x" * 64)
-                    assert tls.recv(1) != b""                   # the server hangs up
+                    assert tls.recv(1) != b""  # the server hangs up
     finally:
         cluster.close()

@@ -49,8 +49,8 @@ def test_distortion_grows_with_the_share_of_wrong_matches(bumpy):
         values.append(map_distortion(dist, dist, matched))
         values.append(map_distortion(dist, dist, matched, local=0.2))
     assert values[0] == values[1] == 0.0
-    assert all(b > a for a, b in zip(values[0::2], values[2::2]))   # global
-    assert all(b > a for a, b in zip(values[1::2], values[3::2]))   # local
+    assert all(b > a for a, b in zip(values[0::2], values[2::2]))  # global
+    assert all(b > a for a, b in zip(values[1::2], values[3::2]))  # local
 
 
 def test_distortion_checks_its_inputs(bumpy):
@@ -64,7 +64,7 @@ def test_distortion_checks_its_inputs(bumpy):
 def test_nearest_points_is_the_graph_voronoi_cell(bumpy):
     V, _, graph, points, _ = bumpy
     near = nearest_points(graph, points)
-    full = dijkstra(graph, directed=False, indices=points)          # (m, n)
+    full = dijkstra(graph, directed=False, indices=points)  # (m, n)
     assert near.shape == (V.shape[0],)
     assert np.array_equal(near[points], np.arange(points.size))
     chosen = full[near, np.arange(V.shape[0])]
@@ -87,8 +87,9 @@ def test_bijective_refinement_recovers_both_directions(permuted_pair):
     targets = truth[seeds].copy()
     wrong = rng.random(150) < 0.2
     targets[wrong] = rng.integers(0, len(V), int(wrong.sum()))
-    forward, backward = refine_bijective(basis_s, basis_t, seeds, targets, RefineParams(k_init=8, k_final=40),
-                                         mass_s, mass_t)
+    forward, backward = refine_bijective(
+        basis_s, basis_t, seeds, targets, RefineParams(k_init=8, k_final=40), mass_s, mass_t
+    )
     inverse = np.argsort(truth)
     assert np.mean(forward == truth) > 0.9
     assert np.mean(backward == inverse) > 0.9
@@ -123,14 +124,16 @@ def analysed_pair():
     V, F = _bumpy(3)
     V2, F2, perm = _permuted(V, F)
     source, target = ShapeAnalysis(mesh_from_arrays(V, F)), ShapeAnalysis(mesh_from_arrays(V2, F2))
-    truth = np.argsort(perm)                                  # source vertex -> target vertex
+    truth = np.argsort(perm)  # source vertex -> target vertex
     src_points = farthest_point_sampling(source.mesh, 150, seed=0)
     tgt_points = farthest_point_sampling(target.mesh, 150, seed=1)
     near = nearest_points(target.edge_graph, tgt_points)
-    matched = near[truth[src_points]]                         # the best seed the target points allow
+    matched = near[truth[src_points]]  # the best seed the target points allow
     d_src, d_tgt = source.point_distances(src_points), target.point_distances(tgt_points)
-    turns = [turning_sense(s.mesh.vertices, s.mesh.faces, s.vertex_descriptors()[:, AGD_COLUMN], p)
-             for s, p in ((source, src_points), (target, tgt_points))]
+    turns = [
+        turning_sense(s.mesh.vertices, s.mesh.faces, s.vertex_descriptors()[:, AGD_COLUMN], p)
+        for s, p in ((source, src_points), (target, tgt_points))
+    ]
     return source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, turns
 
 
@@ -145,19 +148,23 @@ def test_checked_refinement_keeps_a_seed_the_refinement_would_damage(analysed_pa
 
     source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, (ts, tt) = analysed_pair
     crippled = RefineParams(k_init=2, k_final=3, step=1)
-    dense, quality = checked_refinement(source, target, src_points, tgt_points, matched, None, d_src, d_tgt,
-                                        ts, tt, crippled)
+    dense, quality = checked_refinement(
+        source, target, src_points, tgt_points, matched, None, d_src, d_tgt, ts, tt, crippled
+    )
     assert quality["kept"] == "seed"
     assert set(quality["scores"]) >= {"seed", "zoomout", "zoomout-all"}
     assert all(quality["scores"]["seed"] < v for k, v in quality["scores"].items() if k != "seed")
     seed_map = tgt_points[matched][nearest_points(source.edge_graph, src_points)]
     assert np.array_equal(dense, seed_map)
     # the refinement really was worse, by the ground truth
-    damaged = refined_candidates(source, target, src_points, tgt_points[matched], matched, None, d_src, ts, tt,
-                                 crippled, lambda d: 0.0)
+    damaged = refined_candidates(
+        source, target, src_points, tgt_points[matched], matched, None, d_src, ts, tt, crippled, lambda d: 0.0
+    )
     geo = target.solver
+
     def err(m):
         return np.mean([geo.distance(int(t), "heat")[m[v]] for v, t in zip(src_points[::10], truth[src_points[::10]])])
+
     assert all(err(m) > err(seed_map) for m in damaged.values())
 
 
@@ -167,10 +174,11 @@ def test_checked_refinement_keeps_a_good_refinement(analysed_pair):
     source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, (ts, tt) = analysed_pair
     rng = np.random.default_rng(2)
     matched = matched.copy()
-    wrong = rng.random(matched.size) < 0.15                   # a seed with 15% random matches
+    wrong = rng.random(matched.size) < 0.15  # a seed with 15% random matches
     matched[wrong] = rng.integers(0, tgt_points.size, int(wrong.sum()))
-    dense, quality = checked_refinement(source, target, src_points, tgt_points, matched, None, d_src, d_tgt,
-                                        ts, tt, RefineParams(k_init=10, k_final=40))
+    dense, quality = checked_refinement(
+        source, target, src_points, tgt_points, matched, None, d_src, d_tgt, ts, tt, RefineParams(k_init=10, k_final=40)
+    )
     assert quality["kept"] != "seed"
     assert quality["scores"][quality["kept"]] == min(quality["scores"].values())
     seed_map = tgt_points[matched][nearest_points(source.edge_graph, src_points)]

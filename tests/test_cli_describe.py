@@ -31,11 +31,14 @@ def test_describe_writes_points_rings_and_descriptors(tmp_path, capsys):
     np.testing.assert_array_equal(np.load(again)["ring_descriptors"], data["ring_descriptors"])
 
 
-@pytest.mark.parametrize("args, message", [
-    (["missing.off"], "no such file"),
-    ([str(ASSETS / "demo_a.off"), "--points", "999999"], "more than the mesh"),
-    ([str(ASSETS / "demo_a.off"), "--radius", "-1"], "--radius"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["missing.off"], "no such file"),
+        ([str(ASSETS / "demo_a.off"), "--points", "999999"], "more than the mesh"),
+        ([str(ASSETS / "demo_a.off"), "--radius", "-1"], "--radius"),
+    ],
+)
 def test_describe_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, args, message):
     out = tmp_path / "out.npz"
     assert main(["describe", *args, "-o", str(out)]) == 2

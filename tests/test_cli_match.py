@@ -41,11 +41,12 @@ def _read_map(path):
 
 def test_match_writes_file_ids(meshes, tmp_path):
     out = tmp_path / "map.txt"
-    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
-                 "--samples", "20"]) == 0
+    assert (
+        main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"]) == 0
+    )
     pairs = _read_map(out)
     assert pairs.shape == (20, 2)
-    assert pairs[:, 0].min() >= 1 and pairs[:, 0].max() <= meshes["n"]   # never the unreferenced file vertex 0
+    assert pairs[:, 0].min() >= 1 and pairs[:, 0].max() <= meshes["n"]  # never the unreferenced file vertex 0
     assert len(set(pairs[:, 0].tolist())) == 20
     assert pairs[:, 1].min() >= 0 and pairs[:, 1].max() < meshes["n"]
 
@@ -54,15 +55,47 @@ def test_source_vertices_are_matched_exactly(meshes, tmp_path):
     ids = tmp_path / "ids.txt"
     ids.write_text("5\n17\n# a comment\n3\n")
     out = tmp_path / "map.txt"
-    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
-                 "--samples", "10", "--source-vertices", str(ids)]) == 0
+    assert (
+        main(
+            [
+                "match",
+                meshes["src"],
+                meshes["tgt"],
+                "-o",
+                str(out),
+                "--descriptor",
+                "sihks",
+                "--samples",
+                "10",
+                "--source-vertices",
+                str(ids),
+            ]
+        )
+        == 0
+    )
     assert _read_map(out)[:, 0].tolist() == [5, 17, 3]
 
 
 def test_refined_gives_every_source_vertex(meshes, tmp_path):
     out = tmp_path / "map.txt"
-    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
-                 "--method", "refined", "--samples", "100"]) == 0
+    assert (
+        main(
+            [
+                "match",
+                meshes["src"],
+                meshes["tgt"],
+                "-o",
+                str(out),
+                "--descriptor",
+                "sihks",
+                "--method",
+                "refined",
+                "--samples",
+                "100",
+            ]
+        )
+        == 0
+    )
     pairs = _read_map(out)
     assert sorted(pairs[:, 0].tolist()) == list(range(1, meshes["n"] + 1))
     # the target is an exact permuted copy: the refined map should find most vertices exactly
@@ -72,8 +105,25 @@ def test_refined_gives_every_source_vertex(meshes, tmp_path):
 
 def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
-    assert main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks",
-                 "--method", "refined", "--samples", "100", "--verbose"]) == 0
+    assert (
+        main(
+            [
+                "match",
+                meshes["src"],
+                meshes["tgt"],
+                "-o",
+                str(out),
+                "--descriptor",
+                "sihks",
+                "--method",
+                "refined",
+                "--samples",
+                "100",
+                "--verbose",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "refinement check: metric distortion" in text
     scores = text.split("scores: ")[1].split(";")[0]
@@ -101,23 +151,75 @@ def test_empty_and_out_of_range_source_vertices(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
     empty = tmp_path / "empty.txt"
     empty.write_text("\n")
-    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "10",
-            "--source-vertices", str(empty)], capsys, out, "empty.txt")
+    _fails(
+        [
+            "match",
+            meshes["src"],
+            meshes["tgt"],
+            "-o",
+            str(out),
+            "--descriptor",
+            "sihks",
+            "--samples",
+            "10",
+            "--source-vertices",
+            str(empty),
+        ],
+        capsys,
+        out,
+        "empty.txt",
+    )
     far = tmp_path / "far.txt"
     far.write_text("3\n100000\n")
-    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "10",
-            "--source-vertices", str(far)], capsys, out, "out of range")
+    _fails(
+        [
+            "match",
+            meshes["src"],
+            meshes["tgt"],
+            "-o",
+            str(out),
+            "--descriptor",
+            "sihks",
+            "--samples",
+            "10",
+            "--source-vertices",
+            str(far),
+        ],
+        capsys,
+        out,
+        "out of range",
+    )
     removed = tmp_path / "removed.txt"
-    removed.write_text("0\n")                                  # the unreferenced vertex of the file
-    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "10",
-            "--source-vertices", str(removed)], capsys, out, "removed")
+    removed.write_text("0\n")  # the unreferenced vertex of the file
+    _fails(
+        [
+            "match",
+            meshes["src"],
+            meshes["tgt"],
+            "-o",
+            str(out),
+            "--descriptor",
+            "sihks",
+            "--samples",
+            "10",
+            "--source-vertices",
+            str(removed),
+        ],
+        capsys,
+        out,
+        "removed",
+    )
 
 
 def test_target_smaller_than_samples(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
     # the tiny mesh has too few vertices for any descriptor: refused with the minimum stated
-    _fails(["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"],
-           capsys, out, "at least 100")
+    _fails(
+        ["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"],
+        capsys,
+        out,
+        "at least 100",
+    )
 
 
 def test_dictionary_that_does_not_fit(meshes, tmp_path, capsys):
@@ -125,21 +227,30 @@ def test_dictionary_that_does_not_fit(meshes, tmp_path, capsys):
     from sirf_viewer.engine.coding.sisc import Dictionary
 
     rng = np.random.default_rng(0)
-    atoms = rng.standard_normal((8, 3, 16, 3))                 # Nr = 3 rings: the paper's rings are 4
+    atoms = rng.standard_normal((8, 3, 16, 3))  # Nr = 3 rings: the paper's rings are 4
     atoms /= np.linalg.norm(atoms, axis=(2, 3), keepdims=True)
     path = tmp_path / "dict.npz"
-    save_dictionary(path, Dictionary(atoms=atoms, lam=0.1, n_samples=80, mean=np.zeros(8), scale=np.ones(8),
-                                     rho=2.0, history=np.zeros((8, 1))))
+    save_dictionary(
+        path,
+        Dictionary(
+            atoms=atoms, lam=0.1, n_samples=80, mean=np.zeros(8), scale=np.ones(8), rho=2.0, history=np.zeros((8, 1))
+        ),
+    )
     out = tmp_path / "map.txt"
-    _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--dictionary", str(path), "--samples", "10"],
-           capsys, out, "n_rings")
+    _fails(
+        ["match", meshes["src"], meshes["tgt"], "-o", str(out), "--dictionary", str(path), "--samples", "10"],
+        capsys,
+        out,
+        "n_rings",
+    )
 
 
 def test_existing_output_survives_a_failure(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
     out.write_text("keep me\n")
-    assert main(["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks",
-                 "--samples", "20"]) == 2
+    assert (
+        main(["match", meshes["src"], meshes["tiny"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"]) == 2
+    )
     assert out.read_text() == "keep me\n"
 
 
@@ -152,8 +263,14 @@ def test_tosca_pair_refined_beats_raw(tosca_dir):
 
     ds = TOSCADataset.open(tosca_dir)
     a, b = ds.pairs()[0]
-    records = evaluate_pair(ds, ShapeCache(ds, ShapeAnalysis.from_file, 0), a, b,
-                            [("sihks", "raw"), ("sihks", "refined")], MatchOptions(n_samples=300))
+    records = evaluate_pair(
+        ds,
+        ShapeCache(ds, ShapeAnalysis.from_file, 0),
+        a,
+        b,
+        [("sihks", "raw"), ("sihks", "refined")],
+        MatchOptions(n_samples=300),
+    )
     raw, refined = records
     assert raw["n"] == 300 and refined["n"] > 4000
     for rec in records:
@@ -184,13 +301,12 @@ def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, mon
 
     from sirf_viewer.engine.matching import dataset_eval
 
-    monkeypatch.setattr(dataset_eval, "PAIRS_PER_TASK", 1)   # three tasks over the two processes
-    args = ["eval", str(tosca_dir), "--limit", "3", "--descriptors", "sihks", "--methods", "raw",
-            "--samples", "150"]
+    monkeypatch.setattr(dataset_eval, "PAIRS_PER_TASK", 1)  # three tasks over the two processes
+    args = ["eval", str(tosca_dir), "--limit", "3", "--descriptors", "sihks", "--methods", "raw", "--samples", "150"]
 
     def rows(folder):
         with open(folder / "pairs.csv") as handle:
-            return [row[:-1] for row in csv.reader(handle)]    # all but the seconds
+            return [row[:-1] for row in csv.reader(handle)]  # all but the seconds
 
     assert main(args + ["-o", str(tmp_path / "one")]) == 0
     assert main(args + ["--jobs", "2", "-o", str(tmp_path / "two")]) == 0

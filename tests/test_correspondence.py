@@ -7,10 +7,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.matching.correspondence import (CorrespondenceError, RefineParams, SpectralParams, laplacian_eigenpairs,
-                                                reassign_by_anchors,
-                                               match_raw, match_spectral, nearest_features, refine_dense,
-                                               turning_sense)
+from sirf_viewer.engine.matching.correspondence import (
+    CorrespondenceError,
+    RefineParams,
+    SpectralParams,
+    laplacian_eigenpairs,
+    reassign_by_anchors,
+    match_raw,
+    match_spectral,
+    nearest_features,
+    refine_dense,
+    turning_sense,
+)
 
 from conftest import icosphere
 
@@ -25,7 +33,7 @@ def _bumpy(subdivisions: int = 3):
 
 
 def _permuted(V, F, seed=0):
-    perm = np.random.default_rng(seed).permutation(len(V))   # new vertex k is old vertex perm[k]
+    perm = np.random.default_rng(seed).permutation(len(V))  # new vertex k is old vertex perm[k]
     inverse = np.argsort(perm)
     return V[perm], inverse[F], perm
 
@@ -42,13 +50,14 @@ def test_raw_recovers_a_permutation(dim):
 def test_nearest_features_kdtree_and_brute_force_agree():
     rng = np.random.default_rng(3)
     src, tgt = rng.standard_normal((50, 20)), rng.standard_normal((80, 20))
-    idx, dist = nearest_features(src, tgt, k=4)                     # brute force (D >= 16)
+    idx, dist = nearest_features(src, tgt, k=4)  # brute force (D >= 16)
     full = np.linalg.norm(src[:, None] - tgt[None], axis=2)
     np.testing.assert_array_equal(idx, np.argsort(full, axis=1)[:, :4])
     np.testing.assert_allclose(dist, np.sort(full, axis=1)[:, :4], rtol=1e-6)
-    idx2, _ = nearest_features(src[:, :5], tgt[:, :5], k=4)         # KD-tree
-    np.testing.assert_array_equal(idx2, np.argsort(np.linalg.norm(src[:, None, :5] - tgt[None, :, :5], axis=2),
-                                                   axis=1)[:, :4])
+    idx2, _ = nearest_features(src[:, :5], tgt[:, :5], k=4)  # KD-tree
+    np.testing.assert_array_equal(
+        idx2, np.argsort(np.linalg.norm(src[:, None, :5] - tgt[None, :, :5], axis=2), axis=1)[:, :4]
+    )
 
 
 def test_features_must_fit():
@@ -66,22 +75,21 @@ def _shuffled_pair(seed: int, n: int, noise: float):
     perm = rng.permutation(n)
     D = np.linalg.norm(X[:, None] - X[None], axis=2)
     features = rng.standard_normal((n, 4))
-    noisy = features + noise * rng.standard_normal((n, 4))          # raw nearest neighbour often wrong
+    noisy = features + noise * rng.standard_normal((n, 4))  # raw nearest neighbour often wrong
     return noisy, features[perm], D, D[np.ix_(perm, perm)], np.argsort(perm)
 
 
 def test_spectral_repairs_corrupted_candidates():
     noisy, target, D, D_t, truth = _shuffled_pair(7, 120, 0.6)
     raw = match_raw(noisy, target)
-    result = match_spectral(noisy, target, D, D_t, SpectralParams(n_candidates=8, sigma=0.02,
-                                                                          reassign_rounds=0))
+    result = match_spectral(noisy, target, D, D_t, SpectralParams(n_candidates=8, sigma=0.02, reassign_rounds=0))
     candidates, _ = nearest_features(noisy, target, k=8)
-    reachable = (candidates == truth[:, None]).any(axis=1)          # truth among the candidates
+    reachable = (candidates == truth[:, None]).any(axis=1)  # truth among the candidates
     raw_ok = np.mean(raw == truth)
     assert raw_ok < 0.5 and reachable.mean() > 0.7
     assert np.mean(result.target[reachable] == truth[reachable]) > 0.97
     assert np.mean(result.target == truth) > raw_ok + 0.3
-    greedy = result.confidence > 0                                  # the one-to-one greedy choices
+    greedy = result.confidence > 0  # the one-to-one greedy choices
     assert len(set(result.target[greedy].tolist())) == int(greedy.sum())
 
 
@@ -90,7 +98,7 @@ def test_reassignment_settles_a_mirror_from_anchors():
     random order; anchors on both sides (correct) pick the true one for every off-plane point."""
     rng = np.random.default_rng(3)
     half = rng.random((60, 3)) * [1.0, 2.0, 1.5] + [0.2, 0.0, 0.0]
-    X = np.concatenate([half, half * [-1.0, 1.0, 1.0]])                 # i and i + 60 mirror each other
+    X = np.concatenate([half, half * [-1.0, 1.0, 1.0]])  # i and i + 60 mirror each other
     D = np.linalg.norm(X[:, None] - X[None], axis=2)
     D /= D.max()
     n = X.shape[0]
@@ -102,7 +110,7 @@ def test_reassignment_settles_a_mirror_from_anchors():
     chosen = reassign_by_anchors(cand, D, D, anchors, anchors, sigma=0.02)
     assert np.array_equal(chosen, np.arange(n))
     flipped = reassign_by_anchors(cand, D, D, anchors, mirror[anchors], sigma=0.02)
-    assert np.array_equal(flipped, mirror)                               # it follows the anchors
+    assert np.array_equal(flipped, mirror)  # it follows the anchors
 
 
 def test_spectral_reassignment_beats_plain_lh05():
@@ -139,8 +147,7 @@ def test_refined_recovers_the_dense_permuted_map(permuted_pair):
     V, basis_s, mass_s, basis_t, truth = permuted_pair
     rng = np.random.default_rng(0)
     seeds = rng.choice(len(V), 60, replace=False)
-    dense = refine_dense(basis_s, basis_t, seeds, truth[seeds], RefineParams(k_init=10, k_final=40),
-                         source_mass=mass_s)
+    dense = refine_dense(basis_s, basis_t, seeds, truth[seeds], RefineParams(k_init=10, k_final=40), source_mass=mass_s)
     assert dense.shape == (len(V),)
     assert np.mean(dense == truth) > 0.95
 
@@ -163,10 +170,12 @@ def test_refined_with_subsampled_targets(permuted_pair):
     seeds = np.random.default_rng(0).choice(len(V), 60, replace=False)
     params = RefineParams(k_init=10, k_final=40)
     full = refine_dense(basis_s, basis_t, seeds, truth[seeds], params, source_mass=mass_s)
-    sub = refine_dense(basis_s, basis_t, seeds, truth[seeds], replace(params, max_target_samples=len(V) // 3),
-                       source_mass=mass_s)
-    same = refine_dense(basis_s, basis_t, seeds, truth[seeds], replace(params, max_target_samples=len(V)),
-                        source_mass=mass_s)
+    sub = refine_dense(
+        basis_s, basis_t, seeds, truth[seeds], replace(params, max_target_samples=len(V) // 3), source_mass=mass_s
+    )
+    same = refine_dense(
+        basis_s, basis_t, seeds, truth[seeds], replace(params, max_target_samples=len(V)), source_mass=mass_s
+    )
     assert np.mean(sub == truth) > 0.95
     assert np.array_equal(same, full)
 
@@ -181,7 +190,7 @@ def test_map_coverage_counts_distinct_targets():
     from sirf_viewer.engine.matching.correspondence import map_coverage
 
     assert map_coverage(np.array([0, 1, 2, 3]), 4) == 1.0
-    assert map_coverage(np.array([0, 0, 2, 2]), 4) == 0.5           # a fold halves it
+    assert map_coverage(np.array([0, 0, 2, 2]), 4) == 0.5  # a fold halves it
     with pytest.raises(CorrespondenceError):
         map_coverage(np.array([0]), 0)
 
@@ -193,12 +202,13 @@ def test_self_match_with_excluded_neighbourhood_finds_the_mirror():
     half = rng.random((50, 3)) * [1.0, 2.0, 1.5] + [0.3, 0.0, 0.0]
     X = np.concatenate([half, half * [-1.0, 1.0, 1.0]])
     D = np.linalg.norm(X[:, None] - X[None], axis=2)
-    features = np.column_stack([np.abs(X[:, 0]), X[:, 1], X[:, 2]])      # the same on both sides
+    features = np.column_stack([np.abs(X[:, 0]), X[:, 1], X[:, 2]])  # the same on both sides
     mirror = np.r_[np.arange(50, 100), np.arange(50)]
     plain = match_spectral(features, features, D, D, SpectralParams(n_candidates=6, sigma=0.02)).target
     assert np.mean(plain == np.arange(100)) > 0.9
-    found = match_spectral(features, features, D, D, SpectralParams(n_candidates=6, sigma=0.02,
-                                                                    exclude_radius=0.05)).target
+    found = match_spectral(
+        features, features, D, D, SpectralParams(n_candidates=6, sigma=0.02, exclude_radius=0.05)
+    ).target
     assert np.mean(found == mirror) > 0.9
     with pytest.raises(CorrespondenceError, match="same points"):
         match_spectral(features, features[:90], D, D[:90, :90], SpectralParams(exclude_radius=0.05))

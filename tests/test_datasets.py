@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.data.datasets import (DatasetError, TOSCADataset, ground_truth_map, load_pairs, load_vts,
-                                         vts_pairs_to_clean)
+from sirf_viewer.engine.data.datasets import (
+    DatasetError,
+    TOSCADataset,
+    ground_truth_map,
+    load_pairs,
+    load_vts,
+    vts_pairs_to_clean,
+)
 from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
 from conftest import icosphere
@@ -20,8 +26,9 @@ def test_load_vts_is_zero_based(tmp_path):
     assert ids.tolist() == [0, 4, 2]
 
 
-@pytest.mark.parametrize("text, message", [("", "no vertex ids"), ("1\nx\n", "line 2"), ("0\n", "1-based"),
-                                           ("2.5\n", "1-based")])
+@pytest.mark.parametrize(
+    "text, message", [("", "no vertex ids"), ("1\nx\n", "line 2"), ("0\n", "1-based"), ("2.5\n", "1-based")]
+)
 def test_load_vts_rejects_bad_files(tmp_path, text, message):
     path = tmp_path / "bad.vts"
     path.write_text(text)
@@ -67,7 +74,7 @@ def test_dataset_open_and_paths(tmp_path):
 
 def test_vts_pairs_to_clean_drops_removed_vertices():
     V, F = icosphere(1)
-    V = np.vstack([[9.0, 9.0, 9.0], V])           # file vertex 0 is unreferenced
+    V = np.vstack([[9.0, 9.0, 9.0], V])  # file vertex 0 is unreferenced
     mesh = mesh_from_arrays(V, F + 1)
     src = np.array([0, 1, 2, 5])
     tgt = np.array([3, 4, 0, 6])
@@ -85,10 +92,10 @@ def test_ground_truth_map_lookup_and_fill():
     gt_s = np.array([2, 0, 2, 5])
     gt_t = np.array([7, 8, 9, 1])
     out = ground_truth_map(gt_s, gt_t, np.array([0, 2, 5, 3]))
-    assert out.tolist() == [8, 7, 1, -1]            # first line wins for vertex 2; 3 unknown
+    assert out.tolist() == [8, 7, 1, -1]  # first line wins for vertex 2; 3 unknown
     positions = np.array([[0, 0, 0], [10, 0, 0], [1, 0, 0], [1.2, 0, 0], [5, 5, 5], [6, 6, 6.0]])
     filled = ground_truth_map(gt_s, gt_t, np.array([3, 1]), positions)
-    assert filled.tolist() == [7, 7]                 # 3 is nearest to 2; 1 is nearest to 2 as well
+    assert filled.tolist() == [7, 7]  # 3 is nearest to 2; 1 is nearest to 2 as well
 
 
 def test_tosca_ground_truth(tosca_dir):
@@ -100,7 +107,7 @@ def test_tosca_ground_truth(tosca_dir):
     s, t = ds.ground_truth(a, b, A, B)
     s2, t2 = ds.ground_truth(a, b, A, B, symmetric=True)
     assert s.shape == t.shape and s.size > 0.9 * load_vts(ds.vts_path(a)).size
-    assert np.array_equal(s, s2)                      # the same source points, mirrored targets
+    assert np.array_equal(s, s2)  # the same source points, mirrored targets
     assert 0 <= t.min() and t.max() < B.n_vertices
     assert not np.array_equal(t, t2)
 

@@ -12,9 +12,9 @@ from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.progress import Cancelled
 
 # measured on the committed pair: mean 0.031, geodesic 0.009, rigid residual 0.47 of the diagonal
-MAX_MEAN_EDGE_CHANGE = 0.05      # mean |l_B - l_A| / l_A over edges, under the map
-MAX_GEODESIC_CHANGE = 0.02       # mean |d_B - d_A| / max d_A, heat-method distances from 8 sources
-MIN_RIGID_RESIDUAL = 0.1         # some vertex is this far (fraction of the bbox diagonal) from any rigid fit
+MAX_MEAN_EDGE_CHANGE = 0.05  # mean |l_B - l_A| / l_A over edges, under the map
+MAX_GEODESIC_CHANGE = 0.02  # mean |d_B - d_A| / max d_A, heat-method distances from 8 sources
+MIN_RIGID_RESIDUAL = 0.1  # some vertex is this far (fraction of the bbox diagonal) from any rigid fit
 
 
 def _edges(F: np.ndarray) -> np.ndarray:
@@ -128,7 +128,7 @@ def test_marching_tetrahedra_sphere():
     step, radius = 0.1, 1.0
     axis = np.arange(-1.5, 1.5 + step / 2, step)
     X, Y, Z = np.meshgrid(axis, axis, axis, indexing="ij")
-    values = np.sqrt(X ** 2 + Y ** 2 + Z ** 2) - radius
+    values = np.sqrt(X**2 + Y**2 + Z**2) - radius
     V, F = demo.marching_tetrahedra(values, np.array([-1.5] * 3), step)
     demo.check_closed_manifold(V, F, "sphere")
     assert abs(signed_volume(V, F) - 4 / 3 * np.pi) < 0.03 * 4 / 3 * np.pi

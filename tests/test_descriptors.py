@@ -30,8 +30,7 @@ def base(shape):
 
 
 def test_names_and_layout(shape, base):
-    assert DESCRIPTOR_NAMES == ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5",
-                                "SI-HKS 6", "AGD")
+    assert DESCRIPTOR_NAMES == ("SDF", "SI-HKS 1", "SI-HKS 2", "SI-HKS 3", "SI-HKS 4", "SI-HKS 5", "SI-HKS 6", "AGD")
     assert base.shape == (shape.n_vertices, 8) and base.dtype == np.float64
     assert np.isfinite(base).all()
     assert base[:, 7].mean() == pytest.approx(1.0, abs=1e-12)

@@ -10,8 +10,14 @@ import pytest
 
 import sirf_viewer
 from sirf_viewer.engine.coding import sisc
-from sirf_viewer.engine.coding.dictionary_file import (FORMAT_VERSION, DictionaryError, check_compatible,
-                                              load_dictionary, load_metadata, save_dictionary)
+from sirf_viewer.engine.coding.dictionary_file import (
+    FORMAT_VERSION,
+    DictionaryError,
+    check_compatible,
+    load_dictionary,
+    load_metadata,
+    save_dictionary,
+)
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +48,7 @@ def edit_metadata(path, **updates):
         meta = json.loads(str(arrays["metadata"][()]))
         meta.update(updates)
         arrays["metadata"] = np.array(json.dumps(meta))
+
     rewrite(path, change)
 
 
@@ -50,13 +57,18 @@ def test_round_trip_keeps_arrays_and_metadata(saved, dictionary):
     for name in ("atoms", "mean", "scale", "history"):
         np.testing.assert_array_equal(getattr(back, name), getattr(dictionary, name))
     assert (back.lam, back.rho, back.n_samples, back.q, back.n_rings) == (
-        dictionary.lam, dictionary.rho, dictionary.n_samples, dictionary.q, dictionary.n_rings)
+        dictionary.lam,
+        dictionary.rho,
+        dictionary.n_samples,
+        dictionary.q,
+        dictionary.n_rings,
+    )
     meta = load_metadata(saved)
     assert meta["format_version"] == FORMAT_VERSION
     assert meta["sirf_viewer_version"] == sirf_viewer.__version__
     assert meta["user"]["meshes"][0]["sha256"] == "ab" * 32
     assert meta["learning"]["seed"] == 1 and meta["learning"]["n_bases"] == 5
-    assert not [p for p in saved.parent.iterdir() if p.name.startswith(".tmp")]   # temp file renamed
+    assert not [p for p in saved.parent.iterdir() if p.name.startswith(".tmp")]  # temp file renamed
 
 
 def test_truncated_file_is_refused(saved):
@@ -70,7 +82,7 @@ def test_flipped_bytes_are_refused(saved):
     data = bytearray(saved.read_bytes())
     with zipfile.ZipFile(saved) as zf:
         info = zf.getinfo("atoms.npy")
-    start = info.header_offset + 30 + len(info.filename) + 200   # inside the atoms payload
+    start = info.header_offset + 30 + len(info.filename) + 200  # inside the atoms payload
     for i in range(start, start + 16):
         data[i] ^= 0xFF
     saved.write_bytes(bytes(data))
@@ -78,13 +90,16 @@ def test_flipped_bytes_are_refused(saved):
         load_dictionary(saved)
 
 
-@pytest.mark.parametrize("updates, message", [
-    ({"format_version": FORMAT_VERSION + 1}, "format version"),
-    ({"format": "something-else"}, "not a SI-RF dictionary"),
-    ({"n_bases": 6}, "shape"),
-    ({"q": 3}, "shape"),
-    ({"lam": "many"}, "non-numeric"),
-])
+@pytest.mark.parametrize(
+    "updates, message",
+    [
+        ({"format_version": FORMAT_VERSION + 1}, "format version"),
+        ({"format": "something-else"}, "not a SI-RF dictionary"),
+        ({"n_bases": 6}, "shape"),
+        ({"q": 3}, "shape"),
+        ({"lam": "many"}, "non-numeric"),
+    ],
+)
 def test_edited_metadata_is_refused(saved, updates, message):
     edit_metadata(saved, **updates)
     with pytest.raises(DictionaryError, match=message):
@@ -96,6 +111,7 @@ def test_missing_metadata_key_and_bad_json_are_refused(saved):
         meta = json.loads(str(arrays["metadata"][()]))
         del meta["n_samples"]
         arrays["metadata"] = np.array(json.dumps(meta))
+
     rewrite(saved, drop)
     with pytest.raises(DictionaryError, match="n_samples"):
         load_dictionary(saved)
@@ -114,12 +130,14 @@ def test_nan_or_oversized_atoms_are_refused(saved):
     def nan(arrays):
         arrays["atoms"] = arrays["atoms"].copy()
         arrays["atoms"][0, 0, 0, 0] = np.nan
+
     rewrite(saved, nan)
     with pytest.raises(DictionaryError, match="NaN"):
         load_dictionary(saved)
 
     def big(arrays):
         arrays["atoms"] = np.nan_to_num(arrays["atoms"]) * 3.0
+
     rewrite(saved, big)
     with pytest.raises(DictionaryError, match="norm > 1"):
         load_dictionary(saved)

@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sirf_viewer.engine.matching.evaluation import (DEFAULT_THRESHOLDS, DistanceFields, accuracy_curve, geodesic_errors,
-                                           mirror_forgiven_errors, score_matches, summarize)
+from sirf_viewer.engine.matching.evaluation import (
+    DEFAULT_THRESHOLDS,
+    DistanceFields,
+    accuracy_curve,
+    geodesic_errors,
+    mirror_forgiven_errors,
+    score_matches,
+    summarize,
+)
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
 
@@ -29,7 +36,7 @@ def test_errors_from_solver_match_fields(sphere_solver):
     rng = np.random.default_rng(1)
     n = sphere_solver.mesh.n_vertices
     true = rng.integers(0, n, 40)
-    true[:10] = true[0]                               # repeated true vertices share one field
+    true[:10] = true[0]  # repeated true vertices share one field
     pred = rng.integers(0, n, 40)
     err = geodesic_errors(sphere_solver, pred, true, diameter=np.pi)
     expected = [sphere_solver.distance(int(t), "heat")[p] / np.pi for p, t in zip(pred, true)]
@@ -100,12 +107,13 @@ def test_sparse_ground_truth_is_scored_at_its_points_only(sphere_solver):
     n = sphere_solver.mesh.n_vertices
     rng = np.random.default_rng(4)
     gt_src = np.sort(rng.choice(n, n // 10, replace=False))
-    gt_tgt = gt_src.copy()                                   # identity map
+    gt_tgt = gt_src.copy()  # identity map
     graph = sphere_solver.edge_graph
     assert ground_truth_coverage((gt_src, gt_tgt), n) == pytest.approx(gt_src.size / n)
     matched_src = np.sort(rng.choice(n, n // 3, replace=False))
-    exact = score_matches(sphere_solver, np.pi, matched_src, matched_src, (gt_src, gt_tgt), (gt_src, gt_tgt),
-                          source_graph=graph)
+    exact = score_matches(
+        sphere_solver, np.pi, matched_src, matched_src, (gt_src, gt_tgt), (gt_src, gt_tgt), source_graph=graph
+    )
     assert exact["scored_at"] == "ground truth"
     assert exact["errors"].size == gt_src.size
     # each ground-truth point took the nearest matched vertex: its error is that graph distance
@@ -115,6 +123,7 @@ def test_sparse_ground_truth_is_scored_at_its_points_only(sphere_solver):
     mapped = matches_at(graph, matched_src, matched_src, gt_src)
     assert np.array_equal(mapped[np.isin(gt_src, matched_src)], gt_src[np.isin(gt_src, matched_src)])
     # a dense ground truth keeps the old behaviour: the matched points are scored
-    dense = score_matches(sphere_solver, np.pi, matched_src, matched_src, (np.arange(n), np.arange(n)),
-                          source_graph=graph)
+    dense = score_matches(
+        sphere_solver, np.pi, matched_src, matched_src, (np.arange(n), np.arange(n)), source_graph=graph
+    )
     assert dense["scored_at"] == "matches" and dense["errors"].size == matched_src.size

@@ -25,8 +25,13 @@ def sphere():
 
 
 def _line_view(width_px: float) -> scene.ViewSpec:
-    line = scene.LineLayer("lines", starts=np.array([[-1.0, 0.0, 0.0]]), ends=np.array([[1.0, 0.0, 0.0]]),
-                           colors=np.array([[255, 0, 0]], dtype=np.uint8), width_px=width_px)
+    line = scene.LineLayer(
+        "lines",
+        starts=np.array([[-1.0, 0.0, 0.0]]),
+        ends=np.array([[1.0, 0.0, 0.0]]),
+        colors=np.array([[255, 0, 0]], dtype=np.uint8),
+        width_px=width_px,
+    )
     view = scene.ViewSpec(layers=[line], default_view="xy")
     return view
 
@@ -42,7 +47,7 @@ def test_export_has_the_asked_size_and_is_not_blank(sphere, tmp_path):
     image = render_views([view], (160, 120), scale=2.0)
     assert image.shape[:2] == (240, 320)
     background = np.all(image[..., :3] == 255, axis=-1)
-    assert 0.1 < 1 - background.mean() < 0.9          # a shape, and a background around it
+    assert 0.1 < 1 - background.mean() < 0.9  # a shape, and a background around it
     assert image[..., :3].reshape(-1, 3).std(axis=0).max() > 20  # shaded, not flat
     path = tmp_path / "fig.png"
     save_png(image, path)
@@ -61,7 +66,7 @@ def test_line_width_scales_with_resolution():
     thin = _red_rows(render_views([_line_view(2.0)], (120, 80), scale=1.0))
     thick = _red_rows(render_views([_line_view(2.0)], (120, 80), scale=3.0))
     assert thin >= 1
-    assert 2.0 * thin <= thick <= 4.5 * thin   # ~3x (screenshot(scale=3) would keep it at 1x)
+    assert 2.0 * thin <= thick <= 4.5 * thin  # ~3x (screenshot(scale=3) would keep it at 1x)
 
 
 def test_two_by_two_layout_and_bad_scale(sphere):
@@ -79,7 +84,7 @@ def test_two_by_two_layout_and_bad_scale(sphere):
 def test_same_camera_as_given(sphere):
     view = scene.shape_view(sphere)
     view.put(scene.point_layer([1.0, 0.0, 0.0], "pick", radius=0.15))
-    view.camera = [(5.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)]   # looking at the red point
+    view.camera = [(5.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)]  # looking at the red point
     front = render_views([view], (100, 100))
     view.camera = [(-5.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)]  # from behind: hidden
     back = render_views([view], (100, 100))
@@ -90,8 +95,13 @@ def test_same_camera_as_given(sphere):
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ)
     env.pop("DISPLAY", None)  # headless: EGL, no X server
-    return subprocess.run([sys.executable, "-c", "import sys; from sirf_viewer.cli import main; sys.exit(main())", "render", *args], capture_output=True,
-                          text=True, env=env, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", "import sys; from sirf_viewer.cli import main; sys.exit(main())", "render", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
 
 
 @pytest.mark.slow
@@ -102,8 +112,20 @@ def test_sirf_render_writes_the_png_headless(tmp_path):
     mesh_path = tmp_path / "s.off"
     write_off(mesh_path, V, F)
     out = tmp_path / "out.png"
-    done = _run_cli(str(mesh_path), "--out", str(out), "--size", "160x100", "--scale", "2",
-                    "--descriptor", "none", "--ring-vertex", "3", "--transparent")
+    done = _run_cli(
+        str(mesh_path),
+        "--out",
+        str(out),
+        "--size",
+        "160x100",
+        "--scale",
+        "2",
+        "--descriptor",
+        "none",
+        "--ring-vertex",
+        "3",
+        "--transparent",
+    )
     assert done.returncode == 0, done.stderr
     with PIL.open(out) as png:
         assert png.size == (320, 200) and png.mode == "RGBA"

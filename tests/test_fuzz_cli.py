@@ -75,8 +75,11 @@ def _argv(command: str, mesh: Path, good: Path, out_dir: Path) -> tuple[list[str
     if command in ("eval", "sweep"):
         data = _tosca(out_dir.parent / f"data-{command}", good, mesh)
         out = out_dir / "report"
-        extra = (["--descriptors", "sihks", "--methods", "raw"] if command == "eval"
-                 else ["--radii", "0.08", "--skip", "bases", "--methods", "raw", "--every", "1"])
+        extra = (
+            ["--descriptors", "sihks", "--methods", "raw"]
+            if command == "eval"
+            else ["--radii", "0.08", "--skip", "bases", "--methods", "raw", "--every", "1"]
+        )
         return [command, str(data), "--samples", "10", *extra, "-o", str(out)], out
     raise AssertionError(command)
 
@@ -122,8 +125,9 @@ def test_batch_records_each_hostile_mesh_as_one_failure_line(hostile, tmp_path, 
     for name in names:
         (data / name).write_bytes(hostile[name].read_bytes())
     cache = tmp_path / "cache"
-    code = main(["batch", str(data), "-o", str(cache), "--no-dictionary", "--points", "10", "--workers", "1",
-                 "--no-progress"])
+    code = main(
+        ["batch", str(data), "-o", str(cache), "--no-dictionary", "--points", "10", "--workers", "1", "--no-progress"]
+    )
     assert code == 1
     assert "Traceback" not in capsys.readouterr().err
     rows = {line.split(",", 1)[0]: line for line in (cache / "failures.csv").read_text().splitlines()[1:]}
@@ -253,8 +257,10 @@ def test_eval_offset_past_the_last_pair_is_an_error(hostile, tmp_path, capsys):
 
 def test_sweep_refuses_a_dictionary_it_would_ignore(hostile, tmp_path, capsys):
     data = _tosca(tmp_path / "data", hostile["good.off"], hostile["good.off"])
-    assert main(["sweep", str(data), "--dictionary", str(ASSETS / "default_dictionary.npz"),
-                 "-o", str(tmp_path / "r")]) == 2
+    assert (
+        main(["sweep", str(data), "--dictionary", str(ASSETS / "default_dictionary.npz"), "-o", str(tmp_path / "r")])
+        == 2
+    )
     _assert_one_line(capsys, "sweep", ["--dictionary"])
 
 
@@ -268,13 +274,22 @@ def _bad_dictionaries(tmp: Path) -> dict[str, tuple[Path, str]]:
     as_npz.write_bytes(npy.read_bytes())
     garbage = tmp / "garbage.npz"
     garbage.write_bytes(os.urandom(2048))
-    bomb = hf.zip_bomb_dictionary(tmp / "bomb.npz", n_bytes=2 ** 30)
-    liar = hf.zip_bomb_dictionary(tmp / "liar.npz", n_bytes=2 ** 20, metadata=(
-        '{"format": "sirf-dictionary", "format_version": 1, "lam": 0.1, "rho": 1.0, "n_samples": 80,'
-        ' "n_dims": 8, "n_bases": 80, "q": 16, "n_rings": 4}'))
-    return {"plain.npy": (npy, "plain .npy"), "plain_npy.npz": (as_npz, "plain .npy"),
-            "garbage.npz": (garbage, "not a .npz"), "bomb.npz": (bomb, "MiB"),
-            "liar.npz": (liar, "metadata says")}
+    bomb = hf.zip_bomb_dictionary(tmp / "bomb.npz", n_bytes=2**30)
+    liar = hf.zip_bomb_dictionary(
+        tmp / "liar.npz",
+        n_bytes=2**20,
+        metadata=(
+            '{"format": "sirf-dictionary", "format_version": 1, "lam": 0.1, "rho": 1.0, "n_samples": 80,'
+            ' "n_dims": 8, "n_bases": 80, "q": 16, "n_rings": 4}'
+        ),
+    )
+    return {
+        "plain.npy": (npy, "plain .npy"),
+        "plain_npy.npz": (as_npz, "plain .npy"),
+        "garbage.npz": (garbage, "not a .npz"),
+        "bomb.npz": (bomb, "MiB"),
+        "liar.npz": (liar, "metadata says"),
+    }
 
 
 @pytest.fixture(scope="session")
@@ -291,8 +306,7 @@ def test_bad_dictionary_is_one_line_up_front(hostile, bad_dictionaries, tmp_path
     if command == "match":
         argv = ["match", good, good, "--dictionary", str(path), "--samples", "10", "-o", str(out / "m.txt")]
     elif command == "render":
-        argv = ["render", good, good, "--view", "correspondence", "--dictionary", str(path), "-o",
-                str(out / "f.png")]
+        argv = ["render", good, good, "--view", "correspondence", "--dictionary", str(path), "-o", str(out / "f.png")]
     elif command == "batch":
         data = tmp_path / "data"
         data.mkdir()
@@ -311,9 +325,13 @@ def test_bad_dictionary_is_one_line_up_front(hostile, bad_dictionaries, tmp_path
 
 def _sirf(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
     full_env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), **(env or {}))
-    return subprocess.run([sys.executable, "-c", "import sys; from sirf_viewer.cli import main; "
-                           "sys.exit(main(sys.argv[1:]))", *args], capture_output=True, text=True,
-                          timeout=timeout, env=full_env)
+    return subprocess.run(
+        [sys.executable, "-c", "import sys; from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full_env,
+    )
 
 
 @pytest.mark.slow
@@ -357,8 +375,9 @@ MEMORY_CASES = [
 
 
 @pytest.mark.parametrize("template, options", MEMORY_CASES)
-def test_options_that_cannot_fit_are_refused_before_allocating(hostile, tmp_path, capsys, monkeypatch,
-                                                               template, options):
+def test_options_that_cannot_fit_are_refused_before_allocating(
+    hostile, tmp_path, capsys, monkeypatch, template, options
+):
     monkeypatch.setenv("SIRF_MEMORY_LIMIT", "4GiB")
     argv = template.format(good=hostile["good.off"], out=tmp_path).split()
     assert main(argv) == 2
@@ -369,19 +388,37 @@ def test_options_that_cannot_fit_are_refused_before_allocating(hostile, tmp_path
 
 def test_the_budget_follows_the_address_space_limit(hostile, tmp_path):
     """A subprocess under ulimit -v: the line names that limit (no MemoryError traceback)."""
-    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (6 * 2**30, resource.RLIM_INFINITY)); "
-            "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))")
-    proc = subprocess.run([sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--points", "100", "--samples", "1000000",
-                           "-o", str(tmp_path / "a.npz")], capture_output=True, text=True, timeout=120,
-                          env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_MEMORY_LIMIT=""))
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (6 * 2**30, resource.RLIM_INFINITY)); "
+        "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code,
+            "describe",
+            str(hostile["good.off"]),
+            "--points",
+            "100",
+            "--samples",
+            "1000000",
+            "-o",
+            str(tmp_path / "a.npz"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_MEMORY_LIMIT=""),
+    )
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1 and "ulimit -v" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_a_zip_bomb_dictionary_is_refused_from_its_headers(tmp_path, capsys, monkeypatch, hostile):
     """64 MiB of zeros in a 64 kB file: refused by the header sizes under a 16 MiB budget."""
-    bomb = hf.zip_bomb_dictionary(tmp_path / "bomb.npz", n_bytes=64 * 2 ** 20)
-    assert bomb.stat().st_size < 2 ** 20
+    bomb = hf.zip_bomb_dictionary(tmp_path / "bomb.npz", n_bytes=64 * 2**20)
+    assert bomb.stat().st_size < 2**20
     monkeypatch.setenv("SIRF_MEMORY_LIMIT", "16MiB")
     good = str(hostile["good.off"])
     assert main(["match", good, good, "--dictionary", str(bomb), "--samples", "10", "-o", str(tmp_path / "m.txt")]) == 2
@@ -425,12 +462,18 @@ def test_retrieve_writes_its_report_folder_whole_or_not_at_all(tmp_path, capsys,
 
 def test_a_file_size_limit_is_one_line_and_leaves_no_temp(hostile, tmp_path):
     """Under ulimit -f (RLIMIT_FSIZE) the write fails with EFBIG: one line, no partial file."""
-    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); "
-            "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))")
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); "
+        "from sirf_viewer.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
     out = tmp_path / "d.npz"
-    proc = subprocess.run([sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--points", "30",
-                           "-o", str(out)], capture_output=True, text=True, timeout=300,
-                          env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_PROGRESS="0"))
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "describe", str(hostile["good.off"]), "--points", "30", "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), SIRF_PROGRESS="0"),
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "d.npz" in lines[0] and "file-size limit" in lines[0], proc.stderr
@@ -441,15 +484,27 @@ def test_an_unreachable_scheduler_is_one_line_within_seconds(hostile, tmp_path, 
     import socket
     import time
 
-    with socket.socket() as probe:          # a port nobody listens on
+    with socket.socket() as probe:  # a port nobody listens on
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     data = tmp_path / "data"
     data.mkdir()
     (data / "good.off").write_bytes(hostile["good.off"].read_bytes())
     clock = time.monotonic()
-    assert main(["batch", str(data), "-o", str(tmp_path / "cache"), "--no-dictionary",
-                 "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    assert (
+        main(
+            [
+                "batch",
+                str(data),
+                "-o",
+                str(tmp_path / "cache"),
+                "--no-dictionary",
+                "--scheduler",
+                f"tcp://127.0.0.1:{port}",
+            ]
+        )
+        == 2
+    )
     # a hang guard, not a speed target: the reachability check has a 3 s timeout, so only a hang
     # (e.g. a client retrying forever) comes near this generous bound
     assert time.monotonic() - clock < 120
@@ -469,8 +524,24 @@ def test_learn_refuses_to_write_nan_atoms(hostile, tmp_path, capsys, monkeypatch
 
     monkeypatch.setattr(sisc, "learn_dictionary", poisoned)
     out = tmp_path / "d.npz"
-    assert main(["learn", str(hostile["good.off"]), "--points", "20", "--iterations", "1", "--bases", "4",
-                 "--quiet", "-o", str(out)]) == 2
+    assert (
+        main(
+            [
+                "learn",
+                str(hostile["good.off"]),
+                "--points",
+                "20",
+                "--iterations",
+                "1",
+                "--bases",
+                "4",
+                "--quiet",
+                "-o",
+                str(out),
+            ]
+        )
+        == 2
+    )
     _assert_one_line(capsys, "learn", ["d.npz", "NaN"])
     assert list(tmp_path.iterdir()) == []
 
@@ -479,8 +550,7 @@ def test_batch_refuses_points_that_cannot_fit_in_a_worker(hostile, tmp_path, cap
     data = tmp_path / "data"
     data.mkdir()
     (data / "good.off").write_bytes(hostile["good.off"].read_bytes())
-    assert main(["batch", str(data), "-o", str(tmp_path / "cache"), "--points", "100000",
-                 "--memory-limit", "4GB"]) == 2
+    assert main(["batch", str(data), "-o", str(tmp_path / "cache"), "--points", "100000", "--memory-limit", "4GB"]) == 2
     _assert_one_line(capsys, "batch", ["--points 100000", "--memory-limit 4GB"])
     assert not (tmp_path / "cache").exists()
 

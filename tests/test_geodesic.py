@@ -40,7 +40,7 @@ def test_local_patch_equals_whole_mesh_fast_marching(sphere):
     for center in (0, 1234):
         patch = local_patch(sphere, center, 0.5)
         assert patch.trusted > 0.5
-        assert patch.vertex_ids.size < sphere.n_vertices / 4          # local, not global
+        assert patch.vertex_ids.size < sphere.n_vertices / 4  # local, not global
         whole = solver.distance(center, "fmm")[patch.vertex_ids]
         inside = patch.distance < patch.trusted
         assert inside.sum() > 50
@@ -74,5 +74,5 @@ def test_center_frame_is_right_handed_and_outward(sphere):
     for center in (0, 5, 2000):
         e1, e2, n = center_frame(sphere, index, center)
         np.testing.assert_allclose(np.cross(e1, e2), n, atol=1e-12)
-        assert n @ sphere.vertices[center] > 0.99      # outward on the sphere
+        assert n @ sphere.vertices[center] > 0.99  # outward on the sphere
         assert abs(e1 @ n) < 1e-12

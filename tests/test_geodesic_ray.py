@@ -57,7 +57,7 @@ def irregular_sphere(seed: int) -> tuple[np.ndarray, np.ndarray]:
     for _ in range(2):
         for f in rng.choice(len(faces), size=len(faces) // 4, replace=False):
             a, b, c = faces[f]
-            w = rng.uniform(0.001, 0.05)                    # near edge a-b: a sliver
+            w = rng.uniform(0.001, 0.05)  # near edge a-b: a sliver
             t = rng.uniform(0.2, 0.8)
             point = (1 - w) * ((1 - t) * V[a] + t * V[b]) + w * V[c]
             V.append(point)
@@ -80,7 +80,7 @@ def test_ray_on_a_plane_is_a_straight_line_at_the_angle(disc):
         path = trace_ray(disc, index, 0, angle, 0.6)
         chord = path[-1] - path[0]
         assert length_of(path) == pytest.approx(0.6, rel=1e-12)
-        assert np.linalg.norm(chord) == pytest.approx(0.6, rel=1e-9)       # straight
+        assert np.linalg.norm(chord) == pytest.approx(0.6, rel=1e-9)  # straight
         assert abs(wrap(np.arctan2(chord @ e2, chord @ e1) - angle)) < 1e-9
 
 
@@ -92,7 +92,7 @@ def test_ray_on_a_sphere_is_a_great_circle(sphere):
             assert length_of(path) == pytest.approx(1.2, rel=1e-12)
             normal = np.cross(path[0], path[-1])
             normal /= np.linalg.norm(normal)
-            assert np.abs(path @ normal).max() < 0.01                      # in a plane through the centre
+            assert np.abs(path @ normal).max() < 0.01  # in a plane through the centre
             arc = np.arccos(np.clip(path[0] @ path[-1] / np.linalg.norm(path[-1]), -1, 1))
             assert arc == pytest.approx(1.2, rel=0.01)
 
@@ -121,7 +121,9 @@ def test_ray_refuses_bad_arguments(sphere):
 def test_irregular_meshes_rays_reach_full_length_everywhere(irregular):
     """Fuzz: every valence-3 vertex and every 4th one, random angles; a closed mesh never cuts a ray short."""
     index = patch_index(irregular)
-    lengths = np.linalg.norm(irregular.vertices[irregular.faces[:, [1, 2, 0]]] - irregular.vertices[irregular.faces], axis=2)
+    lengths = np.linalg.norm(
+        irregular.vertices[irregular.faces[:, [1, 2, 0]]] - irregular.vertices[irregular.faces], axis=2
+    )
     assert lengths.max() / lengths.min() > 20
     valence = np.bincount(irregular.faces.reshape(-1))
     assert (valence == 3).sum() > 50
@@ -132,7 +134,7 @@ def test_irregular_meshes_rays_reach_full_length_everywhere(irregular):
         assert np.isfinite(path).all()
         assert length_of(path) == pytest.approx(0.3, rel=1e-9)
         radii = np.linalg.norm(path, axis=1)
-        assert radii.max() < 1 + 1e-9 and radii.min() > 0.9                # on the hull of the sphere
+        assert radii.max() < 1 + 1e-9 and radii.min() > 0.9  # on the hull of the sphere
 
 
 def test_irregular_meshes_rings_are_aligned_and_flag_failures(irregular):
@@ -144,7 +146,7 @@ def test_irregular_meshes_rings_are_aligned_and_flag_failures(irregular):
     rings = compute_rings(irregular, centers, 0.25, processes=1)
     assert set(np.unique(rings.status)) <= {int(s) for s in RingStatus}
     assert rings.ok.mean() > 0.95
-    angles = tangent_angles(irregular, rings)[rings.ok]                     # (n_ok, Nr, Ns)
+    angles = tangent_angles(irregular, rings)[rings.ok]  # (n_ok, Nr, Ns)
     between = np.abs(wrap(angles[:, 0, 0] - angles[:, -1, 0]))
     assert np.degrees(np.median(between)) < 3.0
     failed = rings.status == RingStatus.FAILED
@@ -171,8 +173,9 @@ def test_crash_mesh_rings_in_one_process():
                               processes=1)
         print(rings.ok[:6].sum(), rings.ok.mean())
     """)
-    done = subprocess.run([sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=600,
-                          cwd=REPO_ROOT)
+    done = subprocess.run(
+        [sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     listed_ok, ok_fraction = done.stdout.split()
     assert int(listed_ok) == len(CRASH_VERTICES)

@@ -64,7 +64,7 @@ def mesh_files(tmp_path_factory):
         write_off(folder / f"{name}.off", verts, F)
         paths[name] = str(folder / f"{name}.off")
     bad = folder / "broken.off"
-    bad.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")   # truncated
+    bad.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")  # truncated
     paths["bad"] = str(bad)
     return paths
 
@@ -125,12 +125,13 @@ def hover(widget, pos: QPoint) -> None:
     from PySide6.QtGui import QCursor, QMouseEvent
 
     screen = QApplication.primaryScreen().geometry()
-    QCursor.setPos(screen.right() - 2, screen.bottom() - 2)   # the X cursor away from the window: no
-    deadline = time.monotonic() + 0.2                          # synthetic move of Qt's replaces this one
+    QCursor.setPos(screen.right() - 2, screen.bottom() - 2)  # the X cursor away from the window: no
+    deadline = time.monotonic() + 0.2  # synthetic move of Qt's replaces this one
     while time.monotonic() < deadline:
         QApplication.processEvents()
-    event = QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)), Qt.NoButton,
-                        Qt.NoButton, Qt.NoModifier)
+    event = QMouseEvent(
+        QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)), Qt.NoButton, Qt.NoButton, Qt.NoModifier
+    )
     QApplication.sendEvent(widget, event)
 
 
@@ -172,8 +173,12 @@ def on_screen_box(plotter, vertices):
 
 
 def inside(box, viewport, slack=2.0) -> bool:
-    return (box[0] >= viewport[0] - slack and box[1] >= viewport[1] - slack and box[2] <= viewport[2] + slack
-            and box[3] <= viewport[3] + slack)
+    return (
+        box[0] >= viewport[0] - slack
+        and box[1] >= viewport[1] - slack
+        and box[2] <= viewport[2] + slack
+        and box[3] <= viewport[3] + slack
+    )
 
 
 # ------------------------------------------------------------------------------------------ workflow
@@ -190,7 +195,7 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     window.resize(1200, 700)
     window.show()
     wait_loaded(qtbot, window, "A", "B", values=True)
-    assert window.ground_truth is not None                       # the demo map is found
+    assert window.ground_truth is not None  # the demo map is found
     window.learn_points, window.learn_options = 40, dict(n_bases=6, n_iter=2)
     p = window.panel
     qtbot.mouseClick(p.learn, Qt.LeftButton)
@@ -200,7 +205,7 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     assert window.dictionary.atoms.shape[0] == 8 if hasattr(window.dictionary, "atoms") else True
     p.n_match_samples.setValue(120)
     qtbot.mouseClick(p.match, Qt.LeftButton)
-    assert not p.learn.isEnabled()                               # bug 13: Learn is off during a Match
+    assert not p.learn.isEnabled()  # bug 13: Learn is off during a Match
     qtbot.waitUntil(lambda: window.model.match is not None, timeout=4 * WAIT)
     assert not dialogs and window.tabs.currentIndex() == 1
     mv = window.model.match
@@ -208,7 +213,7 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     assert "lines" in window.corr_plotter.actors
     labels = legend_labels(window.corr_plotter)
     assert any("correct" in t for t in labels) and any("wrong" in t for t in labels)
-    qtbot.waitUntil(lambda: mv.field is not None, timeout=WAIT)   # feature field computed once, in the background
+    qtbot.waitUntil(lambda: mv.field is not None, timeout=WAIT)  # feature field computed once, in the background
     qtbot.wait(100)
     a = window.shape("A").mesh
     target = front_vertex(window.corr_plotter, a.vertices)
@@ -217,8 +222,8 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     assert mv.highlight is not None
     assert window.perf["distance_shading"] < 5.0
     colours = np.asarray(window.corr_plotter.actors["pick/line"].mapper.dataset.cell_data["colors"])
-    assert (colours == rgb(SELECTED_COLOR)).all()               # bug 10: "selected", not red
-    assert "selected match" in legend_labels(window.corr_plotter)      # ... and the legend says so
+    assert (colours == rgb(SELECTED_COLOR)).all()  # bug 10: "selected", not red
+    assert "selected match" in legend_labels(window.corr_plotter)  # ... and the legend says so
     shaded = window.corr_plotter.actors["shape/b"].mapper.dataset.point_data["values"]
     assert np.allclose(shaded, mv.distance_b)
     assert color_bar_title(window.corr_plotter, "shape/b") == "feature distance"
@@ -268,8 +273,9 @@ def test_click_on_the_front_picks_a_front_vertex(qtbot, tmp_path, dialogs):
             before = window.model.sides["A"].picked
             click(qtbot, plotter, pos)
             picked = window.model.sides["A"].picked
-            assert picked is not None and (picked != before or before is None or
-                                           np.linalg.norm(mesh.vertices[picked] - hit) < 0.05 * diagonal)
+            assert picked is not None and (
+                picked != before or before is None or np.linalg.norm(mesh.vertices[picked] - hit) < 0.05 * diagonal
+            )
             checked += 1
             far += np.linalg.norm(mesh.vertices[picked] - hit) > 0.02 * diagonal
     assert checked >= 12 and far == 0
@@ -286,14 +292,14 @@ def test_click_draws_rings_and_typed_ring_count_applies_on_enter(qtbot, pair):
     assert np.linalg.norm(mesh.vertices[side.picked] - mesh.vertices[target]) < 0.1
     assert sorted(n for n in plotter.actors if n.startswith("rings/click/")) == [f"rings/click/{i}" for i in range(4)]
     assert "pick" in plotter.actors and window.perf["click_to_rings"] > 0
-    chord = 2 * np.sin(side.rings.radii[-1] / 2)             # unit sphere: geodesic -> straight distance
+    chord = 2 * np.sin(side.rings.radii[-1] / 2)  # unit sphere: geodesic -> straight distance
     tube = np.asarray(plotter.actors["rings/click/3"].mapper.dataset.points)
     assert abs(np.linalg.norm(tube - mesh.vertices[side.picked], axis=1).mean() - chord) < 0.1 * chord + 0.01
     box = window.panel.n_rings
     box.setFocus()
     box.selectAll()
     QTest.keyClicks(box, "3")
-    qtbot.wait(400)                                            # typing alone applies nothing (no keyboard tracking)
+    qtbot.wait(400)  # typing alone applies nothing (no keyboard tracking)
     assert window.model.rings.n_rings == 4
     QTest.keyClick(box, Qt.Key_Return)
     qtbot.waitUntil(lambda: side.rings is not None and side.rings.radii.size == 3, timeout=WAIT)
@@ -308,15 +314,15 @@ def test_hover_readout_shows_vertex_and_value(qtbot, pair):
     plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
     target = front_vertex(plotter, mesh.vertices)
     window.perf.pop("hover_readout", None)
-    qtbot.wait(200)                                            # layout settled
+    qtbot.wait(200)  # layout settled
     hover(plotter, widget_pos(plotter, mesh.vertices[target]))
     qtbot.waitUntil(lambda: "hover_readout" in window.perf, timeout=5000)
     qtbot.wait(100)
     text = window.readout.text()
-    vid = int(mesh.clean_ids([int(text.split("vertex ")[1].split()[0])])[0])   # the readout shows file ids
+    vid = int(mesh.clean_ids([int(text.split("vertex ")[1].split()[0])])[0])  # the readout shows file ids
     assert np.linalg.norm(mesh.vertices[vid] - mesh.vertices[target]) < 0.1
     assert f"SDF = {values[vid, 0]:.4g}" in text
-    hover(plotter, QPoint(2, 2))                                # off the shape: empty
+    hover(plotter, QPoint(2, 2))  # off the shape: empty
     qtbot.waitUntil(lambda: window.readout.text() == "", timeout=5000)
 
 
@@ -352,10 +358,10 @@ def test_linked_cameras_show_both_meshes_of_different_scale(qtbot, tmp_path, mes
     qtbot.wait(50)
     dir_a = np.asarray(plotter_a.camera.direction)
     dir_b = np.asarray(window.views["B"].plotter.camera.direction)
-    assert np.allclose(dir_a, dir_b, atol=1e-6)                 # linked: same viewing direction
+    assert np.allclose(dir_a, dir_b, atol=1e-6)  # linked: same viewing direction
     assert both_whole()
-    window.views["B"].plotter.camera.zoom(6.0)                  # B zoomed far in ...
-    qtbot.mouseClick(window.views["B"].reset, Qt.LeftButton)    # ... its Reset button fits it again
+    window.views["B"].plotter.camera.zoom(6.0)  # B zoomed far in ...
+    qtbot.mouseClick(window.views["B"].reset, Qt.LeftButton)  # ... its Reset button fits it again
     assert both_whole()
     window.panel.link_cameras.setChecked(False)
     window.views["A"].plotter.camera.azimuth = 30
@@ -378,28 +384,27 @@ def test_colour_bar_survives_a_reload_and_never_covers_the_mesh(qtbot, tmp_path,
     wait_loaded(qtbot, window, "A", "B", values=True)
     old = window.shape("A")
     window.open_file("A", mesh_files["b"])
-    qtbot.waitUntil(lambda: window.shape("A") is not old and window.model.sides["A"].values is not None,
-                    timeout=WAIT)
+    qtbot.waitUntil(lambda: window.shape("A") is not old and window.model.sides["A"].values is not None, timeout=WAIT)
     plotter = window.views["A"].plotter
     assert color_bar_title(plotter) == "SDF (A)"
     strip = color_bar_viewport(plotter)
     w, h = plotter.window_size
     box, viewport = on_screen_box(plotter, window.shape("A").mesh.vertices)
     assert strip[3] * h <= viewport[1] + 0.5 and inside(box, viewport)
-    plotter.camera.zoom(3.0)                                   # zoomed in: the mesh is clipped, never covered
+    plotter.camera.zoom(3.0)  # zoomed in: the mesh is clipped, never covered
     plotter.render()
     assert color_bar_viewport(plotter) == strip
-    tick = QPoint(8, window.panel.color_bar.height() // 2)     # on the box itself
-    qtbot.mouseClick(window.panel.color_bar, Qt.LeftButton, pos=tick)     # off ...
+    tick = QPoint(8, window.panel.color_bar.height() // 2)  # on the box itself
+    qtbot.mouseClick(window.panel.color_bar, Qt.LeftButton, pos=tick)  # off ...
     assert color_bar_title(plotter) is None and plotter.renderer.GetViewport()[1] == 0.0
-    qtbot.mouseClick(window.panel.color_bar, Qt.LeftButton, pos=tick)     # ... and on again
+    qtbot.mouseClick(window.panel.color_bar, Qt.LeftButton, pos=tick)  # ... and on again
     assert color_bar_title(plotter) == "SDF (A)"
     window.reset_camera("A")
     window.export_view("A", str(tmp_path / "a.png"), scale=2.0)
     with Image.open(tmp_path / "a.png") as png:
         pixels = np.asarray(png.convert("RGB")).astype(int)
     rows = pixels.shape[0]
-    split = int(round(rows * (1 - strip[3])))                  # image rows are top-down
+    split = int(round(rows * (1 - strip[3])))  # image rows are top-down
     bar_part, mesh_part = pixels[split:], pixels[:split]
     colourful = lambda part: (part.max(axis=-1) - part.min(axis=-1) > 60).mean()
     assert colourful(bar_part) > 0.02 and colourful(mesh_part) > 0.02
@@ -470,7 +475,7 @@ def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, 
     assert "broken.off" in dialogs[-1] and window.shape("B") is kept and "shape" in window.views["B"].plotter.actors
     assert window.recent_files()[0] == mesh_files["b"]
     sub = window.recent_menu.actions()[0].menu()
-    sub.actions()[1].trigger()                                  # recent file as shape B
+    sub.actions()[1].trigger()  # recent file as shape B
     qtbot.waitUntil(lambda: window.shape("B") is not kept, timeout=WAIT)
     n = window.shape("A").mesh.n_vertices
     gt = tmp_path / "map.txt"
@@ -523,6 +528,7 @@ def slow_match(calls: list, steps: int = 40, delay: float = 0.02):
                 time.sleep(delay)
         src = np.arange(0, a.mesh.n_vertices, 50)
         return FakeMatch(src, src.copy())
+
     return run_match
 
 
@@ -533,25 +539,25 @@ def test_match_progress_cancel_and_menu(qtbot, pair, monkeypatch):
     window.actions_by_text["Match"].trigger()
     qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
     p = window.panel
-    assert p.bars["coding"].value() == 0                        # only the running stage moves
+    assert p.bars["coding"].value() == 0  # only the running stage moves
     assert not p.learn.isEnabled() and not window.learn_action.isEnabled() and p.cancel.isEnabled()
     window.actions_by_text["Cancel"].trigger()
     qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
     assert window.model.match is None and p.stage_label.text() == "cancelled"
-    assert all(bar.value() == 0 for bar in p.bars.values())     # bug 13: no stale bars after Cancel
+    assert all(bar.value() == 0 for bar in p.bars.values())  # bug 13: no stale bars after Cancel
     assert p.learn.isEnabled() and p.match.isEnabled() and not p.cancel.isEnabled()
 
 
 def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files, monkeypatch):
     window = pair
-    monkeypatch.setattr(bridge, "run_match", slow_match([], steps=2000, delay=0.02))   # ~160 s if not cancelled
+    monkeypatch.setattr(bridge, "run_match", slow_match([], steps=2000, delay=0.02))  # ~160 s if not cancelled
     window.match()
     qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
     old = window.shape("B")
     start = time.monotonic()
     window.open_file("B", mesh_files["a"])
     qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=10_000)
-    assert time.monotonic() - start < 5.0                       # did not wait behind the match
+    assert time.monotonic() - start < 5.0  # did not wait behind the match
     qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
     assert window.model.match is None
 
@@ -560,10 +566,11 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     window = pair
     mesh = window.shape("A").mesh
     src = np.arange(0, mesh.n_vertices, 23)
-    far = np.argmin(mesh.vertices @ mesh.vertices[src].T, axis=0)     # antipodes: error ~ the diameter
+    far = np.argmin(mesh.vertices @ mesh.vertices[src].T, axis=0)  # antipodes: error ~ the diameter
     wrong = np.arange(src.size) % 3 == 0
-    monkeypatch.setattr(bridge, "run_match", lambda a, b, s, d=None, progress=None:
-                        FakeMatch(src, np.where(wrong, far, src)))
+    monkeypatch.setattr(
+        bridge, "run_match", lambda a, b, s, d=None, progress=None: FakeMatch(src, np.where(wrong, far, src))
+    )
     window.set_ground_truth(bridge.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity"))
     window.panel.n_lines.setValue(5000)
     window.panel.flush()
@@ -577,11 +584,11 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     box.setFocus()
     box.selectAll()
     QTest.keyClicks(box, "1")
-    assert (lines()[wrong] == rgb(WRONG_COLOR)).all()           # nothing applied while typing
+    assert (lines()[wrong] == rgb(WRONG_COLOR)).all()  # nothing applied while typing
     QTest.keyClick(box, Qt.Key_Return)
     window.panel.flush()
     green = (lines() == rgb(CORRECT_COLOR)).all(axis=1)
-    assert (green == (window.model.match.errors <= 1.0)).all() and green[wrong].any()   # re-coloured ...
+    assert (green == (window.model.match.errors <= 1.0)).all() and green[wrong].any()  # re-coloured ...
     assert window.corr_plotter.actors["shape/a"] is shape_actor  # ... without redrawing the shapes
     field_calls = []
     monkeypatch.setattr(bridge, "feature_distance_field", lambda *a, **k: field_calls.append(1))
@@ -594,8 +601,14 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors) and not field_calls
     window.set_ground_truth(None)
     window.panel.method.setCurrentText("spectral")
-    qtbot.waitUntil(lambda: window.model.match is not None and window.model.match.settings.method == "spectral"
-                    and window.model.match.errors is None, timeout=WAIT)
+    qtbot.waitUntil(
+        lambda: (
+            window.model.match is not None
+            and window.model.match.settings.method == "spectral"
+            and window.model.match.errors is None
+        ),
+        timeout=WAIT,
+    )
     assert (lines() == rgb(NEUTRAL_COLOR)).all() and window.panel.accuracy.text() == "no ground truth"
 
 
@@ -612,8 +625,9 @@ def test_learn_button_runs_the_engine_learner(qtbot, pair, monkeypatch):
     monkeypatch.setattr(bridge, "run_learn", spy)
     window.learn_points, window.learn_options = 30, dict(n_bases=4, n_iter=1)
     window.actions_by_text["Learn dictionary"].trigger()
-    qtbot.waitUntil(lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown),
-                    timeout=WAIT)
+    qtbot.waitUntil(
+        lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown), timeout=WAIT
+    )
     assert not window.errors_shown
     assert seen == {"n_points": 30, "options": {"n_bases": 4, "n_iter": 1}, "progress": True}
 
@@ -623,7 +637,7 @@ def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_p
 
     settings = window_settings = pair.settings
     first = ExportDialog(pair, settings=settings, name_for=pair.default_export_name)
-    assert first.path.text().endswith("a_shape.png")            # named after the shape, not figure.png
+    assert first.path.text().endswith("a_shape.png")  # named after the shape, not figure.png
     first.what.setCurrentIndex(1)
     assert first.path.text().endswith("b_shape.png")
     os.makedirs(tmp_path / "figs")
@@ -643,7 +657,7 @@ def test_shading_controls_descriptor_and_colormap(qtbot, pair):
         window._on_values(key, window.shape(key), np.column_stack([np.arange(n) * (c + 1.0) for c in range(8)]))
     combo = window.panel.descriptor
     combo.setFocus()
-    QTest.keyClick(combo, Qt.Key_End)                          # the last descriptor (AGD)
+    QTest.keyClick(combo, Qt.Key_End)  # the last descriptor (AGD)
     assert combo.currentIndex() == combo.count() - 1
     plotter = window.views["A"].plotter
     shown = np.asarray(plotter.actors["shape"].mapper.dataset.point_data["values"])
@@ -651,7 +665,7 @@ def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     assert color_bar_title(plotter) == f"{combo.currentText()} (A)"
     before = plotter.actors["shape"].mapper.lookup_table.GetTableValue(0)
     window.panel.colormap.setFocus()
-    QTest.keyClick(window.panel.colormap, Qt.Key_Down)          # viridis -> plasma
+    QTest.keyClick(window.panel.colormap, Qt.Key_Down)  # viridis -> plasma
     assert window.model.shading.cmap == "plasma"
     assert plotter.actors["shape"].mapper.lookup_table.GetTableValue(0) != before
 
@@ -663,7 +677,7 @@ def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monk
     assert os.path.basename(window.shape("A").path) == "demo_a.off" and window.ground_truth is not None
     n = window.shape("A").mesh.n_vertices
     for name in ("a.vts", "b.vts"):
-        np.savetxt(tmp_path / name, np.arange(1, n + 1, 7), fmt="%d")    # .vts files are 1-based
+        np.savetxt(tmp_path / name, np.arange(1, n + 1, 7), fmt="%d")  # .vts files are 1-based
     answers = [str(tmp_path / "a.vts"), str(tmp_path / "b.vts")]
     monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (answers.pop(0), "")))
     window.actions_by_text["Load ground truth (.vts pair)..."].trigger()

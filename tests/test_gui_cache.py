@@ -25,10 +25,12 @@ class _Payload:
 
 def test_values_round_trip_through_disk(tmp_path):
     values = np.arange(12, dtype=np.float32).reshape(4, 3)
-    result = MatchResult(np.arange(5), np.arange(5)[::-1].copy(), "sirf", "refined", {"total": 1.5},
-                         confidence=np.linspace(0, 1, 5))
-    dictionary = Dictionary(np.ones((8, 3, 4, 5)), 0.1, 80, np.zeros(8), np.ones(8), 1.0,
-                            params={"n_bases": 5, "seed": 0, "lam": 0.1})
+    result = MatchResult(
+        np.arange(5), np.arange(5)[::-1].copy(), "sirf", "refined", {"total": 1.5}, confidence=np.linspace(0, 1, 5)
+    )
+    dictionary = Dictionary(
+        np.ones((8, 3, 4, 5)), 0.1, 80, np.zeros(8), np.ones(8), 1.0, params={"n_bases": 5, "seed": 0, "lam": 0.1}
+    )
     first = ResultCache(str(tmp_path))
     for name, value in (("values", values), ("match", result), ("dictionary", dictionary), ("errors", None)):
         first.put(cache_key(name), value)
@@ -49,13 +51,16 @@ def test_a_planted_pickle_is_never_loaded(tmp_path):
     marker = tmp_path / "payload-ran"
     key = cache_key("values", "some mesh")
     payload = pickle.dumps(_Payload(str(marker)))
-    (tmp_path / f"{key}.pkl").write_bytes(payload)                 # the old entry format
-    (tmp_path / f"{key}.npz").write_bytes(payload)                 # a pickle under the new name
+    (tmp_path / f"{key}.pkl").write_bytes(payload)  # the old entry format
+    (tmp_path / f"{key}.npz").write_bytes(payload)  # a pickle under the new name
     cache = ResultCache(str(tmp_path))
     assert cache.get(key) is None and key not in cache
-    other = cache_key("match", "some pair")                        # an npz holding a pickled object array
-    np.savez(tmp_path / f"{other}.npz", __json__=np.array('{"array": "a0"}'),
-             a0=np.array([_Payload(str(marker))], dtype=object))
+    other = cache_key("match", "some pair")  # an npz holding a pickled object array
+    np.savez(
+        tmp_path / f"{other}.npz",
+        __json__=np.array('{"array": "a0"}'),
+        a0=np.array([_Payload(str(marker))], dtype=object),
+    )
     assert cache.get(other) is None
     assert not marker.exists()
 
@@ -63,12 +68,13 @@ def test_a_planted_pickle_is_never_loaded(tmp_path):
 def test_foreign_classes_and_unstorable_values_stay_off_disk(tmp_path):
     cache = ResultCache(str(tmp_path))
     key = cache_key("x")
-    cache.put(key, _Payload(str(tmp_path / "m")))                  # not an engine dataclass
-    assert cache.get(key) is not None                              # kept in memory ...
+    cache.put(key, _Payload(str(tmp_path / "m")))  # not an engine dataclass
+    assert cache.get(key) is not None  # kept in memory ...
     assert not any(p.suffix == ".npz" for p in tmp_path.iterdir())  # ... but never written
     forged = cache_key("forged")
-    np.savez(tmp_path / f"{forged}.npz",
-             __json__=np.array('{"dataclass": "subprocess:Popen", "fields": {"args": "true"}}'))
+    np.savez(
+        tmp_path / f"{forged}.npz", __json__=np.array('{"dataclass": "subprocess:Popen", "fields": {"args": "true"}}')
+    )
     assert ResultCache(str(tmp_path)).get(forged) is None
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
 

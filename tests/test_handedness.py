@@ -36,13 +36,13 @@ def test_fields_change_sign_under_a_mirror_and_not_under_a_rotation():
     values = _intrinsic_functions(V)
     h = _fields(V, F, values)
     assert h.shape == (V.shape[0], 4)
-    mirrored = _fields(V * [-1.0, 1.0, 1.0], F[:, ::-1], values)          # same intrinsic shape, reflected
+    mirrored = _fields(V * [-1.0, 1.0, 1.0], F[:, ::-1], values)  # same intrinsic shape, reflected
     np.testing.assert_allclose(mirrored, -h, atol=1e-6)
     angle = 0.7
     R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
     rotated = _fields(V @ R.T, F, values)
     np.testing.assert_allclose(rotated, h, atol=1e-6)
-    flipped_winding = _fields(V, F[:, ::-1], values)                       # the outward normal is found anyway
+    flipped_winding = _fields(V, F[:, ::-1], values)  # the outward normal is found anyway
     np.testing.assert_allclose(flipped_winding, h, atol=1e-6)
 
 
@@ -83,7 +83,7 @@ def test_default_fields_tell_left_from_right_between_two_human_poses(tosca_dir):
     correlation = []
     for symmetric in (False, True):
         src, tgt = dataset.ground_truth("victoria25", "victoria7", A.mesh, B.mesh, symmetric=symmetric)
-        correlation.append(np.mean(fields_a[src] * fields_b[tgt], axis=0))   # (21,), fields have unit RMS
+        correlation.append(np.mean(fields_a[src] * fields_b[tgt], axis=0))  # (21,), fields have unit RMS
     left_right = 0.5 * (correlation[0] - correlation[1])
     assert left_right.mean() > 0.3
     assert np.all(correlation[0] > 0) and np.all(correlation[1] < 0)

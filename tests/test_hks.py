@@ -13,8 +13,11 @@ from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 def bumpy_ellipsoid(subdivisions: int = 4):
     """Non-symmetric closed surface: an ellipsoid with a few bumps (no repeated eigenvalues)."""
     V, F = icosphere(subdivisions)
-    bumps = 1.0 + 0.15 * np.exp(-8 * np.sum((V - [0.6, 0.5, 0.62]) ** 2, axis=1)) \
+    bumps = (
+        1.0
+        + 0.15 * np.exp(-8 * np.sum((V - [0.6, 0.5, 0.62]) ** 2, axis=1))
         + 0.1 * np.exp(-10 * np.sum((V - [-0.7, 0.1, -0.7]) ** 2, axis=1))
+    )
     return mesh_from_arrays(V * bumps[:, None] * [1.6, 1.0, 0.7], F)
 
 
@@ -50,7 +53,7 @@ def test_sparse_and_dense_solvers_agree(monkeypatch):
     mesh = bumpy_ellipsoid(3)  # 642 vertices
     monkeypatch.setattr(hks, "DENSE_LIMIT", 0)
     sparse, _ = hks.eigenpairs(mesh, k=30)
-    monkeypatch.setattr(hks, "DENSE_LIMIT", 10 ** 9)
+    monkeypatch.setattr(hks, "DENSE_LIMIT", 10**9)
     dense, _ = hks.eigenpairs(mesh, k=30)
     np.testing.assert_allclose(dense[1:], sparse[1:], rtol=1e-7)
 
@@ -71,7 +74,7 @@ def test_log_derivative_matches_finite_difference(shape):
     _, (evals, evecs) = shape
     t0 = hks.spectral_t0(evals, evecs)
     taus = hks.tau_grid()
-    log_h = np.log(hks.heat_kernel_signature(evals, evecs[:50], t0 * 2.0 ** taus))
+    log_h = np.log(hks.heat_kernel_signature(evals, evecs[:50], t0 * 2.0**taus))
     mid = t0 * 2.0 ** (0.5 * (taus[1:] + taus[:-1]))
     exact = hks.log_derivative(evals, evecs[:50] ** 2, mid)
     np.testing.assert_allclose(np.diff(log_h, axis=1) / hks.TAU_STEP, exact, atol=2e-3)
@@ -82,12 +85,12 @@ def test_window_covers_the_support_of_the_derivative(shape):
     _, (evals, evecs) = shape
     t0 = hks.spectral_t0(evals, evecs)
     times = t0 * 2.0 ** hks.tau_grid()
-    g = np.abs(hks.log_derivative(evals, evecs ** 2, times))
+    g = np.abs(hks.log_derivative(evals, evecs**2, times))
     peak = g.max(axis=1).mean()
     assert np.percentile(g[:, 0], 99) < 0.01 * peak
     assert np.percentile(g[:, -1], 99) < 0.01 * peak
     # and a fixed t0 = 0.01 does not (this shape has diameter ~3, the window is misplaced)
-    g_fixed = np.abs(hks.log_derivative(evals, evecs ** 2, 0.01 * 2.0 ** hks.tau_grid()))
+    g_fixed = np.abs(hks.log_derivative(evals, evecs**2, 0.01 * 2.0 ** hks.tau_grid()))
     assert np.percentile(g_fixed[:, -1], 99) > 0.1 * peak or np.percentile(g_fixed[:, 0], 99) > 0.1 * peak
 
 
@@ -117,7 +120,7 @@ def test_frozen_t0_small_scale_change_is_absorbed_by_the_fft(shape):
     _, (evals, evecs) = shape
     t0 = hks.spectral_t0(evals, evecs)
     original = hks.si_hks(evals, evecs, t0=t0)
-    shifted = hks.si_hks(evals / 1.1 ** 2, evecs / 1.1, t0=t0)
+    shifted = hks.si_hks(evals / 1.1**2, evecs / 1.1, t0=t0)
     assert relative_error(original, shifted) < 0.01
 
 

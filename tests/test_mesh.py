@@ -65,8 +65,12 @@ def test_other_formats_load_the_same_surface(tmp_path, suffix):
     mesh = load_mesh(path)
     assert mesh.n_faces == len(F)
     assert mesh.n_vertices == len(V)  # STL corners are merged back
-    area = lambda m: np.linalg.norm(np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
-                                             m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]), axis=1).sum()
+    area = lambda m: np.linalg.norm(
+        np.cross(
+            m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]], m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]
+        ),
+        axis=1,
+    ).sum()
     ref = mesh_from_arrays(V, F)
     assert area(mesh) == pytest.approx(area(ref), rel=1e-5)
 
@@ -108,11 +112,14 @@ def test_empty_file(tmp_path):
         load_mesh(path)
 
 
-@pytest.mark.parametrize("text, problem", [
-    ("OFF\n4 4 0\n0 0 0\n1 0 0\n", "truncated"),
-    ("OFF\nfour four zero\n", "not whole numbers"),
-    ("\x00\x01\x02garbage", "not an OFF file"),
-])
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("OFF\n4 4 0\n0 0 0\n1 0 0\n", "truncated"),
+        ("OFF\nfour four zero\n", "not whole numbers"),
+        ("\x00\x01\x02garbage", "not an OFF file"),
+    ],
+)
 def test_unreadable_off(tmp_path, text, problem):
     path = tmp_path / "bad.off"
     path.write_text(text)

@@ -66,7 +66,7 @@ def test_new_shape_clears_selection_rings_values_and_match(model):
     model.set_shape("A", FakeShape(mesh_from_arrays(V, F, "c")))
     assert model.sides["A"].picked is None and model.sides["A"].rings is None and model.match is None
     assert model.log == [("shape", "A"), ("match", None)]
-    assert not model.set_rings("A", shape_a, 5, "late")           # a stale result is dropped
+    assert not model.set_rings("A", shape_a, 5, "late")  # a stale result is dropped
     assert not model.set_values("A", shape_a, np.zeros((12, 3)))
     assert model.sides["A"].values is None
 
@@ -76,7 +76,7 @@ def test_selection_validates_and_makes_rings_stale(model):
         model.select_vertex("A", 10**6)
     model.select_vertex("A", 3)
     shape = model.shape("A")
-    assert not model.set_rings("A", shape, 4, "other vertex")     # rings of a vertex no longer selected
+    assert not model.set_rings("A", shape, 4, "other vertex")  # rings of a vertex no longer selected
     assert model.set_rings("A", shape, 3, "ok")
     model.select_vertex("A", 7)
     assert model.sides["A"].rings is None
@@ -103,10 +103,10 @@ def test_colour_range_shared_auto_and_manual(model):
     a = np.column_stack([np.linspace(0, 1, n)] * 3)
     b = np.column_stack([np.linspace(2, 4, n)] * 3)
     model.set_values("A", model.shape("A"), a)
-    assert model.color_range("B") is None                       # no values yet
+    assert model.color_range("B") is None  # no values yet
     model.set_values("B", model.shape("B"), b)
     lo, hi = model.color_range("A")
-    assert model.color_range("B") == (lo, hi)                    # shared by default: one range for both
+    assert model.color_range("B") == (lo, hi)  # shared by default: one range for both
     assert lo == pytest.approx(0.02) and hi == pytest.approx(2 + 2 * 0.98)
     assert model.set_shading(range_mode="auto")
     assert model.color_range("A") == pytest.approx((0.02, 0.98))
@@ -117,7 +117,7 @@ def test_colour_range_shared_auto_and_manual(model):
         model.set_shading(manual_range=(1.0, 1.0))
     with pytest.raises(ValueError):
         model.set_shading(range_mode="bogus")
-    assert not model.set_shading(range_mode="manual")           # unchanged: no event
+    assert not model.set_shading(range_mode="manual")  # unchanged: no event
     model.set_shading(descriptor=2)
     assert np.allclose(model.scalars("A"), a[:, 2]) and model.descriptor_name() == "AGD"
 
@@ -138,7 +138,7 @@ def test_threshold_accuracy_and_readout(model):
     assert "match -> B vertex 6" in text and "error 0.200" in text and "correct" in text
     near = model.readout("A", int(np.argmin(np.linalg.norm(ma.vertices - ma.vertices[9] * 0.99, axis=1))))
     assert "B vertex 10" in near
-    assert model.readout("B", 3) == "B: vertex 3"               # no values and no distances on B yet
+    assert model.readout("B", 3) == "B: vertex 3"  # no values and no distances on B yet
     assert model.readout("A", None) == ""
     del mb
 
@@ -149,16 +149,18 @@ def test_selected_match_takes_feature_distances_from_the_field(model):
     state = MatchState(None, FakeMatch(src, src))
     model.set_match(state)
     k = model.select_match_near(int(src[4]) + 1 if int(src[4]) + 1 < ma.n_vertices else int(src[4]))
-    assert k is not None and state.distance_b is None            # no field yet: nothing to shade
+    assert k is not None and state.distance_b is None  # no field yet: nothing to shade
     features_a = ma.vertices[src]
     targets = np.arange(mb.n_vertices)
     field = FeatureField(src, features_a, mb.vertices[targets] / 2.0, targets)
     model.log.clear()
     assert model.set_feature_field(state, field)
     assert model.log == [("highlight", None)]
-    expected = np.linalg.norm(mb.vertices / 2.0 - features_a[np.argmin(
-        np.linalg.norm(ma.vertices[src] - ma.vertices[int(src[k])], axis=1))], axis=1)
+    expected = np.linalg.norm(
+        mb.vertices / 2.0 - features_a[np.argmin(np.linalg.norm(ma.vertices[src] - ma.vertices[int(src[k])], axis=1))],
+        axis=1,
+    )
     assert np.allclose(state.distance_b, expected)
     assert "feature distance" in model.readout("B", 0)
     other = MatchState(None, FakeMatch(src, src))
-    assert not model.set_feature_field(other, field)             # not the match shown
+    assert not model.set_feature_field(other, field)  # not the match shown

@@ -25,10 +25,10 @@ def test_two_level_search_finds_the_nearest_rows():
 
 
 def test_small_maps_stay_exact():
-    from sirf_viewer.engine.matching.correspondence import (TWO_LEVEL_MIN_REFERENCE, _nearest_embedding,
-                                                           nearest_features)
+    from sirf_viewer.engine.matching.correspondence import TWO_LEVEL_MIN_REFERENCE, _nearest_embedding, nearest_features
 
     reference, query = _smooth_embedding(3000, 3), _smooth_embedding(3000, 4)
     assert reference.shape[0] < TWO_LEVEL_MIN_REFERENCE
-    np.testing.assert_array_equal(_nearest_embedding(query, reference),
-                                  nearest_features(query, reference, k=1)[0][:, 0])
+    np.testing.assert_array_equal(
+        _nearest_embedding(query, reference), nearest_features(query, reference, k=1)[0][:, 0]
+    )

@@ -23,19 +23,23 @@ def test_both_shapes_runs_in_two_threads_and_reports_the_mean_fraction():
 
     def compute(shape, points, progress):
         seen_threads.add(threading.current_thread().name)
-        barrier.wait()                                   # both run at the same time, or this times out
+        barrier.wait()  # both run at the same time, or this times out
         for fraction in (0.5, 1.0):
             progress("descriptors", fraction)
         return points * shape.value
 
-    a, b = _both_shapes(compute, (_Shape(2.0), np.arange(3.0)), (_Shape(3.0), np.ones(2)),
-                        lambda stage, fraction: reports.append((stage, fraction)))
+    a, b = _both_shapes(
+        compute,
+        (_Shape(2.0), np.arange(3.0)),
+        (_Shape(3.0), np.ones(2)),
+        lambda stage, fraction: reports.append((stage, fraction)),
+    )
     np.testing.assert_array_equal(a, [0.0, 2.0, 4.0])
     np.testing.assert_array_equal(b, [3.0, 3.0])
     assert len(seen_threads) == 2
     fractions = [f for _, f in reports]
     assert max(fractions) == 1.0 and all(0.0 <= f <= 1.0 for f in fractions)
-    assert fractions[-1] == 1.0 and min(fractions) == 0.25   # the first report: one shape half done
+    assert fractions[-1] == 1.0 and min(fractions) == 0.25  # the first report: one shape half done
 
 
 def test_both_shapes_passes_on_a_cancel_from_either_thread():
@@ -74,16 +78,16 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
 
     assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
     A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
-    truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)          # file ids: A vertex -> B vertex
+    truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)  # file ids: A vertex -> B vertex
     gt = np.full(A.mesh.n_vertices, -1)
     gt[A.mesh.original_to_clean()[truth[:, 0]]] = B.mesh.original_to_clean()[truth[:, 1]]
     V = A.mesh.vertices
     reflected = V * [1.0, 1.0, -1.0] + [0.0, 0.0, 2.0 * V[:, 2].mean()]
-    sym_a = cKDTree(V).query(reflected)[1]                              # A's mirror symmetry
+    sym_a = cKDTree(V).query(reflected)[1]  # A's mirror symmetry
     src, tgt = feature_points(A, 150), feature_points(B, 150)
     dictionary = load_dictionary(assets / "default_dictionary.npz")
     f_tgt = np.array(sirf_features_at(B, tgt, dictionary))
-    failed = ~np.isfinite(f_tgt).all(axis=1)                             # failed rings: column means
+    failed = ~np.isfinite(f_tgt).all(axis=1)  # failed rings: column means
     f_tgt[failed] = np.nanmean(f_tgt[~failed], axis=0)
     d_src, d_tgt = A.point_distances(src), B.point_distances(tgt)
     turn_src = turning_sense(V, A.mesh.faces, A.vertex_descriptors()[:, AGD_COLUMN], src)
@@ -100,7 +104,7 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
         return np.mean(error < 0.1 * np.ptp(B.mesh.vertices, axis=0).max())
 
     assert near_truth(mirrored) < 0.5
-    assert near_truth(mirror_test(pair, mirrored, sym, synchronise=False)) > 0.7   # B is posed: its symmetry is rough
+    assert near_truth(mirror_test(pair, mirrored, sym, synchronise=False)) > 0.7  # B is posed: its symmetry is rough
     assert near_truth(mirror_test(pair, right, sym, synchronise=False)) > 0.8
     # with reference matches (right on most points) the vote decides, either way round
     reference = right.copy()
@@ -129,15 +133,18 @@ def test_coding_in_blocks_gives_the_same_features():
     from sirf_viewer.engine.matching.pipeline import coded_sirf_features
     from sirf_viewer.engine.coding.sirf import RECOMMENDED
 
-    dictionary = load_dictionary(Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "default_dictionary.npz")
+    dictionary = load_dictionary(
+        Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "default_dictionary.npz"
+    )
     rng = np.random.default_rng(2)
     t = np.linspace(0, 2 * np.pi, dictionary.n_samples, endpoint=False)
-    rings = (np.sin(t[None, None, :, None] * rng.integers(1, 4, (9, 1, 1, 8)) + rng.random((9, 4, 1, 8)) * 6)
-             + 0.1 * rng.standard_normal((9, 4, dictionary.n_samples, 8)))
+    rings = np.sin(
+        t[None, None, :, None] * rng.integers(1, 4, (9, 1, 1, 8)) + rng.random((9, 4, 1, 8)) * 6
+    ) + 0.1 * rng.standard_normal((9, 4, dictionary.n_samples, 8))
     reports = []
     whole = coded_sirf_features(dictionary, rings, RECOMMENDED, None, chunk=64)
     blocks = coded_sirf_features(dictionary, rings, RECOMMENDED, lambda s, f: reports.append(f), chunk=4)
-    np.testing.assert_allclose(blocks, whole, rtol=1e-4, atol=1e-5)     # float32 sums in another order
+    np.testing.assert_allclose(blocks, whole, rtol=1e-4, atol=1e-5)  # float32 sums in another order
     assert reports == sorted(reports) and reports[-1] == 1.0
 
 
@@ -157,10 +164,10 @@ def test_memo_keeps_the_last_keys_and_shares_read_only_arrays():
     first = shape.memo("test", 1, lambda: compute(1))
     assert shape.memo("test", 1, lambda: compute(1)) is first and calls == [1]
     with pytest.raises(ValueError):
-        first[0] = 5.0                                     # shared: read-only
+        first[0] = 5.0  # shared: read-only
     shape.memo("test", 2, lambda: compute(2))
-    shape.memo("test", 3, lambda: compute(3))             # keep=2: key 1 goes
-    shape.memo("other", 1, lambda: compute(10))           # another kind has its own table
+    shape.memo("test", 3, lambda: compute(3))  # keep=2: key 1 goes
+    shape.memo("other", 1, lambda: compute(10))  # another kind has its own table
     shape.memo("test", 1, lambda: compute(1))
     assert calls == [1, 2, 3, 10, 1]
 
@@ -190,11 +197,13 @@ def test_methods_of_one_pair_code_each_shape_once_and_match_as_fresh_shapes():
     try:
         A, B = shapes()
         raw = pipeline.match_shapes(A, B, pipeline.MatchOptions(method="raw", n_samples=120), dictionary=dictionary)
-        spectral = pipeline.match_shapes(A, B, pipeline.MatchOptions(method="spectral", n_samples=120),
-                                         dictionary=dictionary)
-        assert len(coded) == 2                            # once per shape, for both methods
-        fresh = pipeline.match_shapes(*shapes(), pipeline.MatchOptions(method="spectral", n_samples=120),
-                                      dictionary=dictionary)
+        spectral = pipeline.match_shapes(
+            A, B, pipeline.MatchOptions(method="spectral", n_samples=120), dictionary=dictionary
+        )
+        assert len(coded) == 2  # once per shape, for both methods
+        fresh = pipeline.match_shapes(
+            *shapes(), pipeline.MatchOptions(method="spectral", n_samples=120), dictionary=dictionary
+        )
     finally:
         pipeline._sirf_features = original
     assert len(coded) == 4

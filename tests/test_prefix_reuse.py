@@ -53,7 +53,7 @@ def test_subset_features_and_distances_equal_a_fresh_computation(shape_and_dicti
     # the coding batches 16 points: a last, partial batch rounds differently in float32
     np.testing.assert_allclose(sirf_features_at(warm, many[:25], dictionary), expected_f, rtol=1e-3, atol=1e-5)
     np.testing.assert_array_equal(warm.point_distances(many[:25]), expected_d)
-    with pytest.raises(AssertionError, match="kept 60-point"):       # not a prefix: computed
+    with pytest.raises(AssertionError, match="kept 60-point"):  # not a prefix: computed
         sirf_features_at(warm, many[1:26], dictionary)
 
 

@@ -17,8 +17,10 @@ pytestmark = pytest.mark.slow
 
 # SIGINT as in a terminal: a job a shell starts in the background inherits SIGINT ignored, and then
 # Python installs no KeyboardInterrupt handler (the SIGINT test would see the command run to its end)
-ENTRY = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-         "from sirf_viewer.cli import main; sys.exit(main())")
+ENTRY = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "from sirf_viewer.cli import main; sys.exit(main())"
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +37,14 @@ def big_sphere(tmp_path_factory):
 def start(args, tmp_path):
     env = dict(os.environ, SIRF_RING_PROCESSES="2", PYTHONPATH=str(REPO_ROOT))
     stderr = open(tmp_path / "stderr.txt", "w")
-    process = subprocess.Popen([sys.executable, "-c", ENTRY, *map(str, args)], cwd=tmp_path, env=env,
-                               stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
+    process = subprocess.Popen(
+        [sys.executable, "-c", ENTRY, *map(str, args)],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=stderr,
+        start_new_session=True,
+    )
     stderr.close()
     return process
 
@@ -85,7 +93,7 @@ def wait_for_children(process, n: int = 3, timeout: float = 240.0) -> list:
         assert process.poll() is None, "the command ended before its worker processes started"
         children = parent.children(recursive=True)
         if len(children) >= n:
-            time.sleep(1.0)                      # let the pool finish starting
+            time.sleep(1.0)  # let the pool finish starting
             return parent.children(recursive=True)
         time.sleep(0.2)
     pytest.fail(f"fewer than {n} child processes after {timeout} s")
@@ -100,7 +108,7 @@ def survivors(children: list, grace: float = 5.0) -> list:
                 alive.append(child)
         except psutil.NoSuchProcess:
             pass
-    for child in alive:          # leave nothing behind even when the test fails
+    for child in alive:  # leave nothing behind even when the test fails
         child.kill()
     return alive
 
@@ -131,9 +139,9 @@ def test_no_child_survives_a_killed_command(big_sphere, tmp_path, spawn, sig, co
 def test_sigint_stops_a_running_match_promptly(big_sphere, tmp_path, spawn):
     process = spawn(["match", big_sphere, big_sphere, "--samples", "400", "-o", tmp_path / "m.txt"])
     children = wait_for_children(process)
-    time.sleep(2.0)                              # well inside the per-shape threads
+    time.sleep(2.0)  # well inside the per-shape threads
     process.send_signal(signal.SIGINT)
-    status = process.wait(timeout=60)           # bounds "promptly"; no timed assertion
+    status = process.wait(timeout=60)  # bounds "promptly"; no timed assertion
     assert not survivors(children)
     lines = (tmp_path / "stderr.txt").read_text().strip().splitlines()
     assert status == 130 and lines[-1] == "sirf match: interrupted", lines[-3:]
@@ -141,11 +149,25 @@ def test_sigint_stops_a_running_match_promptly(big_sphere, tmp_path, spawn):
 
 @pytest.mark.shared
 def test_no_job_survives_a_killed_eval(tosca_dir, tmp_path, spawn):
-    pairs = tmp_path / "pairs.txt"   # 7 pairs: two tasks of eval.PAIRS_PER_TASK, so two jobs run
+    pairs = tmp_path / "pairs.txt"  # 7 pairs: two tasks of eval.PAIRS_PER_TASK, so two jobs run
     pairs.write_text("".join(f"cat0\tcat{k}\n" for k in range(1, 8)))
-    process = spawn(["eval", tosca_dir, "--pairs", pairs, "--jobs", "2", "--descriptors", "sihks",
-                     "--methods", "raw", "-o", tmp_path / "report"])
-    children = wait_for_children(process, n=4)   # resource tracker, forkserver, two jobs
+    process = spawn(
+        [
+            "eval",
+            tosca_dir,
+            "--pairs",
+            pairs,
+            "--jobs",
+            "2",
+            "--descriptors",
+            "sihks",
+            "--methods",
+            "raw",
+            "-o",
+            tmp_path / "report",
+        ]
+    )
+    children = wait_for_children(process, n=4)  # resource tracker, forkserver, two jobs
     process.send_signal(signal.SIGKILL)
     process.wait(timeout=60)
     alive = survivors(children)

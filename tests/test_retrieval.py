@@ -12,8 +12,14 @@ from scipy.spatial.distance import cdist
 
 from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.retrieval.ssbof import (
-    RetrievalInputError, bag_of_features, l2_distance_matrix, learn_vocabulary,
-    pooled_codes, soft_assignment, spatial_kernel, ss_bof,
+    RetrievalInputError,
+    bag_of_features,
+    l2_distance_matrix,
+    learn_vocabulary,
+    pooled_codes,
+    soft_assignment,
+    spatial_kernel,
+    ss_bof,
 )
 
 
@@ -33,7 +39,7 @@ def test_ss_bof_is_the_pair_sum():
     F = np.zeros((4, 4))
     for i in range(7):
         for j in range(7):
-            F += np.outer(T[i], T[j]) * np.exp(-D[i, j] ** 2 / 0.3 ** 2)
+            F += np.outer(T[i], T[j]) * np.exp(-(D[i, j] ** 2) / 0.3**2)
     F /= F.sum()
     vec = ss_bof(T, D, sigma=0.3, normalise="sum")
     rows, cols = np.triu_indices(4)
@@ -55,13 +61,13 @@ def test_ss_bof_ignores_point_order_and_count():
     wide = ss_bof(T, D, sigma=1e6, normalise="sum")
     bof = bag_of_features(T)
     rows, cols = np.triu_indices(5)
-    assert np.allclose(wide[rows == cols], bof ** 2)
+    assert np.allclose(wide[rows == cols], bof**2)
 
 
 def test_ss_bof_sees_spatial_arrangement():
     # same words, different layout: word 0 next to word 1 vs far from it
     T = np.eye(2)[[0, 1, 0, 1]]
-    near = np.array([[0, .01, 1, 1], [.01, 0, 1, 1], [1, 1, 0, .01], [1, 1, .01, 0]])
+    near = np.array([[0, 0.01, 1, 1], [0.01, 0, 1, 1], [1, 1, 0, 0.01], [1, 1, 0.01, 0]])
     T_far = np.eye(2)[[0, 0, 1, 1]]
     a, b = ss_bof(T, near, 0.1), ss_bof(T_far, near, 0.1)
     assert np.allclose(bag_of_features(T), bag_of_features(T_far))
@@ -118,7 +124,7 @@ def test_retrieval_separates_two_synthetic_classes():
     for shape in range(6):
         favour = shape % 2  # class 0 favours words 0-1, class 1 words 2-3
         T = random_theta(rng, 30, 4)
-        T[:, 2 * favour:2 * favour + 2] += 2.0
+        T[:, 2 * favour : 2 * favour + 2] += 2.0
         vectors.append(ss_bof(T / T.sum(axis=1, keepdims=True), D, 0.3))
     dist = l2_distance_matrix(np.array(vectors))
     assert np.allclose(dist, cdist(vectors, vectors), atol=1e-7)
@@ -151,7 +157,13 @@ def test_kernel_rejects_bad_sigma():
 
 def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16, with_sums=True):
     """A batch cache whose shapes favour words (and SI-HKS values) by class name."""
-    from sirf_viewer.engine.retrieval.batch import BatchParams, BatchSummary, MeshResult, write_manifest, write_npz_atomic
+    from sirf_viewer.engine.retrieval.batch import (
+        BatchParams,
+        BatchSummary,
+        MeshResult,
+        write_manifest,
+        write_npz_atomic,
+    )
 
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -163,8 +175,11 @@ def synthetic_cache(tmp_path, names, rng, n_points=40, n_words=16, with_sums=Tru
         theta = rng.random((n_points, n_words)) * 0.2
         theta[:, c % n_words] += 1.0
         sihks = rng.normal(size=(n_points, 6)) * 0.1 + c
-        entry = {"point_distances": cdist(X, X).astype(np.float16), "sihks": sihks,
-                 "code_words": (theta / theta.sum(axis=1, keepdims=True)).astype(np.float32)}
+        entry = {
+            "point_distances": cdist(X, X).astype(np.float16),
+            "sihks": sihks,
+            "code_words": (theta / theta.sum(axis=1, keepdims=True)).astype(np.float32),
+        }
         if with_sums:  # unnormalised sums, positive and negative parts: a random mass per point
             mass = theta * rng.uniform(0.5, 2.0, size=(n_points, 1))
             entry["signed_code_sums"] = np.hstack([0.7 * mass, 0.3 * mass]).astype(np.float32)
@@ -208,8 +223,7 @@ def test_cli_retrieve_with_a_labels_file_and_a_class_of_one(tmp_path):
     cache = synthetic_cache(tmp_path, names, np.random.default_rng(7))
     labels = tmp_path / "labels.csv"
     # cat2 in a class of its own; dog2 not listed (left out)
-    labels.write_text("file,class\ncat0.off,feline\ncat1.off,feline\ncat2.off,odd\n"
-                      "dog0.off,canine\ndog1,canine\n")
+    labels.write_text("file,class\ncat0.off,feline\ncat1.off,feline\ncat2.off,odd\ndog0.off,canine\ndog1,canine\n")
     report = tmp_path / "report"
     assert main(["retrieve", str(cache), "--labels", str(labels), "-o", str(report), "--words", "4"]) == 0
     with open(report / "distances_sihks.csv") as handle:
@@ -237,8 +251,9 @@ def test_balance_dimensions_and_power():
     balanced = balance_dimensions(theta, 2)
     blocks = balanced.reshape(5, 2, 3).sum(axis=2)
     assert np.allclose(blocks[[0, 1, 3, 4]], 0.5) and np.allclose(blocks[2], [0.0, 0.5])
-    assert np.allclose(balanced.reshape(5, 2, 3)[0, 1] / balanced.reshape(5, 2, 3)[0, 1].sum(),
-                       theta[0, 3:] / theta[0, 3:].sum())  # proportions inside a block kept
+    assert np.allclose(
+        balanced.reshape(5, 2, 3)[0, 1] / balanced.reshape(5, 2, 3)[0, 1].sum(), theta[0, 3:] / theta[0, 3:].sum()
+    )  # proportions inside a block kept
     with pytest.raises(RetrievalInputError):
         balance_dimensions(theta, 4)
     D = random_distances(rng, 5)
@@ -262,7 +277,7 @@ def test_vocabulary_projection_and_unstandardised_features():
     blob = np.repeat(np.arange(3), 60)
     X = (centres[blob] + rng.normal(size=(180, 2))) @ plane.T + 0.05 * rng.normal(size=(180, 20)) + 3.0
     axes = principal_axes(X - X.mean(axis=0), 2)
-    assert np.allclose(axes.T @ axes, np.eye(2), atol=1e-10)           # orthonormal
+    assert np.allclose(axes.T @ axes, np.eye(2), atol=1e-10)  # orthonormal
     assert np.allclose(np.linalg.svd(plane.T @ axes)[1], 1.0, atol=1e-2)  # spans the blobs' plane
     assert np.array_equal(axes, principal_axes(X - X.mean(axis=0), 2))  # deterministic signs
     vocab = learn_vocabulary(X, n_words=3, seed=1, standardise=False, n_components=2)
@@ -284,16 +299,18 @@ def test_vocabulary_descriptors_separate_classes_and_skip_nan_points():
     features, distances = [], []
     for shape in range(6):
         X = rng.normal(size=(30, 12))
-        X[:, shape % 2] += 6.0           # the two classes differ in where their features lie
-        X[:3] = np.nan                   # points without a feature (failed rings)
+        X[:, shape % 2] += 6.0  # the two classes differ in where their features lie
+        X[:3] = np.nan  # points without a feature (failed rings)
         features.append(X)
         distances.append(random_distances(rng, 30))
-    vectors, vocab = vocabulary_descriptors(features, distances, n_words=4, sigma=0.5, seed=0,
-                                            samples_per_shape=20, standardise=False, n_components=3)
+    vectors, vocab = vocabulary_descriptors(
+        features, distances, n_words=4, sigma=0.5, seed=0, samples_per_shape=20, standardise=False, n_components=3
+    )
     assert vectors.shape == (6, 4 * 5 // 2) and np.allclose(np.linalg.norm(vectors, axis=1), 1.0)
     assert vocab.projection.shape == (12, 3)
-    again, _ = vocabulary_descriptors(features, distances, n_words=4, sigma=0.5, seed=0,
-                                      samples_per_shape=20, standardise=False, n_components=3)
+    again, _ = vocabulary_descriptors(
+        features, distances, n_words=4, sigma=0.5, seed=0, samples_per_shape=20, standardise=False, n_components=3
+    )
     assert np.array_equal(vectors, again)  # seeded
     dist = l2_distance_matrix(vectors)
     same = np.equal.outer(np.arange(6) % 2, np.arange(6) % 2) & ~np.eye(6, dtype=bool)
@@ -315,8 +332,8 @@ def test_code_sums_keep_the_mass_that_pooled_codes_normalise_away():
     assert sums.shape == (5, 6) and sums.dtype == np.float64 and (sums >= 0).all()
     assert np.allclose(sums, np.abs(codes.astype(np.float64)).sum(axis=3).reshape(5, 6), rtol=1e-6)
     assert np.allclose(code_sums(np.roll(codes, 3, axis=3)), sums, rtol=1e-6)  # shift invariant
-    assert np.allclose(code_sums(3.0 * codes), 3.0 * sums, rtol=1e-6)          # mass kept ...
-    assert np.allclose(pooled_codes(3.0 * codes), pooled_codes(codes))         # ... unlike pooled codes
+    assert np.allclose(code_sums(3.0 * codes), 3.0 * sums, rtol=1e-6)  # mass kept ...
+    assert np.allclose(pooled_codes(3.0 * codes), pooled_codes(codes))  # ... unlike pooled codes
     assert np.allclose(pooled_codes(codes), sums / sums.sum(axis=1, keepdims=True))
 
 
@@ -327,7 +344,7 @@ def test_dimension_weights_equalise_mean_mass_per_dimension():
     sums = [rng.random((8, 6)) * [1, 1, 1, 50, 50, 50] for _ in range(3)]  # dimension 1 is 50x louder
     valid = [np.ones(8, bool) for _ in range(3)]
     valid[0][0] = False
-    sums[0][0] = 1e6                                                      # an invalid point: ignored
+    sums[0][0] = 1e6  # an invalid point: ignored
     w = dimension_weights(sums, 2, valid)
     assert w.shape == (6,) and np.allclose(w[:3], w[0]) and np.allclose(w[3:], w[3])
     kept = np.concatenate([S[v] for S, v in zip(sums, valid)]) * w
@@ -388,7 +405,7 @@ def test_signed_code_sums_split_the_absolute_sums_by_sign():
     assert signed.shape == (4, 12) and (signed >= 0).all()
     assert np.allclose(signed[:, :6] + signed[:, 6:], code_sums(codes))
     assert np.allclose(signed_code_sums(-codes), np.hstack([signed[:, 6:], signed[:, :6]]))  # sign swaps halves
-    assert np.allclose(signed_code_sums(np.roll(codes, 7, axis=3)), signed)                   # shift invariant
+    assert np.allclose(signed_code_sums(np.roll(codes, 7, axis=3)), signed)  # shift invariant
     one = np.zeros((1, 2, 3, 10))
     one[0, 1, 0, 4] = -2.5  # a subtracted atom: word (dim 1, basis 0) in the negative half
     assert np.flatnonzero(signed_code_sums(one)[0]).tolist() == [6 + 1 * 3 + 0]
@@ -408,8 +425,9 @@ def test_fill_failed_points_takes_the_nearest_valid_point():
     # makes it invalid, and its nearest valid point is 2 (1.5 away, against 6.5 for point 4)
     assert np.array_equal(filled, values[[0, 0, 2, 2, 4]])
     assert np.isnan(values[3]).all()  # the input is not modified
-    assert np.array_equal(fill_failed_points(values[[0, 2, 4]], D[np.ix_([0, 2, 4], [0, 2, 4])],
-                                             np.ones(3, bool)), values[[0, 2, 4]])  # all valid: unchanged
+    assert np.array_equal(
+        fill_failed_points(values[[0, 2, 4]], D[np.ix_([0, 2, 4], [0, 2, 4])], np.ones(3, bool)), values[[0, 2, 4]]
+    )  # all valid: unchanged
     with pytest.raises(RetrievalInputError, match="no valid point"):
         fill_failed_points(values, D, np.zeros(5, bool))
     with pytest.raises(RetrievalInputError, match="do not match"):
@@ -454,7 +472,7 @@ def test_word_variation_weights_favour_words_whose_share_varies():
     share = block0 / block0.sum(axis=1, keepdims=True)
     assert np.allclose(w[:3], share.std(axis=0) / share.mean(axis=0))
     assert w[0] == 0.0 and w[1] > 0 and w[2] > 0 and np.allclose(w[3:], 0.0)
-    assert np.allclose(word_variation_weights(M, 2), w ** 2)  # default power 2
+    assert np.allclose(word_variation_weights(M, 2), w**2)  # default power 2
     assert np.allclose(word_variation_weights(M, 2, power=0.0), 1.0)
     unused = M.copy()
     unused[:, 4] = 0.0  # a word no shape uses: weight 0, no NaN
@@ -487,7 +505,7 @@ def test_block_ss_bof_is_the_concatenation_of_normalised_block_ss_bofs():
     rng = np.random.default_rng(21)
     T, D = rng.random((30, 12)), random_distances(rng, 30)
     vec = block_ss_bof(T, D, 3, sigma=0.3, power=0.5)
-    parts = [ss_bof(T[:, 4 * b:4 * (b + 1)], D, 0.3, power=0.5) for b in range(3)]
+    parts = [ss_bof(T[:, 4 * b : 4 * (b + 1)], D, 0.3, power=0.5) for b in range(3)]
     assert vec.shape == (3 * 10,)
     assert np.allclose(vec, np.concatenate(parts) / np.sqrt(3))
     assert np.isclose(np.linalg.norm(vec), 1.0)
@@ -506,7 +524,9 @@ def test_sirf_block_descriptors_fill_failed_rings_and_keep_shift_and_order_invar
 
     rng = np.random.default_rng(22)
     n_points, n_dims, n_bases, n_shifts = 25, 2, 3, 8
-    codes = rng.normal(size=(n_points, n_dims, n_bases, n_shifts)) * (rng.random((n_points, n_dims, n_bases, n_shifts)) < 0.3)
+    codes = rng.normal(size=(n_points, n_dims, n_bases, n_shifts)) * (
+        rng.random((n_points, n_dims, n_bases, n_shifts)) < 0.3
+    )
     D = random_distances(rng, n_points)
     S = signed_code_sums(codes)
     ok = np.ones(n_points, bool)
@@ -538,15 +558,19 @@ def test_sirf_block_descriptors_fill_failed_rings_and_keep_shift_and_order_invar
     order = rng.permutation(n_points)
     shifted = signed_code_sums(np.roll(codes, 3, axis=3))
     for blocks in ("dimension-sign", "dimension"):
-        (again,) = sirf_block_descriptors([shifted[order]], [D[np.ix_(order, order)]], None, 0.3, n_dims=n_dims,
-                                          blocks=blocks, **one)
+        (again,) = sirf_block_descriptors(
+            [shifted[order]], [D[np.ix_(order, order)]], None, 0.3, n_dims=n_dims, blocks=blocks, **one
+        )
         (plain,) = sirf_block_descriptors([S], [D], None, 0.3, n_dims=n_dims, blocks=blocks, **one)
         assert np.allclose(again, plain)
 
 
 def test_sirf_block_descriptors_collection_word_weights_and_idw_fill():
     from sirf_viewer.engine.retrieval.ssbof import (
-        block_ss_bof, fill_failed_points, sirf_block_descriptors, word_variation_weights,
+        block_ss_bof,
+        fill_failed_points,
+        sirf_block_descriptors,
+        word_variation_weights,
     )
 
     rng = np.random.default_rng(24)
@@ -560,8 +584,9 @@ def test_sirf_block_descriptors_collection_word_weights_and_idw_fill():
     expected = [block_ss_bof(F * w, D, 2 * n_dims, 0.3, 0.5) for F, D in zip(filled, dists)]
     assert np.allclose(vecs, expected)
     # given weights are used as they are (a query described with a reference collection's weights)
-    assert np.allclose(sirf_block_descriptors(sums[:1], dists[:1], oks[:1], 0.3, n_dims=n_dims, weights=w),
-                       expected[:1])
+    assert np.allclose(
+        sirf_block_descriptors(sums[:1], dists[:1], oks[:1], 0.3, n_dims=n_dims, weights=w), expected[:1]
+    )
     # the weights change the descriptor, the fill too
     unweighted = sirf_block_descriptors(sums, dists, oks, 0.3, n_dims=n_dims, word_weights="none")
     assert np.allclose(unweighted, [block_ss_bof(F, D, 2 * n_dims, 0.3, 0.5) for F, D in zip(filled, dists)])
@@ -578,6 +603,7 @@ def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
 
     def global_descriptors(paths, sigma, n_words, seed, **choices):
         return shape_vectors(load_entries(paths), RetrievalOptions(sigma=sigma, n_words=n_words, seed=seed, **choices))
+
     from sirf_viewer.engine.retrieval.ssbof import sirf_mass_descriptors
 
     names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
@@ -586,33 +612,54 @@ def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
     assert main(["retrieve", str(cache), "-o", str(out), "--words", "4"]) == 0
     settings = json.loads((out / "settings.json").read_text())
     assert (settings["sirf_blocks"], settings["failed_rings"]) == ("dimension-sign", "idw")
-    assert (settings["fill_neighbours"], settings["sirf_word_weights"], settings["sirf_weight_power"]) == \
-        (5, "variation", 2.0)
+    assert (settings["fill_neighbours"], settings["sirf_word_weights"], settings["sirf_weight_power"]) == (
+        5,
+        "variation",
+        2.0,
+    )
     table = (out / "table.md").read_text()
     assert "one block per dimension and sign" in table and "word weights CV^2" in table
     paths = sorted(cache.glob("h*.npz"), key=lambda p: int(p.stem[1:]))
     # --sirf-blocks none --failed-rings drop is the previous default: one SS-BoF with dimension weights
     old = global_descriptors(paths, 0.1, 4, 0, sirf_blocks="none", failed_rings="drop")["sirf"]
     entries = [np.load(p) for p in paths]
-    expected, _ = sirf_mass_descriptors([e["signed_code_sums"] for e in entries],
-                                        [e["point_distances"].astype(float) for e in entries],
-                                        [e["ring_ok"] for e in entries], 0.1, n_dims=16, power=0.5)
+    expected, _ = sirf_mass_descriptors(
+        [e["signed_code_sums"] for e in entries],
+        [e["point_distances"].astype(float) for e in entries],
+        [e["ring_ok"] for e in entries],
+        0.1,
+        n_dims=16,
+        power=0.5,
+    )
     assert np.allclose(old, expected)
     for words in ("signed", "mass"):
         blocks = global_descriptors(paths, 0.1, 4, 0, sirf_words=words)["sirf"]
         assert blocks.shape[0] == len(names) and np.allclose(np.linalg.norm(blocks, axis=1), 1.0)
-        assert not np.allclose(blocks[:, :old.shape[1]], old[:, :blocks.shape[1]])
+        assert not np.allclose(blocks[:, : old.shape[1]], old[:, : blocks.shape[1]])
     # the default is the engine's default: idw fill of 5, variation word weights squared
     from sirf_viewer.engine.retrieval.ssbof import sirf_block_descriptors
+
     default = global_descriptors(paths, 0.1, 4, 0)["sirf"]
-    assert np.allclose(default, sirf_block_descriptors([e["signed_code_sums"] for e in entries],
-                                                       [e["point_distances"].astype(float) for e in entries],
-                                                       [e["ring_ok"] for e in entries], 0.1))
+    assert np.allclose(
+        default,
+        sirf_block_descriptors(
+            [e["signed_code_sums"] for e in entries],
+            [e["point_distances"].astype(float) for e in entries],
+            [e["ring_ok"] for e in entries],
+            0.1,
+        ),
+    )
     plain = global_descriptors(paths, 0.1, 4, 0, sirf_word_weights="none")["sirf"]
     assert not np.allclose(plain, default)
-    for choice in (["--sirf-blocks", "none"], ["--sirf-blocks", "dimension"], ["--failed-rings", "drop"],
-                   ["--sirf-words", "mass"], ["--failed-rings", "nearest"], ["--sirf-word-weights", "none"],
-                   ["--fill-neighbours", "3", "--sirf-weight-power", "1"]):
+    for choice in (
+        ["--sirf-blocks", "none"],
+        ["--sirf-blocks", "dimension"],
+        ["--failed-rings", "drop"],
+        ["--sirf-words", "mass"],
+        ["--failed-rings", "nearest"],
+        ["--sirf-word-weights", "none"],
+        ["--fill-neighbours", "3", "--sirf-weight-power", "1"],
+    ):
         report = tmp_path / ("r" + "".join(choice))
         assert main(["retrieve", str(cache), "-o", str(report), "--words", "4", *choice]) == 0
         assert json.loads((report / "metrics.json").read_text())["sirf"]["FT"] == 100.0

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from sirf_viewer.engine.retrieval.metrics import (
-    RetrievalError, evaluate_retrieval, ranked_lists,
+    RetrievalError,
+    evaluate_retrieval,
+    ranked_lists,
 )
 
 # shapes 0-2 class A, 3-4 class B, 5 alone in class C
@@ -111,8 +113,7 @@ def test_precision_recall_by_hand():
     assert np.allclose(evaluate_retrieval(D, labels).precision, 0.5)
     # every A sees A, x, y, A, A: P = 1, 2/4, 3/5 at R = 1/3, 2/3, 1
     labels = ["A", "A", "A", "A", "x", "y"]
-    D = distances_from_rankings({0: [1, 4, 5, 2, 3], 1: [0, 4, 5, 2, 3], 2: [0, 4, 5, 1, 3],
-                                 3: [0, 4, 5, 1, 2]}, 6)
+    D = distances_from_rankings({0: [1, 4, 5, 2, 3], 1: [0, 4, 5, 2, 3], 2: [0, 4, 5, 1, 3], 3: [0, 4, 5, 1, 2]}, 6)
     curve = evaluate_retrieval(D, labels).precision
     levels = np.linspace(0.05, 1, 20)
     assert np.allclose(curve[levels <= 1 / 3 + 1e-9], 1.0)

@@ -8,9 +8,9 @@ from sirf_viewer.engine.rings.iso_rings import fill_failed_rings
 def test_failed_rings_copy_the_nearest_valid_inner_ring():
     rng = np.random.default_rng(0)
     desc = rng.random((4, 4, 80, 8))
-    desc[0, 3] = np.nan          # outer ring wrapped
-    desc[1, 2:] = np.nan         # two outer rings
-    desc[2, 0] = np.nan          # the first ring failed: nothing inside to copy
+    desc[0, 3] = np.nan  # outer ring wrapped
+    desc[1, 2:] = np.nan  # two outer rings
+    desc[2, 0] = np.nan  # the first ring failed: nothing inside to copy
     filled, n_filled = fill_failed_rings(desc)
     np.testing.assert_array_equal(n_filled, [1, 2, 0, 0])
     np.testing.assert_array_equal(filled[0, 3], desc[0, 2])

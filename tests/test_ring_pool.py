@@ -21,7 +21,7 @@ from sirf_viewer.engine.rings.iso_rings import rings_in_workers
 from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
 FIELDS = ("centers", "radii", "positions", "faces", "barycentric", "status")
-CENTERS = np.arange(0, 2562, 40)          # 65 centres of the icosphere
+CENTERS = np.arange(0, 2562, 40)  # 65 centres of the icosphere
 
 
 def assert_bitwise_equal(a, b) -> None:
@@ -33,7 +33,7 @@ def assert_bitwise_equal(a, b) -> None:
 
 @pytest.fixture(scope="module")
 def sphere():
-    return mesh_from_arrays(*icosphere(4))   # 2562 vertices
+    return mesh_from_arrays(*icosphere(4))  # 2562 vertices
 
 
 @pytest.fixture(scope="module")
@@ -49,14 +49,14 @@ def stop_pool_afterwards():
 
 @pytest.fixture
 def small_chunks(monkeypatch):
-    monkeypatch.setattr(pool, "MIN_CHUNK", 4)   # chunking happens in this process
+    monkeypatch.setattr(pool, "MIN_CHUNK", 4)  # chunking happens in this process
 
 
 def test_parallel_equals_serial_bitwise(sphere, serial_rings, small_chunks):
     parallel = compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)
     assert_bitwise_equal(serial_rings, parallel)
     assert pool.pool_size() >= 2
-    again = compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)   # workers' cached mesh
+    again = compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)  # workers' cached mesh
     assert_bitwise_equal(serial_rings, again)
 
 
@@ -77,8 +77,10 @@ def test_two_threads_two_meshes_share_the_pool(sphere, serial_rings):
     def run(name, mesh, radius):
         results[name] = compute_rings_parallel(mesh, CENTERS, radius, processes=2)
 
-    threads = [threading.Thread(target=run, args=("unit", sphere, 0.6)),
-               threading.Thread(target=run, args=("big", big, 1.2))]
+    threads = [
+        threading.Thread(target=run, args=("unit", sphere, 0.6)),
+        threading.Thread(target=run, args=("big", big, 1.2)),
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -89,13 +91,12 @@ def test_two_threads_two_meshes_share_the_pool(sphere, serial_rings):
 
 def test_progress_reaches_one_in_steps(sphere, small_chunks):
     calls = []
-    compute_rings_parallel(sphere, CENTERS, 0.6, processes=2,
-                                     progress=lambda stage, f: calls.append((stage, f)))
+    compute_rings_parallel(sphere, CENTERS, 0.6, processes=2, progress=lambda stage, f: calls.append((stage, f)))
     fractions = [f for _, f in calls]
     assert {stage for stage, _ in calls} == {"rings"}
     assert fractions[0] == 0.0 and fractions[-1] == 1.0
     assert np.all(np.diff(fractions) >= 0)
-    assert len(set(fractions)) >= 4            # chunks report as they finish
+    assert len(set(fractions)) >= 4  # chunks report as they finish
 
 
 def test_cancel_propagates_and_pool_still_works(sphere, serial_rings, small_chunks):
@@ -121,17 +122,17 @@ def test_compute_rings_uses_processes_only_above_the_threshold(sphere, serial_ri
     monkeypatch.setattr(pool, "MIN_PARALLEL_CENTERS", 2)
     monkeypatch.setattr(pool, "MIN_CENTERS_TO_START", CENTERS.size + 1)
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6, processes=2))
-    assert pool.pool_size() == 0                       # too few centres to start a pool: serial
+    assert pool.pool_size() == 0  # too few centres to start a pool: serial
     monkeypatch.setattr(pool, "MIN_CENTERS_TO_START", CENTERS.size)
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6, processes=1))
-    assert pool.pool_size() == 0                       # processes=1: serial
+    assert pool.pool_size() == 0  # processes=1: serial
     monkeypatch.setenv(pool.ENV_VAR, "1")
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6))
-    assert pool.pool_size() == 0                       # SIRF_RING_PROCESSES=1: serial
+    assert pool.pool_size() == 0  # SIRF_RING_PROCESSES=1: serial
     monkeypatch.setenv(pool.ENV_VAR, "2")
     assert_bitwise_equal(serial_rings, compute_rings(sphere, CENTERS, 0.6))
-    assert pool.pool_size() == 2                       # enough centres: the pool starts
-    assert pool.processes_for(CENTERS.size - 1) == 2   # it runs: fewer centres use it too
+    assert pool.pool_size() == 2  # enough centres: the pool starts
+    assert pool.processes_for(CENTERS.size - 1) == 2  # it runs: fewer centres use it too
     monkeypatch.setattr(pool, "MIN_PARALLEL_CENTERS", 10)
     assert pool.processes_for(9) == 1
     assert pool.processes_for(1) == 1
@@ -140,11 +141,11 @@ def test_compute_rings_uses_processes_only_above_the_threshold(sphere, serial_ri
 def test_serial_in_daemonic_processes(monkeypatch):
     monkeypatch.setenv(pool.ENV_VAR, "2")
     monkeypatch.setattr(pool, "MIN_PARALLEL_CENTERS", 64)
-    assert pool.processes_for(10 ** 6) == 2
-    assert pool.processes_for(1) == 1                  # a click stays serial
+    assert pool.processes_for(10**6) == 2
+    assert pool.processes_for(1) == 1  # a click stays serial
     monkeypatch.setattr(pool.multiprocessing, "current_process", lambda: SimpleNamespace(daemon=True))
     assert not pool.may_start_processes()
-    assert pool.processes_for(10 ** 6) == 1
+    assert pool.processes_for(10**6) == 1
 
 
 @pytest.mark.parametrize("value", ["two", "-1", "1.5"])
@@ -184,8 +185,9 @@ def test_workers_that_cannot_start_fall_back_to_serial(sphere, serial_rings, mon
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    broken = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=os._exit, initargs=(3,))
+    broken = ProcessPoolExecutor(
+        1, mp_context=multiprocessing.get_context("spawn"), initializer=os._exit, initargs=(3,)
+    )
     monkeypatch.setattr(pool, "_EVER_WORKED", False)
     monkeypatch.setattr(pool, "_DISABLED", None)
     monkeypatch.setattr(pool, "_get_pool", lambda processes: broken)
@@ -193,7 +195,7 @@ def test_workers_that_cannot_start_fall_back_to_serial(sphere, serial_rings, mon
         rings = compute_rings_parallel(sphere, CENTERS, 0.6, processes=2)
     assert_bitwise_equal(serial_rings, rings)
     assert not pool.may_start_processes()
-    assert pool.processes_for(10 ** 6, processes=2) == 1
+    assert pool.processes_for(10**6, processes=2) == 1
     broken.shutdown(wait=False)
 
 
@@ -207,7 +209,7 @@ def test_library_default_is_serial_until_an_entry_point_enables_processes(monkey
     pool.use_processes_by_default()
     assert pool.default_processes() == 2
     monkeypatch.setenv(pool.ENV_VAR, "1")
-    assert pool.default_processes() == 1                # the environment still wins
+    assert pool.default_processes() == 1  # the environment still wins
     pool.use_processes_by_default(False)
     monkeypatch.setenv(pool.ENV_VAR, "auto")
     assert pool.default_processes() == 2
@@ -263,7 +265,7 @@ def test_vertex_descriptors_equal_with_and_without_workers(sphere, monkeypatch):
     monkeypatch.setattr(agd_jobs, "MIN_AGD_VERTICES", 100)
     monkeypatch.setattr(agd_jobs, "start_agd_in_worker", spy)
     pooled = vertex_descriptors(sphere, seed=1)
-    assert len(started) == 1 and started[0] is not None      # the AGD went to a worker
+    assert len(started) == 1 and started[0] is not None  # the AGD went to a worker
     assert pooled.tobytes() == serial.tobytes()
 
 
@@ -284,7 +286,7 @@ def test_eigenpairs_in_a_worker_equal_in_process(sphere, monkeypatch):
     monkeypatch.setattr(pool, "start_call", spy)
     monkeypatch.setenv(pool.ENV_VAR, "2")
     pooled = hks.eigenpairs(sphere, 12)
-    assert len(calls) == 1 and calls[0] is not None          # solved in a worker
+    assert len(calls) == 1 and calls[0] is not None  # solved in a worker
     assert pooled[0].tobytes() == serial[0].tobytes() and pooled[1].tobytes() == serial[1].tobytes()
 
 

@@ -12,8 +12,14 @@ from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, edge_graph, geo
 from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.geometry.patch import center_frame, local_patch, patch_index
 from sirf_viewer.engine.progress import Cancelled
-from sirf_viewer.engine.rings.iso_rings import (RingParams, RingSet, RingStatus, _level_segments, compute_rings,
-                                      explain_rings)
+from sirf_viewer.engine.rings.iso_rings import (
+    RingParams,
+    RingSet,
+    RingStatus,
+    _level_segments,
+    compute_rings,
+    explain_rings,
+)
 from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
 SPHERE_CENTERS = [0, 100, 1000, 2000, 2500]
@@ -46,7 +52,7 @@ def sphere():
 
 @pytest.fixture(scope="module")
 def disc():
-    return mesh_from_arrays(*flat_disc())   # ~5200 vertices, mean edge ~0.03
+    return mesh_from_arrays(*flat_disc())  # ~5200 vertices, mean edge ~0.03
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +104,7 @@ def test_barycentric_weights_reproduce_positions(sphere, sphere_rings):
     r = sphere_rings
     assert (r.barycentric >= -1e-12).all()
     np.testing.assert_allclose(r.barycentric.sum(axis=-1), 1.0, atol=1e-12)
-    corners = sphere.vertices[sphere.faces[r.faces]]              # (n, Nr, Ns, 3, 3)
+    corners = sphere.vertices[sphere.faces[r.faces]]  # (n, Nr, Ns, 3, 3)
     np.testing.assert_allclose(np.einsum("...c,...cx->...x", r.barycentric, corners), r.positions, atol=1e-12)
 
 
@@ -164,7 +170,7 @@ def test_samples_equally_spaced_along_the_ring(sphere, disc):
 def test_rings_on_a_flat_disc_are_circles(disc, disc_rings):
     """Radius within one mean edge length of d_i (first-order FMM on an irregular mesh)."""
     r = disc_rings
-    rho = np.linalg.norm(r.positions[0] - disc.vertices[0], axis=-1)        # (Nr, Ns)
+    rho = np.linalg.norm(r.positions[0] - disc.vertices[0], axis=-1)  # (Nr, Ns)
     assert np.abs(rho - r.radii[:, None]).max() < mean_edge(disc)
     assert np.abs(r.positions[..., 2]).max() < 1e-12
     # and they go once around the centre
@@ -177,7 +183,7 @@ def test_counter_clockwise_about_the_outward_normal(sphere, sphere_rings, disc, 
     for mesh, r in ((sphere, sphere_rings), (disc, disc_rings)):
         angles = tangent_angles(mesh, r)
         step = wrap(np.roll(angles, -1, axis=2) - angles)
-        assert (step > 0).all()                          # every step turns counter-clockwise
+        assert (step > 0).all()  # every step turns counter-clockwise
         np.testing.assert_allclose(step.sum(axis=2), 2 * np.pi, atol=1e-9)
     # about +z on the disc (its faces are counter-clockwise seen from +z)
     rel = disc_rings.positions[0] - disc.vertices[0]
@@ -229,7 +235,8 @@ def test_marching_matches_potpourri3d(sphere):
     E = pp3d.edges(patch.vertices, patch.faces)
     theirs = []
     for component in pp3d.MeshMarchingTrianglesSolver(patch.vertices, patch.faces).marching_triangles(
-            patch.distance, level):
+        patch.distance, level
+    ):
         for edge, t in component:
             a, b = E[edge]
             theirs.append((1 - t[0]) * patch.vertices[a] + t[0] * patch.vertices[b])
@@ -249,11 +256,12 @@ def test_boundary_flag_on_a_disc(disc):
     assert r.status[0] == RingStatus.BOUNDARY and r.status[1] == RingStatus.BOUNDARY
     assert not r.ok.any()
     rho = np.linalg.norm(r.positions[1] - disc.vertices[center], axis=-1)
-    inner = r.radii < 0.5 - 2 * mean_edge(disc)          # these rings stay inside the disc
+    inner = r.radii < 0.5 - 2 * mean_edge(disc)  # these rings stay inside the disc
     assert np.isfinite(r.positions[:, inner]).all()
-    np.testing.assert_allclose(rho[inner], np.broadcast_to(r.radii[inner, None], rho[inner].shape),
-                               atol=mean_edge(disc))
-    outer = r.radii > 1.0                                # these cannot close
+    np.testing.assert_allclose(
+        rho[inner], np.broadcast_to(r.radii[inner, None], rho[inner].shape), atol=mean_edge(disc)
+    )
+    outer = r.radii > 1.0  # these cannot close
     assert np.isnan(r.positions[:, outer]).all() and (r.faces[:, outer] == -1).all()
     assert np.isnan(r.interpolate(disc.faces, disc.vertices[:, 0])[:, outer]).all()
 
@@ -264,8 +272,9 @@ def thin_torus(major: float = 1.5, minor: float = 0.15, n_around: int = 24):
     u = 2 * np.pi * np.arange(n_major) / n_major
     v = 2 * np.pi * np.arange(n_around) / n_around
     U, W = np.meshgrid(u, v, indexing="ij")
-    V = np.stack([(major + minor * np.cos(W)) * np.cos(U), (major + minor * np.cos(W)) * np.sin(U),
-                  minor * np.sin(W)], axis=-1).reshape(-1, 3)
+    V = np.stack(
+        [(major + minor * np.cos(W)) * np.cos(U), (major + minor * np.cos(W)) * np.sin(U), minor * np.sin(W)], axis=-1
+    ).reshape(-1, 3)
     i, j = np.meshgrid(np.arange(n_major), np.arange(n_around), indexing="ij")
     a = i * n_around + j
     b = ((i + 1) % n_major) * n_around + j
@@ -280,14 +289,14 @@ def thin_torus(major: float = 1.5, minor: float = 0.15, n_around: int = 24):
 def test_failed_when_the_level_set_wraps_around_a_thin_part():
     """Rings larger than half the tube's girth wrap around it: no piece encloses the centre."""
     torus = mesh_from_arrays(*thin_torus())
-    side = int(np.argmax(torus.vertices[:, 0]))          # outer equator
+    side = int(np.argmax(torus.vertices[:, 0]))  # outer equator
     r = compute_rings(torus, [side], 0.8)
     assert r.status[0] == RingStatus.FAILED and not r.ok[0]
     lines = explain_rings(torus, side, 0.8)
     failed = np.array([line.endswith("FAILED") for line in lines])
     assert failed[-1] and all("2 leading to the rest of the surface" in line for line in np.array(lines)[failed])
     assert np.isnan(r.positions[0, failed]).all() and (r.faces[0, failed] == -1).all()
-    assert not failed[0] and np.isfinite(r.positions[0, ~failed]).all()   # small rings still go around
+    assert not failed[0] and np.isfinite(r.positions[0, ~failed]).all()  # small rings still go around
 
 
 def test_input_errors(sphere):
@@ -307,8 +316,9 @@ def test_input_errors(sphere):
 
 def test_params_and_progress(sphere):
     seen = []
-    r = compute_rings(sphere, [0, 1, 2], 0.4, RingParams(n_rings=3, n_samples=16),
-                      progress=lambda s, f: seen.append((s, f)))
+    r = compute_rings(
+        sphere, [0, 1, 2], 0.4, RingParams(n_rings=3, n_samples=16), progress=lambda s, f: seen.append((s, f))
+    )
     assert r.positions.shape == (3, 3, 16, 3)
     assert seen[-1] == ("rings", 1.0)
 
@@ -334,11 +344,15 @@ def test_tosca_cat0_rings_at_1000_fps_points(tosca_dir):
     for k in np.flatnonzero(~rings.ok):
         lines = explain_rings(mesh, int(points[k]), radius, graph=solver.edge_graph)
         bad = [line for line in lines if not (line.endswith("OK"))]
-        if not all("FAILED" in line and "leading to the rest of the surface" in line
-                   and not line.split(" closed, ")[1].startswith(("0 ", "1 ")) for line in bad):
+        if not all(
+            "FAILED" in line
+            and "leading to the rest of the surface" in line
+            and not line.split(" closed, ")[1].startswith(("0 ", "1 "))
+            for line in bad
+        ):
             unexplained.append("; ".join(bad))
     assert not unexplained, f"status counts {counts}; failures that are not wraps:\n" + "\n".join(unexplained)
-    assert counts["BOUNDARY"] == 0                      # cat0 is closed
+    assert counts["BOUNDARY"] == 0  # cat0 is closed
     assert (rings.status == RingStatus.FAILED).mean() < 0.1, counts
     # the start samples of ring 1 and ring 4 point the same way (where the surface is flat enough
     # for a tangent-plane angle to mean something: all rings project to loops around the centre)

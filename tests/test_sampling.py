@@ -21,7 +21,7 @@ def sphere():
 def test_each_point_is_farthest_from_the_previous_ones(sphere):
     graph = edge_graph(sphere)
     points = farthest_point_sampling(sphere, 40, seed=3, graph=graph)
-    full = dijkstra(graph, indices=points)                        # (40, n) exact edge-graph distances
+    full = dijkstra(graph, indices=points)  # (40, n) exact edge-graph distances
     for k in range(1, points.size):
         to_set = full[:k].min(axis=0)
         assert to_set[points[k]] == pytest.approx(to_set.max(), rel=1e-12, abs=1e-12)
@@ -51,8 +51,10 @@ def test_distinct_points_and_all_vertices(sphere):
 
 
 def test_same_result_with_or_without_graph(sphere):
-    np.testing.assert_array_equal(farthest_point_sampling(sphere, 30, seed=2),
-                                  farthest_point_sampling(sphere, 30, seed=2, graph=edge_graph(sphere)))
+    np.testing.assert_array_equal(
+        farthest_point_sampling(sphere, 30, seed=2),
+        farthest_point_sampling(sphere, 30, seed=2, graph=edge_graph(sphere)),
+    )
 
 
 def test_too_many_points_is_a_clear_error(sphere):

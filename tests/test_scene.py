@@ -60,21 +60,23 @@ def test_side_by_side_offset_separates_the_shapes(spheres):
 
 def test_pair_layout_fits_the_viewport():
     V, F = icosphere(2)
-    long_shape = V * [3.0, 1.0, 0.3]           # a long animal: length x, height y, thin z
+    long_shape = V * [3.0, 1.0, 0.3]  # a long animal: length x, height y, thin z
     toward, up = scene.build.natural_axes(long_shape)
     assert np.allclose(toward, [0, 0, 1]) and np.allclose(up, [0, 1, 0])
     stacked = scene.side_by_side_offset(long_shape, long_shape, aspect=1.6, toward=toward, up=up)
-    assert stacked[1] < -2.0 and abs(stacked[0]) < 1e-9      # below A in a wide window
-    compact = V * [1.0, 1.1, 0.3]               # about as wide as high on screen
+    assert stacked[1] < -2.0 and abs(stacked[0]) < 1e-9  # below A in a wide window
+    compact = V * [1.0, 1.1, 0.3]  # about as wide as high on screen
     toward, up = scene.build.natural_axes(compact)
-    assert np.allclose(up, [1, 0, 0])           # the shorter remaining axis is taken as up
+    assert np.allclose(up, [1, 0, 0])  # the shorter remaining axis is taken as up
     right = np.cross(up, toward)
     beside = scene.side_by_side_offset(compact, compact, aspect=1.6, toward=toward, up=up)
-    assert beside @ right > 2.0 * 1.1 and abs(beside @ up) < 1e-9   # to the right in a wide window
+    assert beside @ right > 2.0 * 1.1 and abs(beside @ up) < 1e-9  # to the right in a wide window
     tall = scene.side_by_side_offset(compact, compact, aspect=0.5, toward=toward, up=up)
-    assert tall @ up < -2.0 and abs(tall @ right) < 1e-9            # below in a tall window
-    assert np.allclose(scene.side_by_side_offset(long_shape, long_shape), [6.0 + 0.25 * np.linalg.norm(
-        np.ptp(long_shape, axis=0)), 0, 0])   # no aspect: always to the right (+x seen from +z)
+    assert tall @ up < -2.0 and abs(tall @ right) < 1e-9  # below in a tall window
+    assert np.allclose(
+        scene.side_by_side_offset(long_shape, long_shape),
+        [6.0 + 0.25 * np.linalg.norm(np.ptp(long_shape, axis=0)), 0, 0],
+    )  # no aspect: always to the right (+x seen from +z)
 
 
 def test_rings_layers_one_per_level_and_failed_points_dropped():
@@ -135,7 +137,7 @@ def test_correspondence_view_lines_and_colours(spheres):
     lines = view.layer("lines")
     offset = view.offset_b
     assert np.allclose(view.layer("shape/b").offset, offset)
-    assert abs(offset @ view.toward) < 1e-9                    # beside A on screen, not behind it
+    assert abs(offset @ view.toward) < 1e-9  # beside A on screen, not behind it
     assert np.allclose(lines.starts, a.vertices[src]) and np.allclose(lines.ends, b.vertices[src] + offset)
     assert (lines.colors[0::2] == _rgb(CORRECT_COLOR)).all() and (lines.colors[1::2] == _rgb(WRONG_COLOR)).all()
     assert view.layer("pick/a") is not None and view.layer("pick/b") is not None

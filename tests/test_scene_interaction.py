@@ -37,21 +37,21 @@ def two_spheres():
 
 def test_surface_picker_returns_the_front_surface(plotter):
     V, F = two_spheres()
-    mesh = scene.ShapeLayer("shape", V, F)          # both spheres (engine cleaning would keep one)
+    mesh = scene.ShapeLayer("shape", V, F)  # both spheres (engine cleaning would keep one)
     scene.draw_view(plotter, scene.ViewSpec(layers=[mesh]))
     plotter.camera_position = [(0.0, 0.0, 10.0), (0.0, 0.0, -2.0), (0.0, 1.0, 0.0)]
     plotter.render()
     picker = SurfacePicker(plotter.renderer, plotter.actors["shape"])
     hits = 0
-    for v in np.flatnonzero(mesh.vertices[:, 2] > 0.5)[::7]:          # front cap of the front sphere
+    for v in np.flatnonzero(mesh.vertices[:, 2] > 0.5)[::7]:  # front cap of the front sphere
         x, y, _ = world_to_display(plotter.renderer, mesh.vertices[v])
         hit = picker.pick(x, y)
-        assert hit is not None and hit.point[2] > 0.3                 # never the sphere behind
+        assert hit is not None and hit.point[2] > 0.3  # never the sphere behind
         assert np.linalg.norm(mesh.vertices[hit.vertex] - mesh.vertices[v]) < 0.15
         assert hit.vertex in F[hit.face]
         hits += 1
     assert hits > 10
-    assert picker.pick(2, 2) is None                                   # background
+    assert picker.pick(2, 2) is None  # background
 
 
 def test_transfer_pose_maps_a_fit_of_one_shape_to_a_fit_of_the_other():
@@ -59,8 +59,9 @@ def test_transfer_pose_maps_a_fit_of_one_shape_to_a_fit_of_the_other():
     pose = fit_pose(small, np.array([1.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]))
     moved = transfer_pose(pose, small, big)
     assert np.allclose(moved.focal_point, big.centre)
-    assert np.isclose(np.linalg.norm(moved.position - moved.focal_point),
-                      40.0 * np.linalg.norm(pose.position - pose.focal_point))
+    assert np.isclose(
+        np.linalg.norm(moved.position - moved.focal_point), 40.0 * np.linalg.norm(pose.position - pose.focal_point)
+    )
     direction = lambda p: (p.focal_point - p.position) / np.linalg.norm(p.focal_point - p.position)
     assert np.allclose(direction(moved), direction(pose)) and np.allclose(moved.view_up, pose.view_up)
     back = transfer_pose(moved, big, small)
@@ -71,8 +72,15 @@ def test_fit_pose_shows_the_whole_shape(plotter):
     V, F = icosphere(2)
     mesh = mesh_from_arrays(40.0 * V + [300.0, 0.0, 0.0], F, "big")
     scene.draw_view(plotter, scene.ViewSpec(layers=[scene.shape_layer(mesh)]), camera=False)
-    set_pose(plotter.camera, fit_pose(Frame.of(mesh.vertices), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]),
-                                      view_angle_deg=plotter.camera.view_angle))
+    set_pose(
+        plotter.camera,
+        fit_pose(
+            Frame.of(mesh.vertices),
+            np.array([0.0, 0.0, 1.0]),
+            np.array([0.0, 1.0, 0.0]),
+            view_angle_deg=plotter.camera.view_angle,
+        ),
+    )
     plotter.renderer.ResetCameraClippingRange()
     plotter.render()
     x0, y0, x1, y1 = screen_bounds(plotter.renderer, mesh.vertices)
@@ -90,10 +98,10 @@ def test_colour_bar_strip_is_below_the_view_and_goes_with_its_layer(plotter):
     assert color_bar_title(plotter) == "SDF (A)"
     assert color_bar_viewport(plotter) == pytest.approx((0.0, 0.0, 1.0, STRIP_FRACTION))
     assert plotter.renderer.GetViewport() == pytest.approx((0.0, STRIP_FRACTION, 1.0, 1.0))
-    scene.draw_view(plotter, view)                                     # redraw: still exactly one strip
+    scene.draw_view(plotter, view)  # redraw: still exactly one strip
     assert count() == before + 1
     plain = scene.shape_view(mesh)
-    scene.draw_layer(plotter, plain.layers[0])                         # the layer without a bar: strip gone
+    scene.draw_layer(plotter, plain.layers[0])  # the layer without a bar: strip gone
     assert color_bar_title(plotter) is None and plotter.renderer.GetViewport() == pytest.approx((0, 0, 1, 1))
     assert count() == before
 

@@ -25,8 +25,7 @@ def closed_cylinder(radius: float = 0.5, length: float = 10.0, n_around: int = 4
     theta = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
     z = np.linspace(-length / 2, length / 2, n_along)
     ring = np.column_stack([radius * np.cos(theta), radius * np.sin(theta)])
-    V = np.vstack([np.column_stack([ring, np.full(n_around, zi)]) for zi in z]
-                  + [[[0, 0, z[0]]], [[0, 0, z[-1]]]])
+    V = np.vstack([np.column_stack([ring, np.full(n_around, zi)]) for zi in z] + [[[0, 0, z[0]]], [[0, 0, z[-1]]]])
     faces = []
     for i in range(n_along - 1):
         for j in range(n_around):
@@ -103,6 +102,7 @@ def test_rays_leaving_through_a_wrongly_oriented_face_are_dropped():
     F = np.vstack([Fo, Fi + len(Vo)])
     # mesh_from_arrays keeps only the largest component, so cast on arrays through a Mesh-like object
     from sirf_viewer.engine.geometry.mesh import Mesh
+
     mesh = Mesh(V, F, np.arange(len(V)), len(V))
     sdf = shape_diameter(mesh)
     assert np.isfinite(sdf).all()

@@ -32,8 +32,13 @@ def _match(shapes, cache, method="refined"):
     from sirf_viewer.engine.matching.pipeline import MatchOptions
 
     source, target, dictionary = shapes
-    return match_shapes_cached(ShapeAnalysis(source), ShapeAnalysis(target), cache,
-                               MatchOptions(method=method, n_samples=40), dictionary=dictionary)
+    return match_shapes_cached(
+        ShapeAnalysis(source),
+        ShapeAnalysis(target),
+        cache,
+        MatchOptions(method=method, n_samples=40),
+        dictionary=dictionary,
+    )
 
 
 def test_second_match_hits_the_cache_and_gives_the_same_map(shapes, tmp_path, monkeypatch):
@@ -68,13 +73,13 @@ def test_a_corrupted_entry_is_recomputed(shapes, tmp_path):
     _match(shapes, cache, method="spectral")
     entries = sorted((tmp_path / "cache").glob("*.npz"))
     data = entries[0].read_bytes()
-    entries[0].write_bytes(data[: len(data) // 2])          # truncated
-    entries[1].write_bytes(b"not a zip file at all")          # garbage
+    entries[0].write_bytes(data[: len(data) // 2])  # truncated
+    entries[1].write_bytes(b"not a zip file at all")  # garbage
     cache = DiskShapeCache(tmp_path / "cache")
     again = _match(shapes, cache, method="spectral")
     assert sorted(cache.last_status.values()) == ["corrupt", "corrupt"]
     np.testing.assert_array_equal(again.target_vertices, reference.target_vertices)
-    cache = DiskShapeCache(tmp_path / "cache")             # rewritten whole
+    cache = DiskShapeCache(tmp_path / "cache")  # rewritten whole
     _match(shapes, cache, method="spectral")
     assert sorted(cache.last_status.values()) == ["hit", "hit"]
     assert not list((tmp_path / "cache").glob(".tmp-*"))
@@ -106,7 +111,9 @@ def test_cli_cache_must_be_a_folder(tmp_path, capsys):
         np.savetxt(handle, np.column_stack([np.full(len(F), 3), F]), fmt="%d")
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    assert main(["match", str(path), str(path), "-o", str(tmp_path / "m.txt"), "--samples", "5",
-                 "--cache", str(blocker)]) == 2
+    assert (
+        main(["match", str(path), str(path), "-o", str(tmp_path / "m.txt"), "--samples", "5", "--cache", str(blocker)])
+        == 2
+    )
     assert "--cache must be a folder" in capsys.readouterr().err
     assert not (tmp_path / "m.txt").exists()

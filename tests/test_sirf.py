@@ -6,15 +6,21 @@ import numpy as np
 import pytest
 
 from sirf_viewer.engine.coding import sisc
-from sirf_viewer.engine.coding.sirf import (RECOMMENDED, SirfError, SirfOptions, feature_dimension,
-                                     orientation_features, sirf_features)
+from sirf_viewer.engine.coding.sirf import (
+    RECOMMENDED,
+    SirfError,
+    SirfOptions,
+    feature_dimension,
+    orientation_features,
+    sirf_features,
+)
 
 
 @pytest.fixture(scope="module")
 def codes() -> np.ndarray:
     rng = np.random.default_rng(0)
     c = rng.standard_normal((5, 3, 4, 20)).astype(np.float32)
-    c[np.abs(c) < 1.0] = 0.0           # sparse like real codes
+    c[np.abs(c) < 1.0] = 0.0  # sparse like real codes
     return c
 
 
@@ -42,19 +48,25 @@ def test_reduced_variants_have_the_documented_size(codes):
 def test_reversal_keeps_paper_feature_but_flips_orientation_terms(codes):
     rng = np.random.default_rng(1)
     rings = rng.standard_normal((5, 2, 20, 3))
-    reversed_rings = np.roll(rings[:, :, ::-1], 1, axis=2)      # s[k] -> s[-k]
-    reversed_codes = np.roll(codes[..., ::-1], 4, axis=-1)       # reversed, any start point
+    reversed_rings = np.roll(rings[:, :, ::-1], 1, axis=2)  # s[k] -> s[-k]
+    reversed_codes = np.roll(codes[..., ::-1], 4, axis=-1)  # reversed, any start point
     opts = SirfOptions(orientation_weight=1.0, orientation_freqs=2)
     f = sirf_features(codes, opts, ring_descriptors=rings)
     g = sirf_features(reversed_codes, opts, ring_descriptors=reversed_rings)
     n_mag = feature_dimension(3, 4, 20)
-    np.testing.assert_allclose(g[:, :n_mag], f[:, :n_mag], atol=1e-5)       # paper part: blind to it
-    np.testing.assert_allclose(g[:, n_mag:], -f[:, n_mag:], atol=1e-5)      # orientation part: negated
+    np.testing.assert_allclose(g[:, :n_mag], f[:, :n_mag], atol=1e-5)  # paper part: blind to it
+    np.testing.assert_allclose(g[:, n_mag:], -f[:, n_mag:], atol=1e-5)  # orientation part: negated
     assert np.abs(f[:, n_mag:]).max() > 0.05
     # and from codes alone (rings rebuilt with a dictionary): flipping the codes changes it
     atoms = rng.standard_normal((3, 4, 5, 2))
-    d = sisc.Dictionary(atoms=atoms / np.linalg.norm(atoms.reshape(3, 4, -1), axis=2)[..., None, None], lam=0.1,
-                        n_samples=20, mean=np.zeros(3), scale=np.ones(3), rho=2.0)
+    d = sisc.Dictionary(
+        atoms=atoms / np.linalg.norm(atoms.reshape(3, 4, -1), axis=2)[..., None, None],
+        lam=0.1,
+        n_samples=20,
+        mean=np.zeros(3),
+        scale=np.ones(3),
+        rho=2.0,
+    )
     f = sirf_features(codes, opts, dictionary=d)
     g = sirf_features(codes[..., ::-1], opts, dictionary=d)
     np.testing.assert_allclose(g[:, :n_mag], f[:, :n_mag], atol=1e-5)

@@ -27,8 +27,9 @@ def tiny_dictionary(n_bases=3, q=4, n_rings=2, n_samples=12, lam=0.05, seed=1) -
     rng = np.random.default_rng(seed)
     atoms = rng.standard_normal((1, n_bases, q, n_rings))
     atoms /= np.linalg.norm(atoms.reshape(1, n_bases, -1), axis=2)[..., None, None]
-    return sisc.Dictionary(atoms=atoms, lam=lam, n_samples=n_samples, mean=np.zeros(1), scale=np.ones(1),
-                           rho=sisc.default_rho(lam))
+    return sisc.Dictionary(
+        atoms=atoms, lam=lam, n_samples=n_samples, mean=np.zeros(1), scale=np.ones(1), rho=sisc.default_rho(lam)
+    )
 
 
 def direct_convolution(atoms: np.ndarray, codes: np.ndarray) -> np.ndarray:
@@ -72,9 +73,9 @@ def learned():
 def test_atoms_have_norm_at_most_one_and_history_decreases(learned):
     x, d = learned
     assert d.atoms.shape == (2, 10, 8, 4)
-    norms = np.sqrt(np.sum(d.atoms ** 2, axis=(2, 3)))
+    norms = np.sqrt(np.sum(d.atoms**2, axis=(2, 3)))
     assert np.all(norms <= 1 + 1e-9)
-    assert np.all(norms > 0.1)             # atoms are used, not collapsed to zero
+    assert np.all(norms > 0.1)  # atoms are used, not collapsed to zero
     assert d.history.shape == (2, 12)
     assert np.all(d.history[:, -1] < 0.9 * d.history[:, 0])
     # channels with scales 1 and 10 are standardised
@@ -110,8 +111,9 @@ def test_circular_shift_of_rings_shifts_codes_and_keeps_sirf(learned):
         np.testing.assert_allclose(b, np.roll(a, shift, axis=-1), atol=1e-5 * np.abs(a).max())
         np.testing.assert_allclose(sirf_features(b), sirf_features(a), rtol=1e-4, atol=1e-5 * np.abs(a).max())
     single = sisc.encode(d, np.roll(x[:20], 5, axis=2), n_iter=60)
-    np.testing.assert_allclose(single, np.roll(sisc.encode(d, x[:20], n_iter=60), 5, axis=-1),
-                               atol=1e-4 * np.abs(single).max())
+    np.testing.assert_allclose(
+        single, np.roll(sisc.encode(d, x[:20], n_iter=60), 5, axis=-1), atol=1e-4 * np.abs(single).max()
+    )
 
 
 def test_codes_do_not_depend_on_batch_or_threads(learned):
@@ -161,8 +163,14 @@ def test_encode_converges_to_the_lasso_solution():
 def test_progress_reports_objective_and_cancels():
     x = smooth_rings(60, n_samples=16, n_dims=2)
     stages, values = [], []
-    sisc.learn_dictionary(x, n_bases=4, q=4, n_iter=3, progress=lambda s, f: stages.append((s, f)),
-                          on_iteration=lambda l, it, v: values.append((l, it, v)))
+    sisc.learn_dictionary(
+        x,
+        n_bases=4,
+        q=4,
+        n_iter=3,
+        progress=lambda s, f: stages.append((s, f)),
+        on_iteration=lambda l, it, v: values.append((l, it, v)),
+    )
     assert ("dictionary l=1", 1.0) in stages and ("dictionary l=2", 1.0) in stages
     assert [(l, it) for l, it, _ in values] == [(l, it) for l in range(2) for it in range(3)]
 
@@ -206,14 +214,14 @@ def test_initial_dual_is_the_clipped_correlation():
     rng = np.random.default_rng(7)
     x = rng.standard_normal((3, 2, 12, 1))
     solver = sisc._CodeSolver(sisc.atom_spectra(d.atoms[0], 12), d.lam, d.rho, 12, np.float64)
-    u = solver.initial_dual(solver.signal_spectra(x[..., 0]))              # (Ns, B, n)
-    A = conv_matrix(d.atoms[0], 12)                                         # rows (r, n), columns (j, k)
+    u = solver.initial_dual(solver.signal_spectra(x[..., 0]))  # (Ns, B, n)
+    A = conv_matrix(d.atoms[0], 12)  # rows (r, n), columns (j, k)
     thr = d.lam / d.rho
     for i in range(3):
         expected = np.clip(A.T @ x[i, :, :, 0].ravel() / d.rho, -thr, thr).reshape(3, 12)
         np.testing.assert_allclose(u[:, :, i].T, expected, atol=1e-12)
     assert np.abs(u).max() <= thr + 1e-15
-    assert np.any(np.abs(u) == thr) and np.any(np.abs(u) < thr)            # the box is active, not all of it
+    assert np.any(np.abs(u) == thr) and np.any(np.abs(u) < thr)  # the box is active, not all of it
 
 
 def test_objective_decreases_with_iterations_on_learned_atoms(learned):
@@ -231,8 +239,12 @@ def test_objective_decreases_with_iterations_on_learned_atoms(learned):
 def test_encode_refuses_bad_parameters():
     d = tiny_dictionary()
     x = np.zeros((2, 2, 12, 1))
-    for kwargs, word in (({"n_iter": 0}, "n_iter"), ({"n_iter": 2.5}, "n_iter"), ({"n_threads": 0}, "n_threads"),
-                         ({"precision": "half"}, "precision")):
+    for kwargs, word in (
+        ({"n_iter": 0}, "n_iter"),
+        ({"n_iter": 2.5}, "n_iter"),
+        ({"n_threads": 0}, "n_threads"),
+        ({"precision": "half"}, "precision"),
+    ):
         with pytest.raises(sisc.SiscError, match=word):
             sisc.encode(d, x, **kwargs)
     with pytest.raises(sisc.SiscError, match="n_dims"):

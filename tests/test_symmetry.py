@@ -18,7 +18,7 @@ def ellipsoid():
     evals, evecs, mass = laplacian_eigenpairs(V, F, k=24)
     reflected = V * np.array([-1.0, 1.0, 1.0])
     mirror = np.argmin(((reflected[:, None, :] - V[None, :, :]) ** 2).sum(-1), axis=1)
-    assert np.allclose(V[mirror], reflected, atol=1e-9)   # the mesh is exactly symmetric
+    assert np.allclose(V[mirror], reflected, atol=1e-9)  # the mesh is exactly symmetric
     return V, F, evals, evecs, mass, mirror
 
 
@@ -30,9 +30,9 @@ def test_odd_functions_change_sign_under_the_mirror(ellipsoid):
     local = np.searchsorted(points, mirror[points])
     side = odd_functions(evals, evecs, mass, points, local, n_functions=3, n_basis=20)
     assert side.shape == (V.shape[0], 3)
-    rms = np.sqrt((mass[:, None] * side ** 2).sum(0) / mass.sum())
+    rms = np.sqrt((mass[:, None] * side**2).sum(0) / mass.sum())
     assert np.allclose(rms, 1.0)
-    assert np.abs(side[mirror] + side).max() < 1e-6 * np.abs(side).max()   # odd at every vertex
+    assert np.abs(side[mirror] + side).max() < 1e-6 * np.abs(side).max()  # odd at every vertex
     # the smoothest odd function is the left-right coordinate: it grows with x
     assert abs(np.corrcoef(side[:, 0], V[:, 0])[0, 1]) > 0.95
 
@@ -42,9 +42,9 @@ def test_align_sides_recovers_order_and_sign():
     source = rng.normal(size=(300, 4))
     order, sign = np.array([2, 0, 3, 1]), np.array([-1.0, 1.0, -1.0, 1.0])
     target = np.empty_like(source)
-    target[:, order] = source * sign                                        # column order[i] = sign[i] * source i
+    target[:, order] = source * sign  # column order[i] = sign[i] * source i
     target += 0.1 * rng.normal(size=target.shape)
-    target[:, order[3]] = rng.normal(size=300)                             # one function does not correspond
+    target[:, order[3]] = rng.normal(size=300)  # one function does not correspond
     align = align_sides(source, target, np.ones(300, bool))
     assert np.array_equal(align.order[:3], order[:3])
     assert np.array_equal(align.sign[:3], sign[:3])
@@ -59,14 +59,15 @@ def test_match_raw_with_sides_tells_mirror_pairs_apart():
     base = rng.normal(size=(n_pairs, dim))
     features = np.vstack([base, base + 0.03 * rng.normal(size=base.shape)])  # mirror pairs look alike
     half = rng.uniform(0.5, 1.5, size=(n_pairs, 2)) * rng.choice([-1, 1], size=(n_pairs, 2))
-    side = np.vstack([half, -half])                                          # odd under the pairing
-    perm = rng.permutation(2 * n_pairs)                                      # target point k is source perm[k]
+    side = np.vstack([half, -half])  # odd under the pairing
+    perm = rng.permutation(2 * n_pairs)  # target point k is source perm[k]
     tgt_features = features[perm] + 0.05 * rng.normal(size=features.shape)
-    tgt_side = np.c_[side[perm, 1], -side[perm, 0]]                          # swapped, one sign flipped
+    tgt_side = np.c_[side[perm, 1], -side[perm, 0]]  # swapped, one sign flipped
     truth = np.argsort(perm)
     plain = match_raw(features.astype(np.float32), tgt_features.astype(np.float32))
-    matched, align = match_raw_with_sides(features.astype(np.float32), tgt_features.astype(np.float32),
-                                          side, tgt_side, SideParams(weight=1.2))
+    matched, align = match_raw_with_sides(
+        features.astype(np.float32), tgt_features.astype(np.float32), side, tgt_side, SideParams(weight=1.2)
+    )
     assert 0.55 < np.mean(plain == truth) < 0.9
     assert np.mean(matched == truth) > 0.95
     assert np.array_equal(align.order, [1, 0]) and np.array_equal(align.sign, [-1.0, 1.0])
@@ -79,11 +80,15 @@ def test_without_side_functions_it_is_the_plain_nearest_neighbour():
     assert align is None and np.array_equal(matched, match_raw(a, b))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known regression of issue 16's tracer-free ring start ray: side functions on the demo pair "
-    "0.997 with potpourri3d's tracer, 0.923 with engine/geometry/geodesic_ray (plain raw 0.877 both); "
-    "ring-1 start directions agree to 0.1 deg median, outer ring targets differ by > 5% of r at 8% of "
-    "the points; see docs/reliability.md"))
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "known regression of issue 16's tracer-free ring start ray: side functions on the demo pair "
+        "0.997 with potpourri3d's tracer, 0.923 with engine/geometry/geodesic_ray (plain raw 0.877 both); "
+        "ring-1 start directions agree to 0.1 deg median, outer ring targets differ by > 5% of r at 8% of "
+        "the points; see docs/reliability.md"
+    ),
+)
 def test_raw_sirf_with_side_functions_on_the_demo_pair():
     """The demo quadrupeds (A symmetric, B posed): side functions remove most left/right swaps
     of raw SI-RF matching (measured 0.913 -> 0.993 of 300 points near the truth)."""
@@ -102,11 +107,16 @@ def test_raw_sirf_with_side_functions_on_the_demo_pair():
     scale = np.ptp(B.mesh.vertices, axis=0).max()
 
     def near_truth(n_functions):
-        result = match_shapes(A, B, MatchOptions(method="raw", n_samples=300,
-                                                 sides=SideParams(n_functions=n_functions)), dictionary=dictionary)
+        result = match_shapes(
+            A,
+            B,
+            MatchOptions(method="raw", n_samples=300, sides=SideParams(n_functions=n_functions)),
+            dictionary=dictionary,
+        )
         known = gt[result.source_vertices] >= 0
-        error = np.linalg.norm(B.mesh.vertices[result.target_vertices] - B.mesh.vertices[gt[result.source_vertices]],
-                               axis=1)[known]
+        error = np.linalg.norm(
+            B.mesh.vertices[result.target_vertices] - B.mesh.vertices[gt[result.source_vertices]], axis=1
+        )[known]
         return np.mean(error < 0.1 * scale)
 
     plain, with_sides = near_truth(0), near_truth(6)
@@ -143,7 +153,7 @@ def test_synchronise_sides_makes_a_partly_mirrored_map_agree_on_one_side():
     back = V[src, 0] < np.median(V[src, 0])
     partial = np.where(back, mirrored, right)
     other = np.where(back, right, mirrored)
-    assert 0.3 < np.mean(partial[differ] == right[differ]) < 0.7       # half right, half mirrored
+    assert 0.3 < np.mean(partial[differ] == right[differ]) < 0.7  # half right, half mirrored
     keep = synchronise_sides(partial, other, d_src, d_tgt)
     chosen = np.where(keep, partial, other)
     on_one_side = max(np.mean(chosen[differ] == right[differ]), np.mean(chosen[differ] == mirrored[differ]))

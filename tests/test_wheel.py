@@ -25,8 +25,7 @@ pytestmark = pytest.mark.slow
 
 
 def _run(args: list, cwd: Path, env: dict, timeout: float = 900) -> subprocess.CompletedProcess:
-    result = subprocess.run([str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True,
-                            timeout=timeout)
+    result = subprocess.run([str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert result.returncode == 0, f"{args}: exit {result.returncode}\n{result.stdout}\n{result.stderr}"
     return result
 
@@ -39,19 +38,26 @@ def installed(tmp_path_factory) -> tuple[Path, dict, Path]:
     source.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(REPO_ROOT / name, source / name)
-    shutil.copytree(REPO_ROOT / "sirf_viewer", source / "sirf_viewer",
-                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    shutil.copytree(
+        REPO_ROOT / "sirf_viewer", source / "sirf_viewer", ignore=shutil.ignore_patterns("__pycache__", "*.pyc")
+    )
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", root / "dist", source], root, env)
     wheels = list((root / "dist").glob("sirf_viewer-*.whl"))
     assert len(wheels) == 1
     target = root / "venv"
     venv.EnvBuilder(with_pip=False).create(target)
-    site = Path(_run([target / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                     root, env).stdout.strip())
+    site = Path(
+        _run(
+            [target / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], root, env
+        ).stdout.strip()
+    )
     (site / "dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    _run([sys.executable, "-m", "pip", "--python", target / "bin" / "python", "install", "--no-deps", "-q",
-          wheels[0]], root, env)
+    _run(
+        [sys.executable, "-m", "pip", "--python", target / "bin" / "python", "install", "--no-deps", "-q", wheels[0]],
+        root,
+        env,
+    )
     work = root / "elsewhere"
     work.mkdir()
     return target / "bin", env, work
@@ -59,9 +65,16 @@ def installed(tmp_path_factory) -> tuple[Path, dict, Path]:
 
 def test_the_installed_copy_is_imported_and_ships_its_files(installed):
     bin_dir, env, work = installed
-    out = _run([bin_dir / "python", "-c", "import sirf_viewer, sirf_viewer.engine.data.package_files as p; "
-                "print(sirf_viewer.__file__); print(p.assets_dir()); print(p.default_dictionary_path())"],
-               work, env).stdout.split()
+    out = _run(
+        [
+            bin_dir / "python",
+            "-c",
+            "import sirf_viewer, sirf_viewer.engine.data.package_files as p; "
+            "print(sirf_viewer.__file__); print(p.assets_dir()); print(p.default_dictionary_path())",
+        ],
+        work,
+        env,
+    ).stdout.split()
     package, assets, dictionary = (Path(line) for line in out)
     venv_dir = bin_dir.parent.resolve()
     assert venv_dir in package.resolve().parents and REPO_ROOT.resolve() not in package.resolve().parents
@@ -71,8 +84,13 @@ def test_the_installed_copy_is_imported_and_ships_its_files(installed):
 
 def test_sirf_match_and_render_run_from_the_wheel(installed):
     bin_dir, env, work = installed
-    assets = Path(_run([bin_dir / "python", "-c", "import sirf_viewer.engine.data.package_files as p; "
-                        "print(p.assets_dir())"], work, env).stdout.strip())
+    assets = Path(
+        _run(
+            [bin_dir / "python", "-c", "import sirf_viewer.engine.data.package_files as p; print(p.assets_dir())"],
+            work,
+            env,
+        ).stdout.strip()
+    )
     a, b = assets / "demo_a.off", assets / "demo_b.off"
     _run([bin_dir / "sirf", "match", a, b, "--samples", "200", "-o", work / "map.txt"], work, env)
     rows = (work / "map.txt").read_text().split("\n")
@@ -81,6 +99,22 @@ def test_sirf_match_and_render_run_from_the_wheel(installed):
     render_env = dict(env, VTK_DEFAULT_OPENGL_WINDOW="vtkEGLRenderWindow")
     render_env.pop("DISPLAY", None)
     # the correspondence view: a match with the shipped dictionary, lines against the shipped demo map
-    _run([bin_dir / "sirf", "render", a, b, "--view", "correspondence", "--points", "200", "--lines", "50",
-          "--out", work / "pair.png"], work, render_env)
+    _run(
+        [
+            bin_dir / "sirf",
+            "render",
+            a,
+            b,
+            "--view",
+            "correspondence",
+            "--points",
+            "200",
+            "--lines",
+            "50",
+            "--out",
+            work / "pair.png",
+        ],
+        work,
+        render_env,
+    )
     assert (work / "pair.png").stat().st_size > 10_000

@@ -25,7 +25,9 @@ from sirf_viewer.engine.data.demo import DEMO_SEED, write_demo_pair
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=DEMO_SEED, help=f"shuffle seed (default {DEMO_SEED})")
-    parser.add_argument("--out", type=Path, default=REPO_ROOT / "sirf_viewer" / "assets", help="output folder (default assets/)")
+    parser.add_argument(
+        "--out", type=Path, default=REPO_ROOT / "sirf_viewer" / "assets", help="output folder (default assets/)"
+    )
     args = parser.parse_args(argv)
     paths = write_demo_pair(args.out, seed=args.seed)
     for path in paths:

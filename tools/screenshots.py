@@ -63,10 +63,13 @@ def _save_small(image_path: Path, pil_image) -> None:
         candidate = image if step == 0 else image.quantize(colors=256 if step < 3 else 128, dither=Image.NONE)
         if step >= 2:
             factor = 0.85 ** (step - 1)
-            candidate = candidate.resize((int(image.width * factor), int(image.height * factor)), Image.LANCZOS) \
-                if candidate.mode == "RGB" else candidate.convert("RGB").resize(
-                    (int(image.width * factor), int(image.height * factor)), Image.LANCZOS).quantize(
-                    colors=256, dither=Image.NONE)
+            candidate = (
+                candidate.resize((int(image.width * factor), int(image.height * factor)), Image.LANCZOS)
+                if candidate.mode == "RGB"
+                else candidate.convert("RGB")
+                .resize((int(image.width * factor), int(image.height * factor)), Image.LANCZOS)
+                .quantize(colors=256, dither=Image.NONE)
+            )
         candidate.save(image_path, format="PNG", optimize=True)
         if image_path.stat().st_size <= MAX_BYTES:
             break
@@ -111,8 +114,12 @@ def _hover(app, widget, pos) -> None:
     from PySide6.QtCore import QEvent, QPointF, Qt
     from PySide6.QtGui import QMouseEvent
 
-    app.sendEvent(widget, QMouseEvent(QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)),
-                                      Qt.NoButton, Qt.NoButton, Qt.NoModifier))
+    app.sendEvent(
+        widget,
+        QMouseEvent(
+            QEvent.MouseMove, QPointF(pos), QPointF(widget.mapToGlobal(pos)), Qt.NoButton, Qt.NoButton, Qt.NoModifier
+        ),
+    )
     _pump(app, 0.3)
 
 
@@ -133,14 +140,15 @@ def main() -> int:
 
     from sirf_viewer.engine.parallel import pool
 
-    pool.use_processes_by_default()   # as the app does
+    pool.use_processes_by_default()  # as the app does
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     from sirf_viewer.gui.app import make_window
 
     tmp = tempfile.mkdtemp(prefix="sirf-shots-")
-    window = make_window(settings=QSettings(os.path.join(tmp, "s.ini"), QSettings.IniFormat),
-                         cache_dir=os.path.join(tmp, "cache"))
+    window = make_window(
+        settings=QSettings(os.path.join(tmp, "s.ini"), QSettings.IniFormat), cache_dir=os.path.join(tmp, "cache")
+    )
     window.resize(1500, 860)
     window.show()
     sides = window.model.sides
@@ -153,7 +161,8 @@ def main() -> int:
     cam = np.asarray(plotter_a.camera.position) - np.asarray(plotter_a.camera.focal_point)
     centre = mesh_a.vertices.mean(axis=0)
     score = (mesh_a.vertices - centre) @ (cam / np.linalg.norm(cam)) - 0.5 * np.linalg.norm(
-        mesh_a.vertices - centre, axis=1)
+        mesh_a.vertices - centre, axis=1
+    )
     vertex = int(np.argmax(score))
     window.pick_vertex("A", vertex)
     gt = window.ground_truth
@@ -163,9 +172,13 @@ def main() -> int:
         match_b = lookup.get(vertex)
         if match_b is not None:
             window.pick_vertex("B", int(match_b))
-    _wait(app, lambda: sides["A"].rings is not None and (match_b is None or sides["B"].rings is not None),
-          args.timeout, "rings")
-    hover_vertex = int(np.argmax(mesh_b.vertices @ (cam / np.linalg.norm(cam))))   # front of B
+    _wait(
+        app,
+        lambda: sides["A"].rings is not None and (match_b is None or sides["B"].rings is not None),
+        args.timeout,
+        "rings",
+    )
+    hover_vertex = int(np.argmax(mesh_b.vertices @ (cam / np.linalg.norm(cam))))  # front of B
     _hover(app, plotter_b, _widget_pos(plotter_b, mesh_b.vertices[hover_vertex]))
     _save_small(out / "main_window.png", _grab(window, app))
 

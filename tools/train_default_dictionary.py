@@ -49,8 +49,21 @@ def main() -> int:
             paths.append(str(path))
         # the shipped file was made with q = 16, before the (q, lam) sweep moved the CLI default
         # to 32; "--q 32" among the extra arguments overrides it (argparse keeps the last one)
-        return sirf(["learn", *paths, "-o", args.output, "--seed", str(args.seed),
-                     "--points", str(args.points), "--q", str(SHIPPED_Q), *extra])
+        return sirf(
+            [
+                "learn",
+                *paths,
+                "-o",
+                args.output,
+                "--seed",
+                str(args.seed),
+                "--points",
+                str(args.points),
+                "--q",
+                str(SHIPPED_Q),
+                *extra,
+            ]
+        )
 
 
 SHIPPED_Q = 16

@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="sirf", description="Shift-Invariant Ring Feature (SI-RF) for 3D shapes")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
-    for name in COMMANDS:   # a command module that fails to import is a bug: let it raise
+    for name in COMMANDS:  # a command module that fails to import is a bug: let it raise
         module = importlib.import_module(f"sirf_viewer.cli.{name}")
         module.add_parser(sub).set_defaults(_run=module.run)
     return parser
@@ -64,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
         status = _main(argv)
-    except KeyboardInterrupt as exc:   # outside the command's own handling (imports, parsing)
+    except KeyboardInterrupt as exc:  # outside the command's own handling (imports, parsing)
         status = _interrupted(sys.argv[1] if argv is None and len(sys.argv) > 1 else "", type(exc), argv)
     finally:
         if previous is not None:
@@ -80,7 +80,7 @@ def _interrupted(command: str, exc_type: type, argv: Sequence[str] | None) -> in
     if argv is None:
         from sirf_viewer.engine.parallel import pool
 
-        _silence_stderr()   # threads still running may warn while they die: the line above is the last
+        _silence_stderr()  # threads still running may warn while they die: the line above is the last
         pool.kill_pool()
         _release_process_resources()
         sys.stdout.flush()
@@ -112,11 +112,11 @@ def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:      # --help, or a bad option (one line already printed)
+    except SystemExit as exc:  # --help, or a bad option (one line already printed)
         return exc.code if isinstance(exc.code, int) else 2
     from sirf_viewer.engine.parallel import pool
 
-    pool.use_processes_by_default()   # the console script's main module is import-safe
+    pool.use_processes_by_default()  # the console script's main module is import-safe
 
     try:
         with warnings.catch_warnings():
@@ -129,8 +129,10 @@ def _main(argv: Sequence[str] | None) -> int:
             raise
         return _one_line(args.command, exc)
     except MemoryError:
-        return _one_line(args.command, CliError("out of memory (the options ask for more than this machine "
-                                                "has; see docs/reliability.md)"))
+        return _one_line(
+            args.command,
+            CliError("out of memory (the options ask for more than this machine has; see docs/reliability.md)"),
+        )
     except KeyboardInterrupt as exc:
         return _interrupted(args.command, type(exc), argv)
 

@@ -86,8 +86,18 @@ def check_output_folder(path: str, inputs: Iterable[Optional[str]] = ()) -> None
 
 
 #: errors of writing (not of a bug or a missing input) that become one line naming the output
-WRITE_ERRNOS = {errno.EFBIG, errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO,
-                errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG}
+WRITE_ERRNOS = {
+    errno.EFBIG,
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.EROFS,
+    errno.EACCES,
+    errno.EPERM,
+    errno.EIO,
+    errno.ENOTDIR,
+    errno.EISDIR,
+    errno.ENAMETOOLONG,
+}
 
 
 def _write_error(path: str, exc: OSError) -> CliError:

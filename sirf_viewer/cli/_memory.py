@@ -28,15 +28,29 @@ from typing import Optional
 from . import CliError
 
 AVAILABLE_FRACTION = 0.8
-PROCESS_BASE = 400 * 2 ** 20
+PROCESS_BASE = 400 * 2**20
 BYTES_PER_VERTEX = 16_000
 BYTES_PER_RING_SAMPLE = 400
 BYTES_PER_CODE = 8
-RENDER_BASE = 350 * 2 ** 20
+RENDER_BASE = 350 * 2**20
 BYTES_PER_PIXEL = 66
 
-_UNITS = {"": 1, "b": 1, "kb": 10 ** 3, "mb": 10 ** 6, "gb": 10 ** 9, "tb": 10 ** 12, "k": 10 ** 3, "m": 10 ** 6,
-          "g": 10 ** 9, "t": 10 ** 12, "kib": 2 ** 10, "mib": 2 ** 20, "gib": 2 ** 30, "tib": 2 ** 40}
+_UNITS = {
+    "": 1,
+    "b": 1,
+    "kb": 10**3,
+    "mb": 10**6,
+    "gb": 10**9,
+    "tb": 10**12,
+    "k": 10**3,
+    "m": 10**6,
+    "g": 10**9,
+    "t": 10**12,
+    "kib": 2**10,
+    "mib": 2**20,
+    "gib": 2**30,
+    "tib": 2**40,
+}
 
 
 def parse_size(text: str) -> Optional[int]:
@@ -49,10 +63,10 @@ def parse_size(text: str) -> Optional[int]:
 
 def human(n_bytes: float) -> str:
     """'1.5 GiB', '300 MiB', ... (binary units)."""
-    for unit, size in (("TiB", 2 ** 40), ("GiB", 2 ** 30), ("MiB", 2 ** 20)):
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
         if n_bytes >= size:
             return f"{n_bytes / size:.1f} {unit}"
-    return f"{n_bytes / 2 ** 10:.0f} KiB"
+    return f"{n_bytes / 2**10:.0f} KiB"
 
 
 def _proc_field(path: str, key: str) -> Optional[int]:
@@ -96,19 +110,28 @@ def budget() -> tuple[int, str]:
         limits.append((size, f"SIRF_MEMORY_LIMIT={env}"))
     available = _proc_field("/proc/meminfo", "MemAvailable")
     if available:
-        limits.append((int(AVAILABLE_FRACTION * available),
-                       f"{AVAILABLE_FRACTION:.0%} of the available memory ({human(available)})"))
+        limits.append(
+            (
+                int(AVAILABLE_FRACTION * available),
+                f"{AVAILABLE_FRACTION:.0%} of the available memory ({human(available)})",
+            )
+        )
     import resource
 
     for name, key, label in (("RLIMIT_AS", "VmSize", "ulimit -v"), ("RLIMIT_DATA", "VmData", "ulimit -d")):
         soft = resource.getrlimit(getattr(resource, name))[0]
         if soft != resource.RLIM_INFINITY:
-            limits.append((max(0, soft - (_proc_field("/proc/self/status", key) or 0)), f"the room left under {label} ({human(soft)})"))
+            limits.append(
+                (
+                    max(0, soft - (_proc_field("/proc/self/status", key) or 0)),
+                    f"the room left under {label} ({human(soft)})",
+                )
+            )
     room = _cgroup_room()
     if room is not None:
         limits.append((room, f"the room left in this cgroup's memory.max ({human(room)})"))
     if not limits:
-        return 2 ** 62, "no known limit"
+        return 2**62, "no known limit"
     return min(limits)
 
 
@@ -119,8 +142,9 @@ def require(n_bytes: float, what: str) -> None:
     """
     limit, reason = budget()
     if n_bytes > limit:
-        raise CliError(f"{what} needs about {human(n_bytes)} of memory, more than {reason}: "
-                       f"{human(limit)}; use smaller values")
+        raise CliError(
+            f"{what} needs about {human(n_bytes)} of memory, more than {reason}: {human(limit)}; use smaller values"
+        )
 
 
 def mesh_bytes(n_vertices: int) -> int:
@@ -145,4 +169,4 @@ def render_bytes(width: int, height: int, scale: float) -> int:
 
 def dictionary_limit() -> int:
     """The most memory a dictionary file's arrays may take: the budget, at most 1 GiB."""
-    return min(2 ** 30, budget()[0])
+    return min(2**30, budget()[0])

@@ -57,9 +57,14 @@ class ProgressBars:
         target = int(round(1000 * min(1.0, max(0.0, fraction))))
         with self._lock:
             if self._bar is None:
-                self._bar = tqdm(total=1000, desc=f"{self.prefix}{stage}", file=sys.stderr, leave=True,
-                                 dynamic_ncols=True,
-                                 bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} elapsed, {remaining} left")
+                self._bar = tqdm(
+                    total=1000,
+                    desc=f"{self.prefix}{stage}",
+                    file=sys.stderr,
+                    leave=True,
+                    dynamic_ncols=True,
+                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} elapsed, {remaining} left",
+                )
                 self._ticker = threading.Thread(target=self._tick, name="progress-tick", daemon=True)
                 self._ticker.start()
             elif stage != self._stage:

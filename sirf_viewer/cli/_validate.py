@@ -13,7 +13,7 @@ import re
 from typing import Callable, NoReturn, Optional
 
 #: the largest seed accepted (numpy's legacy generators take 32-bit seeds)
-MAX_SEED = 2 ** 32 - 1
+MAX_SEED = 2**32 - 1
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -59,8 +59,9 @@ def seed(text: str) -> int:
     return int_range(0, MAX_SEED)(text)
 
 
-def float_range(low: float, high: float = math.inf, low_open: bool = False, high_open: bool = False
-                ) -> Callable[[str], float]:
+def float_range(
+    low: float, high: float = math.inf, low_open: bool = False, high_open: bool = False
+) -> Callable[[str], float]:
     """A finite number in the interval from ``low`` to ``high`` (open ends when asked)."""
 
     def parse(text: str) -> float:
@@ -120,8 +121,22 @@ def comma_list(item: Callable[[str], float | int]) -> Callable[[str], list]:
     return parse
 
 
-_UNITS = {"": 1, "b": 1, "k": 10 ** 3, "kb": 10 ** 3, "m": 10 ** 6, "mb": 10 ** 6, "g": 10 ** 9, "gb": 10 ** 9,
-          "t": 10 ** 12, "tb": 10 ** 12, "kib": 2 ** 10, "mib": 2 ** 20, "gib": 2 ** 30, "tib": 2 ** 40}
+_UNITS = {
+    "": 1,
+    "b": 1,
+    "k": 10**3,
+    "kb": 10**3,
+    "m": 10**6,
+    "mb": 10**6,
+    "g": 10**9,
+    "gb": 10**9,
+    "t": 10**12,
+    "tb": 10**12,
+    "kib": 2**10,
+    "mib": 2**20,
+    "gib": 2**30,
+    "tib": 2**40,
+}
 
 
 def memory_size(text: str) -> str:
@@ -135,7 +150,7 @@ def memory_size(text: str) -> str:
     if not match or match.group(2).lower() not in _UNITS:
         raise argparse.ArgumentTypeError(f"must be a memory size like 4GB, 512MiB or auto, got {text!r}")
     n_bytes = float(match.group(1)) * _UNITS[match.group(2).lower()]
-    if not math.isfinite(n_bytes) or n_bytes < 1 or n_bytes > 2 ** 60:
+    if not math.isfinite(n_bytes) or n_bytes < 1 or n_bytes > 2**60:
         raise argparse.ArgumentTypeError(f"must be a memory size between 1 byte and 1 EiB, got {text!r}")
     return text.strip()
 
@@ -147,8 +162,9 @@ def scheduler_address(text: str) -> str:
     """A Dask scheduler address ``tcp://HOST:PORT`` (or tls://, ws://, wss://)."""
     match = re.fullmatch(r"(\w+)://(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.-]+):(\d+)/?", text.strip())
     if not match or match.group(1) not in SCHEDULER_SCHEMES:
-        raise argparse.ArgumentTypeError(f"must look like tcp://HOST:PORT ({', '.join(SCHEDULER_SCHEMES)}), "
-                                         f"got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"must look like tcp://HOST:PORT ({', '.join(SCHEDULER_SCHEMES)}), got {text!r}"
+        )
     if not 1 <= int(match.group(3)) <= 65535:
         raise argparse.ArgumentTypeError(f"port {match.group(3)} is out of range 1..65535")
     return text.strip()
@@ -167,4 +183,3 @@ def check_reachable(address: str, timeout: float = 3.0) -> Optional[str]:
             return None
     except OSError as exc:
         return exc.strerror or str(exc) or type(exc).__name__
-

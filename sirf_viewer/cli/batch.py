@@ -17,29 +17,45 @@ from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY, asset_path
 
 def add_parser(sub) -> argparse.ArgumentParser:
     parser = sub.add_parser(
-        "batch", help="descriptors of every mesh of a folder (Dask, cached)",
+        "batch",
+        help="descriptors of every mesh of a folder (Dask, cached)",
         description="For every mesh under DATASET_DIR (recursively; OFF, OBJ, PLY, STL): FPS points, "
-                    "the 8 low-level descriptors, SI-HKS, geodesic distances between the points and, with a "
-                    "dictionary, the sparse codes pooled per point and SI-RF. One .npz per mesh in CACHE_DIR, "
-                    "named by the mesh's content hash and the parameters; meshes already cached are skipped. "
-                    "Failures are listed in CACHE_DIR/failures.csv and make the exit status 1.")
+        "the 8 low-level descriptors, SI-HKS, geodesic distances between the points and, with a "
+        "dictionary, the sparse codes pooled per point and SI-RF. One .npz per mesh in CACHE_DIR, "
+        "named by the mesh's content hash and the parameters; meshes already cached are skipped. "
+        "Failures are listed in CACHE_DIR/failures.csv and make the exit status 1.",
+    )
     parser.add_argument("dataset", metavar="DATASET_DIR", help="folder of mesh files")
     parser.add_argument("-o", "--output", metavar="CACHE_DIR", required=True, help="cache folder")
     parser.add_argument("--points", type=v.int_range(2), default=1500, help="FPS points per mesh (default 1500)")
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
-    parser.add_argument("--dictionary", metavar="D", default=None,
-                        help=f"SISC dictionary file (default: the shipped {DEFAULT_DICTIONARY})")
-    parser.add_argument("--code-iterations", type=v.positive_int, default=20,
-                        help="ADMM iterations of the sparse coding (default 20)")
-    parser.add_argument("--distances", choices=("dijkstra", "heat", "fmm"), default="dijkstra",
-                        help="geodesic distances between the points: mesh-edge Dijkstra (default), "
-                             "heat method or fast marching")
-    parser.add_argument("--no-dictionary", action="store_true",
-                        help="skip SI-RF (only SI-HKS and geometry are cached)")
-    parser.add_argument("--scheduler", metavar="ADDRESS", default=None, type=v.scheduler_address,
-                        help="address of a running Dask scheduler, tcp://HOST:PORT (default: a local cluster)")
+    parser.add_argument(
+        "--dictionary",
+        metavar="D",
+        default=None,
+        help=f"SISC dictionary file (default: the shipped {DEFAULT_DICTIONARY})",
+    )
+    parser.add_argument(
+        "--code-iterations", type=v.positive_int, default=20, help="ADMM iterations of the sparse coding (default 20)"
+    )
+    parser.add_argument(
+        "--distances",
+        choices=("dijkstra", "heat", "fmm"),
+        default="dijkstra",
+        help="geodesic distances between the points: mesh-edge Dijkstra (default), heat method or fast marching",
+    )
+    parser.add_argument("--no-dictionary", action="store_true", help="skip SI-RF (only SI-HKS and geometry are cached)")
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        type=v.scheduler_address,
+        help="address of a running Dask scheduler, tcp://HOST:PORT (default: a local cluster)",
+    )
     parser.add_argument("--workers", type=v.int_range(1, 256), default=2, help="local worker processes (default 2)")
-    parser.add_argument("--memory-limit", default="4GB", type=v.memory_size, help="memory limit per local worker (default 4GB)")
+    parser.add_argument(
+        "--memory-limit", default="4GB", type=v.memory_size, help="memory limit per local worker (default 4GB)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -62,14 +78,15 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"{dictionary}: no such dictionary file (give --dictionary, or --no-dictionary)")
         from ._memory import dictionary_limit
 
-        load_dictionary(dictionary, max_bytes=dictionary_limit())   # refused here, not once per mesh
+        load_dictionary(dictionary, max_bytes=dictionary_limit())  # refused here, not once per mesh
     if args.scheduler is not None:
         reason = check_reachable(args.scheduler, timeout=3.0)
         if reason is not None:
             raise CliError(f"--scheduler {args.scheduler}: cannot reach the Dask scheduler ({reason})")
     try:
-        params = batch.make_params(args.points, args.seed, dictionary, args.code_iterations,
-                                   distance_method=args.distances)
+        params = batch.make_params(
+            args.points, args.seed, dictionary, args.code_iterations, distance_method=args.distances
+        )
         files = batch.find_meshes(args.dataset)
     except batch.BatchError as exc:
         raise CliError(str(exc)) from exc
@@ -90,9 +107,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"failed: {result.file}: {result.error}", file=sys.stderr)
 
     try:
-        summary = batch.run_batch(args.dataset, args.output, params, describe.describe_for_retrieval,
-                                  scheduler=args.scheduler, n_workers=args.workers,
-                                  memory_limit=args.memory_limit, on_result=on_result, files=files)
+        summary = batch.run_batch(
+            args.dataset,
+            args.output,
+            params,
+            describe.describe_for_retrieval,
+            scheduler=args.scheduler,
+            n_workers=args.workers,
+            memory_limit=args.memory_limit,
+            on_result=on_result,
+            files=files,
+        )
     except batch.BatchError as exc:
         raise CliError(str(exc)) from exc
     finally:
@@ -113,13 +138,15 @@ def _check_memory(args: argparse.Namespace) -> None:
     """
     from . import _memory as memory
 
-    need = 8 * args.points ** 2 + 80_000 * args.points
+    need = 8 * args.points**2 + 80_000 * args.points
     what = f"--points {args.points} (a {args.points} x {args.points} distance matrix per shape)"
     limit = memory.parse_size(args.memory_limit) if args.memory_limit != "auto" else None
     if args.scheduler is None and limit is not None:
         if need > limit:
-            raise CliError(f"{what} needs about {memory.human(need)} per worker, more than "
-                           f"--memory-limit {args.memory_limit}; use fewer points or a larger limit")
+            raise CliError(
+                f"{what} needs about {memory.human(need)} per worker, more than "
+                f"--memory-limit {args.memory_limit}; use fewer points or a larger limit"
+            )
     else:
         memory.require(need, what)
 
@@ -127,13 +154,17 @@ def _check_memory(args: argparse.Namespace) -> None:
 def print_summary(summary, cache_dir) -> None:
     """Counts, per-shape time and peak memory per worker, on stdout."""
     done = [r for r in summary.results if r.status == "done"]
-    print(f"{len(summary.results)} shapes in {summary.wall_seconds:.1f} s: done: {len(done)}, "
-          f"cached: {summary.count('cached')}, failed: {len(summary.failed)} -> {cache_dir}")
+    print(
+        f"{len(summary.results)} shapes in {summary.wall_seconds:.1f} s: done: {len(done)}, "
+        f"cached: {summary.count('cached')}, failed: {len(summary.failed)} -> {cache_dir}"
+    )
     if done:
         wall = np.array([r.seconds for r in done])
         cpu = np.array([r.cpu_seconds for r in done])
-        print(f"per shape: wall {wall.mean():.1f} s mean, {np.median(wall):.1f} s median, {wall.max():.1f} s max; "
-              f"cpu {cpu.mean():.1f} s mean")
+        print(
+            f"per shape: wall {wall.mean():.1f} s mean, {np.median(wall):.1f} s median, {wall.max():.1f} s max; "
+            f"cpu {cpu.mean():.1f} s mean"
+        )
     peak = defaultdict(float)
     for r in summary.results:
         if r.worker:

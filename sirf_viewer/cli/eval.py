@@ -25,51 +25,80 @@ from ._io import atomic_folder, atomic_path, check_output_folder
 
 THRESHOLD_SUMMARY = 0.15
 
-if TYPE_CHECKING:   # the engine is imported when a command runs, not to parse its arguments
+if TYPE_CHECKING:  # the engine is imported when a command runs, not to parse its arguments
     from sirf_viewer.engine.data.datasets import TOSCADataset
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
     parser = sub.add_parser(
-        "eval", help="correspondence accuracy on a TOSCA-layout data set (Fig. 6)",
+        "eval",
+        help="correspondence accuracy on a TOSCA-layout data set (Fig. 6)",
         description="Match every pair of a TOSCA-layout data set (vtx_5k/*.off, vtx_5k/corres/*.vts, "
-                    "test_pairs.txt) and report the fraction of matches within t of the target's "
-                    "geodesic diameter (t = 0..0.25) as CSV, JSON and a PNG plot.")
+        "test_pairs.txt) and report the fraction of matches within t of the target's "
+        "geodesic diameter (t = 0..0.25) as CSV, JSON and a PNG plot.",
+    )
     add_common_arguments(parser)
     parser.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="output folder")
     parser.add_argument("--descriptors", default="sirf,sihks", help="comma list of sirf,sihks (default both)")
-    parser.add_argument("--methods", default="raw,spectral,refined",
-                        help="comma list of raw,spectral,refined (default all)")
-    parser.add_argument("--side-functions", type=v.non_negative_int, default=None, metavar="K",
-                        help="side functions for raw SI-RF (default 6; 0: the plain nearest neighbour)")
-    parser.add_argument("--jobs", type=v.int_range(1, 256), default=1, metavar="N",
-                        help="worker processes, each matching runs of consecutive pairs with its own "
-                             "shape cache (default 1; the results do not depend on it)")
-    parser.add_argument("--cache-shapes", type=v.int_range(2), default=None, metavar="N",
-                        help="analysed shapes kept in memory between pairs (default 24, the engine's "
-                             "SHAPES_KEPT; "
-                             "about 60 MB each at 5k vertices; every shape of TOSCA's test pairs is "
-                             "then analysed and coded once)")
+    parser.add_argument(
+        "--methods", default="raw,spectral,refined", help="comma list of raw,spectral,refined (default all)"
+    )
+    parser.add_argument(
+        "--side-functions",
+        type=v.non_negative_int,
+        default=None,
+        metavar="K",
+        help="side functions for raw SI-RF (default 6; 0: the plain nearest neighbour)",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=v.int_range(1, 256),
+        default=1,
+        metavar="N",
+        help="worker processes, each matching runs of consecutive pairs with its own "
+        "shape cache (default 1; the results do not depend on it)",
+    )
+    parser.add_argument(
+        "--cache-shapes",
+        type=v.int_range(2),
+        default=None,
+        metavar="N",
+        help="analysed shapes kept in memory between pairs (default 24, the engine's "
+        "SHAPES_KEPT; "
+        "about 60 MB each at 5k vertices; every shape of TOSCA's test pairs is "
+        "then analysed and coded once)",
+    )
     return parser
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments shared with ``sirf sweep``."""
     parser.add_argument("dataset", metavar="DATASET_DIR", help="folder with vtx_5k/ (TOSCA layout)")
-    parser.add_argument("--pairs", default=None, metavar="PAIRS.txt",
-                        help="pairs file (default DATASET_DIR/test_pairs.txt)")
+    parser.add_argument(
+        "--pairs", default=None, metavar="PAIRS.txt", help="pairs file (default DATASET_DIR/test_pairs.txt)"
+    )
     parser.add_argument("--every", type=v.positive_int, default=1, metavar="N", help="use every N-th pair (default 1)")
-    parser.add_argument("--offset", type=v.non_negative_int, default=0, metavar="N",
-                        help="start at the N-th pair, 0-based (default 0; with --every 24 --offset 12: other pairs)")
+    parser.add_argument(
+        "--offset",
+        type=v.non_negative_int,
+        default=0,
+        metavar="N",
+        help="start at the N-th pair, 0-based (default 0; with --every 24 --offset 12: other pairs)",
+    )
     parser.add_argument("--limit", type=v.positive_int, default=None, metavar="N", help="use at most N pairs")
     parser.add_argument("--samples", type=v.int_range(3), default=1000, help="FPS points per shape (default 1000)")
-    parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
-                        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)")
+    parser.add_argument(
+        "--dictionary",
+        default=None,
+        metavar="DICT.npz",
+        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)",
+    )
     parser.add_argument("--seed", type=v.seed, default=0, help="seed (default 0)")
 
 
-def select_pairs(dataset: "TOSCADataset", pairs_file: Optional[str], every: int, limit: Optional[int],
-                 offset: int = 0) -> list[tuple[str, str]]:
+def select_pairs(
+    dataset: "TOSCADataset", pairs_file: Optional[str], every: int, limit: Optional[int], offset: int = 0
+) -> list[tuple[str, str]]:
     if every < 1:
         raise CliError(f"--every must be at least 1 (got {every})")
     if offset < 0:
@@ -79,8 +108,9 @@ def select_pairs(dataset: "TOSCADataset", pairs_file: Optional[str], every: int,
     all_pairs = dataset.pairs(pairs_file)
     pairs = all_pairs[offset::every]
     if not pairs:
-        raise CliError(f"--offset {offset}: the pairs file has {len(all_pairs)} pair(s), numbered "
-                       f"0..{len(all_pairs) - 1}")
+        raise CliError(
+            f"--offset {offset}: the pairs file has {len(all_pairs)} pair(s), numbered 0..{len(all_pairs) - 1}"
+        )
     if limit is not None:
         pairs = pairs[:limit]
     names = set(dataset.names())
@@ -98,7 +128,7 @@ def check_pair_meshes(dataset: "TOSCADataset", pairs: Sequence[tuple[str, str]])
 
     for name in sorted({n for pair in pairs for n in pair}):
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")        # repairs are reported when the shape is used
+            warnings.simplefilter("ignore")  # repairs are reported when the shape is used
             check_analysable(load_mesh(dataset.mesh_path(name)))
 
 
@@ -129,21 +159,47 @@ def write_reports(folder: str, records: Sequence[dict], summary: dict, meta: dic
     with atomic_path(os.path.join(folder, "pairs.csv")) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["source", "target", "descriptor", "method", "n_points", "within_0.15",
-                             "mean_error", "within_0.15_mirror_forgiven", "mean_error_mirror_forgiven", "seconds"])
+            writer.writerow(
+                [
+                    "source",
+                    "target",
+                    "descriptor",
+                    "method",
+                    "n_points",
+                    "within_0.15",
+                    "mean_error",
+                    "within_0.15_mirror_forgiven",
+                    "mean_error_mirror_forgiven",
+                    "seconds",
+                ]
+            )
             for r in records:
-                writer.writerow([r["source"], r["target"], r["descriptor"], r["method"], r["n"],
-                                 f"{r['within']:.6f}", f"{r['mean_error']:.6f}", f"{r['within_mirror']:.6f}",
-                                 f"{r['mean_error_mirror']:.6f}", f"{r['seconds']:.3f}"])
+                writer.writerow(
+                    [
+                        r["source"],
+                        r["target"],
+                        r["descriptor"],
+                        r["method"],
+                        r["n"],
+                        f"{r['within']:.6f}",
+                        f"{r['mean_error']:.6f}",
+                        f"{r['within_mirror']:.6f}",
+                        f"{r['mean_error_mirror']:.6f}",
+                        f"{r['seconds']:.3f}",
+                    ]
+                )
     with atomic_path(os.path.join(folder, "curves.csv")) as tmp:
         with open(tmp, "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["source", "target", "descriptor", "method", "mirror_forgiven"]
-                            + [f"{t:.2f}" for t in DEFAULT_THRESHOLDS])
+            writer.writerow(
+                ["source", "target", "descriptor", "method", "mirror_forgiven"]
+                + [f"{t:.2f}" for t in DEFAULT_THRESHOLDS]
+            )
             for r in records:
                 for mirror, key in ((0, "curve"), (1, "curve_mirror")):
-                    writer.writerow([r["source"], r["target"], r["descriptor"], r["method"], mirror]
-                                    + [f"{v:.6f}" for v in r[key]])
+                    writer.writerow(
+                        [r["source"], r["target"], r["descriptor"], r["method"], mirror] + [f"{v:.6f}" for v in r[key]]
+                    )
             for descriptor, methods in summary.items():
                 for method, s in methods.items():
                     for mirror, key in ((0, "curve"), (1, "curve_mirror_forgiven")):
@@ -173,8 +229,13 @@ def plot_curves(summary: dict, path: str, mirror: bool = False) -> None:
     for ax, key, title in ((axes[0], "curve", "direct"), (axes[1], "curve_mirror_forgiven", "mirror forgiven")):
         for descriptor, methods in summary.items():
             for method, s in methods.items():
-                ax.plot(DEFAULT_THRESHOLDS, s[key], STYLES.get(method, "-"), color=COLOURS.get(descriptor),
-                        label=f"{LABELS.get(descriptor, descriptor)} {method} ({s['within_0.15' if key == 'curve' else 'within_0.15_mirror_forgiven']:.2f})")
+                ax.plot(
+                    DEFAULT_THRESHOLDS,
+                    s[key],
+                    STYLES.get(method, "-"),
+                    color=COLOURS.get(descriptor),
+                    label=f"{LABELS.get(descriptor, descriptor)} {method} ({s['within_0.15' if key == 'curve' else 'within_0.15_mirror_forgiven']:.2f})",
+                )
         ax.axvline(THRESHOLD_SUMMARY, color="0.7", lw=0.8)
         ax.set_xlabel("geodesic error / geodesic diameter")
         ax.set_title(title)
@@ -229,21 +290,38 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise CliError(f"--jobs must be at least 1, got {args.jobs}")
     try:
-        records = evaluate_pairs(args.dataset, pairs, runs, options, ShapeAnalysis.from_file, dictionary=dictionary,
-                                 jobs=args.jobs, cache_shapes=cache_shapes, on_pair=print_pair)
+        records = evaluate_pairs(
+            args.dataset,
+            pairs,
+            runs,
+            options,
+            ShapeAnalysis.from_file,
+            dictionary=dictionary,
+            jobs=args.jobs,
+            cache_shapes=cache_shapes,
+            on_pair=print_pair,
+        )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     summary = summarise(records)
-    meta = {"dataset": os.path.abspath(args.dataset), "pairs": [list(p) for p in pairs], "samples": args.samples,
-            "side_functions": args.side_functions,
-            "seed": args.seed, "dictionary": args.dictionary, "threshold": THRESHOLD_SUMMARY,
-            "errors": "geodesic error / target geodesic diameter"}
+    meta = {
+        "dataset": os.path.abspath(args.dataset),
+        "pairs": [list(p) for p in pairs],
+        "samples": args.samples,
+        "side_functions": args.side_functions,
+        "seed": args.seed,
+        "dictionary": args.dictionary,
+        "threshold": THRESHOLD_SUMMARY,
+        "errors": "geodesic error / target geodesic diameter",
+    }
     with atomic_folder(args.output) as staging:
         write_reports(staging, records, summary, meta)
     for descriptor, methods_summary in summary.items():
         for method, s in methods_summary.items():
-            print(f"{LABELS.get(descriptor, descriptor)} {method}: within 0.15 {s['within_0.15']:.3f}, "
-                  f"mean error {s['mean_error']:.4f} (mirror forgiven {s['within_0.15_mirror_forgiven']:.3f}, "
-                  f"{s['mean_error_mirror_forgiven']:.4f}); {s['mean_seconds_per_pair']:.1f} s/pair")
+            print(
+                f"{LABELS.get(descriptor, descriptor)} {method}: within 0.15 {s['within_0.15']:.3f}, "
+                f"mean error {s['mean_error']:.4f} (mirror forgiven {s['within_0.15_mirror_forgiven']:.3f}, "
+                f"{s['mean_error_mirror_forgiven']:.4f}); {s['mean_seconds_per_pair']:.1f} s/pair"
+            )
     print(f"-> {args.output}")
     return 0

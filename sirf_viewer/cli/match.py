@@ -23,30 +23,54 @@ from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY, asset_path
 
 def add_parser(sub) -> argparse.ArgumentParser:
     parser = sub.add_parser(
-        "match", help="correspondence between two meshes (SI-RF or SI-HKS; raw, spectral or refined)",
+        "match",
+        help="correspondence between two meshes (SI-RF or SI-HKS; raw, spectral or refined)",
         description="Match feature points of SRC to vertices of TGT. Writes one 'src_vertex tgt_vertex' "
-                    "line per matched source point, 0-based vertex ids of the files as given. With "
-                    "--method refined every source vertex gets a line (unless --source-vertices).")
+        "line per matched source point, 0-based vertex ids of the files as given. With "
+        "--method refined every source vertex gets a line (unless --source-vertices).",
+    )
     parser.add_argument("source", metavar="SRC", help="source mesh (OFF, OBJ, PLY, STL)")
     parser.add_argument("target", metavar="TGT", help="target mesh")
     parser.add_argument("-o", "--output", required=True, metavar="MAP.txt", help="output map file")
-    parser.add_argument("--dictionary", default=None, metavar="DICT.npz",
-                        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)")
-    parser.add_argument("--descriptor", choices=("sirf", "sihks"), default="sirf",
-                        help="per-point feature (default sirf)")
-    parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
-                        help="raw nearest neighbour, spectral matching, or a refined dense map (default raw)")
-    parser.add_argument("--samples", type=v.int_range(3), default=1000,
-                        help="FPS feature points on each shape (default 1000)")
-    parser.add_argument("--source-vertices", default=None, metavar="FILE",
-                        help="match exactly these source vertices (one 0-based file id per line)")
+    parser.add_argument(
+        "--dictionary",
+        default=None,
+        metavar="DICT.npz",
+        help="SISC dictionary for SI-RF (default: the shipped default_dictionary.npz)",
+    )
+    parser.add_argument(
+        "--descriptor", choices=("sirf", "sihks"), default="sirf", help="per-point feature (default sirf)"
+    )
+    parser.add_argument(
+        "--method",
+        choices=("raw", "spectral", "refined"),
+        default="raw",
+        help="raw nearest neighbour, spectral matching, or a refined dense map (default raw)",
+    )
+    parser.add_argument(
+        "--samples", type=v.int_range(3), default=1000, help="FPS feature points on each shape (default 1000)"
+    )
+    parser.add_argument(
+        "--source-vertices",
+        default=None,
+        metavar="FILE",
+        help="match exactly these source vertices (one 0-based file id per line)",
+    )
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of every random choice (default 0)")
-    parser.add_argument("--cache", default=None, metavar="DIR",
-                        help="per-shape cache folder (created): each shape's descriptors, eigenpairs, SI-RF "
-                             "features and point distances are read from it when there and written to it "
-                             "otherwise, so a template matched against many shapes is analysed once")
-    parser.add_argument("-v", "--verbose", action="store_true",
-                        help="also print the refinement check (criterion, each candidate's score, the map kept)")
+    parser.add_argument(
+        "--cache",
+        default=None,
+        metavar="DIR",
+        help="per-shape cache folder (created): each shape's descriptors, eigenpairs, SI-RF "
+        "features and point distances are read from it when there and written to it "
+        "otherwise, so a template matched against many shapes is analysed once",
+    )
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also print the refinement check (criterion, each candidate's score, the map kept)",
+    )
     return parser
 
 
@@ -55,8 +79,7 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
     if not quality:
         return []
     scores = ", ".join(f"{name} {value:.4f}" for name, value in quality["scores"].items())
-    return [f"refinement check: {quality['criterion']}",
-            f"  scores: {scores}; kept: {quality['kept']}"]
+    return [f"refinement check: {quality['criterion']}", f"  scores: {scores}; kept: {quality['kept']}"]
 
 
 def read_vertex_ids(path: str, n_original: int) -> np.ndarray:
@@ -88,7 +111,7 @@ def resolve_dictionary(path: Optional[str], descriptor: str):
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
     if path is None:
-        default = default_dictionary_path()     # shipped inside the package
+        default = default_dictionary_path()  # shipped inside the package
         if default is None:
             raise CliError(f"no --dictionary given and the default {asset_path(DEFAULT_DICTIONARY)} is missing")
         path = str(default)
@@ -116,17 +139,19 @@ def run(args: argparse.Namespace) -> int:
         file_ids = read_vertex_ids(args.source_vertices, source.mesh.n_original)
         clean_ids = source.mesh.clean_ids(file_ids)
     if target.mesh.n_vertices < args.samples:
-        raise CliError(f"{args.target}: the target has {target.mesh.n_vertices} vertices, "
-                       f"fewer than --samples {args.samples}")
+        raise CliError(
+            f"{args.target}: the target has {target.mesh.n_vertices} vertices, fewer than --samples {args.samples}"
+        )
     if clean_ids is None and source.mesh.n_vertices < args.samples:
-        raise CliError(f"{args.source}: the source has {source.mesh.n_vertices} vertices, "
-                       f"fewer than --samples {args.samples}")
+        raise CliError(
+            f"{args.source}: the source has {source.mesh.n_vertices} vertices, fewer than --samples {args.samples}"
+        )
     try:
-        options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples,
-                               seed=args.seed)
+        options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples, seed=args.seed)
         with progress_bar() as bars:
-            result = match_shapes_cached(source, target, cache, options, dictionary=dictionary,
-                                         source_vertices=clean_ids, progress=bars)
+            result = match_shapes_cached(
+                source, target, cache, options, dictionary=dictionary, source_vertices=clean_ids, progress=bars
+            )
     except MeshError:
         raise
     except ValueError as exc:  # engine input errors (dictionary, samples, rings)
@@ -137,8 +162,10 @@ def run(args: argparse.Namespace) -> int:
         np.savetxt(tmp, np.column_stack([src_file, tgt_file]), fmt="%d")
     timing = ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())
     cached = "" if cache is None else "; cache " + ", ".join(sorted(cache.last_status.values()))
-    print(f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
-          f"{timing}{cached}) -> {args.output}")
+    print(
+        f"{args.source} -> {args.target}: {src_file.size} matches ({args.descriptor}, {args.method}; "
+        f"{timing}{cached}) -> {args.output}"
+    )
     if getattr(args, "verbose", False):
         for line in describe_quality(result.quality):
             print(line)

@@ -32,38 +32,80 @@ def _size(text: str) -> tuple[int, int]:
 
 def add_parser(sub) -> argparse.ArgumentParser:
     parser = sub.add_parser(
-        "render", help="render a figure (shading, rings, correspondences) to PNG without a window",
+        "render",
+        help="render a figure (shading, rings, correspondences) to PNG without a window",
         description="Draw the viewer's figures off-screen (no X server needed; VTK renders through EGL) "
-                    "and write a PNG. Line widths, point sizes and fonts scale with --scale.")
+        "and write a PNG. Line widths, point sizes and fonts scale with --scale.",
+    )
     parser.add_argument("shape_a", help="mesh file of shape A")
     parser.add_argument("shape_b", nargs="?", help="mesh file of shape B (needed for correspondence views)")
     parser.add_argument("--out", "-o", required=True, help="output .png file")
-    parser.add_argument("--view", choices=VIEWS, default="shapes",
-                        help="what to draw (default: shapes, i.e. A and B side by side, shaded; "
-                             "correspondence and figure5 run matches first: figure5 runs four)")
+    parser.add_argument(
+        "--view",
+        choices=VIEWS,
+        default="shapes",
+        help="what to draw (default: shapes, i.e. A and B side by side, shaded; "
+        "correspondence and figure5 run matches first: figure5 runs four)",
+    )
     parser.add_argument("--size", type=_size, default=(800, 500), help="figure size at scale 1, WxH (default 800x500)")
-    parser.add_argument("--scale", type=v.float_range(1.0, 4.0), default=1.0, help="resolution multiplier 1-4 (default 1)")
+    parser.add_argument(
+        "--scale", type=v.float_range(1.0, 4.0), default=1.0, help="resolution multiplier 1-4 (default 1)"
+    )
     parser.add_argument("--transparent", action="store_true", help="transparent background")
-    parser.add_argument("--descriptor", default="SDF", help="shading for --view shapes (default SDF); "
-                        "one of SDF, 'SI-HKS 1'..'SI-HKS 6', AGD, or 'none'")
+    parser.add_argument(
+        "--descriptor",
+        default="SDF",
+        help="shading for --view shapes (default SDF); one of SDF, 'SI-HKS 1'..'SI-HKS 6', AGD, or 'none'",
+    )
     parser.add_argument("--cmap", default="viridis", help="matplotlib colormap (default viridis)")
-    parser.add_argument("--ring-vertex", type=v.non_negative_int, action="append", default=[], metavar="ID",
-                        help="draw the rings of this vertex of A (0-based file id; repeatable)")
-    parser.add_argument("--feature-points", type=v.non_negative_int, default=0, metavar="N",
-                        help="draw N FPS feature points with their rings (default 0)")
-    parser.add_argument("--radius", type=v.radius_fraction, default=0.08, help="ring radius / geodesic diameter (default 0.08)")
+    parser.add_argument(
+        "--ring-vertex",
+        type=v.non_negative_int,
+        action="append",
+        default=[],
+        metavar="ID",
+        help="draw the rings of this vertex of A (0-based file id; repeatable)",
+    )
+    parser.add_argument(
+        "--feature-points",
+        type=v.non_negative_int,
+        default=0,
+        metavar="N",
+        help="draw N FPS feature points with their rings (default 0)",
+    )
+    parser.add_argument(
+        "--radius", type=v.radius_fraction, default=0.08, help="ring radius / geodesic diameter (default 0.08)"
+    )
     parser.add_argument("--rings", type=v.positive_int, default=4, help="Nr (default 4)")
     parser.add_argument("--samples", type=v.int_range(3), default=80, help="Ns (default 80)")
-    parser.add_argument("--feature", choices=("SI-RF", "SI-HKS"), default="SI-RF",
-                        help="feature for --view correspondence (default SI-RF)")
-    parser.add_argument("--method", choices=("raw", "spectral", "refined"), default="raw",
-                        help="matching method for --view correspondence (default raw)")
+    parser.add_argument(
+        "--feature",
+        choices=("SI-RF", "SI-HKS"),
+        default="SI-RF",
+        help="feature for --view correspondence (default SI-RF)",
+    )
+    parser.add_argument(
+        "--method",
+        choices=("raw", "spectral", "refined"),
+        default="raw",
+        help="matching method for --view correspondence (default raw)",
+    )
     parser.add_argument("--points", type=v.int_range(3), default=1000, help="FPS points matched (default 1000)")
-    parser.add_argument("--lines", type=v.non_negative_int, default=150, help="correspondence lines drawn (default 150)")
-    parser.add_argument("--threshold", type=v.positive_float, default=0.15,
-                        help="geodesic error (fraction of the diameter) drawn green (default 0.15)")
-    parser.add_argument("--ground-truth", metavar="MAP", help="map file 'source target' (0-based), or "
-                        "'A.vts,B.vts'; default: found next to the meshes (demo map, TOSCA corres/)")
+    parser.add_argument(
+        "--lines", type=v.non_negative_int, default=150, help="correspondence lines drawn (default 150)"
+    )
+    parser.add_argument(
+        "--threshold",
+        type=v.positive_float,
+        default=0.15,
+        help="geodesic error (fraction of the diameter) drawn green (default 0.15)",
+    )
+    parser.add_argument(
+        "--ground-truth",
+        metavar="MAP",
+        help="map file 'source target' (0-based), or "
+        "'A.vts,B.vts'; default: found next to the meshes (demo map, TOSCA corres/)",
+    )
     parser.add_argument("--dictionary", help="SI-RF dictionary .npz (default: the shipped default_dictionary.npz)")
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of FPS and matching (default 0)")
     return parser
@@ -79,11 +121,15 @@ def _check(args) -> str:
     check_output_file(args.out, (".png",), [args.shape_a, args.shape_b, args.dictionary, *gt_files])
     from . import _memory as memory
 
-    memory.require(memory.render_bytes(args.size[0], args.size[1], args.scale),
-                   f"--size {args.size[0]}x{args.size[1]} --scale {args.scale:g}")
+    memory.require(
+        memory.render_bytes(args.size[0], args.size[1], args.scale),
+        f"--size {args.size[0]}x{args.size[1]} --scale {args.scale:g}",
+    )
     if args.feature_points:
-        memory.require(memory.rings_bytes(args.feature_points, args.rings, args.samples),
-                       f"--feature-points {args.feature_points} x --rings {args.rings} x --samples {args.samples}")
+        memory.require(
+            memory.rings_bytes(args.feature_points, args.rings, args.samples),
+            f"--feature-points {args.feature_points} x --rings {args.rings} x --samples {args.samples}",
+        )
     if view != "shapes":
         memory.require(2 * memory.codes_bytes(args.points, 8, 80, 80), f"--points {args.points}")
     return view
@@ -116,8 +162,9 @@ def _shapes_views(args, a, b):
         if column is not None:
             with progress_bar() as bars:
                 values = viewer.shading_values(shape, progress=bars)[:, column]
-        view = scene.shape_view(shape.mesh, values, title=args.descriptor if column is not None else None,
-                                cmap=args.cmap)
+        view = scene.shape_view(
+            shape.mesh, values, title=args.descriptor if column is not None else None, cmap=args.cmap
+        )
         view.layers[0].scalar_bar_title = None if column is None else f"{args.descriptor} ({len(views) + 1})"
         tube = tube_radius_for(shape.mesh.vertices)
         if ring_ids:
@@ -126,15 +173,21 @@ def _shapes_views(args, a, b):
                 rings = viewer.compute_ring_set(shape, centers, params, progress=bars)
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/click"):
                 view.put(layer)
-            view.put(scene.point_layer(shape.mesh.vertices[centers], "pick",
-                                       radius=0.006 * bbox_diagonal(shape.mesh.vertices)))
+            view.put(
+                scene.point_layer(
+                    shape.mesh.vertices[centers], "pick", radius=0.006 * bbox_diagonal(shape.mesh.vertices)
+                )
+            )
         if args.feature_points:
             with progress_bar() as bars:
                 rings = viewer.feature_rings(shape, args.feature_points, params, seed=args.seed, progress=bars)
             for layer in scene.rings_layers(rings.positions, rings.ok, tube, prefix="rings/fps"):
                 view.put(layer)
-            view.put(scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
-                                       radius=0.005 * bbox_diagonal(shape.mesh.vertices)))
+            view.put(
+                scene.point_layer(
+                    shape.mesh.vertices[rings.centers], "fps", radius=0.005 * bbox_diagonal(shape.mesh.vertices)
+                )
+            )
         views.append(view)
     del np
     return views
@@ -155,8 +208,9 @@ def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
     from sirf_viewer import scene
     from sirf_viewer.engine.api import viewer
 
-    settings = viewer.MatchSettings(descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed,
-                                   dictionary=args.dictionary or "")
+    settings = viewer.MatchSettings(
+        descriptor=descriptor, method=method, n_samples=args.points, seed=args.seed, dictionary=args.dictionary or ""
+    )
     with progress_bar() as bars:
         result = viewer.run_match(a, b, settings, dictionary, progress=bars)
     errors = None
@@ -165,9 +219,18 @@ def _match_view(args, a, b, gt, descriptor: str, method: str, dictionary):
     title = f"{descriptor} {method}"
     if errors is not None:
         title += f"  {float((errors <= args.threshold).mean()):.1%} correct"
-    view = scene.correspondence_view(a.mesh, b.mesh, result.source_vertices, result.target_vertices, errors=errors,
-                                     threshold=args.threshold, n_lines=args.lines, title=title, seed=args.seed,
-                                     aspect=args.size[0] / args.size[1])   # 2x2 panels keep the figure's aspect
+    view = scene.correspondence_view(
+        a.mesh,
+        b.mesh,
+        result.source_vertices,
+        result.target_vertices,
+        errors=errors,
+        threshold=args.threshold,
+        n_lines=args.lines,
+        title=title,
+        seed=args.seed,
+        aspect=args.size[0] / args.size[1],
+    )  # 2x2 panels keep the figure's aspect
     return view, errors
 
 
@@ -207,11 +270,12 @@ def _run(args: argparse.Namespace) -> int:
             view, errors = _match_view(args, a, b, gt, descriptor, method, dictionary)
             views.append(view)
             if errors is not None:
-                print(f"{descriptor} {method}: {float((errors <= args.threshold).mean()):.3f} of "
-                      f"{errors.size} matches within {args.threshold:g} of the geodesic diameter")
+                print(
+                    f"{descriptor} {method}: {float((errors <= args.threshold).mean()):.3f} of "
+                    f"{errors.size} matches within {args.threshold:g} of the geodesic diameter"
+                )
         if view_kind == "figure5":
             shape = (2, 2)
-    width, height = export_png(views, args.out, args.size, scale=args.scale, shape=shape,
-                               transparent=args.transparent)
+    width, height = export_png(views, args.out, args.size, scale=args.scale, shape=shape, transparent=args.transparent)
     print(f"wrote {args.out} ({width}x{height})")
     return 0

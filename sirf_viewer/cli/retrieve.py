@@ -32,48 +32,87 @@ PAPER_MCGILL = {  # the paper's Table 1 (McGill articulated shapes), for referen
 
 def add_parser(sub) -> argparse.ArgumentParser:
     parser = sub.add_parser(
-        "retrieve", help="shape retrieval over a batch cache: metrics, PR curve, distances",
+        "retrieve",
+        help="shape retrieval over a batch cache: metrics, PR curve, distances",
         description="Builds the spatially-sensitive bag of features of every shape cached by 'sirf batch' "
-                    "(SI-RF: sparse codes as soft words; SI-HKS: k-means vocabulary), ranks the shapes by L2 "
-                    "distance and scores the rankings (NN, FT, ST, E, DCG; Shilane et al. 2004).")
+        "(SI-RF: sparse codes as soft words; SI-HKS: k-means vocabulary), ranks the shapes by L2 "
+        "distance and scores the rankings (NN, FT, ST, E, DCG; Shilane et al. 2004).",
+    )
     parser.add_argument("cache", metavar="CACHE_DIR", help="folder written by 'sirf batch'")
-    parser.add_argument("--labels", metavar="LABELS.csv", default=None,
-                        help="CSV 'file,class' (file as listed by sirf batch, or its base name); default: "
-                             "sub-folder name, or the file name without trailing digits")
+    parser.add_argument(
+        "--labels",
+        metavar="LABELS.csv",
+        default=None,
+        help="CSV 'file,class' (file as listed by sirf batch, or its base name); default: "
+        "sub-folder name, or the file name without trailing digits",
+    )
     parser.add_argument("-o", "--output", metavar="REPORT_DIR", required=True, help="report folder")
-    parser.add_argument("--sigma", type=v.positive_float, default=None,
-                        help="spatial kernel width, fraction of the geodesic diameter (default 0.1)")
-    parser.add_argument("--power", type=v.positive_float, default=1.0,
-                        help="SI-HKS: power applied to the normalised SS-BoF entries (default 1, Shape Google; "
-                             "0.5: Hellinger)")
-    parser.add_argument("--sirf-power", type=v.positive_float, default=DEFAULT_SIRF_POWER,
-                        help=f"SI-RF: the same power (default {DEFAULT_SIRF_POWER:g})")
-    parser.add_argument("--sirf-words", choices=SIRF_WORDS, default=DEFAULT_SIRF_WORDS,
-                        help="SI-RF word weights of a point: 'signed' (default): positive and negative code "
-                             "parts summed over the shifts (2 x 640 words), not normalised per point, so the code "
-                             "mass and sign of a point count (see --sirf-blocks); 'mass': |code| summed over the "
-                             "shifts, the same way; 'pooled': |code| sums normalised "
-                             "per point and dimension (each point a distribution over the words; the paper's reading)")
-    parser.add_argument("--sirf-blocks", choices=SIRF_BLOCKS, default=DEFAULT_SIRF_BLOCKS,
-                        help="signed/mass words: 'dimension-sign' (default): one SS-BoF per descriptor dimension "
-                             "and code sign (16 blocks of 80 words), each normalised on its own, concatenated (no "
-                             "co-occurrence across blocks); 'dimension': one per dimension, both signs together "
-                             "(mass words: always one per dimension); 'none': one SS-BoF over all words with "
-                             "per-dimension weights (an older default)")
-    parser.add_argument("--failed-rings", choices=FAILED_RINGS, default=DEFAULT_FAILED_RINGS,
-                        help="signed/mass words of points whose rings failed: 'idw' (default): the inverse-"
-                             "distance weighted mean of those of the --fill-neighbours geodesically nearest points "
-                             "with valid rings; 'nearest': those of the nearest one; 'drop': the point takes no part")
-    parser.add_argument("--fill-neighbours", type=v.positive_int, default=None,
-                        help="valid points an 'idw' fill averages (default 5)")
-    parser.add_argument("--sirf-word-weights", choices=SIRF_WORD_WEIGHTS, default=DEFAULT_SIRF_WORD_WEIGHTS,
-                        help="signed words in blocks: 'variation' (default): each word weighted by the coefficient "
-                             "of variation of its share over the collection's shapes, to the power "
-                             "--sirf-weight-power (learned without labels, like a vocabulary); 'none'")
-    parser.add_argument("--sirf-weight-power", type=v.non_negative_float, default=None,
-                        help="exponent of those word weights (default 2)")
-    parser.add_argument("--no-balance", action="store_true",
-                        help="pooled words: do not give the 8 descriptor dimensions equal weight")
+    parser.add_argument(
+        "--sigma",
+        type=v.positive_float,
+        default=None,
+        help="spatial kernel width, fraction of the geodesic diameter (default 0.1)",
+    )
+    parser.add_argument(
+        "--power",
+        type=v.positive_float,
+        default=1.0,
+        help="SI-HKS: power applied to the normalised SS-BoF entries (default 1, Shape Google; 0.5: Hellinger)",
+    )
+    parser.add_argument(
+        "--sirf-power",
+        type=v.positive_float,
+        default=DEFAULT_SIRF_POWER,
+        help=f"SI-RF: the same power (default {DEFAULT_SIRF_POWER:g})",
+    )
+    parser.add_argument(
+        "--sirf-words",
+        choices=SIRF_WORDS,
+        default=DEFAULT_SIRF_WORDS,
+        help="SI-RF word weights of a point: 'signed' (default): positive and negative code "
+        "parts summed over the shifts (2 x 640 words), not normalised per point, so the code "
+        "mass and sign of a point count (see --sirf-blocks); 'mass': |code| summed over the "
+        "shifts, the same way; 'pooled': |code| sums normalised "
+        "per point and dimension (each point a distribution over the words; the paper's reading)",
+    )
+    parser.add_argument(
+        "--sirf-blocks",
+        choices=SIRF_BLOCKS,
+        default=DEFAULT_SIRF_BLOCKS,
+        help="signed/mass words: 'dimension-sign' (default): one SS-BoF per descriptor dimension "
+        "and code sign (16 blocks of 80 words), each normalised on its own, concatenated (no "
+        "co-occurrence across blocks); 'dimension': one per dimension, both signs together "
+        "(mass words: always one per dimension); 'none': one SS-BoF over all words with "
+        "per-dimension weights (an older default)",
+    )
+    parser.add_argument(
+        "--failed-rings",
+        choices=FAILED_RINGS,
+        default=DEFAULT_FAILED_RINGS,
+        help="signed/mass words of points whose rings failed: 'idw' (default): the inverse-"
+        "distance weighted mean of those of the --fill-neighbours geodesically nearest points "
+        "with valid rings; 'nearest': those of the nearest one; 'drop': the point takes no part",
+    )
+    parser.add_argument(
+        "--fill-neighbours", type=v.positive_int, default=None, help="valid points an 'idw' fill averages (default 5)"
+    )
+    parser.add_argument(
+        "--sirf-word-weights",
+        choices=SIRF_WORD_WEIGHTS,
+        default=DEFAULT_SIRF_WORD_WEIGHTS,
+        help="signed words in blocks: 'variation' (default): each word weighted by the coefficient "
+        "of variation of its share over the collection's shapes, to the power "
+        "--sirf-weight-power (learned without labels, like a vocabulary); 'none'",
+    )
+    parser.add_argument(
+        "--sirf-weight-power",
+        type=v.non_negative_float,
+        default=None,
+        help="exponent of those word weights (default 2)",
+    )
+    parser.add_argument(
+        "--no-balance", action="store_true", help="pooled words: do not give the 8 descriptor dimensions equal weight"
+    )
     parser.add_argument("--words", type=v.int_range(2, 4096), default=48, help="SI-HKS vocabulary size (default 48)")
     parser.add_argument("--seed", type=v.seed, default=0, help="seed of the k-means vocabulary (default 0)")
     return parser
@@ -95,8 +134,10 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     files, caches = usable_shapes(manifest, Path(args.cache))
     if not manifest.get("complete", True):
-        print(f"note: the batch run in {args.cache} is unfinished (running or killed): "
-              f"{len(files)} shape(s) available so far")
+        print(
+            f"note: the batch run in {args.cache} is unfinished (running or killed): "
+            f"{len(files)} shape(s) available so far"
+        )
     labels = read_labels(args.labels, files) if args.labels else retrieval.class_labels_from_names(files)
     keep = [k for k, label in enumerate(labels) if label is not None]
     if len(keep) < len(files):
@@ -107,29 +148,36 @@ def run(args: argparse.Namespace) -> int:
     for name, value in (("--power", args.power), ("--sirf-power", args.sirf_power)):
         if not value > 0:
             raise CliError(f"{name} must be positive (got {value})")
-    fill_neighbours = (retrieval.DEFAULT_FILL_NEIGHBOURS if args.fill_neighbours is None
-                       else args.fill_neighbours)
-    weight_power = (retrieval.DEFAULT_WORD_WEIGHT_POWER if args.sirf_weight_power is None
-                    else args.sirf_weight_power)
+    fill_neighbours = retrieval.DEFAULT_FILL_NEIGHBOURS if args.fill_neighbours is None else args.fill_neighbours
+    weight_power = retrieval.DEFAULT_WORD_WEIGHT_POWER if args.sirf_weight_power is None else args.sirf_weight_power
     if fill_neighbours < 1:
         raise CliError(f"--fill-neighbours must be at least 1 (got {fill_neighbours})")
     if not weight_power >= 0:
         raise CliError(f"--sirf-weight-power must be non-negative (got {weight_power})")
-    options = RetrievalOptions(sigma=sigma, n_words=args.words, seed=args.seed, power=args.power,
-                               balance=not args.no_balance, sirf_words=args.sirf_words, sirf_power=args.sirf_power,
-                               sirf_blocks=args.sirf_blocks, failed_rings=args.failed_rings,
-                               fill_neighbours=fill_neighbours, sirf_word_weights=args.sirf_word_weights,
-                               sirf_weight_power=weight_power)
+    options = RetrievalOptions(
+        sigma=sigma,
+        n_words=args.words,
+        seed=args.seed,
+        power=args.power,
+        balance=not args.no_balance,
+        sirf_words=args.sirf_words,
+        sirf_power=args.sirf_power,
+        sirf_blocks=args.sirf_blocks,
+        failed_rings=args.failed_rings,
+        fill_neighbours=fill_neighbours,
+        sirf_word_weights=args.sirf_word_weights,
+        sirf_weight_power=weight_power,
+    )
     try:
         vectors = shape_vectors(load_entries(caches), options)
-    except batch.CacheEntryError as exc:     # a corrupt entry: named in one line
+    except batch.CacheEntryError as exc:  # a corrupt entry: named in one line
         raise CliError(str(exc)) from exc
     except retrieval.RetrievalInputError as exc:
         hint = " (--sirf-words pooled reads the older cache; --no-balance skips the dimensions)"
         raise CliError(f"{args.cache}: {exc}{hint}") from exc
     if "sirf" not in vectors:
         print("the cache has no sparse codes (batch run without a dictionary): SI-RF left out")
-    with atomic_folder(args.output) as staging:      # the report appears whole or not at all
+    with atomic_folder(args.output) as staging:  # the report appears whole or not at all
         report_dir = Path(staging)
         metrics, per_class, curves = {}, {}, {}
         for method, X in vectors.items():
@@ -141,14 +189,26 @@ def run(args: argparse.Namespace) -> int:
             write_distances(report_dir / f"distances_{method}.csv", files, D)
         write_json(report_dir / "metrics.json", metrics)
         write_per_class(report_dir / "per_class.csv", per_class)
-        settings = {"shapes": len(files), "classes": len(set(labels)), "sigma": sigma, "words": args.words,
-                    "power": args.power, "sirf_power": args.sirf_power, "sirf_words": args.sirf_words,
-                    "sirf_blocks": args.sirf_blocks, "failed_rings": args.failed_rings,
-                    "fill_neighbours": fill_neighbours, "sirf_word_weights": args.sirf_word_weights,
-                    "sirf_weight_power": weight_power,
-                    "balance_dimensions": not args.no_balance,
-                    "seed": args.seed, "batch_complete": bool(manifest.get("complete", True)),
-                    "params": manifest.get("params", {}), "files": files, "labels": labels}
+        settings = {
+            "shapes": len(files),
+            "classes": len(set(labels)),
+            "sigma": sigma,
+            "words": args.words,
+            "power": args.power,
+            "sirf_power": args.sirf_power,
+            "sirf_words": args.sirf_words,
+            "sirf_blocks": args.sirf_blocks,
+            "failed_rings": args.failed_rings,
+            "fill_neighbours": fill_neighbours,
+            "sirf_word_weights": args.sirf_word_weights,
+            "sirf_weight_power": weight_power,
+            "balance_dimensions": not args.no_balance,
+            "seed": args.seed,
+            "batch_complete": bool(manifest.get("complete", True)),
+            "params": manifest.get("params", {}),
+            "files": files,
+            "labels": labels,
+        }
         write_json(report_dir / "settings.json", settings)
         table = table_text(metrics, settings)
         with atomic_path(report_dir / "table.md") as tmp:
@@ -168,9 +228,9 @@ def usable_shapes(manifest: dict, cache: Path) -> tuple[list[str], list[Path]]:
     for shape in manifest.get("shapes", []):
         if shape.get("status") not in ("done", "cached"):
             continue
-        try:   # a name outside the cache folder, or an entry whose size or checksum changed: one line
+        try:  # a name outside the cache folder, or an entry whose size or checksum changed: one line
             path = batch.confined_entry(cache, shape.get("cache", ""))
-            if path.is_file() and (shape.get("size") or shape.get("sha256")):   # the load test comes later
+            if path.is_file() and (shape.get("size") or shape.get("sha256")):  # the load test comes later
                 batch.verify_entry(path, shape.get("size"), shape.get("sha256"), load=False)
         except batch.CacheEntryError as exc:
             raise CliError(str(exc)) from exc
@@ -209,9 +269,13 @@ def read_labels(path: str, files: list[str]) -> list:
 def table_text(metrics: dict, settings: dict) -> str:
     """Markdown table like the paper's Table 1 (percentages), with the paper's McGill rows for reference."""
     names = ("NN", "FT", "ST", "E", "DCG")
-    lines = [f"Retrieval on {settings['shapes']} shapes in {settings['classes']} classes "
-             f"(sigma = {settings['sigma']:g} of the geodesic diameter; values in %)", "",
-             "| Method | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    lines = [
+        f"Retrieval on {settings['shapes']} shapes in {settings['classes']} classes "
+        f"(sigma = {settings['sigma']:g} of the geodesic diameter; values in %)",
+        "",
+        "| Method | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     for method, row in metrics.items():
         cells = ("-" if row[n] is None else f"{row[n]:.1f}" for n in names)
         title = METHOD_TITLES.get(method, method)
@@ -223,8 +287,11 @@ def table_text(metrics: dict, settings: dict) -> str:
                     title += ", failed rings from the nearest point"
                 elif settings.get("failed_rings") == "idw":
                     title += f", failed rings from the {settings.get('fill_neighbours')} nearest points"
-                if settings.get("sirf_words") == "signed" and settings.get("sirf_blocks") != "none" \
-                        and settings.get("sirf_word_weights") == "variation":
+                if (
+                    settings.get("sirf_words") == "signed"
+                    and settings.get("sirf_blocks") != "none"
+                    and settings.get("sirf_word_weights") == "variation"
+                ):
                     title += f", word weights CV^{settings.get('sirf_weight_power'):g}"
             title += ")"
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
@@ -250,8 +317,9 @@ def write_per_class(path: Path, per_class: dict) -> None:
             writer.writerow(["method", "class", "size", "NN", "FT", "ST", "E", "DCG"])
             for method, table in per_class.items():
                 for label, row in table.items():
-                    writer.writerow([method, label, row["size"]] +
-                                    [f"{100 * row[n]:.2f}" for n in ("NN", "FT", "ST", "E", "DCG")])
+                    writer.writerow(
+                        [method, label, row["size"]] + [f"{100 * row[n]:.2f}" for n in ("NN", "FT", "ST", "E", "DCG")]
+                    )
 
 
 def write_json(path: Path, data: dict) -> None:

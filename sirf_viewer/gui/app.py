@@ -8,8 +8,9 @@ from typing import Optional, Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sirf-viewer", description="SI-RF desktop viewer: rings, "
-                                     "descriptors and correspondences of two shapes")
+    parser = argparse.ArgumentParser(
+        prog="sirf-viewer", description="SI-RF desktop viewer: rings, descriptors and correspondences of two shapes"
+    )
     parser.add_argument("shape_a", nargs="?", help="mesh file for shape A (OFF/OBJ/PLY/STL)")
     parser.add_argument("shape_b", nargs="?", help="mesh file for shape B")
     parser.add_argument("--ground-truth", metavar="MAP", help="map file of 'source target' vertex ids (0-based)")
@@ -34,7 +35,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     from sirf_viewer.engine.parallel import pool
 
-    pool.use_processes_by_default()   # rings of many points in worker processes
+    pool.use_processes_by_default()  # rings of many points in worker processes
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("sirf-viewer")

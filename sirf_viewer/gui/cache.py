@@ -60,7 +60,7 @@ class ResultCache:
 
     def _path(self, key: str) -> Optional[str]:
         if not self.folder or not all(c in "0123456789abcdef" for c in key) or not key:
-            return None     # keys are hex digests: nothing else names a file
+            return None  # keys are hex digests: nothing else names a file
         return os.path.join(self.folder, f"{key}.npz")
 
     def get(self, key: str) -> Optional[Any]:

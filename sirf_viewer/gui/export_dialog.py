@@ -20,8 +20,12 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-CHOICES = (("Shape A view", "A"), ("Shape B view", "B"), ("Correspondence view", "correspondence"),
-           ("2x2 figure (Fig. 5: SI-HKS/SI-RF x raw/spectral)", "figure5"))
+CHOICES = (
+    ("Shape A view", "A"),
+    ("Shape B view", "B"),
+    ("Correspondence view", "correspondence"),
+    ("2x2 figure (Fig. 5: SI-HKS/SI-RF x raw/spectral)", "figure5"),
+)
 
 
 def default_folder() -> str:
@@ -42,8 +46,13 @@ class ExportDialog(QDialog):
         chosen view until the user edits the name.
     """
 
-    def __init__(self, parent=None, has_match: bool = False, settings: QSettings | None = None,
-                 name_for: Callable[[str], str] | None = None) -> None:
+    def __init__(
+        self,
+        parent=None,
+        has_match: bool = False,
+        settings: QSettings | None = None,
+        name_for: Callable[[str], str] | None = None,
+    ) -> None:
         super().__init__(parent)
         self.setWindowTitle("Export figure")
         self.settings = settings

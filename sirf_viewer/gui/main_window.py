@@ -48,7 +48,7 @@ from .worker import TaskRunner
 MESH_FILTER = "Meshes (*.off *.obj *.ply *.stl);;All files (*)"
 MAX_RECENT = 8
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
-MARKER_DELAY_MS = 400   # the pick marker alone is drawn only if the rings take longer than this (a
+MARKER_DELAY_MS = 400  # the pick marker alone is drawn only if the rings take longer than this (a
 #                         frame costs 0.1-0.2 s at 80k vertices: an extra one would delay the rings)
 
 
@@ -86,8 +86,9 @@ class MainWindow(QMainWindow):
 
     perf_measured = Signal(str, float)
 
-    def __init__(self, settings: QSettings | None = None, cache_dir: str | None = None,
-                 auto_shading: bool = True) -> None:
+    def __init__(
+        self, settings: QSettings | None = None, cache_dir: str | None = None, auto_shading: bool = True
+    ) -> None:
         super().__init__()
         self.auto_shading = auto_shading
         self.setWindowTitle("sirf-viewer")
@@ -105,11 +106,11 @@ class MainWindow(QMainWindow):
         self.model = ViewerModel(bridge.descriptor_names())
         self.demo = bridge.demo_files()
         self.dictionary: Any = None
-        self.dictionary_name = ""              # "" = the shipped default (if any); else a path or "learned:..."
-        self.learn_points = 300                # FPS points per shape used to learn a dictionary
-        self.learn_options: dict = {}          # extra engine learn_dictionary options (tests: few iterations)
-        self.compute_jobs: dict[int, tuple[str, tuple]] = {}   # job id -> (kind, shapes it uses)
-        self.errors_shown: list[str] = []      # every error message shown (for tests and the log)
+        self.dictionary_name = ""  # "" = the shipped default (if any); else a path or "learned:..."
+        self.learn_points = 300  # FPS points per shape used to learn a dictionary
+        self.learn_options: dict = {}  # extra engine learn_dictionary options (tests: few iterations)
+        self.compute_jobs: dict[int, tuple[str, tuple]] = {}  # job id -> (kind, shapes it uses)
+        self.errors_shown: list[str] = []  # every error message shown (for tests and the log)
         self.perf: dict[str, float] = {}
         self.pickers: dict[str, SurfacePicker | None] = {"A": None, "B": None}
         self.corr_pickers: dict[str, SurfacePicker | None] = {"A": None, "B": None}
@@ -158,7 +159,7 @@ class MainWindow(QMainWindow):
         scroll.setWidget(self.panel)
         scroll.setWidgetResizable(True)
         scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
-        scroll.setFixedWidth(self.panel.sizeHint().width() + 24)   # the 3D views keep their size
+        scroll.setFixedWidth(self.panel.sizeHint().width() + 24)  # the 3D views keep their size
         dock = QDockWidget("Controls", self)
         dock.setObjectName("controls")
         dock.setWidget(scroll)
@@ -296,9 +297,11 @@ class MainWindow(QMainWindow):
         """Load ``path`` as shape ``key`` on the loader thread (never behind a match); returns the job id."""
         path = os.path.abspath(os.fspath(path))
         self.statusBar().showMessage(f"Loading {os.path.basename(path)} as shape {key}...")
-        return self.loader.submit(lambda progress: bridge.load_shape(path),
-                                  done=lambda shape: self._on_loaded(key, shape),
-                                  error=lambda msg: self._on_load_failed(key, path, msg))
+        return self.loader.submit(
+            lambda progress: bridge.load_shape(path),
+            done=lambda shape: self._on_loaded(key, shape),
+            error=lambda msg: self._on_load_failed(key, path, msg),
+        )
 
     def _on_load_failed(self, key: str, path: str, message: str) -> None:
         kept = self.shape(key)
@@ -308,7 +311,7 @@ class MainWindow(QMainWindow):
     def _on_loaded(self, key: str, shape: bridge.LoadedShape) -> None:
         old = self.shape(key)
         for job, (_kind, shapes) in list(self.compute_jobs.items()):
-            if old is not None and old in shapes:       # a match or learning of the replaced shape
+            if old is not None and old in shapes:  # a match or learning of the replaced shape
                 self.compute.cancel(job)
         self.model.set_shape(key, shape)
         self._add_recent(shape.path)
@@ -319,11 +322,14 @@ class MainWindow(QMainWindow):
         if cached is not None:
             self._on_values(key, shape, cached)
         elif self.auto_shading:
-            self.loader.submit(lambda progress: bridge.shading_values(shape, progress),
-                               done=lambda values: self._on_values(key, shape, values),
-                               error=lambda msg: self._on_values_failed(key, msg))
-        self.interactive.submit(lambda progress: bridge.warm_up_rings(shape),
-                                error=lambda msg: None)  # a failure here shows again on the first click
+            self.loader.submit(
+                lambda progress: bridge.shading_values(shape, progress),
+                done=lambda values: self._on_values(key, shape, values),
+                error=lambda msg: self._on_values_failed(key, msg),
+            )
+        self.interactive.submit(
+            lambda progress: bridge.warm_up_rings(shape), error=lambda msg: None
+        )  # a failure here shows again on the first click
         self.refresh_feature_rings(only=key)
 
     def _on_shape(self, key: str) -> None:
@@ -446,7 +452,7 @@ class MainWindow(QMainWindow):
         if self.shape(key) is None or self.shape(other) is None:
             return
         self._sync_camera(key, other, render=False)
-        if other not in self._pending_sync:     # one render of the other view per event-loop pass
+        if other not in self._pending_sync:  # one render of the other view per event-loop pass
             self._pending_sync.add(other)
             QTimer.singleShot(0, lambda k=other: self._render_synced(k))
 
@@ -468,7 +474,7 @@ class MainWindow(QMainWindow):
             dst.SetViewAngle(src_cam.GetViewAngle())
             dst.SetParallelProjection(src_cam.GetParallelProjection())
             dst_plotter.renderer.ResetCameraClippingRange()
-            dst_plotter.renderer.camera_set = True    # else pyvista's first render resets this camera
+            dst_plotter.renderer.camera_set = True  # else pyvista's first render resets this camera
         finally:
             self._syncing = False
         if render:
@@ -503,10 +509,15 @@ class MainWindow(QMainWindow):
 
     def reset_correspondence_camera(self) -> None:
         if self.corr_spec is not None:
-            apply_camera(self.corr_plotter, scene.ViewSpec(layers=self.corr_spec.layers,
-                                                           default_view=self.corr_spec.default_view,
-                                                           toward=self.corr_spec.toward,
-                                                           view_up=self.corr_spec.view_up))
+            apply_camera(
+                self.corr_plotter,
+                scene.ViewSpec(
+                    layers=self.corr_spec.layers,
+                    default_view=self.corr_spec.default_view,
+                    toward=self.corr_spec.toward,
+                    view_up=self.corr_spec.view_up,
+                ),
+            )
             self.corr_plotter.render()
 
     # ------------------------------------------------------------ shading
@@ -520,8 +531,7 @@ class MainWindow(QMainWindow):
         title = None
         if values is not None and m.shading.color_bar:
             title = f"{m.descriptor_name()} ({key})"
-        layer = scene.shape_layer(side.mesh, scalars=values, title=title, cmap=m.shading.cmap,
-                                  clim=m.color_range(key))
+        layer = scene.shape_layer(side.mesh, scalars=values, title=title, cmap=m.shading.cmap, clim=m.color_range(key))
         layer.scalar_bar_title = title
         layer.representation = side.representation
         return layer
@@ -640,7 +650,7 @@ class MainWindow(QMainWindow):
     def _render_marker(self, key: str, vertex: int) -> None:
         side = self.model.sides[key]
         if side.picked == vertex and side.rings is None:
-            self.views[key].plotter.render()    # the rings are slow: show the marker meanwhile
+            self.views[key].plotter.render()  # the rings are slow: show the marker meanwhile
 
     def _request_rings(self, key: str) -> None:
         side = self.model.sides[key]
@@ -657,7 +667,8 @@ class MainWindow(QMainWindow):
         self._ring_jobs[key] = self.interactive.submit(
             lambda progress: bridge.compute_ring_set(shape, np.array([vertex]), params, progress),
             done=lambda rings: self.model.set_rings(key, shape, vertex, rings),
-            error=lambda msg: self._on_rings_failed(key, msg))
+            error=lambda msg: self._on_rings_failed(key, msg),
+        )
 
     def _on_rings_failed(self, key: str, message: str) -> None:
         self.statusBar().showMessage(f"rings: {message.splitlines()[0]}", 8000)
@@ -669,12 +680,18 @@ class MainWindow(QMainWindow):
         rings = side.rings
         self._draw_rings(key, rings, "rings/click")
         if not rings.ok.all():
-            self.statusBar().showMessage(f"shape {key}: the rings of vertex {self.model.file_id(key, side.picked)} "
-                                         "could not be traced (boundary or too large a radius)", 8000)
+            self.statusBar().showMessage(
+                f"shape {key}: the rings of vertex {self.model.file_id(key, side.picked)} "
+                "could not be traced (boundary or too large a radius)",
+                8000,
+            )
         else:
             self.statusBar().showMessage(
-                f"shape {key}: vertex {self.model.file_id(key, side.picked)}, ring radii " +
-                ", ".join(f"{r / rings.diameter:.3f}" for r in rings.radii) + " of the geodesic diameter", 8000)
+                f"shape {key}: vertex {self.model.file_id(key, side.picked)}, ring radii "
+                + ", ".join(f"{r / rings.diameter:.3f}" for r in rings.radii)
+                + " of the geodesic diameter",
+                8000,
+            )
         view.plotter.render()
         self._record("click_to_rings", self._click_stamp.get(key))
         self._click_stamp[key] = None
@@ -715,15 +732,17 @@ class MainWindow(QMainWindow):
             job = self.interactive.submit(
                 lambda progress, s=shape, n=n, params=params: bridge.feature_rings(s, n, params, 0, progress),
                 done=lambda rings, k=key, s=shape: self._on_feature_rings(k, s, rings),
-                error=lambda msg: self.statusBar().showMessage(f"feature points: {msg.splitlines()[0]}", 8000))
+                error=lambda msg: self.statusBar().showMessage(f"feature points: {msg.splitlines()[0]}", 8000),
+            )
             self._fps_jobs[key] = job
 
     def _on_feature_rings(self, key: str, shape, rings: bridge.RingResult) -> None:
         if self.shape(key) is not shape or not self.panel.show_features.isChecked():
             return
         view, spec = self.views[key], self.specs[key]
-        layer = scene.point_layer(shape.mesh.vertices[rings.centers], "fps",
-                                  radius=0.005 * bbox_diagonal(shape.mesh.vertices))
+        layer = scene.point_layer(
+            shape.mesh.vertices[rings.centers], "fps", radius=0.005 * bbox_diagonal(shape.mesh.vertices)
+        )
         spec.put(layer)
         scene.draw_layer(view.plotter, layer)
         self._draw_rings(key, rings, "rings/fps")
@@ -797,10 +816,13 @@ class MainWindow(QMainWindow):
 
     def match_settings(self, descriptor: str | None = None, method: str | None = None) -> bridge.MatchSettings:
         p = self.panel
-        return bridge.MatchSettings(descriptor=descriptor or p.match_descriptor.currentText(),
-                                    method=method or p.method.currentText(),
-                                    n_samples=p.n_match_samples.value(), seed=0,
-                                    dictionary=self.dictionary_name or bridge.default_dictionary_tag())
+        return bridge.MatchSettings(
+            descriptor=descriptor or p.match_descriptor.currentText(),
+            method=method or p.method.currentText(),
+            n_samples=p.n_match_samples.value(),
+            seed=0,
+            dictionary=self.dictionary_name or bridge.default_dictionary_tag(),
+        )
 
     def learn_dictionary(self) -> None:
         """Learn an SISC dictionary from shapes A and B in the background."""
@@ -816,11 +838,17 @@ class MainWindow(QMainWindow):
             return
         self.panel.reset_bars()
         self.panel.stage_label.setText("learning...")
-        self._track(self.compute.submit(
-            lambda progress: bridge.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
-            done=lambda d: self._on_learned(d, key), progress=self._on_progress,
-            error=lambda msg: self.show_error("Learning failed", msg), cancelled=self._on_cancelled),
-            "learn", (a, b))
+        self._track(
+            self.compute.submit(
+                lambda progress: bridge.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
+                done=lambda d: self._on_learned(d, key),
+                progress=self._on_progress,
+                error=lambda msg: self.show_error("Learning failed", msg),
+                cancelled=self._on_cancelled,
+            ),
+            "learn",
+            (a, b),
+        )
 
     def _on_learned(self, dictionary, key: str) -> None:
         self.cache.put(key, dictionary)
@@ -840,8 +868,13 @@ class MainWindow(QMainWindow):
         self.dictionary_name = os.path.abspath(path)
         self.panel.dictionary_label.setText(f"dictionary: {os.path.basename(path)}")
 
-    def match(self, descriptor: str | None = None, method: str | None = None,
-              then: Callable[[MatchState], None] | None = None, show: bool = True) -> int | None:
+    def match(
+        self,
+        descriptor: str | None = None,
+        method: str | None = None,
+        then: Callable[[MatchState], None] | None = None,
+        show: bool = True,
+    ) -> int | None:
         """Match A to B with the chosen (or given) feature and method; cached by content hashes + settings.
 
         Returns the job id, or None when the result came from the cache (shown at once).
@@ -886,9 +919,17 @@ class MainWindow(QMainWindow):
             return result, errors
 
         self.panel.reset_bars()
-        return self._track(self.compute.submit(job, done=finish, progress=self._on_progress,
-                                               error=lambda msg: self.show_error("Matching failed", msg),
-                                               cancelled=self._on_cancelled), "match", (a, b))
+        return self._track(
+            self.compute.submit(
+                job,
+                done=finish,
+                progress=self._on_progress,
+                error=lambda msg: self.show_error("Matching failed", msg),
+                cancelled=self._on_cancelled,
+            ),
+            "match",
+            (a, b),
+        )
 
     # ------------------------------------------------------ correspondence
 
@@ -919,11 +960,12 @@ class MainWindow(QMainWindow):
         self.corr_plotter.render()
         a, b = mv.shapes
         dictionary = self.dictionary
-        self.features.cancel()                 # the field of a match no longer shown
+        self.features.cancel()  # the field of a match no longer shown
         self.features.submit(
             lambda progress: bridge.match_feature_field(a, b, mv.settings, dictionary, progress),
             done=lambda field: self.model.set_feature_field(mv, field),
-            error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000))
+            error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000),
+        )
 
     def _make_corr_pickers(self) -> None:
         for key, name in (("A", "shape/a"), ("B", "shape/b")):
@@ -937,8 +979,9 @@ class MainWindow(QMainWindow):
         """Fraction of all matches with geodesic error <= threshold (None without ground truth)."""
         return self.model.accuracy()
 
-    def correspondence_spec(self, match: MatchState | None = None, title: bool = True,
-                            aspect: float | None = None) -> scene.ViewSpec:
+    def correspondence_spec(
+        self, match: MatchState | None = None, title: bool = True, aspect: float | None = None
+    ) -> scene.ViewSpec:
         mv = match or self.model.match
         a, b = mv.shapes[0].mesh, mv.shapes[1].mesh
         label = f"{mv.settings.descriptor} {mv.settings.method}"
@@ -947,11 +990,19 @@ class MainWindow(QMainWindow):
             label += f"  {np.mean(np.asarray(mv.errors) <= threshold):.1%} correct"
         distance = mv.distance_b if mv is self.model.match else None
         return scene.correspondence_view(
-            a, b, mv.result.source_vertices, mv.result.target_vertices, errors=mv.errors,
-            threshold=threshold, n_lines=self.model.n_lines, title=label if title else None,
-            highlight=mv.highlight if mv is self.model.match else None, scalars_b=distance,
+            a,
+            b,
+            mv.result.source_vertices,
+            mv.result.target_vertices,
+            errors=mv.errors,
+            threshold=threshold,
+            n_lines=self.model.n_lines,
+            title=label if title else None,
+            highlight=mv.highlight if mv is self.model.match else None,
+            scalars_b=distance,
             scalars_b_title="feature distance" if distance is not None else None,
-            aspect=aspect or self._corr_aspect())
+            aspect=aspect or self._corr_aspect(),
+        )
 
     def _corr_aspect(self) -> float:
         """Width / height of the correspondence view (the tab pages share one size, shown or not)."""
@@ -963,7 +1014,7 @@ class MainWindow(QMainWindow):
         """Replace only the correspondence layers whose names start with one of ``prefixes``."""
         if self.model.match is None or self.corr_spec is None:
             return
-        spec = self.correspondence_spec(aspect=self._corr_drawn_aspect)   # B stays where it was drawn
+        spec = self.correspondence_spec(aspect=self._corr_drawn_aspect)  # B stays where it was drawn
         new_names = {layer.name for layer in spec.layers}
         for layer in list(self.corr_spec.layers):
             if layer.name.startswith(prefixes) and layer.name not in new_names:
@@ -1037,8 +1088,9 @@ class MainWindow(QMainWindow):
 
     def _show_ground_truth_label(self) -> None:
         gt = self.ground_truth
-        self.panel.ground_truth.setText(f"ground truth: {gt.label} ({gt.source.size} pairs)" if gt
-                                        else "ground truth: none (lines in one colour)")
+        self.panel.ground_truth.setText(
+            f"ground truth: {gt.label} ({gt.source.size} pairs)" if gt else "ground truth: none (lines in one colour)"
+        )
 
     def set_ground_truth(self, gt: bridge.GroundTruth | None) -> None:
         self.model.ground_truth = gt
@@ -1049,8 +1101,9 @@ class MainWindow(QMainWindow):
         pair = self._pair()
         if pair is None:
             return
-        path, _ = QFileDialog.getOpenFileName(self, "Ground-truth map (source target per line)", "",
-                                              "Map files (*.txt *.map);;All files (*)")
+        path, _ = QFileDialog.getOpenFileName(
+            self, "Ground-truth map (source target per line)", "", "Map files (*.txt *.map);;All files (*)"
+        )
         if path:
             try:
                 self.set_ground_truth(bridge.ground_truth_from_map(path, pair[0].mesh, pair[1].mesh))
@@ -1064,8 +1117,9 @@ class MainWindow(QMainWindow):
         path_a, _ = QFileDialog.getOpenFileName(self, "Ground truth: .vts of shape A", "", "VTS (*.vts)")
         if not path_a:
             return
-        path_b, _ = QFileDialog.getOpenFileName(self, "Ground truth: .vts of shape B", os.path.dirname(path_a),
-                                                "VTS (*.vts)")
+        path_b, _ = QFileDialog.getOpenFileName(
+            self, "Ground truth: .vts of shape B", os.path.dirname(path_a), "VTS (*.vts)"
+        )
         if path_b:
             try:
                 self.set_ground_truth(bridge.ground_truth_from_vts(path_a, path_b, pair[0].mesh, pair[1].mesh))
@@ -1097,8 +1151,13 @@ class MainWindow(QMainWindow):
 
         return export_png([spec], path, size, scale=scale, transparent=transparent)
 
-    def export_figure5(self, path: str, scale: float = 1.0, transparent: bool = False,
-                       done: Callable[[tuple[int, int]], None] | None = None) -> None:
+    def export_figure5(
+        self,
+        path: str,
+        scale: float = 1.0,
+        transparent: bool = False,
+        done: Callable[[tuple[int, int]], None] | None = None,
+    ) -> None:
         """The paper's Fig. 5 layout (SI-HKS raw, SI-RF raw / SI-HKS spectral, SI-RF spectral) as a PNG.
 
         Missing matches are computed in the background first; the figure is written on the GUI thread.
@@ -1117,8 +1176,11 @@ class MainWindow(QMainWindow):
             for panel in FIG5_PANELS:
                 spec = self.correspondence_spec(states[panel])
                 if cam is not None:
-                    spec.camera, spec.view_angle, spec.parallel_scale = cam["camera"], cam["view_angle"], \
-                        cam["parallel_scale"]
+                    spec.camera, spec.view_angle, spec.parallel_scale = (
+                        cam["camera"],
+                        cam["view_angle"],
+                        cam["parallel_scale"],
+                    )
                 specs.append(spec)
             from sirf_viewer.scene.export import export_png
 
@@ -1141,8 +1203,9 @@ class MainWindow(QMainWindow):
     def show_export_dialog(self) -> None:
         from .export_dialog import ExportDialog
 
-        dialog = ExportDialog(self, has_match=self.model.match is not None, settings=self.settings,
-                              name_for=self.default_export_name)
+        dialog = ExportDialog(
+            self, has_match=self.model.match is not None, settings=self.settings, name_for=self.default_export_name
+        )
         if not dialog.exec():
             return
         which, path, scale, transparent = dialog.values()

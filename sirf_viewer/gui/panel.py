@@ -8,8 +8,20 @@ Enter or focus-out, i.e. ``editingFinished``), and arrow / wheel steps are debou
 from __future__ import annotations
 
 from PySide6.QtCore import QSignalBlocker, QTimer, Signal
-from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout,
-                               QLabel, QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QDoubleSpinBox,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QProgressBar,
+    QPushButton,
+    QSpinBox,
+    QVBoxLayout,
+    QWidget,
+)
 
 from sirf_viewer.engine.api.viewer import MATCH_DESCRIPTORS, MATCH_METHODS
 from sirf_viewer.model import RANGE_MODES
@@ -45,7 +57,7 @@ def _spin(lo, hi, value, step=1, decimals=None, tip=""):
         box.setDecimals(decimals)
     box.setValue(value)
     box.setToolTip(tip)
-    box.setKeyboardTracking(False)     # typed digits apply on Enter / focus-out, not per keystroke
+    box.setKeyboardTracking(False)  # typed digits apply on Enter / focus-out, not per keystroke
     return box
 
 
@@ -105,13 +117,15 @@ class ControlPanel(QWidget):
         self.link_cameras.setChecked(True)
         self.range_mode = QComboBox()
         self.range_mode.addItems(list(RANGE_MODES))
-        self.range_mode.setToolTip("Colour range: shared by A and B (equal colours = equal values), "
-                                   "auto (each shape its own 2-98th percentile) or manual (type min / max)")
+        self.range_mode.setToolTip(
+            "Colour range: shared by A and B (equal colours = equal values), "
+            "auto (each shape its own 2-98th percentile) or manual (type min / max)"
+        )
         self.range_min = _spin(-1e9, 1e9, 0.0, 0.01, 4, "Colour range minimum (manual mode)")
         self.range_max = _spin(-1e9, 1e9, 1.0, 0.01, 4, "Colour range maximum (manual mode)")
         for limit in (self.range_min, self.range_max):
             limit.setEnabled(False)
-            limit.setMaximumWidth(110)    # the panel must not widen when values arrive
+            limit.setMaximumWidth(110)  # the panel must not widen when values arrive
         limits = QHBoxLayout()
         limits.addWidget(self.range_min)
         limits.addWidget(self.range_max)

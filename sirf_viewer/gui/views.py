@@ -25,8 +25,8 @@ from PySide6.QtWidgets import (
 )
 from pyvistaqt import QtInteractor
 
-CLICK_SLOP = 4          # pixels a click may move between press and release
-HOVER_DELAY_MS = 15     # hover picks are coalesced: at most one per event-loop pass after this delay
+CLICK_SLOP = 4  # pixels a click may move between press and release
+HOVER_DELAY_MS = 15  # hover picks are coalesced: at most one per event-loop pass after this delay
 
 
 class _MouseFilter(QObject):
@@ -96,7 +96,7 @@ class View3D(QWidget):
         self.style.currentTextChanged.connect(self.representation_changed)
         self.goto = QLineEdit()
         self.goto.setPlaceholderText("go to vertex")
-        self.goto.setValidator(QIntValidator(0, 2 ** 31 - 1, self.goto))
+        self.goto.setValidator(QIntValidator(0, 2**31 - 1, self.goto))
         self.goto.setFixedWidth(96)
         self.goto.setToolTip("Select a vertex by its 0-based id in the file (Enter)")
         self.goto.returnPressed.connect(self._goto)
@@ -136,7 +136,7 @@ class View3D(QWidget):
         self.clicked.emit(x, y, stamp)
 
     def queue_hover(self, pos: QPoint | None, stamp: float) -> None:
-        if self._hover_pos is None:           # keep the time of the first event of a burst
+        if self._hover_pos is None:  # keep the time of the first event of a burst
             self._hover_pos = (pos, stamp)
         else:
             self._hover_pos = (pos, self._hover_pos[1])

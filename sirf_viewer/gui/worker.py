@@ -137,7 +137,7 @@ class TaskRunner(QObject):
         more than ``wait_ms`` is terminated so the application can exit.
         """
         self.cancel()
-        self._callbacks.clear()   # nothing may call back into a closing window
+        self._callbacks.clear()  # nothing may call back into a closing window
         self._thread.quit()
         if not self._thread.wait(wait_ms):
             self._thread.terminate()

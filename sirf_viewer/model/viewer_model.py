@@ -38,9 +38,9 @@ class ShapeState:
     """One side: the loaded shape (engine ``LoadedShape``), its descriptors, selection and rings."""
 
     shape: Any = None
-    values: np.ndarray | None = None      # (n_vertices, n_descriptors) float64
-    picked: int | None = None             # selected cleaned vertex id
-    rings: Any = None                        # engine RingResult of ``picked``
+    values: np.ndarray | None = None  # (n_vertices, n_descriptors) float64
+    picked: int | None = None  # selected cleaned vertex id
+    rings: Any = None  # engine RingResult of ``picked``
     representation: str = "smooth"
 
     @property
@@ -95,7 +95,7 @@ class MatchState:
     highlight: int | None = None
     field: Any = None
     distance_b: np.ndarray | None = None
-    shapes: tuple = ()                        # the (A, B) LoadedShapes it was computed on
+    shapes: tuple = ()  # the (A, B) LoadedShapes it was computed on
 
 
 def _percentiles(values: np.ndarray) -> tuple[float, float] | None:
@@ -117,8 +117,18 @@ class ViewerModel:
 
     def __init__(self, descriptor_names) -> None:
         self.descriptor_names = tuple(descriptor_names)
-        self.events = EmitterGroup("shape", "values", "selection", "rings", "ring_settings", "shading",
-                                   "representation", "match", "highlight", "threshold")
+        self.events = EmitterGroup(
+            "shape",
+            "values",
+            "selection",
+            "rings",
+            "ring_settings",
+            "shading",
+            "representation",
+            "match",
+            "highlight",
+            "threshold",
+        )
         self.sides: dict[str, ShapeState] = {key: ShapeState() for key in SIDES}
         self.rings = RingSettings()
         self.shading = Shading()
@@ -158,8 +168,9 @@ class ViewerModel:
         if vertex is not None:
             n = side.mesh.n_vertices if side.shape is not None else 0
             if not 0 <= int(vertex) < n:
-                raise ValueError(f"shape {key}: vertex {vertex} is out of range (0..{n - 1})" if n
-                                 else f"shape {key} is not loaded")
+                raise ValueError(
+                    f"shape {key}: vertex {vertex} is out of range (0..{n - 1})" if n else f"shape {key} is not loaded"
+                )
             vertex = int(vertex)
         side.picked, side.rings = vertex, None
         self.events.selection(key=key)
@@ -189,12 +200,15 @@ class ViewerModel:
         self.select_vertex(key, vertex)
         return vertex
 
-    def set_ring_settings(self, n_rings: int | None = None, n_samples: int | None = None,
-                          radius: float | None = None) -> bool:
+    def set_ring_settings(
+        self, n_rings: int | None = None, n_samples: int | None = None, radius: float | None = None
+    ) -> bool:
         """Change Nr / Ns / radius; emits ``ring_settings`` only when something changed (returns that)."""
-        new = RingSettings(self.rings.n_rings if n_rings is None else int(n_rings),
-                           self.rings.n_samples if n_samples is None else int(n_samples),
-                           self.rings.radius if radius is None else float(radius))
+        new = RingSettings(
+            self.rings.n_rings if n_rings is None else int(n_rings),
+            self.rings.n_samples if n_samples is None else int(n_samples),
+            self.rings.radius if radius is None else float(radius),
+        )
         new.check()
         if new == self.rings:
             return False

@@ -8,18 +8,54 @@ plotter, scaling pixel sizes (line widths, point sizes, fonts) by ``scale`` so a
 export at 3x the window looks like the window, only sharper.
 """
 
-from .layers import (LineLayer, PointLayer, RingLayer, ShapeLayer, TextLayer, ViewSpec,
-                     CORRECT_COLOR, WRONG_COLOR, NEUTRAL_COLOR, PICK_COLOR)
+from .layers import (
+    LineLayer,
+    PointLayer,
+    RingLayer,
+    ShapeLayer,
+    TextLayer,
+    ViewSpec,
+    CORRECT_COLOR,
+    WRONG_COLOR,
+    NEUTRAL_COLOR,
+    PICK_COLOR,
+)
 from .draw import draw_layer, draw_view, remove_layer
-from .build import (shape_layer, rings_layers, point_layer, correspondence_view, correspondence_colors,
-                    side_by_side_offset, mesh_polydata, shape_view)
+from .build import (
+    shape_layer,
+    rings_layers,
+    point_layer,
+    correspondence_view,
+    correspondence_colors,
+    side_by_side_offset,
+    mesh_polydata,
+    shape_view,
+)
 from .export import render_views, save_png, camera_of
 
 __all__ = [
-    "LineLayer", "PointLayer", "RingLayer", "ShapeLayer", "TextLayer", "ViewSpec",
-    "CORRECT_COLOR", "WRONG_COLOR", "NEUTRAL_COLOR", "PICK_COLOR",
-    "draw_layer", "draw_view", "remove_layer",
-    "shape_layer", "rings_layers", "point_layer", "correspondence_view", "correspondence_colors",
-    "side_by_side_offset", "mesh_polydata", "shape_view",
-    "render_views", "save_png", "camera_of",
+    "LineLayer",
+    "PointLayer",
+    "RingLayer",
+    "ShapeLayer",
+    "TextLayer",
+    "ViewSpec",
+    "CORRECT_COLOR",
+    "WRONG_COLOR",
+    "NEUTRAL_COLOR",
+    "PICK_COLOR",
+    "draw_layer",
+    "draw_view",
+    "remove_layer",
+    "shape_layer",
+    "rings_layers",
+    "point_layer",
+    "correspondence_view",
+    "correspondence_colors",
+    "side_by_side_offset",
+    "mesh_polydata",
+    "shape_view",
+    "render_views",
+    "save_png",
+    "camera_of",
 ]

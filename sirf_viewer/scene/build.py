@@ -7,12 +7,33 @@ from typing import Optional
 import numpy as np
 
 from .draw import mesh_polydata
-from .layers import (CORRECT_COLOR, NEUTRAL_COLOR, PICK_COLOR, SELECTED_COLOR, WRONG_COLOR, LegendLayer,
-                     LineLayer, PointLayer,
-                     RingLayer, ShapeLayer, TextLayer, ViewSpec)
+from .layers import (
+    CORRECT_COLOR,
+    NEUTRAL_COLOR,
+    PICK_COLOR,
+    SELECTED_COLOR,
+    WRONG_COLOR,
+    LegendLayer,
+    LineLayer,
+    PointLayer,
+    RingLayer,
+    ShapeLayer,
+    TextLayer,
+    ViewSpec,
+)
 
-__all__ = ["shape_layer", "rings_layers", "point_layer", "correspondence_colors", "side_by_side_offset",
-           "correspondence_view", "shape_view", "mesh_polydata", "bbox_diagonal", "natural_axes"]
+__all__ = [
+    "shape_layer",
+    "rings_layers",
+    "point_layer",
+    "correspondence_colors",
+    "side_by_side_offset",
+    "correspondence_view",
+    "shape_view",
+    "mesh_polydata",
+    "bbox_diagonal",
+    "natural_axes",
+]
 
 
 def bbox_diagonal(vertices: np.ndarray) -> float:
@@ -21,13 +42,26 @@ def bbox_diagonal(vertices: np.ndarray) -> float:
     return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) or 1.0
 
 
-def shape_layer(mesh, scalars: Optional[np.ndarray] = None, title: Optional[str] = None, cmap: str = "viridis",
-                name: str = "shape", offset: Optional[np.ndarray] = None, clim=None) -> ShapeLayer:
+def shape_layer(
+    mesh,
+    scalars: Optional[np.ndarray] = None,
+    title: Optional[str] = None,
+    cmap: str = "viridis",
+    name: str = "shape",
+    offset: Optional[np.ndarray] = None,
+    clim=None,
+) -> ShapeLayer:
     """A :class:`ShapeLayer` of an engine ``Mesh`` shaded by ``scalars (n_vertices,)`` (None: plain)."""
-    return ShapeLayer(name=name, vertices=mesh.vertices, faces=mesh.faces,
-                      scalars=None if scalars is None else np.asarray(scalars, dtype=np.float64),
-                      cmap=cmap, clim=clim, scalar_bar_title=title if scalars is not None else None,
-                      offset=np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64))
+    return ShapeLayer(
+        name=name,
+        vertices=mesh.vertices,
+        faces=mesh.faces,
+        scalars=None if scalars is None else np.asarray(scalars, dtype=np.float64),
+        cmap=cmap,
+        clim=clim,
+        scalar_bar_title=title if scalars is not None else None,
+        offset=np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64),
+    )
 
 
 def tube_radius_for(vertices: np.ndarray) -> float:
@@ -35,8 +69,14 @@ def tube_radius_for(vertices: np.ndarray) -> float:
     return 0.0025 * bbox_diagonal(vertices)
 
 
-def rings_layers(positions: np.ndarray, ok: Optional[np.ndarray], tube_radius: float, prefix: str = "rings",
-                 offset: Optional[np.ndarray] = None, cmap: str = "autumn") -> list[RingLayer]:
+def rings_layers(
+    positions: np.ndarray,
+    ok: Optional[np.ndarray],
+    tube_radius: float,
+    prefix: str = "rings",
+    offset: Optional[np.ndarray] = None,
+    cmap: str = "autumn",
+) -> list[RingLayer]:
     """One :class:`RingLayer` per ring level (ring 1 = innermost) of a ring set.
 
     Parameters
@@ -63,16 +103,30 @@ def rings_layers(positions: np.ndarray, ok: Optional[np.ndarray], tube_radius: f
 
     colours = matplotlib.colormaps[cmap](np.linspace(0.0, 0.75, max(n_rings, 1)))[:, :3]
     off = np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64)
-    return [RingLayer(name=f"{prefix}/{i}", polylines=P[:, i], tube_radius=tube_radius,
-                      color=tuple(map(float, colours[i])), offset=off) for i in range(n_rings)]
+    return [
+        RingLayer(
+            name=f"{prefix}/{i}",
+            polylines=P[:, i],
+            tube_radius=tube_radius,
+            color=tuple(map(float, colours[i])),
+            offset=off,
+        )
+        for i in range(n_rings)
+    ]
 
 
-def point_layer(points: np.ndarray, name: str, color=PICK_COLOR, radius: Optional[float] = None,
-                size_px: float = 10.0, offset=None) -> PointLayer:
+def point_layer(
+    points: np.ndarray, name: str, color=PICK_COLOR, radius: Optional[float] = None, size_px: float = 10.0, offset=None
+) -> PointLayer:
     """A :class:`PointLayer` of ``points (n, 3)`` (spheres of ``radius`` mesh units when given)."""
-    return PointLayer(name=name, points=np.asarray(points, dtype=np.float64).reshape(-1, 3), color=color,
-                      radius=radius, size_px=size_px,
-                      offset=np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64))
+    return PointLayer(
+        name=name,
+        points=np.asarray(points, dtype=np.float64).reshape(-1, 3),
+        color=color,
+        radius=radius,
+        size_px=size_px,
+        offset=np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64),
+    )
 
 
 def correspondence_colors(errors: Optional[np.ndarray], threshold: float, n_lines: int) -> np.ndarray:
@@ -110,9 +164,14 @@ def natural_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return toward, up
 
 
-def side_by_side_offset(vertices_a: np.ndarray, vertices_b: np.ndarray, gap: float = 0.25,
-                        aspect: Optional[float] = None, toward: Optional[np.ndarray] = None,
-                        up: Optional[np.ndarray] = None) -> np.ndarray:
+def side_by_side_offset(
+    vertices_a: np.ndarray,
+    vertices_b: np.ndarray,
+    gap: float = 0.25,
+    aspect: Optional[float] = None,
+    toward: Optional[np.ndarray] = None,
+    up: Optional[np.ndarray] = None,
+) -> np.ndarray:
     """(3,) float64 translation of shape B placing it beside shape A on screen.
 
     The screen is seen from ``toward`` (unit vector from the scene to the camera, default +z)
@@ -125,7 +184,7 @@ def side_by_side_offset(vertices_a: np.ndarray, vertices_b: np.ndarray, gap: flo
     up = np.array([0.0, 1.0, 0.0]) if up is None else np.asarray(up, dtype=np.float64)
     right = np.cross(up, toward)
     space = gap * max(bbox_diagonal(A), bbox_diagonal(B))
-    centre = ((A.max(0) + A.min(0)) - (B.max(0) + B.min(0))) / 2   # B's centre onto A's
+    centre = ((A.max(0) + A.min(0)) - (B.max(0) + B.min(0))) / 2  # B's centre onto A's
     Bc = B + centre
     shift_right = centre + right * (float((A @ right).max() - (Bc @ right).min()) + space)
     if aspect is None:
@@ -153,11 +212,22 @@ def choose_lines(n_matches: int, n_lines: int, seed: int = 0) -> np.ndarray:
     return np.sort(rng.choice(n_matches, size=n_lines, replace=False))
 
 
-def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vertices: np.ndarray,
-                        errors: Optional[np.ndarray] = None, threshold: float = 0.15, n_lines: int = 200,
-                        title: Optional[str] = None, seed: int = 0, width_px: float = 1.5,
-                        scalars_b: Optional[np.ndarray] = None, scalars_b_title: Optional[str] = None,
-                        highlight: Optional[int] = None, aspect: Optional[float] = 1.6) -> ViewSpec:
+def correspondence_view(
+    mesh_a,
+    mesh_b,
+    source_vertices: np.ndarray,
+    target_vertices: np.ndarray,
+    errors: Optional[np.ndarray] = None,
+    threshold: float = 0.15,
+    n_lines: int = 200,
+    title: Optional[str] = None,
+    seed: int = 0,
+    width_px: float = 1.5,
+    scalars_b: Optional[np.ndarray] = None,
+    scalars_b_title: Optional[str] = None,
+    highlight: Optional[int] = None,
+    aspect: Optional[float] = 1.6,
+) -> ViewSpec:
     """Both shapes in one renderer, B offset to the right, with lines between matched vertices.
 
     Parameters
@@ -188,22 +258,35 @@ def correspondence_view(mesh_a, mesh_b, source_vertices: np.ndarray, target_vert
     offset = side_by_side_offset(mesh_a.vertices, mesh_b.vertices, aspect=aspect, toward=toward, up=up)
     view = ViewSpec(default_view="axes", toward=toward, view_up=up)
     view.put(shape_layer(mesh_a, name="shape/a"))
-    view.put(shape_layer(mesh_b, scalars=scalars_b, title=scalars_b_title, cmap="magma_r", name="shape/b",
-                         offset=offset))
+    view.put(
+        shape_layer(mesh_b, scalars=scalars_b, title=scalars_b_title, cmap="magma_r", name="shape/b", offset=offset)
+    )
     chosen = choose_lines(src.size, int(n_lines), seed=seed)
     colours = correspondence_colors(None if errors is None else np.asarray(errors)[chosen], threshold, chosen.size)
-    view.put(LineLayer(name="lines", starts=mesh_a.vertices[src[chosen]],
-                       ends=mesh_b.vertices[tgt[chosen]] + offset, colors=colours, width_px=width_px))
+    view.put(
+        LineLayer(
+            name="lines",
+            starts=mesh_a.vertices[src[chosen]],
+            ends=mesh_b.vertices[tgt[chosen]] + offset,
+            colors=colours,
+            width_px=width_px,
+        )
+    )
     radius = 0.006 * max(bbox_diagonal(mesh_a.vertices), bbox_diagonal(mesh_b.vertices))
     if highlight is not None:
         k = int(highlight)
         selected = np.round(np.array(SELECTED_COLOR) * 255).astype(np.uint8)[None]
         view.put(point_layer(mesh_a.vertices[src[k]], "pick/a", color=SELECTED_COLOR, radius=2 * radius))
-        view.put(point_layer(mesh_b.vertices[tgt[k]], "pick/b", color=SELECTED_COLOR, radius=2 * radius,
-                             offset=offset))
-        view.put(LineLayer(name="pick/line", starts=mesh_a.vertices[src[k]][None],
-                           ends=(mesh_b.vertices[tgt[k]] + offset)[None], colors=selected,
-                           width_px=4 * width_px))
+        view.put(point_layer(mesh_b.vertices[tgt[k]], "pick/b", color=SELECTED_COLOR, radius=2 * radius, offset=offset))
+        view.put(
+            LineLayer(
+                name="pick/line",
+                starts=mesh_a.vertices[src[k]][None],
+                ends=(mesh_b.vertices[tgt[k]] + offset)[None],
+                colors=selected,
+                width_px=4 * width_px,
+            )
+        )
     if title:
         view.put(TextLayer(name="title", text=title, position="upper_edge", font_px=10))
     view.put(correspondence_legend(errors is not None, threshold, highlight is not None))
@@ -215,7 +298,10 @@ def correspondence_legend(with_errors: bool, threshold: float, selected: bool) -
     """What the line colours mean: green / red against ground truth (or one neutral colour), and the
     selected match."""
     if with_errors:
-        entries = [(f"correct (error <= {threshold:g})", CORRECT_COLOR), (f"wrong (error > {threshold:g})", WRONG_COLOR)]
+        entries = [
+            (f"correct (error <= {threshold:g})", CORRECT_COLOR),
+            (f"wrong (error > {threshold:g})", WRONG_COLOR),
+        ]
     else:
         entries = [("match (no ground truth)", NEUTRAL_COLOR)]
     if selected:
@@ -223,8 +309,9 @@ def correspondence_legend(with_errors: bool, threshold: float, selected: bool) -
     return LegendLayer(name="legend", entries=entries)
 
 
-def shape_view(mesh, scalars: Optional[np.ndarray] = None, title: Optional[str] = None,
-               cmap: str = "viridis") -> ViewSpec:
+def shape_view(
+    mesh, scalars: Optional[np.ndarray] = None, title: Optional[str] = None, cmap: str = "viridis"
+) -> ViewSpec:
     """A one-shape view (a :class:`ViewSpec` with the layer ``"shape"``)."""
     toward, up = natural_axes(mesh.vertices)
     view = ViewSpec(default_view="axes", toward=toward + 0.6 * np.cross(up, toward) + 0.3 * up, view_up=up)

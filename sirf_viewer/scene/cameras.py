@@ -42,8 +42,12 @@ class CameraPose:
 
 def get_pose(camera) -> CameraPose:
     """The pose of a ``vtkCamera``."""
-    return CameraPose(np.array(camera.GetPosition(), float), np.array(camera.GetFocalPoint(), float),
-                      np.array(camera.GetViewUp(), float), float(camera.GetParallelScale()))
+    return CameraPose(
+        np.array(camera.GetPosition(), float),
+        np.array(camera.GetFocalPoint(), float),
+        np.array(camera.GetViewUp(), float),
+        float(camera.GetParallelScale()),
+    )
 
 
 def set_pose(camera, pose: CameraPose) -> None:
@@ -62,8 +66,9 @@ def transfer_pose(pose: CameraPose, source: Frame, target: Frame) -> CameraPose:
     return CameraPose(position, focal, pose.view_up.copy(), pose.parallel_scale * ratio)
 
 
-def fit_pose(frame: Frame, toward: np.ndarray, view_up: np.ndarray, view_angle_deg: float = 30.0,
-             margin: float = 1.05) -> CameraPose:
+def fit_pose(
+    frame: Frame, toward: np.ndarray, view_up: np.ndarray, view_angle_deg: float = 30.0, margin: float = 1.05
+) -> CameraPose:
     """A pose looking at ``frame`` from direction ``toward`` with the whole bounding sphere in view.
 
     ``toward`` is the unit vector from the shape to the camera; the distance is chosen so the

@@ -9,7 +9,7 @@ export scale can make the two overlap. Plain VTK: the same in the Qt window and 
 
 from __future__ import annotations
 
-STRIP_FRACTION = 0.13   # of the view's height
+STRIP_FRACTION = 0.13  # of the view's height
 _ATTR = "_sirf_color_strip"
 
 
@@ -64,8 +64,7 @@ def _strip(plotter, renderer, create: bool) -> _Strip | None:
     return strip
 
 
-def show_color_bar(plotter, actor, title: str, name: str, font_px: int = 11, scale: float = 1.0,
-                   renderer=None):
+def show_color_bar(plotter, actor, title: str, name: str, font_px: int = 11, scale: float = 1.0, renderer=None):
     """Show (or update) the horizontal colour bar of ``actor``'s lookup table under the view.
 
     ``name`` is the layer's name (one bar per layer); returns the ``vtkScalarBarActor``.
@@ -110,7 +109,7 @@ def remove_color_bar(plotter, name: str | None = None, renderer=None) -> None:
     if name is None and strip.legend is not None:
         strip.strip.RemoveViewProp(strip.legend)
         strip.legend = None
-    for key in ([name] if name is not None else list(strip.bars)):
+    for key in [name] if name is not None else list(strip.bars):
         bar = strip.bars.pop(key, None)
         strip.titles.pop(key, None)
         if bar is not None:
@@ -140,7 +139,7 @@ def show_legend(plotter, entries, font_px: int = 11, scale: float = 1.0, rendere
 
     legend = vtkLegendBoxActor()
     legend.SetNumberOfEntries(len(entries))
-    legend.ScalarVisibilityOn()          # swatches coloured by their own scalars, text stays black
+    legend.ScalarVisibilityOn()  # swatches coloured by their own scalars, text stays black
     for i, (label, color) in enumerate(entries):
         square = vtkRegularPolygonSource()
         square.SetNumberOfSides(4)

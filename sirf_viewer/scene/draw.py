@@ -29,17 +29,25 @@ def _clim(layer: ShapeLayer) -> tuple[float, float]:
 def _draw_shape(plotter: pv.Plotter, layer: ShapeLayer, scale: float):
     poly = mesh_polydata(np.asarray(layer.vertices) + np.asarray(layer.offset), layer.faces)
     style = "wireframe" if layer.representation == "wireframe" else "surface"
-    kwargs = dict(name=layer.name, smooth_shading=layer.smooth_shading and layer.representation == "smooth",
-                  opacity=layer.opacity, reset_camera=False, pickable=True, style=style, render=False,
-                  show_scalar_bar=False)
+    kwargs = dict(
+        name=layer.name,
+        smooth_shading=layer.smooth_shading and layer.representation == "smooth",
+        opacity=layer.opacity,
+        reset_camera=False,
+        pickable=True,
+        style=style,
+        render=False,
+        show_scalar_bar=False,
+    )
     if layer.scalars is None:
         actor = plotter.add_mesh(poly, color=layer.color, **kwargs)
         _flat(actor, layer)
         remove_color_bar(plotter, layer.name)
         return actor
     poly.point_data["values"] = np.asarray(layer.scalars, dtype=np.float64)
-    actor = plotter.add_mesh(poly, scalars="values", cmap=layer.cmap, clim=_clim(layer),
-                             nan_color="lightgray", **kwargs)
+    actor = plotter.add_mesh(
+        poly, scalars="values", cmap=layer.cmap, clim=_clim(layer), nan_color="lightgray", **kwargs
+    )
     _flat(actor, layer)
     if layer.scalar_bar_title is not None:
         show_color_bar(plotter, actor, layer.scalar_bar_title, layer.name, font_px=layer.font_px, scale=scale)
@@ -72,8 +80,9 @@ def _draw_rings(plotter: pv.Plotter, layer: RingLayer, scale: float):
     centre = _ring_polydata(rings + np.asarray(layer.offset))
     tubes = centre.tube(radius=float(layer.tube_radius), n_sides=10, capping=False)
     tubes.field_data["ring_count"] = np.array([len(rings)])
-    return plotter.add_mesh(tubes, color=layer.color, name=layer.name, smooth_shading=True,
-                            reset_camera=False, pickable=False, render=False)
+    return plotter.add_mesh(
+        tubes, color=layer.color, name=layer.name, smooth_shading=True, reset_camera=False, pickable=False, render=False
+    )
 
 
 def _draw_points(plotter: pv.Plotter, layer: PointLayer, scale: float):
@@ -82,12 +91,29 @@ def _draw_points(plotter: pv.Plotter, layer: PointLayer, scale: float):
         plotter.remove_actor(layer.name, render=False)
         return None
     if layer.radius is not None:
-        glyphs = pv.PolyData(points).glyph(geom=pv.Sphere(radius=float(layer.radius), theta_resolution=16,
-                                                          phi_resolution=12), scale=False, orient=False)
-        return plotter.add_mesh(glyphs, color=layer.color, name=layer.name, smooth_shading=True,
-                                reset_camera=False, pickable=False, render=False)
-    return plotter.add_mesh(pv.PolyData(points), color=layer.color, name=layer.name, reset_camera=False,
-                            point_size=layer.size_px * scale, render_points_as_spheres=True, pickable=False)
+        glyphs = pv.PolyData(points).glyph(
+            geom=pv.Sphere(radius=float(layer.radius), theta_resolution=16, phi_resolution=12),
+            scale=False,
+            orient=False,
+        )
+        return plotter.add_mesh(
+            glyphs,
+            color=layer.color,
+            name=layer.name,
+            smooth_shading=True,
+            reset_camera=False,
+            pickable=False,
+            render=False,
+        )
+    return plotter.add_mesh(
+        pv.PolyData(points),
+        color=layer.color,
+        name=layer.name,
+        reset_camera=False,
+        point_size=layer.size_px * scale,
+        render_points_as_spheres=True,
+        pickable=False,
+    )
 
 
 def _draw_lines(plotter: pv.Plotter, layer: LineLayer, scale: float):
@@ -102,13 +128,28 @@ def _draw_lines(plotter: pv.Plotter, layer: LineLayer, scale: float):
     cells = np.column_stack([np.full(n, 2), np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)]).ravel()
     poly = pv.PolyData(points, lines=cells)
     poly.cell_data["colors"] = np.asarray(layer.colors, dtype=np.uint8).reshape(n, 3)
-    return plotter.add_mesh(poly, scalars="colors", rgb=True, line_width=layer.width_px * scale,
-                            name=layer.name, reset_camera=False, pickable=False, lighting=False, render=False)
+    return plotter.add_mesh(
+        poly,
+        scalars="colors",
+        rgb=True,
+        line_width=layer.width_px * scale,
+        name=layer.name,
+        reset_camera=False,
+        pickable=False,
+        lighting=False,
+        render=False,
+    )
 
 
 def _draw_text(plotter: pv.Plotter, layer: TextLayer, scale: float):
-    return plotter.add_text(layer.text, position=layer.position, font_size=max(4, int(round(layer.font_px * scale))),
-                            color=layer.color, name=layer.name, render=False)
+    return plotter.add_text(
+        layer.text,
+        position=layer.position,
+        font_size=max(4, int(round(layer.font_px * scale))),
+        color=layer.color,
+        name=layer.name,
+        render=False,
+    )
 
 
 def _draw_legend(plotter: pv.Plotter, layer: LegendLayer, scale: float):
@@ -118,8 +159,14 @@ def _draw_legend(plotter: pv.Plotter, layer: LegendLayer, scale: float):
     return show_legend(plotter, layer.entries, font_px=layer.font_px, scale=scale)
 
 
-_DRAWERS = {ShapeLayer: _draw_shape, RingLayer: _draw_rings, PointLayer: _draw_points,
-            LineLayer: _draw_lines, TextLayer: _draw_text, LegendLayer: _draw_legend}
+_DRAWERS = {
+    ShapeLayer: _draw_shape,
+    RingLayer: _draw_rings,
+    PointLayer: _draw_points,
+    LineLayer: _draw_lines,
+    TextLayer: _draw_text,
+    LegendLayer: _draw_legend,
+}
 
 
 def draw_layer(plotter: pv.Plotter, layer, scale: float = 1.0):
@@ -143,8 +190,7 @@ def apply_camera(plotter: pv.Plotter, view: ViewSpec) -> None:
         if view.default_view == "xy":
             plotter.view_xy(render=False)
         elif view.default_view == "axes" and view.toward is not None:
-            plotter.view_vector(tuple(map(float, view.toward)), viewup=tuple(map(float, view.view_up)),
-                                render=False)
+            plotter.view_vector(tuple(map(float, view.toward)), viewup=tuple(map(float, view.view_up)), render=False)
         else:
             plotter.reset_camera(render=False)
         return

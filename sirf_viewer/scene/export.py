@@ -28,12 +28,20 @@ def use_egl_if_headless() -> None:
 def camera_of(plotter) -> dict:
     """The active camera of ``plotter`` as ``dict(camera=, view_angle=, parallel_scale=)`` for a ViewSpec."""
     cam = plotter.camera
-    return dict(camera=[tuple(map(float, row)) for row in plotter.camera_position],
-                view_angle=float(cam.view_angle), parallel_scale=float(cam.parallel_scale))
+    return dict(
+        camera=[tuple(map(float, row)) for row in plotter.camera_position],
+        view_angle=float(cam.view_angle),
+        parallel_scale=float(cam.parallel_scale),
+    )
 
 
-def render_views(views: Sequence[ViewSpec], size: tuple[int, int], scale: float = 1.0,
-                 shape: tuple[int, int] = (1, 1), transparent: bool = False) -> np.ndarray:
+def render_views(
+    views: Sequence[ViewSpec],
+    size: tuple[int, int],
+    scale: float = 1.0,
+    shape: tuple[int, int] = (1, 1),
+    transparent: bool = False,
+) -> np.ndarray:
     """Render ``views`` into one image.
 
     Parameters
@@ -66,8 +74,7 @@ def render_views(views: Sequence[ViewSpec], size: tuple[int, int], scale: float 
     use_egl_if_headless()
     from .draw import draw_view
 
-    plotter = pv.Plotter(off_screen=True, window_size=(width, height), shape=shape, border=False,
-                         lighting="light kit")
+    plotter = pv.Plotter(off_screen=True, window_size=(width, height), shape=shape, border=False, lighting="light kit")
     try:
         for k, view in enumerate(views):
             plotter.subplot(k // cols, k % cols)
@@ -94,9 +101,14 @@ def save_png(image: np.ndarray, path: str | os.PathLike) -> None:
             os.remove(tmp)
 
 
-def export_png(views: Sequence[ViewSpec], path: str | os.PathLike, size: tuple[int, int],
-               scale: float = 1.0, shape: tuple[int, int] = (1, 1), transparent: bool = False,
-               ) -> tuple[int, int]:
+def export_png(
+    views: Sequence[ViewSpec],
+    path: str | os.PathLike,
+    size: tuple[int, int],
+    scale: float = 1.0,
+    shape: tuple[int, int] = (1, 1),
+    transparent: bool = False,
+) -> tuple[int, int]:
     """:func:`render_views` then :func:`save_png`; returns the (width, height) written."""
     image = render_views(views, size, scale=scale, shape=shape, transparent=transparent)
     save_png(image, path)

@@ -13,11 +13,11 @@ import numpy as np
 
 RGB = tuple[float, float, float]
 
-CORRECT_COLOR: RGB = (0.10, 0.75, 0.15)   # green: geodesic error <= threshold
-WRONG_COLOR: RGB = (0.90, 0.10, 0.10)     # red: error above the threshold
-NEUTRAL_COLOR: RGB = (0.20, 0.45, 0.85)   # blue: no ground truth
-PICK_COLOR: RGB = (1.0, 0.0, 0.0)         # the clicked point (paper Fig. 1: red)
-SELECTED_COLOR: RGB = (1.0, 0.80, 0.0)    # the selected match in the correspondence view (amber, not red)
+CORRECT_COLOR: RGB = (0.10, 0.75, 0.15)  # green: geodesic error <= threshold
+WRONG_COLOR: RGB = (0.90, 0.10, 0.10)  # red: error above the threshold
+NEUTRAL_COLOR: RGB = (0.20, 0.45, 0.85)  # blue: no ground truth
+PICK_COLOR: RGB = (1.0, 0.0, 0.0)  # the clicked point (paper Fig. 1: red)
+SELECTED_COLOR: RGB = (1.0, 0.80, 0.0)  # the selected match in the correspondence view (amber, not red)
 SHAPE_COLOR: RGB = (0.82, 0.82, 0.78)
 
 
@@ -57,7 +57,7 @@ class ShapeLayer:
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     smooth_shading: bool = True
     font_px: int = 11
-    representation: str = "smooth"   # "smooth" (Gouraud), "flat" (per face) or "wireframe"
+    representation: str = "smooth"  # "smooth" (Gouraud), "flat" (per face) or "wireframe"
 
 
 @dataclass
@@ -84,10 +84,10 @@ class PointLayer:
     """Points drawn as spheres of a fixed radius in mesh units (``radius``) or as pixel sprites."""
 
     name: str
-    points: np.ndarray                      # (n_points, 3) float64
+    points: np.ndarray  # (n_points, 3) float64
     color: RGB = PICK_COLOR
-    radius: Optional[float] = None          # mesh units: real spheres (scale with geometry)
-    size_px: float = 10.0                   # used when radius is None
+    radius: Optional[float] = None  # mesh units: real spheres (scale with geometry)
+    size_px: float = 10.0  # used when radius is None
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
@@ -126,7 +126,7 @@ class LegendLayer:
     """Colour swatches with labels, drawn in the strip under the view (never over the shapes)."""
 
     name: str
-    entries: list      # [(label, (r, g, b) floats 0-1), ...]
+    entries: list  # [(label, (r, g, b) floats 0-1), ...]
     font_px: int = 11
 
 
@@ -151,10 +151,10 @@ class ViewSpec:
     view_angle: Optional[float] = None
     parallel_scale: Optional[float] = None
     background: RGB = (1.0, 1.0, 1.0)
-    default_view: str = "fit"   # "fit": keep the direction; "xy": look down -z; "axes": from toward, view_up
-    toward: Optional[np.ndarray] = None     # "axes": direction from the scene to the camera
-    view_up: Optional[np.ndarray] = None    # "axes": screen up
-    offset_b: Optional[np.ndarray] = None   # correspondence views: the translation of shape B
+    default_view: str = "fit"  # "fit": keep the direction; "xy": look down -z; "axes": from toward, view_up
+    toward: Optional[np.ndarray] = None  # "axes": direction from the scene to the camera
+    view_up: Optional[np.ndarray] = None  # "axes": screen up
+    offset_b: Optional[np.ndarray] = None  # correspondence views: the translation of shape B
 
     def layer(self, name: str):
         """The layer called ``name``, or None."""

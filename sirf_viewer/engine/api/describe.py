@@ -74,7 +74,7 @@ def describe_for_retrieval(mesh: Mesh, params: BatchParams) -> dict:
         ``sirf_options`` (JSON of those options). Points whose rings failed keep their
         (meaningless) SI-RF row; use ``ring_ok``.
     """
-    check_analysable(mesh)           # too small or flat: the same one line as the other commands
+    check_analysable(mesh)  # too small or flat: the same one line as the other commands
     clock = _StepClock()
     shape = ShapeAnalysis(mesh, seed=params.seed)
     n_points = min(params.n_points, mesh.n_vertices)
@@ -115,6 +115,10 @@ def _sparse_code_features(shape: ShapeAnalysis, points: np.ndarray, params: Batc
         sums.append(signed_code_sums(codes).astype(np.float32))
         features.append(np.asarray(sirf_features(codes, RECOMMENDED, dictionary=dictionary), dtype=np.float16))
         clock.done("pooled codes + SI-RF")
-    return {"ring_ok": ok, "code_words": np.concatenate(words), "signed_code_sums": np.concatenate(sums),
-            "sirf": np.concatenate(features),
-            "sirf_options": np.array(json.dumps(asdict(RECOMMENDED), sort_keys=True))}
+    return {
+        "ring_ok": ok,
+        "code_words": np.concatenate(words),
+        "signed_code_sums": np.concatenate(sums),
+        "sirf": np.concatenate(features),
+        "sirf_options": np.array(json.dumps(asdict(RECOMMENDED), sort_keys=True)),
+    }

@@ -76,7 +76,7 @@ class ShapeAnalysis:
         every input of ``compute`` (objects without value equality, like a dictionary, by
         identity: the key keeps them alive).
         """
-        with self._lock_for(("memo", kind)):        # one kind at a time: the table is shared
+        with self._lock_for(("memo", kind)):  # one kind at a time: the table is shared
             table = self._cache.setdefault(("memo", kind), OrderedDict())
             if key in table:
                 table.move_to_end(key)
@@ -94,8 +94,9 @@ class ShapeAnalysis:
         with self._lock_for(("memo", kind)):
             return self._cache.get(("memo", kind), {}).get(key)
 
-    def memo_from_prefix(self, kind: str, key: tuple, compute: Callable[[], np.ndarray],
-                         take: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
+    def memo_from_prefix(
+        self, kind: str, key: tuple, compute: Callable[[], np.ndarray], take: Callable[[np.ndarray, int], np.ndarray]
+    ) -> np.ndarray:
         """:meth:`memo` for results per point at ``key[0]`` (the points' int64 bytes): on a miss,
         ``take(value, n)`` of a kept result of ``kind`` whose points begin with these ``n`` points
         (the rest of the key equal), else ``compute()``.
@@ -160,16 +161,23 @@ class ShapeAnalysis:
         """Total surface area, squared mesh units."""
         return total_area(self.mesh.vertices, self.mesh.faces)
 
-    def point_distances(self, points: np.ndarray, progress: Optional[ProgressCallback] = None,
-                        stage: str = "matching", method: str = "dijkstra") -> np.ndarray:
+    def point_distances(
+        self,
+        points: np.ndarray,
+        progress: Optional[ProgressCallback] = None,
+        stage: str = "matching",
+        method: str = "dijkstra",
+    ) -> np.ndarray:
         """(n, n) float64 symmetric geodesic distances among ``points``, mesh units
         (:func:`~sirf_viewer.engine.geometry.distances.point_distances`); kept (read-only) for the
         last two sets of points (:meth:`memo`)."""
         points = np.asarray(points, dtype=np.int64)
-        return self.memo_from_prefix("point distances", (points.tobytes(), method),
-                                     lambda: point_distances(self.solver, points, method, progress=progress,
-                                                             stage=stage),
-                                     lambda d, n: d[:n, :n])
+        return self.memo_from_prefix(
+            "point distances",
+            (points.tobytes(), method),
+            lambda: point_distances(self.solver, points, method, progress=progress, stage=stage),
+            lambda d, n: d[:n, :n],
+        )
 
     def laplacian(self):
         """``(L, M)``: cotan Laplacian and lumped mass (:func:`~.hks.laplacian`), built once."""
@@ -206,8 +214,9 @@ class ShapeAnalysis:
 
         def compute() -> np.ndarray:
             eig = self.eigenpairs(100, progress=substage(progress, 0.0, 0.4))
-            return vertex_descriptors(self.mesh, solver=self.solver, eig=eig, seed=self.seed,
-                                      progress=substage(progress, 0.4, 1.0))
+            return vertex_descriptors(
+                self.mesh, solver=self.solver, eig=eig, seed=self.seed, progress=substage(progress, 0.4, 1.0)
+            )
 
         return self._cached("descriptors", compute)
 
@@ -218,18 +227,20 @@ class ShapeAnalysis:
         def compute() -> np.ndarray:
             descriptors = self.vertex_descriptors(progress=progress)
             evals, evecs = self.eigenpairs(100)
-            return handedness_fields(self.mesh.vertices, self.mesh.faces, descriptors, evals, evecs,
-                                     self.vertex_areas)
+            return handedness_fields(self.mesh.vertices, self.mesh.faces, descriptors, evals, evecs, self.vertex_areas)
 
         return self._cached("handedness", compute)
 
-    def feature_points(self, n_points: int, seed: int = 0,
-                       progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    def feature_points(self, n_points: int, seed: int = 0, progress: Optional[ProgressCallback] = None) -> np.ndarray:
         """(n_points,) int64 farthest-point samples (cleaned vertex ids). Cached per (n, seed)."""
         from sirf_viewer.engine.geometry.sampling import farthest_point_sampling
 
-        return self._cached(("fps", int(n_points), int(seed)), lambda: farthest_point_sampling(
-            self.mesh, int(n_points), seed=int(seed), graph=self.edge_graph, progress=progress))
+        return self._cached(
+            ("fps", int(n_points), int(seed)),
+            lambda: farthest_point_sampling(
+                self.mesh, int(n_points), seed=int(seed), graph=self.edge_graph, progress=progress
+            ),
+        )
 
     # ---------------------------------------------------------------- rings
 
@@ -240,8 +251,14 @@ class ShapeAnalysis:
         params = params or RingParams()
         return float(params.radius_fraction * self.diameter)
 
-    def rings(self, centers, params=None, start_angle: float = 0.0,
-              progress: Optional[ProgressCallback] = None, processes: Optional[int] = None):
+    def rings(
+        self,
+        centers,
+        params=None,
+        start_angle: float = 0.0,
+        progress: Optional[ProgressCallback] = None,
+        processes: Optional[int] = None,
+    ):
         """Iso-geodesic rings (:class:`~sirf_viewer.engine.rings.iso_rings.RingSet`) at cleaned vertex ids ``centers``.
 
         The last result is cached, so ``ring_descriptors`` followed by ``rings`` on the
@@ -257,14 +274,22 @@ class ShapeAnalysis:
         last = self._last_rings
         if last is not None and last[0] == key:
             return last[1]
-        rings = compute_rings(self.mesh, centers, self.ring_radius(params), params=params,
-                              graph=self.edge_graph, start_angle=start_angle, progress=progress,
-                              processes=processes)
+        rings = compute_rings(
+            self.mesh,
+            centers,
+            self.ring_radius(params),
+            params=params,
+            graph=self.edge_graph,
+            start_angle=start_angle,
+            progress=progress,
+            processes=processes,
+        )
         self._last_rings = (key, rings)
         return rings
 
-    def ring_descriptors(self, centers, params=None, start_angle: float = 0.0,
-                         progress: Optional[ProgressCallback] = None) -> np.ndarray:
+    def ring_descriptors(
+        self, centers, params=None, start_angle: float = 0.0, progress: Optional[ProgressCallback] = None
+    ) -> np.ndarray:
         """Ring descriptors F(v) of paper eq. 2 at cleaned vertex ids ``centers``.
 
         Returns

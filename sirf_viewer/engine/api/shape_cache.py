@@ -41,7 +41,7 @@ from sirf_viewer.engine.progress import ProgressCallback
 
 #: Bump when the layout or meaning of an entry changes.
 CACHE_VERSION = 1
-N_EIGENPAIRS = 100   # what the descriptors use (the refinement and the side functions use the first 60)
+N_EIGENPAIRS = 100  # what the descriptors use (the refinement and the side functions use the first 60)
 
 
 def dictionary_hash(dictionary: Optional[Dictionary]) -> str:
@@ -85,18 +85,33 @@ class CacheSettings:
         from sirf_viewer.engine.coding.sisc import CODING_VERSION
         from sirf_viewer.engine.matching.pipeline import PIPELINE_VERSION
 
-        fields = {"cache": CACHE_VERSION, "pipeline": PIPELINE_VERSION, "coding": CODING_VERSION,
-                  "n_points": self.n_points, "fps_seed": self.fps_seed, "shape_seed": self.shape_seed,
-                  "dictionary": self.dictionary, "matching": [list(x) for x in self.matching]}
+        fields = {
+            "cache": CACHE_VERSION,
+            "pipeline": PIPELINE_VERSION,
+            "coding": CODING_VERSION,
+            "n_points": self.n_points,
+            "fps_seed": self.fps_seed,
+            "shape_seed": self.shape_seed,
+            "dictionary": self.dictionary,
+            "matching": [list(x) for x in self.matching],
+        }
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def settings_for(analysis: ShapeAnalysis, n_points: int, dictionary: Optional[Dictionary] = None,
-                 options: MatchOptions = MatchOptions()) -> CacheSettings:
+def settings_for(
+    analysis: ShapeAnalysis,
+    n_points: int,
+    dictionary: Optional[Dictionary] = None,
+    options: MatchOptions = MatchOptions(),
+) -> CacheSettings:
     """The :class:`CacheSettings` of one shape of ``match_shapes(..., options)``: the seed, ring
     parameters, SI-RF options, handedness weight and spectral parameters of ``options``."""
-    matching = (("rings", repr(options.rings)), ("sirf", repr(options.sirf)),
-                ("handedness", repr(float(options.handedness_weight))), ("spectral", repr(options.spectral)))
+    matching = (
+        ("rings", repr(options.rings)),
+        ("sirf", repr(options.sirf)),
+        ("handedness", repr(float(options.handedness_weight))),
+        ("spectral", repr(options.spectral)),
+    )
     return CacheSettings(int(n_points), int(options.seed), int(analysis.seed), dictionary_hash(dictionary), matching)
 
 
@@ -133,7 +148,7 @@ class DiskShapeCache:
             return False
         try:
             arrays = _read_entry(path, analysis, settings)
-        except Exception:   # noqa: BLE001 - any unreadable or misfitting file is a miss
+        except Exception:  # noqa: BLE001 - any unreadable or misfitting file is a miss
             self.last_status[path.name] = "corrupt"
             return False
         _restore(analysis, arrays, settings, dictionary)
@@ -143,8 +158,13 @@ class DiskShapeCache:
 
     # ------------------------------------------------------------------ writing
 
-    def save(self, analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Optional[Dictionary] = None,
-             overwrite: bool = False) -> Optional[Path]:
+    def save(
+        self,
+        analysis: ShapeAnalysis,
+        settings: CacheSettings,
+        dictionary: Optional[Dictionary] = None,
+        overwrite: bool = False,
+    ) -> Optional[Path]:
         """Write what ``analysis`` holds for ``settings`` (atomically); the path, or None when
         the per-shape arrays are not all computed yet or the entry loaded last already holds
         every array there is (unless ``overwrite``)."""
@@ -160,19 +180,27 @@ class DiskShapeCache:
         return path
 
 
-def match_shapes_cached(source: ShapeAnalysis, target: ShapeAnalysis, cache: Optional[DiskShapeCache],
-                        options: MatchOptions = MatchOptions(), *, dictionary: Optional[Dictionary] = None,
-                        source_vertices: Optional[np.ndarray] = None,
-                        progress: Optional[ProgressCallback] = None) -> MatchResult:
+def match_shapes_cached(
+    source: ShapeAnalysis,
+    target: ShapeAnalysis,
+    cache: Optional[DiskShapeCache],
+    options: MatchOptions = MatchOptions(),
+    *,
+    dictionary: Optional[Dictionary] = None,
+    source_vertices: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> MatchResult:
     """:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` with each shape's work read from
     and written to ``cache`` (None: no cache). Same arguments and the same result.
 
     The source is cached only when its points are the FPS samples (no ``source_vertices``, or
     ``method="refined"``); its per-mesh arrays are always reused when cached.
     """
+
     def run() -> MatchResult:
-        return match_shapes(source, target, options, dictionary=dictionary, source_vertices=source_vertices,
-                            progress=progress)
+        return match_shapes(
+            source, target, options, dictionary=dictionary, source_vertices=source_vertices, progress=progress
+        )
 
     if cache is None:
         return run()
@@ -198,8 +226,12 @@ def _read_entry(path: Path, analysis: ShapeAnalysis, settings: CacheSettings) ->
     n = analysis.mesh.n_vertices
     if str(arrays["key"]) != settings.key() or str(arrays["mesh"]) != analysis.mesh.content_hash:
         raise ValueError(f"{path}: written for other settings")
-    expected = {"evals": (N_EIGENPAIRS,), "evecs": (n, N_EIGENPAIRS), "descriptors": (n, 8),
-                "points": (settings.n_points,)}
+    expected = {
+        "evals": (N_EIGENPAIRS,),
+        "evecs": (n, N_EIGENPAIRS),
+        "descriptors": (n, 8),
+        "points": (settings.n_points,),
+    }
     for name, shape in expected.items():
         if arrays[name].shape != shape:
             raise ValueError(f"{path}: {name} has shape {arrays[name].shape}, expected {shape}")
@@ -227,9 +259,11 @@ def _keys(points: np.ndarray, settings: CacheSettings, dictionary: Optional[Dict
     feature_key = pl._feature_key("sirf", points, dictionary, None, None, weight)
     spectral = MatchOptions().spectral
     n_hand = pl._handedness_columns("sirf", weight)
-    return {"features": feature_key,
-            "distances": (np.asarray(points, dtype=np.int64).tobytes(), "dijkstra"),
-            "symmetry": feature_key + (int(n_hand), spectral, pl.SYMMETRY_EXCLUDE_RADIUS, int(settings.fps_seed))}
+    return {
+        "features": feature_key,
+        "distances": (np.asarray(points, dtype=np.int64).tobytes(), "dijkstra"),
+        "symmetry": feature_key + (int(n_hand), spectral, pl.SYMMETRY_EXCLUDE_RADIUS, int(settings.fps_seed)),
+    }
 
 
 def _setting(settings: CacheSettings, name: str) -> str:
@@ -243,27 +277,39 @@ def _default_options(settings: CacheSettings) -> bool:
     from sirf_viewer.engine.coding.sirf import RECOMMENDED
     from sirf_viewer.engine.rings import RingParams
 
-    return (_setting(settings, "rings") == repr(RingParams())
-            and _setting(settings, "sirf") == repr(RECOMMENDED)
-            and _setting(settings, "spectral") == repr(MatchOptions().spectral))
+    return (
+        _setting(settings, "rings") == repr(RingParams())
+        and _setting(settings, "sirf") == repr(RECOMMENDED)
+        and _setting(settings, "spectral") == repr(MatchOptions().spectral)
+    )
 
 
 def _collect(analysis: ShapeAnalysis, settings: CacheSettings, dictionary: Optional[Dictionary]) -> Optional[dict]:
     """The arrays to store, or None when a per-mesh one is missing."""
     eig = analysis.cached_value("eig")
     points = analysis.cached_value(("fps", settings.n_points, settings.fps_seed))
-    pieces = {"descriptors": analysis.cached_value("descriptors"), "handedness": analysis.cached_value("handedness"),
-              "diameter": analysis.cached_value("diameter")}
+    pieces = {
+        "descriptors": analysis.cached_value("descriptors"),
+        "handedness": analysis.cached_value("handedness"),
+        "diameter": analysis.cached_value("diameter"),
+    }
     if eig is None or eig[0].size < N_EIGENPAIRS or points is None or any(v is None for v in pieces.values()):
         return None
-    arrays = {"key": np.array(settings.key()), "mesh": np.array(analysis.mesh.content_hash),
-              "evals": np.asarray(eig[0][:N_EIGENPAIRS]), "evecs": np.asarray(eig[1][:, :N_EIGENPAIRS]),
-              "descriptors": np.asarray(pieces["descriptors"]), "handedness": np.asarray(pieces["handedness"]),
-              "diameter": np.array(float(pieces["diameter"])), "points": np.asarray(points, dtype=np.int64)}
+    arrays = {
+        "key": np.array(settings.key()),
+        "mesh": np.array(analysis.mesh.content_hash),
+        "evals": np.asarray(eig[0][:N_EIGENPAIRS]),
+        "evecs": np.asarray(eig[1][:, :N_EIGENPAIRS]),
+        "descriptors": np.asarray(pieces["descriptors"]),
+        "handedness": np.asarray(pieces["handedness"]),
+        "diameter": np.array(float(pieces["diameter"])),
+        "points": np.asarray(points, dtype=np.int64),
+    }
     if _default_options(settings):
         for name, key in _keys(np.asarray(points, dtype=np.int64), settings, dictionary).items():
-            value = analysis.memo_peek({"features": "sirf", "distances": "point distances",
-                                        "symmetry": "symmetry"}[name], key)
+            value = analysis.memo_peek(
+                {"features": "sirf", "distances": "point distances", "symmetry": "symmetry"}[name], key
+            )
             if value is not None:
                 arrays[name] = np.asarray(value)
     return arrays

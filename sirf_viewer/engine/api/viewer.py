@@ -17,8 +17,13 @@ import numpy as np
 from sirf_viewer.engine.api.shape import ShapeAnalysis
 from sirf_viewer.engine.coding.sisc import Dictionary
 from sirf_viewer.engine.geometry.mesh import Mesh
-from sirf_viewer.engine.matching.pipeline import (MatchOptions, MatchResult, feature_points, sihks_features,
-                                                  sirf_features_at)
+from sirf_viewer.engine.matching.pipeline import (
+    MatchOptions,
+    MatchResult,
+    feature_points,
+    sihks_features,
+    sirf_features_at,
+)
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.rings.iso_rings import RingParams
 
@@ -87,34 +92,42 @@ def ring_params(n_rings: int, n_samples: int, radius_fraction: float) -> RingPar
 class RingResult:
     """What the GUI draws for a ring request."""
 
-    centers: np.ndarray      # (n_points,) int64 cleaned vertex ids
-    positions: np.ndarray    # (n_points, n_rings, n_samples, 3) float64
-    ok: np.ndarray           # (n_points,) bool
-    radii: np.ndarray        # (n_rings,) float64 mesh units
+    centers: np.ndarray  # (n_points,) int64 cleaned vertex ids
+    positions: np.ndarray  # (n_points, n_rings, n_samples, 3) float64
+    ok: np.ndarray  # (n_points,) bool
+    radii: np.ndarray  # (n_rings,) float64 mesh units
     diameter: float
 
 
-def compute_ring_set(shape: LoadedShape, centers: np.ndarray, params: RingParams,
-                     progress: Optional[ProgressCallback] = None) -> RingResult:
+def compute_ring_set(
+    shape: LoadedShape, centers: np.ndarray, params: RingParams, progress: Optional[ProgressCallback] = None
+) -> RingResult:
     """Rings at ``centers`` through the shape's analysis (run on the ring thread)."""
     analysis = shape.analysis
     rings = analysis.rings(np.asarray(centers, dtype=np.int64), params, progress=progress)
-    return RingResult(np.asarray(rings.centers), np.asarray(rings.positions), np.asarray(rings.ok),
-                      np.asarray(rings.radii), float(analysis.diameter))
+    return RingResult(
+        np.asarray(rings.centers),
+        np.asarray(rings.positions),
+        np.asarray(rings.ok),
+        np.asarray(rings.radii),
+        float(analysis.diameter),
+    )
 
 
-def warm_up_rings(shape: LoadedShape, params: Optional[RingParams] = None,
-                  progress: Optional[ProgressCallback] = None) -> None:
+def warm_up_rings(
+    shape: LoadedShape, params: Optional[RingParams] = None, progress: Optional[ProgressCallback] = None
+) -> None:
     """Compute the geodesic diameter and the ring search structures once, so the first click is fast."""
     analysis = shape.analysis
     report(progress, "diameter", 0.0)
-    _ = analysis.diameter          # computed and cached by the facade
+    _ = analysis.diameter  # computed and cached by the facade
     analysis.rings(np.array([0]), params or RingParams())
     report(progress, "diameter", 1.0)
 
 
-def feature_rings(shape: LoadedShape, n_points: int, params: RingParams, seed: int = 0,
-                  progress: Optional[ProgressCallback] = None) -> RingResult:
+def feature_rings(
+    shape: LoadedShape, n_points: int, params: RingParams, seed: int = 0, progress: Optional[ProgressCallback] = None
+) -> RingResult:
     """FPS feature points of the shape and their rings."""
     centers = shape.analysis.feature_points(int(n_points), seed=seed)
     return compute_ring_set(shape, centers, params, progress)
@@ -131,7 +144,7 @@ class MatchSettings:
     method: str = "raw"
     n_samples: int = 1000
     seed: int = 0
-    dictionary: str = ""     # path of the dictionary file, or "" for the shipped default / none
+    dictionary: str = ""  # path of the dictionary file, or "" for the shipped default / none
 
     def key(self) -> tuple:
         return (self.descriptor, self.method, self.n_samples, self.seed, self.dictionary)
@@ -176,8 +189,9 @@ def _load_once(path: str) -> Dictionary:
     return _LOADED[key]
 
 
-def resolve_dictionary(settings: MatchSettings, dictionary: Optional[Dictionary] = None,
-                       progress: Optional[ProgressCallback] = None) -> Optional[Dictionary]:
+def resolve_dictionary(
+    settings: MatchSettings, dictionary: Optional[Dictionary] = None, progress: Optional[ProgressCallback] = None
+) -> Optional[Dictionary]:
     """The dictionary an SI-RF match uses: the given one, else ``settings.dictionary``, else the shipped default."""
     if dictionary is not None or settings.descriptor != "SI-RF":
         return dictionary
@@ -190,9 +204,15 @@ def resolve_dictionary(settings: MatchSettings, dictionary: Optional[Dictionary]
     return dictionary
 
 
-def feature_distance_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings, source_vertex: int,
-                           dictionary: Optional[Dictionary] = None, memo: Optional[dict] = None,
-                           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def feature_distance_field(
+    a: LoadedShape,
+    b: LoadedShape,
+    settings: MatchSettings,
+    source_vertex: int,
+    dictionary: Optional[Dictionary] = None,
+    memo: Optional[dict] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """(n_vertices_b,) float64: feature distance from A's vertex ``source_vertex`` to B.
 
     Features are those of the match (``settings.descriptor``) at B's FPS candidates (the points
@@ -250,16 +270,21 @@ class FeatureField:
         """(n_vertices_b,) float64 feature distance of B's vertices to the FPS point of A nearest to
         ``source_vertex`` (``source_vertices`` are A's (n, 3) positions)."""
         V = np.asarray(source_vertices, dtype=np.float64)
-        d = np.einsum("ij,ij->i", V[self.source_points] - V[int(source_vertex)],
-                      V[self.source_points] - V[int(source_vertex)])
+        d = np.einsum(
+            "ij,ij->i", V[self.source_points] - V[int(source_vertex)], V[self.source_points] - V[int(source_vertex)]
+        )
         query = self.source_features[int(np.argmin(d))]
         distance = np.sqrt(np.nansum((self.target_features - query) ** 2, axis=1))
         return distance[self.nearest]
 
 
-def match_feature_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings,
-                        dictionary: Optional[Dictionary] = None,
-                        progress: Optional[ProgressCallback] = None) -> FeatureField:
+def match_feature_field(
+    a: LoadedShape,
+    b: LoadedShape,
+    settings: MatchSettings,
+    dictionary: Optional[Dictionary] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> FeatureField:
     """The :class:`FeatureField` of a match made with ``settings``.
 
     The features are those :func:`run_match` computed (same FPS points, seed, dictionary), which the
@@ -282,8 +307,14 @@ def match_feature_field(a: LoadedShape, b: LoadedShape, settings: MatchSettings,
     return FeatureField(src, f_src / scale, f_tgt / scale, np.asarray(nearest, dtype=np.int64))
 
 
-def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionary: Optional[Dictionary] = None,
-              progress: Optional[ProgressCallback] = None, shape_cache: Optional[str] = None) -> MatchResult:
+def run_match(
+    a: LoadedShape,
+    b: LoadedShape,
+    settings: MatchSettings,
+    dictionary: Optional[Dictionary] = None,
+    progress: Optional[ProgressCallback] = None,
+    shape_cache: Optional[str] = None,
+) -> MatchResult:
     """:func:`~sirf_viewer.engine.matching.pipeline.match_shapes` on the two shapes.
 
     ``shape_cache``: a folder for the per-shape disk cache (:mod:`.shape_cache`): a shape matched
@@ -292,15 +323,22 @@ def run_match(a: LoadedShape, b: LoadedShape, settings: MatchSettings, dictionar
     from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
 
     dictionary = resolve_dictionary(settings, dictionary, progress)
-    options = MatchOptions(descriptor=settings.descriptor, method=settings.method, n_samples=settings.n_samples,
-                           seed=settings.seed)
+    options = MatchOptions(
+        descriptor=settings.descriptor, method=settings.method, n_samples=settings.n_samples, seed=settings.seed
+    )
     cache = DiskShapeCache(shape_cache) if shape_cache else None
     return match_shapes_cached(a.analysis, b.analysis, cache, options, dictionary=dictionary, progress=progress)
 
 
-def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300,
-              ring_params: Optional[RingParams] = None, progress: Optional[ProgressCallback] = None,
-              **learn_options: int | float) -> Dictionary:
+def run_learn(
+    a: LoadedShape,
+    b: LoadedShape,
+    seed: int = 0,
+    n_points: int = 300,
+    ring_params: Optional[RingParams] = None,
+    progress: Optional[ProgressCallback] = None,
+    **learn_options: int | float,
+) -> Dictionary:
     """Learn an SISC dictionary (engine ``sisc.learn_dictionary``) from ring descriptors of both shapes.
 
     ``n_points`` FPS points per shape (engine ``pipeline.feature_points``); points whose rings
@@ -319,8 +357,7 @@ def run_learn(a: LoadedShape, b: LoadedShape, seed: int = 0, n_points: int = 300
         parts.append(rd[np.isfinite(rd).all(axis=(1, 2, 3))])
     training = np.concatenate(parts)
     if training.shape[0] < 10:
-        raise ValueError(f"only {training.shape[0]} usable training rings on the two shapes; "
-                         "try a smaller ring radius")
+        raise ValueError(f"only {training.shape[0]} usable training rings on the two shapes; try a smaller ring radius")
     report(progress, "descriptors", 1.0)
     return learn_dictionary(training, seed=seed, progress=progress, **learn_options)
 
@@ -339,8 +376,8 @@ def _as_stage(progress: Optional[ProgressCallback], stage: str) -> Optional[Prog
 class GroundTruth:
     """Ground-truth pairs in cleaned ids, and where they came from."""
 
-    source: np.ndarray       # (k,) int64 cleaned ids on A
-    target: np.ndarray       # (k,) int64 cleaned ids on B
+    source: np.ndarray  # (k,) int64 cleaned ids on A
+    target: np.ndarray  # (k,) int64 cleaned ids on B
     label: str
 
 
@@ -357,8 +394,9 @@ def ground_truth_from_map(path: str, mesh_a: Mesh, mesh_b: Mesh) -> GroundTruth:
         raise ValueError(f"{path}: vertex ids must be non-negative integers")
     src, tgt = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
     if src.max() >= mesh_a.n_original or tgt.max() >= mesh_b.n_original:
-        raise ValueError(f"{path}: a vertex id is out of range (A has {mesh_a.n_original}, "
-                         f"B has {mesh_b.n_original} vertices)")
+        raise ValueError(
+            f"{path}: a vertex id is out of range (A has {mesh_a.n_original}, B has {mesh_b.n_original} vertices)"
+        )
     cs, ct = mesh_a.original_to_clean()[src], mesh_b.original_to_clean()[tgt]
     keep = (cs >= 0) & (ct >= 0)
     return GroundTruth(cs[keep], ct[keep], os.path.basename(path))
@@ -372,8 +410,9 @@ def ground_truth_from_vts(path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh) 
     return GroundTruth(src, tgt, f"{os.path.basename(path_a)} / {os.path.basename(path_b)}")
 
 
-def find_ground_truth(path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh,
-                      demo: Optional[tuple[str, str, str]] = None) -> Optional[GroundTruth]:
+def find_ground_truth(
+    path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh, demo: Optional[tuple[str, str, str]] = None
+) -> Optional[GroundTruth]:
     """Ground truth found next to the files: the demo map, or ``corres/NAME.vts`` of a TOSCA folder."""
     if demo is not None and os.path.isfile(demo[2]):
         if os.path.abspath(path_a) == os.path.abspath(demo[0]) and os.path.abspath(path_b) == os.path.abspath(demo[1]):
@@ -384,12 +423,17 @@ def find_ground_truth(path_a: str, path_b: str, mesh_a: Mesh, mesh_b: Mesh,
     return None
 
 
-def match_errors(b: LoadedShape, gt: GroundTruth, source_vertices: np.ndarray, target_vertices: np.ndarray,
-                 mesh_a: Mesh, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def match_errors(
+    b: LoadedShape,
+    gt: GroundTruth,
+    source_vertices: np.ndarray,
+    target_vertices: np.ndarray,
+    mesh_a: Mesh,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """(n_matches,) float64 geodesic error of each match, fraction of B's geodesic diameter."""
     from sirf_viewer.engine.matching.evaluation import geodesic_errors
     from sirf_viewer.engine.data.datasets import ground_truth_map
 
     true = ground_truth_map(gt.source, gt.target, np.asarray(source_vertices), mesh_a.vertices)
-    return geodesic_errors(b.analysis.solver, np.asarray(target_vertices), true, b.analysis.diameter,
-                           progress=progress)
+    return geodesic_errors(b.analysis.solver, np.asarray(target_vertices), true, b.analysis.diameter, progress=progress)

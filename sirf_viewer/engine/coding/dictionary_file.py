@@ -91,9 +91,14 @@ def save_dictionary(path: str | os.PathLike, dictionary: Dictionary, metadata: d
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
     try:
         with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, atoms=np.asarray(dictionary.atoms, np.float64),
-                     mean=np.asarray(dictionary.mean, np.float64), scale=np.asarray(dictionary.scale, np.float64),
-                     history=np.asarray(dictionary.history, np.float64), metadata=np.array(text))
+            np.savez(
+                handle,
+                atoms=np.asarray(dictionary.atoms, np.float64),
+                mean=np.asarray(dictionary.mean, np.float64),
+                scale=np.asarray(dictionary.scale, np.float64),
+                history=np.asarray(dictionary.history, np.float64),
+                metadata=np.array(text),
+            )
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -141,8 +146,11 @@ def inspect_npz(path: str, max_bytes: int) -> dict[str, tuple[tuple[int, ...], n
             with archive.open(info) as member:
                 try:
                     version = np.lib.format.read_magic(member)
-                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                                   else np.lib.format.read_array_header_2_0)
+                    read_header = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
                     shape, _, dtype = read_header(member)
                 except ValueError as exc:
                     raise DictionaryError(f"{path}: member {info.filename} is not a .npy array ({exc})") from None
@@ -152,8 +160,10 @@ def inspect_npz(path: str, max_bytes: int) -> dict[str, tuple[tuple[int, ...], n
             total += max(n_bytes, int(info.file_size))
             out[name] = (tuple(int(n) for n in shape), dtype)
     if total > max_bytes:
-        raise DictionaryError(f"{path}: its arrays would take {total / 2**20:.0f} MiB in memory, more than the "
-                              f"limit of {max_bytes / 2**20:.0f} MiB; refused before reading them")
+        raise DictionaryError(
+            f"{path}: its arrays would take {total / 2**20:.0f} MiB in memory, more than the "
+            f"limit of {max_bytes / 2**20:.0f} MiB; refused before reading them"
+        )
     return out
 
 
@@ -170,8 +180,9 @@ def _read(path: str, max_bytes: int | None = None) -> tuple[dict, dict]:
             raise DictionaryError(f"{path}: missing array(s) {', '.join(missing)}; not a SI-RF dictionary")
         meta_shape, meta_dtype = headers["metadata"]
         if meta_shape != () or meta_dtype.kind != "U" or meta_dtype.itemsize > MAX_METADATA_BYTES:
-            raise DictionaryError(f"{path}: the metadata is not a JSON string of at most "
-                                  f"{MAX_METADATA_BYTES // 2**10} KiB")
+            raise DictionaryError(
+                f"{path}: the metadata is not a JSON string of at most {MAX_METADATA_BYTES // 2**10} KiB"
+            )
         with np.load(path, allow_pickle=False) as data:
             text = str(data["metadata"][()])
             meta = _parse_metadata(path, text)
@@ -200,7 +211,7 @@ def _check_headers(path: str, headers: dict, meta: dict) -> None:
     try:
         expected = tuple(int(meta[k]) for k in keys)
     except (KeyError, TypeError, ValueError):
-        return                                   # _validate names the missing key
+        return  # _validate names the missing key
     if headers["atoms"][0] != expected:
         raise DictionaryError(f"{path}: array 'atoms' has shape {headers['atoms'][0]}, metadata says {expected}")
 
@@ -209,8 +220,10 @@ def _validate(path: str, arrays: dict, meta: dict) -> None:
     if meta.get("format") != FORMAT:
         raise DictionaryError(f"{path}: not a SI-RF dictionary (format {meta.get('format')!r})")
     if meta.get("format_version") != FORMAT_VERSION:
-        raise DictionaryError(f"{path}: format version {meta.get('format_version')!r} is not supported "
-                              f"(this sirf-viewer reads version {FORMAT_VERSION})")
+        raise DictionaryError(
+            f"{path}: format version {meta.get('format_version')!r} is not supported "
+            f"(this sirf-viewer reads version {FORMAT_VERSION})"
+        )
     keys = ("n_dims", "n_bases", "q", "n_rings", "n_samples")
     for key in (*keys, "lam", "rho"):
         if key not in meta:
@@ -223,8 +236,7 @@ def _validate(path: str, arrays: dict, meta: dict) -> None:
     expected = {"atoms": (n_dims, n_bases, q, n_rings), "mean": (n_dims,), "scale": (n_dims,)}
     for name, shape in expected.items():
         if arrays[name].shape != shape:
-            raise DictionaryError(f"{path}: array {name!r} has shape {arrays[name].shape}, "
-                                  f"metadata says {shape}")
+            raise DictionaryError(f"{path}: array {name!r} has shape {arrays[name].shape}, metadata says {shape}")
     if arrays["history"].ndim != 2 or arrays["history"].shape[0] not in (0, n_dims):
         raise DictionaryError(f"{path}: array 'history' has shape {arrays['history'].shape}")
     if not 1 <= q <= n_samples:
@@ -256,10 +268,16 @@ def load_dictionary(path: str | os.PathLike, max_bytes: int | None = None) -> Di
     path = os.fspath(path)
     arrays, meta = _read(path, max_bytes)
     _validate(path, arrays, meta)
-    return Dictionary(atoms=arrays["atoms"].astype(np.float64), lam=float(meta["lam"]),
-                      n_samples=int(meta["n_samples"]), mean=arrays["mean"].astype(np.float64),
-                      scale=arrays["scale"].astype(np.float64), rho=float(meta["rho"]),
-                      history=arrays["history"].astype(np.float64), params=dict(meta.get("learning", {})))
+    return Dictionary(
+        atoms=arrays["atoms"].astype(np.float64),
+        lam=float(meta["lam"]),
+        n_samples=int(meta["n_samples"]),
+        mean=arrays["mean"].astype(np.float64),
+        scale=arrays["scale"].astype(np.float64),
+        rho=float(meta["rho"]),
+        history=arrays["history"].astype(np.float64),
+        params=dict(meta.get("learning", {})),
+    )
 
 
 def load_metadata(path: str | os.PathLike) -> dict:

@@ -112,7 +112,7 @@ def spectrum_magnitude(codes: np.ndarray, options: SirfOptions = SirfOptions()) 
         edges = np.arange(0, n_freq, options.pool)
         mag = np.add.reduceat(mag, edges, axis=-1)
     if options.power != 1.0:
-        mag = mag ** options.power
+        mag = mag**options.power
     return mag.astype(np.float32)
 
 
@@ -142,16 +142,20 @@ def orientation_features(signals: np.ndarray, n_freqs: int = 2) -> np.ndarray:
     n_samples, n_channels = x.shape[2], x.shape[3]
     if not 1 <= n_freqs <= n_samples // 2:
         raise SirfError(f"n_freqs must be in [1, {n_samples // 2}], got {n_freqs}")
-    spec = np.fft.rfft(x, axis=2)[:, :, 1:n_freqs + 1]                     # (n, R, W, C)
+    spec = np.fft.rfft(x, axis=2)[:, :, 1 : n_freqs + 1]  # (n, R, W, C)
     energy = np.sqrt(np.mean(np.abs(spec) ** 2, axis=(1, 2), keepdims=True)) + 1e-12
     spec = spec / energy
     a, b = np.triu_indices(n_channels, k=1)
-    cross = np.imag(spec[..., a] * np.conj(spec[..., b])).mean(axis=1)     # (n, W, P)
+    cross = np.imag(spec[..., a] * np.conj(spec[..., b])).mean(axis=1)  # (n, W, P)
     return cross.reshape(x.shape[0], -1).astype(np.float32)
 
 
-def sirf_features(codes: np.ndarray, options: SirfOptions = SirfOptions(), dictionary=None,
-                  ring_descriptors: Optional[np.ndarray] = None) -> np.ndarray:
+def sirf_features(
+    codes: np.ndarray,
+    options: SirfOptions = SirfOptions(),
+    dictionary=None,
+    ring_descriptors: Optional[np.ndarray] = None,
+) -> np.ndarray:
     """SI-RF feature vectors from SISC codes.
 
     Parameters
@@ -175,7 +179,7 @@ def sirf_features(codes: np.ndarray, options: SirfOptions = SirfOptions(), dicti
         orientation cross-spectra (pair-major within frequency).
     """
     codes = _check_codes(codes)
-    mag = spectrum_magnitude(codes, options)                             # (n, L, B, K)
+    mag = spectrum_magnitude(codes, options)  # (n, L, B, K)
     if options.block_normalise:
         norms = np.sqrt(np.sum(mag.astype(np.float64) ** 2, axis=(2, 3), keepdims=True)) + 1e-12
         mag = (mag / norms).astype(np.float32)

@@ -145,6 +145,7 @@ def default_rho(lam: float) -> float:
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def _check_descriptors(ring_descriptors: np.ndarray, name: str = "ring_descriptors") -> np.ndarray:
     x = np.asarray(ring_descriptors, dtype=np.float64)
     if x.ndim != 4:
@@ -184,8 +185,8 @@ def circular_convolve(atoms: np.ndarray, codes: np.ndarray) -> np.ndarray:
     (n_points, n_rings, n_samples) float64
     """
     n_samples = codes.shape[-1]
-    spec = atom_spectra(atoms, n_samples)                              # (F, R, B)
-    cf = np.fft.rfft(np.asarray(codes, np.float64), axis=-1)           # (N, B, F)
+    spec = atom_spectra(atoms, n_samples)  # (F, R, B)
+    cf = np.fft.rfft(np.asarray(codes, np.float64), axis=-1)  # (N, B, F)
     rf = np.einsum("frb,nbf->nrf", spec, cf)
     return np.fft.irfft(rf, n=n_samples, axis=-1)
 
@@ -219,7 +220,7 @@ def objective(atoms: np.ndarray, codes: np.ndarray, signals: np.ndarray, lam: fl
     signals : (n_points, n_rings, n_samples)
     """
     resid = circular_convolve(atoms, codes) - signals
-    return float(0.5 * np.sum(resid ** 2) + lam * np.sum(np.abs(codes)))
+    return float(0.5 * np.sum(resid**2) + lam * np.sum(np.abs(codes)))
 
 
 def _freq_weights(n_samples: int) -> np.ndarray:
@@ -233,6 +234,7 @@ def _freq_weights(n_samples: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- code step
 
+
 class _CodeSolver:
     """ADMM state shared by all signals for one dimension's dictionary."""
 
@@ -242,12 +244,12 @@ class _CodeSolver:
         self.dtype = dtype
         ctype = np.complex64 if dtype == np.float32 else np.complex128
         n_rings = spectra.shape[1]
-        gram = spectra @ spectra.conj().transpose(0, 2, 1)                        # (F, R, R)
+        gram = spectra @ spectra.conj().transpose(0, 2, 1)  # (F, R, R)
         M = np.linalg.inv(rho * np.eye(n_rings) + gram)
-        self.D = spectra.astype(ctype)                                            # (F, R, B)
-        self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)                 # (F, B, R)
-        self.M = M.astype(ctype)                                                  # (F, R, R)
-        self.MD = (M @ spectra).astype(ctype)                                     # (F, R, B)
+        self.D = spectra.astype(ctype)  # (F, R, B)
+        self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)  # (F, B, R)
+        self.M = M.astype(ctype)  # (F, R, R)
+        self.MD = (M @ spectra).astype(ctype)  # (F, R, B)
 
     def signal_spectra(self, signals: np.ndarray) -> np.ndarray:
         """(n, R, Ns) float -> (F, R, n) complex."""
@@ -276,26 +278,31 @@ class _CodeSolver:
         thr = self.lam / self.rho
         ns = self.n_samples
         beta = 1.0 - ALPHA
-        mb = self.M @ bf                                     # (F, R, n), fixed over the iterations
+        mb = self.M @ bf  # (F, R, n), fixed over the iterations
         v = z - u
         for _ in range(n_iter):
-            vf = sfft.rfft(v, axis=0)                        # (F, B, n)
+            vf = sfft.rfft(v, axis=0)  # (F, B, n)
             xf = self.DH @ (mb - self.MD @ vf)
-            xf += vf                                         # x = v + D^H M (b - D v)
+            xf += vf  # x = v + D^H M (b - D v)
             w = sfft.irfft(xf, n=ns, axis=0, overwrite_x=True)
-            w *= ALPHA                                       # w = alpha x + (1 - alpha) z + u
+            w *= ALPHA  # w = alpha x + (1 - alpha) z + u
             w += u
             z *= beta
             w += z
-            np.clip(w, -thr, thr, out=u)                     # u' = w - shrink(w)
-            np.subtract(w, u, out=z)                         # z' = shrink(w)
+            np.clip(w, -thr, thr, out=u)  # u' = w - shrink(w)
+            np.subtract(w, u, out=z)  # z' = shrink(w)
             np.subtract(z, u, out=v)
         return z, u
 
 
-def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = DEFAULT_CODE_ITER,
-           precision: str = "single", n_threads: Optional[int] = None,
-           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def encode(
+    dictionary: Dictionary,
+    ring_descriptors: np.ndarray,
+    n_iter: int = DEFAULT_CODE_ITER,
+    precision: str = "single",
+    n_threads: Optional[int] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """Sparse codes of ring descriptors (ADMM, fixed iteration count).
 
     Parameters
@@ -336,9 +343,15 @@ def encode(dictionary: Dictionary, ring_descriptors: np.ndarray, n_iter: int = D
     return codes
 
 
-def encode_chunks(dictionary: Dictionary, ring_descriptors: np.ndarray, chunk: int = CODING_CHUNK, *,
-                  n_iter: int = DEFAULT_CODE_ITER, n_threads: Optional[int] = None,
-                  progress: Optional[ProgressCallback] = None) -> Iterator[tuple[slice, np.ndarray]]:
+def encode_chunks(
+    dictionary: Dictionary,
+    ring_descriptors: np.ndarray,
+    chunk: int = CODING_CHUNK,
+    *,
+    n_iter: int = DEFAULT_CODE_ITER,
+    n_threads: Optional[int] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> Iterator[tuple[slice, np.ndarray]]:
     """:func:`encode` of ``chunk`` points at a time: yields ``(part, codes)`` per chunk, in order.
 
     The codes are ``n_dims * n_bases * n_samples`` floats per point (205 MB for 1000 points), and
@@ -353,14 +366,23 @@ def encode_chunks(dictionary: Dictionary, ring_descriptors: np.ndarray, chunk: i
     for start in range(0, n, int(chunk)):
         part = slice(start, min(start + int(chunk), n))
         done, size = start / max(n, 1), (part.stop - start) / max(n, 1)
-        callback = None if progress is None else (
-            lambda _stage, fraction, done=done, size=size: progress("coding", done + size * fraction))
-        yield part, encode(dictionary, ring_descriptors[part], n_iter=n_iter, n_threads=n_threads,
-                           progress=callback)
+        callback = (
+            None
+            if progress is None
+            else (lambda _stage, fraction, done=done, size=size: progress("coding", done + size * fraction))
+        )
+        yield part, encode(dictionary, ring_descriptors[part], n_iter=n_iter, n_threads=n_threads, progress=callback)
 
 
-def _encode_dims(dictionary: Dictionary, x: np.ndarray, codes: np.ndarray, n_iter: int, dtype,
-                 n_threads: int, progress: Optional[ProgressCallback]) -> None:
+def _encode_dims(
+    dictionary: Dictionary,
+    x: np.ndarray,
+    codes: np.ndarray,
+    n_iter: int,
+    dtype,
+    n_threads: int,
+    progress: Optional[ProgressCallback],
+) -> None:
     """Fill ``codes`` (n_points, n_dims, n_bases, Ns) from normalised descriptors ``x``."""
     n_points, ns = x.shape[0], dictionary.n_samples
     starts = list(range(0, n_points, CHUNK))
@@ -368,11 +390,11 @@ def _encode_dims(dictionary: Dictionary, x: np.ndarray, codes: np.ndarray, n_ite
         solver = _CodeSolver(atom_spectra(dictionary.atoms[l], ns), dictionary.lam, dictionary.rho, ns, dtype)
 
         def code_chunk(c: int, l: int = l, solver: _CodeSolver = solver) -> None:
-            sig = x[starts[c]:starts[c] + CHUNK, :, :, l]                      # (n, R, Ns)
+            sig = x[starts[c] : starts[c] + CHUNK, :, :, l]  # (n, R, Ns)
             bf = solver.signal_spectra(sig)
             z = np.zeros((ns, dictionary.n_bases, sig.shape[0]), dtype)
             z, _ = solver.iterate(bf, z, solver.initial_dual(bf), n_iter)
-            codes[starts[c]:starts[c] + CHUNK, l] = z.transpose(2, 1, 0)
+            codes[starts[c] : starts[c] + CHUNK, l] = z.transpose(2, 1, 0)
 
         _map_chunks(code_chunk, len(starts), n_threads)
         report(progress, "coding", (l + 1) / dictionary.n_dims)
@@ -384,10 +406,12 @@ def check_shape(dictionary: Dictionary, n_rings: int, n_samples: int, n_dims: in
         raise SiscError(
             f"ring descriptors have n_rings={n_rings}, n_samples={n_samples}, n_dims={n_dims}; "
             f"the dictionary was learned for n_rings={dictionary.n_rings}, "
-            f"n_samples={dictionary.n_samples}, n_dims={dictionary.n_dims}")
+            f"n_samples={dictionary.n_samples}, n_dims={dictionary.n_dims}"
+        )
 
 
 # ----------------------------------------------------------------------------- dictionary step
+
 
 def _project_atoms(g: np.ndarray, q: int) -> np.ndarray:
     """Project spatial atoms (Ns, R, B) onto support [0, q) and the unit ball."""
@@ -405,8 +429,8 @@ def _init_atoms(signals: np.ndarray, n_bases: int, q: int, rng: np.random.Genera
     n, n_rings, ns = signals.shape
     idx = rng.integers(0, n, n_bases)
     start = rng.integers(0, ns, n_bases)
-    pos = (start[:, None] + np.arange(q)[None, :]) % ns                  # (B, q)
-    win = signals[idx[:, None], :, pos]                                  # (B, q, R)
+    pos = (start[:, None] + np.arange(q)[None, :]) % ns  # (B, q)
+    win = signals[idx[:, None], :, pos]  # (B, q, R)
     win = win + 1e-3 * rng.standard_normal(win.shape)
     win /= np.linalg.norm(win.reshape(n_bases, -1), axis=1)[:, None, None]
     g = np.zeros((ns, n_rings, n_bases))
@@ -443,15 +467,25 @@ def _gram(xf: np.ndarray, bf: np.ndarray, n_threads: int = 1) -> tuple[np.ndarra
     return xxh, bxh
 
 
-def _learn_one(signals: np.ndarray, n_bases: int, q: int, lam: float, rho: float, n_iter: int,
-               rng: np.random.Generator, code_steps: int, dict_steps: int, n_threads: int,
-               on_step: Callable[[int, float], None]) -> tuple[np.ndarray, np.ndarray]:
+def _learn_one(
+    signals: np.ndarray,
+    n_bases: int,
+    q: int,
+    lam: float,
+    rho: float,
+    n_iter: int,
+    rng: np.random.Generator,
+    code_steps: int,
+    dict_steps: int,
+    n_threads: int,
+    on_step: Callable[[int, float], None],
+) -> tuple[np.ndarray, np.ndarray]:
     """Learn one dimension's atoms. signals (n, R, Ns) normalised; returns atoms (B, q, R), history."""
     n, n_rings, ns = signals.shape
     weights = _freq_weights(ns)
-    g = _init_atoms(signals, n_bases, q, rng)                       # (Ns, R, B) constrained atoms
-    h = np.zeros_like(g)                                            # dictionary ADMM dual
-    bf = np.fft.rfft(signals, axis=-1).transpose(2, 1, 0).astype(np.complex64)   # (F, R, n)
+    g = _init_atoms(signals, n_bases, q, rng)  # (Ns, R, B) constrained atoms
+    h = np.zeros_like(g)  # dictionary ADMM dual
+    bf = np.fft.rfft(signals, axis=-1).transpose(2, 1, 0).astype(np.complex64)  # (F, R, n)
     chunks = [slice(s, min(s + CHUNK, n)) for s in range(0, n, CHUNK)]
     z = [np.zeros((ns, n_bases, c.stop - c.start), np.float32) for c in chunks]
     u = [np.zeros_like(a) for a in z]
@@ -464,7 +498,7 @@ def _learn_one(signals: np.ndarray, n_bases: int, q: int, lam: float, rho: float
 
         def code_chunk(c: int) -> np.ndarray:
             z[c], u[c] = solver.iterate(bfc[c], z[c], u[c], steps)
-            return sfft.rfft(z[c], axis=0)                          # (F, B, n_c) complex64
+            return sfft.rfft(z[c], axis=0)  # (F, B, n_c) complex64
 
         xf = np.concatenate(_map_chunks(code_chunk, len(chunks), n_threads), axis=2)
         # dictionary update, per frequency: D (X X^H + sigma I) = B X^H + sigma (G - H)
@@ -477,20 +511,28 @@ def _learn_one(signals: np.ndarray, n_bases: int, q: int, lam: float, rho: float
             dr = ALPHA * d + (1.0 - ALPHA) * g
             g = _project_atoms(dr + h, q)
             h = h + dr - g
-        resid = np.fft.rfft(g, axis=0).astype(np.complex64) @ xf - bf      # (F, R, n)
-        data = 0.5 * float(np.sum(weights[:, None, None] * (resid.real ** 2 + resid.imag ** 2)))
+        resid = np.fft.rfft(g, axis=0).astype(np.complex64) @ xf - bf  # (F, R, n)
+        data = 0.5 * float(np.sum(weights[:, None, None] * (resid.real**2 + resid.imag**2)))
         l1 = float(sum(np.abs(zc).sum(dtype=np.float64) for zc in z))
         history[it] = (data + lam * l1) / n
         on_step(it, history[it])
     return np.ascontiguousarray(g[:q].transpose(2, 0, 1)), history
 
 
-def learn_dictionary(ring_descriptors: np.ndarray, n_bases: int = 80, q: int = DEFAULT_Q,
-                     lam: float = DEFAULT_LAM, n_iter: int = DEFAULT_N_ITER, seed: int = 0,
-                     progress: Optional[ProgressCallback] = None,
-                     on_iteration: Optional[IterationCallback] = None, code_steps: int = 3,
-                     dict_steps: int = 10, rho: Optional[float] = None,
-                     n_threads: Optional[int] = None) -> Dictionary:
+def learn_dictionary(
+    ring_descriptors: np.ndarray,
+    n_bases: int = 80,
+    q: int = DEFAULT_Q,
+    lam: float = DEFAULT_LAM,
+    n_iter: int = DEFAULT_N_ITER,
+    seed: int = 0,
+    progress: Optional[ProgressCallback] = None,
+    on_iteration: Optional[IterationCallback] = None,
+    code_steps: int = 3,
+    dict_steps: int = 10,
+    rho: Optional[float] = None,
+    n_threads: Optional[int] = None,
+) -> Dictionary:
     """Learn one SISC dictionary per descriptor dimension.
 
     Parameters
@@ -550,11 +592,32 @@ def learn_dictionary(ring_descriptors: np.ndarray, n_bases: int = 80, q: int = D
                 on_iteration(l, it, value)
             report(progress, stage, (it + 1) / n_iter)
 
-        dim_rng = np.random.default_rng(rng.integers(2 ** 63))
+        dim_rng = np.random.default_rng(rng.integers(2**63))
         with single_threaded_blas():
-            atoms[l], history[l] = _learn_one(np.ascontiguousarray(xn[..., l]), n_bases, q, lam, rho, n_iter,
-                                              dim_rng, code_steps, dict_steps, n_threads, on_step)
-    params = dict(n_bases=n_bases, q=q, lam=float(lam), n_iter=n_iter, seed=seed, n_train=n_points,
-                  code_steps=code_steps, dict_steps=dict_steps, rho=rho)
-    return Dictionary(atoms=atoms, lam=float(lam), n_samples=ns, mean=mean, scale=scale, rho=rho,
-                      history=history, params=params)
+            atoms[l], history[l] = _learn_one(
+                np.ascontiguousarray(xn[..., l]),
+                n_bases,
+                q,
+                lam,
+                rho,
+                n_iter,
+                dim_rng,
+                code_steps,
+                dict_steps,
+                n_threads,
+                on_step,
+            )
+    params = dict(
+        n_bases=n_bases,
+        q=q,
+        lam=float(lam),
+        n_iter=n_iter,
+        seed=seed,
+        n_train=n_points,
+        code_steps=code_steps,
+        dict_steps=dict_steps,
+        rho=rho,
+    )
+    return Dictionary(
+        atoms=atoms, lam=float(lam), n_samples=ns, mean=mean, scale=scale, rho=rho, history=history, params=params
+    )

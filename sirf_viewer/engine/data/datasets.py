@@ -172,8 +172,9 @@ class TOSCADataset:
             path = self.root / path
         return load_pairs(path)
 
-    def ground_truth(self, source_name: str, target_name: str, source: Mesh, target: Mesh,
-                     symmetric: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def ground_truth(
+        self, source_name: str, target_name: str, source: Mesh, target: Mesh, symmetric: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth pairs in cleaned vertex ids.
 
         Parameters
@@ -191,12 +192,14 @@ class TOSCADataset:
         """
         src = load_vts(self.vts_path(source_name))
         tgt = load_vts(self.vts_path(target_name, symmetric))
-        return vts_pairs_to_clean(src, tgt, source, target,
-                                  f"{self.vts_path(source_name)} / {self.vts_path(target_name, symmetric)}")
+        return vts_pairs_to_clean(
+            src, tgt, source, target, f"{self.vts_path(source_name)} / {self.vts_path(target_name, symmetric)}"
+        )
 
 
-def vts_pairs_to_clean(source_vts: np.ndarray, target_vts: np.ndarray, source: Mesh, target: Mesh,
-                       name: str = "ground truth") -> tuple[np.ndarray, np.ndarray]:
+def vts_pairs_to_clean(
+    source_vts: np.ndarray, target_vts: np.ndarray, source: Mesh, target: Mesh, name: str = "ground truth"
+) -> tuple[np.ndarray, np.ndarray]:
     """Convert 0-based file ids of matching ``.vts`` lines to cleaned ids of the two meshes.
 
     Returns ``(source_ids, target_ids)``, (k,) int64 each; lines whose vertex was removed
@@ -209,16 +212,21 @@ def vts_pairs_to_clean(source_vts: np.ndarray, target_vts: np.ndarray, source: M
         raise DatasetError(f"{name}: {source_vts.size} and {target_vts.size} lines; they must match")
     for ids, mesh in ((source_vts, source), (target_vts, target)):
         if ids.max() >= mesh.n_original:
-            raise DatasetError(f"{name}: vertex id {int(ids.max()) + 1} (1-based) but {mesh.source} "
-                               f"has {mesh.n_original} vertices")
+            raise DatasetError(
+                f"{name}: vertex id {int(ids.max()) + 1} (1-based) but {mesh.source} has {mesh.n_original} vertices"
+            )
     src = source.original_to_clean()[source_vts]
     tgt = target.original_to_clean()[target_vts]
     keep = (src >= 0) & (tgt >= 0)
     return src[keep], tgt[keep]
 
 
-def ground_truth_map(gt_source: np.ndarray, gt_target: np.ndarray, source_vertices: np.ndarray,
-                     source_positions: Optional[np.ndarray] = None) -> np.ndarray:
+def ground_truth_map(
+    gt_source: np.ndarray,
+    gt_target: np.ndarray,
+    source_vertices: np.ndarray,
+    source_positions: Optional[np.ndarray] = None,
+) -> np.ndarray:
     """True target vertex of each source vertex.
 
     Parameters
@@ -256,4 +264,3 @@ def ground_truth_map(gt_source: np.ndarray, gt_target: np.ndarray, source_vertic
         _, nearest = tree.query(np.asarray(source_positions)[source_vertices[missing]])
         result[missing] = gt_target[first][nearest]
     return result
-

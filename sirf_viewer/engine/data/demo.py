@@ -33,7 +33,7 @@ from sirf_viewer.engine.progress import ProgressCallback, report
 DEMO_SEED = 20261214
 DEMO_FILES = ("demo_a.off", "demo_b.off", "demo_map.txt")
 DEMO_TARGET_VERTICES = 5000
-_BLEND = 0.02        # log-sum-exp blending length of the smooth union, mesh units
+_BLEND = 0.02  # log-sum-exp blending length of the smooth union, mesh units
 _COORD_DECIMALS = 5  # OFF coordinates are written with this many decimals
 
 
@@ -96,19 +96,16 @@ class _Builder:
         return len(self.names) - 1
 
     def capsule(self, bone: str, a: Sequence[float], b: Sequence[float], ra: float, rb: float) -> None:
-        self.capsules.append((np.asarray(a, float), np.asarray(b, float), float(ra), float(rb),
-                              self.names.index(bone)))
+        self.capsules.append((np.asarray(a, float), np.asarray(b, float), float(ra), float(rb), self.names.index(bone)))
 
-    def chain(self, name: str, parent: str | None, points: Sequence[Sequence[float]],
-              radii: Sequence[float]) -> None:
+    def chain(self, name: str, parent: str | None, points: Sequence[Sequence[float]], radii: Sequence[float]) -> None:
         """Bones ``name0, name1, ...``: segment k pivots at ``points[k]`` on the previous one."""
         for k in range(len(points) - 1):
             bone = f"{name}{k}"
             self.add_bone(bone, parent if k == 0 else f"{name}{k - 1}", points[k])
             self.capsule(bone, points[k], points[k + 1], radii[k], radii[k + 1])
 
-    def mirrored_chain(self, name: str, parent: str, points: Sequence[Sequence[float]],
-                       radii: Sequence[float]) -> None:
+    def mirrored_chain(self, name: str, parent: str, points: Sequence[Sequence[float]], radii: Sequence[float]) -> None:
         """Left (``+z``) and right (``-z``) copies of a chain given for the left side."""
         pts = np.asarray(points, dtype=np.float64)
         self.chain(f"{name}_l", parent, pts, radii)
@@ -116,14 +113,26 @@ class _Builder:
 
     def build(self) -> Figure:
         caps = self.capsules
-        return Figure(tuple(self.names), np.array(self.parents, dtype=np.int64), np.array(self.joints),
-                      np.array([c[0] for c in caps]), np.array([c[1] for c in caps]),
-                      np.array([[c[2], c[3]] for c in caps]), np.array([c[4] for c in caps], dtype=np.int64))
+        return Figure(
+            tuple(self.names),
+            np.array(self.parents, dtype=np.int64),
+            np.array(self.joints),
+            np.array([c[0] for c in caps]),
+            np.array([c[1] for c in caps]),
+            np.array([[c[2], c[3]] for c in caps]),
+            np.array([c[4] for c in caps], dtype=np.int64),
+        )
 
 
-def quadruped(body_length: float = 1.0, leg_length: float = 0.55, neck_length: float = 0.32,
-              tail_length: float = 0.6, girth: float = 0.17, limb_radius: float = 0.07,
-              head_size: float = 0.11) -> Figure:
+def quadruped(
+    body_length: float = 1.0,
+    leg_length: float = 0.55,
+    neck_length: float = 0.32,
+    tail_length: float = 0.6,
+    girth: float = 0.17,
+    limb_radius: float = 0.07,
+    head_size: float = 0.11,
+) -> Figure:
     """A four-legged animal (x forward, y up, z to its left), standing on y = 0.
 
     Parameters are lengths in mesh units; the defaults give a dog/cat-like figure.
@@ -131,13 +140,13 @@ def quadruped(body_length: float = 1.0, leg_length: float = 0.55, neck_length: f
     b = _Builder()
     half = body_length / 2.0
     top = leg_length + girth * 0.6
-    b.chain("spine", None, [(-half, top, 0), (0, top + 0.01, 0), (half, top + 0.03, 0)],
-            [girth, girth * 0.92, girth * 1.05])
+    b.chain(
+        "spine", None, [(-half, top, 0), (0, top + 0.01, 0), (half, top + 0.03, 0)], [girth, girth * 0.92, girth * 1.05]
+    )
     hip = (-half * 0.9, top - girth * 0.35, 0.0)
     shoulder = (half * 0.85, top - girth * 0.3, 0.0)
     neck_end = (half + neck_length * 0.7, top + neck_length * 0.75, 0.0)
-    b.chain("neck", "spine1", [(half * 0.95, top + 0.05, 0), neck_end],
-            [girth * 0.62, head_size * 0.72])
+    b.chain("neck", "spine1", [(half * 0.95, top + 0.05, 0), neck_end], [girth * 0.62, head_size * 0.72])
     head = np.array(neck_end) + (0.02, 0.03, 0.0)
     snout = head + (head_size * 1.9, -head_size * 0.55, 0.0)
     b.add_bone("head", "neck0", neck_end)
@@ -149,24 +158,42 @@ def quadruped(body_length: float = 1.0, leg_length: float = 0.55, neck_length: f
         b.capsule("head", ear_a, ear_b, head_size * 0.36, head_size * 0.22)
     z = girth * 0.68
     knee_y, ankle_y = leg_length * 0.55, leg_length * 0.2
-    b.mirrored_chain("front", "spine1", [
-        (shoulder[0], shoulder[1], z), (shoulder[0] + 0.03, knee_y, z),
-        (shoulder[0] + 0.01, ankle_y, z), (shoulder[0] + 0.08, limb_radius * 0.7, z)],
-        [limb_radius * 1.25, limb_radius * 0.85, limb_radius * 0.7, limb_radius * 0.7])
-    b.mirrored_chain("hind", "spine0", [
-        (hip[0], hip[1], z), (hip[0] + 0.08, knee_y, z),
-        (hip[0] - 0.06, ankle_y, z), (hip[0] + 0.02, limb_radius * 0.7, z)],
-        [limb_radius * 1.45, limb_radius * 0.9, limb_radius * 0.7, limb_radius * 0.7])
+    b.mirrored_chain(
+        "front",
+        "spine1",
+        [
+            (shoulder[0], shoulder[1], z),
+            (shoulder[0] + 0.03, knee_y, z),
+            (shoulder[0] + 0.01, ankle_y, z),
+            (shoulder[0] + 0.08, limb_radius * 0.7, z),
+        ],
+        [limb_radius * 1.25, limb_radius * 0.85, limb_radius * 0.7, limb_radius * 0.7],
+    )
+    b.mirrored_chain(
+        "hind",
+        "spine0",
+        [
+            (hip[0], hip[1], z),
+            (hip[0] + 0.08, knee_y, z),
+            (hip[0] - 0.06, ankle_y, z),
+            (hip[0] + 0.02, limb_radius * 0.7, z),
+        ],
+        [limb_radius * 1.45, limb_radius * 0.9, limb_radius * 0.7, limb_radius * 0.7],
+    )
     t0 = np.array((-half - girth * 0.55, top + 0.03, 0.0))
     seg = tail_length / 3.0
     tail_pts = [t0, t0 + (-seg, -0.05, 0), t0 + (-2 * seg, -0.12, 0), t0 + (-3 * seg, -0.16, 0)]
-    b.chain("tail", "spine0", tail_pts, [limb_radius * 0.75, limb_radius * 0.6, limb_radius * 0.5,
-                                           limb_radius * 0.45])
+    b.chain("tail", "spine0", tail_pts, [limb_radius * 0.75, limb_radius * 0.6, limb_radius * 0.5, limb_radius * 0.45])
     return b.build()
 
 
-def humanoid(height: float = 1.8, shoulder_width: float = 0.2, limb_radius: float = 0.055,
-             girth: float = 0.13, arm_spread: float = 0.45) -> Figure:
+def humanoid(
+    height: float = 1.8,
+    shoulder_width: float = 0.2,
+    limb_radius: float = 0.055,
+    girth: float = 0.13,
+    arm_spread: float = 0.45,
+) -> Figure:
     """A two-legged figure (y up, facing +x), arms spread by ``arm_spread`` radians from the body."""
     s = height / 1.8
     b = _Builder()
@@ -180,14 +207,25 @@ def humanoid(height: float = 1.8, shoulder_width: float = 0.2, limb_radius: floa
     arm = 0.3 * s
     down = np.array([0.0, -np.cos(arm_spread), np.sin(arm_spread)])
     base = np.array([0.0, sy, sx])
-    b.mirrored_chain("arm", "spine1", [base - (0, 0, 0.06 * s), base + arm * down,
-                                       base + 2 * arm * down, base + 2.3 * arm * down],
-                     [limb_radius * 1.2, limb_radius * 0.95, limb_radius * 0.75, limb_radius * 0.8])
+    b.mirrored_chain(
+        "arm",
+        "spine1",
+        [base - (0, 0, 0.06 * s), base + arm * down, base + 2 * arm * down, base + 2.3 * arm * down],
+        [limb_radius * 1.2, limb_radius * 0.95, limb_radius * 0.75, limb_radius * 0.8],
+    )
     hip = np.array([0.0, 0.9 * s, 0.1 * s])
     splay = 0.035 * s  # legs part downwards, so the thighs cannot close a loop below the crotch
-    b.mirrored_chain("leg", "spine0", [hip, hip + (0, -0.42 * s, splay), hip + (-0.02 * s, -0.82 * s, 1.3 * splay),
-                                       hip + (0.15 * s, -0.85 * s, 1.4 * splay)],
-                     [limb_radius * 1.75, limb_radius * 1.2, limb_radius * 0.9, limb_radius * 0.8])
+    b.mirrored_chain(
+        "leg",
+        "spine0",
+        [
+            hip,
+            hip + (0, -0.42 * s, splay),
+            hip + (-0.02 * s, -0.82 * s, 1.3 * splay),
+            hip + (0.15 * s, -0.85 * s, 1.4 * splay),
+        ],
+        [limb_radius * 1.75, limb_radius * 1.2, limb_radius * 0.9, limb_radius * 0.8],
+    )
     return b.build()
 
 
@@ -236,13 +274,27 @@ def _field(points: np.ndarray, fig: Figure, blend: float = _BLEND) -> np.ndarray
 
 
 def _one_capsule(fig: Figure, c: int) -> Figure:
-    return Figure(fig.bone_names, fig.parents, fig.joints, fig.starts[c:c + 1], fig.ends[c:c + 1],
-                  fig.radii[c:c + 1], fig.capsule_bone[c:c + 1])
+    return Figure(
+        fig.bone_names,
+        fig.parents,
+        fig.joints,
+        fig.starts[c : c + 1],
+        fig.ends[c : c + 1],
+        fig.radii[c : c + 1],
+        fig.capsule_bone[c : c + 1],
+    )
 
 
 # Freudenthal (Kuhn) split of a cube into 6 tetrahedra along its main diagonal; corners as (dx, dy, dz).
-_TETS = [((0, 0, 0), tuple(np.eye(3, dtype=int)[p[0]]), tuple(np.eye(3, dtype=int)[p[0]] + np.eye(3, dtype=int)[p[1]]),
-          (1, 1, 1)) for p in [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]]
+_TETS = [
+    (
+        (0, 0, 0),
+        tuple(np.eye(3, dtype=int)[p[0]]),
+        tuple(np.eye(3, dtype=int)[p[0]] + np.eye(3, dtype=int)[p[1]]),
+        (1, 1, 1),
+    )
+    for p in [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+]
 
 
 def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -272,11 +324,10 @@ def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, spacing: float) 
     cube_min = np.full(idx.shape, np.inf)
     cube_max = np.full(idx.shape, -np.inf)
     for d in np.ndindex(2, 2, 2):
-        block = f[d[0]:nx - 1 + d[0], d[1]:ny - 1 + d[1], d[2]:nz - 1 + d[2]]
+        block = f[d[0] : nx - 1 + d[0], d[1] : ny - 1 + d[1], d[2] : nz - 1 + d[2]]
         cube_min, cube_max = np.minimum(cube_min, block), np.maximum(cube_max, block)
     base = idx[(cube_min < 0) & (cube_max > 0)]
-    corners = np.concatenate([
-        np.stack([base + (c[0] * ny + c[1]) * nz + c[2] for c in tet], axis=1) for tet in _TETS])
+    corners = np.concatenate([np.stack([base + (c[0] * ny + c[1]) * nz + c[2] for c in tet], axis=1) for tet in _TETS])
     tris = _tet_triangles(corners, flat[corners] < 0)
     lo, hi = np.minimum(tris[..., 0], tris[..., 1]), np.maximum(tris[..., 0], tris[..., 1])
     keys, inverse = np.unique(lo * flat.size + hi, return_inverse=True)
@@ -333,8 +384,12 @@ def _project_to_surface(points: np.ndarray, fig: Figure, steps: int = 4) -> np.n
     return P
 
 
-def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_step: float | None = None,
-              progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+def rest_mesh(
+    fig: Figure,
+    target_vertices: int = DEMO_TARGET_VERTICES,
+    grid_step: float | None = None,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed, manifold, outward-oriented rest-pose mesh of a figure.
 
     Parameters
@@ -369,8 +424,9 @@ def rest_mesh(fig: Figure, target_vertices: int = DEMO_TARGET_VERTICES, grid_ste
     if F.shape[0] > 4 * 2 * target_vertices:  # coarsen first: remeshing a fine mesh is slow
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(V, F))
-        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=4 * 2 * target_vertices,
-                                                    preservetopology=True, preservenormal=True)
+        ms.meshing_decimation_quadric_edge_collapse(
+            targetfacenum=4 * 2 * target_vertices, preservetopology=True, preservenormal=True
+        )
         V, F = ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix()
     best: tuple[np.ndarray, np.ndarray] | None = None
     problem = ""
@@ -428,8 +484,6 @@ def count_self_intersections(V: np.ndarray, F: np.ndarray) -> int:
     return int(ms.current_mesh().selected_face_number())
 
 
-
-
 # -------------------------------------------------------------------- skinning
 
 
@@ -480,8 +534,7 @@ def _rotation(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def bone_transforms(fig: Figure, pose: dict[str, Sequence[float]],
-                    pivots: np.ndarray | None = None) -> np.ndarray:
+def bone_transforms(fig: Figure, pose: dict[str, Sequence[float]], pivots: np.ndarray | None = None) -> np.ndarray:
     """(n_bones, 4, 4) float64 rest-to-posed transforms (forward kinematics).
 
     ``pose`` maps bone names to rotation vectors (axis times angle in radians, in the
@@ -510,13 +563,29 @@ def pose_vertices(V: np.ndarray, weights: np.ndarray, transforms: np.ndarray) ->
 
 # ------------------------------------------------------------------ demo pair
 
-DEMO_POSE_A = {"neck0": (0, 0, -0.2), "head": (0, 0, -0.15), "tail0": (0, 0, -0.35), "tail1": (0, 0, -0.2),
-               "front_l0": (0, 0, 0.15), "front_r0": (0, 0, -0.1), "hind_l0": (0, 0, 0.1),
-               "hind_r0": (0, 0, -0.15)}
-DEMO_POSE_B = {"neck0": (0, 0.35, 0.15), "head": (0.1, 0.6, -0.3),
-               "front_l0": (0, 0, 0.8), "front_l1": (0, 0, -1.4), "front_l2": (0, 0, 0.6),
-               "hind_r0": (0, 0, -0.5), "hind_r1": (0, 0, 0.4), "hind_l0": (0, 0, 0.2),
-               "tail0": (0, 0.35, -0.6), "tail1": (0, 0.3, -0.5), "tail2": (0, 0.2, -0.45)}
+DEMO_POSE_A = {
+    "neck0": (0, 0, -0.2),
+    "head": (0, 0, -0.15),
+    "tail0": (0, 0, -0.35),
+    "tail1": (0, 0, -0.2),
+    "front_l0": (0, 0, 0.15),
+    "front_r0": (0, 0, -0.1),
+    "hind_l0": (0, 0, 0.1),
+    "hind_r0": (0, 0, -0.15),
+}
+DEMO_POSE_B = {
+    "neck0": (0, 0.35, 0.15),
+    "head": (0.1, 0.6, -0.3),
+    "front_l0": (0, 0, 0.8),
+    "front_l1": (0, 0, -1.4),
+    "front_l2": (0, 0, 0.6),
+    "hind_r0": (0, 0, -0.5),
+    "hind_r1": (0, 0, 0.4),
+    "hind_l0": (0, 0, 0.2),
+    "tail0": (0, 0.35, -0.6),
+    "tail1": (0, 0.3, -0.5),
+    "tail2": (0, 0.2, -0.45),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -572,8 +641,9 @@ def _write_text(path: str | os.PathLike, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_demo_pair(folder: str | os.PathLike, seed: int = DEMO_SEED,
-                    progress: Optional[ProgressCallback] = None) -> tuple[Path, Path, Path]:
+def write_demo_pair(
+    folder: str | os.PathLike, seed: int = DEMO_SEED, progress: Optional[ProgressCallback] = None
+) -> tuple[Path, Path, Path]:
     """Make the demo pair and write ``demo_a.off``, ``demo_b.off``, ``demo_map.txt`` into ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -601,7 +671,7 @@ def _candidate_folders() -> list[Path]:
     folders = []
     if os.environ.get("SIRF_DEMO_DIR"):
         folders.append(Path(os.environ["SIRF_DEMO_DIR"]))
-    folders.append(assets_dir())   # shipped inside the package
+    folders.append(assets_dir())  # shipped inside the package
     return folders
 
 
@@ -634,11 +704,22 @@ def demo_paths(generate_if_missing: bool = True) -> tuple[Path, Path, Path]:
 def _random_figure(rng: np.random.Generator, kind: str) -> Figure:
     u = lambda lo, hi: float(rng.uniform(lo, hi))
     if kind == "humanoid":
-        return humanoid(height=u(1.6, 1.9), shoulder_width=u(0.18, 0.23), limb_radius=u(0.05, 0.06),
-                        girth=u(0.12, 0.15), arm_spread=u(0.35, 0.6))
-    return quadruped(body_length=u(0.8, 1.3), leg_length=u(0.4, 0.8), neck_length=u(0.2, 0.45),
-                     tail_length=u(0.3, 0.8), girth=u(0.14, 0.2), limb_radius=u(0.06, 0.08),
-                     head_size=u(0.09, 0.13))
+        return humanoid(
+            height=u(1.6, 1.9),
+            shoulder_width=u(0.18, 0.23),
+            limb_radius=u(0.05, 0.06),
+            girth=u(0.12, 0.15),
+            arm_spread=u(0.35, 0.6),
+        )
+    return quadruped(
+        body_length=u(0.8, 1.3),
+        leg_length=u(0.4, 0.8),
+        neck_length=u(0.2, 0.45),
+        tail_length=u(0.3, 0.8),
+        girth=u(0.14, 0.2),
+        limb_radius=u(0.06, 0.08),
+        head_size=u(0.09, 0.13),
+    )
 
 
 def _random_pose(rng: np.random.Generator, fig: Figure, max_angle: float = 0.5) -> dict[str, np.ndarray]:
@@ -652,8 +733,9 @@ def _random_pose(rng: np.random.Generator, fig: Figure, max_angle: float = 0.5) 
     return pose
 
 
-def make_training_shapes(n_shapes: int = 6, seed: int = 0, target_vertices: int = 4000,
-                         progress: Optional[ProgressCallback] = None) -> list[tuple[np.ndarray, np.ndarray]]:
+def make_training_shapes(
+    n_shapes: int = 6, seed: int = 0, target_vertices: int = 4000, progress: Optional[ProgressCallback] = None
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Random articulated figures (quadrupeds and humanoids) in random poses, made in memory.
 
     Shapes 1, 4, 7, ... are humanoids, the others quadrupeds; a pose whose limbs pass
@@ -682,7 +764,7 @@ def make_training_shapes(n_shapes: int = 6, seed: int = 0, target_vertices: int 
         w = skinning_weights(V, F, fig)
         pivots = skin_pivots(V, w, fig)
         for attempt in range(4):  # redraw a gentler pose if limbs pass through each other
-            pose = _random_pose(rng, fig, max_angle=0.5 * 0.7 ** attempt)
+            pose = _random_pose(rng, fig, max_angle=0.5 * 0.7**attempt)
             posed = pose_vertices(V, w, bone_transforms(fig, pose, pivots))
             if count_self_intersections(posed, F) == 0:
                 break

@@ -31,6 +31,7 @@ from sirf_viewer.engine.progress import ProgressCallback, report
 
 Weighting = Literal["vertex", "area"]
 
+
 class AGDError(ValueError):
     """Bad parameters for the average geodesic distance."""
 
@@ -43,9 +44,14 @@ def _vertex_weights(mesh: Mesh, weighting: Weighting) -> np.ndarray:
     raise AGDError(f"average_geodesic_distance: unknown weighting {weighting!r} (use 'vertex' or 'area')")
 
 
-def geodesic_fps_fields(solver: GeodesicSolver, n_sources: int, seed: int = 0, method: Method = "fmm",
-                        sources: Optional[np.ndarray] = None,
-                        progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+def geodesic_fps_fields(
+    solver: GeodesicSolver,
+    n_sources: int,
+    seed: int = 0,
+    method: Method = "fmm",
+    sources: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Distance fields of farthest-point-sampled sources.
 
     The first source is drawn from ``seed``; each next one is the vertex farthest
@@ -81,10 +87,16 @@ def geodesic_fps_fields(solver: GeodesicSolver, n_sources: int, seed: int = 0, m
     return chosen, fields
 
 
-def average_geodesic_distance(mesh: Mesh, solver: Optional[GeodesicSolver] = None, n_sources: int = 64,
-                              seed: int = 0, progress: Optional[ProgressCallback] = None,
-                              method: Method = "fmm", weighting: Weighting = "vertex",
-                              sources: Optional[np.ndarray] = None) -> np.ndarray:
+def average_geodesic_distance(
+    mesh: Mesh,
+    solver: Optional[GeodesicSolver] = None,
+    n_sources: int = 64,
+    seed: int = 0,
+    progress: Optional[ProgressCallback] = None,
+    method: Method = "fmm",
+    weighting: Weighting = "vertex",
+    sources: Optional[np.ndarray] = None,
+) -> np.ndarray:
     """Normalised average geodesic distance at every vertex.
 
     Parameters

@@ -38,20 +38,24 @@ AGD_COLUMN = 7
 class DescriptorParams:
     """Parameters of f(x); the defaults are the paper's (and this project's choices where it is silent)."""
 
-    n_rays: int = 30                      # SDF rays per vertex
-    cone_degrees: float = 30.0            # SDF cone, full opening angle
+    n_rays: int = 30  # SDF rays per vertex
+    cone_degrees: float = 30.0  # SDF cone, full opening angle
     sdf_normalization: Normalization = "area"
-    n_eigenpairs: int = 100               # SI-HKS eigenpairs
-    include_dc: bool = True               # SI-HKS: the DC term is the first of the six frequencies
-    agd_sources: int = 64                 # AGD: FPS sources (mean error ~0.3% on TOSCA 5k)
+    n_eigenpairs: int = 100  # SI-HKS eigenpairs
+    include_dc: bool = True  # SI-HKS: the DC term is the first of the six frequencies
+    agd_sources: int = 64  # AGD: FPS sources (mean error ~0.3% on TOSCA 5k)
     agd_method: Method = "fmm"
     agd_weighting: Weighting = "vertex"
 
 
-def vertex_descriptors(mesh: Mesh, solver: Optional[GeodesicSolver] = None,
-                       eig: Optional[tuple[np.ndarray, np.ndarray]] = None, seed: int = 0,
-                       progress: Optional[ProgressCallback] = None,
-                       params: DescriptorParams = DescriptorParams()) -> np.ndarray:
+def vertex_descriptors(
+    mesh: Mesh,
+    solver: Optional[GeodesicSolver] = None,
+    eig: Optional[tuple[np.ndarray, np.ndarray]] = None,
+    seed: int = 0,
+    progress: Optional[ProgressCallback] = None,
+    params: DescriptorParams = DescriptorParams(),
+) -> np.ndarray:
     """The 8 low-level descriptors at every vertex (columns named by ``DESCRIPTOR_NAMES``).
 
     Parameters
@@ -85,22 +89,32 @@ def vertex_descriptors(mesh: Mesh, solver: Optional[GeodesicSolver] = None,
         eig = eigenpairs(mesh, k=min(params.n_eigenpairs, n), progress=substage(progress, 0.0, 0.35), seed=seed)
     evals, evecs = (np.asarray(a, dtype=np.float64) for a in eig)
     if evecs.shape != (n, evals.size):
-        raise ValueError(f"vertex_descriptors: eigenvectors have shape {evecs.shape}, "
-                         f"expected ({n}, {evals.size}) for {mesh.source}")
+        raise ValueError(
+            f"vertex_descriptors: eigenvectors have shape {evecs.shape}, expected ({n}, {evals.size}) for {mesh.source}"
+        )
     out = np.empty((n, len(DESCRIPTOR_NAMES)), dtype=np.float64)
     solver = solver if solver is not None else GeodesicSolver(mesh)
-    pending = agd_jobs.start_agd_in_worker(mesh, solver.edge_graph, params.agd_sources, seed,
-                                            params.agd_method, params.agd_weighting)
-    out[:, SIHKS_COLUMNS] = si_hks(evals, evecs, n_frequencies=6, include_dc=params.include_dc,
-                         progress=substage(progress, 0.35, 0.4))
-    raw_sdf = shape_diameter(mesh, n_rays=params.n_rays, cone_degrees=params.cone_degrees, seed=seed,
-                             progress=substage(progress, 0.4, 0.55))
+    pending = agd_jobs.start_agd_in_worker(
+        mesh, solver.edge_graph, params.agd_sources, seed, params.agd_method, params.agd_weighting
+    )
+    out[:, SIHKS_COLUMNS] = si_hks(
+        evals, evecs, n_frequencies=6, include_dc=params.include_dc, progress=substage(progress, 0.35, 0.4)
+    )
+    raw_sdf = shape_diameter(
+        mesh, n_rays=params.n_rays, cone_degrees=params.cone_degrees, seed=seed, progress=substage(progress, 0.4, 0.55)
+    )
     out[:, SDF_COLUMN] = sdf_normalized(mesh, raw_sdf, params.sdf_normalization)
     agd = None if pending is None else agd_jobs.agd_result(pending, mesh, substage(progress, 0.55, 1.0))
     if agd is None:
-        agd = average_geodesic_distance(mesh, solver=solver, n_sources=params.agd_sources, seed=seed,
-                                        method=params.agd_method, weighting=params.agd_weighting,
-                                        progress=substage(progress, 0.55, 1.0))
+        agd = average_geodesic_distance(
+            mesh,
+            solver=solver,
+            n_sources=params.agd_sources,
+            seed=seed,
+            method=params.agd_method,
+            weighting=params.agd_weighting,
+            progress=substage(progress, 0.55, 1.0),
+        )
     out[:, AGD_COLUMN] = agd
     report(progress, "AGD", 1.0)
     return out

@@ -47,7 +47,9 @@ class HandednessError(ValueError):
     """Inputs of the handedness fields do not fit (names the parameter and the problem)."""
 
 
-def face_gradients(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def face_gradients(
+    vertices: np.ndarray, faces: np.ndarray, values: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-face gradients of piecewise-linear functions.
 
     Parameters
@@ -69,13 +71,14 @@ def face_gradients(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray) 
     normal = np.cross(e2, -e1)
     double_area = np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
     unit = normal / double_area[:, None]
-    rot = [np.cross(unit, e) / double_area[:, None] for e in (e0, e1, e2)]     # (n_faces, 3) each
+    rot = [np.cross(unit, e) / double_area[:, None] for e in (e0, e1, e2)]  # (n_faces, 3) each
     grads = sum(f[F[:, c]][:, :, None] * rot[c][:, None, :] for c in range(3))
     return grads, unit, 0.5 * double_area
 
 
-def pseudo_scalars(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray,
-                   pairs: Sequence[tuple[int, int]]) -> np.ndarray:
+def pseudo_scalars(
+    vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, pairs: Sequence[tuple[int, int]]
+) -> np.ndarray:
     """``n . (grad f x grad g)`` for column pairs of ``values``, averaged onto vertices.
 
     The normal is the outward one (the sign of the enclosed volume fixes the winding).
@@ -87,8 +90,9 @@ def pseudo_scalars(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray,
     V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     grads, unit, area = face_gradients(V, F, values)
     outward = outward_sign(V, F)
-    tau = np.stack([outward * np.einsum("ij,ij->i", unit, np.cross(grads[:, a], grads[:, b])) for a, b in pairs],
-                   axis=1)                                                     # (n_faces, P)
+    tau = np.stack(
+        [outward * np.einsum("ij,ij->i", unit, np.cross(grads[:, a], grads[:, b])) for a, b in pairs], axis=1
+    )  # (n_faces, P)
     n = V.shape[0]
     total = np.zeros((n, tau.shape[1]))
     weight = np.zeros(n)
@@ -98,8 +102,7 @@ def pseudo_scalars(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray,
     return total / np.maximum(weight, 1e-300)[:, None]
 
 
-def diffuse(fields: np.ndarray, evals: np.ndarray, evecs: np.ndarray, mass: np.ndarray,
-            time: float) -> np.ndarray:
+def diffuse(fields: np.ndarray, evals: np.ndarray, evecs: np.ndarray, mass: np.ndarray, time: float) -> np.ndarray:
     """Heat-diffuse fields in the Laplace-Beltrami basis, without the constant component.
 
     Parameters
@@ -123,10 +126,16 @@ def diffuse(fields: np.ndarray, evals: np.ndarray, evecs: np.ndarray, mass: np.n
     return phi @ (np.exp(-float(time) * evals[1:] / evals[1])[:, None] * coeffs)
 
 
-def handedness_fields(vertices: np.ndarray, faces: np.ndarray, descriptors: np.ndarray, evals: np.ndarray,
-                      evecs: np.ndarray, mass: np.ndarray,
-                      pairs: Sequence[tuple[int, int]] = DEFAULT_PAIRS,
-                      times: Sequence[float] = DEFAULT_TIMES) -> np.ndarray:
+def handedness_fields(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    descriptors: np.ndarray,
+    evals: np.ndarray,
+    evecs: np.ndarray,
+    mass: np.ndarray,
+    pairs: Sequence[tuple[int, int]] = DEFAULT_PAIRS,
+    times: Sequence[float] = DEFAULT_TIMES,
+) -> np.ndarray:
     """Per-vertex handedness fields (odd under a mirror), each of unit area-weighted RMS.
 
     Parameters
@@ -156,6 +165,6 @@ def handedness_fields(vertices: np.ndarray, faces: np.ndarray, descriptors: np.n
     out = []
     for t in times:
         h = diffuse(tau, evals, evecs, mass, t)
-        rms = np.sqrt((mass[:, None] * h ** 2).sum(axis=0) / mass.sum())
+        rms = np.sqrt((mass[:, None] * h**2).sum(axis=0) / mass.sum())
         out.append(h / np.where(rms > 0, rms, 1.0))
     return np.concatenate(out, axis=1)

@@ -75,14 +75,19 @@ def laplacian(mesh: Mesh) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """
     import robust_laplacian
 
-    L, M = robust_laplacian.mesh_laplacian(np.asarray(mesh.vertices, dtype=np.float64),
-                                           np.asarray(mesh.faces, dtype=np.int64))
+    L, M = robust_laplacian.mesh_laplacian(
+        np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    )
     return sp.csr_matrix(L, dtype=np.float64), sp.csr_matrix(M, dtype=np.float64)
 
 
-def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = None,
-               seed: int = 0, operators: Optional[tuple[sp.csr_matrix, sp.csr_matrix]] = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+def eigenpairs(
+    mesh: Mesh,
+    k: int = 100,
+    progress: Optional[ProgressCallback] = None,
+    seed: int = 0,
+    operators: Optional[tuple[sp.csr_matrix, sp.csr_matrix]] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest Laplace-Beltrami eigenpairs, ``L phi = lambda M phi``.
 
     Solved by shift-invert Lanczos (``scipy.sparse.linalg.eigsh``, sigma slightly
@@ -114,8 +119,9 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
     """
     n = mesh.n_vertices
     if not 1 <= int(k) <= n:
-        raise SpectrumError(f"{mesh.source}: k={k} eigenpairs requested, but the mesh has "
-                            f"{n} vertices (need 1 <= k <= {n})")
+        raise SpectrumError(
+            f"{mesh.source}: k={k} eigenpairs requested, but the mesh has {n} vertices (need 1 <= k <= {n})"
+        )
     k = int(k)
     report(progress, "eigenpairs", 0.0)
     L, M = operators if operators is not None else laplacian(mesh)
@@ -132,9 +138,10 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
 
         v0 = np.random.default_rng(seed).standard_normal(n)
         args = (L, M_unit, k, -1e-2 * 4 * np.pi, v0)
-        if n >= WORKER_MIN_VERTICES:    # ARPACK's loop holds the GIL: the other shape's thread would wait
-            evals, evecs = pool.call_in_worker(shift_invert_eigsh, *args, what=f"{mesh.source}: eigenpairs",
-                                                    progress=progress)
+        if n >= WORKER_MIN_VERTICES:  # ARPACK's loop holds the GIL: the other shape's thread would wait
+            evals, evecs = pool.call_in_worker(
+                shift_invert_eigsh, *args, what=f"{mesh.source}: eigenpairs", progress=progress
+            )
         else:
             evals, evecs = shift_invert_eigsh(*args)
     order = np.argsort(evals)
@@ -144,8 +151,9 @@ def eigenpairs(mesh: Mesh, k: int = 100, progress: Optional[ProgressCallback] = 
     return evals.astype(np.float64), evecs.astype(np.float64)
 
 
-def shift_invert_eigsh(L: sp.spmatrix, M: sp.spmatrix, k: int, sigma: float,
-                       v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def shift_invert_eigsh(
+    L: sp.spmatrix, M: sp.spmatrix, k: int, sigma: float, v0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``k`` eigenpairs of ``L phi = lambda M phi`` nearest ``sigma`` (shift-invert Lanczos).
 
     OpenBLAS runs on one thread, wherever this is called (two shapes' solves at once, a
@@ -157,8 +165,7 @@ def shift_invert_eigsh(L: sp.spmatrix, M: sp.spmatrix, k: int, sigma: float,
         return spla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0)
 
 
-def tau_grid(tau_start: float = TAU_START, tau_stop: float = TAU_STOP,
-             tau_step: float = TAU_STEP) -> np.ndarray:
+def tau_grid(tau_start: float = TAU_START, tau_stop: float = TAU_STOP, tau_step: float = TAU_STEP) -> np.ndarray:
     """(n_tau,) float64 log-time samples ``tau_start, tau_start + step, ..., tau_stop``."""
     n = int(round((tau_stop - tau_start) / tau_step)) + 1
     return tau_start + tau_step * np.arange(n, dtype=np.float64)
@@ -171,8 +178,7 @@ def heat_kernel_signature(evals: np.ndarray, evecs: np.ndarray, times: np.ndarra
     return (np.asarray(evecs, dtype=np.float64) ** 2) @ decay
 
 
-def log_derivative(evals: np.ndarray, weights: np.ndarray, times: np.ndarray,
-                   log_base: float = LOG_BASE) -> np.ndarray:
+def log_derivative(evals: np.ndarray, weights: np.ndarray, times: np.ndarray, log_base: float = LOG_BASE) -> np.ndarray:
     """Exact ``d log HKS(x, t) / d tau`` for ``t = t0 * base**tau``.
 
     ``= -ln(base) * t * sum_k lambda_k exp(-lambda_k t) w_k(x) / sum_k exp(-lambda_k t) w_k(x)``
@@ -197,9 +203,16 @@ def log_derivative(evals: np.ndarray, weights: np.ndarray, times: np.ndarray,
     return -np.log(log_base) * times * numerator / denominator
 
 
-def spectral_t0(evals: np.ndarray, evecs: Optional[np.ndarray] = None, tau_start: float = TAU_START,
-                tau_stop: float = TAU_STOP, log_base: float = LOG_BASE, quantile: float = 99.0,
-                max_vertices: int = 2000, margin: float = 0.0) -> float:
+def spectral_t0(
+    evals: np.ndarray,
+    evecs: Optional[np.ndarray] = None,
+    tau_start: float = TAU_START,
+    tau_stop: float = TAU_STOP,
+    log_base: float = LOG_BASE,
+    quantile: float = 99.0,
+    max_vertices: int = 2000,
+    margin: float = 0.0,
+) -> float:
     """Base time t0 that puts the SI-HKS window on the support of d log HKS / d tau.
 
     The window is ``t in [t_min, t_min * base**(tau_stop - tau_start)]`` with
@@ -264,8 +277,9 @@ def spectral_t0(evals: np.ndarray, evecs: Optional[np.ndarray] = None, tau_start
     reference = 1.0 / evals.max()
 
     def height(s: np.ndarray) -> np.ndarray:
-        return np.percentile(np.abs(log_derivative(evals, weights, reference * log_base ** s, log_base)),
-                             quantile, axis=0)
+        return np.percentile(
+            np.abs(log_derivative(evals, weights, reference * log_base**s, log_base)), quantile, axis=0
+        )
 
     grid = np.arange(-60.0, 40.0, 0.05)
     u_peak = grid[int(np.argmax(height(grid)))]
@@ -283,13 +297,21 @@ def spectral_t0(evals: np.ndarray, evecs: Optional[np.ndarray] = None, tau_start
         else:
             hi = mid
     s = 0.5 * (lo + hi) - margin
-    return float(reference * log_base ** s / log_base ** tau_start)
+    return float(reference * log_base**s / log_base**tau_start)
 
 
-def si_hks(evals: np.ndarray, evecs: np.ndarray, n_frequencies: int = 6, t0: Optional[float] = None,
-           tau_start: float = TAU_START, tau_stop: float = TAU_STOP, tau_step: float = TAU_STEP,
-           log_base: float = LOG_BASE, include_dc: bool = True,
-           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def si_hks(
+    evals: np.ndarray,
+    evecs: np.ndarray,
+    n_frequencies: int = 6,
+    t0: Optional[float] = None,
+    tau_start: float = TAU_START,
+    tau_stop: float = TAU_STOP,
+    tau_step: float = TAU_STEP,
+    log_base: float = LOG_BASE,
+    include_dc: bool = True,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """Scale-invariant heat kernel signature (Bronstein & Kokkinos 2010).
 
     Parameters
@@ -322,21 +344,22 @@ def si_hks(evals: np.ndarray, evecs: np.ndarray, n_frequencies: int = 6, t0: Opt
     first = 0 if include_dc else 1
     n_freq_available = (taus.size - 1) // 2 + 1 - first
     if not 1 <= n_frequencies <= n_freq_available:
-        raise SpectrumError(f"si_hks: n_frequencies={n_frequencies} must be in 1..{n_freq_available} "
-                            f"for {taus.size} time samples")
+        raise SpectrumError(
+            f"si_hks: n_frequencies={n_frequencies} must be in 1..{n_freq_available} for {taus.size} time samples"
+        )
     if t0 is None:
         t0 = spectral_t0(evals, evecs, tau_start, tau_stop, log_base)
     if not t0 > 0:
         raise SpectrumError(f"si_hks: t0 must be positive, got {t0}")
     report(progress, "SI-HKS", 0.0)
     out = np.empty((evecs.shape[0], n_frequencies), dtype=np.float64)
-    times = t0 * log_base ** taus
+    times = t0 * log_base**taus
     chunk = 4096
     for start in range(0, evecs.shape[0], chunk):
-        hks = heat_kernel_signature(evals, evecs[start:start + chunk], times)
+        hks = heat_kernel_signature(evals, evecs[start : start + chunk], times)
         log_hks = np.log(np.maximum(hks, np.finfo(np.float64).tiny))
         derivative = np.diff(log_hks, axis=1)  # (n, n_tau - 1), per step of tau (not per unit tau)
         spectrum = np.abs(np.fft.rfft(derivative, axis=1))
-        out[start:start + chunk] = spectrum[:, first:first + n_frequencies]
+        out[start : start + chunk] = spectrum[:, first : first + n_frequencies]
         report(progress, "SI-HKS", min(1.0, (start + chunk) / evecs.shape[0]))
     return out

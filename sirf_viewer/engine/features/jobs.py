@@ -29,8 +29,15 @@ MIN_AGD_VERTICES = 2000
 pool.preload(__name__)
 
 
-def start_agd_in_worker(mesh: Mesh, graph: sp.csr_matrix, n_sources: int, seed: int, method: str,
-                        weighting: str, processes: Optional[int] = None) -> Optional[Future]:
+def start_agd_in_worker(
+    mesh: Mesh,
+    graph: sp.csr_matrix,
+    n_sources: int,
+    seed: int,
+    method: str,
+    weighting: str,
+    processes: Optional[int] = None,
+) -> Optional[Future]:
     """Start :func:`~.agd.average_geodesic_distance` of ``mesh`` in a worker process.
 
     Returns None for meshes of fewer than :data:`MIN_AGD_VERTICES` vertices or when processes
@@ -39,8 +46,16 @@ def start_agd_in_worker(mesh: Mesh, graph: sp.csr_matrix, n_sources: int, seed: 
     """
     if mesh.n_vertices < MIN_AGD_VERTICES:
         return None
-    return pool.start_call(_worker_agd, mesh_key(mesh, graph), mesh_payload(mesh, graph), int(n_sources),
-                           int(seed), str(method), str(weighting), processes=processes)
+    return pool.start_call(
+        _worker_agd,
+        mesh_key(mesh, graph),
+        mesh_payload(mesh, graph),
+        int(n_sources),
+        int(seed),
+        str(method),
+        str(weighting),
+        processes=processes,
+    )
 
 
 def agd_result(future: Future, mesh: Mesh, progress: Optional[ProgressCallback] = None) -> Optional[np.ndarray]:
@@ -58,5 +73,4 @@ def agd_result(future: Future, mesh: Mesh, progress: Optional[ProgressCallback] 
 def _worker_agd(key: str, payload: dict, n_sources: int, seed: int, method: str, weighting: str) -> np.ndarray:
     """Average geodesic distance of the whole mesh (runs in a worker process)."""
     mesh, _ = worker_mesh(key, payload)
-    return average_geodesic_distance(mesh, GeodesicSolver(mesh), n_sources, seed, method=method,
-                                     weighting=weighting)
+    return average_geodesic_distance(mesh, GeodesicSolver(mesh), n_sources, seed, method=method, weighting=weighting)

@@ -87,8 +87,11 @@ class _RayCaster:
 
     def first_hits(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(tfar (m,) float64, primID (m,) int64, -1 for a miss) of the first hit along each ray."""
-        hit = self._scene.run(np.ascontiguousarray(origins, dtype=np.float32),
-                              np.ascontiguousarray(directions, dtype=np.float32), output=1)
+        hit = self._scene.run(
+            np.ascontiguousarray(origins, dtype=np.float32),
+            np.ascontiguousarray(directions, dtype=np.float32),
+            output=1,
+        )
         return np.asarray(hit["tfar"], dtype=np.float64), np.asarray(hit["primID"], dtype=np.int64)
 
 
@@ -113,8 +116,10 @@ def _fill_missing(values: np.ndarray, faces: np.ndarray, source: str) -> np.ndar
     if not missing.any():
         return values
     if missing.all():
-        raise SDFError(f"{source}: no ray hit the inside of the surface at any vertex "
-                       "(is the mesh closed and consistently oriented?)")
+        raise SDFError(
+            f"{source}: no ray hit the inside of the surface at any vertex "
+            "(is the mesh closed and consistently oriented?)"
+        )
     n = values.size
     rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
     cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
@@ -134,8 +139,14 @@ def _fill_missing(values: np.ndarray, faces: np.ndarray, source: str) -> np.ndar
     return values
 
 
-def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, seed: int = 0,
-                   progress: Optional[ProgressCallback] = None, chunk_vertices: int = 4000) -> np.ndarray:
+def shape_diameter(
+    mesh: Mesh,
+    n_rays: int = 30,
+    cone_degrees: float = 30.0,
+    seed: int = 0,
+    progress: Optional[ProgressCallback] = None,
+    chunk_vertices: int = 4000,
+) -> np.ndarray:
     """Shape diameter function at every vertex, in mesh units.
 
     Parameters
@@ -190,8 +201,11 @@ def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, see
         idx = np.arange(start, min(mesh.n_vertices, start + chunk_vertices))
         c, s = np.cos(twist[idx])[:, None], np.sin(twist[idx])[:, None]
         eu, ev = c * u[idx] - s * v[idx], s * u[idx] + c * v[idx]  # twisted frame
-        dirs = (local[None, :, 0, None] * eu[:, None] + local[None, :, 1, None] * ev[:, None]
-                + local[None, :, 2, None] * inward[idx][:, None])  # (m, n_rays, 3)
+        dirs = (
+            local[None, :, 0, None] * eu[:, None]
+            + local[None, :, 1, None] * ev[:, None]
+            + local[None, :, 2, None] * inward[idx][:, None]
+        )  # (m, n_rays, 3)
         origins = V[idx][:, None, :] + offset * dirs
         tfar, prim = caster.first_hits(origins.reshape(-1, 3), dirs.reshape(-1, 3))
         hit = prim >= 0
@@ -204,8 +218,9 @@ def shape_diameter(mesh: Mesh, n_rays: int = 30, cone_degrees: float = 30.0, see
     return result * scale
 
 
-def sdf_normalized(mesh: Mesh, sdf: Optional[np.ndarray] = None, normalization: Normalization = "area",
-                   **kwargs) -> np.ndarray:
+def sdf_normalized(
+    mesh: Mesh, sdf: Optional[np.ndarray] = None, normalization: Normalization = "area", **kwargs
+) -> np.ndarray:
     """Scale-invariant SDF for the descriptor f(x).
 
     ``"area"`` (default): ``SDF / sqrt(total surface area)``. The surface area is

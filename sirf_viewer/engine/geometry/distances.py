@@ -20,9 +20,15 @@ POINT_DISTANCE_METHODS = ("dijkstra", "heat", "fmm")
 DIJKSTRA_BLOCK = 64
 
 
-def point_distances(solver: GeodesicSolver, points: np.ndarray, method: str = "dijkstra", *,
-                    progress: Optional[ProgressCallback] = None, stage: str = "point distances",
-                    processes: Optional[int] = None) -> np.ndarray:
+def point_distances(
+    solver: GeodesicSolver,
+    points: np.ndarray,
+    method: str = "dijkstra",
+    *,
+    progress: Optional[ProgressCallback] = None,
+    stage: str = "point distances",
+    processes: Optional[int] = None,
+) -> np.ndarray:
     """(n, n) float64 symmetric geodesic distances among ``points`` (cleaned vertex ids), mesh units.
 
     Parameters
@@ -54,18 +60,19 @@ def point_distances(solver: GeodesicSolver, points: np.ndarray, method: str = "d
         raise ValueError(f"unknown distance method {method!r} (use {', '.join(POINT_DISTANCE_METHODS)})")
     points = np.asarray(points, dtype=np.int64).reshape(-1)
     if method == "dijkstra":
-        pooled = graph_distances_in_workers(solver.mesh, solver.edge_graph, points, progress, processes=processes,
-                                            stage=stage)
+        pooled = graph_distances_in_workers(
+            solver.mesh, solver.edge_graph, points, progress, processes=processes, stage=stage
+        )
         if pooled is not None:
             report(progress, stage, 1.0)
             return 0.5 * (pooled + pooled.T)
     out = np.empty((points.size, points.size))
     for start in range(0, points.size, DIJKSTRA_BLOCK):
         report(progress, stage, start / points.size)
-        chunk = points[start:start + DIJKSTRA_BLOCK]
+        chunk = points[start : start + DIJKSTRA_BLOCK]
         if method == "dijkstra":
-            out[start:start + DIJKSTRA_BLOCK] = dijkstra(solver.edge_graph, indices=chunk)[:, points]
+            out[start : start + DIJKSTRA_BLOCK] = dijkstra(solver.edge_graph, indices=chunk)[:, points]
         else:
-            out[start:start + DIJKSTRA_BLOCK] = [solver.distance(int(p), method)[points] for p in chunk]
+            out[start : start + DIJKSTRA_BLOCK] = [solver.distance(int(p), method)[points] for p in chunk]
     report(progress, stage, 1.0)
     return 0.5 * (out + out.T)

@@ -57,13 +57,11 @@ def edge_graph(mesh: Mesh) -> sp.csr_matrix:
     E = np.unique(face_edges(mesh.faces), axis=0)
     length = np.linalg.norm(mesh.vertices[E[:, 0]] - mesh.vertices[E[:, 1]], axis=1)
     n = mesh.n_vertices
-    graph = sp.coo_matrix((np.r_[length, length], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
-                          shape=(n, n))
+    graph = sp.coo_matrix((np.r_[length, length], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n))
     return graph.tocsr()
 
 
-def geodesic_diameter(solver: GeodesicSolver, start: int = 0, sweeps: int = 3,
-                      method: Method = "heat") -> float:
+def geodesic_diameter(solver: GeodesicSolver, start: int = 0, sweeps: int = 3, method: Method = "heat") -> float:
     """Geodesic diameter by repeated double sweep (a lower bound, tight in practice).
 
     Starts at vertex ``start``, jumps to the farthest vertex ``sweeps`` times and

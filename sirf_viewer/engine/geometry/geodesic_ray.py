@@ -36,7 +36,7 @@ import numpy as np
 from .mesh import Mesh
 from .patch import PatchError, PatchIndex
 
-VERTEX_SNAP = 1e-9   # a crossing this close to an edge's end (fraction of the edge) passes through the vertex
+VERTEX_SNAP = 1e-9  # a crossing this close to an edge's end (fraction of the edge) passes through the vertex
 MAX_STEPS = 100_000  # faces crossed by one ray at most
 
 
@@ -80,9 +80,9 @@ def trace_ray(mesh: Mesh, index: PatchIndex, center: int, angle: float, length: 
     total = sum(corners)
     if not total > 0:
         raise PatchError(f"{mesh.source}: the faces at vertex {center} have no angle")
-    if closed:   # a full turn is 2 pi; the fan starts at the edge to the smallest neighbour id
+    if closed:  # a full turn is 2 pi; the fan starts at the edge to the smallest neighbour id
         phi = (float(angle) % (2.0 * math.pi)) * total / (2.0 * math.pi)
-    else:        # a boundary vertex: unscaled angles from the edge to the smallest neighbour id
+    else:  # a boundary vertex: unscaled angles from the edge to the smallest neighbour id
         last = next(c for c in tab.F[faces[-1]] if c not in (center, firsts[-1]))
         edges = firsts + [last]
         reference = edges.index(min(edges))
@@ -116,8 +116,11 @@ class _Tables:
         self.n = mesh.n_vertices
         self.V = _Rows(lambda i: tuple(self._vertices[i].tolist()))
         self.F = _Rows(lambda f: self._faces[f].tolist())
-        self.faces_at = _Rows(lambda v: self._index.vertex_faces[
-            self._index.vertex_face_ptr[v]:self._index.vertex_face_ptr[v + 1]].tolist())
+        self.faces_at = _Rows(
+            lambda v: self._index.vertex_faces[
+                self._index.vertex_face_ptr[v] : self._index.vertex_face_ptr[v + 1]
+            ].tolist()
+        )
 
     def edge_faces(self, i: int, j: int) -> Optional[tuple[int, int]]:
         """The two faces of edge (i, j) (-1 for a missing one), or None when there is no such edge."""
@@ -157,15 +160,14 @@ class _State:
 
     __slots__ = ("corners", "direction", "entry", "face", "point", "walked", "xy")
 
-    def __init__(self, face: int, corners: list, xy: list, point: tuple, direction: tuple, entry: int,
-                 walked: float):
-        self.face = face            # mesh face id
-        self.corners = corners      # [i, j, k] its vertex ids (side 0: i-j, 1: j-k, 2: k-i)
-        self.xy = xy                # [(x, y)] * 3 plane positions of the corners
-        self.point = point          # (x, y) where the ray is (the last point traced)
+    def __init__(self, face: int, corners: list, xy: list, point: tuple, direction: tuple, entry: int, walked: float):
+        self.face = face  # mesh face id
+        self.corners = corners  # [i, j, k] its vertex ids (side 0: i-j, 1: j-k, 2: k-i)
+        self.xy = xy  # [(x, y)] * 3 plane positions of the corners
+        self.point = point  # (x, y) where the ray is (the last point traced)
         self.direction = direction  # (x, y) unit direction of the ray
-        self.entry = entry          # side entered through; -1 when leaving corner 0 (a vertex)
-        self.walked = walked        # length traced so far (mesh units)
+        self.entry = entry  # side entered through; -1 when leaving corner 0 (a vertex)
+        self.walked = walked  # length traced so far (mesh units)
 
 
 def _sub(a: tuple, b: tuple) -> tuple:
@@ -219,8 +221,7 @@ def _fan(tab: _Tables, v: int):
     return faces, firsts, corners, closed
 
 
-def _leave_vertex(tab: _Tables, v: int, faces: list, corners: list, phi: float,
-                  walked: float) -> Optional[_State]:
+def _leave_vertex(tab: _Tables, v: int, faces: list, corners: list, phi: float, walked: float) -> Optional[_State]:
     """State leaving ``v`` at fan angle ``phi`` (unscaled radians from the fan's first edge)."""
     if phi < -1e-12:
         return None
@@ -258,11 +259,16 @@ def _walk(tab: _Tables, state: _State, length: float, points: list) -> None:
         i, j = state.corners[side], state.corners[(side + 1) % 3]
         vi, vj = V[i], V[j]
         crossing = (vi[0] + s * (vj[0] - vi[0]), vi[1] + s * (vj[1] - vi[1]), vi[2] + s * (vj[2] - vi[2]))
-        if state.walked + t >= length:           # the ray ends inside this face (linear in it)
+        if state.walked + t >= length:  # the ray ends inside this face (linear in it)
             last = points[-1]
             u = (length - state.walked) / t
-            points.append((last[0] + u * (crossing[0] - last[0]), last[1] + u * (crossing[1] - last[1]),
-                           last[2] + u * (crossing[2] - last[2])))
+            points.append(
+                (
+                    last[0] + u * (crossing[0] - last[0]),
+                    last[1] + u * (crossing[1] - last[1]),
+                    last[2] + u * (crossing[2] - last[2]),
+                )
+            )
             return
         if s <= VERTEX_SNAP or s >= 1.0 - VERTEX_SNAP:
             w = i if s <= VERTEX_SNAP else j
@@ -280,7 +286,7 @@ def _exit(state: _State) -> Optional[tuple[int, float, float]]:
     px, py = state.point
     ux, uy = state.direction
     best = None
-    for side in ((1,) if state.entry == -1 else [k for k in range(3) if k != state.entry]):
+    for side in (1,) if state.entry == -1 else [k for k in range(3) if k != state.entry]:
         (ax, ay), (bx, by) = state.xy[side], state.xy[(side + 1) % 3]
         ex, ey = bx - ax, by - ay
         den = ux * ey - uy * ex
@@ -327,19 +333,20 @@ def _across_edge(tab: _Tables, state: _State, side: int, t: float) -> Optional[_
     if y <= 1e-12 * L:
         return None
     nx, ny = -ey / L, ex / L
-    if (xo - xi) * nx + (yo - yi) * ny > 0:      # the new corner goes on the other side
+    if (xo - xi) * nx + (yo - yi) * ny > 0:  # the new corner goes on the other side
         nx, ny = -nx, -ny
     xk, yk = xi + x * ex / L + y * nx, yi + x * ey / L + y * ny
     px, py = state.point
     ux, uy = state.direction
-    return _State(g, [i, j, k], [(xi, yi), (xj, yj), (xk, yk)], (px + t * ux, py + t * uy),
-                  state.direction, 0, state.walked + t)
+    return _State(
+        g, [i, j, k], [(xi, yi), (xj, yj), (xk, yk)], (px + t * ux, py + t * uy), state.direction, 0, state.walked + t
+    )
 
 
 def _through_vertex(tab: _Tables, state: _State, w: int, walked: float) -> Optional[_State]:
     """Leave vertex ``w`` (reached in ``state.face``) the straightest way: half its angle sum on each side."""
     fan = _fan(tab, w)
-    if fan is None or not fan[3]:              # non-manifold or boundary vertex: stop
+    if fan is None or not fan[3]:  # non-manifold or boundary vertex: stop
         return None
     faces, firsts, corners, _ = fan
     if state.face not in faces:
@@ -349,7 +356,7 @@ def _through_vertex(tab: _Tables, state: _State, w: int, walked: float) -> Optio
     a = firsts[at]
     wx, wy = state.xy[c]
     ax, ay = state.xy[state.corners.index(a)]
-    rx, ry = -state.direction[0], -state.direction[1]     # back along the ray, into state.face
+    rx, ry = -state.direction[0], -state.direction[1]  # back along the ray, into state.face
     px, py = ax - wx, ay - wy
     alpha = math.atan2(abs(px * ry - py * rx), px * rx + py * ry)
     phi = sum(corners[:at]) + min(alpha, corners[at])

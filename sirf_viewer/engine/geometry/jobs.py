@@ -37,9 +37,15 @@ def mesh_key(mesh: Mesh, graph: sp.csr_matrix) -> str:
 
 def mesh_payload(mesh: Mesh, graph: sp.csr_matrix) -> dict:
     """What a worker needs to rebuild ``mesh`` and its patch index exactly."""
-    return {"vertices": mesh.vertices, "faces": mesh.faces, "original_ids": mesh.original_ids,
-            "n_original": mesh.n_original, "source": mesh.source, "repairs": mesh.repairs,
-            "graph": (graph.data, graph.indices, graph.indptr, graph.shape)}
+    return {
+        "vertices": mesh.vertices,
+        "faces": mesh.faces,
+        "original_ids": mesh.original_ids,
+        "n_original": mesh.n_original,
+        "source": mesh.source,
+        "repairs": mesh.repairs,
+        "graph": (graph.data, graph.indices, graph.indptr, graph.shape),
+    }
 
 
 _WORKER_MESHES: "OrderedDict[str, tuple[Mesh, PatchIndex]]" = OrderedDict()
@@ -51,8 +57,14 @@ def worker_mesh(key: str, payload: dict) -> tuple[Mesh, PatchIndex]:
     if cached is not None:
         _WORKER_MESHES.move_to_end(key)
         return cached
-    mesh = Mesh(payload["vertices"], payload["faces"], payload["original_ids"], int(payload["n_original"]),
-                payload["source"], tuple(payload["repairs"]))    # already cleaned: rebuilt as it is
+    mesh = Mesh(
+        payload["vertices"],
+        payload["faces"],
+        payload["original_ids"],
+        int(payload["n_original"]),
+        payload["source"],
+        tuple(payload["repairs"]),
+    )  # already cleaned: rebuilt as it is
     data, indices, indptr, shape = payload["graph"]
     graph = sp.csr_matrix((data, indices, indptr), shape=shape)
     entry = (mesh, patch_index(mesh, graph))
@@ -72,9 +84,14 @@ def on_worker_mesh(function: Callable, key: str, payload: dict, *args):
     return function(mesh, index, *args)
 
 
-def graph_distances_in_workers(mesh: Mesh, graph: sp.csr_matrix, points: np.ndarray,
-                               progress: Optional[ProgressCallback] = None, processes: Optional[int] = None,
-                               stage: str = "matching") -> Optional[np.ndarray]:
+def graph_distances_in_workers(
+    mesh: Mesh,
+    graph: sp.csr_matrix,
+    points: np.ndarray,
+    progress: Optional[ProgressCallback] = None,
+    processes: Optional[int] = None,
+    stage: str = "matching",
+) -> Optional[np.ndarray]:
     """(n, n) float64 edge-graph (Dijkstra) distances among ``points``, computed in the pool.
 
     scipy's Dijkstra holds the GIL, so the two shapes of a pair do not overlap in threads; here
@@ -88,17 +105,25 @@ def graph_distances_in_workers(mesh: Mesh, graph: sp.csr_matrix, points: np.ndar
         return None
     out = np.empty((points.size, points.size))
     try:
-        pool.run_chunks(_worker_graph_distances, (mesh_key(mesh, graph), mesh_payload(mesh, graph)), points,
-                        (points,), (out,), in_flight=wanted, what=mesh.source, noun="point distances",
-                        progress=progress, stage=stage)
+        pool.run_chunks(
+            _worker_graph_distances,
+            (mesh_key(mesh, graph), mesh_payload(mesh, graph)),
+            points,
+            (points,),
+            (out,),
+            in_flight=wanted,
+            what=mesh.source,
+            noun="point distances",
+            progress=progress,
+            stage=stage,
+        )
     except pool.PoolStartFailed as exc:
         pool.disable(str(exc))
         return None
     return out
 
 
-def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray,
-                            targets: np.ndarray) -> tuple[np.ndarray]:
+def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray]:
     """Dijkstra rows of one chunk of sources at ``targets`` (runs in a worker process)."""
     from scipy.sparse.csgraph import dijkstra
 

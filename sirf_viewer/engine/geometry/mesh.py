@@ -102,8 +102,9 @@ class Mesh:
         return clean
 
 
-def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray, source: str = "<memory>",
-                     repair_non_manifold: bool = False) -> Mesh:
+def mesh_from_arrays(
+    vertices: np.ndarray, faces: np.ndarray, source: str = "<memory>", repair_non_manifold: bool = False
+) -> Mesh:
     """Validate and clean a mesh given as arrays.
 
     Parameters
@@ -145,9 +146,9 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray, source: str = "<me
     V, origin_of_clean = V[fan_origin], fan_origin
     F = _largest_component(F, V.shape[0], repairs)
     V_clean, F_clean, kept = _compact(V, F, repairs)
-    merged_id = origin_of_clean[kept]           # merged-vertex id of each cleaned vertex
+    merged_id = origin_of_clean[kept]  # merged-vertex id of each cleaned vertex
     lookup = np.full(fan_origin.size and int(fan_origin.max()) + 1, -1, dtype=np.int64)
-    lookup[merged_id[::-1]] = np.arange(merged_id.size)[::-1]   # the first fan copy represents a vertex
+    lookup[merged_id[::-1]] = np.arange(merged_id.size)[::-1]  # the first fan copy represents a vertex
     file_lookup = lookup[origin]
     original_ids = _first_file_id(origin, merged_id)
     for line in repairs:
@@ -167,8 +168,9 @@ def load_mesh(path: str | os.PathLike, repair_non_manifold: bool = False) -> Mes
     name = os.path.basename(path) or path
     suffix = os.path.splitext(path)[1].lower()
     if suffix not in SUPPORTED_SUFFIXES:
-        raise MeshError(f"{path}: unknown mesh format '{suffix or '(none)'}' "
-                        f"(supported: {', '.join(SUPPORTED_SUFFIXES)})")
+        raise MeshError(
+            f"{path}: unknown mesh format '{suffix or '(none)'}' (supported: {', '.join(SUPPORTED_SUFFIXES)})"
+        )
     if not os.path.isfile(path):
         raise MeshError(f"{path}: no such file")
     if os.path.getsize(path) == 0:
@@ -211,7 +213,7 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
         raise MeshError(f"{path}: not an OFF file (it does not start with an OFF header)")
     if len(tokens) < pos + 3:
         raise MeshError(f"{path}: the OFF header is truncated")
-    counts = tokens[pos:pos + 3]
+    counts = tokens[pos : pos + 3]
     if not all(t.isdigit() for t in counts):
         raise MeshError(f"{path}: the OFF header counts {' '.join(counts)!r} are not whole numbers")
     n_v, n_f = int(counts[0]), int(counts[1])
@@ -222,7 +224,7 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
     if len(tokens) < pos + n_v * candidates[0]:
         raise MeshError(f"{path}: truncated: the header promises {n_v} vertices")
     ends = np.cumsum([len(r) for r in rows])
-    boundaries = {int(e): k + 1 for k, e in enumerate(ends)}     # token offset -> first row after it
+    boundaries = {int(e): k + 1 for k, e in enumerate(ends)}  # token offset -> first row after it
     first_error: MeshError | None = None
     for per in candidates:
         need = n_v * per
@@ -230,13 +232,12 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
             break
         start_row = boundaries.get(pos + need)
         try:
-            faces = _parse_off_faces(tokens[pos + need:], n_f, path,
-                                     None if start_row is None else rows[start_row:])
+            faces = _parse_off_faces(tokens[pos + need :], n_f, path, None if start_row is None else rows[start_row:])
         except MeshError as exc:
             first_error = first_error or exc
             continue
         try:
-            V = np.array(tokens[pos:pos + need], dtype=np.float64).reshape(n_v, per)[:, :3]
+            V = np.array(tokens[pos : pos + need], dtype=np.float64).reshape(n_v, per)[:, :3]
         except ValueError as exc:
             raise MeshError(f"{path}: a vertex coordinate is not a number ({exc})") from exc
         return V, faces
@@ -244,8 +245,7 @@ def _read_off(path: str) -> tuple[np.ndarray, list | np.ndarray]:
     raise first_error
 
 
-def _parse_off_faces(tokens: list[str], n_f: int, path: str, rows: list[list[str]] | None = None
-                     ) -> list | np.ndarray:
+def _parse_off_faces(tokens: list[str], n_f: int, path: str, rows: list[list[str]] | None = None) -> list | np.ndarray:
     """Faces from the tokens after the vertices: ``count i1 .. icount`` each.
 
     ``rows``: the same tokens split by line, when the faces start on a line of their own;
@@ -256,25 +256,28 @@ def _parse_off_faces(tokens: list[str], n_f: int, path: str, rows: list[list[str
         if tokens:
             raise MeshError(f"{path}: the header promises 0 faces, but the file has {len(tokens)} more values")
         return np.zeros((0, 3), dtype=np.int64)
-    if len(tokens) == 4 * n_f and all(t == "3" for t in tokens[0::4]):   # fast path: plain triangles
+    if len(tokens) == 4 * n_f and all(t == "3" for t in tokens[0::4]):  # fast path: plain triangles
         return _face_integers(tokens, path, 0).reshape(n_f, 4)[:, 1:]
     if rows is not None and len(rows) >= n_f and _rows_are_faces(rows):
         if len(rows) > n_f:
-            raise MeshError(f"{path}: the header promises {n_f} faces, but the file has {len(rows)} face "
-                            "lines; fix the face count")
-        return [_face_integers(r[1:1 + int(r[0])], path, k) for k, r in enumerate(rows)]
+            raise MeshError(
+                f"{path}: the header promises {n_f} faces, but the file has {len(rows)} face lines; fix the face count"
+            )
+        return [_face_integers(r[1 : 1 + int(r[0])], path, k) for k, r in enumerate(rows)]
     faces, pos = [], 0
     for k in range(n_f):
         if pos >= len(tokens):
             raise MeshError(f"{path}: truncated: the header promises {n_f} faces, found {k}")
-        count = int(_face_integers(tokens[pos:pos + 1], path, k)[0])
+        count = int(_face_integers(tokens[pos : pos + 1], path, k)[0])
         if count < 3 or pos + 1 + count > len(tokens):
             raise MeshError(f"{path}: face {k} is malformed")
-        faces.append(_face_integers(tokens[pos + 1:pos + 1 + count], path, k))
+        faces.append(_face_integers(tokens[pos + 1 : pos + 1 + count], path, k))
         pos += 1 + count
     if pos < len(tokens):
-        raise MeshError(f"{path}: the header promises {n_f} faces, but more data follows them "
-                        f"({len(tokens) - pos} values); fix the face count")
+        raise MeshError(
+            f"{path}: the header promises {n_f} faces, but more data follows them "
+            f"({len(tokens) - pos} values); fix the face count"
+        )
     return faces
 
 
@@ -311,8 +314,9 @@ def _meshio_read(path: str):
     try:
         return module.read(path)
     except SystemExit as exc:
-        raise MeshError(f"{path}: cannot read the file as {suffix[1:].upper()} (meshio gave up, status {exc.code})"
-                        ) from None
+        raise MeshError(
+            f"{path}: cannot read the file as {suffix[1:].upper()} (meshio gave up, status {exc.code})"
+        ) from None
 
 
 def _read_with_meshio(path: str) -> tuple[np.ndarray, list]:
@@ -381,8 +385,7 @@ def face_edges(F: np.ndarray) -> np.ndarray:
     return np.sort(E, axis=1)
 
 
-def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool,
-                      repairs: list[str]) -> np.ndarray:
+def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool, repairs: list[str]) -> np.ndarray:
     E = face_edges(F)
     _, inverse, counts = np.unique(E, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
@@ -391,8 +394,10 @@ def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool,
         return F
     n_edges = int((counts > 2).sum())
     if not repair:
-        raise MeshError(f"{source}: {n_edges} non-manifold edge(s) (shared by more than two faces); "
-                        "repair the mesh first (or load it with repair_non_manifold=True)")
+        raise MeshError(
+            f"{source}: {n_edges} non-manifold edge(s) (shared by more than two faces); "
+            "repair the mesh first (or load it with repair_non_manifold=True)"
+        )
     m = F.shape[0]
     area = face_areas(V, F)
     keep = np.ones(m, dtype=bool)
@@ -429,29 +434,38 @@ def check_analysable(mesh: Mesh) -> None:
     a mesh thinner than :data:`MIN_THICKNESS` of its size in every direction is flat.
     """
     if mesh.n_vertices < MIN_VERTICES:
-        raise MeshError(f"{mesh.source}: {mesh.n_vertices} vertices after cleaning; the descriptors need "
-                        f"at least {MIN_VERTICES} (100 Laplace-Beltrami eigenpairs)")
+        raise MeshError(
+            f"{mesh.source}: {mesh.n_vertices} vertices after cleaning; the descriptors need "
+            f"at least {MIN_VERTICES} (100 Laplace-Beltrami eigenpairs)"
+        )
     centred = mesh.vertices - mesh.vertices.mean(axis=0)
     extents = np.linalg.svd(centred[:: max(1, mesh.n_vertices // 20000)], compute_uv=False)
     if not extents[0] > 0 or extents[-1] < MIN_THICKNESS * extents[0]:
         ratio = extents[-1] / extents[0] if extents[0] > 0 else 0.0
-        raise MeshError(f"{mesh.source}: the mesh is flat (thickness {ratio:.1e} of its size, limit "
-                        f"{MIN_THICKNESS:g}); the shape diameter function needs a surface around a volume")
+        raise MeshError(
+            f"{mesh.source}: the mesh is flat (thickness {ratio:.1e} of its size, limit "
+            f"{MIN_THICKNESS:g}); the shape diameter function needs a surface around a volume"
+        )
 
 
 def _check_coordinate_range(V: np.ndarray, source: str) -> None:
     big = float(np.abs(V).max())
     if big > MAX_COORDINATE:
-        raise MeshError(f"{source}: coordinates as large as {big:.1e} (limit {MAX_COORDINATE:.0e}): areas and "
-                        "distances would overflow; rescale the mesh")
+        raise MeshError(
+            f"{source}: coordinates as large as {big:.1e} (limit {MAX_COORDINATE:.0e}): areas and "
+            "distances would overflow; rescale the mesh"
+        )
     extent = float(np.ptp(V, axis=0).max())
     if 0 < extent < 1 / MAX_COORDINATE:
-        raise MeshError(f"{source}: the mesh spans only {extent:.1e} units (limit {1 / MAX_COORDINATE:.0e}): "
-                        "every coordinate difference underflows; rescale the mesh")
+        raise MeshError(
+            f"{source}: the mesh spans only {extent:.1e} units (limit {1 / MAX_COORDINATE:.0e}): "
+            "every coordinate difference underflows; rescale the mesh"
+        )
 
 
-def _merge_duplicate_vertices(V: np.ndarray, F: np.ndarray, repairs: list[str]
-                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _merge_duplicate_vertices(
+    V: np.ndarray, F: np.ndarray, repairs: list[str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Merge vertices at exactly the same position, in order of first occurrence.
 
     Returns the merged vertices, the faces on them and ``origin`` ((n_file,) int64: the merged
@@ -461,7 +475,7 @@ def _merge_duplicate_vertices(V: np.ndarray, F: np.ndarray, repairs: list[str]
     inverse = inverse.reshape(-1)
     if first.size == V.shape[0]:
         return V, F, np.arange(V.shape[0], dtype=np.int64)
-    order = np.argsort(first)                      # merged ids in order of first occurrence
+    order = np.argsort(first)  # merged ids in order of first occurrence
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
     origin = rank[inverse].astype(np.int64)
@@ -469,8 +483,7 @@ def _merge_duplicate_vertices(V: np.ndarray, F: np.ndarray, repairs: list[str]
     return V[np.sort(first)], origin[F], origin
 
 
-def _split_non_manifold_vertices(F: np.ndarray, n_vertices: int, repairs: list[str]
-                                 ) -> tuple[np.ndarray, np.ndarray]:
+def _split_non_manifold_vertices(F: np.ndarray, n_vertices: int, repairs: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """Give each fan of faces around a non-manifold vertex (a bowtie) its own copy of the vertex.
 
     Returns the faces and ``origin`` ((n_new,) int64: the vertex each new vertex copies; the
@@ -486,17 +499,19 @@ def _split_non_manifold_vertices(F: np.ndarray, n_vertices: int, repairs: list[s
     n_keys = int(key_id.max()) + 1
     incidence = sp.csr_matrix((np.ones(corners.size), (corners, 3 * m + key_id)), shape=(3 * m + n_keys,) * 2)
     _, labels = connected_components(incidence, directed=False)
-    fans, fan_of_corner = np.unique(np.c_[corner_vertex, labels[:3 * m]], axis=0, return_inverse=True)
+    fans, fan_of_corner = np.unique(np.c_[corner_vertex, labels[: 3 * m]], axis=0, return_inverse=True)
     fan_of_corner = fan_of_corner.reshape(-1)
     extra = np.ones(fans.shape[0], dtype=bool)
-    extra[np.unique(fans[:, 0], return_index=True)[1]] = False      # the first fan keeps the vertex
+    extra[np.unique(fans[:, 0], return_index=True)[1]] = False  # the first fan keeps the vertex
     if not extra.any():
         return F, np.arange(n_vertices, dtype=np.int64)
     new_id = fans[:, 0].copy()
     new_id[extra] = n_vertices + np.arange(int(extra.sum()))
     origin = np.concatenate([np.arange(n_vertices), fans[extra, 0]]).astype(np.int64)
-    repairs.append(f"split {len(np.unique(fans[extra, 0]))} non-manifold vertex(es) where separate fans of "
-                   "faces meet (a bowtie); each fan got its own copy")
+    repairs.append(
+        f"split {len(np.unique(fans[extra, 0]))} non-manifold vertex(es) where separate fans of "
+        "faces meet (a bowtie); each fan got its own copy"
+    )
     return new_id[fan_of_corner].reshape(m, 3), origin
 
 
@@ -517,8 +532,10 @@ def _largest_component(F: np.ndarray, n_vertices: int, repairs: list[str]) -> np
     if (counts > 0).sum() <= 1:
         return F
     best = int(np.argmax(counts))
-    repairs.append(f"kept the largest of {int((counts > 0).sum())} connected components "
-                   f"({int(counts[best])} of {F.shape[0]} faces)")
+    repairs.append(
+        f"kept the largest of {int((counts > 0).sum())} connected components "
+        f"({int(counts[best])} of {F.shape[0]} faces)"
+    )
     return F[face_label == best]
 
 

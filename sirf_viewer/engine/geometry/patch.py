@@ -106,7 +106,7 @@ def patch_index(mesh: Mesh, graph: Optional[sp.csr_matrix] = None) -> PatchIndex
         _INDEX_CACHE[mesh] = index
         return index
     face_count = np.bincount(mesh.faces.reshape(-1), minlength=n).astype(np.int64)
-    sides = face_edges(mesh.faces)                                   # (3m, 2), rows k, m+k, 2m+k
+    sides = face_edges(mesh.faces)  # (3m, 2), rows k, m+k, 2m+k
     keys = sides[:, 0] * n + sides[:, 1]
     unique, inverse = np.unique(keys, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -122,8 +122,17 @@ def patch_index(mesh: Mesh, graph: Optional[sp.csr_matrix] = None) -> PatchIndex
     boundary_vertex[edge_vertices[edge_faces[:, 1] < 0].reshape(-1)] = True
     corner_order = np.argsort(mesh.faces.reshape(-1), kind="stable")
     vertex_face_ptr = np.r_[0, np.cumsum(face_count)].astype(np.int64)
-    index = PatchIndex(graph, face_count, face_edge_ids, edge_faces, edge_vertices, boundary_vertex,
-                       unique.astype(np.int64), vertex_face_ptr, (corner_order // 3).astype(np.int64))
+    index = PatchIndex(
+        graph,
+        face_count,
+        face_edge_ids,
+        edge_faces,
+        edge_vertices,
+        boundary_vertex,
+        unique.astype(np.int64),
+        vertex_face_ptr,
+        (corner_order // 3).astype(np.int64),
+    )
     _INDEX_CACHE[mesh] = index
     return index
 
@@ -168,8 +177,9 @@ class LocalPatch:
     outside: np.ndarray
 
 
-def local_patch(mesh: Mesh, center: int, radius: float, index: Optional[PatchIndex] = None,
-                ball_factor: float = DEFAULT_BALL_FACTOR) -> LocalPatch:
+def local_patch(
+    mesh: Mesh, center: int, radius: float, index: Optional[PatchIndex] = None, ball_factor: float = DEFAULT_BALL_FACTOR
+) -> LocalPatch:
     """Build the :class:`LocalPatch` whose distances are exact (as fast marching) up to ``radius``.
 
     Parameters
@@ -236,8 +246,9 @@ def _patch_in_ball(mesh: Mesh, index: PatchIndex, center: int, ball: float) -> L
     on_cut = count_in_patch < index.face_count[vertex_ids]
     trusted = float(distance[on_cut].min()) if on_cut.any() else np.inf
     outside = on_cut | index.boundary_vertex[vertex_ids]
-    return LocalPatch(center, local_center, vertex_ids, face_ids, vertices, local_faces,
-                      distance, trusted, float(ball), outside)
+    return LocalPatch(
+        center, local_center, vertex_ids, face_ids, vertices, local_faces, distance, trusted, float(ball), outside
+    )
 
 
 def _big_enough(patch: LocalPatch, radius: float) -> bool:
@@ -276,11 +287,11 @@ def _as_set(ids: np.ndarray, size: int) -> np.ndarray:
 
 def _bow_tie_vertices(index: PatchIndex, face_ids: np.ndarray) -> np.ndarray:
     """(k,) int64 vertices where the faces ``face_ids`` meet in more than one fan."""
-    chosen = np.zeros(index.face_edges.shape[0] + 1, dtype=bool)   # last slot: "no face" (-1)
+    chosen = np.zeros(index.face_edges.shape[0] + 1, dtype=bool)  # last slot: "no face" (-1)
     chosen[face_ids] = True
     edges = index.face_edges[face_ids].reshape(-1)
     pair = index.edge_faces[edges]
-    border = edges[~(chosen[pair[:, 0]] & chosen[pair[:, 1]])]     # the patch's rim (few edges)
+    border = edges[~(chosen[pair[:, 0]] & chosen[pair[:, 1]])]  # the patch's rim (few edges)
     ends, count = np.unique(index.edge_vertices[border].reshape(-1), return_counts=True)
     return ends[count > 2]
 
@@ -317,7 +328,7 @@ def center_frame(mesh: Mesh, index: PatchIndex, center: int) -> np.ndarray:
         The vertex has no faces or a degenerate normal.
     """
     graph = index.graph
-    neighbours = graph.indices[graph.indptr[center]:graph.indptr[center + 1]]
+    neighbours = graph.indices[graph.indptr[center] : graph.indptr[center + 1]]
     if neighbours.size == 0:
         raise PatchError(f"{mesh.source}: vertex {center} has no neighbours")
     n = index.face_count.size

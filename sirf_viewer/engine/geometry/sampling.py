@@ -20,9 +20,13 @@ from sirf_viewer.engine.geometry.mesh import Mesh
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 
-def farthest_point_sampling(mesh: Mesh, n_points: int, seed: int = 0,
-                            graph: Optional[sp.csr_matrix] = None,
-                            progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def farthest_point_sampling(
+    mesh: Mesh,
+    n_points: int,
+    seed: int = 0,
+    graph: Optional[sp.csr_matrix] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """Pick ``n_points`` vertices, each the farthest (on the edge graph) from those before it.
 
     Parameters

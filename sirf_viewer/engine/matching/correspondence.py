@@ -52,8 +52,9 @@ def _check_features(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray,
     return source.astype(dtype, copy=False), target.astype(dtype, copy=False)
 
 
-def nearest_features(source: np.ndarray, target: np.ndarray, k: int = 1,
-                     chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+def nearest_features(
+    source: np.ndarray, target: np.ndarray, k: int = 1, chunk: int = 2048
+) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest target features of each source feature (Euclidean).
 
     Parameters
@@ -82,18 +83,21 @@ def nearest_features(source: np.ndarray, target: np.ndarray, k: int = 1,
         chunk = min(chunk, -(-source.shape[0] // (2 * n_threads)))
 
     def rows(start: int) -> None:
-        block = source[start:start + chunk]
+        block = source[start : start + chunk]
         d2 = target_sq[None, :] - 2.0 * (block @ target.T)
         if k == 1:
             part = np.argmin(d2, axis=1)[:, None]
         else:
-            part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < target.shape[0] else \
-                np.tile(np.arange(target.shape[0]), (block.shape[0], 1))
+            part = (
+                np.argpartition(d2, k - 1, axis=1)[:, :k]
+                if k < target.shape[0]
+                else np.tile(np.arange(target.shape[0]), (block.shape[0], 1))
+            )
         vals = np.take_along_axis(d2, part, axis=1)
         order = np.argsort(vals, axis=1)
-        index[start:start + chunk] = np.take_along_axis(part, order, axis=1)
+        index[start : start + chunk] = np.take_along_axis(part, order, axis=1)
         block_sq = np.einsum("ij,ij->i", block, block)[:, None]
-        dist[start:start + chunk] = np.sqrt(np.maximum(np.take_along_axis(vals, order, axis=1) + block_sq, 0.0))
+        dist[start : start + chunk] = np.sqrt(np.maximum(np.take_along_axis(vals, order, axis=1) + block_sq, 0.0))
 
     starts = range(0, source.shape[0], chunk)
     if n_threads > 1:
@@ -205,7 +209,7 @@ def _source_pairs(source_dist: np.ndarray, n_neighbors: int, n_random: int, seed
     m = min(n_neighbors, n - 1)
     rows = [np.zeros((0, 2), dtype=np.int64)]
     if m > 0:
-        near = np.argpartition(source_dist, m, axis=1)[:, :m + 1]
+        near = np.argpartition(source_dist, m, axis=1)[:, : m + 1]
         rows.append(np.column_stack([np.repeat(np.arange(n), m + 1), near.reshape(-1)]))
     if n_random > 0 and n > 1:
         rng = np.random.default_rng(seed)
@@ -216,11 +220,17 @@ def _source_pairs(source_dist: np.ndarray, n_neighbors: int, n_random: int, seed
     return np.unique(pairs, axis=0)
 
 
-def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
-                   source_dist: np.ndarray, target_dist: np.ndarray,
-                   params: SpectralParams = SpectralParams(),
-                   source_turn: Optional[np.ndarray] = None, target_turn: Optional[np.ndarray] = None,
-                   seed: int = 0, progress: Optional[ProgressCallback] = None) -> SpectralResult:
+def match_spectral(
+    source_features: np.ndarray,
+    target_features: np.ndarray,
+    source_dist: np.ndarray,
+    target_dist: np.ndarray,
+    params: SpectralParams = SpectralParams(),
+    source_turn: Optional[np.ndarray] = None,
+    target_turn: Optional[np.ndarray] = None,
+    seed: int = 0,
+    progress: Optional[ProgressCallback] = None,
+) -> SpectralResult:
     """Spectral matching (Leordeanu & Hebert 2005) with sparse candidates.
 
     The leading eigenvector of the pairwise affinity is discretised greedily (one-to-one);
@@ -254,8 +264,10 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
     source_dist = np.asarray(source_dist, dtype=np.float64)
     target_dist = np.asarray(target_dist, dtype=np.float64)
     if source_dist.shape != (n_s, n_s) or target_dist.shape != (n_t, n_t):
-        raise CorrespondenceError(f"distance matrices must be ({n_s}, {n_s}) and ({n_t}, {n_t}); "
-                                  f"got {source_dist.shape} and {target_dist.shape}")
+        raise CorrespondenceError(
+            f"distance matrices must be ({n_s}, {n_s}) and ({n_t}, {n_t}); "
+            f"got {source_dist.shape} and {target_dist.shape}"
+        )
     report(progress, "matching", 0.0)
     k = int(min(params.n_candidates, n_t))
     ds = source_dist / max(source_dist.max(), 1e-300)
@@ -263,19 +275,22 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
     self_match = params.exclude_radius > 0
     if self_match and n_s != n_t:
         raise CorrespondenceError("exclude_radius needs the same points as source and target")
-    cand, feat_dist = _candidates(source_features, target_features, k, dt if self_match else None,
-                                  params.exclude_radius)
+    cand, feat_dist = _candidates(
+        source_features, target_features, k, dt if self_match else None, params.exclude_radius
+    )
     pairs = _source_pairs(ds, params.n_neighbors, params.n_random, seed)
     report(progress, "matching", 0.2)
     use_turn = source_turn is not None and target_turn is not None and params.orientation_weight > 0
-    rows, cols, vals = _pair_affinities(pairs, cand, ds, dt, params, source_turn if use_turn else None,
-                                        target_turn if use_turn else None)
+    rows, cols, vals = _pair_affinities(
+        pairs, cand, ds, dt, params, source_turn if use_turn else None, target_turn if use_turn else None
+    )
     size = n_s * k
     scale = np.median(feat_dist[:, 0]) + 1e-12
     unary = np.exp(-0.5 * (feat_dist / (2.0 * scale)) ** 2).reshape(-1)
     diagonal = np.arange(size, dtype=rows.dtype)
-    affinity = sp.coo_matrix((np.r_[vals, vals, unary], (np.r_[rows, cols, diagonal], np.r_[cols, rows, diagonal])),
-                             shape=(size, size)).tocsr()
+    affinity = sp.coo_matrix(
+        (np.r_[vals, vals, unary], (np.r_[rows, cols, diagonal], np.r_[cols, rows, diagonal])), shape=(size, size)
+    ).tocsr()
     del rows, cols, vals
     report(progress, "matching", 0.5)
     x = _leading_eigenvector(affinity, seed)
@@ -284,11 +299,24 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
     if params.reassign_rounds > 0:
         wide = cand
         if params.reassign_candidates > k:
-            wide = _candidates(source_features, target_features, int(min(params.reassign_candidates, n_t)),
-                               dt if self_match else None, params.exclude_radius)[0]
+            wide = _candidates(
+                source_features,
+                target_features,
+                int(min(params.reassign_candidates, n_t)),
+                dt if self_match else None,
+                params.exclude_radius,
+            )[0]
         greedy = target
-        target = _reassign_rounds(target, confidence, wide, ds, dt, params, source_turn if use_turn else None,
-                                  target_turn if use_turn else None)
+        target = _reassign_rounds(
+            target,
+            confidence,
+            wide,
+            ds,
+            dt,
+            params,
+            source_turn if use_turn else None,
+            target_turn if use_turn else None,
+        )
         confidence = np.where(target == greedy, confidence, 0.0)
     report(progress, "matching", 1.0)
     return SpectralResult(target, confidence)
@@ -299,9 +327,15 @@ def match_spectral(source_features: np.ndarray, target_features: np.ndarray,
 PAIR_BLOCK = 4096
 
 
-def _pair_affinities(pairs: np.ndarray, cand: np.ndarray, ds: np.ndarray, dt: np.ndarray,
-                     params: SpectralParams, source_turn: Optional[np.ndarray],
-                     target_turn: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pair_affinities(
+    pairs: np.ndarray,
+    cand: np.ndarray,
+    ds: np.ndarray,
+    dt: np.ndarray,
+    params: SpectralParams,
+    source_turn: Optional[np.ndarray],
+    target_turn: Optional[np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairwise entries ``(rows, cols, vals)`` of the spectral affinity (assignment ``i * k + c``).
 
     Every candidate combination of every source pair scores the agreement of the normalised
@@ -314,8 +348,8 @@ def _pair_affinities(pairs: np.ndarray, cand: np.ndarray, ds: np.ndarray, dt: np
     k = cand.shape[1]
     out_rows, out_cols, out_vals = [], [], []
     for start in range(0, pairs.shape[0], PAIR_BLOCK):
-        i, ip = pairs[start:start + PAIR_BLOCK, 0], pairs[start:start + PAIR_BLOCK, 1]
-        index_type = np.int32 if cand.shape[0] * k < 2 ** 31 else np.int64   # halves the entries' memory
+        i, ip = pairs[start : start + PAIR_BLOCK, 0], pairs[start : start + PAIR_BLOCK, 1]
+        index_type = np.int32 if cand.shape[0] * k < 2**31 else np.int64  # halves the entries' memory
         j = cand[i][:, :, None]
         jp = cand[ip][:, None, :]
         diff = ds[i, ip][:, None, None] - dt[j, jp]
@@ -339,22 +373,30 @@ def _pair_affinities(pairs: np.ndarray, cand: np.ndarray, ds: np.ndarray, dt: np
     return np.concatenate(out_rows), np.concatenate(out_cols), np.concatenate(out_vals)
 
 
-def _candidates(source: np.ndarray, target: np.ndarray, k: int, self_dist: Optional[np.ndarray],
-                radius: float) -> tuple[np.ndarray, np.ndarray]:
+def _candidates(
+    source: np.ndarray, target: np.ndarray, k: int, self_dist: Optional[np.ndarray], radius: float
+) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest target features of each source point, without those within ``radius``
     of the point itself when ``self_dist`` (the distances of a self-match) is given."""
     if self_dist is None:
         return nearest_features(source, target, k=k)
     index, dist = nearest_features(source, target, k=min(target.shape[0], 4 * k + 16))
     far = self_dist[np.arange(index.shape[0])[:, None], index] >= radius
-    order = np.argsort(~far, axis=1, kind="stable")[:, :k]       # far ones first, in feature order
+    order = np.argsort(~far, axis=1, kind="stable")[:, :k]  # far ones first, in feature order
     rows = np.arange(index.shape[0])[:, None]
     return index[rows, order], dist[rows, order]
 
 
-def _reassign_rounds(target: np.ndarray, confidence: np.ndarray, cand: np.ndarray, ds: np.ndarray,
-                     dt: np.ndarray, params: SpectralParams, source_turn: Optional[np.ndarray],
-                     target_turn: Optional[np.ndarray]) -> np.ndarray:
+def _reassign_rounds(
+    target: np.ndarray,
+    confidence: np.ndarray,
+    cand: np.ndarray,
+    ds: np.ndarray,
+    dt: np.ndarray,
+    params: SpectralParams,
+    source_turn: Optional[np.ndarray],
+    target_turn: Optional[np.ndarray],
+) -> np.ndarray:
     """Rounds of :func:`reassign_by_anchors`; anchors are the orientation-consistent matches."""
     for _ in range(int(params.reassign_rounds)):
         anchors = consistent_matches(target, ds, confidence, source_turn, target_turn)
@@ -364,9 +406,15 @@ def _reassign_rounds(target: np.ndarray, confidence: np.ndarray, cand: np.ndarra
     return target
 
 
-def consistent_matches(target: np.ndarray, source_dist: np.ndarray, confidence: Optional[np.ndarray] = None,
-                       source_turn: Optional[np.ndarray] = None, target_turn: Optional[np.ndarray] = None,
-                       min_count: int = 30, threshold: float = 0.1) -> np.ndarray:
+def consistent_matches(
+    target: np.ndarray,
+    source_dist: np.ndarray,
+    confidence: Optional[np.ndarray] = None,
+    source_turn: Optional[np.ndarray] = None,
+    target_turn: Optional[np.ndarray] = None,
+    min_count: int = 30,
+    threshold: float = 0.1,
+) -> np.ndarray:
     """Indices of trustworthy matches: those that keep the turning sense of their neighbours.
 
     A match is kept when its :func:`orientation_consistency` exceeds ``threshold``.
@@ -399,8 +447,9 @@ def consistent_matches(target: np.ndarray, source_dist: np.ndarray, confidence: 
     return np.argsort(-score, kind="stable")[:keep]
 
 
-def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray,
-                            source_dist: np.ndarray, radius: float = 0.1) -> np.ndarray:
+def orientation_consistency(
+    source_turn: np.ndarray, target_turn: np.ndarray, matched: np.ndarray, source_dist: np.ndarray, radius: float = 0.1
+) -> np.ndarray:
     """(n,) float64: how well each match keeps the turning sense of its matched neighbours.
 
     Positive for matches in an orientation-preserving neighbourhood, negative where the
@@ -412,9 +461,15 @@ def orientation_consistency(source_turn: np.ndarray, target_turn: np.ndarray, ma
     return agree.sum(axis=1) / np.maximum(near.sum(axis=1), 1)
 
 
-def reassign_by_anchors(cand: np.ndarray, source_dist: np.ndarray, target_dist: np.ndarray,
-                        anchors: np.ndarray, anchor_targets: np.ndarray, sigma: float = 0.03,
-                        chunk: int = 256) -> np.ndarray:
+def reassign_by_anchors(
+    cand: np.ndarray,
+    source_dist: np.ndarray,
+    target_dist: np.ndarray,
+    anchors: np.ndarray,
+    anchor_targets: np.ndarray,
+    sigma: float = 0.03,
+    chunk: int = 256,
+) -> np.ndarray:
     """Re-choose every source point's match among its candidates by agreement with anchors.
 
     Candidate ``j`` of source point ``i`` scores ``sum_a exp(-(ds[i, a] - dt[j, t_a])^2 / 2 sigma^2)``
@@ -437,15 +492,15 @@ def reassign_by_anchors(cand: np.ndarray, source_dist: np.ndarray, target_dist: 
     (n_source,) int64 chosen target row of each source point.
     """
     cand = np.asarray(cand, dtype=np.int64)
-    d_src = np.asarray(source_dist, dtype=np.float32)[:, anchors]                # (n, m)
-    d_tgt = np.asarray(target_dist, dtype=np.float32)[:, anchor_targets]         # (n_t, m)
+    d_src = np.asarray(source_dist, dtype=np.float32)[:, anchors]  # (n, m)
+    d_tgt = np.asarray(target_dist, dtype=np.float32)[:, anchor_targets]  # (n_t, m)
     out = np.empty(cand.shape[0], dtype=np.int64)
-    scale = np.float32(-0.5 / sigma ** 2)
+    scale = np.float32(-0.5 / sigma**2)
     for start in range(0, cand.shape[0], chunk):
-        c = cand[start:start + chunk]
-        diff = d_src[start:start + chunk, None, :] - d_tgt[c]                   # (b, k, m)
+        c = cand[start : start + chunk]
+        diff = d_src[start : start + chunk, None, :] - d_tgt[c]  # (b, k, m)
         score = np.exp(scale * diff * diff).sum(axis=2)
-        out[start:start + chunk] = c[np.arange(c.shape[0]), np.argmax(score, axis=1)]
+        out[start : start + chunk] = c[np.arange(c.shape[0]), np.argmax(score, axis=1)]
     return out
 
 
@@ -500,8 +555,7 @@ def vertex_gradients(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray
     return out
 
 
-def turning_sense(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray,
-                  points: np.ndarray) -> np.ndarray:
+def turning_sense(vertices: np.ndarray, faces: np.ndarray, scalar: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Which side of the local 'uphill' direction each point lies on, seen from each point.
 
     ``turn[a, b] = n_a . (g_a x (x_b - x_a)) / (|g_a| |x_b - x_a|)`` where ``n_a`` is the
@@ -574,10 +628,15 @@ class RefineParams:
     adjoint: bool = True
 
 
-def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source: np.ndarray,
-                 seed_target: np.ndarray, params: RefineParams = RefineParams(),
-                 source_mass: Optional[np.ndarray] = None,
-                 progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def refine_dense(
+    source_basis: np.ndarray,
+    target_basis: np.ndarray,
+    seed_source: np.ndarray,
+    seed_target: np.ndarray,
+    params: RefineParams = RefineParams(),
+    source_mass: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """Dense map from sparse matches by functional-map fitting and ZoomOut.
 
     Parameters
@@ -622,8 +681,9 @@ def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source
     n_target = target_basis.shape[0]
     targets = np.arange(n_target)
     if n_target > params.max_target_samples:
-        targets = np.sort(np.random.default_rng(params.seed + 1).choice(n_target, params.max_target_samples,
-                                                                         replace=False))
+        targets = np.sort(
+            np.random.default_rng(params.seed + 1).choice(n_target, params.max_target_samples, replace=False)
+        )
     sub_target = target_basis[targets]
     for it, _size in enumerate(sizes):
         mapping = targets[_map_from_functional(C, sub_basis, sub_target, params.adjoint)]
@@ -635,8 +695,9 @@ def refine_dense(source_basis: np.ndarray, target_basis: np.ndarray, seed_source
     return mapping
 
 
-def _map_from_functional(C: np.ndarray, source_basis: np.ndarray, target_basis: np.ndarray,
-                         adjoint: bool) -> np.ndarray:
+def _map_from_functional(
+    C: np.ndarray, source_basis: np.ndarray, target_basis: np.ndarray, adjoint: bool
+) -> np.ndarray:
     """Pointwise map source -> target from C (``source_basis @ C ~ target_basis[map]``).
 
     ``adjoint``: compare ``source_basis`` with ``target_basis @ C.T`` (exact for orthogonal C,
@@ -672,8 +733,8 @@ def _nearest_embedding(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
 #: reference rows from which :func:`_nearest_embedding` searches in two levels (the dense maps of
 #: meshes above ~30k vertices: at 80k the brute force is 80k x 80k x 60 multiply-adds per map)
 TWO_LEVEL_MIN_REFERENCE = 30000
-TWO_LEVEL_CENTRES = 4000   # reference rows that stand for the others (a seeded random subset)
-TWO_LEVEL_PROBES = 12      # nearest centres per query whose members are searched exactly
+TWO_LEVEL_CENTRES = 4000  # reference rows that stand for the others (a seeded random subset)
+TWO_LEVEL_PROBES = 12  # nearest centres per query whose members are searched exactly
 
 
 def _nearest_two_level(query: np.ndarray, reference: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -690,23 +751,24 @@ def _nearest_two_level(query: np.ndarray, reference: np.ndarray, seed: int = 0) 
     n_ref = reference.shape[0]
     rng = np.random.default_rng(seed)
     centres = np.sort(rng.choice(n_ref, min(TWO_LEVEL_CENTRES, n_ref), replace=False))
-    owner = nearest_features(reference, reference[centres], k=1)[0][:, 0]           # (n_ref,)
+    owner = nearest_features(reference, reference[centres], k=1)[0][:, 0]  # (n_ref,)
     order = np.argsort(owner, kind="stable")
     starts = np.searchsorted(owner[order], np.arange(centres.size + 1))
     probes = nearest_features(query, reference[centres], k=min(TWO_LEVEL_PROBES, centres.size))[0]
     ref_sq = np.einsum("ij,ij->i", reference, reference)
     out = np.empty(query.shape[0], dtype=np.int64)
     for q in range(0, query.shape[0], 256):
-        block = probes[q:q + 256]
+        block = probes[q : q + 256]
         for row, chosen in enumerate(block):
-            members = np.concatenate([order[starts[c]:starts[c + 1]] for c in chosen])
+            members = np.concatenate([order[starts[c] : starts[c + 1]] for c in chosen])
             d2 = ref_sq[members] - 2.0 * (reference[members] @ query[q + row])
             out[q + row] = members[int(np.argmin(d2))]
     return out
 
 
-def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def laplacian_eigenpairs(
+    vertices: np.ndarray, faces: np.ndarray, k: int = 100
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Laplace-Beltrami eigenpairs of raw arrays, with the lumped mass (for tests and scripts).
 
     A thin wrapper of :func:`sirf_viewer.engine.features.hks.eigenpairs` and :func:`~.hks.laplacian`.
@@ -724,8 +786,14 @@ def laplacian_eigenpairs(vertices: np.ndarray, faces: np.ndarray, k: int = 100
     return evals, evecs, np.asarray(M.diagonal()).reshape(-1)
 
 
-def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, target_vertices: np.ndarray,
-                    target_faces: np.ndarray, mapping: np.ndarray, smoothing: int = 3) -> np.ndarray:
+def map_orientation(
+    source_vertices: np.ndarray,
+    source_faces: np.ndarray,
+    target_vertices: np.ndarray,
+    target_faces: np.ndarray,
+    mapping: np.ndarray,
+    smoothing: int = 3,
+) -> np.ndarray:
     """Local orientation of a dense map: +1 where it keeps the turning sense, -1 where it mirrors.
 
     Each source face is mapped through ``mapping``; the sign of its image's normal against the
@@ -747,7 +815,7 @@ def map_orientation(source_vertices: np.ndarray, source_faces: np.ndarray, targe
     Vt = np.asarray(target_vertices, dtype=np.float64)
     source_sign = outward_sign(Vs, Fs)
     normals_t = vertex_normals(Vt, target_faces)
-    mapped = np.asarray(mapping, dtype=np.int64)[Fs]                          # (m_s, 3)
+    mapped = np.asarray(mapping, dtype=np.int64)[Fs]  # (m_s, 3)
     Y = Vt[mapped]
     image_normal = np.cross(Y[:, 1] - Y[:, 0], Y[:, 2] - Y[:, 0]) * source_sign
     reference = normals_t[mapped].sum(axis=1)
@@ -802,9 +870,14 @@ def nearest_points(graph: sp.spmatrix, points: np.ndarray, return_distance: bool
     return (out, np.asarray(dist, dtype=np.float64)) if return_distance else out
 
 
-def map_distortion(source_dist: np.ndarray, target_dist: np.ndarray, matched: np.ndarray,
-                   local: float = 0.0, slack: Optional[np.ndarray] = None,
-                   scales: Optional[tuple[float, float]] = None) -> float:
+def map_distortion(
+    source_dist: np.ndarray,
+    target_dist: np.ndarray,
+    matched: np.ndarray,
+    local: float = 0.0,
+    slack: Optional[np.ndarray] = None,
+    scales: Optional[tuple[float, float]] = None,
+) -> float:
     """Mean metric distortion of a map between two point sets (ground-truth free; lower is better).
 
     ``mean |ds(i, j) - dt(m_i, m_j)| / mean ds(i, j)`` over the source point pairs, each
@@ -857,12 +930,19 @@ def map_distortion(source_dist: np.ndarray, target_dist: np.ndarray, matched: np
     return float(error[weight].mean() / ds[weight].mean())
 
 
-def refine_bijective(source_basis: np.ndarray, target_basis: np.ndarray, seed_source: np.ndarray,
-                     seed_target: np.ndarray, params: RefineParams = RefineParams(),
-                     source_mass: Optional[np.ndarray] = None, target_mass: Optional[np.ndarray] = None,
-                     bijectivity: float = 1.0, source_extra: Optional[np.ndarray] = None,
-                     target_extra: Optional[np.ndarray] = None,
-                     progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+def refine_bijective(
+    source_basis: np.ndarray,
+    target_basis: np.ndarray,
+    seed_source: np.ndarray,
+    seed_target: np.ndarray,
+    params: RefineParams = RefineParams(),
+    source_mass: Optional[np.ndarray] = None,
+    target_mass: Optional[np.ndarray] = None,
+    bijectivity: float = 1.0,
+    source_extra: Optional[np.ndarray] = None,
+    target_extra: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Bidirectional ZoomOut: a forward and a backward map grown together, each kept close to
     the inverse of the other (the bijectivity term of Ren et al. 2021, "Discrete optimization
     for shape matching", as in Magnet's bijective ZoomOut).
@@ -912,16 +992,40 @@ def refine_bijective(source_basis: np.ndarray, target_basis: np.ndarray, seed_so
     t_ref = _subset(target_basis.shape[0], params.max_target_samples, rng)
     w = float(bijectivity)
     for it, _size in enumerate(sizes):
-        forward = t_ref[_stacked_query(source_basis[s_query], target_basis[t_ref], C, D, w,
-                                       _rows(source_extra, s_query), _rows(target_extra, t_ref))]
-        backward = s_ref[_stacked_query(target_basis[t_query], source_basis[s_ref], D, C, w,
-                                        _rows(target_extra, t_query), _rows(source_extra, s_ref))]
+        forward = t_ref[
+            _stacked_query(
+                source_basis[s_query],
+                target_basis[t_ref],
+                C,
+                D,
+                w,
+                _rows(source_extra, s_query),
+                _rows(target_extra, t_ref),
+            )
+        ]
+        backward = s_ref[
+            _stacked_query(
+                target_basis[t_query],
+                source_basis[s_ref],
+                D,
+                C,
+                w,
+                _rows(target_extra, t_query),
+                _rows(source_extra, s_ref),
+            )
+        ]
         report(progress, "refining", (it + 1) / (len(sizes) + 1))
         k_next = sizes[min(it + 1, len(sizes) - 1)]
-        C = _fit_map(source_basis[s_query, :k_next], target_basis[forward, :k_next],
-                     None if source_mass is None else np.asarray(source_mass)[s_query])
-        D = _fit_map(target_basis[t_query, :k_next], source_basis[backward, :k_next],
-                     None if target_mass is None else np.asarray(target_mass)[t_query])
+        C = _fit_map(
+            source_basis[s_query, :k_next],
+            target_basis[forward, :k_next],
+            None if source_mass is None else np.asarray(source_mass)[s_query],
+        )
+        D = _fit_map(
+            target_basis[t_query, :k_next],
+            source_basis[backward, :k_next],
+            None if target_mass is None else np.asarray(target_mass)[t_query],
+        )
     forward = _stacked_query(source_basis, target_basis, C, D, w, source_extra, target_extra)
     backward = _stacked_query(target_basis, source_basis, D, C, w, target_extra, source_extra)
     report(progress, "refining", 1.0)
@@ -946,9 +1050,15 @@ def _rows(values: Optional[np.ndarray], rows: np.ndarray) -> Optional[np.ndarray
     return None if values is None else np.asarray(values)[rows]
 
 
-def _stacked_query(query_basis: np.ndarray, reference_basis: np.ndarray, C: np.ndarray, D: np.ndarray,
-                   weight: float, query_extra: Optional[np.ndarray],
-                   reference_extra: Optional[np.ndarray]) -> np.ndarray:
+def _stacked_query(
+    query_basis: np.ndarray,
+    reference_basis: np.ndarray,
+    C: np.ndarray,
+    D: np.ndarray,
+    weight: float,
+    query_extra: Optional[np.ndarray],
+    reference_extra: Optional[np.ndarray],
+) -> np.ndarray:
     """(n_query,) int64 rows of the reference: nearest in ``[Phi_r C^T, w Phi_r D]`` to
     ``[Phi_q, w Phi_q]`` (plus the extra pointwise columns)."""
     kq, kr = C.shape
@@ -956,7 +1066,7 @@ def _stacked_query(query_basis: np.ndarray, reference_basis: np.ndarray, C: np.n
     reference = [reference_basis[:, :kr] @ C.T]
     if weight > 0:
         query.append(weight * query_basis[:, :kq])
-        reference.append(weight * (reference_basis[:, :D.shape[0]] @ D))
+        reference.append(weight * (reference_basis[:, : D.shape[0]] @ D))
     if query_extra is not None and reference_extra is not None:
         query.append(np.asarray(query_extra))
         reference.append(np.asarray(reference_extra))

@@ -55,9 +55,16 @@ class ShapeCache:
         return shape
 
 
-def evaluate_pair(dataset: TOSCADataset, cache: ShapeCache, source_name: str, target_name: str,
-                  runs: Sequence[tuple[str, str]], options: MatchOptions,
-                  dictionary: Optional[Dictionary] = None, keep_result: bool = False) -> list[dict]:
+def evaluate_pair(
+    dataset: TOSCADataset,
+    cache: ShapeCache,
+    source_name: str,
+    target_name: str,
+    runs: Sequence[tuple[str, str]],
+    options: MatchOptions,
+    dictionary: Optional[Dictionary] = None,
+    keep_result: bool = False,
+) -> list[dict]:
     """Match one pair for each ``(descriptor, method)`` of ``runs`` and score it.
 
     ``options`` gives everything but the descriptor and the method (the runs set those); the
@@ -81,18 +88,41 @@ def evaluate_pair(dataset: TOSCADataset, cache: ShapeCache, source_name: str, ta
     records = []
     for descriptor, method in runs:
         clock = time.perf_counter()
-        result = match_shapes(source, target, replace(options, descriptor=descriptor, method=method),
-                              dictionary=dictionary if descriptor == "sirf" else None)
+        result = match_shapes(
+            source,
+            target,
+            replace(options, descriptor=descriptor, method=method),
+            dictionary=dictionary if descriptor == "sirf" else None,
+        )
         seconds = time.perf_counter() - clock
-        score = score_matches(fields, target.diameter, result.source_vertices, result.target_vertices,
-                              gt, gt_sym, source.mesh.vertices, source_graph=source.solver.edge_graph)
-        records.append({"source": source_name, "target": target_name, "descriptor": descriptor,
-                        "method": method, "n": int(np.isfinite(score["errors"]).sum()),
-                        "scored_at": score["scored_at"],
-                        "within": score["within"], "mean_error": score["mean_error"],
-                        "within_mirror": score["within_mirror"], "mean_error_mirror": score["mean_error_mirror"],
-                        "curve": score["curve"].tolist(), "curve_mirror": score["curve_mirror"].tolist(),
-                        "seconds": seconds, "timings": result.timings})
+        score = score_matches(
+            fields,
+            target.diameter,
+            result.source_vertices,
+            result.target_vertices,
+            gt,
+            gt_sym,
+            source.mesh.vertices,
+            source_graph=source.solver.edge_graph,
+        )
+        records.append(
+            {
+                "source": source_name,
+                "target": target_name,
+                "descriptor": descriptor,
+                "method": method,
+                "n": int(np.isfinite(score["errors"]).sum()),
+                "scored_at": score["scored_at"],
+                "within": score["within"],
+                "mean_error": score["mean_error"],
+                "within_mirror": score["within_mirror"],
+                "mean_error_mirror": score["mean_error_mirror"],
+                "curve": score["curve"].tolist(),
+                "curve_mirror": score["curve_mirror"].tolist(),
+                "seconds": seconds,
+                "timings": result.timings,
+            }
+        )
         if result.quality is not None:
             records[-1]["quality"] = result.quality
         if keep_result:
@@ -121,10 +151,18 @@ def summarise(records: Sequence[dict]) -> dict:
     return summary
 
 
-def evaluate_pairs(dataset_dir: str | os.PathLike, pairs: Sequence[tuple[str, str]],
-                   runs: Sequence[tuple[str, str]], options: MatchOptions, load: ShapeLoader, *,
-                   dictionary: Optional[Dictionary] = None, jobs: int = 1, cache_shapes: int = SHAPES_KEPT,
-                   on_pair: Optional[PairCallback] = None) -> list[dict]:
+def evaluate_pairs(
+    dataset_dir: str | os.PathLike,
+    pairs: Sequence[tuple[str, str]],
+    runs: Sequence[tuple[str, str]],
+    options: MatchOptions,
+    load: ShapeLoader,
+    *,
+    dictionary: Optional[Dictionary] = None,
+    jobs: int = 1,
+    cache_shapes: int = SHAPES_KEPT,
+    on_pair: Optional[PairCallback] = None,
+) -> list[dict]:
     """Records of every pair (:func:`evaluate_pair`), in pair order.
 
     Parameters
@@ -156,7 +194,7 @@ def evaluate_pairs(dataset_dir: str | os.PathLike, pairs: Sequence[tuple[str, st
     context = (os.fspath(dataset_dir), load, int(cache_shapes), dictionary, list(runs), options)
     if int(jobs) == 1:
         _job_start(*context)
-        blocks: Iterable[list[list[dict]]] = map(_job_pairs, _blocks(pairs, 1))   # lazily: a callback per pair
+        blocks: Iterable[list[list[dict]]] = map(_job_pairs, _blocks(pairs, 1))  # lazily: a callback per pair
         return _collect(blocks, pairs, on_pair)
     return _run_in_jobs(int(jobs), context, pairs, on_pair)
 
@@ -164,21 +202,34 @@ def evaluate_pairs(dataset_dir: str | os.PathLike, pairs: Sequence[tuple[str, st
 _JOB: dict = {}
 
 
-def _job_start(dataset_dir: str, load: ShapeLoader, cache_shapes: int, dictionary: Optional[Dictionary],
-               runs: list, options: MatchOptions, serial: bool = False, parent_pid: Optional[int] = None) -> None:
+def _job_start(
+    dataset_dir: str,
+    load: ShapeLoader,
+    cache_shapes: int,
+    dictionary: Optional[Dictionary],
+    runs: list,
+    options: MatchOptions,
+    serial: bool = False,
+    parent_pid: Optional[int] = None,
+) -> None:
     """Set up this process to evaluate pairs (the state of :func:`_job_pairs`).
 
     In a job process (``serial``), ``parent_pid`` is the process that started the jobs: the job
     ends when it does (:func:`~sirf_viewer.engine.parallel.lifeline.watch_parent`).
     """
-    if serial:   # a job process: the jobs are the parallelism
+    if serial:  # a job process: the jobs are the parallelism
         if parent_pid is not None:
             watch_parent(parent_pid)
         pool.stay_serial("a job process of evaluate_pairs")
         threads.set_default_threads(1)
     dataset = TOSCADataset.open(dataset_dir)
-    _JOB.update(dataset=dataset, cache=ShapeCache(dataset, load, options.seed, cache_shapes),
-                dictionary=dictionary, runs=runs, options=options)
+    _JOB.update(
+        dataset=dataset,
+        cache=ShapeCache(dataset, load, options.seed, cache_shapes),
+        dictionary=dictionary,
+        runs=runs,
+        options=options,
+    )
 
 
 def _job_pairs(pairs: Sequence[tuple[str, str]]) -> list[list[dict]]:
@@ -186,8 +237,9 @@ def _job_pairs(pairs: Sequence[tuple[str, str]]) -> list[list[dict]]:
     out = []
     for a, b in pairs:
         try:
-            out.append(evaluate_pair(_JOB["dataset"], _JOB["cache"], a, b, _JOB["runs"], _JOB["options"],
-                                     _JOB["dictionary"]))
+            out.append(
+                evaluate_pair(_JOB["dataset"], _JOB["cache"], a, b, _JOB["runs"], _JOB["options"], _JOB["dictionary"])
+            )
         except ValueError as exc:
             raise ValueError(f"pair {a}-{b}: {exc}") from exc
     return out
@@ -195,11 +247,12 @@ def _job_pairs(pairs: Sequence[tuple[str, str]]) -> list[list[dict]]:
 
 def _blocks(pairs: Sequence[tuple[str, str]], size: int) -> list[list[tuple[str, str]]]:
     size = max(1, int(size))
-    return [list(pairs[i:i + size]) for i in range(0, len(pairs), size)]
+    return [list(pairs[i : i + size]) for i in range(0, len(pairs), size)]
 
 
-def _collect(blocks: Iterable[list[list[dict]]], pairs: Sequence[tuple[str, str]],
-             on_pair: Optional[PairCallback]) -> list[dict]:
+def _collect(
+    blocks: Iterable[list[list[dict]]], pairs: Sequence[tuple[str, str]], on_pair: Optional[PairCallback]
+) -> list[dict]:
     """Records of all pairs from per-block results (in pair order), calling ``on_pair`` per pair."""
     records: list[dict] = []
     k = 0
@@ -213,19 +266,24 @@ def _collect(blocks: Iterable[list[list[dict]]], pairs: Sequence[tuple[str, str]
     return records
 
 
-def _run_in_jobs(jobs: int, context: tuple, pairs: Sequence[tuple[str, str]],
-                 on_pair: Optional[PairCallback]) -> list[dict]:
+def _run_in_jobs(
+    jobs: int, context: tuple, pairs: Sequence[tuple[str, str]], on_pair: Optional[PairCallback]
+) -> list[dict]:
     """Pairs in ``jobs`` worker processes, :data:`PAIRS_PER_TASK` consecutive pairs per task."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     start = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    executor = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(start),
-                                   initializer=_job_start, initargs=context + (True, os.getpid()))
+    executor = ProcessPoolExecutor(
+        max_workers=jobs,
+        mp_context=multiprocessing.get_context(start),
+        initializer=_job_start,
+        initargs=context + (True, os.getpid()),
+    )
     try:
         futures = [executor.submit(_job_pairs, block) for block in _blocks(pairs, PAIRS_PER_TASK)]
         records = _collect((future.result() for future in futures), pairs, on_pair)
-    except BaseException:        # an error or an interrupt: the other jobs' results are not wanted
+    except BaseException:  # an error or an interrupt: the other jobs' results are not wanted
         kill_executor(executor)
         raise
     executor.shutdown(wait=True)

@@ -38,8 +38,9 @@ class DistanceFields:
     def n_vertices(self) -> int:
         return self.solver.mesh.n_vertices
 
-    def rows(self, sources: np.ndarray, progress: Optional[ProgressCallback] = None,
-             stage: str = "geodesics") -> np.ndarray:
+    def rows(
+        self, sources: np.ndarray, progress: Optional[ProgressCallback] = None, stage: str = "geodesics"
+    ) -> np.ndarray:
         """(len(sources), n_vertices) float32 distances from each source vertex, mesh units."""
         sources = np.asarray(sources, dtype=np.int64).reshape(-1)
         todo = [int(s) for s in np.unique(sources) if int(s) not in self._rows]
@@ -62,8 +63,13 @@ def _as_fields(target: DistanceSource) -> DistanceFields | np.ndarray | Callable
     return target
 
 
-def geodesic_errors(target: DistanceSource, predicted_tgt: np.ndarray, true_tgt: np.ndarray,
-                    diameter: float, progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def geodesic_errors(
+    target: DistanceSource,
+    predicted_tgt: np.ndarray,
+    true_tgt: np.ndarray,
+    diameter: float,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """Geodesic error of each match, as a fraction of the target's geodesic diameter.
 
     Parameters
@@ -107,9 +113,14 @@ def geodesic_errors(target: DistanceSource, predicted_tgt: np.ndarray, true_tgt:
     return np.asarray(dist, dtype=np.float64) / float(diameter)
 
 
-def mirror_forgiven_errors(target: DistanceSource, predicted_tgt: np.ndarray, true_tgt: np.ndarray,
-                           true_sym_tgt: np.ndarray, diameter: float,
-                           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def mirror_forgiven_errors(
+    target: DistanceSource,
+    predicted_tgt: np.ndarray,
+    true_tgt: np.ndarray,
+    true_sym_tgt: np.ndarray,
+    diameter: float,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """(n,) float64: per match, the smaller error against the direct and the mirrored ground truth."""
     fields = _as_fields(target)
     direct = geodesic_errors(fields, predicted_tgt, true_tgt, diameter, progress)
@@ -141,8 +152,10 @@ def accuracy_curve(errors: np.ndarray, thresholds: np.ndarray = DEFAULT_THRESHOL
 def summarize(errors: np.ndarray, threshold: float = 0.15) -> dict[str, float]:
     """``{"within": fraction <= threshold, "mean_error": mean}`` of one set of errors."""
     errors = np.asarray(errors, dtype=np.float64)
-    return {"within": float(accuracy_curve(errors, [threshold])[0]),
-            "mean_error": float(np.nanmean(errors)) if errors.size else float("nan")}
+    return {
+        "within": float(accuracy_curve(errors, [threshold])[0]),
+        "mean_error": float(np.nanmean(errors)) if errors.size else float("nan"),
+    }
 
 
 #: Ground truth covering fewer source vertices than this fraction is "sparse" (the TOSCA
@@ -156,8 +169,7 @@ def ground_truth_coverage(ground_truth: tuple[np.ndarray, np.ndarray], n_source_
     return float(np.unique(np.asarray(ground_truth[0])).size) / float(max(1, n_source_vertices))
 
 
-def matches_at(source_graph, source_vertices: np.ndarray, target_vertices: np.ndarray,
-               query: np.ndarray) -> np.ndarray:
+def matches_at(source_graph, source_vertices: np.ndarray, target_vertices: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Target of each ``query`` source vertex under a (possibly sparse) map.
 
     A query vertex that is matched keeps its match; any other takes the match of the
@@ -188,17 +200,24 @@ def matches_at(source_graph, source_vertices: np.ndarray, target_vertices: np.nd
     out = lookup[query]
     missing = out < 0
     if missing.any():
-        _, _, nearest = dijkstra(source_graph, directed=False, indices=np.unique(src), min_only=True,
-                                 return_predecessors=True)
+        _, _, nearest = dijkstra(
+            source_graph, directed=False, indices=np.unique(src), min_only=True, return_predecessors=True
+        )
         out[missing] = lookup[nearest[query[missing]]]
     return out
 
 
-def score_matches(fields: DistanceSource, diameter: float, source_vertices: np.ndarray,
-                  target_vertices: np.ndarray, ground_truth: tuple[np.ndarray, np.ndarray],
-                  ground_truth_sym: Optional[tuple[np.ndarray, np.ndarray]] = None,
-                  source_positions: Optional[np.ndarray] = None,
-                  thresholds: np.ndarray = DEFAULT_THRESHOLDS, source_graph=None) -> dict:
+def score_matches(
+    fields: DistanceSource,
+    diameter: float,
+    source_vertices: np.ndarray,
+    target_vertices: np.ndarray,
+    ground_truth: tuple[np.ndarray, np.ndarray],
+    ground_truth_sym: Optional[tuple[np.ndarray, np.ndarray]] = None,
+    source_positions: Optional[np.ndarray] = None,
+    thresholds: np.ndarray = DEFAULT_THRESHOLDS,
+    source_graph=None,
+) -> dict:
     """Errors, accuracy curves and summaries of one set of matches.
 
     Parameters
@@ -247,8 +266,9 @@ def score_matches(fields: DistanceSource, diameter: float, source_vertices: np.n
         sym = ground_truth_map(ground_truth_sym[0], ground_truth_sym[1], source_vertices, source_positions)
         both = known & (sym >= 0)
         mirror = np.full(true.size, np.nan)
-        mirror[both] = np.minimum(errors[both], geodesic_errors(
-            fields, np.asarray(target_vertices)[both], sym[both], diameter))
+        mirror[both] = np.minimum(
+            errors[both], geodesic_errors(fields, np.asarray(target_vertices)[both], sym[both], diameter)
+        )
         out["errors_mirror"] = mirror
         out["curve_mirror"] = accuracy_curve(mirror[both], thresholds)
         summary = summarize(mirror[both])

@@ -31,13 +31,28 @@ from sirf_viewer.engine.features.handedness import N_FIELDS
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
 from sirf_viewer.engine.rings.iso_rings import RingParams, fill_failed_rings
-from sirf_viewer.engine.matching.correspondence import (RefineParams, SpectralParams,
-                                                        consistent_matches, map_coverage, map_distortion,
-                                                        map_orientation, match_raw, match_spectral, nearest_points,
-                                                        refine_dense, turning_sense)
+from sirf_viewer.engine.matching.correspondence import (
+    RefineParams,
+    SpectralParams,
+    consistent_matches,
+    map_coverage,
+    map_distortion,
+    map_orientation,
+    match_raw,
+    match_spectral,
+    nearest_points,
+    refine_dense,
+    turning_sense,
+)
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.parallel.threads import single_threaded_blas
-from sirf_viewer.engine.matching.symmetry import SideParams, match_raw_with_sides, odd_functions, self_symmetry, synchronise_sides
+from sirf_viewer.engine.matching.symmetry import (
+    SideParams,
+    match_raw_with_sides,
+    odd_functions,
+    self_symmetry,
+    synchronise_sides,
+)
 
 T = TypeVar("T")
 
@@ -55,8 +70,8 @@ FLIP_TEST_REFINE = RefineParams(k_final=60, max_samples=1000)
 SYMMETRY_EXCLUDE_RADIUS = 0.05  # self-symmetry candidates: not within this fraction of the diameter
 FLIP_TEST_VERTICES = 6000  # the mirror test's dense maps use at most this many vertices per shape
 FLIP_TEST_MIN_CHANGE = 0.2  # the mirror test runs when the target's symmetry moves this many matches
-MIRROR_VOTE_RADIUS = 0.1   # mirror test with reference matches: "agrees" within this fraction of the diameter
-MIRROR_VOTE_MARGIN = 0.2   # ... and decides when one candidate agrees on this many more points
+MIRROR_VOTE_RADIUS = 0.1  # mirror test with reference matches: "agrees" within this fraction of the diameter
+MIRROR_VOTE_MARGIN = 0.2  # ... and decides when one candidate agrees on this many more points
 
 
 class MatchError(ValueError):
@@ -77,19 +92,28 @@ class MatchShape(Protocol):
     def vertex_areas(self) -> np.ndarray: ...
     @property
     def edge_graph(self) -> sp.csr_matrix: ...
-    def feature_points(self, n_points: int, seed: int = 0,
-                       progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
+    def feature_points(
+        self, n_points: int, seed: int = 0, progress: Optional[ProgressCallback] = None
+    ) -> np.ndarray: ...
     def vertex_descriptors(self, progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
-    def ring_descriptors(self, centers: np.ndarray, params: Optional[RingParams] = None, start_angle: float = 0.0,
-                         progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
+    def ring_descriptors(
+        self,
+        centers: np.ndarray,
+        params: Optional[RingParams] = None,
+        start_angle: float = 0.0,
+        progress: Optional[ProgressCallback] = None,
+    ) -> np.ndarray: ...
     def handedness(self, progress: Optional[ProgressCallback] = None) -> np.ndarray: ...
-    def eigenpairs(self, k: int = 100,
-                   progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]: ...
-    def point_distances(self, points: np.ndarray, progress: Optional[ProgressCallback] = None,
-                        stage: str = "matching") -> np.ndarray: ...
+    def eigenpairs(
+        self, k: int = 100, progress: Optional[ProgressCallback] = None
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+    def point_distances(
+        self, points: np.ndarray, progress: Optional[ProgressCallback] = None, stage: str = "matching"
+    ) -> np.ndarray: ...
     def memo(self, kind: str, key: Hashable, compute: Callable[[], T], keep: int = 2) -> T: ...
-    def memo_from_prefix(self, kind: str, key: tuple, compute: Callable[[], np.ndarray],
-                         take: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray: ...
+    def memo_from_prefix(
+        self, kind: str, key: tuple, compute: Callable[[], np.ndarray], take: Callable[[np.ndarray, int], np.ndarray]
+    ) -> np.ndarray: ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -201,8 +225,9 @@ def normalise_method(name: str) -> str:
 # ------------------------------------------------------------------ features
 
 
-def feature_points(analysis: MatchShape, n_points: int, seed: int = 0,
-                   progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def feature_points(
+    analysis: MatchShape, n_points: int, seed: int = 0, progress: Optional[ProgressCallback] = None
+) -> np.ndarray:
     """(n_points,) int64 farthest-point samples of one shape (cached by the facade)."""
     n = analysis.mesh.n_vertices
     if n_points > n:
@@ -210,16 +235,20 @@ def feature_points(analysis: MatchShape, n_points: int, seed: int = 0,
     return np.asarray(analysis.feature_points(int(n_points), seed=int(seed), progress=progress), dtype=np.int64)
 
 
-def sihks_features(analysis: MatchShape, points: np.ndarray,
-                   progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def sihks_features(analysis: MatchShape, points: np.ndarray, progress: Optional[ProgressCallback] = None) -> np.ndarray:
     """(n_points, 6) float64 SI-HKS (columns 1-6 of the per-vertex descriptors) at ``points``."""
     return np.asarray(analysis.vertex_descriptors(progress=progress))[np.asarray(points), SIHKS_COLUMNS]
 
 
-def sirf_features_at(analysis: MatchShape, points: np.ndarray, dictionary: Optional[Dictionary] = None,
-                     ring_params: Optional[RingParams] = None, progress: Optional[ProgressCallback] = None,
-                     sirf_options: Optional[SirfOptions] = None,
-                     handedness_weight: float = HANDEDNESS_WEIGHT) -> np.ndarray:
+def sirf_features_at(
+    analysis: MatchShape,
+    points: np.ndarray,
+    dictionary: Optional[Dictionary] = None,
+    ring_params: Optional[RingParams] = None,
+    progress: Optional[ProgressCallback] = None,
+    sirf_options: Optional[SirfOptions] = None,
+    handedness_weight: float = HANDEDNESS_WEIGHT,
+) -> np.ndarray:
     """(n_points, D) float32 SI-RF at ``points``.
 
     With a dictionary: ring descriptors -> SISC codes -> ``sirf.sirf_features`` with
@@ -244,25 +273,45 @@ def sirf_features_at(analysis: MatchShape, points: np.ndarray, dictionary: Optio
     points = np.asarray(points, dtype=np.int64)
     options = sirf_options or RECOMMENDED
     key = _feature_key("sirf", points, dictionary, ring_params, options, handedness_weight)
-    return analysis.memo_from_prefix("sirf", key, lambda: _sirf_features(analysis, points, dictionary, ring_params,
-                                                                         progress, options, float(handedness_weight)),
-                                     lambda rows, n: rows[:n])
+    return analysis.memo_from_prefix(
+        "sirf",
+        key,
+        lambda: _sirf_features(analysis, points, dictionary, ring_params, progress, options, float(handedness_weight)),
+        lambda rows, n: rows[:n],
+    )
 
 
-def _feature_key(descriptor: str, points: np.ndarray, dictionary: Optional[Dictionary],
-                 ring_params: Optional[RingParams], sirf_options: Optional[SirfOptions],
-                 handedness_weight: float) -> Optional[tuple]:
+def _feature_key(
+    descriptor: str,
+    points: np.ndarray,
+    dictionary: Optional[Dictionary],
+    ring_params: Optional[RingParams],
+    sirf_options: Optional[SirfOptions],
+    handedness_weight: float,
+) -> Optional[tuple]:
     """Everything SI-RF at ``points`` of one shape depends on; None for SI-HKS, whose features
     are standardised over both shapes of a pair."""
     if descriptor != "sirf":
         return None
-    return (np.asarray(points, dtype=np.int64).tobytes(), dictionary, ring_params or RingParams(),
-            sirf_options or RECOMMENDED, float(handedness_weight))
+    return (
+        np.asarray(points, dtype=np.int64).tobytes(),
+        dictionary,
+        ring_params or RingParams(),
+        sirf_options or RECOMMENDED,
+        float(handedness_weight),
+    )
 
 
-def _shape_symmetry(analysis: MatchShape, feature_key: Optional[tuple], features: np.ndarray,
-                    n_handedness: int, dist: np.ndarray, turning: np.ndarray, spectral_params: SpectralParams,
-                    seed: int) -> np.ndarray:
+def _shape_symmetry(
+    analysis: MatchShape,
+    feature_key: Optional[tuple],
+    features: np.ndarray,
+    n_handedness: int,
+    dist: np.ndarray,
+    turning: np.ndarray,
+    spectral_params: SpectralParams,
+    seed: int,
+) -> np.ndarray:
     """:func:`~.symmetry.self_symmetry` of one shape's points, kept by the facade when the
     features are the shape's own (``feature_key`` not None)."""
 
@@ -271,21 +320,29 @@ def _shape_symmetry(analysis: MatchShape, feature_key: Optional[tuple], features
 
     if feature_key is None:
         return compute()
-    return analysis.memo("symmetry", feature_key + (int(n_handedness), spectral_params, SYMMETRY_EXCLUDE_RADIUS, int(seed)),
-                compute)
+    return analysis.memo(
+        "symmetry", feature_key + (int(n_handedness), spectral_params, SYMMETRY_EXCLUDE_RADIUS, int(seed)), compute
+    )
 
 
-def _sirf_features(analysis: MatchShape, points: np.ndarray, dictionary: Optional[Dictionary],
-                   ring_params: RingParams, progress: Optional[ProgressCallback], options: SirfOptions,
-                   handedness_weight: float) -> np.ndarray:
+def _sirf_features(
+    analysis: MatchShape,
+    points: np.ndarray,
+    dictionary: Optional[Dictionary],
+    ring_params: RingParams,
+    progress: Optional[ProgressCallback],
+    options: SirfOptions,
+    handedness_weight: float,
+) -> np.ndarray:
     """:func:`sirf_features_at`, computed."""
     report(progress, "descriptors", 0.0)
-    rd = analysis.ring_descriptors(np.asarray(points), params=ring_params,
-                                   progress=substage(progress, 0.0, 0.5) if progress else None)
+    rd = analysis.ring_descriptors(
+        np.asarray(points), params=ring_params, progress=substage(progress, 0.0, 0.5) if progress else None
+    )
     rd, _ = fill_failed_rings(rd)
     bad = ~np.isfinite(rd).all(axis=(1, 2, 3))
     if dictionary is None:
-        spectrum = np.abs(np.fft.rfft(rd, axis=2))      # (n, Nr, Ns/2+1, 8)
+        spectrum = np.abs(np.fft.rfft(rd, axis=2))  # (n, Nr, Ns/2+1, 8)
         feats = spectrum.reshape(rd.shape[0], -1).astype(np.float32)
     else:
         rd = np.where(bad[:, None, None, None], 0.0, rd)
@@ -298,17 +355,26 @@ def _sirf_features(analysis: MatchShape, points: np.ndarray, dictionary: Optiona
     return feats
 
 
-def coded_sirf_features(dictionary: Dictionary, ring_descriptors: np.ndarray, options: SirfOptions,
-                        progress: Optional[ProgressCallback] = None, chunk: int = CODING_CHUNK) -> np.ndarray:
+def coded_sirf_features(
+    dictionary: Dictionary,
+    ring_descriptors: np.ndarray,
+    options: SirfOptions,
+    progress: Optional[ProgressCallback] = None,
+    chunk: int = CODING_CHUNK,
+) -> np.ndarray:
     """(n_points, D) float32 SI-RF of ring descriptors ``(n_points, n_rings, n_samples, 8)``.
 
     Coded ``chunk`` points at a time (:func:`~sirf_viewer.engine.coding.sisc.encode_chunks`: the
     codes of 1000 points are 205 MB, and the feature step makes complex copies of them); a point's
     code depends on that point only, so the result does not depend on ``chunk``. Stage ``"coding"``.
     """
-    blocks = [np.asarray(sirf_features(codes, options, dictionary=dictionary, ring_descriptors=ring_descriptors[part]),
-                         dtype=np.float32)
-              for part, codes in encode_chunks(dictionary, ring_descriptors, chunk, progress=progress)]
+    blocks = [
+        np.asarray(
+            sirf_features(codes, options, dictionary=dictionary, ring_descriptors=ring_descriptors[part]),
+            dtype=np.float32,
+        )
+        for part, codes in encode_chunks(dictionary, ring_descriptors, chunk, progress=progress)
+    ]
     report(progress, "coding", 1.0)
     return np.concatenate(blocks, axis=0)
 
@@ -390,8 +456,9 @@ class MatchedPoints:
 REFINE_SAMPLES = 1000
 
 
-def sample_counts(method: str, n_samples: int, n_target_samples: Optional[int] = None,
-                  refine_samples: Optional[int] = None) -> tuple[int, int]:
+def sample_counts(
+    method: str, n_samples: int, n_target_samples: Optional[int] = None, refine_samples: Optional[int] = None
+) -> tuple[int, int]:
     """``(source points, target points)`` that :func:`match_shapes` samples by FPS.
 
     ``n_samples`` and ``n_target_samples`` (default ``n_samples``) for raw and spectral
@@ -416,17 +483,25 @@ def _one_blas_thread(function: Callable) -> Callable:
     it spins its threads: measured on the shared 2-core machine, a (3000 x 60) ZoomOut fit
     took 208 ms of CPU with two BLAS threads and 3 ms with one.
     """
+
     @wraps(function)
     def wrapper(*args: object, **kwargs: object) -> MatchResult:
         with single_threaded_blas():
             return function(*args, **kwargs)
+
     return wrapper
 
 
 @_one_blas_thread
-def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions = MatchOptions(), *,
-                 dictionary: Optional[Dictionary] = None, source_vertices: Optional[np.ndarray] = None,
-                 progress: Optional[ProgressCallback] = None) -> MatchResult:
+def match_shapes(
+    source: MatchShape,
+    target: MatchShape,
+    options: MatchOptions = MatchOptions(),
+    *,
+    dictionary: Optional[Dictionary] = None,
+    source_vertices: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> MatchResult:
     """Match ``source`` to ``target``.
 
     Parameters
@@ -452,8 +527,10 @@ def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions =
     ring_params, sirf_options, handedness_weight = options.rings, options.sirf, options.handedness_weight
     spectral_params, refine_params, side_params = options.spectral, options.refine, options.sides
     if target.mesh.n_vertices < n_target:
-        raise MatchError(f"{target.mesh.source}: the target has {target.mesh.n_vertices} vertices, "
-                         f"fewer than the {n_target} samples requested")
+        raise MatchError(
+            f"{target.mesh.source}: the target has {target.mesh.n_vertices} vertices, "
+            f"fewer than the {n_target} samples requested"
+        )
     explicit = source_vertices is not None
     if descriptor == "sirf" and dictionary is not None:
         check_dictionary(dictionary, ring_params)
@@ -472,8 +549,18 @@ def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions =
     else:
         sparse_src = source_vertices
     tgt_points = feature_points(target, n_target, seed)
-    f_src, f_tgt = _features(source, target, sparse_src, tgt_points, descriptor, dictionary, ring_params,
-                             progress, sirf_options, handedness_weight)
+    f_src, f_tgt = _features(
+        source,
+        target,
+        sparse_src,
+        tgt_points,
+        descriptor,
+        dictionary,
+        ring_params,
+        progress,
+        sirf_options,
+        handedness_weight,
+    )
     timings["descriptors"] = time.perf_counter() - clock
     clock = time.perf_counter()
     report(progress, "matching", 0.0)
@@ -491,26 +578,60 @@ def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions =
         pair = MatchedPoints(source, target, sparse_src, tgt_points, d_src, d_tgt, turn_src, turn_tgt)
         with two_threads("sirf-match") as pool:
             # independent steps, two at a time (numpy and scipy release the GIL in them)
-            key_src, key_tgt = (_feature_key(descriptor, points, dictionary, ring_params, sirf_options,
-                                             handedness_weight) for points in (sparse_src, tgt_points))
-            sym_tgt = pool.submit(_shape_symmetry, target, key_tgt, f_tgt, n_hand, d_tgt, turn_tgt,
-                                  spectral_params, seed)
-            sym_src = pool.submit(_shape_symmetry, source, key_src, f_src, n_hand, d_src, turn_src,
-                                  spectral_params, seed) if with_sides else None
-            spectral = None if method == "raw" else pool.submit(
-                match_spectral, f_src, f_tgt, d_src, d_tgt, spectral_params, turn_src, turn_tgt, seed=seed,
-                progress=substage(progress, 0.6, 0.9))
+            key_src, key_tgt = (
+                _feature_key(descriptor, points, dictionary, ring_params, sirf_options, handedness_weight)
+                for points in (sparse_src, tgt_points)
+            )
+            sym_tgt = pool.submit(
+                _shape_symmetry, target, key_tgt, f_tgt, n_hand, d_tgt, turn_tgt, spectral_params, seed
+            )
+            sym_src = (
+                pool.submit(_shape_symmetry, source, key_src, f_src, n_hand, d_src, turn_src, spectral_params, seed)
+                if with_sides
+                else None
+            )
+            spectral = (
+                None
+                if method == "raw"
+                else pool.submit(
+                    match_spectral,
+                    f_src,
+                    f_tgt,
+                    d_src,
+                    d_tgt,
+                    spectral_params,
+                    turn_src,
+                    turn_tgt,
+                    seed=seed,
+                    progress=substage(progress, 0.6, 0.9),
+                )
+            )
             reference = None
             if with_sides:
-                reference = raw_with_sides(source, target, f_src, f_tgt, sym_src.result(), sym_tgt.result(),
-                                           sparse_src, tgt_points, side_params)
+                reference = raw_with_sides(
+                    source,
+                    target,
+                    f_src,
+                    f_tgt,
+                    sym_src.result(),
+                    sym_tgt.result(),
+                    sparse_src,
+                    tgt_points,
+                    side_params,
+                )
             if method == "raw":
                 matched = reference
             else:
                 result = spectral.result()
                 matched, confidence = result.target, result.confidence
-                matched = mirror_test(pair, matched, sym_tgt.result(), seed=seed,
-                                      progress=substage(progress, 0.9, 1.0), reference=reference)
+                matched = mirror_test(
+                    pair,
+                    matched,
+                    sym_tgt.result(),
+                    seed=seed,
+                    progress=substage(progress, 0.9, 1.0),
+                    reference=reference,
+                )
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
@@ -518,22 +639,51 @@ def match_shapes(source: MatchShape, target: MatchShape, options: MatchOptions =
     quality = None
     if method == "refined":
         clock = time.perf_counter()
-        dense, quality = checked_refinement(source, target, sparse_src, tgt_points, matched, confidence,
-                                            d_src, d_tgt, turn_src, turn_tgt, refine_params, progress)
+        dense, quality = checked_refinement(
+            source,
+            target,
+            sparse_src,
+            tgt_points,
+            matched,
+            confidence,
+            d_src,
+            d_tgt,
+            turn_src,
+            turn_tgt,
+            refine_params,
+            progress,
+        )
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
         out_tgt = dense[out_src]
         timings["refining"] = time.perf_counter() - clock
-    return MatchResult(np.asarray(out_src, dtype=np.int64), np.asarray(out_tgt, dtype=np.int64),
-                       descriptor, method, timings, sparse_src, sparse_tgt, confidence, quality)
+    return MatchResult(
+        np.asarray(out_src, dtype=np.int64),
+        np.asarray(out_tgt, dtype=np.int64),
+        descriptor,
+        method,
+        timings,
+        sparse_src,
+        sparse_tgt,
+        confidence,
+        quality,
+    )
 
 
 def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
     return N_FIELDS if descriptor == "sirf" and handedness_weight > 0 else 0
 
 
-def raw_with_sides(source: MatchShape, target: MatchShape, f_src: np.ndarray, f_tgt: np.ndarray, sym_src: np.ndarray,
-                   sym_tgt: np.ndarray, sparse_src: np.ndarray, tgt_points: np.ndarray,
-                   side_params: SideParams) -> np.ndarray:
+def raw_with_sides(
+    source: MatchShape,
+    target: MatchShape,
+    f_src: np.ndarray,
+    f_tgt: np.ndarray,
+    sym_src: np.ndarray,
+    sym_tgt: np.ndarray,
+    sparse_src: np.ndarray,
+    tgt_points: np.ndarray,
+    side_params: SideParams,
+) -> np.ndarray:
     """(n_source_points,) int64 rows of ``tgt_points``: raw matches with side functions.
 
     Each shape's mirror symmetry on its own points (``sym_src``, ``sym_tgt``:
@@ -544,15 +694,30 @@ def raw_with_sides(source: MatchShape, target: MatchShape, f_src: np.ndarray, f_
     sides = []
     for shape, mirror, points in ((source, sym_src, sparse_src), (target, sym_tgt, tgt_points)):
         evals, evecs = shape.eigenpairs(REFINE_EIGENPAIRS)
-        side = odd_functions(evals, evecs, shape.vertex_areas, points, mirror, side_params.n_functions,
-                             side_params.n_basis, side_params.smoothness)
+        side = odd_functions(
+            evals,
+            evecs,
+            shape.vertex_areas,
+            points,
+            mirror,
+            side_params.n_functions,
+            side_params.n_basis,
+            side_params.smoothness,
+        )
         sides.append(side[points])
     return match_raw_with_sides(f_src, f_tgt, sides[0], sides[1], side_params)[0]
 
 
-def mirror_test(pair: MatchedPoints, matched: np.ndarray, sym: np.ndarray, *, seed: int = 0,
-                progress: Optional[ProgressCallback] = None, reference: Optional[np.ndarray] = None,
-                synchronise: bool = True) -> np.ndarray:
+def mirror_test(
+    pair: MatchedPoints,
+    matched: np.ndarray,
+    sym: np.ndarray,
+    *,
+    seed: int = 0,
+    progress: Optional[ProgressCallback] = None,
+    reference: Optional[np.ndarray] = None,
+    synchronise: bool = True,
+) -> np.ndarray:
     """``matched`` or its image under the target's intrinsic mirror symmetry ``sym``, whichever is better.
 
     Spectral matching can settle on the mirror image of the right answer for a whole shape
@@ -593,7 +758,12 @@ def mirror_test(pair: MatchedPoints, matched: np.ndarray, sym: np.ndarray, *, se
     (n_source_points,) int64 rows of ``pair.target_points``
     """
     source, target, d_src, d_tgt = pair.source, pair.target, pair.source_dist, pair.target_dist
-    turn_src, turn_tgt, sparse_src, tgt_points = pair.source_turn, pair.target_turn, pair.source_points, pair.target_points
+    turn_src, turn_tgt, sparse_src, tgt_points = (
+        pair.source_turn,
+        pair.target_turn,
+        pair.source_points,
+        pair.target_points,
+    )
     if matched.size < 30:
         return matched
     report(progress, "matching", 0.0)
@@ -618,18 +788,33 @@ def mirror_test(pair: MatchedPoints, matched: np.ndarray, sym: np.ndarray, *, se
     coverage = []
     for candidate in (matched, flipped):
         seeds = consistent_matches(candidate, d_src, None, turn_src, turn_tgt)
-        dense = refine_dense(basis_s[sub_s], basis_t[sub_t], local_src[seeds], local_tgt[candidate][seeds],
-                             FLIP_TEST_REFINE, source_mass=mass_s[sub_s])
+        dense = refine_dense(
+            basis_s[sub_s],
+            basis_t[sub_t],
+            local_src[seeds],
+            local_tgt[candidate][seeds],
+            FLIP_TEST_REFINE,
+            source_mass=mass_s[sub_s],
+        )
         coverage.append(map_coverage(dense, sub_t.size))
     report(progress, "matching", 1.0)
     return flipped if coverage[1] > coverage[0] else matched
 
 
-def checked_refinement(source: MatchShape, target: MatchShape, sparse_src: np.ndarray, tgt_points: np.ndarray,
-                       matched: np.ndarray, confidence: Optional[np.ndarray], d_src: np.ndarray,
-                       d_tgt: np.ndarray, turn_src: np.ndarray, turn_tgt: np.ndarray,
-                       refine_params: RefineParams = MatchOptions().refine,
-                       progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, dict]:
+def checked_refinement(
+    source: MatchShape,
+    target: MatchShape,
+    sparse_src: np.ndarray,
+    tgt_points: np.ndarray,
+    matched: np.ndarray,
+    confidence: Optional[np.ndarray],
+    d_src: np.ndarray,
+    d_tgt: np.ndarray,
+    turn_src: np.ndarray,
+    turn_tgt: np.ndarray,
+    refine_params: RefineParams = MatchOptions().refine,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, dict]:
     """The dense map of ``method="refined"``: refined from the sparse matches, kept only when it
     is better than its seed by a ground-truth-free measure.
 
@@ -662,8 +847,9 @@ def checked_refinement(source: MatchShape, target: MatchShape, sparse_src: np.nd
     """
     report(progress, "refining", 0.0)
     sparse_tgt = tgt_points[matched]
-    probe = np.sort(np.random.default_rng(0).choice(sparse_src.size, min(QUALITY_POINTS, sparse_src.size),
-                                                    replace=False))
+    probe = np.sort(
+        np.random.default_rng(0).choice(sparse_src.size, min(QUALITY_POINTS, sparse_src.size), replace=False)
+    )
     ds = d_src[np.ix_(probe, probe)]
     scales = (float(d_src.max()), float(d_tgt.max()))
 
@@ -677,8 +863,20 @@ def checked_refinement(source: MatchShape, target: MatchShape, sparse_src: np.nd
 
     candidates = {"seed": sparse_tgt[nearest_points(source.edge_graph, sparse_src)]}
     scores = {"seed": map_distortion(ds, d_tgt, matched[probe], scales=scales)}
-    refined = refined_candidates(source, target, sparse_src, sparse_tgt, matched, confidence, d_src, turn_src,
-                                 turn_tgt, refine_params, score, substage(progress, 0.0, 0.95))
+    refined = refined_candidates(
+        source,
+        target,
+        sparse_src,
+        sparse_tgt,
+        matched,
+        confidence,
+        d_src,
+        turn_src,
+        turn_tgt,
+        refine_params,
+        score,
+        substage(progress, 0.0, 0.95),
+    )
     for name, dense in refined.items():
         candidates[name], scores[name] = dense, score(dense)
     best = min(refined, key=scores.get)
@@ -692,16 +890,27 @@ def checked_refinement(source: MatchShape, target: MatchShape, sparse_src: np.nd
 QUALITY_POINTS = 300
 
 #: What :func:`checked_refinement` measures (reported in ``MatchResult.quality``)
-QUALITY_CRITERION = ("metric distortion on the sparse points: mean |d_S(i,j) - d_T(m(i),m(j))| / mean d_S(i,j), "
-                     "on 300 sparse points, distances divided by the largest among the sparse points; "
-                     "lower is better")
+QUALITY_CRITERION = (
+    "metric distortion on the sparse points: mean |d_S(i,j) - d_T(m(i),m(j))| / mean d_S(i,j), "
+    "on 300 sparse points, distances divided by the largest among the sparse points; "
+    "lower is better"
+)
 
 
-def refined_candidates(source: MatchShape, target: MatchShape, sparse_src: np.ndarray, sparse_tgt: np.ndarray,
-                       matched: np.ndarray, confidence: Optional[np.ndarray], d_src: np.ndarray,
-                       turn_src: np.ndarray, turn_tgt: np.ndarray, refine_params: RefineParams,
-                       score: Callable[[np.ndarray], float],
-                       progress: Optional[ProgressCallback] = None) -> dict[str, np.ndarray]:
+def refined_candidates(
+    source: MatchShape,
+    target: MatchShape,
+    sparse_src: np.ndarray,
+    sparse_tgt: np.ndarray,
+    matched: np.ndarray,
+    confidence: Optional[np.ndarray],
+    d_src: np.ndarray,
+    turn_src: np.ndarray,
+    turn_tgt: np.ndarray,
+    refine_params: RefineParams,
+    score: Callable[[np.ndarray], float],
+    progress: Optional[ProgressCallback] = None,
+) -> dict[str, np.ndarray]:
     """``{name: (n_source_vertices,) int64}``: the refined maps :func:`checked_refinement` chooses from.
 
     * ``"zoomout"``: ZoomOut (:func:`~.correspondence.refine_dense`) from the
@@ -719,17 +928,41 @@ def refined_candidates(source: MatchShape, target: MatchShape, sparse_src: np.nd
     basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
     basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
     seeds = consistent_matches(matched, d_src, confidence, turn_src, turn_tgt)
-    out = {"zoomout": refine_dense(basis_s, basis_t, sparse_src[seeds], sparse_tgt[seeds], refine_params,
-                                   source_mass=mass_s, progress=substage(progress, 0.0, 0.4)),
-           "zoomout-all": refine_dense(basis_s, basis_t, sparse_src, sparse_tgt, refine_params,
-                                       source_mass=mass_s, progress=substage(progress, 0.4, 0.8))}
+    out = {
+        "zoomout": refine_dense(
+            basis_s,
+            basis_t,
+            sparse_src[seeds],
+            sparse_tgt[seeds],
+            refine_params,
+            source_mass=mass_s,
+            progress=substage(progress, 0.0, 0.4),
+        ),
+        "zoomout-all": refine_dense(
+            basis_s,
+            basis_t,
+            sparse_src,
+            sparse_tgt,
+            refine_params,
+            source_mass=mass_s,
+            progress=substage(progress, 0.4, 0.8),
+        ),
+    }
     best = min(out, key=lambda name: score(out[name]))
-    orientation = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices,
-                                  target.mesh.faces, out[best])[sparse_src]
+    orientation = map_orientation(
+        source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, out[best]
+    )[sparse_src]
     keep = sparse_src[orientation > 0.5]
     if np.mean(orientation < 0) > REORIENT_SHARE and keep.size >= 3:
-        out["reoriented"] = refine_dense(basis_s, basis_t, keep, out[best][keep], refine_params, source_mass=mass_s,
-                                         progress=substage(progress, 0.8, 1.0))
+        out["reoriented"] = refine_dense(
+            basis_s,
+            basis_t,
+            keep,
+            out[best][keep],
+            refine_params,
+            source_mass=mass_s,
+            progress=substage(progress, 0.8, 1.0),
+        )
     return out
 
 
@@ -748,9 +981,12 @@ def _vertex_subset(n_vertices: int, keep: np.ndarray, seed: int) -> np.ndarray:
     return np.union1d(chosen, np.asarray(keep, dtype=np.int64))
 
 
-def _both_shapes(compute: Callable[[MatchShape, np.ndarray, Optional[ProgressCallback]], np.ndarray],
-                 first: tuple[MatchShape, np.ndarray], second: tuple[MatchShape, np.ndarray],
-                 progress: Optional[ProgressCallback]) -> tuple[np.ndarray, np.ndarray]:
+def _both_shapes(
+    compute: Callable[[MatchShape, np.ndarray, Optional[ProgressCallback]], np.ndarray],
+    first: tuple[MatchShape, np.ndarray],
+    second: tuple[MatchShape, np.ndarray],
+    progress: Optional[ProgressCallback],
+) -> tuple[np.ndarray, np.ndarray]:
     """``compute(analysis, points, progress)`` for two shapes at once, in two threads.
 
     The per-shape work (eigenpairs, SDF, AGD, rings, coding) is numpy/scipy/C code that
@@ -775,6 +1011,7 @@ def _both_shapes(compute: Callable[[MatchShape, np.ndarray, Optional[ProgressCal
                 pair[slot] = float(fraction)
                 mean = 0.5 * (pair[0] + pair[1])
             progress(stage, mean)
+
         return callback
 
     with single_threaded_blas(), two_threads("sirf-shape") as pool:
@@ -796,19 +1033,28 @@ def two_threads(prefix: str):
     pool.shutdown(wait=True)
 
 
-def _features(source: MatchShape, target: MatchShape, src_points: np.ndarray, tgt_points: np.ndarray,
-              descriptor: str, dictionary: Optional[Dictionary], ring_params: Optional[RingParams],
-              progress: Optional[ProgressCallback], sirf_options: Optional[SirfOptions] = None,
-              handedness_weight: float = HANDEDNESS_WEIGHT
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _features(
+    source: MatchShape,
+    target: MatchShape,
+    src_points: np.ndarray,
+    tgt_points: np.ndarray,
+    descriptor: str,
+    dictionary: Optional[Dictionary],
+    ring_params: Optional[RingParams],
+    progress: Optional[ProgressCallback],
+    sirf_options: Optional[SirfOptions] = None,
+    handedness_weight: float = HANDEDNESS_WEIGHT,
+) -> tuple[np.ndarray, np.ndarray]:
     if descriptor == "sihks":
         f_src = sihks_features(source, src_points, substage(progress, 0.0, 0.5))
         f_tgt = sihks_features(target, tgt_points, substage(progress, 0.5, 1.0))
         f_src, f_tgt = _standardise(f_src, f_tgt)
     else:
+
         def one(analysis: MatchShape, points: np.ndarray, callback: Optional[ProgressCallback]) -> np.ndarray:
-            return sirf_features_at(analysis, points, dictionary, ring_params, callback, sirf_options,
-                                    handedness_weight)
+            return sirf_features_at(
+                analysis, points, dictionary, ring_params, callback, sirf_options, handedness_weight
+            )
 
         f_src, f_tgt = _both_shapes(one, (source, src_points), (target, tgt_points), progress)
     report(progress, "descriptors", 1.0)

@@ -70,8 +70,15 @@ class SideParams:
     full_correlation: float = 0.4
 
 
-def self_symmetry(features: np.ndarray, n_handedness: int, point_dist: np.ndarray, turning: np.ndarray,
-                  spectral_params: SpectralParams, exclude_radius: float = 0.05, seed: int = 0) -> np.ndarray:
+def self_symmetry(
+    features: np.ndarray,
+    n_handedness: int,
+    point_dist: np.ndarray,
+    turning: np.ndarray,
+    spectral_params: SpectralParams,
+    exclude_radius: float = 0.05,
+    seed: int = 0,
+) -> np.ndarray:
     """(n_points,) int64: each feature point's mirror image (a row of the same points).
 
     Parameters
@@ -95,9 +102,16 @@ def self_symmetry(features: np.ndarray, n_handedness: int, point_dist: np.ndarra
     return match_spectral(mirrored, features, point_dist, point_dist, params, -turning, turning, seed=seed).target
 
 
-def odd_functions(evals: np.ndarray, evecs: np.ndarray, mass: np.ndarray, points: np.ndarray,
-                  mirror: np.ndarray, n_functions: int = 6, n_basis: int = 20,
-                  smoothness: float = 0.05) -> np.ndarray:
+def odd_functions(
+    evals: np.ndarray,
+    evecs: np.ndarray,
+    mass: np.ndarray,
+    points: np.ndarray,
+    mirror: np.ndarray,
+    n_functions: int = 6,
+    n_basis: int = 20,
+    smoothness: float = 0.05,
+) -> np.ndarray:
     """(n_vertices, K) float64 smooth functions with ``f(mirror(p)) ~ -f(p)``, unit RMS.
 
     With ``Phi`` the eigenfunctions 1..``n_basis`` at the points and ``C`` the least-squares
@@ -119,15 +133,15 @@ def odd_functions(evals: np.ndarray, evecs: np.ndarray, mass: np.ndarray, points
     k = int(min(n_functions, n_basis))
     if k < 1:
         raise ValueError(f"n_functions must be at least 1, got {n_functions}")
-    phi = np.asarray(evecs[:, 1:n_basis + 1], dtype=np.float64)
-    lam = np.asarray(evals[1:n_basis + 1], dtype=np.float64)
+    phi = np.asarray(evecs[:, 1 : n_basis + 1], dtype=np.float64)
+    lam = np.asarray(evals[1 : n_basis + 1], dtype=np.float64)
     at_points = phi[np.asarray(points)]
     C = np.linalg.lstsq(at_points, at_points[np.asarray(mirror)], rcond=None)[0]
     odd = np.eye(n_basis) + C
     cost = odd.T @ odd + float(smoothness) * np.diag(lam / max(lam[-1], 1e-300))
     _, vectors = np.linalg.eigh(0.5 * (cost + cost.T))
     functions = phi @ vectors[:, :k]
-    rms = np.sqrt((mass[:, None] * functions ** 2).sum(axis=0) / mass.sum())
+    rms = np.sqrt((mass[:, None] * functions**2).sum(axis=0) / mass.sum())
     return functions / np.maximum(rms, 1e-300)
 
 
@@ -153,8 +167,9 @@ class SideAlignment:
     weight: np.ndarray
 
 
-def align_sides(source_side: np.ndarray, target_side_at_matches: np.ndarray, keep: np.ndarray,
-                params: SideParams = SideParams()) -> SideAlignment:
+def align_sides(
+    source_side: np.ndarray, target_side_at_matches: np.ndarray, keep: np.ndarray, params: SideParams = SideParams()
+) -> SideAlignment:
     """Order and signs of target side functions that best correlate with the source's.
 
     Parameters
@@ -169,7 +184,7 @@ def align_sides(source_side: np.ndarray, target_side_at_matches: np.ndarray, kee
     a, b = source_side[keep], target_side_at_matches[keep]
     a = (a - a.mean(0)) / np.maximum(a.std(0), 1e-300)
     b = (b - b.mean(0)) / np.maximum(b.std(0), 1e-300)
-    R = a.T @ b / max(a.shape[0], 1)                       # (K, K) correlations
+    R = a.T @ b / max(a.shape[0], 1)  # (K, K) correlations
     rows, cols = linear_sum_assignment(-np.abs(R))
     r = R[rows, cols]
     span = max(params.full_correlation - params.min_correlation, 1e-12)
@@ -177,9 +192,13 @@ def align_sides(source_side: np.ndarray, target_side_at_matches: np.ndarray, kee
     return SideAlignment(cols.astype(np.int64), np.where(r < 0, -1.0, 1.0), r, weight)
 
 
-def match_raw_with_sides(source_features: np.ndarray, target_features: np.ndarray,
-                         source_side: np.ndarray, target_side: np.ndarray,
-                         params: SideParams = SideParams()) -> tuple[np.ndarray, Optional[SideAlignment]]:
+def match_raw_with_sides(
+    source_features: np.ndarray,
+    target_features: np.ndarray,
+    source_side: np.ndarray,
+    target_side: np.ndarray,
+    params: SideParams = SideParams(),
+) -> tuple[np.ndarray, Optional[SideAlignment]]:
     """Raw nearest-neighbour matching with aligned side functions appended.
 
     Parameters
@@ -223,9 +242,15 @@ def _nearest_with_ratio(source: np.ndarray, target: np.ndarray) -> tuple[np.ndar
 SYNC_CAP = 0.1  # synchronise_sides: a pair's distance disagreement counts up to this fraction of the diameter
 
 
-def synchronise_sides(matched: np.ndarray, mirrored: np.ndarray, source_dist: np.ndarray,
-                      target_dist: np.ndarray, cap: float = SYNC_CAP, sweeps: int = 20,
-                      block: int = 256) -> np.ndarray:
+def synchronise_sides(
+    matched: np.ndarray,
+    mirrored: np.ndarray,
+    source_dist: np.ndarray,
+    target_dist: np.ndarray,
+    cap: float = SYNC_CAP,
+    sweeps: int = 20,
+    block: int = 256,
+) -> np.ndarray:
     """(n_points,) bool: per source point, keep ``matched`` (True) or take ``mirrored`` (False),
     so that all points agree on the side.
 

@@ -47,13 +47,12 @@ def watch_parent(parent_pid: int) -> None:
     parent_pid = int(parent_pid)
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-    except ValueError:   # not the main thread of the worker: leave signals alone
+    except ValueError:  # not the main thread of the worker: leave signals alone
         pass
     pidfd = _pidfd(parent_pid)
     if pidfd is None and not _alive(parent_pid):
         os._exit(ORPHAN_EXIT_STATUS)
-    thread = threading.Thread(target=_wait_then_exit, args=(parent_pid, pidfd), name="sirf-lifeline",
-                              daemon=True)
+    thread = threading.Thread(target=_wait_then_exit, args=(parent_pid, pidfd), name="sirf-lifeline", daemon=True)
     thread.start()
 
 
@@ -66,7 +65,7 @@ def _pidfd(pid: int):
         return opener(pid)
     except ProcessLookupError:
         os._exit(ORPHAN_EXIT_STATUS)
-    except OSError:   # ENOSYS (old kernel), EPERM (sandbox): poll instead
+    except OSError:  # ENOSYS (old kernel), EPERM (sandbox): poll instead
         return None
 
 

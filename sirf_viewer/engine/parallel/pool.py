@@ -158,7 +158,7 @@ def may_start_processes() -> bool:
     """False in a daemonic process (which cannot have children), a ring worker or a Dask worker task."""
     if _IN_WORKER or _DISABLED or multiprocessing.current_process().daemon:
         return False
-    distributed = sys.modules.get("distributed")   # only if already imported: a Dask process
+    distributed = sys.modules.get("distributed")  # only if already imported: a Dask process
     if distributed is not None:
         try:
             distributed.get_worker()
@@ -182,8 +182,8 @@ _POOL: Optional[ProcessPoolExecutor] = None
 _POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 _IN_WORKER = False
-_PRELOAD: list[str] = []         # modules the forkserver imports (see preload)
-_EVER_WORKED = False            # a chunk came back from a worker in this process
+_PRELOAD: list[str] = []  # modules the forkserver imports (see preload)
+_EVER_WORKED = False  # a chunk came back from a worker in this process
 _DISABLED: Optional[str] = None  # why the workers cannot start here (then always serial)
 
 
@@ -211,11 +211,12 @@ def _get_pool(processes: int) -> ProcessPoolExecutor:
     global _POOL, _POOL_SIZE
     with _POOL_LOCK:
         if _POOL is not None and _POOL_SIZE < processes:
-            _POOL.shutdown(wait=False)          # its running chunks finish; new ones go to the bigger pool
+            _POOL.shutdown(wait=False)  # its running chunks finish; new ones go to the bigger pool
             _POOL = None
         if _POOL is None:
-            _POOL = ProcessPoolExecutor(max_workers=processes, mp_context=_context(),
-                                        initializer=_mark_worker, initargs=(os.getpid(),))
+            _POOL = ProcessPoolExecutor(
+                max_workers=processes, mp_context=_context(), initializer=_mark_worker, initargs=(os.getpid(),)
+            )
             _POOL_SIZE = processes
         return _POOL
 
@@ -241,10 +242,14 @@ def disable(reason: str) -> None:
     """No worker processes in this process from now on (they broke before doing any work)."""
     global _DISABLED
     _DISABLED = reason
-    warnings.warn(PoolWarning(
-        f"the worker processes could not start ({reason}); rings and other long steps are computed "
-        "serially from now on. A script that uses them must keep its top-level code under "
-        f"`if __name__ == \"__main__\":` (the workers import it); {ENV_VAR}=1 skips the workers"), stacklevel=4)
+    warnings.warn(
+        PoolWarning(
+            f"the worker processes could not start ({reason}); rings and other long steps are computed "
+            "serially from now on. A script that uses them must keep its top-level code under "
+            f'`if __name__ == "__main__":` (the workers import it); {ENV_VAR}=1 skips the workers'
+        ),
+        stacklevel=4,
+    )
 
 
 def shutdown_pool() -> None:
@@ -295,8 +300,9 @@ def start_call(function: Callable, *args, processes: Optional[int] = None) -> Op
         return None
 
 
-def call_result(future: "Future[T]", what: str, progress: Optional[ProgressCallback] = None,
-                stage: str = "eigenpairs") -> T:
+def call_result(
+    future: "Future[T]", what: str, progress: Optional[ProgressCallback] = None, stage: str = "eigenpairs"
+) -> T:
     """The value of a :func:`start_call` job, waiting; ``what`` names it in errors.
 
     Calls ``progress(stage, 0.1)`` every :data:`POLL_SECONDS` so that a ``Cancelled`` raised
@@ -307,7 +313,7 @@ def call_result(future: "Future[T]", what: str, progress: Optional[ProgressCallb
     try:
         while not wait([future], timeout=POLL_SECONDS)[0]:
             report(progress, stage, 0.1)
-    except BaseException:        # Cancelled by the callback: the job goes, or finishes unread
+    except BaseException:  # Cancelled by the callback: the job goes, or finishes unread
         future.cancel()
         raise
     try:
@@ -316,16 +322,21 @@ def call_result(future: "Future[T]", what: str, progress: Optional[ProgressCallb
         _discard_broken_pool()
         if not _EVER_WORKED:
             raise PoolStartFailed(str(exc)) from exc
-        raise PoolError(f"{what}: a worker process died ({exc}); {ENV_VAR}=1 computes in this "
-                            "process") from exc
+        raise PoolError(f"{what}: a worker process died ({exc}); {ENV_VAR}=1 computes in this process") from exc
     except Exception as exc:
         raise PoolError(f"{what}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
     _EVER_WORKED = True
     return value
 
 
-def call_in_worker(function: Callable[..., T], *args, what: str, progress: Optional[ProgressCallback] = None,
-                   stage: str = "eigenpairs", processes: Optional[int] = None) -> T:
+def call_in_worker(
+    function: Callable[..., T],
+    *args,
+    what: str,
+    progress: Optional[ProgressCallback] = None,
+    stage: str = "eigenpairs",
+    processes: Optional[int] = None,
+) -> T:
     """``function(*args)`` in a worker process when processes are in use, else in this one.
 
     The value is the same either way (the worker runs the same code on the same arrays). A
@@ -349,9 +360,19 @@ def chunk_bounds(n: int, processes: int) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
-def run_chunks(function: Callable, lead: tuple, items: np.ndarray, tail: tuple, outputs: tuple, *,
-               in_flight: int, what: str, noun: str, progress: Optional[ProgressCallback] = None,
-               stage: str = "rings") -> None:
+def run_chunks(
+    function: Callable,
+    lead: tuple,
+    items: np.ndarray,
+    tail: tuple,
+    outputs: tuple,
+    *,
+    in_flight: int,
+    what: str,
+    noun: str,
+    progress: Optional[ProgressCallback] = None,
+    stage: str = "rings",
+) -> None:
     """``function(*lead, items[start:stop], *tail)`` for every chunk of ``items``, in the pool.
 
     Parameters
@@ -397,7 +418,7 @@ def run_chunks(function: Callable, lead: tuple, items: np.ndarray, tail: tuple, 
                 done_items += stop - start
             report(progress, stage, done_items / items.size)
     except BaseException:
-        for future in running:   # queued chunks go; running ones finish in the background
+        for future in running:  # queued chunks go; running ones finish in the background
             future.cancel()
         raise
 
@@ -416,9 +437,11 @@ def _submit(what: str, processes: int, function: Callable, *args) -> Future:
             _discard_pool(pool)
             if not _EVER_WORKED:
                 raise PoolStartFailed(str(exc)) from exc
-            raise PoolError(f"{what}: the worker pool is broken ({exc}); the next call starts a new "
-                                f"one ({ENV_VAR}=1 computes in this process)") from exc
-        except RuntimeError:    # shut down by another thread (grown, or at exit): once more
+            raise PoolError(
+                f"{what}: the worker pool is broken ({exc}); the next call starts a new "
+                f"one ({ENV_VAR}=1 computes in this process)"
+            ) from exc
+        except RuntimeError:  # shut down by another thread (grown, or at exit): once more
             if attempt:
                 raise
     raise AssertionError("unreachable")
@@ -435,14 +458,17 @@ def _chunk_result(future: Future, where: str) -> tuple:
         _discard_broken_pool()
         if not _EVER_WORKED:
             raise PoolStartFailed(str(exc)) from exc
-        raise PoolError(f"{where}: a worker process died ({exc}). If this runs from a script, "
-                            "its top-level code must be under `if __name__ == \"__main__\":`; "
-                            f"{ENV_VAR}=1 computes in this process") from exc
+        raise PoolError(
+            f"{where}: a worker process died ({exc}). If this runs from a script, "
+            'its top-level code must be under `if __name__ == "__main__":`; '
+            f"{ENV_VAR}=1 computes in this process"
+        ) from exc
     except Exception as exc:
         raise PoolError(f"{where}: failed in a worker process: {type(exc).__name__}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- worker side
+
 
 def _mark_worker(parent_pid: Optional[int] = None) -> None:
     """Worker initializer: no pool of its own, and it dies with ``parent_pid`` (:mod:`.lifeline`)."""

@@ -19,10 +19,10 @@ THREADS_ENV_VAR = "SIRF_THREADS"
 #: most coding threads when none are asked for
 MAX_DEFAULT_THREADS = 4
 
-_DEFAULT_THREADS: Optional[int] = None   # set_default_threads
+_DEFAULT_THREADS: Optional[int] = None  # set_default_threads
 _BLAS_LOCK = threading.Lock()
 _BLAS_DEPTH = 0
-_BLAS_LIMITS: Optional[object] = None   # threadpoolctl limiter of the outermost block
+_BLAS_LIMITS: Optional[object] = None  # threadpoolctl limiter of the outermost block
 
 
 def blas_thread_counts() -> list[int]:
@@ -42,7 +42,7 @@ def single_threaded_blas() -> Iterator[None]:
     """
     global _BLAS_DEPTH, _BLAS_LIMITS
     with _BLAS_LOCK:
-        if _BLAS_DEPTH == 0:   # a new controller: it sees every BLAS loaded by now (scipy's too)
+        if _BLAS_DEPTH == 0:  # a new controller: it sees every BLAS loaded by now (scipy's too)
             _take_blas_control()
             _BLAS_LIMITS = ThreadpoolController().limit(limits=1, user_api="blas")
         _BLAS_DEPTH += 1

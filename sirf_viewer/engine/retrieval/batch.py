@@ -119,15 +119,26 @@ class BatchParams:
 
         The dictionary enters by content, not path; ``CACHE_VERSION`` is part of the key.
         """
-        fields = {"version": CACHE_VERSION, "n_points": self.n_points, "seed": self.seed,
-                  "dictionary": self.dictionary_hash,
-                  "code_iterations": self.code_iterations, "distances": self.distance_method, "extra": [list(x) for x in self.extra]}
+        fields = {
+            "version": CACHE_VERSION,
+            "n_points": self.n_points,
+            "seed": self.seed,
+            "dictionary": self.dictionary_hash,
+            "code_iterations": self.code_iterations,
+            "distances": self.distance_method,
+            "extra": [list(x) for x in self.extra],
+        }
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def make_params(n_points: int = 1500, seed: int = 0, dictionary: Optional[str | os.PathLike] = None,
-                code_iterations: int = 20, extra: Iterable[tuple[str, str]] = (),
-                distance_method: str = "dijkstra") -> BatchParams:
+def make_params(
+    n_points: int = 1500,
+    seed: int = 0,
+    dictionary: Optional[str | os.PathLike] = None,
+    code_iterations: int = 20,
+    extra: Iterable[tuple[str, str]] = (),
+    distance_method: str = "dijkstra",
+) -> BatchParams:
     """:class:`BatchParams` with the dictionary file hashed; a :class:`BatchError` on bad values."""
     if int(n_points) < 2:
         raise BatchError(f"--points must be at least 2, got {n_points}")
@@ -143,8 +154,15 @@ def make_params(n_points: int = 1500, seed: int = 0, dictionary: Optional[str | 
             raise BatchError(f"{path}: no such dictionary file")
         with open(path, "rb") as handle:
             digest = hashlib.sha256(handle.read()).hexdigest()[:16]
-    return BatchParams(int(n_points), int(seed), path, digest, int(code_iterations), str(distance_method),
-                       tuple((str(a), str(b)) for a, b in extra))
+    return BatchParams(
+        int(n_points),
+        int(seed),
+        path,
+        digest,
+        int(code_iterations),
+        str(distance_method),
+        tuple((str(a), str(b)) for a, b in extra),
+    )
 
 
 MeshFunction = Callable[[Mesh, BatchParams], dict]
@@ -250,8 +268,9 @@ def load_cache_entry(path: str | os.PathLike, names: Optional[Iterable[str]] = N
             wanted = data.files if names is None else [n for n in names if n in data.files]
             return {name: data[name] for name in wanted}
     except (OSError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile, KeyError) as exc:
-        raise CacheEntryError(f"{path}: corrupt cache entry ({_one_line(exc)}); run 'sirf batch' again "
-                              "to recompute it") from exc
+        raise CacheEntryError(
+            f"{path}: corrupt cache entry ({_one_line(exc)}); run 'sirf batch' again to recompute it"
+        ) from exc
 
 
 def file_digest(path: str | os.PathLike) -> tuple[int, str]:
@@ -265,8 +284,9 @@ def file_digest(path: str | os.PathLike) -> tuple[int, str]:
     return size, digest.hexdigest()
 
 
-def verify_entry(path: str | os.PathLike, size: Optional[int] = None, sha256: Optional[str] = None,
-                 load: bool = True) -> Optional[dict]:
+def verify_entry(
+    path: str | os.PathLike, size: Optional[int] = None, sha256: Optional[str] = None, load: bool = True
+) -> Optional[dict]:
     """Check one cache entry before trusting it; returns its arrays (None with ``load=False``).
 
     Size and SHA-256 are compared when given (from the manifest), then, with ``load``, the
@@ -284,18 +304,24 @@ def verify_entry(path: str | os.PathLike, size: Optional[int] = None, sha256: Op
     if size or sha256:
         actual_size, actual_sha = file_digest(path)
         if size and actual_size != int(size):
-            raise CacheEntryError(f"{path}: corrupt cache entry ({actual_size} bytes, the manifest says {size}); "
-                                  "run 'sirf batch' again to recompute it")
+            raise CacheEntryError(
+                f"{path}: corrupt cache entry ({actual_size} bytes, the manifest says {size}); "
+                "run 'sirf batch' again to recompute it"
+            )
         if sha256 and actual_sha != sha256:
-            raise CacheEntryError(f"{path}: corrupt cache entry (its SHA-256 differs from the manifest's); "
-                                  "run 'sirf batch' again to recompute it")
+            raise CacheEntryError(
+                f"{path}: corrupt cache entry (its SHA-256 differs from the manifest's); "
+                "run 'sirf batch' again to recompute it"
+            )
     if not load:
         return None
     arrays = load_cache_entry(path)
     missing = [k for k in ENTRY_KEYS if k not in arrays]
     if missing:
-        raise CacheEntryError(f"{path}: not a cache entry of 'sirf batch' (no {', '.join(missing)}); "
-                              "run 'sirf batch' again to recompute it")
+        raise CacheEntryError(
+            f"{path}: not a cache entry of 'sirf batch' (no {', '.join(missing)}); "
+            "run 'sirf batch' again to recompute it"
+        )
     return arrays
 
 
@@ -306,14 +332,20 @@ def confined_entry(cache_dir: str | os.PathLike, name: object) -> Path:
     """
     cache = Path(cache_dir)
     text = name if isinstance(name, str) else ""
-    if (not text or text != os.path.basename(text) or "\\" in text or text in (".", "..")
-            or not text.endswith(".npz") or "\0" in text):
-        raise CacheEntryError(f"{cache / MANIFEST_NAME}: cache entry {name!r} is not a file name inside "
-                              "the cache folder (refused)")
+    if (
+        not text
+        or text != os.path.basename(text)
+        or "\\" in text
+        or text in (".", "..")
+        or not text.endswith(".npz")
+        or "\0" in text
+    ):
+        raise CacheEntryError(
+            f"{cache / MANIFEST_NAME}: cache entry {name!r} is not a file name inside the cache folder (refused)"
+        )
     path = cache / text
     if path.resolve().parent != cache.resolve():
-        raise CacheEntryError(f"{cache / MANIFEST_NAME}: cache entry {name!r} leads outside the cache folder "
-                              "(refused)")
+        raise CacheEntryError(f"{cache / MANIFEST_NAME}: cache entry {name!r} leads outside the cache folder (refused)")
     return path
 
 
@@ -350,7 +382,7 @@ def clean_stale_temp_files(cache_dir: str | os.PathLike, now: Optional[float] = 
     for path in sorted(cache.glob(f"{TEMP_PREFIX}*")):
         if not path.is_file():
             continue
-        stem = path.name[len(TEMP_PREFIX):]
+        stem = path.name[len(TEMP_PREFIX) :]
         entry = stem.rsplit("-", 1)[0] + ".npz" if stem.endswith(".npz") and "-" in stem else None
         try:
             if entry is not None and (cache / LOCK_FOLDER / f"{entry}.lock").exists():
@@ -371,8 +403,9 @@ def clean_stale_temp_files(cache_dir: str | os.PathLike, now: Optional[float] = 
 # ------------------------------------------------------------------ one mesh
 
 
-def process_mesh(path: str, relative: str, cache_dir: str, params: BatchParams,
-                 compute: MeshFunction, wait: bool = True) -> MeshResult:
+def process_mesh(
+    path: str, relative: str, cache_dir: str, params: BatchParams, compute: MeshFunction, wait: bool = True
+) -> MeshResult:
     """Load, hash, skip-if-cached, compute and store one mesh. Never raises on mesh errors.
 
     Runs inside a Dask worker (or directly, for tests and single runs). An existing entry is
@@ -426,10 +459,17 @@ def _usable(target: Path) -> bool:
 # ------------------------------------------------------------------ the run
 
 
-def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, params: BatchParams,
-              compute: MeshFunction, scheduler: Optional[str] = None, n_workers: int = 2,
-              memory_limit: str = "4GB", on_result: Optional[Callable[[MeshResult, int], None]] = None,
-              files: Optional[list[Path]] = None) -> BatchSummary:
+def run_batch(
+    dataset_dir: str | os.PathLike,
+    cache_dir: str | os.PathLike,
+    params: BatchParams,
+    compute: MeshFunction,
+    scheduler: Optional[str] = None,
+    n_workers: int = 2,
+    memory_limit: str = "4GB",
+    on_result: Optional[Callable[[MeshResult, int], None]] = None,
+    files: Optional[list[Path]] = None,
+) -> BatchSummary:
     """Compute ``compute(mesh, params)`` for every mesh of ``dataset_dir`` on Dask, caching the results.
 
     Parameters
@@ -483,25 +523,48 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
             futures = {}
             order = submission_order(len(files), params.seed)
             for rank, index in enumerate(order):
-                future = client.submit(process_mesh, str(files[index]), relative[index], str(cache), params,
-                                       compute, False, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}", pure=False,
-                                       retries=0, priority=len(files) - rank)
+                future = client.submit(
+                    process_mesh,
+                    str(files[index]),
+                    relative[index],
+                    str(cache),
+                    params,
+                    compute,
+                    False,
+                    key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}",
+                    pure=False,
+                    retries=0,
+                    priority=len(files) - rank,
+                )
                 futures[future] = index
             for future in _as_completed(client, futures, cluster is not None):
                 index = futures[future]
                 try:
                     if future.cancelled():
-                        raise BatchError(f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one "
-                                         "died and could not be restarted)")
+                        raise BatchError(
+                            f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one "
+                            "died and could not be restarted)"
+                        )
                     result = _future_result(client, future, cluster is not None)
                 except (Exception, asyncio.CancelledError) as exc:  # the worker died, or could not run it
-                    result = MeshResult(file=relative[index], status="failed", error=_one_line(exc),
-                                        detail=_dask_failure_detail(exc))
+                    result = MeshResult(
+                        file=relative[index], status="failed", error=_one_line(exc), detail=_dask_failure_detail(exc)
+                    )
                 future.release()
-                if result.status == "busy":   # another run computes it: wait for it after the rest
-                    again = client.submit(process_mesh, str(files[index]), relative[index], str(cache), params,
-                                          compute, True, key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}",
-                                          pure=False, retries=0, priority=-1)
+                if result.status == "busy":  # another run computes it: wait for it after the rest
+                    again = client.submit(
+                        process_mesh,
+                        str(files[index]),
+                        relative[index],
+                        str(cache),
+                        params,
+                        compute,
+                        True,
+                        key=f"sirf-mesh-{index}-{uuid.uuid4().hex[:8]}",
+                        pure=False,
+                        retries=0,
+                        priority=-1,
+                    )
                     futures[again] = index
                     continue
                 results[index] = result
@@ -521,7 +584,7 @@ def run_batch(dataset_dir: str | os.PathLike, cache_dir: str | os.PathLike, para
 
 #: smallest memory limit of a LocalCluster worker: an idle worker process takes ~150 MB, and below
 #: its own size the nanny restarts it forever without running a task
-MIN_WORKER_MEMORY = 256 * 2 ** 20
+MIN_WORKER_MEMORY = 256 * 2**20
 #: times a mesh's task may kill its worker (memory limit, crash) before it is recorded as failed
 WORKER_DEATHS_PER_MESH = 2
 
@@ -537,8 +600,9 @@ def check_memory_limit(memory_limit) -> None:
     except (ValueError, TypeError) as exc:
         raise BatchError(f"--memory-limit {memory_limit!r}: not a size (e.g. 4GB)") from exc
     if value < MIN_WORKER_MEMORY:
-        raise BatchError(f"--memory-limit {memory_limit}: below the {MIN_WORKER_MEMORY >> 20} MiB a worker "
-                         "process needs to start")
+        raise BatchError(
+            f"--memory-limit {memory_limit}: below the {MIN_WORKER_MEMORY >> 20} MiB a worker process needs to start"
+        )
 
 
 def local_cluster(n_workers: int, memory_limit):
@@ -559,17 +623,27 @@ def local_cluster(n_workers: int, memory_limit):
     from distributed import LocalCluster
     from distributed.security import Security
 
-    settings = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
-                "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_TRIM,
-                "distributed.scheduler.allowed-failures": WORKER_DEATHS_PER_MESH,
-                # one task per worker thread at a time: a worker killed by its mesh takes no queued
-                # mesh with it (Dask counts a death against every task processing on the worker)
-                "distributed.scheduler.worker-saturation": 1.0}
+    settings = {
+        "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
+        "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_TRIM,
+        "distributed.scheduler.allowed-failures": WORKER_DEATHS_PER_MESH,
+        # one task per worker thread at a time: a worker killed by its mesh takes no queued
+        # mesh with it (Dask counts a death against every task processing on the worker)
+        "distributed.scheduler.worker-saturation": 1.0,
+    }
     with dask.config.set(settings):
-        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
-                            host="127.0.0.1", protocol="tls", security=Security.temporary(),
-                            dashboard_address="127.0.0.1:0", worker_dashboard_address=None,
-                            silence_logs=logging.CRITICAL)
+        return LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=True,
+            memory_limit=memory_limit,
+            host="127.0.0.1",
+            protocol="tls",
+            security=Security.temporary(),
+            dashboard_address="127.0.0.1:0",
+            worker_dashboard_address=None,
+            silence_logs=logging.CRITICAL,
+        )
 
 
 def _dask_failure_detail(exc: BaseException) -> str:
@@ -607,8 +681,10 @@ def _future_result(client, future, own_cluster: bool):
         except TimeoutError:
             if own_cluster and watch.for_too_long():
                 future.cancel()
-                raise BatchError(f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one died "
-                                 "and could not be restarted)") from None
+                raise BatchError(
+                    f"no Dask worker process for {NO_WORKER_SECONDS:.0f} s (the last one died "
+                    "and could not be restarted)"
+                ) from None
 
 
 def _as_completed(client, futures: dict, own_cluster: bool):
@@ -655,16 +731,20 @@ def submission_order(n_files: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).permutation(n_files).astype(np.int64)
 
 
-def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchSummary,
-                   complete: bool = True) -> None:
+def write_manifest(cache: Path, root: Path, params: BatchParams, summary: BatchSummary, complete: bool = True) -> None:
     """Write ``manifest.json`` and ``failures.csv`` of a run into the cache folder (atomically).
 
     During a run (``complete=False``) the manifest lists the meshes finished so far, so the
     cache of a killed or unfinished run can already be used by ``sirf retrieve``.
     """
-    manifest = {"dataset": str(root), "params": asdict(params), "params_key": params.key(),
-                "complete": bool(complete), "wall_seconds": summary.wall_seconds,
-                "shapes": [asdict(r) for r in summary.results]}
+    manifest = {
+        "dataset": str(root),
+        "params": asdict(params),
+        "params_key": params.key(),
+        "complete": bool(complete),
+        "wall_seconds": summary.wall_seconds,
+        "shapes": [asdict(r) for r in summary.results],
+    }
     _write_text_atomic(cache / MANIFEST_NAME, json.dumps(manifest, indent=1))
     rows = [["file", "error", "detail"]] + [[r.file, r.error, r.detail] for r in summary.failed]
     tmp = cache / f"{TEMP_PREFIX}{uuid.uuid4().hex[:8]}.csv"
@@ -707,9 +787,12 @@ def checked_manifest(manifest: object, path: str | os.PathLike = MANIFEST_NAME) 
     if not isinstance(shapes, list):
         raise BatchError(f"{path}: not a batch manifest ('shapes' is a {type(shapes).__name__}, not a list)")
     for k, shape in enumerate(shapes):
-        if not isinstance(shape, dict) or not all(isinstance(shape.get(f, ""), str) for f in ("file", "status", "cache")):
-            raise BatchError(f"{path}: not a batch manifest (shape {k} is not an object with string "
-                             "file, status and cache)")
+        if not isinstance(shape, dict) or not all(
+            isinstance(shape.get(f, ""), str) for f in ("file", "status", "cache")
+        ):
+            raise BatchError(
+                f"{path}: not a batch manifest (shape {k} is not an object with string file, status and cache)"
+            )
         if not isinstance(shape.get("size", 0), int) or not isinstance(shape.get("sha256", ""), str):
             raise BatchError(f"{path}: not a batch manifest (shape {k} has a malformed size or sha256)")
     if not isinstance(manifest.get("params", {}), dict):
@@ -738,8 +821,13 @@ def scan_cache(cache_dir: str | os.PathLike) -> dict:
         return {"shapes": [], "params": {}, "complete": False}
     key = max(sorted(entries), key=lambda k: len(entries[k]))
     rows = sorted(entries[key])
-    return {"dataset": "", "params": json.loads(rows[0][2]), "params_key": key, "complete": False,
-            "shapes": [asdict(MeshResult(file=f, status="cached", cache=c)) for f, c, _ in rows]}
+    return {
+        "dataset": "",
+        "params": json.loads(rows[0][2]),
+        "params_key": key,
+        "complete": False,
+        "shapes": [asdict(MeshResult(file=f, status="cached", cache=c)) for f, c, _ in rows],
+    }
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
@@ -776,4 +864,4 @@ def _where(exc: BaseException) -> str:
 #: coding 1000 points (20 iterations, one thread) took 13.6 s CPU with Dask's setting and 5.4 s
 #: without; with only the trim threshold raised it stayed slow (17.7 vs 9.4 s under load, with the
 #: mmap threshold raised too). 256 MiB for both keeps a worker's peak near 0.6 GB.
-WORKER_MALLOC_TRIM = 256 * 2 ** 20
+WORKER_MALLOC_TRIM = 256 * 2**20

@@ -16,10 +16,18 @@ import numpy as np
 
 from sirf_viewer.engine.features.descriptors import DESCRIPTOR_NAMES
 from sirf_viewer.engine.retrieval.choices import FAILED_RINGS, SIRF_BLOCKS, SIRF_WORD_WEIGHTS, SIRF_WORDS
-from sirf_viewer.engine.retrieval.ssbof import (DEFAULT_FILL_NEIGHBOURS, DEFAULT_SIGMA, DEFAULT_WORD_WEIGHT_POWER,
-                                                RetrievalInputError, block_ss_bof, fill_failed_points,
-                                                sihks_descriptors, sirf_block_descriptors, sirf_descriptors,
-                                                sirf_mass_descriptors)
+from sirf_viewer.engine.retrieval.ssbof import (
+    DEFAULT_FILL_NEIGHBOURS,
+    DEFAULT_SIGMA,
+    DEFAULT_WORD_WEIGHT_POWER,
+    RetrievalInputError,
+    block_ss_bof,
+    fill_failed_points,
+    sihks_descriptors,
+    sirf_block_descriptors,
+    sirf_descriptors,
+    sirf_mass_descriptors,
+)
 
 #: what :func:`load_entries` reads of a cache entry
 ENTRY_ARRAYS = ("sihks", "point_distances", "code_words", "signed_code_sums", "ring_ok")
@@ -69,8 +77,12 @@ class RetrievalOptions:
     sirf_weight_power: float = DEFAULT_WORD_WEIGHT_POWER
 
     def __post_init__(self) -> None:
-        for name, allowed in (("sirf_words", SIRF_WORDS), ("sirf_blocks", SIRF_BLOCKS),
-                              ("failed_rings", FAILED_RINGS), ("sirf_word_weights", SIRF_WORD_WEIGHTS)):
+        for name, allowed in (
+            ("sirf_words", SIRF_WORDS),
+            ("sirf_blocks", SIRF_BLOCKS),
+            ("failed_rings", FAILED_RINGS),
+            ("sirf_word_weights", SIRF_WORD_WEIGHTS),
+        ):
             if getattr(self, name) not in allowed:
                 raise RetrievalInputError(f"{name} {getattr(self, name)!r}: use one of {', '.join(allowed)}")
         for name in ("sigma", "power", "sirf_power"):
@@ -123,34 +135,58 @@ def shape_vectors(entries: Sequence[dict], options: RetrievalOptions = Retrieval
         sums = [e["signed_code_sums"].astype(np.float64) for e in entries]
         out["sirf"] = _signed_word_vectors(sums, distances, [e["ring_ok"] for e in entries], n_dims, options)
     elif options.sirf_words in ("signed", "mass") and has_codes:
-        raise RetrievalInputError("the entries have no signed_code_sums (written by an older 'sirf batch'): "
-                                  "describe the shapes again, or use pooled SI-RF words")
+        raise RetrievalInputError(
+            "the entries have no signed_code_sums (written by an older 'sirf batch'): "
+            "describe the shapes again, or use pooled SI-RF words"
+        )
     elif has_codes:
-        out["sirf"] = sirf_descriptors([e["code_words"] for e in entries], distances, options.sigma,
-                                       n_dims=n_dims if options.balance else None, power=options.sirf_power)
-    out["sihks"], _ = sihks_descriptors([e["sihks"] for e in entries], distances, n_words=options.n_words,
-                                        sigma=options.sigma, seed=options.seed, power=options.power)
+        out["sirf"] = sirf_descriptors(
+            [e["code_words"] for e in entries],
+            distances,
+            options.sigma,
+            n_dims=n_dims if options.balance else None,
+            power=options.sirf_power,
+        )
+    out["sihks"], _ = sihks_descriptors(
+        [e["sihks"] for e in entries],
+        distances,
+        n_words=options.n_words,
+        sigma=options.sigma,
+        seed=options.seed,
+        power=options.power,
+    )
     return out
 
 
-def _signed_word_vectors(sums: list, distances: list, valid: list, n_dims: int,
-                         options: RetrievalOptions) -> np.ndarray:
+def _signed_word_vectors(
+    sums: list, distances: list, valid: list, n_dims: int, options: RetrievalOptions
+) -> np.ndarray:
     """SI-RF SS-BoF of signed or mass words (see :func:`shape_vectors`)."""
     sigma, power, blocks, words = options.sigma, options.sirf_power, options.sirf_blocks, options.sirf_words
     k = 1 if options.failed_rings == "nearest" else int(options.fill_neighbours)
     if blocks != "none" and words == "signed":
-        return sirf_block_descriptors(sums, distances, valid, sigma, n_dims=n_dims, power=power, blocks=blocks,
-                                      fill_failed=options.failed_rings != "drop", n_neighbours=k,
-                                      word_weights=options.sirf_word_weights,
-                                      weight_power=options.sirf_weight_power)
+        return sirf_block_descriptors(
+            sums,
+            distances,
+            valid,
+            sigma,
+            n_dims=n_dims,
+            power=power,
+            blocks=blocks,
+            fill_failed=options.failed_rings != "drop",
+            n_neighbours=k,
+            word_weights=options.sirf_word_weights,
+            weight_power=options.sirf_weight_power,
+        )
     if options.failed_rings != "drop":
         sums = [fill_failed_points(S, D, ok, k) for S, D, ok in zip(sums, distances, valid)]
         valid = [np.ones(S.shape[0], bool) for S in sums]
     if words == "mass":
-        sums = [S[:, :S.shape[1] // 2] + S[:, S.shape[1] // 2:] for S in sums]
+        sums = [S[:, : S.shape[1] // 2] + S[:, S.shape[1] // 2 :] for S in sums]
     if blocks != "none":  # mass words, one block per dimension
         thetas = [np.where(np.asarray(ok, bool)[:, None], S, 0.0) for S, ok in zip(sums, valid)]
         return np.array([block_ss_bof(T, D, n_dims, sigma, power) for T, D in zip(thetas, distances)])
-    vectors, _ = sirf_mass_descriptors(sums, distances, valid, sigma,
-                                       n_dims=2 * n_dims if words == "signed" else n_dims, power=power)
+    vectors, _ = sirf_mass_descriptors(
+        sums, distances, valid, sigma, n_dims=2 * n_dims if words == "signed" else n_dims, power=power
+    )
     return vectors

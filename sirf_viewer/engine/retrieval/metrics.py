@@ -163,7 +163,7 @@ def _query_scores(hits: np.ndarray, n_relevant: int) -> dict[str, float]:
     return {
         "NN": float(hits[0]),
         "FT": hits[:C].sum() / C,
-        "ST": hits[:2 * C].sum() / C,
+        "ST": hits[: 2 * C].sum() / C,
         "E": e_measure,
         "DCG": dcg / ideal,
     }

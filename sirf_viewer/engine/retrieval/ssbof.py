@@ -102,9 +102,15 @@ class Vocabulary:
         return Z if self.projection is None else Z @ self.projection
 
 
-def learn_vocabulary(features: np.ndarray, n_words: int = 48, seed: int = 0,
-                     sigma: Optional[float] = None, n_iter: int = 50, standardise: bool = True,
-                     n_components: Optional[int] = None) -> Vocabulary:
+def learn_vocabulary(
+    features: np.ndarray,
+    n_words: int = 48,
+    seed: int = 0,
+    sigma: Optional[float] = None,
+    n_iter: int = 50,
+    standardise: bool = True,
+    n_components: Optional[int] = None,
+) -> Vocabulary:
     """Seeded k-means (k-means++ start) on per-point features.
 
     Parameters
@@ -173,13 +179,14 @@ def soft_assignment(features: np.ndarray, vocabulary: Vocabulary) -> np.ndarray:
     """
     X = np.asarray(features, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != vocabulary.n_features:
-        raise RetrievalInputError(f"features of shape {X.shape} for a vocabulary of "
-                                  f"{vocabulary.n_features}-dimensional features")
+        raise RetrievalInputError(
+            f"features of shape {X.shape} for a vocabulary of {vocabulary.n_features}-dimensional features"
+        )
     good = np.isfinite(X).all(axis=1)
     theta = np.zeros((X.shape[0], vocabulary.n_words))
     if good.any():
         sq = _squared_distances(vocabulary.transform(X[good]), vocabulary.words)
-        logits = -sq / (2.0 * vocabulary.sigma ** 2)
+        logits = -sq / (2.0 * vocabulary.sigma**2)
         logits -= logits.max(axis=1, keepdims=True)  # stable: the nearest word has weight 1
         weights = np.exp(logits)
         theta[good] = weights / weights.sum(axis=1, keepdims=True)
@@ -281,11 +288,16 @@ def spatial_kernel(distances: np.ndarray, sigma: float = DEFAULT_SIGMA) -> np.nd
     if not sigma > 0:
         raise RetrievalInputError(f"sigma must be positive, got {sigma}")
     D = np.asarray(distances, dtype=np.float64)
-    return np.exp(-(D / sigma) ** 2)
+    return np.exp(-((D / sigma) ** 2))
 
 
-def ss_bof(theta: np.ndarray, distances: np.ndarray, sigma: float = DEFAULT_SIGMA,
-           normalise: Normalisation = "l2", power: float = 1.0) -> np.ndarray:
+def ss_bof(
+    theta: np.ndarray,
+    distances: np.ndarray,
+    sigma: float = DEFAULT_SIGMA,
+    normalise: Normalisation = "l2",
+    power: float = 1.0,
+) -> np.ndarray:
     """Spatially-sensitive bag of features of one shape.
 
     Parameters
@@ -311,8 +323,10 @@ def ss_bof(theta: np.ndarray, distances: np.ndarray, sigma: float = DEFAULT_SIGM
     T = np.asarray(theta, dtype=np.float64)
     D = np.asarray(distances, dtype=np.float64)
     if T.ndim != 2 or D.shape != (T.shape[0], T.shape[0]):
-        raise RetrievalInputError(f"theta {T.shape} and distances {D.shape} do not match "
-                                  "(expected (n_points, n_words) and (n_points, n_points))")
+        raise RetrievalInputError(
+            f"theta {T.shape} and distances {D.shape} do not match "
+            "(expected (n_points, n_words) and (n_points, n_points))"
+        )
     F = T.T @ spatial_kernel(0.5 * (D + D.T), sigma) @ T
     return _vectorise(F, normalise, power)
 
@@ -381,10 +395,15 @@ def class_labels_from_names(files: list[str]) -> list[str]:
     return labels
 
 
-def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndarray],
-                     sigma: float = DEFAULT_SIGMA, normalise: Normalisation = "l2",
-                     n_dims: Optional[int] = 8, power: float = 1.0,
-                     progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def sirf_descriptors(
+    code_words: list[np.ndarray],
+    point_distances: list[np.ndarray],
+    sigma: float = DEFAULT_SIGMA,
+    normalise: Normalisation = "l2",
+    n_dims: Optional[int] = 8,
+    power: float = 1.0,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """(n_shapes, n_words (n_words + 1) / 2) float64 SS-BoF of each shape from its pooled sparse codes.
 
     Parameters
@@ -408,8 +427,9 @@ def sirf_descriptors(code_words: list[np.ndarray], point_distances: list[np.ndar
     return np.array(out)
 
 
-def dimension_weights(code_sums_list: list[np.ndarray], n_dims: int,
-                      valid: Optional[list[np.ndarray]] = None) -> np.ndarray:
+def dimension_weights(
+    code_sums_list: list[np.ndarray], n_dims: int, valid: Optional[list[np.ndarray]] = None
+) -> np.ndarray:
     """(n_words,) float64 weights giving every descriptor dimension the same mean code mass.
 
     The weight of each word of dimension ``l`` is ``1 / (n_dims * m_l)``, with ``m_l`` the
@@ -446,11 +466,17 @@ def dimension_weights(code_sums_list: list[np.ndarray], n_dims: int,
     return np.repeat(per_dim, n_bases)
 
 
-def sirf_mass_descriptors(code_sums_list: list[np.ndarray], point_distances: list[np.ndarray],
-                          valid: Optional[list[np.ndarray]] = None, sigma: float = DEFAULT_SIGMA,
-                          n_dims: int = 8, power: float = 1.0, normalise: Normalisation = "l2",
-                          weights: Optional[np.ndarray] = None,
-                          progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, np.ndarray]:
+def sirf_mass_descriptors(
+    code_sums_list: list[np.ndarray],
+    point_distances: list[np.ndarray],
+    valid: Optional[list[np.ndarray]] = None,
+    sigma: float = DEFAULT_SIGMA,
+    n_dims: int = 8,
+    power: float = 1.0,
+    normalise: Normalisation = "l2",
+    weights: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """SS-BoF of each shape with its sparse codes as word weights, code mass kept.
 
     ``theta(x) = w * code_sums(x)`` (word weights :func:`dimension_weights`, not normalised
@@ -477,8 +503,9 @@ def sirf_mass_descriptors(code_sums_list: list[np.ndarray], point_distances: lis
     return np.array(out), weights
 
 
-def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: np.ndarray,
-                       n_neighbours: int = 1) -> np.ndarray:
+def fill_failed_points(
+    values: np.ndarray, point_distances: np.ndarray, valid: np.ndarray, n_neighbours: int = 1
+) -> np.ndarray:
     """Per-point values with every invalid point given the values of its nearest valid point(s).
 
     SI-RF is undefined where a point's rings failed (a level set in several pieces
@@ -513,8 +540,10 @@ def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: n
     D = np.asarray(point_distances, dtype=np.float64)
     ok = np.asarray(valid, dtype=bool).reshape(-1)
     if V.ndim != 2 or ok.shape != (V.shape[0],) or D.shape != (V.shape[0], V.shape[0]):
-        raise RetrievalInputError(f"values {V.shape}, distances {D.shape} and valid {ok.shape} do not match "
-                                  "(expected (n_points, n_values), (n_points, n_points), (n_points,))")
+        raise RetrievalInputError(
+            f"values {V.shape}, distances {D.shape} and valid {ok.shape} do not match "
+            "(expected (n_points, n_values), (n_points, n_points), (n_points,))"
+        )
     if int(n_neighbours) < 1:
         raise RetrievalInputError(f"n_neighbours must be at least 1, got {n_neighbours}")
     ok = ok & np.isfinite(V).all(axis=1)
@@ -538,8 +567,9 @@ def fill_failed_points(values: np.ndarray, point_distances: np.ndarray, valid: n
     return out
 
 
-def word_variation_weights(word_masses: np.ndarray, n_blocks: int,
-                           power: float = DEFAULT_WORD_WEIGHT_POWER) -> np.ndarray:
+def word_variation_weights(
+    word_masses: np.ndarray, n_blocks: int, power: float = DEFAULT_WORD_WEIGHT_POWER
+) -> np.ndarray:
     """(n_words,) float64 word weights: how much each word's share of its block varies over a collection.
 
     For every shape ``s`` and word ``w`` of block ``b``, ``p_s(w)`` is the word's share of
@@ -580,7 +610,7 @@ def word_variation_weights(word_masses: np.ndarray, n_blocks: int,
     share = np.divide(B, total, out=np.zeros_like(B), where=total > 0).reshape(M.shape)
     mean = share.mean(axis=0)
     cv = np.divide(share.std(axis=0), mean, out=np.zeros_like(mean), where=mean > 0)
-    return cv ** power
+    return cv**power
 
 
 def sign_blocks_by_dimension(signed_sums: np.ndarray, n_dims: int) -> np.ndarray:
@@ -601,12 +631,15 @@ def sign_blocks_by_dimension(signed_sums: np.ndarray, n_dims: int) -> np.ndarray
     """
     S = np.asarray(signed_sums, dtype=np.float64)
     if S.ndim != 2 or n_dims < 1 or S.shape[1] % (2 * n_dims):
-        raise RetrievalInputError(f"cannot split signed code sums of shape {S.shape} into 2 signs x {n_dims} dimensions")
+        raise RetrievalInputError(
+            f"cannot split signed code sums of shape {S.shape} into 2 signs x {n_dims} dimensions"
+        )
     return S.reshape(S.shape[0], 2, n_dims, -1).transpose(0, 2, 1, 3).reshape(S.shape)
 
 
-def block_ss_bof(theta: np.ndarray, distances: np.ndarray, n_blocks: int, sigma: float = DEFAULT_SIGMA,
-                 power: float = 1.0) -> np.ndarray:
+def block_ss_bof(
+    theta: np.ndarray, distances: np.ndarray, n_blocks: int, sigma: float = DEFAULT_SIGMA, power: float = 1.0
+) -> np.ndarray:
     """SS-BoF of each block of words on its own, concatenated (a block-diagonal ``F``).
 
     The words (columns of ``theta``) are cut into ``n_blocks`` equal contiguous blocks
@@ -635,14 +668,18 @@ def block_ss_bof(theta: np.ndarray, distances: np.ndarray, n_blocks: int, sigma:
     T = np.asarray(theta, dtype=np.float64)
     D = np.asarray(distances, dtype=np.float64)
     if T.ndim != 2 or D.shape != (T.shape[0], T.shape[0]):
-        raise RetrievalInputError(f"theta {T.shape} and distances {D.shape} do not match "
-                                  "(expected (n_points, n_words) and (n_points, n_points))")
+        raise RetrievalInputError(
+            f"theta {T.shape} and distances {D.shape} do not match "
+            "(expected (n_points, n_words) and (n_points, n_points))"
+        )
     if n_blocks < 1 or T.shape[1] % n_blocks:
         raise RetrievalInputError(f"cannot cut {T.shape[1]} words into {n_blocks} equal blocks")
     KT = spatial_kernel(0.5 * (D + D.T), sigma) @ T  # the n^2 part once for all blocks
     width = T.shape[1] // n_blocks
-    parts = [_vectorise(T[:, b * width:(b + 1) * width].T @ KT[:, b * width:(b + 1) * width], "l2", power)
-             for b in range(n_blocks)]
+    parts = [
+        _vectorise(T[:, b * width : (b + 1) * width].T @ KT[:, b * width : (b + 1) * width], "l2", power)
+        for b in range(n_blocks)
+    ]
     return np.concatenate(parts) / np.sqrt(n_blocks)
 
 
@@ -650,14 +687,21 @@ SirfBlocks = Literal["dimension-sign", "dimension"]
 WordWeights = Literal["variation", "none"]
 
 
-def sirf_block_descriptors(signed_sums_list: list[np.ndarray], point_distances: list[np.ndarray],
-                           valid: Optional[list[np.ndarray]] = None, sigma: float = DEFAULT_SIGMA,
-                           n_dims: int = 8, power: float = 0.5, blocks: SirfBlocks = "dimension-sign",
-                           fill_failed: bool = True, n_neighbours: int = DEFAULT_FILL_NEIGHBOURS,
-                           word_weights: WordWeights = "variation",
-                           weight_power: float = DEFAULT_WORD_WEIGHT_POWER,
-                           weights: Optional[np.ndarray] = None,
-                           progress: Optional[ProgressCallback] = None) -> np.ndarray:
+def sirf_block_descriptors(
+    signed_sums_list: list[np.ndarray],
+    point_distances: list[np.ndarray],
+    valid: Optional[list[np.ndarray]] = None,
+    sigma: float = DEFAULT_SIGMA,
+    n_dims: int = 8,
+    power: float = 0.5,
+    blocks: SirfBlocks = "dimension-sign",
+    fill_failed: bool = True,
+    n_neighbours: int = DEFAULT_FILL_NEIGHBOURS,
+    word_weights: WordWeights = "variation",
+    weight_power: float = DEFAULT_WORD_WEIGHT_POWER,
+    weights: Optional[np.ndarray] = None,
+    progress: Optional[ProgressCallback] = None,
+) -> np.ndarray:
     """SI-RF SS-BoF: signed code sums as words, one SS-BoF block per group of words.
 
     For each shape: points whose rings failed take the inverse-distance weighted mean of
@@ -745,12 +789,20 @@ def sirf_block_descriptors(signed_sums_list: list[np.ndarray], point_distances: 
     return np.array(out)
 
 
-def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
-                           n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
-                           samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
-                           standardise: bool = True, n_components: Optional[int] = None,
-                           stage: str = "SS-BoF", progress: Optional[ProgressCallback] = None,
-                           ) -> tuple[np.ndarray, Vocabulary]:
+def vocabulary_descriptors(
+    features: list[np.ndarray],
+    point_distances: list[np.ndarray],
+    n_words: int = 48,
+    sigma: float = DEFAULT_SIGMA,
+    seed: int = 0,
+    samples_per_shape: int = 300,
+    normalise: Normalisation = "l2",
+    power: float = 1.0,
+    standardise: bool = True,
+    n_components: Optional[int] = None,
+    stage: str = "SS-BoF",
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, Vocabulary]:
     """SS-BoF with a learned vocabulary (Shape Google): k-means words, soft assignment, spatial pairs.
 
     The vocabulary is learned without labels from ``samples_per_shape`` finite points
@@ -779,8 +831,9 @@ def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.
         rows = np.flatnonzero(np.isfinite(X).all(axis=1))
         take = rng.choice(rows, size=min(samples_per_shape, rows.size), replace=False)
         training.append(X[np.sort(take)].astype(np.float64))
-    vocabulary = learn_vocabulary(np.concatenate(training), n_words=n_words, seed=seed,
-                                  standardise=standardise, n_components=n_components)
+    vocabulary = learn_vocabulary(
+        np.concatenate(training), n_words=n_words, seed=seed, standardise=standardise, n_components=n_components
+    )
     out = []
     for k, (X, dist) in enumerate(zip(features, point_distances)):
         report(progress, stage, k / max(1, len(features)))
@@ -789,10 +842,17 @@ def vocabulary_descriptors(features: list[np.ndarray], point_distances: list[np.
     return np.array(out), vocabulary
 
 
-def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarray],
-                      n_words: int = 48, sigma: float = DEFAULT_SIGMA, seed: int = 0,
-                      samples_per_shape: int = 300, normalise: Normalisation = "l2", power: float = 1.0,
-                      progress: Optional[ProgressCallback] = None) -> tuple[np.ndarray, Vocabulary]:
+def sihks_descriptors(
+    features: list[np.ndarray],
+    point_distances: list[np.ndarray],
+    n_words: int = 48,
+    sigma: float = DEFAULT_SIGMA,
+    seed: int = 0,
+    samples_per_shape: int = 300,
+    normalise: Normalisation = "l2",
+    power: float = 1.0,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, Vocabulary]:
     """The original SS-BoF baseline: k-means vocabulary on standardised SI-HKS (:func:`vocabulary_descriptors`).
 
     Parameters
@@ -802,6 +862,15 @@ def sihks_descriptors(features: list[np.ndarray], point_distances: list[np.ndarr
     point_distances : list of (n_points_s, n_points_s) float
         As in :func:`sirf_descriptors`.
     """
-    return vocabulary_descriptors(features, point_distances, n_words=n_words, sigma=sigma, seed=seed,
-                                  samples_per_shape=samples_per_shape, normalise=normalise, power=power,
-                                  stage="SI-HKS SS-BoF", progress=progress)
+    return vocabulary_descriptors(
+        features,
+        point_distances,
+        n_words=n_words,
+        sigma=sigma,
+        seed=seed,
+        samples_per_shape=samples_per_shape,
+        normalise=normalise,
+        power=power,
+        stage="SI-HKS SS-BoF",
+        progress=progress,
+    )

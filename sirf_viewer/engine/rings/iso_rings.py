@@ -63,7 +63,7 @@ from sirf_viewer.engine.progress import ProgressCallback, report
 
 RAY_TOLERANCE = 0.25  # the ray point must be this close to its ring, in units of d_1
 
-pool.preload(__name__)   # the workers run rings_of_points
+pool.preload(__name__)  # the workers run rings_of_points
 
 
 class RingStatus(IntEnum):
@@ -159,11 +159,10 @@ class RingSet:
         if mesh_faces.ndim != 2 or mesh_faces.shape[1] != 3:
             raise ValueError(f"mesh_faces must be (n_faces, 3), got shape {mesh_faces.shape}")
         if mesh_faces.size and int(mesh_faces.max()) >= values.shape[0]:
-            raise ValueError(f"values has {values.shape[0]} rows but the faces refer to vertex "
-                             f"{int(mesh_faces.max())}")
+            raise ValueError(f"values has {values.shape[0]} rows but the faces refer to vertex {int(mesh_faces.max())}")
         if self.faces.size and int(self.faces.max()) >= mesh_faces.shape[0]:
             raise ValueError("mesh_faces does not belong to these rings (face id out of range)")
-        corners = mesh_faces[np.maximum(self.faces, 0)]                  # (n, Nr, Ns, 3)
+        corners = mesh_faces[np.maximum(self.faces, 0)]  # (n, Nr, Ns, 3)
         out = np.einsum("...c,...ck->...k", self.barycentric, values[corners])
         return out[..., 0] if squeeze else out
 
@@ -176,10 +175,16 @@ def ring_radius(mesh: Mesh, params: RingParams = RingParams(), solver=None) -> f
     return float(params.radius_fraction * geodesic_diameter(solver))
 
 
-def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
-                  params: RingParams = RingParams(), graph: Optional[sp.csr_matrix] = None,
-                  start_angle: float = 0.0, progress: Optional[ProgressCallback] = None,
-                  processes: Optional[int] = None) -> RingSet:
+def compute_rings(
+    mesh: Mesh,
+    centers: Sequence[int] | np.ndarray | int,
+    radius: float,
+    params: RingParams = RingParams(),
+    graph: Optional[sp.csr_matrix] = None,
+    start_angle: float = 0.0,
+    progress: Optional[ProgressCallback] = None,
+    processes: Optional[int] = None,
+) -> RingSet:
     """Iso-geodesic rings around each centre.
 
     Parameters
@@ -219,17 +224,22 @@ def compute_rings(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius:
     index = patch_index(mesh, graph)
     workers = pool.processes_for(centers.size, processes)
     if workers > 1:
-        return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle,
-                                progress, workers)
+        return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle, progress, workers)
     arrays = rings_of_points(mesh, index, centers, radii, int(params.n_samples), start_angle, progress)
     report(progress, "rings", 1.0)
     return RingSet(centers, radii, *arrays)
 
 
-def compute_rings_parallel(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
-                           params=None, graph: Optional[sp.csr_matrix] = None, start_angle: float = 0.0,
-                           progress: Optional[ProgressCallback] = None,
-                           processes: Optional[int] = None):
+def compute_rings_parallel(
+    mesh: Mesh,
+    centers: Sequence[int] | np.ndarray | int,
+    radius: float,
+    params=None,
+    graph: Optional[sp.csr_matrix] = None,
+    start_angle: float = 0.0,
+    progress: Optional[ProgressCallback] = None,
+    processes: Optional[int] = None,
+):
     """:func:`compute_rings` in worker processes, whatever the number of centres.
 
     Parameters are those of :func:`compute_rings`; ``processes`` (>= 1, default
@@ -254,12 +264,19 @@ def compute_rings_parallel(mesh: Mesh, centers: Sequence[int] | np.ndarray | int
     centers, radii = checked_ring_inputs(mesh, centers, radius, params, start_angle)
     index = patch_index(mesh, graph)
     workers = min(pool.default_processes() if processes is None else int(processes), pool.MAX_PROCESSES)
-    return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle, progress,
-                            max(1, workers))
+    return rings_in_workers(mesh, index, centers, radii, int(params.n_samples), start_angle, progress, max(1, workers))
 
 
-def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: np.ndarray, n_samples: int,
-                     start_angle: float, progress: Optional[ProgressCallback], processes: int):
+def rings_in_workers(
+    mesh: Mesh,
+    index: PatchIndex,
+    centers: np.ndarray,
+    radii: np.ndarray,
+    n_samples: int,
+    start_angle: float,
+    progress: Optional[ProgressCallback],
+    processes: int,
+):
     """The rings of validated centres, computed in ``processes`` worker processes.
 
     potpourri3d's fast marching holds the GIL, so threads do not overlap it: the centres are
@@ -295,19 +312,30 @@ def rings_in_workers(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: 
     if n:
         lead = (rings_of_points, mesh_key(mesh, index.graph), mesh_payload(mesh, index.graph))
         try:
-            pool.run_chunks(on_worker_mesh, lead, centers, (radii, n_samples, start_angle),
-                            (positions, faces, bary, status), in_flight=processes, what=mesh.source,
-                            noun="rings", progress=progress, stage="rings")
+            pool.run_chunks(
+                on_worker_mesh,
+                lead,
+                centers,
+                (radii, n_samples, start_angle),
+                (positions, faces, bary, status),
+                in_flight=processes,
+                what=mesh.source,
+                noun="rings",
+                progress=progress,
+                stage="rings",
+            )
         except pool.PoolStartFailed as exc:
             pool.disable(str(exc))
-            positions, faces, bary, status = rings_of_points(mesh, index, centers, radii, n_samples,
-                                                             start_angle, progress)
+            positions, faces, bary, status = rings_of_points(
+                mesh, index, centers, radii, n_samples, start_angle, progress
+            )
     report(progress, "rings", 1.0)
     return RingSet(centers, radii, positions, faces, bary, status)
 
 
-def checked_ring_inputs(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float,
-                        params: RingParams, start_angle: float) -> tuple[np.ndarray, np.ndarray]:
+def checked_ring_inputs(
+    mesh: Mesh, centers: Sequence[int] | np.ndarray | int, radius: float, params: RingParams, start_angle: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate the arguments of :func:`compute_rings`.
 
     Returns
@@ -336,18 +364,27 @@ def checked_ring_inputs(mesh: Mesh, centers: Sequence[int] | np.ndarray | int, r
     return centers, float(radius) * np.arange(1, n_rings + 1) / n_rings
 
 
-def empty_ring_arrays(n_points: int, n_rings: int, n_samples: int
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def empty_ring_arrays(
+    n_points: int, n_rings: int, n_samples: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(positions, faces, barycentric, status)`` of ``n_points`` points, all rings failed (see :class:`RingSet`)."""
-    return (np.full((n_points, n_rings, n_samples, 3), np.nan),
-            np.full((n_points, n_rings, n_samples), -1, dtype=np.int64),
-            np.full((n_points, n_rings, n_samples, 3), np.nan),
-            np.zeros(n_points, dtype=np.int8))
+    return (
+        np.full((n_points, n_rings, n_samples, 3), np.nan),
+        np.full((n_points, n_rings, n_samples), -1, dtype=np.int64),
+        np.full((n_points, n_rings, n_samples, 3), np.nan),
+        np.zeros(n_points, dtype=np.int8),
+    )
 
 
-def rings_of_points(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: np.ndarray, n_samples: int,
-                    start_angle: float, progress: Optional[ProgressCallback] = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def rings_of_points(
+    mesh: Mesh,
+    index: PatchIndex,
+    centers: np.ndarray,
+    radii: np.ndarray,
+    n_samples: int,
+    start_angle: float,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The serial loop of :func:`compute_rings` over validated centres (also run by the ring workers).
 
     Parameters
@@ -376,17 +413,24 @@ def rings_of_points(mesh: Mesh, index: PatchIndex, centers: np.ndarray, radii: n
     for k, center in enumerate(centers.tolist()):
         if k % step == 0:
             report(progress, "rings", k / max(n, 1))
-        status[k] = _rings_of_point(mesh, index, center, radii, n_samples, start_angle,
-                                    positions[k], faces[k], bary[k])
+        status[k] = _rings_of_point(mesh, index, center, radii, n_samples, start_angle, positions[k], faces[k], bary[k])
     return positions, faces, bary, status
 
 
 # --------------------------------------------------------------------------- one point
 
 
-def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray, n_samples: int,
-                    start_angle: float, out_pos: np.ndarray, out_face: np.ndarray,
-                    out_bary: np.ndarray) -> int:
+def _rings_of_point(
+    mesh: Mesh,
+    index: PatchIndex,
+    center: int,
+    radii: np.ndarray,
+    n_samples: int,
+    start_angle: float,
+    out_pos: np.ndarray,
+    out_face: np.ndarray,
+    out_bary: np.ndarray,
+) -> int:
     """Fill the (Nr, Ns, ...) outputs of one point in place; return its RingStatus."""
     try:
         patch = local_patch(mesh, center, float(radii[-1]), index)
@@ -398,7 +442,7 @@ def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarra
     seg = _level_segments(patch, radii)
     chains = _chain(seg)
     worst = RingStatus.OK
-    previous = None                     # start point of the last ring made
+    previous = None  # start point of the last ring made
     on_ray = RAY_TOLERANCE * float(radii[0])
     for level in range(radii.size):
         mine = [c for c in chains if seg.level[c.idx[0]] == level]
@@ -407,7 +451,7 @@ def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarra
         if loop is None:
             continue
         f, b, gap = _resample(loop, seg, starts[level], n_samples)
-        if gap > on_ray and previous is not None:   # the ray stopped being shortest before d_i
+        if gap > on_ray and previous is not None:  # the ray stopped being shortest before d_i
             f, b, _ = _resample(loop, seg, previous, n_samples)
         out_face[level] = patch.face_ids[f]
         out_bary[level] = b
@@ -416,8 +460,7 @@ def _rings_of_point(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarra
     return int(worst)
 
 
-def _start_targets(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray,
-                   start_angle: float) -> np.ndarray:
+def _start_targets(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray, start_angle: float) -> np.ndarray:
     """(Nr, 3) points at distance d_i along the geodesic ray from the centre at ``start_angle``.
 
     Raises
@@ -433,25 +476,25 @@ def _start_targets(mesh: Mesh, index: PatchIndex, center: int, radii: np.ndarray
 class _Segments:
     """Directed level-set segments, one per crossed face and level (S segments)."""
 
-    level: np.ndarray        # (S,) int64
-    face: np.ndarray         # (S,) int64 patch face
-    start_key: np.ndarray    # (S,) int64 edge key (with level) of the start point
-    end_key: np.ndarray      # (S,) int64
-    start_bary: np.ndarray   # (S, 3) float64 weights on the face's corners
-    end_bary: np.ndarray     # (S, 3)
-    start: np.ndarray        # (S, 3) positions
-    end: np.ndarray          # (S, 3)
+    level: np.ndarray  # (S,) int64
+    face: np.ndarray  # (S,) int64 patch face
+    start_key: np.ndarray  # (S,) int64 edge key (with level) of the start point
+    end_key: np.ndarray  # (S,) int64
+    start_bary: np.ndarray  # (S, 3) float64 weights on the face's corners
+    end_bary: np.ndarray  # (S, 3)
+    start: np.ndarray  # (S, 3) positions
+    end: np.ndarray  # (S, 3)
 
 
 def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     """Marching triangles for all levels at once (a vertex exactly at a level counts as above)."""
     F, d = patch.faces, patch.distance
     nv = patch.vertices.shape[0]
-    dF = d[F]                                                  # (m, 3)
-    above = dF[None, :, :] >= levels[:, None, None]           # (L, m, 3)
+    dF = d[F]  # (m, 3)
+    above = dF[None, :, :] >= levels[:, None, None]  # (L, m, 3)
     count = above.sum(axis=2)
     lev, face = np.nonzero((count == 1) | (count == 2))
-    ab = above[lev, face]                                      # (S, 3)
+    ab = above[lev, face]  # (S, 3)
     odd_above = count[lev, face] == 1
     # the corner that differs from the other two
     odd = np.where(odd_above, np.argmax(ab, axis=1), np.argmin(ab, axis=1))
@@ -461,8 +504,8 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     o, p, q = corners[rows, k0], corners[rows, k1], corners[rows, k2]
     L = levels[lev]
     do, dp, dq = d[o], d[p], d[q]
-    t_op = (L - do) / (dp - do)           # point on edge o->p
-    t_qo = (L - dq) / (do - dq)           # point on edge q->o
+    t_op = (L - do) / (dp - do)  # point on edge o->p
+    t_qo = (L - dq) / (do - dq)  # point on edge q->o
     b_op = np.zeros((lev.size, 3))
     b_qo = np.zeros((lev.size, 3))
     b_op[rows, k0], b_op[rows, k1] = 1.0 - t_op, t_op
@@ -475,14 +518,21 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     end_b = np.where(forward[:, None], b_qo, b_op)
     V = patch.vertices
     tri = V[corners]
-    return _Segments(lev, face, np.where(forward, key_op, key_qo), np.where(forward, key_qo, key_op),
-                     start_b, end_b, np.einsum("sc,scx->sx", start_b, tri),
-                     np.einsum("sc,scx->sx", end_b, tri))
+    return _Segments(
+        lev,
+        face,
+        np.where(forward, key_op, key_qo),
+        np.where(forward, key_qo, key_op),
+        start_b,
+        end_b,
+        np.einsum("sc,scx->sx", start_b, tri),
+        np.einsum("sc,scx->sx", end_b, tri),
+    )
 
 
 @dataclass
 class _Chain:
-    idx: np.ndarray   # (k,) int64 segment indices in order
+    idx: np.ndarray  # (k,) int64 segment indices in order
     closed: bool
 
 
@@ -515,8 +565,7 @@ def _chain(seg: _Segments) -> list[_Chain]:
     return chains
 
 
-def _choose_loop(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
-                 level: float) -> tuple[Optional[_Chain], int]:
+def _choose_loop(chains: list[_Chain], seg: _Segments, patch: LocalPatch, level: float) -> tuple[Optional[_Chain], int]:
     """The piece of one level set that goes around the centre, and the ring's status.
 
     The sub-level set {d < level} is connected and holds the centre; the level set is its
@@ -544,8 +593,7 @@ def _choose_loop(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
     return None, RingStatus.FAILED
 
 
-def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: LocalPatch,
-                              level: float) -> list[bool]:
+def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: LocalPatch, level: float) -> list[bool]:
     """For each closed chain: does its {d >= level} side connect to the patch's outside?"""
     F, d = patch.faces, patch.distance
     nv = d.size
@@ -566,8 +614,7 @@ def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: Local
     return result
 
 
-def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
-              n_samples: int) -> tuple[np.ndarray, np.ndarray, float]:
+def _resample(loop: _Chain, seg: _Segments, target: np.ndarray, n_samples: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Ns samples equally spaced in arc length from the loop point nearest ``target``.
 
     Returns faces (Ns,) int64 (patch faces), barycentric weights (Ns, 3) float64 and the
@@ -579,7 +626,7 @@ def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
     seg_len = np.linalg.norm(ab, axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     total = cum[-1]
-    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / np.maximum(seg_len ** 2, 1e-300), 0.0, 1.0)
+    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / np.maximum(seg_len**2, 1e-300), 0.0, 1.0)
     gap = np.linalg.norm(a + t[:, None] * ab - target, axis=1)
     j0 = int(np.argmin(gap))
     s0 = cum[j0] + t[j0] * seg_len[j0]
@@ -591,8 +638,9 @@ def _resample(loop: _Chain, seg: _Segments, target: np.ndarray,
     return seg.face[idx[j]], weights, float(gap[j0])
 
 
-def explain_rings(mesh: Mesh, center: int, radius: float, params: RingParams = RingParams(),
-                  graph: Optional[sp.csr_matrix] = None) -> list[str]:
+def explain_rings(
+    mesh: Mesh, center: int, radius: float, params: RingParams = RingParams(), graph: Optional[sp.csr_matrix] = None
+) -> list[str]:
     """One line per ring of ``center`` saying how its level set looked and why it got its status.
 
     Meant for messages (CLI, GUI tool tips, test reports); :func:`compute_rings` applies the
@@ -605,8 +653,10 @@ def explain_rings(mesh: Mesh, center: int, radius: float, params: RingParams = R
     except (PatchError, RuntimeError, ValueError) as exc:
         return [f"vertex {center}: no local patch ({exc})"]
     if patch.trusted <= radii[-1]:
-        return [f"vertex {center}: the local patch stayed too small (distances trusted up to "
-                f"{patch.trusted:.4g} < r = {radii[-1]:.4g})"]
+        return [
+            f"vertex {center}: the local patch stayed too small (distances trusted up to "
+            f"{patch.trusted:.4g} < r = {radii[-1]:.4g})"
+        ]
     seg = _level_segments(patch, radii)
     chains = _chain(seg)
     lines = []
@@ -614,10 +664,14 @@ def explain_rings(mesh: Mesh, center: int, radius: float, params: RingParams = R
         mine = [c for c in chains if seg.level[c.idx[0]] == level]
         _, status = _choose_loop(mine, seg, patch, float(d))
         closed = [c for c in mine if c.closed and c.idx.size >= 3]
-        n_outer = sum(_far_side_reaches_outside(closed, seg, patch, float(d))) if len(mine) > 1 and closed else len(closed)
-        lines.append(f"vertex {center} ring {level + 1} (d = {d:.4g}): {len(mine)} piece(s), "
-                     f"{len(closed)} closed, {n_outer} leading to the rest of the surface -> "
-                     f"{RingStatus(status).name}")
+        n_outer = (
+            sum(_far_side_reaches_outside(closed, seg, patch, float(d))) if len(mine) > 1 and closed else len(closed)
+        )
+        lines.append(
+            f"vertex {center} ring {level + 1} (d = {d:.4g}): {len(mine)} piece(s), "
+            f"{len(closed)} closed, {n_outer} leading to the rest of the surface -> "
+            f"{RingStatus(status).name}"
+        )
     return lines
 
 
@@ -643,7 +697,7 @@ def fill_failed_rings(ring_descriptors: np.ndarray) -> tuple[np.ndarray, np.ndar
         How many rings of each point were filled.
     """
     filled = np.array(ring_descriptors, dtype=np.float64, copy=True)
-    valid = np.isfinite(filled).all(axis=(2, 3))                      # (n_points, n_rings)
+    valid = np.isfinite(filled).all(axis=(2, 3))  # (n_points, n_rings)
     n_filled = np.zeros(filled.shape[0], dtype=np.int64)
     for ring in range(1, filled.shape[1]):
         take = ~valid[:, ring] & valid[:, ring - 1]
