@@ -25,7 +25,7 @@ from PySide6.QtCore import QPoint, QSettings, Qt
 from PySide6.QtTest import QTest
 from PySide6.QtWidgets import QApplication, QFileDialog, QMessageBox
 
-from sirf_viewer.engine.api import viewer as bridge
+from sirf_viewer.engine.api import viewer
 from sirf_viewer.engine.data.demo import write_off
 from sirf_viewer.engine.progress import report
 from sirf_viewer.gui.main_window import MainWindow
@@ -254,7 +254,7 @@ def test_click_on_the_front_picks_a_front_vertex(qtbot, tmp_path, dialogs):
     """Bug 2: a grid of clicks on the demo shape; each picked vertex lies on the visible surface (the
     first intersection of the camera ray with the mesh), never on the far side."""
     window = make_window(qtbot, tmp_path, auto_shading=False)
-    demo_a, demo_b, _ = bridge.demo_files()
+    demo_a, demo_b, _ = viewer.demo_files()
     window.open_pair(demo_a, demo_b)
     wait_loaded(qtbot, window, "A", "B")
     plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
@@ -535,7 +535,7 @@ def slow_match(calls: list, steps: int = 40, delay: float = 0.02):
 def test_match_progress_cancel_and_menu(qtbot, pair, monkeypatch):
     window = pair
     calls: list = []
-    monkeypatch.setattr(bridge, "run_match", slow_match(calls, steps=400, delay=0.02))
+    monkeypatch.setattr(viewer, "run_match", slow_match(calls, steps=400, delay=0.02))
     window.actions_by_text["Match"].trigger()
     qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
     p = window.panel
@@ -550,7 +550,7 @@ def test_match_progress_cancel_and_menu(qtbot, pair, monkeypatch):
 
 def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files, monkeypatch):
     window = pair
-    monkeypatch.setattr(bridge, "run_match", slow_match([], steps=2000, delay=0.02))  # ~160 s if not cancelled
+    monkeypatch.setattr(viewer, "run_match", slow_match([], steps=2000, delay=0.02))  # ~160 s if not cancelled
     window.match()
     qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
     old = window.shape("B")
@@ -569,9 +569,9 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     far = np.argmin(mesh.vertices @ mesh.vertices[src].T, axis=0)  # antipodes: error ~ the diameter
     wrong = np.arange(src.size) % 3 == 0
     monkeypatch.setattr(
-        bridge, "run_match", lambda a, b, s, d=None, progress=None: FakeMatch(src, np.where(wrong, far, src))
+        viewer, "run_match", lambda a, b, s, d=None, progress=None: FakeMatch(src, np.where(wrong, far, src))
     )
-    window.set_ground_truth(bridge.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity"))
+    window.set_ground_truth(viewer.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity"))
     window.panel.n_lines.setValue(5000)
     window.panel.flush()
     qtbot.mouseClick(window.panel.match, Qt.LeftButton)
@@ -591,7 +591,7 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     assert (green == (window.model.match.errors <= 1.0)).all() and green[wrong].any()  # re-coloured ...
     assert window.corr_plotter.actors["shape/a"] is shape_actor  # ... without redrawing the shapes
     field_calls = []
-    monkeypatch.setattr(bridge, "feature_distance_field", lambda *a, **k: field_calls.append(1))
+    monkeypatch.setattr(viewer, "feature_distance_field", lambda *a, **k: field_calls.append(1))
     a = window.shape("A").mesh
     qtbot.waitUntil(lambda: window.model.match.field is not None, timeout=WAIT)
     target = front_vertex(window.corr_plotter, a.vertices)
@@ -616,13 +616,13 @@ def test_learn_button_runs_the_engine_learner(qtbot, pair, monkeypatch):
     """Bug 1: Learn dictionary reaches run_learn with its arguments in the right slots."""
     window = pair
     seen = {}
-    real = bridge.run_learn
+    real = viewer.run_learn
 
     def spy(a, b, seed=0, n_points=300, ring_params=None, progress=None, **options):
         seen.update(n_points=n_points, options=options, progress=callable(progress))
         return real(a, b, seed=seed, n_points=n_points, ring_params=ring_params, progress=progress, **options)
 
-    monkeypatch.setattr(bridge, "run_learn", spy)
+    monkeypatch.setattr(viewer, "run_learn", spy)
     window.learn_points, window.learn_options = 30, dict(n_bases=4, n_iter=1)
     window.actions_by_text["Learn dictionary"].trigger()
     qtbot.waitUntil(

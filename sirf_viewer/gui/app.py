@@ -52,7 +52,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def _apply_ground_truth_when_loaded(window, path: str) -> None:
     from PySide6.QtCore import QTimer
 
-    from sirf_viewer.engine.api import viewer as bridge
+    from sirf_viewer.engine.api import viewer
 
     def check() -> None:
         a, b = window.shape("A"), window.shape("B")
@@ -60,7 +60,7 @@ def _apply_ground_truth_when_loaded(window, path: str) -> None:
             QTimer.singleShot(200, check)
             return
         try:
-            window.set_ground_truth(bridge.ground_truth_from_map(path, a.mesh, b.mesh))
+            window.set_ground_truth(viewer.ground_truth_from_map(path, a.mesh, b.mesh))
         except ValueError as exc:
             window.show_error("Cannot read ground truth", str(exc))
 

@@ -33,7 +33,7 @@ from PySide6.QtWidgets import (
 )
 
 from sirf_viewer import scene
-from sirf_viewer.engine.api import viewer as bridge
+from sirf_viewer.engine.api import viewer
 from sirf_viewer.model import MatchState, ViewerModel
 from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 from sirf_viewer.scene.cameras import Frame, get_pose, set_pose, transfer_pose
@@ -103,8 +103,8 @@ class MainWindow(QMainWindow):
         self.loader = TaskRunner("sirf-load", self)
         self.interactive = TaskRunner("sirf-interactive", self)
         self.features = TaskRunner("sirf-features", self)
-        self.model = ViewerModel(bridge.descriptor_names())
-        self.demo = bridge.demo_files()
+        self.model = ViewerModel(viewer.descriptor_names())
+        self.demo = viewer.demo_files()
         self.dictionary: Any = None
         self.dictionary_name = ""  # "" = the shipped default (if any); else a path or "learned:..."
         self.learn_points = 300  # FPS points per shape used to learn a dictionary
@@ -152,8 +152,8 @@ class MainWindow(QMainWindow):
         self._corr_drawn_aspect = 1.6
         self.tabs.addTab(self.corr_view, "Correspondence")
         self.setCentralWidget(self.tabs)
-        self.panel = ControlPanel(bridge.descriptor_names())
-        if bridge.default_dictionary_path():
+        self.panel = ControlPanel(viewer.descriptor_names())
+        if viewer.default_dictionary_path():
             self.panel.dictionary_label.setText("dictionary: shipped default (default_dictionary.npz)")
         scroll = QScrollArea()
         scroll.setWidget(self.panel)
@@ -268,7 +268,7 @@ class MainWindow(QMainWindow):
     # ------------------------------------------------------------ loading
 
     @property
-    def ground_truth(self) -> bridge.GroundTruth | None:
+    def ground_truth(self) -> viewer.GroundTruth | None:
         return self.model.ground_truth
 
     def shape(self, key: str):
@@ -298,7 +298,7 @@ class MainWindow(QMainWindow):
         path = os.path.abspath(os.fspath(path))
         self.statusBar().showMessage(f"Loading {os.path.basename(path)} as shape {key}...")
         return self.loader.submit(
-            lambda progress: bridge.load_shape(path),
+            lambda progress: viewer.load_shape(path),
             done=lambda shape: self._on_loaded(key, shape),
             error=lambda msg: self._on_load_failed(key, path, msg),
         )
@@ -308,7 +308,7 @@ class MainWindow(QMainWindow):
         tail = f"\n\nShape {key} still shows {os.path.basename(kept.path)}." if kept else ""
         self.show_error("Cannot open mesh", f"{os.path.basename(path)} could not be loaded:\n{message}{tail}")
 
-    def _on_loaded(self, key: str, shape: bridge.LoadedShape) -> None:
+    def _on_loaded(self, key: str, shape: viewer.LoadedShape) -> None:
         old = self.shape(key)
         for job, (_kind, shapes) in list(self.compute_jobs.items()):
             if old is not None and old in shapes:  # a match or learning of the replaced shape
@@ -323,12 +323,12 @@ class MainWindow(QMainWindow):
             self._on_values(key, shape, cached)
         elif self.auto_shading:
             self.loader.submit(
-                lambda progress: bridge.shading_values(shape, progress),
+                lambda progress: viewer.shading_values(shape, progress),
                 done=lambda values: self._on_values(key, shape, values),
                 error=lambda msg: self._on_values_failed(key, msg),
             )
         self.interactive.submit(
-            lambda progress: bridge.warm_up_rings(shape), error=lambda msg: None
+            lambda progress: viewer.warm_up_rings(shape), error=lambda msg: None
         )  # a failure here shows again on the first click
         self.refresh_feature_rings(only=key)
 
@@ -586,7 +586,7 @@ class MainWindow(QMainWindow):
 
     def ring_params(self):
         r = self.model.rings
-        return bridge.ring_params(r.n_rings, r.n_samples, r.radius)
+        return viewer.ring_params(r.n_rings, r.n_samples, r.radius)
 
     def _apply_ring_settings(self) -> None:
         p = self.panel
@@ -665,7 +665,7 @@ class MainWindow(QMainWindow):
         if self._ring_jobs[key]:
             self.interactive.cancel(self._ring_jobs[key])
         self._ring_jobs[key] = self.interactive.submit(
-            lambda progress: bridge.compute_ring_set(shape, np.array([vertex]), params, progress),
+            lambda progress: viewer.compute_ring_set(shape, np.array([vertex]), params, progress),
             done=lambda rings: self.model.set_rings(key, shape, vertex, rings),
             error=lambda msg: self._on_rings_failed(key, msg),
         )
@@ -696,7 +696,7 @@ class MainWindow(QMainWindow):
         self._record("click_to_rings", self._click_stamp.get(key))
         self._click_stamp[key] = None
 
-    def _draw_rings(self, key: str, rings: bridge.RingResult, prefix: str) -> None:
+    def _draw_rings(self, key: str, rings: viewer.RingResult, prefix: str) -> None:
         view, spec, mesh = self.views[key], self.specs[key], self.shape(key).mesh
         for name in spec.drop(prefix + "/"):
             scene.remove_layer(view.plotter, name)
@@ -730,13 +730,13 @@ class MainWindow(QMainWindow):
                 return
             n = self.panel.n_features.value()
             job = self.interactive.submit(
-                lambda progress, s=shape, n=n, params=params: bridge.feature_rings(s, n, params, 0, progress),
+                lambda progress, s=shape, n=n, params=params: viewer.feature_rings(s, n, params, 0, progress),
                 done=lambda rings, k=key, s=shape: self._on_feature_rings(k, s, rings),
                 error=lambda msg: self.statusBar().showMessage(f"feature points: {msg.splitlines()[0]}", 8000),
             )
             self._fps_jobs[key] = job
 
-    def _on_feature_rings(self, key: str, shape, rings: bridge.RingResult) -> None:
+    def _on_feature_rings(self, key: str, shape, rings: viewer.RingResult) -> None:
         if self.shape(key) is not shape or not self.panel.show_features.isChecked():
             return
         view, spec = self.views[key], self.specs[key]
@@ -814,14 +814,14 @@ class MainWindow(QMainWindow):
             return None
         return a, b
 
-    def match_settings(self, descriptor: str | None = None, method: str | None = None) -> bridge.MatchSettings:
+    def match_settings(self, descriptor: str | None = None, method: str | None = None) -> viewer.MatchSettings:
         p = self.panel
-        return bridge.MatchSettings(
+        return viewer.MatchSettings(
             descriptor=descriptor or p.match_descriptor.currentText(),
             method=method or p.method.currentText(),
             n_samples=p.n_match_samples.value(),
             seed=0,
-            dictionary=self.dictionary_name or bridge.default_dictionary_tag(),
+            dictionary=self.dictionary_name or viewer.default_dictionary_tag(),
         )
 
     def learn_dictionary(self) -> None:
@@ -840,7 +840,7 @@ class MainWindow(QMainWindow):
         self.panel.stage_label.setText("learning...")
         self._track(
             self.compute.submit(
-                lambda progress: bridge.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
+                lambda progress: viewer.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
                 done=lambda d: self._on_learned(d, key),
                 progress=self._on_progress,
                 error=lambda msg: self.show_error("Learning failed", msg),
@@ -861,7 +861,7 @@ class MainWindow(QMainWindow):
         if not path:
             return
         try:
-            self.dictionary = bridge.load_dictionary(path)
+            self.dictionary = viewer.load_dictionary(path)
         except Exception as exc:  # noqa: BLE001 - shown to the user
             self.show_error("Cannot load dictionary", f"{os.path.basename(path)}: {exc}")
             return
@@ -912,10 +912,10 @@ class MainWindow(QMainWindow):
             result = cache.get(key)
             if result is None:
                 extra = {"shape_cache": shape_cache} if shape_cache else {}
-                result = bridge.run_match(a, b, settings, dictionary, progress, **extra)
+                result = viewer.run_match(a, b, settings, dictionary, progress, **extra)
             errors = None
             if gt is not None:
-                errors = bridge.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh, progress)
+                errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh, progress)
             return result, errors
 
         self.panel.reset_bars()
@@ -962,7 +962,7 @@ class MainWindow(QMainWindow):
         dictionary = self.dictionary
         self.features.cancel()  # the field of a match no longer shown
         self.features.submit(
-            lambda progress: bridge.match_feature_field(a, b, mv.settings, dictionary, progress),
+            lambda progress: viewer.match_feature_field(a, b, mv.settings, dictionary, progress),
             done=lambda field: self.model.set_feature_field(mv, field),
             error=lambda msg: self.statusBar().showMessage(f"feature distance: {msg.splitlines()[0]}", 8000),
         )
@@ -1081,7 +1081,7 @@ class MainWindow(QMainWindow):
         self.model.ground_truth = None
         if a is not None and b is not None:
             try:
-                self.model.ground_truth = bridge.find_ground_truth(a.path, b.path, a.mesh, b.mesh, self.demo)
+                self.model.ground_truth = viewer.find_ground_truth(a.path, b.path, a.mesh, b.mesh, self.demo)
             except ValueError as exc:
                 self.statusBar().showMessage(f"ground truth ignored: {exc}", 8000)
         self._show_ground_truth_label()
@@ -1092,7 +1092,7 @@ class MainWindow(QMainWindow):
             f"ground truth: {gt.label} ({gt.source.size} pairs)" if gt else "ground truth: none (lines in one colour)"
         )
 
-    def set_ground_truth(self, gt: bridge.GroundTruth | None) -> None:
+    def set_ground_truth(self, gt: viewer.GroundTruth | None) -> None:
         self.model.ground_truth = gt
         self._show_ground_truth_label()
         self._update_status()
@@ -1106,7 +1106,7 @@ class MainWindow(QMainWindow):
         )
         if path:
             try:
-                self.set_ground_truth(bridge.ground_truth_from_map(path, pair[0].mesh, pair[1].mesh))
+                self.set_ground_truth(viewer.ground_truth_from_map(path, pair[0].mesh, pair[1].mesh))
             except ValueError as exc:
                 self.show_error("Cannot read ground truth", str(exc))
 
@@ -1122,7 +1122,7 @@ class MainWindow(QMainWindow):
         )
         if path_b:
             try:
-                self.set_ground_truth(bridge.ground_truth_from_vts(path_a, path_b, pair[0].mesh, pair[1].mesh))
+                self.set_ground_truth(viewer.ground_truth_from_vts(path_a, path_b, pair[0].mesh, pair[1].mesh))
             except ValueError as exc:
                 self.show_error("Cannot read ground truth", str(exc))
 
