@@ -665,3 +665,14 @@ def test_cli_retrieve_block_and_failed_ring_choices(tmp_path):
         assert json.loads((report / "metrics.json").read_text())["sirf"]["FT"] == 100.0
     for bad in (["--fill-neighbours", "0"], ["--sirf-weight-power", "-1"]):
         assert main(["retrieve", str(cache), "-o", str(tmp_path / "bad"), "--words", "4", *bad]) == 2
+
+
+def test_cli_retrieve_shows_progress(tmp_path, capsys, monkeypatch):
+    from sirf_viewer.cli import main
+
+    monkeypatch.setenv("SIRF_PROGRESS", "1")
+    names = [f"{c}{i}.off" for c in ("cat", "dog") for i in range(3)]
+    cache = synthetic_cache(tmp_path, names, np.random.default_rng(2))
+    assert main(["retrieve", str(cache), "-o", str(tmp_path / "report"), "--words", "3"]) == 0
+    err = capsys.readouterr().err
+    assert "retrieve" in err and "shape vectors" in err, err

@@ -14,6 +14,7 @@ from sirf_viewer.engine.retrieval.choices import FAILED_RINGS, SIRF_BLOCKS, SIRF
 from . import CliError
 from . import _validate as v
 from ._io import atomic_folder, atomic_path, check_output_folder
+from ._progress import progress_bar
 
 METHOD_TITLES = {"sirf": "SI-RF (SS-BoF of sparse codes)", "sihks": "SI-HKS (SS-BoF, k-means vocabulary)"}
 # the defaults of engine/retrieval/collection.py (RetrievalOptions), repeated so that parsing the
@@ -118,6 +119,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return parser
 
 
+def _report(bars, stage: str, fraction: float) -> None:
+    """Report ``stage`` at ``fraction`` of the run to the tqdm bars (when they are drawn)."""
+    if bars is not None:
+        bars(stage, fraction)
+
+
 def run(args: argparse.Namespace) -> int:
     from sirf_viewer.engine.retrieval import batch
     from sirf_viewer.engine.retrieval import ssbof as retrieval
@@ -169,7 +176,12 @@ def run(args: argparse.Namespace) -> int:
         sirf_weight_power=weight_power,
     )
     try:
-        vectors = shape_vectors(load_entries(caches), options)
+        with progress_bar(prefix="retrieve") as bars:
+            _report(bars, "reading the cache", 0.0)
+            entries = load_entries(caches)
+            _report(bars, "shape vectors (words, SS-BoF)", 0.3)
+            vectors = shape_vectors(entries, options)
+            _report(bars, "shape vectors (words, SS-BoF)", 1.0)
     except batch.CacheEntryError as exc:  # a corrupt entry: named in one line
         raise CliError(str(exc)) from exc
     except retrieval.RetrievalInputError as exc:
