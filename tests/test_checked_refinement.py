@@ -104,14 +104,14 @@ def test_bijectivity_term_keeps_the_maps_inverse(permuted_pair):
     rng = np.random.default_rng(3)
     seeds = rng.choice(len(V), 80, replace=False)
     targets = truth[seeds].copy()
-    wrong = rng.random(80) < 0.35
+    wrong = rng.random(80) < 0.6  # noisy enough that two independent ZoomOuts disagree (0.25 vs 0.92 measured)
     targets[wrong] = rng.integers(0, len(V), int(wrong.sum()))
     params = RefineParams(k_init=12, k_final=30)
     scores = []
     for weight in (0.0, 1.0):
         forward, backward = refine_bijective(basis_s, basis_t, seeds, targets, params, mass_s, mass_t, weight)
         scores.append(np.mean(forward[backward] == np.arange(len(V))))
-    assert scores[1] >= scores[0]
+    assert scores[1] > scores[0] + 0.2, scores
 
 
 @pytest.fixture(scope="module")
@@ -135,10 +135,6 @@ def analysed_pair():
         for s, p in ((source, src_points), (target, tgt_points))
     ]
     return source, target, truth, src_points, tgt_points, matched, d_src, d_tgt, turns
-
-
-def _accuracy(dense, truth, target):
-    return float(np.mean(dense == truth))
 
 
 def test_checked_refinement_keeps_a_seed_the_refinement_would_damage(analysed_pair):
