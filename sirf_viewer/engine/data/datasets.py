@@ -45,25 +45,7 @@ def load_vts(path: str | os.PathLike) -> np.ndarray:
     DatasetError
         Missing or empty file, a line that is not an integer, or an id below 1.
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise DatasetError(f"{path}: no such file")
-    ids: list[int] = []
-    with open(path, "r", encoding="ascii", errors="replace") as handle:
-        for number, line in enumerate(handle, start=1):
-            text = line.strip()
-            if not text:
-                continue
-            try:
-                value = float(text.split()[0])
-            except ValueError:
-                raise DatasetError(f"{path}: line {number} is not a vertex id ({text[:30]!r})") from None
-            if value != int(value) or value < 1:
-                raise DatasetError(f"{path}: line {number}: {text[:30]!r} is not a 1-based vertex id")
-            ids.append(int(value) - 1)
-    if not ids:
-        raise DatasetError(f"{path}: the file holds no vertex ids")
-    return np.asarray(ids, dtype=np.int64)
+    return _read_id_column(path, _one_based_id)
 
 
 def load_vertex_map(path: str | os.PathLike) -> np.ndarray:
@@ -79,6 +61,33 @@ def load_vertex_map(path: str | os.PathLike) -> np.ndarray:
     DatasetError
         Missing or empty file, or a line that is not a non-negative integer.
     """
+    return _read_id_column(path, _zero_based_id)
+
+
+def _one_based_id(path: str, number: int, text: str) -> int:
+    """The 0-based id of a ``.vts`` line holding a 1-based id (``12`` or ``12.0``)."""
+    try:
+        value = float(text.split()[0])
+    except ValueError:
+        raise DatasetError(f"{path}: line {number} is not a vertex id ({text[:30]!r})") from None
+    if value != int(value) or value < 1:
+        raise DatasetError(f"{path}: line {number}: {text[:30]!r} is not a 1-based vertex id")
+    return int(value) - 1
+
+
+def _zero_based_id(path: str, number: int, text: str) -> int:
+    """The id of a map line holding a 0-based id."""
+    try:
+        value = int(text.split()[0])
+    except ValueError:
+        raise DatasetError(f"{path}: line {number} is not a vertex id ({text[:30]!r})") from None
+    if value < 0:
+        raise DatasetError(f"{path}: line {number}: negative vertex id {value}")
+    return value
+
+
+def _read_id_column(path: str | os.PathLike, parse) -> np.ndarray:
+    """(k,) int64 ids, one per non-empty line of ``path``, each read by ``parse(path, line_number, text)``."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise DatasetError(f"{path}: no such file")
@@ -86,15 +95,8 @@ def load_vertex_map(path: str | os.PathLike) -> np.ndarray:
     with open(path, "r", encoding="ascii", errors="replace") as handle:
         for number, line in enumerate(handle, start=1):
             text = line.strip()
-            if not text:
-                continue
-            try:
-                value = int(text.split()[0])
-            except ValueError:
-                raise DatasetError(f"{path}: line {number} is not a vertex id ({text[:30]!r})") from None
-            if value < 0:
-                raise DatasetError(f"{path}: line {number}: negative vertex id {value}")
-            ids.append(value)
+            if text:
+                ids.append(parse(path, number, text))
     if not ids:
         raise DatasetError(f"{path}: the file holds no vertex ids")
     return np.asarray(ids, dtype=np.int64)
