@@ -19,6 +19,18 @@ SHARED = Path(os.environ.get("SIRF_SHARED", Path(__file__).resolve().parents[2] 
 TOSCA_5K = SHARED / "data" / "tosca_isometric_5k" / "vtx_5k"
 
 
+def subdivide_arrays(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One midpoint subdivision of ``(n, 3)`` vertices and ``(m, 3)`` faces: every triangle into four
+    (vertices: n + n_edges; the surface, its geodesics and the original vertex ids unchanged)."""
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    inv = inv.reshape(3, -1).T + len(V)
+    V = np.vstack([V, V[uniq].mean(axis=1)])
+    a, b, c = F.T
+    ab, bc, ca = inv.T
+    return V, np.vstack([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
+
+
 def subdivide(mesh: Mesh, iterations: int, method: str = "midpoint") -> Mesh:
     """``mesh`` subdivided ``iterations`` times (each about x4 vertices); method 'midpoint' or 'loop'."""
     if iterations <= 0:

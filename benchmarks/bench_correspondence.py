@@ -91,17 +91,6 @@ def accuracy(args: argparse.Namespace) -> dict:
     }
 
 
-def subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One midpoint subdivision: 4x faces, about 4x vertices."""
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
-    inv = inv.reshape(3, -1).T + len(V)
-    V = np.vstack([V, V[uniq].mean(axis=1)])
-    a, b, c = F.T
-    ab, bc, ca = inv.T
-    return V, np.vstack([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
-
-
 def scaling(args: argparse.Namespace) -> dict:
     """Refined map on cat0 -> cat1 subdivided ``level`` times; time, memory and accuracy.
 
@@ -130,11 +119,13 @@ def scaling(args: argparse.Namespace) -> dict:
     tree = cKDTree(base[1].vertices)
     out = {}
     for level in [int(x) for x in args.levels.split(",")]:
+        from _meshes import subdivide_arrays  # benchmarks/ is the script's folder
+
         shapes = []
         for mesh in base:
             V, F = mesh.vertices, mesh.faces
             for _ in range(level):
-                V, F = subdivide(V, F)
+                V, F = subdivide_arrays(V, F)
             shapes.append(ShapeAnalysis(mesh_from_arrays(V, F, source=f"{Path(mesh.source).stem}x{4**level}")))
         clock, cpu = time.perf_counter(), time.process_time()
         result = match_shapes(

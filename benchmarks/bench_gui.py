@@ -50,17 +50,6 @@ def _reexec_under_xvfb() -> None:
     sys.exit(subprocess.call([xvfb, "-a", "-s", "-screen 0 1600x1000x24", sys.executable, *sys.argv], env=env))
 
 
-def subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One midpoint subdivision: every triangle into four (vertices: n + n_edges)."""
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
-    inv = inv.reshape(3, -1).T + len(V)
-    V = np.vstack([V, V[uniq].mean(axis=1)])
-    a, b, c = F.T
-    ab, bc, ca = inv.T
-    return V, np.vstack([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
-
-
 def hover(widget, pos) -> None:
     """A real Qt mouse-move event (no button) at widget position ``pos``."""
     from PySide6.QtCore import QEvent, QPointF, Qt
@@ -304,10 +293,12 @@ def main() -> int:
                 report["5k"].update(bench_load_during_match(driver, demo_a))
             driver.close()
         if "80k" in sizes:
+            from _meshes import subdivide_arrays  # benchmarks/ is the script's folder
+
             mesh = load_mesh(demo_a)
             V, F = mesh.vertices, mesh.faces
             for _ in range(2):
-                V, F = subdivide(V, F)
+                V, F = subdivide_arrays(V, F)
             big = os.path.join(tmp, "demo_a_80k.off")
             write_off(big, V, F)
             driver = Driver(auto_shading=False)

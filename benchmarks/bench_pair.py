@@ -50,6 +50,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
+from _meshes import subdivide_arrays
 from _proctree import TreeMonitor, run_measured
 
 SHARED = Path(os.environ.get("SIRF_SHARED", REPO.parent / "shared"))
@@ -65,17 +66,6 @@ def load_average() -> str:
 
 
 # ----------------------------------------------------------------------------- meshes
-
-
-def subdivide(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One midpoint subdivision (4x faces); the original vertices keep their ids 0..n-1."""
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
-    inv = inv.reshape(3, -1).T + len(V)
-    V = np.vstack([V, V[uniq].mean(axis=1)])
-    a, b, c = F.T
-    ab, bc, ca = inv.T
-    return V, np.vstack([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
 
 
 def write_off(path: Path, V: np.ndarray, F: np.ndarray) -> None:
@@ -101,7 +91,7 @@ def pair_files(pair: tuple[str, str], level: int, workdir: Path) -> tuple[Path, 
                 raise SystemExit(f"{path}: cleaning removed vertices; pick another pair")
             V, F = mesh.vertices, mesh.faces
             for _ in range(level):
-                V, F = subdivide(V, F)
+                V, F = subdivide_arrays(V, F)
             write_off(target, V, F)
         out.append(target)
     return out[0], out[1]
