@@ -10,6 +10,7 @@ from sirf_viewer.engine.coding.sirf import (
     RECOMMENDED,
     SirfError,
     SirfOptions,
+    code_spectra,
     feature_dimension,
     orientation_features,
     sirf_features,
@@ -89,3 +90,29 @@ def test_orientation_features_are_shift_invariant():
 def test_recommended_options_need_rings_or_dictionary(codes):
     with pytest.raises(SirfError, match="dictionary"):
         sirf_features(codes, RECOMMENDED)
+
+
+def test_code_spectra_are_the_first_rfft_coefficients(codes):
+    for n_freq in (1, 4, 11):
+        np.testing.assert_allclose(
+            code_spectra(codes, n_freq), np.fft.rfft(codes.astype(np.float64))[..., :n_freq], rtol=1e-5, atol=1e-5
+        )
+
+
+def test_orientation_terms_from_codes_are_those_of_the_rebuilt_rings(codes):
+    """The shortcut in the frequency domain gives what the rings rebuilt by ``sisc.reconstruct`` give."""
+    rng = np.random.default_rng(3)
+    atoms = rng.standard_normal((3, 4, 5, 2))
+    d = sisc.Dictionary(
+        atoms=atoms / np.linalg.norm(atoms.reshape(3, 4, -1), axis=2)[..., None, None],
+        lam=0.1,
+        n_samples=20,
+        mean=np.array([1.0, -2.0, 0.5]),
+        scale=np.array([0.5, 2.0, 3.0]),
+        rho=2.0,
+    )
+    for opts in (RECOMMENDED, SirfOptions(n_freq=2, orientation_weight=1.0, orientation_freqs=3)):
+        from_codes = sirf_features(codes, opts, dictionary=d)
+        from_rings = sirf_features(codes, opts, ring_descriptors=sisc.reconstruct(d, codes))
+        np.testing.assert_allclose(from_codes, from_rings, rtol=1e-5, atol=1e-6)
+        assert np.abs(from_codes[:, -6:]).max() > 0.01

@@ -228,12 +228,13 @@ def test_objective_decreases_with_iterations_on_learned_atoms(learned):
     x, d = learned
     xn = sisc.normalise(d, x[:30])
     values = []
-    for n_iter in (2, 5, 10, sisc.DEFAULT_CODE_ITER, 300):
+    counts = sorted({2, 5, 20, sisc.DEFAULT_CODE_ITER, 300})
+    for n_iter in counts:
         codes = sisc.encode(d, x[:30], n_iter=n_iter, precision="double")
         values.append(sum(sisc.objective(d.atoms[l], codes[:, l], xn[..., l], d.lam) for l in range(2)))
     assert all(a > b for a, b in zip(values, values[1:])), values
-    # the default iteration count is close to converged (TOSCA rings: +3.4%, module docstring)
-    assert values[3] < 1.15 * values[4]
+    # the default iteration count is close to converged (TOSCA rings: +8.3% at 10, module docstring)
+    assert values[counts.index(sisc.DEFAULT_CODE_ITER)] < 1.15 * values[-1]
 
 
 def test_encode_refuses_bad_parameters():

@@ -89,6 +89,38 @@ def _check_codes(codes: np.ndarray) -> np.ndarray:
     return codes
 
 
+def code_spectra(codes: np.ndarray, n_freq: int) -> np.ndarray:
+    """The first ``n_freq`` rfft coefficients of the codes along the shift axis.
+
+    A product with an ``(n_samples, 2 n_freq)`` DFT matrix in float32 (one BLAS call): SI-RF
+    keeps only a few of the ``n_samples // 2 + 1`` frequencies (8 of 41 in :data:`RECOMMENDED`),
+    and this is ~20x faster than ``numpy.fft.rfft`` of all of them; it agrees with the FFT to
+    float32 rounding (``tests/test_sirf.py``).
+
+    Parameters
+    ----------
+    codes : (n_points, n_dims, n_bases, n_samples) float
+    n_freq : int
+        1 <= n_freq <= n_samples // 2 + 1.
+
+    Returns
+    -------
+    (n_points, n_dims, n_bases, n_freq) complex64
+    """
+    n_samples = codes.shape[-1]
+    rows = np.ascontiguousarray(codes, dtype=np.float32).reshape(-1, n_samples)
+    spec = (rows @ _dft_matrix(n_samples, n_freq)).view(np.complex64)
+    return spec.reshape(codes.shape[:-1] + (n_freq,))
+
+
+def _dft_matrix(n_samples: int, n_freq: int) -> np.ndarray:
+    """(n_samples, 2 n_freq) float32: columns ``cos(2 pi k f / N), -sin(2 pi k f / N)`` interleaved."""
+    angle = 2.0 * np.pi * np.outer(np.arange(n_samples), np.arange(n_freq)) / n_samples
+    out = np.empty((n_samples, n_freq, 2))
+    out[..., 0], out[..., 1] = np.cos(angle), -np.sin(angle)
+    return out.reshape(n_samples, 2 * n_freq).astype(np.float32)
+
+
 def spectrum_magnitude(codes: np.ndarray, options: SirfOptions = SirfOptions()) -> np.ndarray:
     """|FFT| block of SI-RF, reduced by ``options``.
 
@@ -100,20 +132,25 @@ def spectrum_magnitude(codes: np.ndarray, options: SirfOptions = SirfOptions()) 
     -------
     (n_points, n_dims, n_bases, n_kept) float32 where ``n_kept = ceil(n_freq / pool)``.
     """
-    codes = _check_codes(codes)
+    return _magnitude(_check_codes(codes), options)[0]
+
+
+def _magnitude(codes: np.ndarray, options: SirfOptions, n_extra: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`spectrum_magnitude`, the code spectra of at least ``n_extra`` frequencies)."""
     n_all = codes.shape[-1] // 2 + 1
     n_freq = n_all if options.n_freq is None else int(options.n_freq)
     if not 1 <= n_freq <= n_all:
         raise SirfError(f"n_freq must be in [1, {n_all}], got {options.n_freq}")
     if options.pool < 1:
         raise SirfError(f"pool must be >= 1, got {options.pool}")
-    mag = np.abs(np.fft.rfft(codes.astype(np.float32, copy=False), axis=-1)[..., :n_freq])
+    spec = code_spectra(codes, max(n_freq, min(n_extra, n_all)))
+    mag = np.abs(spec[..., :n_freq])
     if options.pool > 1:
         edges = np.arange(0, n_freq, options.pool)
         mag = np.add.reduceat(mag, edges, axis=-1)
     if options.power != 1.0:
         mag = mag**options.power
-    return mag.astype(np.float32)
+    return mag.astype(np.float32), spec
 
 
 def orientation_features(signals: np.ndarray, n_freqs: int = 2) -> np.ndarray:
@@ -139,15 +176,40 @@ def orientation_features(signals: np.ndarray, n_freqs: int = 2) -> np.ndarray:
     x = np.asarray(signals, dtype=np.float64)
     if x.ndim != 4:
         raise SirfError(f"signals: expected (n_points, n_rings, n_samples, n_channels), got shape {x.shape}")
-    n_samples, n_channels = x.shape[2], x.shape[3]
+    n_samples = x.shape[2]
     if not 1 <= n_freqs <= n_samples // 2:
         raise SirfError(f"n_freqs must be in [1, {n_samples // 2}], got {n_freqs}")
-    spec = np.fft.rfft(x, axis=2)[:, :, 1 : n_freqs + 1]  # (n, R, W, C)
+    return _cross_spectra(np.fft.rfft(x, axis=2)[:, :, 1 : n_freqs + 1])
+
+
+def _cross_spectra(spec: np.ndarray) -> np.ndarray:
+    """:func:`orientation_features` from the ring spectra at frequencies 1..W, (n, R, W, C) complex."""
     energy = np.sqrt(np.mean(np.abs(spec) ** 2, axis=(1, 2), keepdims=True)) + 1e-12
     spec = spec / energy
-    a, b = np.triu_indices(n_channels, k=1)
+    a, b = np.triu_indices(spec.shape[3], k=1)
     cross = np.imag(spec[..., a] * np.conj(spec[..., b])).mean(axis=1)  # (n, W, P)
-    return cross.reshape(x.shape[0], -1).astype(np.float32)
+    return cross.reshape(spec.shape[0], -1).astype(np.float32)
+
+
+def reconstruction_spectra(dictionary, spec: np.ndarray, n_freqs: int) -> np.ndarray:
+    """Spectra at frequencies 1..n_freqs of the rings rebuilt from codes (``sisc.reconstruct``).
+
+    Frequency by frequency the reconstruction is ``scale_l sum_j A_lj(w) S_lj(w)`` (the circular
+    convolution; the channel mean only adds to w = 0), so no ring is rebuilt in the sample domain.
+
+    Parameters
+    ----------
+    dictionary : sisc.Dictionary
+    spec : (n_points, n_dims, n_bases, >= n_freqs + 1) complex
+        Code spectra (:func:`code_spectra`).
+
+    Returns
+    -------
+    (n_points, n_rings, n_freqs, n_dims) complex128
+    """
+    atoms = np.fft.rfft(dictionary.atoms, n=dictionary.n_samples, axis=2)[:, :, 1 : n_freqs + 1]  # (L, B, W, R)
+    rec = np.einsum("lbwr,nlbw->nrwl", atoms, spec[..., 1 : n_freqs + 1].astype(np.complex128))
+    return rec * dictionary.scale
 
 
 def sirf_features(
@@ -179,20 +241,24 @@ def sirf_features(
         orientation cross-spectra (pair-major within frequency).
     """
     codes = _check_codes(codes)
-    mag = spectrum_magnitude(codes, options)  # (n, L, B, K)
+    orient_from_codes = options.orientation_weight > 0 and ring_descriptors is None
+    if orient_from_codes and dictionary is None:
+        raise SirfError("orientation terms need the dictionary (to rebuild the rings) or ring_descriptors")
+    mag, spec = _magnitude(codes, options, options.orientation_freqs + 1 if orient_from_codes else 0)
     if options.block_normalise:
         norms = np.sqrt(np.sum(mag.astype(np.float64) ** 2, axis=(2, 3), keepdims=True)) + 1e-12
         mag = (mag / norms).astype(np.float32)
     feats = mag.reshape(mag.shape[0], -1)
     if options.orientation_weight <= 0:
         return np.ascontiguousarray(feats, dtype=np.float32)
-    if ring_descriptors is None:
-        if dictionary is None:
-            raise SirfError("orientation terms need the dictionary (to rebuild the rings) or ring_descriptors")
-        from sirf_viewer.engine.coding.sisc import reconstruct
-
-        ring_descriptors = reconstruct(dictionary, codes)
-    orient = orientation_features(ring_descriptors, options.orientation_freqs) * np.float32(options.orientation_weight)
+    if orient_from_codes:
+        n_freqs = options.orientation_freqs
+        if not 1 <= n_freqs <= codes.shape[-1] // 2:
+            raise SirfError(f"n_freqs must be in [1, {codes.shape[-1] // 2}], got {n_freqs}")
+        orient = _cross_spectra(reconstruction_spectra(dictionary, spec, n_freqs))
+    else:
+        orient = orientation_features(ring_descriptors, options.orientation_freqs)
+    orient = orient * np.float32(options.orientation_weight)
     return np.ascontiguousarray(np.concatenate([feats, orient], axis=1), dtype=np.float32)
 
 

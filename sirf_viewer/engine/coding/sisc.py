@@ -45,6 +45,7 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 import scipy.fft as sfft
+import scipy.linalg.blas as sla_blas
 
 from sirf_viewer.engine.parallel.threads import default_threads, single_threaded_blas
 from sirf_viewer.engine.progress import ProgressCallback, report
@@ -67,17 +68,19 @@ ALPHA = 1.8
 #: grid); lam = 0.03 suits the paper variant (0.756 at q = 32) but doubles the nonzeros at small q.
 #: Learning and coding times do not depend on q or lam (learn 54-75 s CPU on one thread, coding
 #: per 1000 points 5.8-7.6 s CPU at 20 iterations, both under load).
-#: 15 code iterations from the dual start: objective 4% above the converged value on TOSCA
-#: rings (20: 2.3%, 30: 1.2%), raw matching as good as at 20 or 30 (module docstring), half the
-#: coding time of the former 30.
+#: 10 code iterations from the dual start: objective 8.3% above the converged value on TOSCA
+#: rings (15: 4.0%, 20: 2.3%, 30: 1.2%), but raw matching does not follow the objective: as good
+#: at 10 as at 15-30 (docs/method.md, "Sparse coding"; docs/speed.md for the 7-pair check of the
+#: change from 15), at a third of the coding time of 15.
 DEFAULT_Q = 32
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
-DEFAULT_CODE_ITER = 15
+DEFAULT_CODE_ITER = 10
 
 #: Bumped whenever :func:`encode` gives other codes for the same input and parameters (caches of
-#: codes should include it in their key). 2: dual warm start (before: zero dual).
-CODING_VERSION = 2
+#: codes should include it in their key). 2: dual warm start (before: zero dual). 3: 10 iterations
+#: (before: 15) and the fused update of :meth:`_CodeSolver.iterate` (the same codes to float32 rounding).
+CODING_VERSION = 3
 
 IterationCallback = Callable[[int, int, float], None]
 
@@ -248,6 +251,7 @@ class _CodeSolver:
         M = np.linalg.inv(rho * np.eye(n_rings) + gram)
         self.D = spectra.astype(ctype)  # (F, R, B)
         self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)  # (F, B, R)
+        self.DH_alpha = (ALPHA * spectra.conj().transpose(0, 2, 1)).astype(ctype)  # (F, B, R)
         self.M = M.astype(ctype)  # (F, R, R)
         self.MD = (M @ spectra).astype(ctype)  # (F, R, B)
 
@@ -274,25 +278,37 @@ class _CodeSolver:
 
         bf : (F, R, n) complex signal spectra; z, u : (Ns, B, n) float sparse codes and scaled
         dual, updated in place and returned (warm start: pass the previous ones back in).
+
+        With ``v = z - u`` and ``x = v + D^H M (b - D v)`` the relaxed point is
+        ``w = alpha x + (1 - alpha) z + u = z + (1 - alpha) u + alpha D^H M (b - D v)``: the
+        factor alpha is folded into ``D^H`` (:attr:`DH_alpha`) and ``v`` is never added back
+        in the frequency domain, so one iteration is two FFTs, two rank-``n_rings`` products
+        per frequency and five element-wise passes (a fused ``axpy`` for ``w += (1 - alpha) u``).
         """
         thr = self.lam / self.rho
         ns = self.n_samples
         beta = 1.0 - ALPHA
         mb = self.M @ bf  # (F, R, n), fixed over the iterations
-        v = z - u
+        z, u = np.ascontiguousarray(z), np.ascontiguousarray(u)  # flat views below
+        v = np.empty_like(z)
+        axpy = _axpy(z.dtype)
+        flat_u = u.reshape(-1)
         for _ in range(n_iter):
+            np.subtract(z, u, out=v)
             vf = sfft.rfft(v, axis=0)  # (F, B, n)
-            xf = self.DH @ (mb - self.MD @ vf)
-            xf += vf  # x = v + D^H M (b - D v)
-            w = sfft.irfft(xf, n=ns, axis=0, overwrite_x=True)
-            w *= ALPHA  # w = alpha x + (1 - alpha) z + u
-            w += u
-            z *= beta
+            y = self.MD @ vf
+            np.subtract(mb, y, out=y)  # M (b - D v)
+            w = sfft.irfft(self.DH_alpha @ y, n=ns, axis=0, overwrite_x=True)  # alpha (x - v)
             w += z
+            axpy(flat_u, w.reshape(-1), a=beta)  # w = z + (1 - alpha) u + alpha (x - v)
             np.clip(w, -thr, thr, out=u)  # u' = w - shrink(w)
             np.subtract(w, u, out=z)  # z' = shrink(w)
-            np.subtract(z, u, out=v)
         return z, u
+
+
+def _axpy(dtype):
+    """BLAS ``y += a x`` (in place, one pass) for contiguous 1-D arrays of ``dtype``."""
+    return sla_blas.saxpy if dtype == np.float32 else sla_blas.daxpy
 
 
 def encode(
