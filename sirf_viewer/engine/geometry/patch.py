@@ -222,7 +222,7 @@ def _patch_in_ball(mesh: Mesh, index: PatchIndex, center: int, ball: float) -> L
     """Faces with a corner within one edge of the Dijkstra ball, then fast marching on them."""
     reach = dijkstra(index.graph, directed=True, indices=center, limit=ball)
     in_ball = np.flatnonzero(np.isfinite(reach))
-    near = _as_set(np.r_[in_ball, _neighbours(index.graph, in_ball)], mesh.n_vertices)
+    near = _as_set(np.concatenate((in_ball, _neighbours(index.graph, in_ball))), mesh.n_vertices)
     face_ids = _as_set(_gather(index.vertex_face_ptr, index.vertex_faces, near), mesh.n_faces)
     face_ids = _drop_bow_ties(index, mesh.faces, face_ids)
     if face_ids.size == 0:
@@ -264,18 +264,24 @@ def _big_enough(patch: LocalPatch, radius: float) -> bool:
 
 def _gather(ptr: np.ndarray, values: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Concatenation of ``values[ptr[r]:ptr[r + 1]]`` over ``rows`` (a CSR row gather)."""
+    return values[_gather_positions(ptr, rows)]
+
+
+def _gather_positions(ptr: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(k,) int64 positions ``ptr[r] .. ptr[r + 1] - 1`` of every row in ``rows``, concatenated."""
     starts, stops = ptr[rows], ptr[rows + 1]
     lengths = stops - starts
-    if lengths.sum() == 0:
-        return np.zeros(0, dtype=values.dtype)
-    offsets = np.repeat(starts - np.r_[0, np.cumsum(lengths)[:-1]], lengths)
-    return values[np.arange(int(lengths.sum())) + offsets]
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.repeat(starts - np.concatenate(([0], np.cumsum(lengths)[:-1])), lengths)
+    return np.arange(total) + offsets
 
 
 def _neighbours(graph: sp.csr_matrix, vertices: np.ndarray) -> np.ndarray:
     """Vertices joined to any of ``vertices`` by an edge of positive length (with repeats)."""
-    ids = _gather(graph.indptr, graph.indices, vertices)
-    return ids[_gather(graph.indptr, graph.data, vertices) > 0]
+    pos = _gather_positions(graph.indptr, vertices)
+    return graph.indices[pos][graph.data[pos] > 0]
 
 
 def _as_set(ids: np.ndarray, size: int) -> np.ndarray:

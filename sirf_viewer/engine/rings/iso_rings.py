@@ -450,9 +450,10 @@ def _rings_of_point(
         worst = max(worst, ring_status)
         if loop is None:
             continue
-        f, b, gap = _resample(loop, seg, starts[level], n_samples)
+        arcs = _loop_arcs(loop, seg)
+        f, b, gap = _resample(arcs, loop, seg, starts[level], n_samples)
         if gap > on_ray and previous is not None:  # the ray stopped being shortest before d_i
-            f, b, _ = _resample(loop, seg, previous, n_samples)
+            f, b, _ = _resample(arcs, loop, seg, previous, n_samples)
         out_face[level] = patch.face_ids[f]
         out_bary[level] = b
         out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices[patch.faces[f]])
@@ -492,7 +493,8 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     nv = patch.vertices.shape[0]
     dF = d[F]  # (m, 3)
     above = dF[None, :, :] >= levels[:, None, None]  # (L, m, 3)
-    count = above.sum(axis=2)
+    as_int = above.view(np.int8)
+    count = as_int[:, :, 0] + as_int[:, :, 1] + as_int[:, :, 2]  # corners above (a bool sum over 3 is slow)
     lev, face = np.nonzero((count == 1) | (count == 2))
     ab = above[lev, face]  # (S, 3)
     odd_above = count[lev, face] == 1
@@ -614,28 +616,52 @@ def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: Local
     return result
 
 
-def _resample(loop: _Chain, seg: _Segments, target: np.ndarray, n_samples: int) -> tuple[np.ndarray, np.ndarray, float]:
+@dataclass
+class _LoopArcs:
+    """Arc-length table of one loop (shared by the two start-point searches of a ring)."""
+
+    a: np.ndarray  # (k, 3) segment start points
+    ab: np.ndarray  # (k, 3) segment vectors
+    length: np.ndarray  # (k,) segment lengths
+    length_sq: np.ndarray  # (k,) max(length**2, 1e-300)
+    cum: np.ndarray  # (k + 1,) arc length at each segment start, then the total
+
+
+def _loop_arcs(loop: _Chain, seg: _Segments) -> _LoopArcs:
+    idx = loop.idx
+    a = seg.start[idx]
+    ab = seg.end[idx] - a
+    length = np.sqrt(np.add.reduce(ab * ab, axis=1))  # = np.linalg.norm(ab, axis=1), without its overhead
+    cum = np.empty(idx.size + 1)
+    cum[0] = 0.0
+    np.cumsum(length, out=cum[1:])
+    return _LoopArcs(a, ab, length, np.maximum(length**2, 1e-300), cum)
+
+
+def _resample(
+    arcs: _LoopArcs, loop: _Chain, seg: _Segments, target: np.ndarray, n_samples: int
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Ns samples equally spaced in arc length from the loop point nearest ``target``.
 
     Returns faces (Ns,) int64 (patch faces), barycentric weights (Ns, 3) float64 and the
     distance from ``target`` to the start point (mesh units).
     """
     idx = loop.idx
-    a, b = seg.start[idx], seg.end[idx]
-    ab = b - a
-    seg_len = np.linalg.norm(ab, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    a, ab, seg_len, cum = arcs.a, arcs.ab, arcs.length, arcs.cum
     total = cum[-1]
-    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / np.maximum(seg_len**2, 1e-300), 0.0, 1.0)
-    gap = np.linalg.norm(a + t[:, None] * ab - target, axis=1)
+    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / arcs.length_sq, 0.0, 1.0)
+    off = a + t[:, None] * ab - target
+    gap = np.sqrt(np.add.reduce(off * off, axis=1))
     j0 = int(np.argmin(gap))
     s0 = cum[j0] + t[j0] * seg_len[j0]
     s = np.mod(s0 + total * np.arange(n_samples) / n_samples, total)
     j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, idx.size - 1)
-    w = np.where(seg_len[j] > 0, (s - cum[j]) / np.where(seg_len[j] > 0, seg_len[j], 1.0), 0.0)
+    lj = seg_len[j]
+    w = np.where(lj > 0, (s - cum[j]) / np.where(lj > 0, lj, 1.0), 0.0)
     w = np.clip(w, 0.0, 1.0)[:, None]
-    weights = (1.0 - w) * seg.start_bary[idx[j]] + w * seg.end_bary[idx[j]]
-    return seg.face[idx[j]], weights, float(gap[j0])
+    ij = idx[j]
+    weights = (1.0 - w) * seg.start_bary[ij] + w * seg.end_bary[ij]
+    return seg.face[ij], weights, float(gap[j0])
 
 
 def explain_rings(
