@@ -233,7 +233,7 @@ def test_objective_decreases_with_iterations_on_learned_atoms(learned):
         codes = sisc.encode(d, x[:30], n_iter=n_iter, precision="double")
         values.append(sum(sisc.objective(d.atoms[l], codes[:, l], xn[..., l], d.lam) for l in range(2)))
     assert all(a > b for a, b in zip(values, values[1:])), values
-    # the default iteration count is close to converged (TOSCA rings: +8.3% at 10, module docstring)
+    # the default iteration count is close to converged (TOSCA rings: +4.0% at 15, +8.3% at 10, module docstring)
     assert values[counts.index(sisc.DEFAULT_CODE_ITER)] < 1.15 * values[-1]
 
 
