@@ -12,7 +12,8 @@ of the render that shows the result:
   B shaded by feature distance;
 * ``idle_cpu_percent``: CPU time of the whole process (all threads) over ``--idle`` seconds of
   an idle event loop, in % of one core;
-* ``load_during_match_s`` (5k): File > Open B while a Match runs -> the new B drawn.
+* ``load_during_match_s`` (5k): File > Open B while a Match runs (in its worker process) -> the
+  new B drawn, ``--load-runs`` times, each ``--load-after`` seconds into a new Match.
 
 5k is the bundled demo pair; 80k is the demo shape subdivided twice (midpoint subdivision,
 75k vertices), written to a temporary folder. Wall and CPU seconds and the load average are
@@ -67,6 +68,18 @@ def hover(widget, pos) -> None:
 def cpu_seconds() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
+
+
+def process_cpu_seconds(pid: int | None) -> float | None:
+    """CPU seconds (user + system) of process ``pid`` so far, from /proc (None when it is gone)."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            fields = handle.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class Driver:
@@ -193,10 +206,17 @@ def bench_match(driver: Driver, clicks: int) -> dict:
     w = driver.window
     out = {}
     t0, cpu0 = time.monotonic(), cpu_seconds()
+    worker = {"cpu": None}
+
+    def matched() -> bool:  # also samples the worker process's CPU time until it ends
+        worker["cpu"] = process_cpu_seconds(w.compute.worker_pid()) or worker["cpu"]
+        return w.model.match is not None
+
     QTest.mouseClick(w.panel.match, Qt.LeftButton)
-    ok = driver.wait(lambda: w.model.match is not None, 1800)
+    ok = driver.wait(matched, 1800)
     out["match_s"] = round(time.monotonic() - t0, 2) if ok else None
-    out["match_cpu_s"] = round(cpu_seconds() - cpu0, 2)
+    out["match_cpu_s_app"] = round(cpu_seconds() - cpu0, 2)  # mostly this driver's event polling
+    out["match_cpu_s_worker"] = worker["cpu"]  # its last sample before the result arrived
     t0 = time.monotonic()
     driver.wait(lambda: w.model.match is not None and w.model.match.field is not None, 600)
     out["feature_field_after_match_s"] = round(time.monotonic() - t0, 3)
@@ -206,7 +226,7 @@ def bench_match(driver: Driver, clicks: int) -> dict:
     times = []
 
     def pick(x, y):  # only clicks that land on A select a match
-        side, vertex = w._pick_correspondence(x, y)
+        side, vertex = w.pick_correspondence(x, y)
         return vertex if side == "A" else None
 
     for pos in driver.front_points(plotter, V, clicks, seed=2, pick=pick):
@@ -239,27 +259,36 @@ def bench_idle(driver: Driver, seconds: float) -> dict:
     }
 
 
-def bench_load_during_match(driver: Driver, other_b: str) -> dict:
-    """Start a Match that is not cached, then open another B while it runs."""
+def bench_load_during_match(driver: Driver, files: tuple[str, str], runs: int, into: float) -> dict:
+    """``runs`` times: start a Match that is not cached, let it run ``into`` seconds, then open another
+    B (alternately ``files``); from the call of File > Open's handler to the new B drawn."""
     w = driver.window
     w.panel.method.setCurrentText("spectral")
-    w.match()
-    driver.wait(lambda: w.panel.bars["descriptors"].value() > 0 or w.panel.bars["coding"].value() > 0, 120)
-    driver.pump(2.0)
-    running = bool(w.compute_jobs)
-    old = w.shape("B")
-    t0 = time.perf_counter()
-    w.open_file("B", other_b)
-    ok = driver.wait(lambda: w.shape("B") is not old, 300)
-    seconds = time.perf_counter() - t0 if ok else None
-    if not ok:  # show where every thread is
-        import faulthandler
+    times, cpus, running, cancelled, loads = [], [], [], [], []
+    for k in range(runs):
+        w.match()
+        driver.wait(lambda: any(bar.value() > 0 for bar in w.panel.bars.values()), 120)
+        driver.pump(into)
+        running.append(bool(w.compute_jobs))
+        old = w.shape("B")
+        loads.append(round(os.getloadavg()[0], 2))
+        t0, cpu0 = time.perf_counter(), cpu_seconds()
+        w.open_file("B", files[k % 2])
+        ok = driver.wait(lambda: w.shape("B") is not old, 300)
+        times.append(round(time.perf_counter() - t0, 3) if ok else None)
+        cpus.append(round(cpu_seconds() - cpu0, 3))
+        if not ok:  # show where every thread is
+            import faulthandler
 
-        print("load during match: not done after 300 s; loader jobs", w.loader.pending(), file=sys.stderr)
-        faulthandler.dump_traceback(all_threads=True)
-    cancelled = driver.wait(lambda: not w.compute_jobs, 120)
+            print("load during match: not done after 300 s; loader jobs", w.loader.pending(), file=sys.stderr)
+            faulthandler.dump_traceback(all_threads=True)
+        cancelled.append(driver.wait(lambda: not w.compute_jobs, 120))
+        driver.wait(lambda: not w.loader.busy and not w.interactive.busy, 120)
+        driver.pump(0.5)
     return {
-        "load_during_match_s": None if seconds is None else round(seconds, 3),
+        "load_during_match_s": times,
+        "load_during_match_app_cpu_s": cpus,
+        "load_during_match_load_avg": loads,
         "match_was_running": running,
         "obsolete_match_cancelled_within_120s": cancelled,
     }
@@ -272,6 +301,8 @@ def main() -> int:
     parser.add_argument("--clicks", type=int, default=10)
     parser.add_argument("--idle", type=float, default=20.0)
     parser.add_argument("--no-match", action="store_true", help="skip Match, feature distances and load-during-match")
+    parser.add_argument("--load-runs", type=int, default=3, help="loads during a running Match (5k)")
+    parser.add_argument("--load-after", type=float, default=2.0, help="seconds into the Match before each load")
     parser.add_argument("--out", help="also write the JSON here")
     args = parser.parse_args()
     os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
@@ -290,7 +321,8 @@ def main() -> int:
             report["5k"] = bench_size(driver, demo_a, demo_b, args.clicks, with_match=not args.no_match)
             report["idle"] = bench_idle(driver, args.idle)
             if not args.no_match:
-                report["5k"].update(bench_load_during_match(driver, demo_a))
+                files = (demo_a, demo_b)
+                report["5k"].update(bench_load_during_match(driver, files, args.load_runs, args.load_after))
             driver.close()
         if "80k" in sizes:
             from _meshes import subdivide_arrays  # benchmarks/ is the script's folder

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -27,7 +26,6 @@ from PySide6.QtWidgets import QApplication, QFileDialog, QMessageBox
 
 from sirf_viewer.engine.api import viewer
 from sirf_viewer.engine.data.demo import write_off
-from sirf_viewer.engine.progress import report
 from sirf_viewer.gui.main_window import MainWindow
 from sirf_viewer.scene.colorbar import (
     color_bar_title,
@@ -43,12 +41,6 @@ from sirf_viewer.scene.layers import (
 from sirf_viewer.scene.picking import screen_bounds, world_to_display
 
 WAIT = 90_000  # ms; the machine is shared, engine jobs can be slow
-
-
-@dataclass
-class FakeMatch:
-    source_vertices: np.ndarray
-    target_vertices: np.ndarray
 
 
 def rgb(color) -> np.ndarray:
@@ -310,7 +302,7 @@ def test_hover_readout_shows_vertex_and_value(qtbot, pair):
     window = pair
     n = window.shape("A").mesh.n_vertices
     values = np.column_stack([np.arange(n) / n] * 8)
-    window._on_values("A", window.shape("A"), values)
+    window.model.set_values("A", window.shape("A"), values)
     plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
     target = front_vertex(plotter, mesh.vertices)
     window.perf.pop("hover_readout", None)
@@ -415,7 +407,7 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
     window = pair
     for key, offset in (("A", 0.0), ("B", 10.0)):
         n = window.shape(key).mesh.n_vertices
-        window._on_values(key, window.shape(key), np.column_stack([np.linspace(0, 1, n) + offset] * 8))
+        window.model.set_values(key, window.shape(key), np.column_stack([np.linspace(0, 1, n) + offset] * 8))
     ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
     assert np.allclose(ranges[0], ranges[1]) and ranges[0][0] < 0.1 and ranges[0][1] > 10.9
     p = window.panel
@@ -519,63 +511,83 @@ def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
 # --------------------------------------------------------------------------------- compute wiring
 
 
-def slow_match(calls: list, steps: int = 40, delay: float = 0.02):
-    def run_match(a, b, settings, dictionary=None, progress=None):
-        calls.append(settings)
-        for stage in ("descriptors", "dictionary", "coding", "matching"):
-            for k in range(steps + 1):
-                report(progress, stage, k / steps)
-                time.sleep(delay)
-        src = np.arange(0, a.mesh.n_vertices, 50)
-        return FakeMatch(src, src.copy())
-
-    return run_match
+def alive(pid: int | None) -> bool:
+    """True while process ``pid`` runs (not a zombie)."""
+    if pid is None:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            return handle.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
 
 
-def test_match_progress_cancel_and_menu(qtbot, pair, monkeypatch):
+def start_real_match(qtbot, window, trigger) -> int:
+    """Start a real Match (in the worker process) and wait until its first bar moves; returns the worker pid."""
+    trigger()
+    qtbot.waitUntil(lambda: any(bar.value() > 0 for bar in window.panel.bars.values()), timeout=WAIT)
+    pid = window.compute.worker_pid()
+    assert alive(pid)
+    return pid
+
+
+def test_match_progress_cancel_and_menu(qtbot, pair):
+    """Compute > Match runs the engine in a worker process (no Qt in it); its progress moves the bars
+    of the running stage only; Compute > Cancel stops it, resets the bars and ends the worker."""
     window = pair
-    calls: list = []
-    monkeypatch.setattr(viewer, "run_match", slow_match(calls, steps=400, delay=0.02))
-    window.actions_by_text["Match"].trigger()
-    qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
     p = window.panel
-    assert p.bars["coding"].value() == 0  # only the running stage moves
+    pid = start_real_match(qtbot, window, window.actions_by_text["Match"].trigger)
+    with open(f"/proc/{pid}/maps") as handle:
+        libraries = handle.read()
+    assert "libQt6" not in libraries and "PySide6" not in libraries and "libvtk" not in libraries
+    assert p.bars["matching"].value() == 0  # only the stages reached move
     assert not p.learn.isEnabled() and not window.learn_action.isEnabled() and p.cancel.isEnabled()
+    assert not window.match_action.isEnabled()
     window.actions_by_text["Cancel"].trigger()
     qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
     assert window.model.match is None and p.stage_label.text() == "cancelled"
     assert all(bar.value() == 0 for bar in p.bars.values())  # bug 13: no stale bars after Cancel
     assert p.learn.isEnabled() and p.match.isEnabled() and not p.cancel.isEnabled()
+    qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
 
 
-def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files, monkeypatch):
+def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files):
+    """A load during a Match is not delayed by it (the Match runs in another process) and cancels it."""
     window = pair
-    monkeypatch.setattr(viewer, "run_match", slow_match([], steps=2000, delay=0.02))  # ~160 s if not cancelled
-    window.match()
-    qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
+    pid = start_real_match(qtbot, window, window.match)
     old = window.shape("B")
     start = time.monotonic()
     window.open_file("B", mesh_files["a"])
     qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=10_000)
     assert time.monotonic() - start < 5.0  # did not wait behind the match
+    assert "shape" in window.views["B"].plotter.actors
     qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
-    assert window.model.match is None
+    assert window.model.match is None and window.panel.stage_label.text() == "cancelled"
+    qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
 
 
-def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch):
+def test_correspondence_colours_threshold_and_selection(qtbot, pair):
+    """A match with known wrong matches (antipodes) shown in the correspondence view: line colours,
+    accuracy, a typed threshold that applies on Enter and recolours only the lines, a click that
+    selects a match and shades B by feature distance; then Method > spectral re-matches for real."""
+    from sirf_viewer.engine.matching.pipeline import MatchResult
+    from sirf_viewer.model import MatchState
+
     window = pair
-    mesh = window.shape("A").mesh
+    a, b = window.shape("A"), window.shape("B")
+    mesh = a.mesh
     src = np.arange(0, mesh.n_vertices, 23)
     far = np.argmin(mesh.vertices @ mesh.vertices[src].T, axis=0)  # antipodes: error ~ the diameter
     wrong = np.arange(src.size) % 3 == 0
-    monkeypatch.setattr(
-        viewer, "run_match", lambda a, b, s, d=None, progress=None: FakeMatch(src, np.where(wrong, far, src))
-    )
-    window.set_ground_truth(viewer.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity"))
+    result = MatchResult(src, np.where(wrong, far, src), "SI-RF", "raw")
+    gt = viewer.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity")
+    window.set_ground_truth(gt)
+    errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, mesh)
     window.panel.n_lines.setValue(5000)
+    window.panel.n_match_samples.setValue(120)
     window.panel.flush()
-    qtbot.mouseClick(window.panel.match, Qt.LeftButton)
-    qtbot.waitUntil(lambda: window.model.match is not None, timeout=WAIT)
+    window.show_match(MatchState(window.match_settings(), result, errors, shapes=(a, b)))
+    assert window.tabs.currentIndex() == 1
     lines = lambda: np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
     assert (lines()[wrong] == rgb(WRONG_COLOR)).all() and (lines()[~wrong] == rgb(CORRECT_COLOR)).all()
     assert float(window.panel.accuracy.text()) == pytest.approx(1 - wrong.mean(), abs=1e-3)
@@ -590,46 +602,42 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     green = (lines() == rgb(CORRECT_COLOR)).all(axis=1)
     assert (green == (window.model.match.errors <= 1.0)).all() and green[wrong].any()  # re-coloured ...
     assert window.corr_plotter.actors["shape/a"] is shape_actor  # ... without redrawing the shapes
-    field_calls = []
-    monkeypatch.setattr(viewer, "feature_distance_field", lambda *a, **k: field_calls.append(1))
-    a = window.shape("A").mesh
-    qtbot.waitUntil(lambda: window.model.match.field is not None, timeout=WAIT)
-    target = front_vertex(window.corr_plotter, a.vertices)
-    click(qtbot, window.corr_plotter, widget_pos(window.corr_plotter, a.vertices[target]))
     mv = window.model.match
+    qtbot.waitUntil(lambda: mv.field is not None, timeout=WAIT)  # computed once, in the background
+    target = front_vertex(window.corr_plotter, mesh.vertices)
+    click(qtbot, window.corr_plotter, widget_pos(window.corr_plotter, mesh.vertices[target]))
     qtbot.waitUntil(lambda: mv.distance_b is not None, timeout=10_000)
-    assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors) and not field_calls
+    assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors)
+    shaded = window.corr_plotter.actors["shape/b"].mapper.dataset.point_data["values"]
+    assert np.allclose(shaded, mv.distance_b)
     window.set_ground_truth(None)
-    window.panel.method.setCurrentText("spectral")
+    window.panel.method.setCurrentText("spectral")  # a real match, in the worker process
     qtbot.waitUntil(
         lambda: (
             window.model.match is not None
             and window.model.match.settings.method == "spectral"
             and window.model.match.errors is None
         ),
-        timeout=WAIT,
+        timeout=4 * WAIT,
     )
     assert (lines() == rgb(NEUTRAL_COLOR)).all() and window.panel.accuracy.text() == "no ground truth"
+    assert window.model.match.field is not None  # the field came with the match from the worker
 
 
-def test_learn_button_runs_the_engine_learner(qtbot, pair, monkeypatch):
-    """Bug 1: Learn dictionary reaches run_learn with its arguments in the right slots."""
+def test_learn_menu_runs_the_engine_learner(qtbot, pair):
+    """Bug 1: Compute > Learn dictionary reaches the engine's learner with its options (a dictionary
+    of 4 bases per dimension comes back); what the worker computed is kept by the app's shapes."""
     window = pair
-    seen = {}
-    real = viewer.run_learn
-
-    def spy(a, b, seed=0, n_points=300, ring_params=None, progress=None, **options):
-        seen.update(n_points=n_points, options=options, progress=callable(progress))
-        return real(a, b, seed=seed, n_points=n_points, ring_params=ring_params, progress=progress, **options)
-
-    monkeypatch.setattr(viewer, "run_learn", spy)
     window.learn_points, window.learn_options = 30, dict(n_bases=4, n_iter=1)
+    assert window.shape("A").analysis.cached_value("descriptors") is None  # no shading in this window
     window.actions_by_text["Learn dictionary"].trigger()
+    assert not window.actions_by_text["Match"].isEnabled()
     qtbot.waitUntil(
-        lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown), timeout=WAIT
+        lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown), timeout=4 * WAIT
     )
-    assert not window.errors_shown
-    assert seen == {"n_points": 30, "options": {"n_bases": 4, "n_iter": 1}, "progress": True}
+    assert not window.errors_shown and window.panel.stage_label.text() == "dictionary ready"
+    assert window.dictionary.atoms.shape[:2] == (8, 4)
+    assert window.shape("A").analysis.cached_value("descriptors").shape == (window.shape("A").mesh.n_vertices, 8)
 
 
 def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_path):
@@ -654,7 +662,7 @@ def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     window = pair
     for key in "AB":
         n = window.shape(key).mesh.n_vertices
-        window._on_values(key, window.shape(key), np.column_stack([np.arange(n) * (c + 1.0) for c in range(8)]))
+        window.model.set_values(key, window.shape(key), np.column_stack([np.arange(n) * (c + 1.0) for c in range(8)]))
     combo = window.panel.descriptor
     combo.setFocus()
     QTest.keyClick(combo, Qt.Key_End)  # the last descriptor (AGD)
@@ -687,6 +695,8 @@ def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monk
     window.drop_files([mesh_files["a"]], view_b.mapToGlobal(view_b.rect().center()))
     qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=WAIT)
     assert window.shape("B").path == mesh_files["a"] and window.shape("A").path.endswith("demo_a.off")
-    window.actions_by_text["Quit"].trigger()
+    pid = start_real_match(qtbot, window, window.match)
+    window.actions_by_text["Quit"].trigger()  # quitting during a Match
     qtbot.waitUntil(lambda: not window.isVisible(), timeout=5000)
-    assert window.compute._thread.isFinished() and window.interactive._thread.isFinished()
+    assert not window.interactive.running and not window.loader.running and not window.compute.busy
+    qtbot.waitUntil(lambda: not alive(pid), timeout=5000)  # the worker process is gone with the window

@@ -13,6 +13,7 @@ feature field of the match shown). A load cancels the compute jobs it makes obso
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Callable
@@ -40,8 +41,10 @@ from sirf_viewer.scene.cameras import Frame, get_pose, set_pose, transfer_pose
 from sirf_viewer.scene.draw import apply_camera
 from sirf_viewer.scene.picking import SurfacePicker
 
+from . import compute_jobs
 from .cache import ResultCache, cache_key
 from .panel import ControlPanel, stage_bar
+from .process_runner import ProcessRunner
 from .views import View3D
 from .worker import TaskRunner
 
@@ -99,7 +102,7 @@ class MainWindow(QMainWindow):
         self.cache = ResultCache(cache_dir or None)
         #: per-shape disk cache of the engine (eigenpairs, descriptors, features), next to the results
         self.shape_cache_dir = os.path.join(cache_dir, "shapes") if cache_dir else None
-        self.compute = TaskRunner("sirf-compute", self)
+        self.compute = ProcessRunner("sirf-compute", self)  # Learn and Match: a worker process
         self.loader = TaskRunner("sirf-load", self)
         self.interactive = TaskRunner("sirf-interactive", self)
         self.features = TaskRunner("sirf-features", self)
@@ -757,7 +760,7 @@ class MainWindow(QMainWindow):
         self._record("hover_readout", stamp)
 
     def hover_correspondence(self, x: float, y: float, stamp: float | None = None) -> None:
-        side, vertex = self._pick_correspondence(x, y) if x >= 0 else (None, None)
+        side, vertex = self.pick_correspondence(x, y) if x >= 0 else (None, None)
         self.readout.setText(self.model.readout(side, vertex) if side else "")
         self._record("hover_readout", stamp)
 
@@ -815,11 +818,16 @@ class MainWindow(QMainWindow):
         return a, b
 
     def match_settings(self, descriptor: str | None = None, method: str | None = None) -> viewer.MatchSettings:
+        """The panel's match settings; the FPS sample count at most the vertices of the smaller shape."""
         p = self.panel
+        n_samples = p.n_match_samples.value()
+        for key in ("A", "B"):
+            if self.shape(key) is not None:
+                n_samples = min(n_samples, self.shape(key).mesh.n_vertices)
         return viewer.MatchSettings(
             descriptor=descriptor or p.match_descriptor.currentText(),
             method=method or p.method.currentText(),
-            n_samples=p.n_match_samples.value(),
+            n_samples=n_samples,
             seed=0,
             dictionary=self.dictionary_name or viewer.default_dictionary_tag(),
         )
@@ -838,10 +846,20 @@ class MainWindow(QMainWindow):
             return
         self.panel.reset_bars()
         self.panel.stage_label.setText("learning...")
+
+        def make_job():  # at the job's start: with what the analyses hold by then
+            pa, pb = compute_jobs.payload_of(a), compute_jobs.payload_of(b)
+            return functools.partial(compute_jobs.learn_job, pa, pb, 0, n_points, options)
+
+        def learned(outcome: compute_jobs.LearnOutcome) -> None:
+            compute_jobs.restore_into(a, outcome.cached_a)
+            compute_jobs.restore_into(b, outcome.cached_b)
+            self._on_learned(outcome.dictionary, key)
+
         self._track(
             self.compute.submit(
-                lambda progress: viewer.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
-                done=lambda d: self._on_learned(d, key),
+                make_job,
+                done=learned,
                 progress=self._on_progress,
                 error=lambda msg: self.show_error("Learning failed", msg),
                 cancelled=self._on_cancelled,
@@ -889,14 +907,16 @@ class MainWindow(QMainWindow):
         err_key = cache_key("errors", key, None if gt is None else (gt.label, gt.source.tobytes(), gt.target.tobytes()))
         dictionary = self.dictionary
 
-        def finish(payload) -> None:
-            result, errors = payload
+        def finish(outcome: compute_jobs.MatchOutcome) -> None:
+            compute_jobs.restore_into(a, outcome.cached_a)
+            compute_jobs.restore_into(b, outcome.cached_b)
+            result, errors = outcome.result, outcome.errors
             self.cache.put(key, result)
             if errors is not None:
                 self.cache.put(err_key, errors)
             if not self.model.match_applies(a, b):
                 return  # a shape was replaced while matching: the result is cached but no longer shown
-            state = MatchState(settings, result, errors, shapes=(a, b))
+            state = MatchState(settings, result, errors, shapes=(a, b), field=outcome.field)
             if show:
                 self.show_match(state)
             if then is not None:
@@ -904,24 +924,20 @@ class MainWindow(QMainWindow):
 
         cached, cached_errors = self.cache.get(key), self.cache.get(err_key)
         if cached is not None and (gt is None or cached_errors is not None):
-            finish((cached, cached_errors))
+            finish(compute_jobs.MatchOutcome(cached, cached_errors, None, {}, {}))
             return None
-        cache, shape_cache = self.cache, self.shape_cache_dir
+        cache, shape_cache = self.cache, self.shape_cache_dir or None
 
-        def job(progress):
-            result = cache.get(key)
-            if result is None:
-                extra = {"shape_cache": shape_cache} if shape_cache else {}
-                result = viewer.run_match(a, b, settings, dictionary, progress, **extra)
-            errors = None
-            if gt is not None:
-                errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh, progress)
-            return result, errors
+        def make_job():  # at the job's start: with what the analyses (and the cache) hold by then
+            pa, pb = compute_jobs.match_payloads(a, b, settings)
+            return functools.partial(
+                compute_jobs.match_job, pa, pb, settings, dictionary, gt, shape_cache, cache.get(key), show
+            )
 
         self.panel.reset_bars()
         return self._track(
             self.compute.submit(
-                job,
+                make_job,
                 done=finish,
                 progress=self._on_progress,
                 error=lambda msg: self.show_error("Matching failed", msg),
@@ -958,9 +974,11 @@ class MainWindow(QMainWindow):
         self._make_corr_pickers()
         self._show_accuracy()
         self.corr_plotter.render()
+        self.features.cancel()  # the field of a match no longer shown
+        if mv.field is not None:  # computed with the match, in the worker process
+            return
         a, b = mv.shapes
         dictionary = self.dictionary
-        self.features.cancel()  # the field of a match no longer shown
         self.features.submit(
             lambda progress: viewer.match_feature_field(a, b, mv.settings, dictionary, progress),
             done=lambda field: self.model.set_feature_field(mv, field),
@@ -1049,8 +1067,9 @@ class MainWindow(QMainWindow):
         self._show_accuracy()
         self.corr_plotter.render()
 
-    def _pick_correspondence(self, x: float, y: float) -> tuple[str | None, int | None]:
-        """(side, vertex) of the front surface under pixel ``(x, y)`` of the correspondence view."""
+    def pick_correspondence(self, x: float, y: float) -> tuple[str | None, int | None]:
+        """(side, vertex) of the front surface under display pixel ``(x, y)`` of the correspondence view
+        (``(None, None)`` off both shapes)."""
         hits = []
         for key in ("A", "B"):
             picker = self.corr_pickers.get(key)
@@ -1064,7 +1083,7 @@ class MainWindow(QMainWindow):
         return key, vertex
 
     def click_correspondence(self, x: float, y: float, stamp: float | None = None) -> None:
-        key, vertex = self._pick_correspondence(x, y)
+        key, vertex = self.pick_correspondence(x, y)
         if key == "A":
             self._corr_stamp = stamp if stamp is not None else time.perf_counter()
             self.model.select_match_near(vertex)

@@ -130,6 +130,11 @@ class TaskRunner(QObject):
         """Ids of the jobs queued or running."""
         return sorted(self._callbacks)
 
+    @property
+    def running(self) -> bool:
+        """True until :meth:`shutdown` stopped the thread."""
+        return self._thread.isRunning()
+
     def shutdown(self, wait_ms: int = 10000) -> None:
         """Cancel everything, stop the thread and wait for it (call on window close / app quit).
 
