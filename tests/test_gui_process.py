@@ -190,3 +190,35 @@ def test_the_worker_dies_with_a_killed_app(tmp_path):
     finally:
         if app.poll() is None:
             app.kill()
+
+
+def test_a_match_in_the_worker_is_the_match_in_process(qtbot, runner, tmp_path):
+    """The worker runs the same engine on the same arrays: the same map, bit for bit, and the values
+    it computed come back into the app's analyses."""
+    from functools import partial
+
+    import numpy as np
+    from conftest import icosphere
+
+    from sirf_viewer.engine.api import viewer
+    from sirf_viewer.engine.data.demo import write_off
+    from sirf_viewer.gui import compute_jobs
+
+    V, F = icosphere(3)
+    write_off(tmp_path / "a.off", V, F)
+    write_off(tmp_path / "b.off", V * [1.0, 0.8, 0.6], F)
+    settings = viewer.MatchSettings(descriptor="SI-RF", method="spectral", n_samples=100)
+    here = [viewer.load_shape(tmp_path / name) for name in ("a.off", "b.off")]
+    expected = viewer.run_match(here[0], here[1], settings)
+    a, b = (viewer.load_shape(tmp_path / name) for name in ("a.off", "b.off"))
+    payloads = compute_jobs.match_payloads(a, b, settings)
+    outcomes = []
+    job = partial(compute_jobs.match_job, *payloads, settings, None, None, None, None, True)
+    submit(runner, job, done=outcomes.append, error=pytest.fail)
+    qtbot.waitUntil(lambda: bool(outcomes), timeout=180_000)
+    got = outcomes[0]
+    assert np.array_equal(got.result.source_vertices, expected.source_vertices)
+    assert np.array_equal(got.result.target_vertices, expected.target_vertices)
+    assert got.field is not None and got.field.nearest.shape == (b.mesh.n_vertices,)
+    compute_jobs.restore_into(a, got.cached_a)
+    assert np.array_equal(a.analysis.cached_value("descriptors"), here[0].analysis.cached_value("descriptors"))
