@@ -21,6 +21,30 @@ from typing import Iterable, Iterator, Optional
 from . import CliError
 
 
+def current_umask() -> int:
+    """The process's file-mode creation mask, read without changing it.
+
+    Linux reports it in ``/proc/self/status`` (kernel >= 4.7). Elsewhere it is read by setting
+    and restoring it once, which another thread could observe; that is done at most once per
+    process (the mask is cached), at the first atomic write.
+    """
+    global _UMASK
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    if _UMASK is None:
+        _UMASK = os.umask(0o022)
+        os.umask(_UMASK)
+    return _UMASK
+
+
+_UMASK: Optional[int] = None
+
+
 def _same_file(a: str, b: str) -> bool:
     try:
         return os.path.samefile(a, b)
@@ -127,9 +151,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[str]:
     try:
         try:
             yield tmp
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; outputs get the usual mode
+            os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600 files; outputs get the usual mode
             os.replace(tmp, path)
         except OSError as exc:
             if exc.errno not in WRITE_ERRNOS:
@@ -158,10 +180,8 @@ def atomic_folder(path: str | os.PathLike) -> Iterator[str]:
     try:
         try:
             yield tmp
-            umask = os.umask(0)
-            os.umask(umask)
             if not os.path.isdir(path):
-                os.chmod(tmp, 0o777 & ~umask)
+                os.chmod(tmp, 0o777 & ~current_umask())
                 os.rename(tmp, path)
             else:
                 for name in sorted(os.listdir(tmp)):
