@@ -35,15 +35,18 @@ def meshes(tmp_path_factory):
     return {"src": str(src), "tgt": str(tgt), "tiny": str(tiny), "n": len(V), "perm": perm, "folder": folder}
 
 
+def _match(meshes, out, *options: str) -> int:
+    """``sirf match SRC TGT -o OUT OPTIONS...``; the exit code."""
+    return main(["match", meshes["src"], meshes["tgt"], "-o", str(out), *options])
+
+
 def _read_map(path):
     return np.loadtxt(path, dtype=np.int64, ndmin=2)
 
 
 def test_match_writes_file_ids(meshes, tmp_path):
     out = tmp_path / "map.txt"
-    assert (
-        main(["match", meshes["src"], meshes["tgt"], "-o", str(out), "--descriptor", "sihks", "--samples", "20"]) == 0
-    )
+    assert _match(meshes, out, "--descriptor", "sihks", "--samples", "20") == 0
     pairs = _read_map(out)
     assert pairs.shape == (20, 2)
     assert pairs[:, 0].min() >= 1 and pairs[:, 0].max() <= meshes["n"]  # never the unreferenced file vertex 0
@@ -55,47 +58,13 @@ def test_source_vertices_are_matched_exactly(meshes, tmp_path):
     ids = tmp_path / "ids.txt"
     ids.write_text("5\n17\n# a comment\n3\n")
     out = tmp_path / "map.txt"
-    assert (
-        main(
-            [
-                "match",
-                meshes["src"],
-                meshes["tgt"],
-                "-o",
-                str(out),
-                "--descriptor",
-                "sihks",
-                "--samples",
-                "10",
-                "--source-vertices",
-                str(ids),
-            ]
-        )
-        == 0
-    )
+    assert _match(meshes, out, "--descriptor", "sihks", "--samples", "10", "--source-vertices", str(ids)) == 0
     assert _read_map(out)[:, 0].tolist() == [5, 17, 3]
 
 
 def test_refined_gives_every_source_vertex(meshes, tmp_path):
     out = tmp_path / "map.txt"
-    assert (
-        main(
-            [
-                "match",
-                meshes["src"],
-                meshes["tgt"],
-                "-o",
-                str(out),
-                "--descriptor",
-                "sihks",
-                "--method",
-                "refined",
-                "--samples",
-                "100",
-            ]
-        )
-        == 0
-    )
+    assert _match(meshes, out, "--descriptor", "sihks", "--method", "refined", "--samples", "100") == 0
     pairs = _read_map(out)
     assert sorted(pairs[:, 0].tolist()) == list(range(1, meshes["n"] + 1))
     # the target is an exact permuted copy: the refined map should find most vertices exactly
@@ -105,25 +74,7 @@ def test_refined_gives_every_source_vertex(meshes, tmp_path):
 
 def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
-    assert (
-        main(
-            [
-                "match",
-                meshes["src"],
-                meshes["tgt"],
-                "-o",
-                str(out),
-                "--descriptor",
-                "sihks",
-                "--method",
-                "refined",
-                "--samples",
-                "100",
-                "--verbose",
-            ]
-        )
-        == 0
-    )
+    assert _match(meshes, out, "--descriptor", "sihks", "--method", "refined", "--samples", "100", "--verbose") == 0
     text = capsys.readouterr().out
     assert "refinement check: metric distortion" in text
     scores = text.split("scores: ")[1].split(";")[0]
@@ -149,66 +100,16 @@ def test_bad_mesh(meshes, tmp_path, capsys):
 
 def test_empty_and_out_of_range_source_vertices(meshes, tmp_path, capsys):
     out = tmp_path / "map.txt"
-    empty = tmp_path / "empty.txt"
-    empty.write_text("\n")
-    _fails(
-        [
-            "match",
-            meshes["src"],
-            meshes["tgt"],
-            "-o",
-            str(out),
-            "--descriptor",
-            "sihks",
-            "--samples",
-            "10",
-            "--source-vertices",
-            str(empty),
-        ],
-        capsys,
-        out,
-        "empty.txt",
-    )
-    far = tmp_path / "far.txt"
-    far.write_text("3\n100000\n")
-    _fails(
-        [
-            "match",
-            meshes["src"],
-            meshes["tgt"],
-            "-o",
-            str(out),
-            "--descriptor",
-            "sihks",
-            "--samples",
-            "10",
-            "--source-vertices",
-            str(far),
-        ],
-        capsys,
-        out,
-        "out of range",
-    )
-    removed = tmp_path / "removed.txt"
-    removed.write_text("0\n")  # the unreferenced vertex of the file
-    _fails(
-        [
-            "match",
-            meshes["src"],
-            meshes["tgt"],
-            "-o",
-            str(out),
-            "--descriptor",
-            "sihks",
-            "--samples",
-            "10",
-            "--source-vertices",
-            str(removed),
-        ],
-        capsys,
-        out,
-        "removed",
-    )
+    cases = {
+        "empty.txt": ("\n", "empty.txt"),
+        "far.txt": ("3\n100000\n", "out of range"),
+        "removed.txt": ("0\n", "removed"),
+    }
+    for name, (text, said) in cases.items():  # removed.txt: the unreferenced vertex 0 of the file
+        ids = tmp_path / name
+        ids.write_text(text)
+        args = ["--descriptor", "sihks", "--samples", "10", "--source-vertices", str(ids)]
+        _fails(["match", meshes["src"], meshes["tgt"], "-o", str(out), *args], capsys, out, said)
 
 
 def test_target_smaller_than_samples(meshes, tmp_path, capsys):
