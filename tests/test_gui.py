@@ -296,6 +296,15 @@ def test_click_draws_rings_and_typed_ring_count_applies_on_enter(qtbot, pair):
     QTest.keyClick(box, Qt.Key_Return)
     qtbot.waitUntil(lambda: side.rings is not None and side.rings.radii.size == 3, timeout=WAIT)
     assert "rings/click/3" not in plotter.actors
+    p = window.panel
+    for box, text in ((p.radius, "0.05"), (p.n_samples, "40")):
+        box.setFocus()
+        box.selectAll()
+        QTest.keyClicks(box, text)
+        QTest.keyClick(box, Qt.Key_Return)
+    p.flush()
+    qtbot.waitUntil(lambda: side.rings is not None and side.rings.positions.shape[2] == 40, timeout=WAIT)
+    assert side.rings.radii[-1] / side.rings.diameter == pytest.approx(0.05, rel=1e-6)
 
 
 def test_hover_readout_shows_vertex_and_value(qtbot, pair):
@@ -411,7 +420,9 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
     ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
     assert np.allclose(ranges[0], ranges[1]) and ranges[0][0] < 0.1 and ranges[0][1] > 10.9
     p = window.panel
-    p.range_mode.setCurrentText("manual")
+    p.range_mode.setFocus()
+    QTest.keyClick(p.range_mode, Qt.Key_End)  # shared -> manual
+    assert window.model.shading.range_mode == "manual"
     for box, text in ((p.range_min, "0.25"), (p.range_max, "0.75")):
         box.setFocus()
         box.selectAll()
@@ -420,7 +431,8 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
     p.flush()
     for key in "AB":
         assert np.allclose(window.views[key].plotter.actors["shape"].mapper.scalar_range, (0.25, 0.75))
-    p.range_mode.setCurrentText("auto")
+    p.range_mode.setFocus()
+    QTest.keyClick(p.range_mode, Qt.Key_Up)  # manual -> auto
     ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
     assert ranges[0][1] < 1.0 < ranges[1][0]
 
@@ -431,9 +443,13 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
 def test_view_toolbar_style_goto_and_copy(qtbot, pair):
     window = pair
     view = window.views["A"]
-    view.style.setCurrentText("wireframe")
+    smooth = mesh_pixels(view)
+    view.style.setFocus()
+    QTest.keyClick(view.style, Qt.Key_Down)
+    QTest.keyClick(view.style, Qt.Key_Down)  # smooth -> flat -> wireframe, by keyboard
     assert window.views["A"].plotter.actors["shape"].prop.style == "Wireframe"
-    view.style.setCurrentText("flat")
+    assert mesh_pixels(view).mean() < 0.8 * smooth.mean()  # the background shows through
+    QTest.keyClick(view.style, Qt.Key_Up)
     assert window.views["A"].plotter.actors["shape"].prop.interpolation.name.lower() == "flat"
     window.actions_by_text["Cycle surface (smooth/flat/wireframe)"].trigger()
     assert window.model.sides["B"].representation == "wireframe"
@@ -451,6 +467,66 @@ def test_view_toolbar_style_goto_and_copy(qtbot, pair):
     QApplication.clipboard().clear()
     window.actions_by_text["Copy view to clipboard"].trigger()
     assert not QApplication.clipboard().image().isNull()
+
+
+def mesh_pixels(view) -> np.ndarray:
+    """(h, w) bool: pixels of the rendered view that are not the white background."""
+    image = view.grab_image()
+    pixels = np.frombuffer(image.constBits(), np.uint8).reshape(image.height(), image.bytesPerLine())
+    rgb_pixels = pixels[:, : 3 * image.width()].reshape(image.height(), image.width(), 3).astype(int)
+    return (rgb_pixels < 235).any(axis=-1)
+
+
+def test_correspondence_toolbar_style_goto_reset_and_copy(qtbot, pair):
+    """Issue 12 item 11 in the correspondence view: smooth / flat / wireframe chosen with the keyboard
+    (fewer drawn pixels in wireframe), go to vertex (A's file id, Enter) selects that point's match,
+    Reset fits the view again after a zoom, Copy puts the view on the clipboard."""
+    from sirf_viewer.engine.matching.pipeline import MatchResult
+    from sirf_viewer.model import MatchState
+
+    window = pair
+    a, b = window.shape("A"), window.shape("B")
+    every = np.arange(a.mesh.n_vertices)
+    window.show_match(MatchState(window.match_settings(), MatchResult(every, every, "SI-RF", "raw"), shapes=(a, b)))
+    view, plotter = window.corr_view, window.corr_plotter
+    assert view.style.isVisible() and view.goto.isVisible()
+    qtbot.wait(100)
+    smooth = mesh_pixels(view)
+    view.style.setFocus()
+    QTest.keyClick(view.style, Qt.Key_Down)
+    assert window.model.correspondence_representation == "flat"
+    assert all(plotter.actors[n].prop.interpolation.name.lower() == "flat" for n in ("shape/a", "shape/b"))
+    flat = mesh_pixels(view)
+    QTest.keyClick(view.style, Qt.Key_Down)
+    assert all(plotter.actors[n].prop.style == "Wireframe" for n in ("shape/a", "shape/b"))
+    wire = mesh_pixels(view)
+    assert abs(flat.mean() - smooth.mean()) < 0.02 * smooth.mean()  # the same silhouettes ...
+    assert wire.mean() < 0.8 * smooth.mean()  # ... and the background shows through the wireframe
+    window.actions_by_text["Cycle surface (smooth/flat/wireframe)"].trigger()  # W on this tab: this view
+    assert window.model.correspondence_representation == "smooth" and view.style.currentText() == "smooth"
+    assert window.model.sides["A"].representation == "smooth"  # the shape views keep theirs
+    view.goto.setFocus()
+    QTest.keyClicks(view.goto, "17")
+    QTest.keyClick(view.goto, Qt.Key_Return)
+    mv = window.model.match
+    assert mv.highlight == int(a.mesh.clean_ids([17])[0]) and "pick/a" in plotter.actors
+    assert window.readout.text().startswith("A: vertex 17")
+    pick_a = np.asarray(plotter.actors["pick/a"].mapper.dataset.points).mean(axis=0)
+    assert np.linalg.norm(pick_a - a.mesh.vertices[mv.highlight]) < 0.05
+    view.goto.clear()
+    QTest.keyClicks(view.goto, "99999")
+    QTest.keyClick(view.goto, Qt.Key_Return)
+    assert "out of range" in window.statusBar().currentMessage() and mv.highlight == 17
+    before = mesh_pixels(view).mean()
+    plotter.camera.zoom(5.0)
+    plotter.render()
+    assert mesh_pixels(view).mean() > 1.5 * before
+    qtbot.mouseClick(view.reset, Qt.LeftButton)
+    assert abs(mesh_pixels(view).mean() - before) < 0.05 * before
+    QApplication.clipboard().clear()
+    qtbot.mouseClick(view.copy, Qt.LeftButton)
+    image = QApplication.clipboard().image()
+    assert (image.width(), image.height()) == tuple(plotter.window_size)
 
 
 def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, dialogs, monkeypatch, tmp_path):
@@ -481,18 +557,29 @@ def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, 
     monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (str(bad_dict), "")))
     window.actions_by_text["Load dictionary..."].trigger()
     assert "bad.npz" in dialogs[-1] and window.dictionary is None
+    good = viewer.default_dictionary_path()
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (good, "")))
+    window.actions_by_text["Load dictionary..."].trigger()
+    assert window.dictionary is not None and window.dictionary.atoms.ndim == 4
+    assert window.panel.dictionary_label.text() == "dictionary: default_dictionary.npz"
+    assert window.match_settings().dictionary == os.path.abspath(good)  # the match uses it
 
 
 def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
     window = pair
-    window.panel.n_features.setValue(6)
-    window.panel.flush()
+    p = window.panel
+    p.n_features.setFocus()
+    p.n_features.selectAll()
+    QTest.keyClicks(p.n_features, "6")
+    QTest.keyClick(p.n_features, Qt.Key_Return)
+    p.flush()
     window.actions_by_text["Toggle feature points"].trigger()
     plotter = window.views["A"].plotter
     qtbot.waitUntil(lambda: "rings/fps/3" in plotter.actors and "fps" in plotter.actors, timeout=WAIT)
     counts = [int(plotter.actors[f"rings/fps/{i}"].mapper.dataset.field_data["ring_count"][0]) for i in range(4)]
     assert counts == [6] * 4
-    window.actions_by_text["Toggle feature points"].trigger()
+    tick = QPoint(8, p.show_features.height() // 2)
+    qtbot.mouseClick(p.show_features, Qt.LeftButton, pos=tick)  # the checkbox: off
     assert not any(n.startswith("rings/fps/") or n == "fps" for n in plotter.actors)
     window.actions_by_text["Correspondence tab"].trigger()
     assert window.tabs.currentIndex() == 1
@@ -501,6 +588,10 @@ def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
     window.actions_by_text["Link cameras"].trigger()
     assert not window.cameras_linked
     window.actions_by_text["Link cameras"].trigger()
+    assert window.cameras_linked
+    qtbot.mouseClick(p.link_cameras, Qt.LeftButton, pos=QPoint(8, p.link_cameras.height() // 2))
+    assert not window.cameras_linked and not p.link_cameras.isChecked()
+    qtbot.mouseClick(p.link_cameras, Qt.LeftButton, pos=QPoint(8, p.link_cameras.height() // 2))
     assert window.cameras_linked
     window.actions_by_text["Reset camera A"].trigger()
     window.actions_by_text["Reset camera B"].trigger()
@@ -549,6 +640,11 @@ def test_match_progress_cancel_and_menu(qtbot, pair):
     assert all(bar.value() == 0 for bar in p.bars.values())  # bug 13: no stale bars after Cancel
     assert p.learn.isEnabled() and p.match.isEnabled() and not p.cancel.isEnabled()
     qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
+    pid = start_real_match(qtbot, window, lambda: qtbot.mouseClick(p.match, Qt.LeftButton))  # the buttons
+    qtbot.mouseClick(p.cancel, Qt.LeftButton)
+    qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
+    assert window.model.match is None and p.stage_label.text() == "cancelled" and p.match.isEnabled()
+    qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
 
 
 def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files):
@@ -583,9 +679,13 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair):
     gt = viewer.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity")
     window.set_ground_truth(gt)
     errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, mesh)
-    window.panel.n_lines.setValue(5000)
-    window.panel.n_match_samples.setValue(120)
-    window.panel.flush()
+    p = window.panel
+    for box, text in ((p.n_lines, "5000"), (p.n_match_samples, "120")):
+        box.setFocus()
+        box.selectAll()
+        QTest.keyClicks(box, text)
+        QTest.keyClick(box, Qt.Key_Return)
+    p.flush()
     window.show_match(MatchState(window.match_settings(), result, errors, shapes=(a, b)))
     assert window.tabs.currentIndex() == 1
     lines = lambda: np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
@@ -610,8 +710,15 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair):
     assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors)
     shaded = window.corr_plotter.actors["shape/b"].mapper.dataset.point_data["values"]
     assert np.allclose(shaded, mv.distance_b)
+    mesh_b = b.mesh.vertices + (
+        np.asarray(window.corr_plotter.actors["shape/b"].mapper.dataset.points) - b.mesh.vertices
+    ).mean(axis=0)
+    hover(window.corr_plotter, widget_pos(window.corr_plotter, mesh_b[front_vertex(window.corr_plotter, mesh_b)]))
+    qtbot.waitUntil(lambda: window.readout.text().startswith("B: vertex"), timeout=5000)
+    assert window.readout.text().startswith("B: vertex") and "feature distance" in window.readout.text()
     window.set_ground_truth(None)
-    window.panel.method.setCurrentText("spectral")  # a real match, in the worker process
+    p.method.setFocus()
+    QTest.keyClick(p.method, Qt.Key_Down)  # raw -> spectral: a real match, in the worker process
     qtbot.waitUntil(
         lambda: (
             window.model.match is not None
@@ -622,6 +729,14 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair):
     )
     assert (lines() == rgb(NEUTRAL_COLOR)).all() and window.panel.accuracy.text() == "no ground truth"
     assert window.model.match.field is not None  # the field came with the match from the worker
+    assert lines().shape[0] == window.model.match.result.source_vertices.size  # all of them (typed 5000)
+    p.match_descriptor.setFocus()
+    QTest.keyClick(p.match_descriptor, Qt.Key_Down)  # SI-RF -> SI-HKS: matched again
+    qtbot.waitUntil(
+        lambda: window.model.match is not None and window.model.match.settings.descriptor == "SI-HKS",
+        timeout=4 * WAIT,
+    )
+    assert window.model.match.settings.method == "spectral" and window.model.match.settings.n_samples == 120
 
 
 def test_learn_menu_runs_the_engine_learner(qtbot, pair):
@@ -658,6 +773,51 @@ def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_p
     assert second.scale.value() == 3.0 and second.transparent.isChecked() and second.what.currentData() == "B"
 
 
+def test_export_dialog_driven_by_keyboard_and_mouse(qtbot, pair, tmp_path, monkeypatch):
+    """File > Export figure... with the real dialog: the view chosen by keyboard, the file by the
+    "..." button, the resolution typed, transparency by a click, OK by a click -> a transparent PNG."""
+    from PIL import Image
+    from PySide6.QtCore import QTimer
+    from PySide6.QtWidgets import QDialogButtonBox, QPushButton
+
+    window = pair
+    os.makedirs(tmp_path / "figs")
+    monkeypatch.setattr(
+        QFileDialog, "getSaveFileName", staticmethod(lambda *a, **k: (str(tmp_path / "figs" / "chosen"), ""))
+    )
+    steps = []
+
+    def drive() -> None:
+        dialog = QApplication.activeModalWidget()
+        try:
+            dialog.what.setFocus()
+            QTest.keyClick(dialog.what, Qt.Key_Down)  # Shape A view -> Shape B view
+            steps.append(dialog.what.currentData())
+            browse = next(b for b in dialog.findChildren(QPushButton) if b.text() == "...")
+            qtbot.mouseClick(browse, Qt.LeftButton)
+            dialog.scale.setFocus()
+            dialog.scale.selectAll()
+            QTest.keyClicks(dialog.scale, "2")
+            box = dialog.transparent
+            qtbot.mouseClick(box, Qt.LeftButton, pos=QPoint(8, box.height() // 2))
+            steps.append(box.isChecked())
+            qtbot.mouseClick(dialog.findChild(QDialogButtonBox).button(QDialogButtonBox.Ok), Qt.LeftButton)
+        finally:
+            if dialog.isVisible():
+                dialog.reject()
+
+    QTimer.singleShot(300, drive)
+    window.actions_by_text["Export figure..."].trigger()  # modal: returns when the dialog is closed
+    assert steps == ["B", True]
+    out = tmp_path / "figs" / "chosen.png"
+    with Image.open(out) as png:
+        w, h = window.views["B"].plotter.window_size
+        assert png.size == (2 * w, 2 * h) and png.mode == "RGBA"
+        alpha = np.asarray(png)[..., 3]
+    assert (alpha == 0).mean() > 0.3 and (alpha == 255).mean() > 0.05  # background clear, mesh opaque
+    assert window.settings.value("export/folder") == str(tmp_path / "figs")
+
+
 def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     window = pair
     for key in "AB":
@@ -678,6 +838,20 @@ def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     assert plotter.actors["shape"].mapper.lookup_table.GetTableValue(0) != before
 
 
+def drop(window, target, paths) -> None:
+    """A drag-enter and a drop of ``paths`` (file URLs) at the centre of widget ``target``."""
+    from PySide6.QtCore import QMimeData, QPointF, QUrl
+    from PySide6.QtGui import QDragEnterEvent, QDropEvent
+
+    mime = QMimeData()
+    mime.setUrls([QUrl.fromLocalFile(p) for p in paths])
+    pos = window.mapFromGlobal(target.mapToGlobal(target.rect().center()))
+    enter = QDragEnterEvent(QPointF(pos), Qt.CopyAction, mime, Qt.LeftButton, Qt.NoModifier)
+    QApplication.sendEvent(window, enter)
+    assert enter.isAccepted()
+    QApplication.sendEvent(window, QDropEvent(QPointF(pos), Qt.CopyAction, mime, Qt.LeftButton, Qt.NoModifier))
+
+
 def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monkeypatch, mesh_files):
     window = make_window(qtbot, tmp_path, auto_shading=False)
     window.actions_by_text["Open demo pair"].trigger()
@@ -692,7 +866,7 @@ def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monk
     assert window.ground_truth.source.size == len(range(1, n + 1, 7)) and "a.vts" in window.ground_truth.label
     old = window.shape("B")
     view_b = window.views["B"]
-    window.drop_files([mesh_files["a"]], view_b.mapToGlobal(view_b.rect().center()))
+    drop(window, view_b, [mesh_files["a"]])  # a real drag-enter + drop over view B
     qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=WAIT)
     assert window.shape("B").path == mesh_files["a"] and window.shape("A").path.endswith("demo_a.off")
     pid = start_real_match(qtbot, window, window.match)

@@ -17,11 +17,11 @@ import functools
 import os
 import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 from PySide6.QtCore import QSettings, QStandardPaths, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QKeySequence
+from pyvistaqt import QtInteractor
 from PySide6.QtWidgets import (
     QDockWidget,
     QFileDialog,
@@ -35,7 +35,8 @@ from PySide6.QtWidgets import (
 
 from sirf_viewer import scene
 from sirf_viewer.engine.api import viewer
-from sirf_viewer.model import MatchState, ViewerModel
+from sirf_viewer.engine.coding.sisc import Dictionary
+from sirf_viewer.model import CORRESPONDENCE, MatchState, ViewerModel
 from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 from sirf_viewer.scene.cameras import Frame, get_pose, set_pose, transfer_pose
 from sirf_viewer.scene.draw import apply_camera
@@ -108,7 +109,7 @@ class MainWindow(QMainWindow):
         self.features = TaskRunner("sirf-features", self)
         self.model = ViewerModel(viewer.descriptor_names())
         self.demo = viewer.demo_files()
-        self.dictionary: Any = None
+        self.dictionary: Dictionary | None = None
         self.dictionary_name = ""  # "" = the shipped default (if any); else a path or "learned:..."
         self.learn_points = 300  # FPS points per shape used to learn a dictionary
         self.learn_options: dict = {}  # extra engine learn_dictionary options (tests: few iterations)
@@ -132,7 +133,7 @@ class MainWindow(QMainWindow):
     # ------------------------------------------------------------------ UI
 
     @property
-    def plotters(self) -> dict[str, Any]:
+    def plotters(self) -> dict[str, QtInteractor]:
         """The ``QtInteractor`` of views "A", "B" and "correspondence"."""
         return {"A": self.views["A"].plotter, "B": self.views["B"].plotter, "correspondence": self.corr_plotter}
 
@@ -148,8 +149,7 @@ class MainWindow(QMainWindow):
             self.specs[key] = scene.ViewSpec()
         self.tabs.addTab(pair, "Shapes")
         self.corr_view = View3D("Correspondence: click a point of A to select its match")
-        self.corr_view.style.setVisible(False)
-        self.corr_view.goto.setVisible(False)
+        self.corr_view.goto.setToolTip("Select the match of shape A's vertex with this 0-based file id (Enter)")
         self.corr_plotter = self.corr_view.plotter
         self.corr_spec: scene.ViewSpec | None = None
         self._corr_drawn_aspect = 1.6
@@ -242,6 +242,8 @@ class MainWindow(QMainWindow):
         self.corr_view.clicked.connect(self.click_correspondence)
         self.corr_view.hovered.connect(self.hover_correspondence)
         self.corr_view.reset_requested.connect(self.reset_correspondence_camera)
+        self.corr_view.representation_changed.connect(lambda rep: m.set_representation(CORRESPONDENCE, rep))
+        self.corr_view.goto_requested.connect(self.go_to_match)
         ev = m.events
         ev.shape.connect(lambda e: self._on_shape(e.key))
         ev.values.connect(lambda e: self._on_values_event(e.key))
@@ -249,7 +251,7 @@ class MainWindow(QMainWindow):
         ev.rings.connect(lambda e: self._on_rings(e.key))
         ev.ring_settings.connect(lambda e: self.refresh_rings())
         ev.shading.connect(lambda e: self.redraw_shading())
-        ev.representation.connect(lambda e: self.redraw_shading(only=e.key))
+        ev.representation.connect(lambda e: self._on_representation(e.key))
         ev.match.connect(lambda e: self._on_match())
         ev.highlight.connect(lambda e: self._on_highlight())
         ev.threshold.connect(lambda e: self._on_threshold())
@@ -274,7 +276,7 @@ class MainWindow(QMainWindow):
     def ground_truth(self) -> viewer.GroundTruth | None:
         return self.model.ground_truth
 
-    def shape(self, key: str):
+    def shape(self, key: str) -> viewer.LoadedShape | None:
         """The engine ``LoadedShape`` shown on side ``key`` (None when empty)."""
         return self.model.sides[key].shape
 
@@ -578,12 +580,20 @@ class MainWindow(QMainWindow):
             p.show_range(min(r[0] for r in ranges), max(r[1] for r in ranges))
 
     def cycle_representation(self) -> None:
-        """Smooth -> flat -> wireframe -> smooth on both shape views (the W key)."""
+        """Smooth -> flat -> wireframe -> smooth on the views of the tab shown (the W key)."""
         order = ("smooth", "flat", "wireframe")
-        current = self.model.sides["A"].representation
-        nxt = order[(order.index(current) + 1) % len(order)]
-        for key in ("A", "B"):
-            self.views[key].style.setCurrentText(nxt)
+        keys = (CORRESPONDENCE,) if self.tabs.currentIndex() == 1 else ("A", "B")
+        nxt = order[(order.index(self.model.representation(keys[0])) + 1) % len(order)]
+        for key in keys:
+            (self.corr_view if key == CORRESPONDENCE else self.views[key]).style.setCurrentText(nxt)
+
+    def _on_representation(self, key: str) -> None:
+        """Model event: the surface style of view ``key`` changed -- redraw only its shape actors."""
+        if key != CORRESPONDENCE:
+            self.redraw_shading(only=key)
+            return
+        self._redraw_corr_layers(("shape/",))
+        self.corr_plotter.render()
 
     # -------------------------------------------------------------- rings
 
@@ -1007,7 +1017,7 @@ class MainWindow(QMainWindow):
         if mv.errors is not None:
             label += f"  {np.mean(np.asarray(mv.errors) <= threshold):.1%} correct"
         distance = mv.distance_b if mv is self.model.match else None
-        return scene.correspondence_view(
+        spec = scene.correspondence_view(
             a,
             b,
             mv.result.source_vertices,
@@ -1021,6 +1031,10 @@ class MainWindow(QMainWindow):
             scalars_b_title="feature distance" if distance is not None else None,
             aspect=aspect or self._corr_aspect(),
         )
+        for layer in spec.layers:
+            if layer.name.startswith("shape/"):
+                layer.representation = self.model.correspondence_representation
+        return spec
 
     def _corr_aspect(self) -> float:
         """Width / height of the correspondence view (the tab pages share one size, shown or not)."""
@@ -1087,6 +1101,18 @@ class MainWindow(QMainWindow):
         if key == "A":
             self._corr_stamp = stamp if stamp is not None else time.perf_counter()
             self.model.select_match_near(vertex)
+
+    def go_to_match(self, file_id: int) -> None:
+        """Select the match of A's vertex with 0-based file id ``file_id`` (the correspondence view's box)."""
+        try:
+            self._corr_stamp = time.perf_counter()
+            self.model.select_match_of_file_vertex(file_id)
+        except ValueError as exc:
+            self._corr_stamp = None
+            self.statusBar().showMessage(str(exc), 8000)
+            return
+        mv = self.model.match
+        self.readout.setText(self.model.readout("A", int(np.asarray(mv.result.source_vertices)[mv.highlight])))
 
     def highlight_source_vertex(self, vertex: int) -> None:
         """Select the match of the matched A point nearest to ``vertex`` (B is shaded by feature distance)."""

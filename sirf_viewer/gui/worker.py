@@ -14,18 +14,18 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
 from PySide6.QtCore import QObject, QThread, Signal, Slot
 
 from sirf_viewer.engine.progress import Cancelled
 
-Job = Callable[[Callable[[str, float], None]], Any]
+Job = Callable[[Callable[[str, float], None]], object]
 
 
 @dataclass
 class _Callbacks:
-    done: Optional[Callable[[Any], None]]
+    done: Optional[Callable[[object], None]]
     error: Optional[Callable[[str], None]]
     progress: Optional[Callable[[str, float], None]]
     cancelled: Optional[Callable[[], None]]

@@ -2,6 +2,7 @@
 
 from .events import EmitterGroup, Event, EventEmitter
 from .viewer_model import (
+    CORRESPONDENCE,
     RANGE_MODES,
     REPRESENTATIONS,
     SIDES,
@@ -13,6 +14,7 @@ from .viewer_model import (
 )
 
 __all__ = [
+    "CORRESPONDENCE",
     "RANGE_MODES",
     "REPRESENTATIONS",
     "SIDES",

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-Callback = Callable[["Event"], Any]
+Callback = Callable[["Event"], object]
 
 
 class Event:

@@ -21,13 +21,24 @@ Events (each carries the keyword arguments named):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .events import EmitterGroup
 
+if TYPE_CHECKING:  # engine types, named only (the model imports no engine module at run time)
+    from sirf_viewer.engine.api.viewer import (
+        FeatureField,
+        GroundTruth,
+        LoadedShape,
+        MatchSettings,
+        RingResult,
+    )
+    from sirf_viewer.engine.matching.pipeline import MatchResult
+
 SIDES = ("A", "B")
+CORRESPONDENCE = "correspondence"  # the key of the correspondence view (where a view is meant)
 RANGE_MODES = ("shared", "auto", "manual")
 REPRESENTATIONS = ("smooth", "flat", "wireframe")
 AUTO_PERCENTILES = (2.0, 98.0)
@@ -37,10 +48,10 @@ AUTO_PERCENTILES = (2.0, 98.0)
 class ShapeState:
     """One side: the loaded shape (engine ``LoadedShape``), its descriptors, selection and rings."""
 
-    shape: Any = None
+    shape: LoadedShape | None = None
     values: np.ndarray | None = None  # (n_vertices, n_descriptors) float64
     picked: int | None = None  # selected cleaned vertex id
-    rings: Any = None  # engine RingResult of ``picked``
+    rings: RingResult | None = None  # the rings of ``picked``
     representation: str = "smooth"
 
     @property
@@ -89,11 +100,11 @@ class MatchState:
     (None until computed) from which ``distance_b`` (n_vertices_b,) is taken.
     """
 
-    settings: Any
-    result: Any
+    settings: MatchSettings
+    result: MatchResult
     errors: np.ndarray | None = None
     highlight: int | None = None
-    field: Any = None
+    field: FeatureField | None = None
     distance_b: np.ndarray | None = None
     shapes: tuple = ()  # the (A, B) LoadedShapes it was computed on
 
@@ -135,20 +146,22 @@ class ViewerModel:
         self.match: MatchState | None = None
         self.threshold = 0.15
         self.n_lines = 150
-        self.ground_truth: Any = None
+        #: surface style of the two shapes in the correspondence view (one of REPRESENTATIONS)
+        self.correspondence_representation = "smooth"
+        self.ground_truth: GroundTruth | None = None
 
     # ------------------------------------------------------------ shapes
 
-    def shape(self, key: str):
+    def shape(self, key: str) -> LoadedShape | None:
         return self.sides[key].shape
 
-    def set_shape(self, key: str, shape: Any) -> None:
+    def set_shape(self, key: str, shape: LoadedShape | None) -> None:
         """Show ``shape`` on side ``key``; its old values, selection and rings go, and so does the match."""
         self.sides[key] = ShapeState(shape=shape, representation=self.sides[key].representation)
         self.events.shape(key=key)
         self.clear_match()
 
-    def set_values(self, key: str, shape: Any, values: np.ndarray) -> bool:
+    def set_values(self, key: str, shape: LoadedShape, values: np.ndarray) -> bool:
         """Per-vertex descriptors of ``shape``; ignored (False) when side ``key`` shows another shape."""
         side = self.sides[key]
         if side.shape is not shape:
@@ -175,7 +188,7 @@ class ViewerModel:
         side.picked, side.rings = vertex, None
         self.events.selection(key=key)
 
-    def set_rings(self, key: str, shape: Any, vertex: int, rings: Any) -> bool:
+    def set_rings(self, key: str, shape: LoadedShape, vertex: int, rings: RingResult) -> bool:
         """Rings of ``vertex`` on ``shape``; ignored (False) when stale (another shape or vertex)."""
         side = self.sides[key]
         if side.shape is not shape or side.picked != vertex:
@@ -275,12 +288,21 @@ class ViewerModel:
         lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
         return (lo, hi) if hi > lo else (lo, lo + 1.0)
 
+    def representation(self, key: str) -> str:
+        """Surface style of view ``key`` ("A", "B" or "correspondence")."""
+        return self.correspondence_representation if key == CORRESPONDENCE else self.sides[key].representation
+
     def set_representation(self, key: str, representation: str) -> None:
+        """Surface style of view ``key`` ("A", "B" or "correspondence"); emits ``representation(key=...)``."""
         if representation not in REPRESENTATIONS:
             raise ValueError(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
-        if self.sides[key].representation != representation:
+        if self.representation(key) == representation:
+            return
+        if key == CORRESPONDENCE:
+            self.correspondence_representation = representation
+        else:
             self.sides[key].representation = representation
-            self.events.representation(key=key)
+        self.events.representation(key=key)
 
     # ------------------------------------------------------------- match
 
@@ -293,7 +315,7 @@ class ViewerModel:
         if self.match is not None:
             self.set_match(None)
 
-    def match_applies(self, shape_a: Any, shape_b: Any) -> bool:
+    def match_applies(self, shape_a: LoadedShape, shape_b: LoadedShape) -> bool:
         """True when A and B still show ``shape_a`` and ``shape_b`` (a result for them may be shown)."""
         return self.sides["A"].shape is shape_a and self.sides["B"].shape is shape_b
 
@@ -310,7 +332,18 @@ class ViewerModel:
         self.events.highlight()
         return mv.highlight
 
-    def set_feature_field(self, match: MatchState, feature_field: Any) -> bool:
+    def select_match_of_file_vertex(self, file_id: int) -> int:
+        """Select the match whose A point is nearest to A's vertex with 0-based file id ``file_id``
+        (go to vertex in the correspondence view); returns the match's index.
+
+        Raises ValueError (naming the id) without a match or when the id is not a vertex of A.
+        """
+        if self.match is None:
+            raise ValueError("no correspondence shown yet: run Match first")
+        vertex = int(self.sides["A"].mesh.clean_ids([int(file_id)])[0])
+        return int(self.select_match_near(vertex))
+
+    def set_feature_field(self, match: MatchState, feature_field: FeatureField) -> bool:
         """The feature field of ``match`` arrived; ignored (False) when another match is shown."""
         if self.match is not match:
             return False

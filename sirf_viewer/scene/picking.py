@@ -43,6 +43,7 @@ class SurfacePicker:
         self.renderer = renderer
         self.actor = actor
         mapper = actor.GetMapper()
+        mapper.Update()  # a mapper fed through a pipeline (shaded with scalars) is empty until it runs
         dataset = getattr(mapper, "dataset", None) or mapper.GetInputDataObject(0, 0)
         self._points = np.asarray(_points_of(dataset))
         self._faces = _faces_of(dataset)
