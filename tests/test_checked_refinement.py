@@ -176,7 +176,8 @@ def test_checked_refinement_keeps_a_good_refinement(analysed_pair):
         source, target, src_points, tgt_points, matched, None, d_src, d_tgt, ts, tt, RefineParams(k_init=10, k_final=40)
     )
     assert quality["kept"] != "seed"
-    assert quality["scores"][quality["kept"]] == min(quality["scores"].values())
+    assert quality["scores"][quality["kept"]] <= quality["scores"]["seed"]
+    assert set(quality["mean_distortion"]) == set(quality["scores"])
     seed_map = tgt_points[matched][nearest_points(source.edge_graph, src_points)]
     assert np.mean(dense == truth) > 0.9 > np.mean(seed_map == truth)
 
@@ -195,3 +196,57 @@ def test_distortion_slack_forgives_snapping_only(bumpy):
     small = map_distortion(dist, dist, matched, slack=np.full(n, 0.01 * dist.max()))
     assert 0.0 < small < plain
     assert map_distortion(dist, dist, matched, slack=np.full(n, dist.max())) == 0.0
+
+
+def test_gross_distortion_ignores_small_errors_and_counts_wrong_matches(bumpy):
+    """A map off by one point everywhere (small errors) has no gross share but a mean
+    distortion; a map exact except for 10% random matches has a gross share."""
+    from sirf_viewer.engine.matching.correspondence import gross_distortion
+
+    *_, dist = bumpy
+    n = dist.shape[0]
+    same = np.arange(n)
+    assert gross_distortion(dist, dist, same, 0.1) == 0.0
+    assert gross_distortion(dist, 2.5 * dist, same, 0.1) == 0.0  # scale free
+    nearest = np.argsort(dist, axis=1)[:, 1]  # every point sent to its nearest other point
+    # a pair's distance changes by at most the two moves (triangle inequality)
+    threshold = 2.0 * dist[same, nearest].max() / dist.max() * 1.001
+    assert threshold < 0.5
+    assert map_distortion(dist, dist, nearest) > 0.0
+    assert gross_distortion(dist, dist, nearest, threshold) == 0.0
+    rng = np.random.default_rng(4)
+    shares = []
+    for share in (0.1, 0.3, 0.6):
+        matched = same.copy()
+        wrong = rng.random(n) < share
+        matched[wrong] = rng.integers(0, n, int(wrong.sum()))
+        shares.append(gross_distortion(dist, dist, matched, threshold))
+    assert 0.0 < shares[0] < shares[1] < shares[2] <= 1.0
+    with pytest.raises(CorrespondenceError):
+        gross_distortion(dist, dist, same, 0.0)
+    with pytest.raises(CorrespondenceError):
+        gross_distortion(dist, dist, same[:5], 0.1)
+
+
+def test_choose_map_prefers_plain_zoomout_and_keeps_the_seed_only_when_better():
+    from sirf_viewer.engine.matching.pipeline import PLAIN_MARGIN, SEED_MARGIN, choose_map
+
+    # equal gross shares: the finer share decides, plain ZoomOut within the margin
+    fine = {"seed": 0.5, "zoomout": 0.2, "zoomout-all": 0.2 - 0.5 * PLAIN_MARGIN}
+    assert choose_map({"seed": 0.0, "zoomout": 0.0, "zoomout-all": 0.0}, fine) == "zoomout"
+    fine["zoomout-all"] = 0.2 - 2 * PLAIN_MARGIN
+    assert choose_map({"seed": 0.0, "zoomout": 0.0, "zoomout-all": 0.0}, fine) == "zoomout-all"
+    # a lower gross share wins whatever the finer one says
+    assert choose_map({"seed": 0.5, "zoomout": 0.3, "zoomout-all": 0.2, "reoriented": 0.1}) == "reoriented"
+    # the seed only when lower than the refined map that would be kept, by more than the margin
+    assert choose_map({"seed": 0.2 - 0.5 * SEED_MARGIN, "zoomout": 0.2, "zoomout-all": 0.3}) == "zoomout"
+    assert choose_map({"seed": 0.2 - 2 * SEED_MARGIN, "zoomout": 0.2, "zoomout-all": 0.3}) == "seed"
+    assert choose_map({"seed": 0.1}) == "seed"
+    rng = np.random.default_rng(0)
+    names = ("seed", "zoomout", "zoomout-all", "reoriented")
+    for _ in range(300):  # never a kept map the criterion rates worse than the seed or the best refined map
+        scores = dict(zip(names, rng.random(4).round(1) + rng.integers(0, 2, 4) * 0.001))
+        fine = dict(zip(names, rng.random(4).round(2)))
+        kept = choose_map(scores, fine)
+        assert scores[kept] <= scores["seed"] + SEED_MARGIN
+        assert scores[kept] == min(v for k, v in scores.items() if k != "seed") or kept == "seed"

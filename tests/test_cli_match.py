@@ -125,7 +125,7 @@ def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
         == 0
     )
     text = capsys.readouterr().out
-    assert "refinement check: metric distortion" in text
+    assert "refinement check: gross distortion" in text
     scores = text.split("scores: ")[1].split(";")[0]
     assert "seed" in scores and "zoomout" in scores
     kept = text.split("kept: ")[1].split()[0]

@@ -930,6 +930,56 @@ def map_distortion(
     return float(error[weight].mean() / ds[weight].mean())
 
 
+def gross_distortion(
+    source_dist: np.ndarray,
+    target_dist: np.ndarray,
+    matched: np.ndarray,
+    threshold: float,
+    scales: Optional[tuple[float, float]] = None,
+) -> float:
+    """Share of point pairs whose distance a map changes grossly (ground-truth free; lower is better).
+
+    The fraction of the source point pairs ``(i, j)`` with ``|ds(i, j) - dt(m_i, m_j)| >
+    threshold``, each distance matrix divided by its scale (as :func:`map_distortion`). Unlike
+    the mean distortion it ignores the small, spatially correlated errors every map has (the
+    intrinsic non-isometry of two poses, a smooth map's drift along a limb), which can rank a
+    map that is worse everywhere below one that is better everywhere, and counts what a wrong
+    map does: a limb sent to the other limb, two parts folded onto one, a part torn away.
+
+    Parameters
+    ----------
+    source_dist : (n, n) float
+        Geodesic distances among the source points.
+    target_dist : (m, m) float
+        Geodesic distances among the target points.
+    matched : (n,) int64
+        Row of the target points matched to each source point.
+    threshold : float
+        Disagreement that counts as gross, a fraction of the scales (> 0).
+    scales : (float, float), optional
+        The source and target lengths the distances are divided by (default: the largest
+        entry of each matrix).
+
+    Returns
+    -------
+    float
+        In [0, 1].
+    """
+    ds = np.asarray(source_dist, dtype=np.float64)
+    dt = np.asarray(target_dist, dtype=np.float64)
+    matched = np.asarray(matched, dtype=np.int64).reshape(-1)
+    if ds.shape != (matched.size, matched.size) or matched.size < 2:
+        raise CorrespondenceError(f"source distances {ds.shape} do not fit {matched.size} matches (need 2 or more)")
+    if not threshold > 0:
+        raise CorrespondenceError(f"threshold must be positive, got {threshold}")
+    s_src, s_tgt = scales if scales is not None else (float(ds.max()), float(dt.max()))
+    rows, cols = np.triu_indices(matched.size, 1)
+    error = np.abs(
+        ds[rows, cols] / max(float(s_src), 1e-300) - dt[matched[rows], matched[cols]] / max(float(s_tgt), 1e-300)
+    )
+    return float(np.mean(error > threshold))
+
+
 def refine_bijective(
     source_basis: np.ndarray,
     target_basis: np.ndarray,

@@ -35,6 +35,7 @@ from sirf_viewer.engine.matching.correspondence import (
     RefineParams,
     SpectralParams,
     consistent_matches,
+    gross_distortion,
     map_coverage,
     map_distortion,
     map_orientation,
@@ -57,7 +58,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 6
+PIPELINE_VERSION = 7
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -815,20 +816,26 @@ def checked_refinement(
     refine_params: RefineParams = MatchOptions().refine,
     progress: Optional[ProgressCallback] = None,
 ) -> tuple[np.ndarray, dict]:
-    """The dense map of ``method="refined"``: refined from the sparse matches, kept only when it
-    is better than its seed by a ground-truth-free measure.
+    """The dense map of ``method="refined"``: refined from the sparse matches, kept unless a
+    ground-truth-free measure says it is grossly wrong where its seed is not.
 
     Candidates: ``"seed"``, the sparse matches themselves extended to every source vertex
     (each vertex takes the match of its nearest matched point along the edges,
     :func:`~.correspondence.nearest_points`), and the refined maps of
-    :func:`refined_candidates`. Each is scored by its metric distortion on the sparse points
-    (:func:`~.correspondence.map_distortion`) on :data:`QUALITY_POINTS` of the sparse source
-    points: the seed with the distances among its target points, a dense map with edge-graph
-    distances among its images (exact, not snapped to the target points: snapping alone costs a
-    dense map as much as the difference between a good refinement and its seed on TOSCA
-    isometric pairs, e.g. cat10 -> cat7); the refined map with the lowest score is
-    returned unless it scores worse than the seed (on a tie the dense map wins: it is the
-    same at the points and smooth between them), else the seed.
+    :func:`refined_candidates`. Each is scored by the share of point pairs whose distance it
+    changes grossly (:func:`~.correspondence.gross_distortion`, by more than
+    :data:`GROSS_THRESHOLD` of the sparse points' largest distance; ties broken at
+    :data:`FINE_THRESHOLD`) among :data:`QUALITY_POINTS` random source vertices (seeded;
+    edge-graph distances among them and among each map's images): a map is judged where it is
+    used, everywhere, so the seed's piecewise-constant extension is judged with its gaps. Plain
+    ``"zoomout"`` (the refinement of the isometric case) is kept unless another refined map
+    scores lower, and the seed only when it scores lower by more than :data:`SEED_MARGIN`
+    (:func:`choose_map`).
+
+    The mean distortion (:func:`~.correspondence.map_distortion`) is reported too, but not used:
+    on TOSCA isometric pairs it ranks the seed (the spectral matching's own optimum at the sparse
+    points, piecewise constant between them) below ZoomOut maps that are better everywhere by the
+    ground truth (docs/nonisometric.md).
 
     Parameters
     ----------
@@ -843,26 +850,18 @@ def checked_refinement(
     -------
     dense : (n_source_vertices,) int64 target vertex of every source vertex
     quality : dict
-        ``criterion`` (str), ``scores`` ({name: float}, lower is better), ``kept`` (name).
+        ``criterion`` (str), ``scores`` ({name: float}, lower is better), ``kept`` (name),
+        ``fine_scores`` ({name: float}, the tie-breaking shares), ``mean_distortion``
+        ({name: float}, for information).
     """
     report(progress, "refining", 0.0)
     sparse_tgt = tgt_points[matched]
-    probe = np.sort(
-        np.random.default_rng(0).choice(sparse_src.size, min(QUALITY_POINTS, sparse_src.size), replace=False)
-    )
-    ds = d_src[np.ix_(probe, probe)]
-    scales = (float(d_src.max()), float(d_tgt.max()))
+    measure = MapMeasure(source, target, (float(d_src.max()), float(d_tgt.max())))
 
-    def score(dense: np.ndarray) -> float:
-        from scipy.sparse.csgraph import dijkstra
-
-        images = dense[sparse_src[probe]]
-        distinct, rows = np.unique(images, return_inverse=True)
-        dt = dijkstra(target.edge_graph, directed=False, indices=distinct)[:, distinct]
-        return map_distortion(ds, 0.5 * (dt + dt.T), rows.reshape(-1), scales=scales)
+    def score(dense: np.ndarray) -> tuple[float, float]:
+        return measure(dense)[:2]
 
     candidates = {"seed": sparse_tgt[nearest_points(source.edge_graph, sparse_src)]}
-    scores = {"seed": map_distortion(ds, d_tgt, matched[probe], scales=scales)}
     refined = refined_candidates(
         source,
         target,
@@ -877,23 +876,110 @@ def checked_refinement(
         score,
         substage(progress, 0.0, 0.95),
     )
-    for name, dense in refined.items():
-        candidates[name], scores[name] = dense, score(dense)
-    best = min(refined, key=scores.get)
-    kept = best if scores[best] <= scores["seed"] else "seed"
+    candidates.update(refined)
+    scores, fine, distortion = ({name: measure(dense)[i] for name, dense in candidates.items()} for i in range(3))
+    kept = choose_map(scores, fine)
     report(progress, "refining", 1.0)
-    return candidates[kept], {"criterion": QUALITY_CRITERION, "scores": scores, "kept": kept}
+    quality = {
+        "criterion": QUALITY_CRITERION,
+        "scores": scores,
+        "kept": kept,
+        "fine_scores": fine,
+        "mean_distortion": distortion,
+    }
+    return candidates[kept], quality
 
 
-#: Source points (a seeded subset of the sparse points) :func:`checked_refinement` measures the
-#: distortion on: one edge-graph Dijkstra per image of a dense map (~0.3 s per candidate at 5k)
+class MapMeasure:
+    """The measures :func:`checked_refinement` judges a dense map by, computed once per map.
+
+    ``MapMeasure(source, target, scales)(dense)`` -> ``(gross share at GROSS_THRESHOLD, at
+    FINE_THRESHOLD, mean distortion)`` of a ``(n_source_vertices,) int64`` map, on
+    :data:`QUALITY_POINTS` random source vertices (seeded by ``seed``): edge-graph distances
+    among them and among their images (one Dijkstra per distinct image), divided by ``scales``
+    ``(source length, target length)`` (:func:`~.correspondence.gross_distortion`,
+    :func:`~.correspondence.map_distortion`).
+    """
+
+    def __init__(self, source: MatchShape, target: MatchShape, scales: tuple[float, float], seed: int = 0):
+        from scipy.sparse.csgraph import dijkstra
+
+        n = source.mesh.n_vertices
+        self.probe = np.sort(np.random.default_rng(seed).choice(n, min(QUALITY_POINTS, n), replace=False))
+        ds = dijkstra(source.edge_graph, directed=False, indices=self.probe)[:, self.probe]
+        self.source_dist = 0.5 * (ds + ds.T)
+        self.target, self.scales = target, scales
+        self._measured: dict[bytes, tuple[float, float, float]] = {}
+
+    def __call__(self, dense: np.ndarray) -> tuple[float, float, float]:
+        from scipy.sparse.csgraph import dijkstra
+
+        images = np.asarray(dense, dtype=np.int64)[self.probe]
+        key = images.tobytes()
+        if key not in self._measured:
+            distinct, rows = np.unique(images, return_inverse=True)
+            dt = dijkstra(self.target.edge_graph, directed=False, indices=distinct)[:, distinct]
+            dt, rows = 0.5 * (dt + dt.T), rows.reshape(-1)
+            ds, scales = self.source_dist, self.scales
+            self._measured[key] = (
+                gross_distortion(ds, dt, rows, GROSS_THRESHOLD, scales=scales),
+                gross_distortion(ds, dt, rows, FINE_THRESHOLD, scales=scales),
+                map_distortion(ds, dt, rows, scales=scales),
+            )
+        return self._measured[key]
+
+
+def choose_map(scores: dict[str, float], fine: Optional[dict[str, float]] = None) -> str:
+    """The name :func:`checked_refinement` keeps (lower scores are better).
+
+    ``scores``: each candidate's gross-distortion share at :data:`GROSS_THRESHOLD`; ``fine``
+    (default: ``scores``): at :data:`FINE_THRESHOLD`, which breaks ties. Of the refined
+    candidates (every name but ``"seed"``), the lowest ``(score, fine)``, but ``"zoomout"``
+    whenever its score is as low and its fine score within :data:`PLAIN_MARGIN`; ``"seed"``
+    instead only when its score is lower than that one's by more than :data:`SEED_MARGIN`.
+    Without refined candidates, ``"seed"``.
+    """
+    fine = scores if fine is None else fine
+    refined = [name for name in scores if name != "seed"]
+    if not refined:
+        return "seed"
+    best = min(refined, key=lambda name: (scores[name], fine[name], name != "zoomout"))
+    if "zoomout" in scores and scores["zoomout"] <= scores[best] and fine["zoomout"] <= fine[best] + PLAIN_MARGIN:
+        best = "zoomout"
+    if "seed" in scores and scores["seed"] < scores[best] - SEED_MARGIN:
+        return "seed"
+    return best
+
+
+#: Random source vertices (seeded) :func:`checked_refinement` measures on: one edge-graph
+#: Dijkstra per distinct image of a map (~0.3 s per candidate at 5k)
 QUALITY_POINTS = 300
+
+#: A pair's distance changed by more than this fraction of the sparse points' largest distance
+#: counts as grossly distorted (:func:`~.correspondence.gross_distortion`). At 0.1 the intrinsic
+#: non-isometry of TOSCA poses already counts (dog0 -> dog6: 6-7% of the pairs for every map,
+#: the seed lowest although ZoomOut is better by the ground truth); at 0.2 right maps of TOSCA
+#: pairs score ~0 and wrong limbs still count (docs/nonisometric.md)
+GROSS_THRESHOLD = 0.2
+
+#: The finer threshold that breaks ties between refined candidates (often all 0 at 0.2 on
+#: near-isometric pairs)
+FINE_THRESHOLD = 0.1
+
+#: Another refined candidate replaces plain ZoomOut only when its fine share is lower by more
+#: than this (TOSCA isometric: ~0.0002-0.005 for right maps)
+PLAIN_MARGIN = 0.001
+
+#: The seed replaces the refined map only when its share is lower by more than this (~90 of the
+#: 44850 probe pairs)
+SEED_MARGIN = 0.002
 
 #: What :func:`checked_refinement` measures (reported in ``MatchResult.quality``)
 QUALITY_CRITERION = (
-    "metric distortion on the sparse points: mean |d_S(i,j) - d_T(m(i),m(j))| / mean d_S(i,j), "
-    "on 300 sparse points, distances divided by the largest among the sparse points; "
-    "lower is better"
+    "gross distortion: share of pairs of 300 random source vertices whose edge-graph distance the "
+    "map changes by more than 0.2 of the sparse points' largest distance (ties: 0.1); lower is "
+    "better; plain zoomout unless another refined map is lower, the seed only when lower by "
+    "more than 0.002"
 )
 
 
@@ -908,7 +994,7 @@ def refined_candidates(
     turn_src: np.ndarray,
     turn_tgt: np.ndarray,
     refine_params: RefineParams,
-    score: Callable[[np.ndarray], float],
+    score: Callable[[np.ndarray], object],
     progress: Optional[ProgressCallback] = None,
 ) -> dict[str, np.ndarray]:
     """``{name: (n_source_vertices,) int64}``: the refined maps :func:`checked_refinement` chooses from.
@@ -918,12 +1004,12 @@ def refined_candidates(
     * ``"zoomout-all"``: ZoomOut from all sparse matches. Across classes (gorilla -> human) the
       turning-sense test rejects many right matches, and a functional map fitted to the few left
       over misplaces limbs (measured on the TOSCA non-isometric dev pairs: docs/nonisometric.md);
-    * ``"reoriented"``: only when the better of the two (by :func:`~.correspondence.map_distortion`)
+    * ``"reoriented"``: only when the better of the two (by ``score``)
       mirrors more than :data:`REORIENT_SHARE` of the sparse points
       (:func:`~.correspondence.map_orientation`), ZoomOut again from the points where it keeps
       the orientation (which drops mirrored parts).
 
-    ``score(dense) -> float`` is the check's measure (lower is better).
+    ``score(dense)`` is the check's measure (any ordered value, lower is better).
     """
     basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, refine_params.k_final))
     basis_t, _ = _eigenbasis(target, max(REFINE_EIGENPAIRS, refine_params.k_final))
