@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -27,7 +26,6 @@ from PySide6.QtWidgets import QApplication, QFileDialog, QMessageBox
 
 from sirf_viewer.engine.api import viewer
 from sirf_viewer.engine.data.demo import write_off
-from sirf_viewer.engine.progress import report
 from sirf_viewer.gui.main_window import MainWindow
 from sirf_viewer.scene.colorbar import (
     color_bar_title,
@@ -43,12 +41,6 @@ from sirf_viewer.scene.layers import (
 from sirf_viewer.scene.picking import screen_bounds, world_to_display
 
 WAIT = 90_000  # ms; the machine is shared, engine jobs can be slow
-
-
-@dataclass
-class FakeMatch:
-    source_vertices: np.ndarray
-    target_vertices: np.ndarray
 
 
 def rgb(color) -> np.ndarray:
@@ -304,13 +296,22 @@ def test_click_draws_rings_and_typed_ring_count_applies_on_enter(qtbot, pair):
     QTest.keyClick(box, Qt.Key_Return)
     qtbot.waitUntil(lambda: side.rings is not None and side.rings.radii.size == 3, timeout=WAIT)
     assert "rings/click/3" not in plotter.actors
+    p = window.panel
+    for box, text in ((p.radius, "0.05"), (p.n_samples, "40")):
+        box.setFocus()
+        box.selectAll()
+        QTest.keyClicks(box, text)
+        QTest.keyClick(box, Qt.Key_Return)
+    p.flush()
+    qtbot.waitUntil(lambda: side.rings is not None and side.rings.positions.shape[2] == 40, timeout=WAIT)
+    assert side.rings.radii[-1] / side.rings.diameter == pytest.approx(0.05, rel=1e-6)
 
 
 def test_hover_readout_shows_vertex_and_value(qtbot, pair):
     window = pair
     n = window.shape("A").mesh.n_vertices
     values = np.column_stack([np.arange(n) / n] * 8)
-    window._on_values("A", window.shape("A"), values)
+    window.model.set_values("A", window.shape("A"), values)
     plotter, mesh = window.views["A"].plotter, window.shape("A").mesh
     target = front_vertex(plotter, mesh.vertices)
     window.perf.pop("hover_readout", None)
@@ -415,11 +416,13 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
     window = pair
     for key, offset in (("A", 0.0), ("B", 10.0)):
         n = window.shape(key).mesh.n_vertices
-        window._on_values(key, window.shape(key), np.column_stack([np.linspace(0, 1, n) + offset] * 8))
+        window.model.set_values(key, window.shape(key), np.column_stack([np.linspace(0, 1, n) + offset] * 8))
     ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
     assert np.allclose(ranges[0], ranges[1]) and ranges[0][0] < 0.1 and ranges[0][1] > 10.9
     p = window.panel
-    p.range_mode.setCurrentText("manual")
+    p.range_mode.setFocus()
+    QTest.keyClick(p.range_mode, Qt.Key_End)  # shared -> manual
+    assert window.model.shading.range_mode == "manual"
     for box, text in ((p.range_min, "0.25"), (p.range_max, "0.75")):
         box.setFocus()
         box.selectAll()
@@ -428,7 +431,8 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
     p.flush()
     for key in "AB":
         assert np.allclose(window.views[key].plotter.actors["shape"].mapper.scalar_range, (0.25, 0.75))
-    p.range_mode.setCurrentText("auto")
+    p.range_mode.setFocus()
+    QTest.keyClick(p.range_mode, Qt.Key_Up)  # manual -> auto
     ranges = [window.views[k].plotter.actors["shape"].mapper.scalar_range for k in "AB"]
     assert ranges[0][1] < 1.0 < ranges[1][0]
 
@@ -439,9 +443,13 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
 def test_view_toolbar_style_goto_and_copy(qtbot, pair):
     window = pair
     view = window.views["A"]
-    view.style.setCurrentText("wireframe")
+    smooth = mesh_pixels(view)
+    view.style.setFocus()
+    QTest.keyClick(view.style, Qt.Key_Down)
+    QTest.keyClick(view.style, Qt.Key_Down)  # smooth -> flat -> wireframe, by keyboard
     assert window.views["A"].plotter.actors["shape"].prop.style == "Wireframe"
-    view.style.setCurrentText("flat")
+    assert mesh_pixels(view).mean() < 0.8 * smooth.mean()  # the background shows through
+    QTest.keyClick(view.style, Qt.Key_Up)
     assert window.views["A"].plotter.actors["shape"].prop.interpolation.name.lower() == "flat"
     window.actions_by_text["Cycle surface (smooth/flat/wireframe)"].trigger()
     assert window.model.sides["B"].representation == "wireframe"
@@ -459,6 +467,66 @@ def test_view_toolbar_style_goto_and_copy(qtbot, pair):
     QApplication.clipboard().clear()
     window.actions_by_text["Copy view to clipboard"].trigger()
     assert not QApplication.clipboard().image().isNull()
+
+
+def mesh_pixels(view) -> np.ndarray:
+    """(h, w) bool: pixels of the rendered view that are not the white background."""
+    image = view.grab_image()
+    pixels = np.frombuffer(image.constBits(), np.uint8).reshape(image.height(), image.bytesPerLine())
+    rgb_pixels = pixels[:, : 3 * image.width()].reshape(image.height(), image.width(), 3).astype(int)
+    return (rgb_pixels < 235).any(axis=-1)
+
+
+def test_correspondence_toolbar_style_goto_reset_and_copy(qtbot, pair):
+    """Issue 12 item 11 in the correspondence view: smooth / flat / wireframe chosen with the keyboard
+    (fewer drawn pixels in wireframe), go to vertex (A's file id, Enter) selects that point's match,
+    Reset fits the view again after a zoom, Copy puts the view on the clipboard."""
+    from sirf_viewer.engine.matching.pipeline import MatchResult
+    from sirf_viewer.model import MatchState
+
+    window = pair
+    a, b = window.shape("A"), window.shape("B")
+    every = np.arange(a.mesh.n_vertices)
+    window.show_match(MatchState(window.match_settings(), MatchResult(every, every, "SI-RF", "raw"), shapes=(a, b)))
+    view, plotter = window.corr_view, window.corr_plotter
+    assert view.style.isVisible() and view.goto.isVisible()
+    qtbot.wait(100)
+    smooth = mesh_pixels(view)
+    view.style.setFocus()
+    QTest.keyClick(view.style, Qt.Key_Down)
+    assert window.model.correspondence_representation == "flat"
+    assert all(plotter.actors[n].prop.interpolation.name.lower() == "flat" for n in ("shape/a", "shape/b"))
+    flat = mesh_pixels(view)
+    QTest.keyClick(view.style, Qt.Key_Down)
+    assert all(plotter.actors[n].prop.style == "Wireframe" for n in ("shape/a", "shape/b"))
+    wire = mesh_pixels(view)
+    assert abs(flat.mean() - smooth.mean()) < 0.02 * smooth.mean()  # the same silhouettes ...
+    assert wire.mean() < 0.8 * smooth.mean()  # ... and the background shows through the wireframe
+    window.actions_by_text["Cycle surface (smooth/flat/wireframe)"].trigger()  # W on this tab: this view
+    assert window.model.correspondence_representation == "smooth" and view.style.currentText() == "smooth"
+    assert window.model.sides["A"].representation == "smooth"  # the shape views keep theirs
+    view.goto.setFocus()
+    QTest.keyClicks(view.goto, "17")
+    QTest.keyClick(view.goto, Qt.Key_Return)
+    mv = window.model.match
+    assert mv.highlight == int(a.mesh.clean_ids([17])[0]) and "pick/a" in plotter.actors
+    assert window.readout.text().startswith("A: vertex 17")
+    pick_a = np.asarray(plotter.actors["pick/a"].mapper.dataset.points).mean(axis=0)
+    assert np.linalg.norm(pick_a - a.mesh.vertices[mv.highlight]) < 0.05
+    view.goto.clear()
+    QTest.keyClicks(view.goto, "99999")
+    QTest.keyClick(view.goto, Qt.Key_Return)
+    assert "out of range" in window.statusBar().currentMessage() and mv.highlight == 17
+    before = mesh_pixels(view).mean()
+    plotter.camera.zoom(5.0)
+    plotter.render()
+    assert mesh_pixels(view).mean() > 1.5 * before
+    qtbot.mouseClick(view.reset, Qt.LeftButton)
+    assert abs(mesh_pixels(view).mean() - before) < 0.05 * before
+    QApplication.clipboard().clear()
+    qtbot.mouseClick(view.copy, Qt.LeftButton)
+    image = QApplication.clipboard().image()
+    assert (image.width(), image.height()) == tuple(plotter.window_size)
 
 
 def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, dialogs, monkeypatch, tmp_path):
@@ -489,18 +557,29 @@ def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, 
     monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (str(bad_dict), "")))
     window.actions_by_text["Load dictionary..."].trigger()
     assert "bad.npz" in dialogs[-1] and window.dictionary is None
+    good = viewer.default_dictionary_path()
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: (good, "")))
+    window.actions_by_text["Load dictionary..."].trigger()
+    assert window.dictionary is not None and window.dictionary.atoms.ndim == 4
+    assert window.panel.dictionary_label.text() == "dictionary: default_dictionary.npz"
+    assert window.match_settings().dictionary == os.path.abspath(good)  # the match uses it
 
 
 def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
     window = pair
-    window.panel.n_features.setValue(6)
-    window.panel.flush()
+    p = window.panel
+    p.n_features.setFocus()
+    p.n_features.selectAll()
+    QTest.keyClicks(p.n_features, "6")
+    QTest.keyClick(p.n_features, Qt.Key_Return)
+    p.flush()
     window.actions_by_text["Toggle feature points"].trigger()
     plotter = window.views["A"].plotter
     qtbot.waitUntil(lambda: "rings/fps/3" in plotter.actors and "fps" in plotter.actors, timeout=WAIT)
     counts = [int(plotter.actors[f"rings/fps/{i}"].mapper.dataset.field_data["ring_count"][0]) for i in range(4)]
     assert counts == [6] * 4
-    window.actions_by_text["Toggle feature points"].trigger()
+    tick = QPoint(8, p.show_features.height() // 2)
+    qtbot.mouseClick(p.show_features, Qt.LeftButton, pos=tick)  # the checkbox: off
     assert not any(n.startswith("rings/fps/") or n == "fps" for n in plotter.actors)
     window.actions_by_text["Correspondence tab"].trigger()
     assert window.tabs.currentIndex() == 1
@@ -509,6 +588,10 @@ def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
     window.actions_by_text["Link cameras"].trigger()
     assert not window.cameras_linked
     window.actions_by_text["Link cameras"].trigger()
+    assert window.cameras_linked
+    qtbot.mouseClick(p.link_cameras, Qt.LeftButton, pos=QPoint(8, p.link_cameras.height() // 2))
+    assert not window.cameras_linked and not p.link_cameras.isChecked()
+    qtbot.mouseClick(p.link_cameras, Qt.LeftButton, pos=QPoint(8, p.link_cameras.height() // 2))
     assert window.cameras_linked
     window.actions_by_text["Reset camera A"].trigger()
     window.actions_by_text["Reset camera B"].trigger()
@@ -519,63 +602,92 @@ def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
 # --------------------------------------------------------------------------------- compute wiring
 
 
-def slow_match(calls: list, steps: int = 40, delay: float = 0.02):
-    def run_match(a, b, settings, dictionary=None, progress=None):
-        calls.append(settings)
-        for stage in ("descriptors", "dictionary", "coding", "matching"):
-            for k in range(steps + 1):
-                report(progress, stage, k / steps)
-                time.sleep(delay)
-        src = np.arange(0, a.mesh.n_vertices, 50)
-        return FakeMatch(src, src.copy())
-
-    return run_match
+def alive(pid: int | None) -> bool:
+    """True while process ``pid`` runs (not a zombie)."""
+    if pid is None:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            return handle.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
 
 
-def test_match_progress_cancel_and_menu(qtbot, pair, monkeypatch):
+def start_real_match(qtbot, window, trigger) -> int:
+    """Start a real Match (in the worker process) and wait until its first bar moves; returns the worker pid."""
+    trigger()
+    qtbot.waitUntil(lambda: any(bar.value() > 0 for bar in window.panel.bars.values()), timeout=WAIT)
+    pid = window.compute.worker_pid()
+    assert alive(pid)
+    return pid
+
+
+def test_match_progress_cancel_and_menu(qtbot, pair):
+    """Compute > Match runs the engine in a worker process (no Qt in it); its progress moves the bars
+    of the running stage only; Compute > Cancel stops it, resets the bars and ends the worker."""
     window = pair
-    calls: list = []
-    monkeypatch.setattr(viewer, "run_match", slow_match(calls, steps=400, delay=0.02))
-    window.actions_by_text["Match"].trigger()
-    qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
     p = window.panel
-    assert p.bars["coding"].value() == 0  # only the running stage moves
+    pid = start_real_match(qtbot, window, window.actions_by_text["Match"].trigger)
+    with open(f"/proc/{pid}/maps") as handle:
+        libraries = handle.read()
+    assert "libQt6" not in libraries and "PySide6" not in libraries and "libvtk" not in libraries
+    assert p.bars["matching"].value() == 0  # only the stages reached move
     assert not p.learn.isEnabled() and not window.learn_action.isEnabled() and p.cancel.isEnabled()
+    assert not window.match_action.isEnabled()
     window.actions_by_text["Cancel"].trigger()
     qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
     assert window.model.match is None and p.stage_label.text() == "cancelled"
     assert all(bar.value() == 0 for bar in p.bars.values())  # bug 13: no stale bars after Cancel
     assert p.learn.isEnabled() and p.match.isEnabled() and not p.cancel.isEnabled()
+    qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
+    pid = start_real_match(qtbot, window, lambda: qtbot.mouseClick(p.match, Qt.LeftButton))  # the buttons
+    qtbot.mouseClick(p.cancel, Qt.LeftButton)
+    qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
+    assert window.model.match is None and p.stage_label.text() == "cancelled" and p.match.isEnabled()
+    qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
 
 
-def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files, monkeypatch):
+def test_a_load_cancels_a_match_that_no_longer_applies(qtbot, pair, mesh_files):
+    """A load during a Match is not delayed by it (the Match runs in another process) and cancels it."""
     window = pair
-    monkeypatch.setattr(viewer, "run_match", slow_match([], steps=2000, delay=0.02))  # ~160 s if not cancelled
-    window.match()
-    qtbot.waitUntil(lambda: window.panel.bars["descriptors"].value() > 0, timeout=WAIT)
+    pid = start_real_match(qtbot, window, window.match)
     old = window.shape("B")
     start = time.monotonic()
     window.open_file("B", mesh_files["a"])
     qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=10_000)
     assert time.monotonic() - start < 5.0  # did not wait behind the match
+    assert "shape" in window.views["B"].plotter.actors
     qtbot.waitUntil(lambda: not window.compute_jobs, timeout=10_000)
-    assert window.model.match is None
+    assert window.model.match is None and window.panel.stage_label.text() == "cancelled"
+    qtbot.waitUntil(lambda: not alive(pid), timeout=10_000)
 
 
-def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch):
+def test_correspondence_colours_threshold_and_selection(qtbot, pair):
+    """A match with known wrong matches (antipodes) shown in the correspondence view: line colours,
+    accuracy, a typed threshold that applies on Enter and recolours only the lines, a click that
+    selects a match and shades B by feature distance; then Method > spectral re-matches for real."""
+    from sirf_viewer.engine.matching.pipeline import MatchResult
+    from sirf_viewer.model import MatchState
+
     window = pair
-    mesh = window.shape("A").mesh
+    a, b = window.shape("A"), window.shape("B")
+    mesh = a.mesh
     src = np.arange(0, mesh.n_vertices, 23)
     far = np.argmin(mesh.vertices @ mesh.vertices[src].T, axis=0)  # antipodes: error ~ the diameter
     wrong = np.arange(src.size) % 3 == 0
-    monkeypatch.setattr(
-        viewer, "run_match", lambda a, b, s, d=None, progress=None: FakeMatch(src, np.where(wrong, far, src))
-    )
-    window.set_ground_truth(viewer.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity"))
-    window.panel.n_lines.setValue(5000)
-    window.panel.flush()
-    qtbot.mouseClick(window.panel.match, Qt.LeftButton)
-    qtbot.waitUntil(lambda: window.model.match is not None, timeout=WAIT)
+    result = MatchResult(src, np.where(wrong, far, src), "SI-RF", "raw")
+    gt = viewer.GroundTruth(np.arange(mesh.n_vertices), np.arange(mesh.n_vertices), "identity")
+    window.set_ground_truth(gt)
+    errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, mesh)
+    p = window.panel
+    for box, text in ((p.n_lines, "5000"), (p.n_match_samples, "120")):
+        box.setFocus()
+        box.selectAll()
+        QTest.keyClicks(box, text)
+        QTest.keyClick(box, Qt.Key_Return)
+    p.flush()
+    window.show_match(MatchState(window.match_settings(), result, errors, shapes=(a, b)))
+    assert window.tabs.currentIndex() == 1
     lines = lambda: np.asarray(window.corr_plotter.actors["lines"].mapper.dataset.cell_data["colors"])
     assert (lines()[wrong] == rgb(WRONG_COLOR)).all() and (lines()[~wrong] == rgb(CORRECT_COLOR)).all()
     assert float(window.panel.accuracy.text()) == pytest.approx(1 - wrong.mean(), abs=1e-3)
@@ -590,46 +702,57 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair, monkeypatch
     green = (lines() == rgb(CORRECT_COLOR)).all(axis=1)
     assert (green == (window.model.match.errors <= 1.0)).all() and green[wrong].any()  # re-coloured ...
     assert window.corr_plotter.actors["shape/a"] is shape_actor  # ... without redrawing the shapes
-    field_calls = []
-    monkeypatch.setattr(viewer, "feature_distance_field", lambda *a, **k: field_calls.append(1))
-    a = window.shape("A").mesh
-    qtbot.waitUntil(lambda: window.model.match.field is not None, timeout=WAIT)
-    target = front_vertex(window.corr_plotter, a.vertices)
-    click(qtbot, window.corr_plotter, widget_pos(window.corr_plotter, a.vertices[target]))
     mv = window.model.match
+    qtbot.waitUntil(lambda: mv.field is not None, timeout=WAIT)  # computed once, in the background
+    target = front_vertex(window.corr_plotter, mesh.vertices)
+    click(qtbot, window.corr_plotter, widget_pos(window.corr_plotter, mesh.vertices[target]))
     qtbot.waitUntil(lambda: mv.distance_b is not None, timeout=10_000)
-    assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors) and not field_calls
+    assert {"pick/a", "pick/b", "pick/line"} <= set(window.corr_plotter.actors)
+    shaded = window.corr_plotter.actors["shape/b"].mapper.dataset.point_data["values"]
+    assert np.allclose(shaded, mv.distance_b)
+    mesh_b = b.mesh.vertices + (
+        np.asarray(window.corr_plotter.actors["shape/b"].mapper.dataset.points) - b.mesh.vertices
+    ).mean(axis=0)
+    hover(window.corr_plotter, widget_pos(window.corr_plotter, mesh_b[front_vertex(window.corr_plotter, mesh_b)]))
+    qtbot.waitUntil(lambda: window.readout.text().startswith("B: vertex"), timeout=5000)
+    assert window.readout.text().startswith("B: vertex") and "feature distance" in window.readout.text()
     window.set_ground_truth(None)
-    window.panel.method.setCurrentText("spectral")
+    p.method.setFocus()
+    QTest.keyClick(p.method, Qt.Key_Down)  # raw -> spectral: a real match, in the worker process
     qtbot.waitUntil(
         lambda: (
             window.model.match is not None
             and window.model.match.settings.method == "spectral"
             and window.model.match.errors is None
         ),
-        timeout=WAIT,
+        timeout=4 * WAIT,
     )
     assert (lines() == rgb(NEUTRAL_COLOR)).all() and window.panel.accuracy.text() == "no ground truth"
-
-
-def test_learn_button_runs_the_engine_learner(qtbot, pair, monkeypatch):
-    """Bug 1: Learn dictionary reaches run_learn with its arguments in the right slots."""
-    window = pair
-    seen = {}
-    real = viewer.run_learn
-
-    def spy(a, b, seed=0, n_points=300, ring_params=None, progress=None, **options):
-        seen.update(n_points=n_points, options=options, progress=callable(progress))
-        return real(a, b, seed=seed, n_points=n_points, ring_params=ring_params, progress=progress, **options)
-
-    monkeypatch.setattr(viewer, "run_learn", spy)
-    window.learn_points, window.learn_options = 30, dict(n_bases=4, n_iter=1)
-    window.actions_by_text["Learn dictionary"].trigger()
+    assert window.model.match.field is not None  # the field came with the match from the worker
+    assert lines().shape[0] == window.model.match.result.source_vertices.size  # all of them (typed 5000)
+    p.match_descriptor.setFocus()
+    QTest.keyClick(p.match_descriptor, Qt.Key_Down)  # SI-RF -> SI-HKS: matched again
     qtbot.waitUntil(
-        lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown), timeout=WAIT
+        lambda: window.model.match is not None and window.model.match.settings.descriptor == "SI-HKS",
+        timeout=4 * WAIT,
     )
-    assert not window.errors_shown
-    assert seen == {"n_points": 30, "options": {"n_bases": 4, "n_iter": 1}, "progress": True}
+    assert window.model.match.settings.method == "spectral" and window.model.match.settings.n_samples == 120
+
+
+def test_learn_menu_runs_the_engine_learner(qtbot, pair):
+    """Bug 1: Compute > Learn dictionary reaches the engine's learner with its options (a dictionary
+    of 4 bases per dimension comes back); what the worker computed is kept by the app's shapes."""
+    window = pair
+    window.learn_points, window.learn_options = 30, dict(n_bases=4, n_iter=1)
+    assert window.shape("A").analysis.cached_value("descriptors") is None  # no shading in this window
+    window.actions_by_text["Learn dictionary"].trigger()
+    assert not window.actions_by_text["Match"].isEnabled()
+    qtbot.waitUntil(
+        lambda: "learned" in window.panel.dictionary_label.text() or bool(window.errors_shown), timeout=4 * WAIT
+    )
+    assert not window.errors_shown and window.panel.stage_label.text() == "dictionary ready"
+    assert window.dictionary.atoms.shape[:2] == (8, 4)
+    assert window.shape("A").analysis.cached_value("descriptors").shape == (window.shape("A").mesh.n_vertices, 8)
 
 
 def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_path):
@@ -650,11 +773,56 @@ def test_export_dialog_remembers_folder_size_and_transparency(qtbot, pair, tmp_p
     assert second.scale.value() == 3.0 and second.transparent.isChecked() and second.what.currentData() == "B"
 
 
+def test_export_dialog_driven_by_keyboard_and_mouse(qtbot, pair, tmp_path, monkeypatch):
+    """File > Export figure... with the real dialog: the view chosen by keyboard, the file by the
+    "..." button, the resolution typed, transparency by a click, OK by a click -> a transparent PNG."""
+    from PIL import Image
+    from PySide6.QtCore import QTimer
+    from PySide6.QtWidgets import QDialogButtonBox, QPushButton
+
+    window = pair
+    os.makedirs(tmp_path / "figs")
+    monkeypatch.setattr(
+        QFileDialog, "getSaveFileName", staticmethod(lambda *a, **k: (str(tmp_path / "figs" / "chosen"), ""))
+    )
+    steps = []
+
+    def drive() -> None:
+        dialog = QApplication.activeModalWidget()
+        try:
+            dialog.what.setFocus()
+            QTest.keyClick(dialog.what, Qt.Key_Down)  # Shape A view -> Shape B view
+            steps.append(dialog.what.currentData())
+            browse = next(b for b in dialog.findChildren(QPushButton) if b.text() == "...")
+            qtbot.mouseClick(browse, Qt.LeftButton)
+            dialog.scale.setFocus()
+            dialog.scale.selectAll()
+            QTest.keyClicks(dialog.scale, "2")
+            box = dialog.transparent
+            qtbot.mouseClick(box, Qt.LeftButton, pos=QPoint(8, box.height() // 2))
+            steps.append(box.isChecked())
+            qtbot.mouseClick(dialog.findChild(QDialogButtonBox).button(QDialogButtonBox.Ok), Qt.LeftButton)
+        finally:
+            if dialog.isVisible():
+                dialog.reject()
+
+    QTimer.singleShot(300, drive)
+    window.actions_by_text["Export figure..."].trigger()  # modal: returns when the dialog is closed
+    assert steps == ["B", True]
+    out = tmp_path / "figs" / "chosen.png"
+    with Image.open(out) as png:
+        w, h = window.views["B"].plotter.window_size
+        assert png.size == (2 * w, 2 * h) and png.mode == "RGBA"
+        alpha = np.asarray(png)[..., 3]
+    assert (alpha == 0).mean() > 0.3 and (alpha == 255).mean() > 0.05  # background clear, mesh opaque
+    assert window.settings.value("export/folder") == str(tmp_path / "figs")
+
+
 def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     window = pair
     for key in "AB":
         n = window.shape(key).mesh.n_vertices
-        window._on_values(key, window.shape(key), np.column_stack([np.arange(n) * (c + 1.0) for c in range(8)]))
+        window.model.set_values(key, window.shape(key), np.column_stack([np.arange(n) * (c + 1.0) for c in range(8)]))
     combo = window.panel.descriptor
     combo.setFocus()
     QTest.keyClick(combo, Qt.Key_End)  # the last descriptor (AGD)
@@ -668,6 +836,20 @@ def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     QTest.keyClick(window.panel.colormap, Qt.Key_Down)  # viridis -> plasma
     assert window.model.shading.cmap == "plasma"
     assert plotter.actors["shape"].mapper.lookup_table.GetTableValue(0) != before
+
+
+def drop(window, target, paths) -> None:
+    """A drag-enter and a drop of ``paths`` (file URLs) at the centre of widget ``target``."""
+    from PySide6.QtCore import QMimeData, QPointF, QUrl
+    from PySide6.QtGui import QDragEnterEvent, QDropEvent
+
+    mime = QMimeData()
+    mime.setUrls([QUrl.fromLocalFile(p) for p in paths])
+    pos = window.mapFromGlobal(target.mapToGlobal(target.rect().center()))
+    enter = QDragEnterEvent(QPointF(pos), Qt.CopyAction, mime, Qt.LeftButton, Qt.NoModifier)
+    QApplication.sendEvent(window, enter)
+    assert enter.isAccepted()
+    QApplication.sendEvent(window, QDropEvent(QPointF(pos), Qt.CopyAction, mime, Qt.LeftButton, Qt.NoModifier))
 
 
 def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monkeypatch, mesh_files):
@@ -684,9 +866,11 @@ def test_open_demo_vts_ground_truth_drop_and_quit(qtbot, tmp_path, dialogs, monk
     assert window.ground_truth.source.size == len(range(1, n + 1, 7)) and "a.vts" in window.ground_truth.label
     old = window.shape("B")
     view_b = window.views["B"]
-    window.drop_files([mesh_files["a"]], view_b.mapToGlobal(view_b.rect().center()))
+    drop(window, view_b, [mesh_files["a"]])  # a real drag-enter + drop over view B
     qtbot.waitUntil(lambda: window.shape("B") is not old, timeout=WAIT)
     assert window.shape("B").path == mesh_files["a"] and window.shape("A").path.endswith("demo_a.off")
-    window.actions_by_text["Quit"].trigger()
+    pid = start_real_match(qtbot, window, window.match)
+    window.actions_by_text["Quit"].trigger()  # quitting during a Match
     qtbot.waitUntil(lambda: not window.isVisible(), timeout=5000)
-    assert window.compute._thread.isFinished() and window.interactive._thread.isFinished()
+    assert not window.interactive.running and not window.loader.running and not window.compute.busy
+    qtbot.waitUntil(lambda: not alive(pid), timeout=5000)  # the worker process is gone with the window

@@ -13,14 +13,15 @@ feature field of the match shown). A load cancels the compute jobs it makes obso
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 from PySide6.QtCore import QSettings, QStandardPaths, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QKeySequence
+from pyvistaqt import QtInteractor
 from PySide6.QtWidgets import (
     QDockWidget,
     QFileDialog,
@@ -34,14 +35,17 @@ from PySide6.QtWidgets import (
 
 from sirf_viewer import scene
 from sirf_viewer.engine.api import viewer
-from sirf_viewer.model import MatchState, ViewerModel
+from sirf_viewer.engine.coding.sisc import Dictionary
+from sirf_viewer.model import CORRESPONDENCE, MatchState, ViewerModel
 from sirf_viewer.scene.build import bbox_diagonal, tube_radius_for
 from sirf_viewer.scene.cameras import Frame, get_pose, set_pose, transfer_pose
 from sirf_viewer.scene.draw import apply_camera
 from sirf_viewer.scene.picking import SurfacePicker
 
+from . import compute_jobs
 from .cache import ResultCache, cache_key
 from .panel import ControlPanel, stage_bar
+from .process_runner import ProcessRunner
 from .views import View3D
 from .worker import TaskRunner
 
@@ -99,13 +103,13 @@ class MainWindow(QMainWindow):
         self.cache = ResultCache(cache_dir or None)
         #: per-shape disk cache of the engine (eigenpairs, descriptors, features), next to the results
         self.shape_cache_dir = os.path.join(cache_dir, "shapes") if cache_dir else None
-        self.compute = TaskRunner("sirf-compute", self)
+        self.compute = ProcessRunner("sirf-compute", self)  # Learn and Match: a worker process
         self.loader = TaskRunner("sirf-load", self)
         self.interactive = TaskRunner("sirf-interactive", self)
         self.features = TaskRunner("sirf-features", self)
         self.model = ViewerModel(viewer.descriptor_names())
         self.demo = viewer.demo_files()
-        self.dictionary: Any = None
+        self.dictionary: Dictionary | None = None
         self.dictionary_name = ""  # "" = the shipped default (if any); else a path or "learned:..."
         self.learn_points = 300  # FPS points per shape used to learn a dictionary
         self.learn_options: dict = {}  # extra engine learn_dictionary options (tests: few iterations)
@@ -129,7 +133,7 @@ class MainWindow(QMainWindow):
     # ------------------------------------------------------------------ UI
 
     @property
-    def plotters(self) -> dict[str, Any]:
+    def plotters(self) -> dict[str, QtInteractor]:
         """The ``QtInteractor`` of views "A", "B" and "correspondence"."""
         return {"A": self.views["A"].plotter, "B": self.views["B"].plotter, "correspondence": self.corr_plotter}
 
@@ -145,8 +149,7 @@ class MainWindow(QMainWindow):
             self.specs[key] = scene.ViewSpec()
         self.tabs.addTab(pair, "Shapes")
         self.corr_view = View3D("Correspondence: click a point of A to select its match")
-        self.corr_view.style.setVisible(False)
-        self.corr_view.goto.setVisible(False)
+        self.corr_view.goto.setToolTip("Select the match of shape A's vertex with this 0-based file id (Enter)")
         self.corr_plotter = self.corr_view.plotter
         self.corr_spec: scene.ViewSpec | None = None
         self._corr_drawn_aspect = 1.6
@@ -239,6 +242,8 @@ class MainWindow(QMainWindow):
         self.corr_view.clicked.connect(self.click_correspondence)
         self.corr_view.hovered.connect(self.hover_correspondence)
         self.corr_view.reset_requested.connect(self.reset_correspondence_camera)
+        self.corr_view.representation_changed.connect(lambda rep: m.set_representation(CORRESPONDENCE, rep))
+        self.corr_view.goto_requested.connect(self.go_to_match)
         ev = m.events
         ev.shape.connect(lambda e: self._on_shape(e.key))
         ev.values.connect(lambda e: self._on_values_event(e.key))
@@ -246,7 +251,7 @@ class MainWindow(QMainWindow):
         ev.rings.connect(lambda e: self._on_rings(e.key))
         ev.ring_settings.connect(lambda e: self.refresh_rings())
         ev.shading.connect(lambda e: self.redraw_shading())
-        ev.representation.connect(lambda e: self.redraw_shading(only=e.key))
+        ev.representation.connect(lambda e: self._on_representation(e.key))
         ev.match.connect(lambda e: self._on_match())
         ev.highlight.connect(lambda e: self._on_highlight())
         ev.threshold.connect(lambda e: self._on_threshold())
@@ -271,7 +276,7 @@ class MainWindow(QMainWindow):
     def ground_truth(self) -> viewer.GroundTruth | None:
         return self.model.ground_truth
 
-    def shape(self, key: str):
+    def shape(self, key: str) -> viewer.LoadedShape | None:
         """The engine ``LoadedShape`` shown on side ``key`` (None when empty)."""
         return self.model.sides[key].shape
 
@@ -575,12 +580,20 @@ class MainWindow(QMainWindow):
             p.show_range(min(r[0] for r in ranges), max(r[1] for r in ranges))
 
     def cycle_representation(self) -> None:
-        """Smooth -> flat -> wireframe -> smooth on both shape views (the W key)."""
+        """Smooth -> flat -> wireframe -> smooth on the views of the tab shown (the W key)."""
         order = ("smooth", "flat", "wireframe")
-        current = self.model.sides["A"].representation
-        nxt = order[(order.index(current) + 1) % len(order)]
-        for key in ("A", "B"):
-            self.views[key].style.setCurrentText(nxt)
+        keys = (CORRESPONDENCE,) if self.tabs.currentIndex() == 1 else ("A", "B")
+        nxt = order[(order.index(self.model.representation(keys[0])) + 1) % len(order)]
+        for key in keys:
+            (self.corr_view if key == CORRESPONDENCE else self.views[key]).style.setCurrentText(nxt)
+
+    def _on_representation(self, key: str) -> None:
+        """Model event: the surface style of view ``key`` changed -- redraw only its shape actors."""
+        if key != CORRESPONDENCE:
+            self.redraw_shading(only=key)
+            return
+        self._redraw_corr_layers(("shape/",))
+        self.corr_plotter.render()
 
     # -------------------------------------------------------------- rings
 
@@ -757,7 +770,7 @@ class MainWindow(QMainWindow):
         self._record("hover_readout", stamp)
 
     def hover_correspondence(self, x: float, y: float, stamp: float | None = None) -> None:
-        side, vertex = self._pick_correspondence(x, y) if x >= 0 else (None, None)
+        side, vertex = self.pick_correspondence(x, y) if x >= 0 else (None, None)
         self.readout.setText(self.model.readout(side, vertex) if side else "")
         self._record("hover_readout", stamp)
 
@@ -815,11 +828,16 @@ class MainWindow(QMainWindow):
         return a, b
 
     def match_settings(self, descriptor: str | None = None, method: str | None = None) -> viewer.MatchSettings:
+        """The panel's match settings; the FPS sample count at most the vertices of the smaller shape."""
         p = self.panel
+        n_samples = p.n_match_samples.value()
+        for key in ("A", "B"):
+            if self.shape(key) is not None:
+                n_samples = min(n_samples, self.shape(key).mesh.n_vertices)
         return viewer.MatchSettings(
             descriptor=descriptor or p.match_descriptor.currentText(),
             method=method or p.method.currentText(),
-            n_samples=p.n_match_samples.value(),
+            n_samples=n_samples,
             seed=0,
             dictionary=self.dictionary_name or viewer.default_dictionary_tag(),
         )
@@ -838,10 +856,20 @@ class MainWindow(QMainWindow):
             return
         self.panel.reset_bars()
         self.panel.stage_label.setText("learning...")
+
+        def make_job():  # at the job's start: with what the analyses hold by then
+            pa, pb = compute_jobs.payload_of(a), compute_jobs.payload_of(b)
+            return functools.partial(compute_jobs.learn_job, pa, pb, 0, n_points, options)
+
+        def learned(outcome: compute_jobs.LearnOutcome) -> None:
+            compute_jobs.restore_into(a, outcome.cached_a)
+            compute_jobs.restore_into(b, outcome.cached_b)
+            self._on_learned(outcome.dictionary, key)
+
         self._track(
             self.compute.submit(
-                lambda progress: viewer.run_learn(a, b, seed=0, n_points=n_points, progress=progress, **options),
-                done=lambda d: self._on_learned(d, key),
+                make_job,
+                done=learned,
                 progress=self._on_progress,
                 error=lambda msg: self.show_error("Learning failed", msg),
                 cancelled=self._on_cancelled,
@@ -889,14 +917,16 @@ class MainWindow(QMainWindow):
         err_key = cache_key("errors", key, None if gt is None else (gt.label, gt.source.tobytes(), gt.target.tobytes()))
         dictionary = self.dictionary
 
-        def finish(payload) -> None:
-            result, errors = payload
+        def finish(outcome: compute_jobs.MatchOutcome) -> None:
+            compute_jobs.restore_into(a, outcome.cached_a)
+            compute_jobs.restore_into(b, outcome.cached_b)
+            result, errors = outcome.result, outcome.errors
             self.cache.put(key, result)
             if errors is not None:
                 self.cache.put(err_key, errors)
             if not self.model.match_applies(a, b):
                 return  # a shape was replaced while matching: the result is cached but no longer shown
-            state = MatchState(settings, result, errors, shapes=(a, b))
+            state = MatchState(settings, result, errors, shapes=(a, b), field=outcome.field)
             if show:
                 self.show_match(state)
             if then is not None:
@@ -904,24 +934,20 @@ class MainWindow(QMainWindow):
 
         cached, cached_errors = self.cache.get(key), self.cache.get(err_key)
         if cached is not None and (gt is None or cached_errors is not None):
-            finish((cached, cached_errors))
+            finish(compute_jobs.MatchOutcome(cached, cached_errors, None, {}, {}))
             return None
-        cache, shape_cache = self.cache, self.shape_cache_dir
+        cache, shape_cache = self.cache, self.shape_cache_dir or None
 
-        def job(progress):
-            result = cache.get(key)
-            if result is None:
-                extra = {"shape_cache": shape_cache} if shape_cache else {}
-                result = viewer.run_match(a, b, settings, dictionary, progress, **extra)
-            errors = None
-            if gt is not None:
-                errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, a.mesh, progress)
-            return result, errors
+        def make_job():  # at the job's start: with what the analyses (and the cache) hold by then
+            pa, pb = compute_jobs.match_payloads(a, b, settings)
+            return functools.partial(
+                compute_jobs.match_job, pa, pb, settings, dictionary, gt, shape_cache, cache.get(key), show
+            )
 
         self.panel.reset_bars()
         return self._track(
             self.compute.submit(
-                job,
+                make_job,
                 done=finish,
                 progress=self._on_progress,
                 error=lambda msg: self.show_error("Matching failed", msg),
@@ -958,9 +984,11 @@ class MainWindow(QMainWindow):
         self._make_corr_pickers()
         self._show_accuracy()
         self.corr_plotter.render()
+        self.features.cancel()  # the field of a match no longer shown
+        if mv.field is not None:  # computed with the match, in the worker process
+            return
         a, b = mv.shapes
         dictionary = self.dictionary
-        self.features.cancel()  # the field of a match no longer shown
         self.features.submit(
             lambda progress: viewer.match_feature_field(a, b, mv.settings, dictionary, progress),
             done=lambda field: self.model.set_feature_field(mv, field),
@@ -989,7 +1017,7 @@ class MainWindow(QMainWindow):
         if mv.errors is not None:
             label += f"  {np.mean(np.asarray(mv.errors) <= threshold):.1%} correct"
         distance = mv.distance_b if mv is self.model.match else None
-        return scene.correspondence_view(
+        spec = scene.correspondence_view(
             a,
             b,
             mv.result.source_vertices,
@@ -1003,6 +1031,10 @@ class MainWindow(QMainWindow):
             scalars_b_title="feature distance" if distance is not None else None,
             aspect=aspect or self._corr_aspect(),
         )
+        for layer in spec.layers:
+            if layer.name.startswith("shape/"):
+                layer.representation = self.model.correspondence_representation
+        return spec
 
     def _corr_aspect(self) -> float:
         """Width / height of the correspondence view (the tab pages share one size, shown or not)."""
@@ -1049,8 +1081,9 @@ class MainWindow(QMainWindow):
         self._show_accuracy()
         self.corr_plotter.render()
 
-    def _pick_correspondence(self, x: float, y: float) -> tuple[str | None, int | None]:
-        """(side, vertex) of the front surface under pixel ``(x, y)`` of the correspondence view."""
+    def pick_correspondence(self, x: float, y: float) -> tuple[str | None, int | None]:
+        """(side, vertex) of the front surface under display pixel ``(x, y)`` of the correspondence view
+        (``(None, None)`` off both shapes)."""
         hits = []
         for key in ("A", "B"):
             picker = self.corr_pickers.get(key)
@@ -1064,10 +1097,22 @@ class MainWindow(QMainWindow):
         return key, vertex
 
     def click_correspondence(self, x: float, y: float, stamp: float | None = None) -> None:
-        key, vertex = self._pick_correspondence(x, y)
+        key, vertex = self.pick_correspondence(x, y)
         if key == "A":
             self._corr_stamp = stamp if stamp is not None else time.perf_counter()
             self.model.select_match_near(vertex)
+
+    def go_to_match(self, file_id: int) -> None:
+        """Select the match of A's vertex with 0-based file id ``file_id`` (the correspondence view's box)."""
+        try:
+            self._corr_stamp = time.perf_counter()
+            self.model.select_match_of_file_vertex(file_id)
+        except ValueError as exc:
+            self._corr_stamp = None
+            self.statusBar().showMessage(str(exc), 8000)
+            return
+        mv = self.model.match
+        self.readout.setText(self.model.readout("A", int(np.asarray(mv.result.source_vertices)[mv.highlight])))
 
     def highlight_source_vertex(self, vertex: int) -> None:
         """Select the match of the matched A point nearest to ``vertex`` (B is shaded by feature distance)."""
