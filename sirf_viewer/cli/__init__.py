@@ -115,8 +115,10 @@ def _main(argv: Sequence[str] | None) -> int:
     except SystemExit as exc:  # --help, or a bad option (one line already printed)
         return exc.code if isinstance(exc.code, int) else 2
     from sirf_viewer.engine.parallel import pool
+    from sirf_viewer.engine.parallel.threads import limit_malloc_arenas
 
     pool.use_processes_by_default()  # the console script's main module is import-safe
+    limit_malloc_arenas()  # before any thread: memory freed in one thread's arena stays there
 
     try:
         with warnings.catch_warnings():

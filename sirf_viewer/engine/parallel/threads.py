@@ -86,3 +86,28 @@ def default_threads() -> int:
     if env:
         return max(1, int(env))
     return max(1, min(MAX_DEFAULT_THREADS, os.cpu_count() or 1))
+
+
+#: malloc arenas allowed by :func:`limit_malloc_arenas` (glibc's default is 8 per core)
+MALLOC_ARENAS = 2
+_M_ARENA_MAX = -8  # glibc's mallopt parameter number
+
+
+def limit_malloc_arenas(n_arenas: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas for this process (call it before threads start); True if set.
+
+    Every thread that allocates gets an arena of its own (up to 8 per core), and memory freed in
+    one stays there: with the two shape threads, the coding threads and the search threads, a
+    5k ``sirf match --method refined`` peaked at 939 MB in the parent process, 770 MB with 2
+    arenas (docs/speed.md), at the same CPU time and with the same map. A ``MALLOC_ARENA_MAX``
+    in the environment is left to glibc; elsewhere than glibc nothing is done.
+    """
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_ARENA_MAX, int(n_arenas)))
+    except (OSError, AttributeError):
+        return False
