@@ -114,6 +114,19 @@ class Driver:
             time.sleep(0.001)
         return False
 
+    def wait_idle_loop(self, condition, timeout: float, every_ms: int = 20) -> bool:
+        """Wait in a real event loop (as the app does), checking ``condition`` every ``every_ms``
+        ms: the process's CPU time is then the app's, not this driver's polling."""
+        from PySide6.QtCore import QEventLoop, QTimer
+
+        loop, end = QEventLoop(), time.monotonic() + timeout
+        timer = QTimer()
+        timer.timeout.connect(lambda: (condition() or time.monotonic() > end) and loop.quit())
+        timer.start(every_ms)
+        loop.exec()
+        timer.stop()
+        return bool(condition())
+
     def front_points(self, plotter, vertices: np.ndarray, n: int, seed: int = 0, pick=None):
         """Widget positions of ``n`` vertices facing the camera (among the front 10%), each on the
         surface at its pixel when ``pick(x, y)`` (display pixels -> vertex or None) is given."""
@@ -213,9 +226,9 @@ def bench_match(driver: Driver, clicks: int) -> dict:
         return w.model.match is not None
 
     QTest.mouseClick(w.panel.match, Qt.LeftButton)
-    ok = driver.wait(matched, 1800)
-    out["match_s"] = round(time.monotonic() - t0, 2) if ok else None
-    out["match_cpu_s_app"] = round(cpu_seconds() - cpu0, 2)  # mostly this driver's event polling
+    ok = driver.wait_idle_loop(matched, 1800)
+    out["match_s"] = round(time.monotonic() - t0, 2) if ok else None  # to 20 ms
+    out["match_cpu_s_app"] = round(cpu_seconds() - cpu0, 2)  # the app's own work during the Match
     out["match_cpu_s_worker"] = worker["cpu"]  # its last sample before the result arrived
     t0 = time.monotonic()
     driver.wait(lambda: w.model.match is not None and w.model.match.field is not None, 600)

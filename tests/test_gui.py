@@ -818,6 +818,53 @@ def test_export_dialog_driven_by_keyboard_and_mouse(qtbot, pair, tmp_path, monke
     assert window.settings.value("export/folder") == str(tmp_path / "figs")
 
 
+def test_export_dialog_figure5_runs_four_matches_in_the_worker(qtbot, pair, tmp_path):
+    """File > Export figure... > the 2x2 Fig. 5 choice: four real matches (SI-HKS / SI-RF x raw /
+    spectral) queued for the worker process, then one PNG of 2x2 panels."""
+    from PIL import Image
+    from PySide6.QtCore import QTimer
+    from PySide6.QtWidgets import QDialogButtonBox
+
+    window = pair
+    p = window.panel
+    p.n_match_samples.setFocus()
+    p.n_match_samples.selectAll()
+    QTest.keyClicks(p.n_match_samples, "80")
+    QTest.keyClick(p.n_match_samples, Qt.Key_Return)
+    out = tmp_path / "fig5.png"
+
+    def drive() -> None:
+        dialog = QApplication.activeModalWidget()
+        try:
+            dialog.what.setFocus()
+            QTest.keyClick(dialog.what, Qt.Key_End)  # the 2x2 figure
+            dialog.path.selectAll()
+            dialog.path.setFocus()
+            QTest.keyClicks(dialog.path, str(out))
+            dialog.scale.setFocus()
+            dialog.scale.selectAll()
+            QTest.keyClicks(dialog.scale, "1")
+            qtbot.mouseClick(dialog.findChild(QDialogButtonBox).button(QDialogButtonBox.Ok), Qt.LeftButton)
+        finally:
+            if dialog.isVisible():
+                dialog.reject()
+
+    QTimer.singleShot(300, drive)
+    window.actions_by_text["Export figure..."].trigger()
+    assert len(window.compute.pending()) == 4  # the four matches, one worker process at a time
+    qtbot.waitUntil(out.exists, timeout=4 * WAIT)
+    assert not window.errors_shown
+    page = window.tabs.currentWidget()  # the correspondence tab was never shown: the page's size
+    with Image.open(out) as png:
+        assert abs(png.size[0] - page.width()) < 20 and abs(png.size[1] - page.height()) < 60
+        pixels = np.asarray(png.convert("RGB")).astype(int)
+    w, h = png.size[0] // 2, png.size[1] // 2  # four panels
+    for rows in (slice(0, h), slice(h, 2 * h)):
+        for cols in (slice(0, w), slice(w, 2 * w)):
+            panel = pixels[rows, cols]
+            assert (panel.max(axis=-1) - panel.min(axis=-1) > 60).mean() > 0.001  # coloured lines in each
+
+
 def test_shading_controls_descriptor_and_colormap(qtbot, pair):
     window = pair
     for key in "AB":

@@ -1036,6 +1036,15 @@ class MainWindow(QMainWindow):
                 layer.representation = self.model.correspondence_representation
         return spec
 
+    def _corr_window_size(self) -> tuple[int, int]:
+        """Pixels of the correspondence view; before its tab was ever shown (no size yet), those of
+        the tab page shown (the pages share one size)."""
+        w, h = (int(v) for v in self.corr_plotter.window_size)
+        if w > 10 and h > 10:
+            return w, h
+        page, ratio = self.tabs.currentWidget(), self.devicePixelRatioF()
+        return max(200, int(page.width() * ratio)), max(200, int((page.height() - 30) * ratio))
+
     def _corr_aspect(self) -> float:
         """Width / height of the correspondence view (the tab pages share one size, shown or not)."""
         page = self.tabs.currentWidget()
@@ -1215,7 +1224,7 @@ class MainWindow(QMainWindow):
                 write()
 
         def write() -> None:
-            size = tuple(int(v) for v in self.corr_plotter.window_size)
+            size = self._corr_window_size()
             cam = scene.camera_of(self.corr_plotter) if self.model.match is not None else None
             specs = []
             for panel in FIG5_PANELS:
@@ -1229,7 +1238,11 @@ class MainWindow(QMainWindow):
                 specs.append(spec)
             from sirf_viewer.scene.export import export_png
 
-            written = export_png(specs, path, size, scale=scale, shape=(2, 2), transparent=transparent)
+            try:
+                written = export_png(specs, path, size, scale=scale, shape=(2, 2), transparent=transparent)
+            except (ValueError, OSError) as exc:
+                self.show_error("Export failed", str(exc))
+                return
             self.statusBar().showMessage(f"Wrote {path} ({written[0]}x{written[1]})", 8000)
             if done is not None:
                 done(written)
