@@ -80,8 +80,9 @@ def trace_ray(mesh: Mesh, index: PatchIndex, center: int, angle: float, length: 
     total = sum(corners)
     if not total > 0:
         raise PatchError(f"{mesh.source}: the faces at vertex {center} have no angle")
-    if closed:  # a full turn is 2 pi; the fan starts at the edge to the smallest neighbour id
-        phi = (float(angle) % (2.0 * math.pi)) * total / (2.0 * math.pi)
+    if closed:  # a full turn is 2 pi; zero is the projected edge to the smallest neighbour id
+        turn = (float(angle) + _reference_angle(tab, center, firsts, corners, total)) % (2.0 * math.pi)
+        phi = turn * total / (2.0 * math.pi)
     else:  # a boundary vertex: unscaled angles from the edge to the smallest neighbour id
         last = next(c for c in tab.F[faces[-1]] if c not in (center, firsts[-1]))
         edges = firsts + [last]
@@ -122,15 +123,13 @@ class _Tables:
             ].tolist()
         )
 
-    def edge_faces(self, i: int, j: int) -> Optional[tuple[int, int]]:
-        """The two faces of edge (i, j) (-1 for a missing one), or None when there is no such edge."""
-        keys = self._index.edge_keys
-        key = min(i, j) * self.n + max(i, j)
-        e = int(np.searchsorted(keys, key))
-        if e >= keys.size or int(keys[e]) != key:
-            return None
-        f0, f1 = self._index.edge_faces[e].tolist()
-        return f0, f1
+        self.across = _Rows(self._across)
+
+    def _across(self, f: int) -> list:
+        """The faces across the sides (row[0], row[1]), (row[1], row[2]), (row[2], row[0]) of face
+        ``f`` (-1 on a boundary)."""
+        pairs = self._index.edge_faces[self._index.face_edges[f]].tolist()
+        return [g1 if g0 == f else g0 for g0, g1 in pairs]
 
 
 class _Rows(dict):
@@ -178,11 +177,28 @@ def _norm(a: tuple) -> float:
     return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
 
 
+def _dot(a: tuple, b: tuple) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _add(a: tuple, b: tuple, w: float) -> tuple:
+    """``a + w b``."""
+    return (a[0] + w * b[0], a[1] + w * b[1], a[2] + w * b[2])
+
+
+def _unit(a: tuple) -> Optional[tuple]:
+    size = _norm(a)
+    return (a[0] / size, a[1] / size, a[2] / size) if size > 0 and math.isfinite(size) else None
+
+
 def _corner_angle(V: list, v: int, a: int, b: int) -> float:
     """Angle (radians) at ``v`` of the triangle (v, a, b)."""
     p, q = _sub(V[a], V[v]), _sub(V[b], V[v])
-    cross = (p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0])
-    return math.atan2(_norm(cross), p[0] * q[0] + p[1] * q[1] + p[2] * q[2])
+    return math.atan2(_norm(_cross(p, q)), _dot(p, q))
 
 
 def _fan(tab: _Tables, v: int):
@@ -219,6 +235,48 @@ def _fan(tab: _Tables, v: int):
     if len(faces) != len(around) or (closed and a != firsts[0]):
         return None
     return faces, firsts, corners, closed
+
+
+def _reference_angle(tab: _Tables, v: int, firsts: list, corners: list, total: float) -> float:
+    """Scaled polar angle (radians, from the fan's first edge) of polar angle 0 at ``v``.
+
+    Polar angle 0 is the edge to the smallest neighbour id projected onto the tangent plane of
+    the area-weighted normal (``patch.center_frame``'s ``e1``), carried to the intrinsic polar
+    map by the vertex's least-squares tangent frame: with ``N`` the angle-weighted normal,
+    ``p_j`` the edges to the neighbours projected onto the plane normal to ``N`` and ``psi_j``
+    their scaled polar angles, ``bX = unit(sum_j R_N(-psi_j) p_j)`` has polar angle 0 and
+    ``bY = N x bX`` polar angle ``pi / 2`` (geometry-central's vertex tangent basis, which
+    potpourri3d's tracer used). The result is the polar angle of ``e1`` in that frame: close to
+    the edge's own angle (0) but, unless the fan is flat, off it, so the ray does not run along
+    the edge into the neighbour (see the module docstring). 0 when a normal or the frame is
+    degenerate.
+    """
+    o = tab.V[v]
+    edges = [_sub(tab.V[a], o) for a in firsts]
+    area_normal, angle_normal = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    for k, corner in enumerate(corners):
+        c = _cross(edges[k], edges[(k + 1) % len(edges)])  # the fan face (v, a_k, a_k+1), 2 x area
+        size = _norm(c)
+        if size == 0:
+            return 0.0
+        area_normal = _add(area_normal, c, 1.0)
+        angle_normal = _add(angle_normal, c, corner / size)
+    n_area, n_angle = _unit(area_normal), _unit(angle_normal)
+    if n_area is None or n_angle is None:
+        return 0.0
+    frame, cum = (0.0, 0.0, 0.0), 0.0
+    for edge, corner in zip(edges, corners):
+        p = _add(edge, n_angle, -_dot(edge, n_angle))
+        psi = cum * 2.0 * math.pi / total
+        frame = _add(_add(frame, p, math.cos(psi)), _cross(n_angle, p), -math.sin(psi))
+        cum += corner
+    bx = _unit(frame)
+    if bx is None:
+        return 0.0
+    by = _cross(n_angle, bx)
+    e1 = _add(edges[0], n_area, -_dot(edges[0], n_area))  # the fan starts at the smallest neighbour id
+    x, y = _dot(e1, bx), _dot(e1, by)
+    return math.atan2(y, x) if (x or y) else 0.0
 
 
 def _leave_vertex(tab: _Tables, v: int, faces: list, corners: list, phi: float, walked: float) -> Optional[_State]:
@@ -282,7 +340,37 @@ def _walk(tab: _Tables, state: _State, length: float, points: list) -> None:
 
 
 def _exit(state: _State) -> Optional[tuple[int, float, float]]:
-    """``(side, t, s)``: the side the ray leaves through, the distance to it, the fraction along it."""
+    """``(side, t, s)``: the side the ray leaves through, the distance to it, the fraction along it.
+
+    Entering through side 0 (corners 0-1), the ray leaves through side 1 (corners 1-2) when
+    corner 2 lies on the same side of its line as corner 0, else through side 2 (an orientation
+    test, so exactly one side is chosen); leaving corner 0, through side 1.
+    """
+    px, py = state.point
+    ux, uy = state.direction
+    xy = state.xy
+    if state.entry == 0:
+        (ax, ay), (cx, cy) = xy[0], xy[2]
+        left_a = ux * (ay - py) - uy * (ax - px)
+        left_c = ux * (cy - py) - uy * (cx - px)
+        side = 1 if (left_a > 0) == (left_c > 0) else 2
+    else:
+        side = 1
+    (ax, ay), (bx, by) = xy[side], xy[(side + 1) % 3]
+    ex, ey = bx - ax, by - ay
+    den = ux * ey - uy * ex
+    if den != 0:
+        wx, wy = ax - px, ay - py
+        t = (wx * ey - wy * ex) / den
+        s = (wx * uy - wy * ux) / den
+        if t > 0 and -1e-6 <= s <= 1.0 + 1e-6:
+            return side, t, min(1.0, max(0.0, s))
+    return _exit_any(state)
+
+
+def _exit_any(state: _State) -> Optional[tuple[int, float, float]]:
+    """:func:`_exit` when the orientation test fails (a ray along a side): the side crossed
+    ahead whose crossing lies on it, if any."""
     px, py = state.point
     ux, uy = state.direction
     best = None
@@ -305,10 +393,10 @@ def _exit(state: _State) -> Optional[tuple[int, float, float]]:
 
 def _edge_neighbour(tab: _Tables, face: int, i: int, j: int) -> int:
     """The other face on edge (i, j) of ``face``, or -1 (boundary)."""
-    pair = tab.edge_faces(i, j)
-    if pair is None:
-        return -1
-    return pair[1] if pair[0] == face else pair[0]
+    row = tab.F[face]
+    p = row.index(i)
+    side = p if row[(p + 1) % 3] == j else (p + 2) % 3
+    return tab.across[face][side]
 
 
 def _across_edge(tab: _Tables, state: _State, side: int, t: float) -> Optional[_State]:
@@ -317,15 +405,18 @@ def _across_edge(tab: _Tables, state: _State, side: int, t: float) -> Optional[_
     g = _edge_neighbour(tab, state.face, i, j)
     if g < 0:
         return None
-    rest = [c for c in tab.F[g] if c != i and c != j]
-    if len(rest) != 1:
+    row = tab.F[g]
+    k = row[0] + row[1] + row[2] - i - j
+    if k == i or k == j or i not in row or j not in row:
         return None
-    k = rest[0]
-    (xi, yi), (xj, yj), (xo, yo) = (state.xy[(side + c) % 3] for c in range(3))
+    xy = state.xy
+    (xi, yi), (xj, yj), (xo, yo) = xy[side], xy[(side + 1) % 3], xy[(side + 2) % 3]
     ex, ey = xj - xi, yj - yi
     L = math.hypot(ex, ey)
-    li = _norm(_sub(tab.V[k], tab.V[i]))
-    lj = _norm(_sub(tab.V[k], tab.V[j]))
+    V = tab.V
+    vk = V[k]
+    li = _norm(_sub(vk, V[i]))
+    lj = _norm(_sub(vk, V[j]))
     if L == 0:
         return None
     x = (li * li - lj * lj + L * L) / (2.0 * L)

@@ -61,7 +61,7 @@ import numpy as np
 from sirf_viewer.engine.data.npz_file import TEMP_PREFIX, write_npz_atomic
 from sirf_viewer.engine.geometry.mesh import SUPPORTED_SUFFIXES, Mesh, load_mesh
 
-CACHE_VERSION = "retrieval-cache-6"
+CACHE_VERSION = "retrieval-cache-7"
 MANIFEST_NAME = "manifest.json"
 FAILURES_NAME = "failures.csv"
 MANIFEST_INTERVAL = 5.0  # s between rewrites of the manifest during a run
