@@ -1,5 +1,6 @@
 """The tracer-free ring start ray: straight on a plane, great circles on a sphere, intrinsic angles,
-and no crash (nor lost point) on irregular meshes where potpourri3d's GeodesicTracer segfaults."""
+the same rays as potpourri3d's GeodesicTracer on a TOSCA mesh (in a child process), and no crash
+(nor lost point) on irregular meshes where that tracer segfaults."""
 
 from __future__ import annotations
 
@@ -14,12 +15,20 @@ from scipy.spatial import ConvexHull
 from test_rings import flat_disc, tangent_angles, wrap
 
 from sirf_viewer.engine.geometry.geodesic_ray import trace_ray
-from sirf_viewer.engine.geometry.mesh import mesh_from_arrays
+from sirf_viewer.engine.geometry.mesh import load_mesh, mesh_from_arrays
 from sirf_viewer.engine.geometry.patch import PatchError, center_frame, patch_index
 from sirf_viewer.engine.rings import RingStatus, compute_rings
 
 CRASH_MESH = SHARED / "data" / "crash_repro" / "shrec07_302.off"
+TOSCA_MESH = SHARED / "data" / "tosca_isometric_5k" / "vtx_5k" / "cat0.off"
 CRASH_VERTICES = [396, 608, 9293, 9529, 9869, 10784]
+
+
+def angle_sum(V: np.ndarray, fan: np.ndarray, center: int) -> float:
+    """Sum of the corner angles at ``center`` of the faces ``fan`` (radians)."""
+    other = np.array([[c for c in face if c != center] for face in fan])
+    p, q = V[other[:, 0]] - V[center], V[other[:, 1]] - V[center]
+    return float(np.arctan2(np.linalg.norm(np.cross(p, q), axis=1), np.einsum("ij,ij->i", p, q)).sum())
 
 
 def length_of(path: np.ndarray) -> float:
@@ -110,6 +119,29 @@ def test_ray_angle_is_intrinsic_under_bending(disc):
         assert np.linalg.norm(unrolled - flat[:2]) < 0.01
 
 
+def test_angle_zero_leaves_beside_the_smallest_neighbour(irregular):
+    """Polar angle 0 is the projected edge to the smallest neighbour carried by the least-squares
+    tangent frame (on a flat fan that edge itself, see the plane test): on a curved irregular
+    fan a little off the edge, so the ray passes beside the neighbour instead of through it."""
+    index = patch_index(irregular)
+    V = irregular.vertices
+    off, through = [], []
+    for center in range(0, irregular.n_vertices, 5):
+        fan = irregular.faces[(irregular.faces == center).any(axis=1)]
+        if abs(angle_sum(V, fan, center) - 2 * np.pi) < 1e-6:
+            continue  # a flat fan (a vertex inserted in a face): angle 0 is the edge itself
+        ring = np.unique(fan)
+        smallest = int(ring[ring != center].min())
+        e = V[smallest] - V[center]
+        path = trace_ray(irregular, index, center, 0.0, 1.5 * float(np.linalg.norm(e)))
+        chord = path[1] - path[0]
+        off.append(np.degrees(np.arccos(np.clip(chord @ e / np.linalg.norm(chord) / np.linalg.norm(e), -1, 1))))
+        through.append(np.linalg.norm(path - V[smallest], axis=1).min() < 1e-9 * np.linalg.norm(e))
+    assert len(off) > 100
+    assert np.mean(through) < 0.01
+    assert np.percentile(off, 90) < 2.0  # by little: near the edge's own angle
+
+
 def test_ray_refuses_bad_arguments(sphere):
     index = patch_index(sphere)
     with pytest.raises(PatchError):
@@ -151,6 +183,56 @@ def test_irregular_meshes_rings_are_aligned_and_flag_failures(irregular):
     assert np.degrees(np.median(between)) < 3.0
     failed = rings.status == RingStatus.FAILED
     assert np.isnan(rings.positions[failed]).any(axis=(2, 3)).any(axis=1).all()
+
+
+POTPOURRI3D_RAYS = """
+import sys
+import numpy as np
+import potpourri3d as pp3d
+
+data = np.load(sys.argv[1])
+V, F, length = data["V"], data["F"], float(data["length"])
+bx, by, _ = pp3d.MeshVectorHeatSolver(V, F).get_tangent_frames()  # the tracer's tangent frames
+tracer = pp3d.GeodesicTracer(V, F)
+ends = []
+for c, e1, angle in zip(data["centers"], data["e1"], data["angles"]):
+    turn = np.arctan2(e1 @ by[c], e1 @ bx[c]) + angle  # e1 as potpourri3d reads it, then rotated
+    path = tracer.trace_geodesic_from_vertex(int(c), length * (np.cos(turn) * bx[c] + np.sin(turn) * by[c]))
+    ends.append(np.asarray(path)[-1])
+np.save(sys.argv[2], np.asarray(ends))
+"""
+
+
+@pytest.mark.shared
+def test_rays_agree_with_potpourri3d_tracer_on_a_tosca_mesh(tmp_path):
+    """The rays potpourri3d's GeodesicTracer traces on cat0 (where it works), run in a child
+    process: polar angle 0 is ``center_frame``'s ``e1`` as that tracer reads a 3-D direction, and
+    the ends of 300 rays (half at angle 0, half at random angles) of 5% of the bounding box
+    diagonal agree to 1e-6 of their length (they took a different path at a vertex next to the
+    centre at 7% of the points before)."""
+    if not TOSCA_MESH.is_file():
+        pytest.skip("../shared/data/tosca_isometric_5k is absent")
+    mesh = load_mesh(TOSCA_MESH)
+    index = patch_index(mesh)
+    centers = np.arange(0, mesh.n_vertices, mesh.n_vertices // 150)[:150]
+    centers = np.r_[centers, centers]
+    angles = np.r_[np.zeros(150), np.random.default_rng(0).uniform(0, 2 * np.pi, 150)]
+    length = 0.05 * float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    e1 = np.stack([center_frame(mesh, index, int(c))[0] for c in centers])
+    np.savez(tmp_path / "rays.npz", V=mesh.vertices, F=mesh.faces, centers=centers, e1=e1, angles=angles, length=length)
+    done = subprocess.run(
+        [sys.executable, "-c", POTPOURRI3D_RAYS, str(tmp_path / "rays.npz"), str(tmp_path / "ends.npy")],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    theirs = np.load(tmp_path / "ends.npy")
+    ours = np.stack([trace_ray(mesh, index, int(c), float(a), length)[-1] for c, a in zip(centers, angles)])
+    apart = np.linalg.norm(ours - theirs, axis=1) / length
+    assert np.mean(apart[:150] < 1e-6) >= 0.99
+    assert np.mean(apart[150:] < 1e-6) >= 0.99
 
 
 @pytest.mark.shared

@@ -80,18 +80,9 @@ def test_without_side_functions_it_is_the_plain_nearest_neighbour():
     assert align is None and np.array_equal(matched, match_raw(a, b))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "known regression of issue 16's tracer-free ring start ray: side functions on the demo pair "
-        "0.997 with potpourri3d's tracer, 0.923 with engine/geometry/geodesic_ray (plain raw 0.877 both); "
-        "ring-1 start directions agree to 0.1 deg median, outer ring targets differ by > 5% of r at 8% of "
-        "the points; see docs/reliability.md"
-    ),
-)
 def test_raw_sirf_with_side_functions_on_the_demo_pair():
     """The demo quadrupeds (A symmetric, B posed): side functions remove most left/right swaps
-    of raw SI-RF matching (measured 0.913 -> 0.993 of 300 points near the truth)."""
+    of raw SI-RF matching (measured 0.877 -> 0.997 of 300 points near the truth)."""
     from pathlib import Path
 
     from sirf_viewer.engine.api.shape import ShapeAnalysis

@@ -8,9 +8,19 @@ ray is traced here, in pure Python over the mesh's edge/face tables:
 
 * Directions at a vertex are polar angles of its discrete tangent plane: the corner angles of
   the faces around the vertex, taken counter-clockwise about the outward normal (the faces'
-  orientation) from the edge towards the vertex's neighbour with the smallest id, scaled by
-  ``2 pi / (angle sum)`` so that a full turn is ``2 pi`` (the polar map of Polthier and
-  Schmies). The angle is intrinsic: it does not change when the surface bends isometrically.
+  orientation), scaled by ``2 pi / (angle sum)`` so that a full turn is ``2 pi`` (the polar map
+  of Polthier and Schmies; bending the surface isometrically does not change them).
+* Polar angle 0 at an interior vertex is the direction of the edge to its neighbour with the
+  smallest id *as potpourri3d's tracer read it*: that edge projected onto the tangent plane of
+  the area-weighted normal (``patch.center_frame``'s ``e1``), then carried into the polar map
+  by the vertex's least-squares tangent frame (geometry-central's vertex tangent basis, see
+  :func:`_reference_angle`). On a flat fan this is the edge itself; on a curved one it lies a
+  little off the edge (0.03-0.06 deg median on TOSCA), so the ray passes beside the neighbour
+  rather than through it. Through it, the ray would leave by the straightest rule below, where
+  potpourri3d's tracer (and any ray started a hair to one side) leaves as if it had passed on
+  one side: the two rays then part by up to half the neighbour's angle defect, and ring starts
+  moved by more than 5% of the ring radius at 5-10% of the points. At a boundary vertex
+  polar angle 0 is the edge itself (angles unscaled).
 * Inside a face the ray is a straight line; crossing an edge the next face is unfolded into
   the plane of the current one (placed by its edge lengths on the other side of the shared
   edge), so the ray stays a straight line of the developed strip and its length is the
@@ -51,9 +61,9 @@ def trace_ray(mesh: Mesh, index: PatchIndex, center: int, angle: float, length: 
     center : int
         Cleaned vertex id of the start.
     angle : float
-        Polar angle (radians, counter-clockwise about the outward normal) from the edge towards
-        the centre's neighbour with the smallest vertex id, in the centre's tangent plane scaled
-        to a full turn of ``2 pi`` (see the module docstring).
+        Polar angle (radians, counter-clockwise about the outward normal) in the centre's tangent
+        plane scaled to a full turn of ``2 pi``; 0 is the edge towards the centre's neighbour with
+        the smallest vertex id as potpourri3d's tracer read it (see the module docstring).
     length : float
         Geodesic length to trace (mesh units, > 0).
 
