@@ -58,7 +58,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 7
+PIPELINE_VERSION = 8
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
