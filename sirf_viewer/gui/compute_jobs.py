@@ -40,7 +40,7 @@ from sirf_viewer.engine.progress import Cancelled
 #: niceness added to the worker process (the window's loads, clicks and renders go first)
 WORKER_NICE = 5
 #: seconds between two progress messages of one stage
-PROGRESS_INTERVAL = 0.05
+PROGRESS_INTERVAL = 0.1
 #: per-shape cache keys of ``ShapeAnalysis`` that travel between the app and the child
 SHAPE_KEYS = ("diameter", "eig", "descriptors", "handedness")
 

@@ -52,6 +52,7 @@ from .worker import TaskRunner
 MESH_FILTER = "Meshes (*.off *.obj *.ply *.stl);;All files (*)"
 MAX_RECENT = 8
 FIG5_PANELS = (("SI-HKS", "raw"), ("SI-RF", "raw"), ("SI-HKS", "spectral"), ("SI-RF", "spectral"))
+PROGRESS_MS = 250  # the progress bars are updated at most this often
 MARKER_DELAY_MS = 400  # the pick marker alone is drawn only if the rings take longer than this (a
 #                         frame costs 0.1-0.2 s at 80k vertices: an extra one would delay the rings)
 
@@ -125,6 +126,11 @@ class MainWindow(QMainWindow):
         self._linked = False
         self._syncing = False
         self._pending_sync: set[str] = set()
+        self._progress_pending: dict[str, tuple[str, float]] = {}  # bar -> latest (stage, fraction)
+        self._progress_timer = QTimer(self)
+        self._progress_timer.setSingleShot(True)
+        self._progress_timer.setInterval(PROGRESS_MS)
+        self._progress_timer.timeout.connect(self._show_progress)
         self._build_ui()
         self._build_menus()
         self._connect()
@@ -799,17 +805,34 @@ class MainWindow(QMainWindow):
     def _on_compute_ended(self, job: int) -> None:
         self.compute_jobs.pop(job, None)
         if not self.compute_jobs:
+            self._progress_timer.stop()
+            self._show_progress()  # the last reports (bars only)
             self._set_busy(False)
 
     def _on_progress(self, stage: str, fraction: float) -> None:
-        """Move the bar of ``stage`` only, and only forward (sub-steps of one bar report their own
-        fractions; the bars are reset when a job starts and after a cancel)."""
-        bar = self.panel.bars[stage_bar(stage)]
-        bar.setValue(max(bar.value(), int(round(1000 * fraction))))
-        self.panel.stage_label.setText(f"{stage}: {100 * fraction:.0f}%")
+        """Progress of the compute job: shown at most every PROGRESS_MS (each repaint of the window
+        composes its OpenGL views again: at 20 updates a second, 10% of a core under llvmpipe)."""
+        self._progress_pending[stage_bar(stage)] = (stage, fraction)
+        if not self._progress_timer.isActive():
+            self._progress_timer.start()
+
+    def _show_progress(self) -> None:
+        """Move the bar of each stage reported only, and only forward (sub-steps of one bar report
+        their own fractions; the bars are reset when a job starts and after a cancel)."""
+        pending, self._progress_pending = self._progress_pending, {}
+        for name, (stage, fraction) in pending.items():
+            bar = self.panel.bars[name]
+            bar.setValue(max(bar.value(), int(round(1000 * fraction))))
+            if self.compute_jobs:  # else the label says how the job ended
+                self.panel.stage_label.setText(f"{stage}: {100 * fraction:.0f}%")
+
+    def _reset_progress(self) -> None:
+        self._progress_pending.clear()
+        self._progress_timer.stop()
+        self.panel.reset_bars()
 
     def _on_cancelled(self) -> None:
-        self.panel.reset_bars()
+        self._reset_progress()
         self.panel.stage_label.setText("cancelled")
         self.statusBar().showMessage("Cancelled", 5000)
 
@@ -854,7 +877,7 @@ class MainWindow(QMainWindow):
         if cached is not None:
             self._on_learned(cached, key)
             return
-        self.panel.reset_bars()
+        self._reset_progress()
         self.panel.stage_label.setText("learning...")
 
         def make_job():  # at the job's start: with what the analyses hold by then
@@ -944,7 +967,7 @@ class MainWindow(QMainWindow):
                 compute_jobs.match_job, pa, pb, settings, dictionary, gt, shape_cache, cache.get(key), show
             )
 
-        self.panel.reset_bars()
+        self._reset_progress()
         return self._track(
             self.compute.submit(
                 make_job,
