@@ -447,13 +447,14 @@ class MatchedPoints:
     target_turn: np.ndarray
 
 
-#: FPS points of each shape that seed a refined map (at most ``n_samples``). Fewer is coarse to
-#: fine (ZoomOut needs a few hundred good seeds) and cheaper, but not free: with the checked
-#: refinement, cat0 -> cat1 refined (fraction within 0.15 / mean error) was 1.000 / 0.0175 from
-#: 1000 points, 0.988 / 0.0337 from 700, 0.989 / 0.0355 from 500, 0.992 / 0.0389 from 350, and
-#: victoria12 -> victoria7 0.961 / 0.0454 from 500, 0.978 / 0.0532 from 700 (an earlier
-#: refinement on 4 pairs had shown no loss at 350). So the default keeps 1000; ``refine_samples``
-#: trades accuracy for time (docs/speed.md).
+#: FPS points of each shape that seed a refined map (at most ``n_samples``). Fewer is cheaper
+#: (rings and coding scale with it) but the seeds themselves get worse. With the PIPELINE_VERSION 7
+#: check, refined (within 0.15 / mean error) on 13 TOSCA isometric pairs (every 24th test pair +
+#: michael13 -> michael2): 0.995 / 0.017 from 1000 points, 0.988 / 0.021 from 500 (horse14 ->
+#: horse7 0.898), 0.993 / 0.020 from 350; on 14 gorilla -> human pairs 0.859 / 0.110, 0.831 /
+#: 0.126 and 0.739 / 0.150 (350 points broke three seeds as a whole, e.g. gorilla_01 -> man_05
+#: 0.848 -> 0.258). So the default stays 1000; ``refine_samples`` trades accuracy for time
+#: (docs/speed.md, docs/nonisometric.md section 8).
 REFINE_SAMPLES = 1000
 
 
