@@ -212,3 +212,43 @@ def test_self_match_with_excluded_neighbourhood_finds_the_mirror():
     assert np.mean(found == mirror) > 0.9
     with pytest.raises(CorrespondenceError, match="same points"):
         match_spectral(features, features[:90], D, D[:90, :90], SpectralParams(exclude_radius=0.05))
+
+
+def test_symmetric_affinity_is_the_coo_matrix_element_for_element():
+    """The in-place affinity build gives the csr arrays the coo conversion gives, for the blocks
+    match_spectral makes and for entries in another order (the fallback)."""
+    import scipy.sparse as sp
+
+    from sirf_viewer.engine.matching import correspondence as corr
+
+    rng = np.random.default_rng(4)
+    n, k = 60, 4
+    ds = rng.random((n, n))
+    ds = (ds + ds.T) / 2
+    np.fill_diagonal(ds, 0.0)
+    cand = np.argsort(rng.random((n, n)), axis=1)[:, :k]
+    turn = rng.uniform(-1, 1, (n, n))
+    pairs = corr._source_pairs(ds, 6, 4, 0)
+    params = corr.SpectralParams(n_candidates=k, sigma=0.3)
+    diagonal = rng.random(n * k)
+
+    def reference(blocks):
+        rows, cols, vals = (np.concatenate(part) for part in zip(*blocks))
+        d = np.arange(n * k, dtype=rows.dtype)
+        return sp.coo_matrix(
+            (np.r_[vals, vals, diagonal], (np.r_[rows, cols, d], np.r_[cols, rows, d])), shape=(n * k, n * k)
+        ).tocsr()
+
+    old_block = corr.PAIR_BLOCK
+    try:
+        corr.PAIR_BLOCK = 37  # several blocks
+        blocks = list(corr._pair_affinity_blocks(pairs, cand, ds, ds, params, turn, turn))
+    finally:
+        corr.PAIR_BLOCK = old_block
+    assert len(blocks) > 3 and sum(b[0].size for b in blocks) > 1000
+    shuffled = [tuple(part[::-1] for part in block) for block in blocks[::-1]]  # columns decrease in rows
+    for case in (blocks, shuffled):
+        got, want = corr.symmetric_affinity(case, diagonal), reference(case)
+        assert np.array_equal(got.indptr, want.indptr) and np.array_equal(got.indices, want.indices)
+        assert got.data.tobytes() == want.data.tobytes()
+        assert got.has_sorted_indices

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -281,17 +281,15 @@ def match_spectral(
     pairs = _source_pairs(ds, params.n_neighbors, params.n_random, seed)
     report(progress, "matching", 0.2)
     use_turn = source_turn is not None and target_turn is not None and params.orientation_weight > 0
-    rows, cols, vals = _pair_affinities(
-        pairs, cand, ds, dt, params, source_turn if use_turn else None, target_turn if use_turn else None
+    blocks = list(
+        _pair_affinity_blocks(
+            pairs, cand, ds, dt, params, source_turn if use_turn else None, target_turn if use_turn else None
+        )
     )
-    size = n_s * k
     scale = np.median(feat_dist[:, 0]) + 1e-12
     unary = np.exp(-0.5 * (feat_dist / (2.0 * scale)) ** 2).reshape(-1)
-    diagonal = np.arange(size, dtype=rows.dtype)
-    affinity = sp.coo_matrix(
-        (np.r_[vals, vals, unary], (np.r_[rows, cols, diagonal], np.r_[cols, rows, diagonal])), shape=(size, size)
-    ).tocsr()
-    del rows, cols, vals
+    affinity = symmetric_affinity(blocks, unary)
+    del blocks
     report(progress, "matching", 0.5)
     x = _leading_eigenvector(affinity, seed)
     report(progress, "matching", 0.8)
@@ -323,11 +321,11 @@ def match_spectral(
 
 
 #: source point pairs whose (k x k) candidate combinations are scored at once in
-#: :func:`_pair_affinities` (memory: ~10 arrays of block x k x k float64, 4 MB each at k = 10)
+#: :func:`_pair_affinity_blocks` (memory: ~10 arrays of block x k x k float64, 4 MB each at k = 10)
 PAIR_BLOCK = 4096
 
 
-def _pair_affinities(
+def _pair_affinity_blocks(
     pairs: np.ndarray,
     cand: np.ndarray,
     ds: np.ndarray,
@@ -335,18 +333,19 @@ def _pair_affinities(
     params: SpectralParams,
     source_turn: Optional[np.ndarray],
     target_turn: Optional[np.ndarray],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pairwise entries ``(rows, cols, vals)`` of the spectral affinity (assignment ``i * k + c``).
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Pairwise entries ``(rows, cols, vals)`` of the spectral affinity (assignment ``i * k + c``), block by block.
 
     Every candidate combination of every source pair scores the agreement of the normalised
     geodesic distances (Gaussian, ``params.sigma``), times the turning-sense agreement for
     near pairs when both turning matrices are given; entries of at most 1e-4 are dropped.
-    Computed :data:`PAIR_BLOCK` pairs at a time, so the memory stays bounded (the whole
-    (n_pairs, k, k) set at once took ~300 MB for 1000 points); the entries and their order do
-    not depend on the block size.
+    Computed and yielded :data:`PAIR_BLOCK` pairs at a time, so the memory stays bounded (the
+    whole (n_pairs, k, k) set at once took ~300 MB for 1000 points); the entries and their order
+    do not depend on the block size. Order: pairs as given (``_source_pairs``: sorted, ``i < i'``),
+    then candidate ``c`` of ``i``, then ``c'`` of ``i'``, so ``rows < cols`` everywhere, and within
+    one row (or column) the columns (rows) increase, which :func:`symmetric_affinity` uses.
     """
     k = cand.shape[1]
-    out_rows, out_cols, out_vals = [], [], []
     for start in range(0, pairs.shape[0], PAIR_BLOCK):
         i, ip = pairs[start : start + PAIR_BLOCK, 0], pairs[start : start + PAIR_BLOCK, 1]
         index_type = np.int32 if cand.shape[0] * k < 2**31 else np.int64  # halves the entries' memory
@@ -364,13 +363,88 @@ def _pair_affinities(
         a = (i[:, None, None] * k + np.arange(k)[None, :, None]) * np.ones((1, 1, k), dtype=np.int64)
         b = (ip[:, None, None] * k + np.arange(k)[None, None, :]) * np.ones((1, k, 1), dtype=np.int64)
         keep = weight.reshape(-1) > 1e-4
-        out_rows.append(a.reshape(-1)[keep].astype(index_type))
-        out_cols.append(b.reshape(-1)[keep].astype(index_type))
-        out_vals.append(weight.reshape(-1)[keep])
-    if not out_rows:
-        empty = np.zeros(0, dtype=np.int64)
-        return empty, empty.copy(), np.zeros(0)
-    return np.concatenate(out_rows), np.concatenate(out_cols), np.concatenate(out_vals)
+        yield a.reshape(-1)[keep].astype(index_type), b.reshape(-1)[keep].astype(index_type), weight.reshape(-1)[keep]
+
+
+#: entries checked at once when :func:`symmetric_affinity` verifies its column order
+CHECK_BLOCK = 1 << 20
+
+
+def symmetric_affinity(blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], diagonal: np.ndarray) -> sp.csr_matrix:
+    """The spectral affinity: ``vals`` at ``(rows, cols)`` and ``(cols, rows)`` of every block, ``diagonal`` on the diagonal.
+
+    Element for element the csr matrix (``indptr``, ``indices``, ``data``) that
+    ``coo_matrix((r_[vals, vals, diagonal], (r_[rows, cols, d], r_[cols, rows, d]))).tocsr()`` gives
+    for the concatenated blocks (``tests/test_correspondence.py``), built in place from the blocks of
+    :func:`_pair_affinity_blocks`: no concatenated copies, no coo arrays, no per-row sort. Each row
+    holds its lower entries, its diagonal entry, then its upper entries; blocks come in column order
+    within a row, so each block is placed after the previous one with a stable sort of its own. At
+    1000 points and 10 candidates (~3M entries) the peak is ~125 MB instead of ~250 MB (two run at
+    once in a refined match: the two self-symmetries). Should the order ever not hold, the coo path
+    is taken.
+
+    Parameters
+    ----------
+    blocks : list of (rows (m,) int, cols (m,) int, vals (m,) float64)
+        Upper-triangle entries, ``rows < cols``, none twice.
+    diagonal : (size,) float64
+    """
+    size = diagonal.size
+    if any(r.size and not bool(np.all(r < c)) for r, c, _ in blocks):
+        return _coo_affinity(blocks, diagonal)
+    upper = np.zeros(size, dtype=np.int64)
+    lower = np.zeros(size, dtype=np.int64)
+    for rows, cols, _ in blocks:
+        upper += np.bincount(rows, minlength=size)
+        lower += np.bincount(cols, minlength=size)
+    indptr = np.zeros(size + 1, dtype=np.int64)
+    np.cumsum(lower + 1 + upper, out=indptr[1:])
+    nnz = int(indptr[-1])
+    index_type = np.int32 if max(size, nnz) < 2**31 else np.int64
+    indices = np.empty(nnz, dtype=index_type)
+    data = np.empty(nnz)
+    at_diagonal = indptr[:-1] + lower
+    indices[at_diagonal] = np.arange(size)
+    data[at_diagonal] = diagonal
+    next_lower, next_upper = indptr[:-1].copy(), at_diagonal + 1  # next free slot of each row's part
+    for rows, cols, vals in blocks:
+        for key, other, free in ((cols, rows, next_lower), (rows, cols, next_upper)):
+            order = np.argsort(key, kind="stable")
+            count = np.bincount(key, minlength=size)
+            first = np.cumsum(count) - count
+            row = key[order]
+            place = free[row] + (np.arange(order.size) - first[row])
+            indices[place] = other[order]
+            data[place] = vals[order]
+            free += count
+    if not _columns_increase(indices, indptr):
+        return _coo_affinity(blocks, diagonal)
+    return sp.csr_matrix((data, indices, indptr.astype(index_type)), shape=(size, size))
+
+
+def _columns_increase(indices: np.ndarray, indptr: np.ndarray) -> bool:
+    """True when the column indices increase strictly within every row (checked in blocks)."""
+    row_start = np.zeros(indices.size + 1, dtype=bool)
+    row_start[indptr] = True
+    for start in range(0, max(indices.size - 1, 0), CHECK_BLOCK):
+        stop = min(start + CHECK_BLOCK, indices.size - 1)
+        step = np.diff(indices[start : stop + 1])
+        if not bool(np.all((step > 0) | row_start[start + 1 : stop + 1])):
+            return False
+    return True
+
+
+def _coo_affinity(blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], diagonal: np.ndarray) -> sp.csr_matrix:
+    """:func:`symmetric_affinity` by concatenation and the coo conversion (the reference)."""
+    size = diagonal.size
+    if blocks:
+        rows, cols, vals = (np.concatenate(part) for part in zip(*blocks))
+    else:
+        rows, cols, vals = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0)
+    d = np.arange(size, dtype=rows.dtype)
+    return sp.coo_matrix(
+        (np.r_[vals, vals, diagonal], (np.r_[rows, cols, d], np.r_[cols, rows, d])), shape=(size, size)
+    ).tocsr()
 
 
 def _candidates(
