@@ -361,6 +361,25 @@ def test_linked_cameras_show_both_meshes_of_different_scale(qtbot, tmp_path, mes
     dir_b = np.asarray(window.views["B"].plotter.camera.direction)
     assert np.allclose(dir_a, dir_b, atol=1e-6)  # linked: same viewing direction
     assert both_whole()
+    from PySide6.QtCore import QPointF
+    from PySide6.QtGui import QWheelEvent
+
+    distance, distance_b = plotter_a.camera.distance, window.views["B"].plotter.camera.distance
+    wheel = QWheelEvent(
+        QPointF(centre),
+        QPointF(plotter_a.mapToGlobal(centre)),
+        QPoint(0, 0),
+        QPoint(0, 120),
+        Qt.NoButton,
+        Qt.NoModifier,
+        Qt.NoScrollPhase,
+        False,
+    )
+    QApplication.sendEvent(plotter_a, wheel)  # the mouse wheel zooms in ...
+    qtbot.wait(50)
+    ratio = plotter_a.camera.distance / distance
+    assert ratio < 0.95  # ... and the linked view B by the same factor
+    assert window.views["B"].plotter.camera.distance / distance_b == pytest.approx(ratio, rel=0.02)
     window.views["B"].plotter.camera.zoom(6.0)  # B zoomed far in ...
     qtbot.mouseClick(window.views["B"].reset, Qt.LeftButton)  # ... its Reset button fits it again
     assert both_whole()
@@ -545,6 +564,10 @@ def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, 
     sub = window.recent_menu.actions()[0].menu()
     sub.actions()[1].trigger()  # recent file as shape B
     qtbot.waitUntil(lambda: window.shape("B") is not kept, timeout=WAIT)
+    old_a = window.shape("A")
+    window.recent_menu.actions()[1].menu().actions()[0].trigger()  # the one before, as shape A
+    qtbot.waitUntil(lambda: window.shape("A") is not old_a, timeout=WAIT)
+    assert window.shape("A").path == window.recent_files()[0]
     n = window.shape("A").mesh.n_vertices
     gt = tmp_path / "map.txt"
     np.savetxt(gt, np.column_stack([np.arange(n), np.arange(n)]), fmt="%d")
