@@ -68,20 +68,20 @@ ALPHA = 1.8
 #: grid); lam = 0.03 suits the paper variant (0.756 at q = 32) but doubles the nonzeros at small q.
 #: Learning and coding times do not depend on q or lam (learn 54-75 s CPU on one thread, coding
 #: per 1000 points 5.8-7.6 s CPU at 20 iterations, both under load).
-#: 12 code iterations from the dual start: the objective is between 4.0% (15 iterations) and 8.3%
-#: (10) above the converged value on TOSCA rings (20: 2.3%, 30: 1.2%), but raw matching does not
-#: follow the objective (docs/method.md, "Sparse coding"). Against the former 15, on 7 TOSCA pairs
-#: (`sirf eval --every 47`, docs/speed.md): raw 0.904 -> 0.905 within 0.15, spectral and refined
-#: unchanged, at 0.8 of the coding time (10 iterations lost raw accuracy there: 0.898).
+#: 15 code iterations from the dual start: objective 4.0% above the converged value on TOSCA
+#: rings (10: 8.3%, 20: 2.3%, 30: 1.2%). 12 iterations kept raw, spectral and refined accuracy on
+#: 7 TOSCA 5k pairs but cost the 20k cat0 -> cat1 refined map (1.000 / 0.0171 -> 0.988 / 0.0321
+#: within 0.15 / mean error; docs/speed.md), so the count stays 15.
 DEFAULT_Q = 32
 DEFAULT_LAM = 0.1
 DEFAULT_N_ITER = 25
-DEFAULT_CODE_ITER = 12
+DEFAULT_CODE_ITER = 15
 
 #: Bumped whenever :func:`encode` gives other codes for the same input and parameters (caches of
 #: codes should include it in their key). 2: dual warm start (before: zero dual). 3: 12 iterations
-#: (before: 15) and the fused update of :meth:`_CodeSolver.iterate` (the same codes to float32 rounding).
-CODING_VERSION = 3
+#: (before: 15) and the fused update of :meth:`_CodeSolver.iterate` (the same codes to float32
+#: rounding). 4: 15 iterations again, fused update kept.
+CODING_VERSION = 4
 
 IterationCallback = Callable[[int, int, float], None]
 
