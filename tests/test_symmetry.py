@@ -85,7 +85,7 @@ def test_raw_sirf_with_side_functions_on_the_demo_pair():
     of raw SI-RF matching (measured 0.913 -> 0.993 of 300 points near the truth).
 
     With the tracer-free ring start ray (issue 16) this fell to 0.923 and was a strict xfail;
-    with the 12-iteration coding (``sisc.CODING_VERSION`` 3) it is 0.867 -> 0.997 again: the
+    with a 12-iteration coding (``sisc.CODING_VERSION`` 3, not kept) it was 0.867 -> 0.997 again: the
     side-function alignment on 300 points is sensitive to small changes of the features. With
     the start ray as potpourri3d's tracer traced it (docs/reliability.md): 0.877 -> 0.997 with
     15 iterations, 0.870 -> 0.997 with 12."""
