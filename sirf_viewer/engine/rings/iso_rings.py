@@ -32,8 +32,10 @@ How a ring is made (all distances are local, see :mod:`sirf_viewer.engine.geomet
 * Start point and alignment: a geodesic ray is traced from the centre
   (:func:`~sirf_viewer.engine.geometry.geodesic_ray.trace_ray`, straightest geodesic by unfolding
   triangles, pure Python) at polar angle ``start_angle`` (radians, counter-clockwise about the
-  outward normal) from the edge towards the centre's neighbour with the smallest vertex id, in
-  the centre's tangent plane scaled to a full turn of ``2 pi`` (an intrinsic angle: the same
+  outward normal) from the edge towards the centre's neighbour with the smallest vertex id as
+  potpourri3d's tracer read it (that edge carried into the intrinsic polar map by the vertex's
+  least-squares tangent frame, so the ray passes beside the neighbour unless the fan is flat),
+  in the centre's tangent plane scaled to a full turn of ``2 pi`` (an intrinsic angle: the same
   after an isometric bending). Ring ``i`` starts at its point nearest to the point at distance
   ``d_i`` along that ray, so all rings of a point start on one geodesic ray (aligned in angle).
   Where the ray stops being a shortest path before ``d_i`` (its point is farther than
