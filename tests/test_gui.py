@@ -110,6 +110,14 @@ def click(qtbot, plotter, pos: QPoint) -> None:
     QTest.mouseClick(plotter, Qt.LeftButton, Qt.NoModifier, pos)
 
 
+def _type_into(box, text: str) -> None:
+    """Select a field's text, type ``text`` over it with real key events, then press Return."""
+    box.setFocus()
+    box.selectAll()
+    QTest.keyClicks(box, text)
+    QTest.keyClick(box, Qt.Key_Return)
+
+
 def hover(widget, pos: QPoint) -> None:
     """A mouse-move event at ``pos`` with no button (QTest.mouseMove warps the X cursor, whose window
     offset is unreliable without a window manager)."""
@@ -298,10 +306,7 @@ def test_click_draws_rings_and_typed_ring_count_applies_on_enter(qtbot, pair):
     assert "rings/click/3" not in plotter.actors
     p = window.panel
     for box, text in ((p.radius, "0.05"), (p.n_samples, "40")):
-        box.setFocus()
-        box.selectAll()
-        QTest.keyClicks(box, text)
-        QTest.keyClick(box, Qt.Key_Return)
+        _type_into(box, text)
     p.flush()
     qtbot.waitUntil(lambda: side.rings is not None and side.rings.positions.shape[2] == 40, timeout=WAIT)
     assert side.rings.radii[-1] / side.rings.diameter == pytest.approx(0.05, rel=1e-6)
@@ -443,10 +448,7 @@ def test_colour_range_shared_by_default_and_typed(qtbot, pair):
     QTest.keyClick(p.range_mode, Qt.Key_End)  # shared -> manual
     assert window.model.shading.range_mode == "manual"
     for box, text in ((p.range_min, "0.25"), (p.range_max, "0.75")):
-        box.setFocus()
-        box.selectAll()
-        QTest.keyClicks(box, text)
-        QTest.keyClick(box, Qt.Key_Return)
+        _type_into(box, text)
     p.flush()
     for key in "AB":
         assert np.allclose(window.views[key].plotter.actors["shape"].mapper.scalar_range, (0.25, 0.75))
@@ -591,10 +593,7 @@ def test_file_menu_open_recent_ground_truth_and_errors(qtbot, pair, mesh_files, 
 def test_view_menu_tabs_feature_points_and_link(qtbot, pair):
     window = pair
     p = window.panel
-    p.n_features.setFocus()
-    p.n_features.selectAll()
-    QTest.keyClicks(p.n_features, "6")
-    QTest.keyClick(p.n_features, Qt.Key_Return)
+    _type_into(p.n_features, "6")
     p.flush()
     window.actions_by_text["Toggle feature points"].trigger()
     plotter = window.views["A"].plotter
@@ -704,10 +703,7 @@ def test_correspondence_colours_threshold_and_selection(qtbot, pair):
     errors = viewer.match_errors(b, gt, result.source_vertices, result.target_vertices, mesh)
     p = window.panel
     for box, text in ((p.n_lines, "5000"), (p.n_match_samples, "120")):
-        box.setFocus()
-        box.selectAll()
-        QTest.keyClicks(box, text)
-        QTest.keyClick(box, Qt.Key_Return)
+        _type_into(box, text)
     p.flush()
     window.show_match(MatchState(window.match_settings(), result, errors, shapes=(a, b)))
     assert window.tabs.currentIndex() == 1
@@ -850,10 +846,7 @@ def test_export_dialog_figure5_runs_four_matches_in_the_worker(qtbot, pair, tmp_
 
     window = pair
     p = window.panel
-    p.n_match_samples.setFocus()
-    p.n_match_samples.selectAll()
-    QTest.keyClicks(p.n_match_samples, "80")
-    QTest.keyClick(p.n_match_samples, Qt.Key_Return)
+    _type_into(p.n_match_samples, "80")
     out = tmp_path / "fig5.png"
 
     def drive() -> None:

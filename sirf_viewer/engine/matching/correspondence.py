@@ -983,18 +983,9 @@ def map_distortion(
     -------
     float
     """
-    ds = np.asarray(source_dist, dtype=np.float64)
-    dt = np.asarray(target_dist, dtype=np.float64)
-    matched = np.asarray(matched, dtype=np.int64).reshape(-1)
-    if ds.shape != (matched.size, matched.size):
-        raise CorrespondenceError(f"source distances {ds.shape} do not fit {matched.size} matches")
-    s_src, s_tgt = scales if scales is not None else (float(ds.max()), float(dt.max()))
-    ds = ds / max(float(s_src), 1e-300)
-    dt = dt / max(float(s_tgt), 1e-300)
-    mapped = dt[np.ix_(matched, matched)]
-    error = np.abs(ds - mapped)
+    ds, error, s_tgt = _scaled_pair_errors(source_dist, target_dist, matched, scales)
     if slack is not None:
-        r = np.asarray(slack, dtype=np.float64).reshape(-1) / max(float(s_tgt), 1e-300)
+        r = np.asarray(slack, dtype=np.float64).reshape(-1) / s_tgt
         error = np.maximum(error - (r[:, None] + r[None, :]), 0.0)
     weight = np.triu(np.ones_like(ds, dtype=bool), 1)
     if local > 0:
@@ -1039,19 +1030,29 @@ def gross_distortion(
     float
         In [0, 1].
     """
+    if not threshold > 0:
+        raise CorrespondenceError(f"threshold must be positive, got {threshold}")
+    _, error, _ = _scaled_pair_errors(source_dist, target_dist, matched, scales)
+    if error.shape[0] < 2:
+        raise CorrespondenceError(f"{error.shape[0]} match: need 2 or more to measure pairs")
+    return float(np.mean(error[np.triu_indices(error.shape[0], 1)] > threshold))
+
+
+def _scaled_pair_errors(
+    source_dist: np.ndarray, target_dist: np.ndarray, matched: np.ndarray, scales: Optional[tuple[float, float]]
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(ds, |ds - dt[m, m]|, target scale)``: the (n, n) source distances and the map's pair
+    errors, each matrix divided by its scale (default: its largest entry), for
+    :func:`map_distortion` and :func:`gross_distortion`."""
     ds = np.asarray(source_dist, dtype=np.float64)
     dt = np.asarray(target_dist, dtype=np.float64)
     matched = np.asarray(matched, dtype=np.int64).reshape(-1)
-    if ds.shape != (matched.size, matched.size) or matched.size < 2:
-        raise CorrespondenceError(f"source distances {ds.shape} do not fit {matched.size} matches (need 2 or more)")
-    if not threshold > 0:
-        raise CorrespondenceError(f"threshold must be positive, got {threshold}")
+    if ds.shape != (matched.size, matched.size):
+        raise CorrespondenceError(f"source distances {ds.shape} do not fit {matched.size} matches")
     s_src, s_tgt = scales if scales is not None else (float(ds.max()), float(dt.max()))
-    rows, cols = np.triu_indices(matched.size, 1)
-    error = np.abs(
-        ds[rows, cols] / max(float(s_src), 1e-300) - dt[matched[rows], matched[cols]] / max(float(s_tgt), 1e-300)
-    )
-    return float(np.mean(error > threshold))
+    s_src, s_tgt = max(float(s_src), 1e-300), max(float(s_tgt), 1e-300)
+    ds = ds / s_src
+    return ds, np.abs(ds - dt[np.ix_(matched, matched)] / s_tgt), s_tgt
 
 
 def refine_bijective(

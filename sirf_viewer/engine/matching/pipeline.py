@@ -28,6 +28,7 @@ from sirf_viewer.engine.coding.sirf import RECOMMENDED, SirfOptions, sirf_featur
 from sirf_viewer.engine.coding.sisc import CODING_CHUNK, Dictionary, encode_chunks
 from sirf_viewer.engine.features.descriptors import AGD_COLUMN, SIHKS_COLUMNS
 from sirf_viewer.engine.features.handedness import N_FIELDS
+from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
 from sirf_viewer.engine.rings.iso_rings import RingParams, fill_failed_rings
@@ -903,24 +904,18 @@ class MapMeasure:
     """
 
     def __init__(self, source: MatchShape, target: MatchShape, scales: tuple[float, float], seed: int = 0):
-        from scipy.sparse.csgraph import dijkstra
-
         n = source.mesh.n_vertices
         self.probe = np.sort(np.random.default_rng(seed).choice(n, min(QUALITY_POINTS, n), replace=False))
-        ds = dijkstra(source.edge_graph, directed=False, indices=self.probe)[:, self.probe]
-        self.source_dist = 0.5 * (ds + ds.T)
+        self.source_dist = point_distances(source.solver, self.probe, processes=1)
         self.target, self.scales = target, scales
         self._measured: dict[bytes, tuple[float, float, float]] = {}
 
     def __call__(self, dense: np.ndarray) -> tuple[float, float, float]:
-        from scipy.sparse.csgraph import dijkstra
-
         images = np.asarray(dense, dtype=np.int64)[self.probe]
         key = images.tobytes()
         if key not in self._measured:
             distinct, rows = np.unique(images, return_inverse=True)
-            dt = dijkstra(self.target.edge_graph, directed=False, indices=distinct)[:, distinct]
-            dt, rows = 0.5 * (dt + dt.T), rows.reshape(-1)
+            dt, rows = point_distances(self.target.solver, distinct, processes=1), rows.reshape(-1)
             ds, scales = self.source_dist, self.scales
             self._measured[key] = (
                 gross_distortion(ds, dt, rows, GROSS_THRESHOLD, scales=scales),
