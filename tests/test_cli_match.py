@@ -212,6 +212,11 @@ def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, mon
     assert main(args + ["-o", str(tmp_path / "one")]) == 0
     assert main(args + ["--jobs", "2", "-o", str(tmp_path / "two")]) == 0
     assert len(rows(tmp_path / "one")) == 4 and rows(tmp_path / "one") == rows(tmp_path / "two")
-    assert "[3/3]" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "[3/3]" in err
+    header, first = rows(tmp_path / "one")[:2]
+    row = dict(zip(header, first))  # each progress line carries the pair's scores, mean errors included
+    expected = f"{float(row['within_0.15']):.3f} / {float(row['mean_error']):.4f}"
+    assert f"{row['source']}-{row['target']}: sihks/raw {expected} (" in err
     assert main(args + ["--jobs", "0", "-o", str(tmp_path / "bad")]) == 2
     assert "argument --jobs: must be a whole number in 1..256" in capsys.readouterr().err

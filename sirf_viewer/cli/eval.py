@@ -258,8 +258,13 @@ def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
 
 
 def print_pair(k: int, n: int, a: str, b: str, records: list) -> None:
-    """One progress line per pair on stderr."""
-    line = "; ".join(f"{r['descriptor']}/{r['method']} {r['within']:.3f} ({r['within_mirror']:.3f})" for r in records)
+    """One progress line per pair on stderr: within 0.15 / mean error, mirror forgiven in brackets
+    (enough to summarise a run that is stopped before its report is written)."""
+    line = "; ".join(
+        f"{r['descriptor']}/{r['method']} {r['within']:.3f} / {r['mean_error']:.4f} "
+        f"({r['within_mirror']:.3f} / {r['mean_error_mirror']:.4f})"
+        for r in records
+    )
     print(f"[{k}/{n}] {a}-{b}: {line}", file=sys.stderr, flush=True)
 
 
