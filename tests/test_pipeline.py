@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import threading
 
 import numpy as np
@@ -61,10 +62,10 @@ def test_names_are_normalised_and_unknown_ones_refused():
         normalise_method("icp")
 
 
-@pytest.mark.slow
-def test_mirror_test_undoes_a_whole_shape_mirror_match():
-    """Matches sent to the mirror image of the truth (demo quadruped, A is symmetric about z)
-    come back to the right side; right matches stay."""
+@functools.lru_cache(maxsize=1)
+def _demo_mirror_case():
+    """The demo pair (A symmetric about z, B posed) on 150 points each: the pair, the target's
+    self-symmetry, the right and the mirrored rows of every source point, and the truth."""
     from pathlib import Path
 
     from scipy.spatial import cKDTree
@@ -73,7 +74,7 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     from sirf_viewer.engine.matching.correspondence import SpectralParams, turning_sense
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
     from sirf_viewer.engine.features.descriptors import AGD_COLUMN
-    from sirf_viewer.engine.matching.pipeline import MatchedPoints, feature_points, mirror_test, sirf_features_at
+    from sirf_viewer.engine.matching.pipeline import MatchedPoints, feature_points, sirf_features_at
     from sirf_viewer.engine.matching.symmetry import self_symmetry
 
     assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
@@ -95,13 +96,29 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     rows = cKDTree(B.mesh.vertices[tgt])
     right = rows.query(B.mesh.vertices[gt[src]])[1]
     mirrored = rows.query(B.mesh.vertices[gt[sym_a[src]]])[1]
-    assert np.mean(right != mirrored) > 0.5
     sym = self_symmetry(f_tgt, 21, d_tgt, turn_tgt, SpectralParams(n_candidates=10, sigma=0.05))
     pair = MatchedPoints(A, B, src, tgt, d_src, d_tgt, turn_src, turn_tgt)
+    return pair, sym, right, mirrored, gt, sym_a
+
+
+def _near_truth(pair, gt, rows_found):
+    """Fraction of the source points whose found target point is within 0.1 of B's size of the truth."""
+    B, src, tgt = pair.target, pair.source_points, pair.target_points
+    error = np.linalg.norm(B.mesh.vertices[tgt[rows_found]] - B.mesh.vertices[gt[src]], axis=1)
+    return np.mean(error < 0.1 * np.ptp(B.mesh.vertices, axis=0).max())
+
+
+@pytest.mark.slow
+def test_mirror_test_undoes_a_whole_shape_mirror_match():
+    """Matches sent to the mirror image of the truth (demo quadruped, A is symmetric about z)
+    come back to the right side; right matches stay."""
+    from sirf_viewer.engine.matching.pipeline import mirror_test
+
+    pair, sym, right, mirrored, gt, _ = _demo_mirror_case()
+    assert np.mean(right != mirrored) > 0.5
 
     def near_truth(rows_found):
-        error = np.linalg.norm(B.mesh.vertices[tgt[rows_found]] - B.mesh.vertices[gt[src]], axis=1)
-        return np.mean(error < 0.1 * np.ptp(B.mesh.vertices, axis=0).max())
+        return _near_truth(pair, gt, rows_found)
 
     assert near_truth(mirrored) < 0.5
     assert near_truth(mirror_test(pair, mirrored, sym, synchronise=False)) > 0.7  # B is posed: its symmetry is rough
@@ -114,6 +131,36 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
     from_right = mirror_test(pair, right, sym, reference=reference)
     assert np.mean(from_mirrored == sym[mirrored]) > 0.9 and near_truth(from_mirrored) > 0.75
     assert np.mean(from_right == right) > 0.9 and near_truth(from_right) > 0.8
+
+
+def test_mean_orientation_is_positive_for_the_truth_and_negative_for_its_mirror_image():
+    from sirf_viewer.engine.matching.pipeline import mean_orientation
+
+    pair, _, _, _, gt, sym_a = _demo_mirror_case()
+    A, B = pair.source, pair.target
+    assert mean_orientation(A, B, gt) > 0.8
+    assert mean_orientation(A, B, gt[sym_a]) < -0.5
+
+
+@pytest.mark.slow
+def test_oriented_refinement_keeps_the_orientation_either_way_round():
+    """A seed mirrored as a whole is refined together with its mirror image, and the refined map
+    that keeps the orientation wins; a right seed keeps its own map."""
+    from sirf_viewer.engine.matching.pipeline import oriented_refinement
+
+    pair, sym, right, mirrored, gt, _ = _demo_mirror_case()
+    src = pair.source_points
+    dense, quality, seed = oriented_refinement(pair, mirrored, None, sym)
+    assert quality["orientation"]["mirrored"] is True and np.array_equal(seed, sym[mirrored])
+    assert quality["orientation"]["orientation"] > quality["orientation"]["other_orientation"]
+    B = pair.target
+    size = np.ptp(B.mesh.vertices, axis=0).max()
+    assert np.mean(np.linalg.norm(B.mesh.vertices[dense[src]] - B.mesh.vertices[gt[src]], axis=1) < 0.1 * size) > 0.8
+    dense_right, quality_right, seed_right = oriented_refinement(pair, right, None, sym)
+    assert quality_right["orientation"].get("mirrored", False) is False and np.array_equal(seed_right, right)
+    assert (
+        np.mean(np.linalg.norm(B.mesh.vertices[dense_right[src]] - B.mesh.vertices[gt[src]], axis=1) < 0.1 * size) > 0.8
+    )
 
 
 def test_result_cache_keys_change_with_the_engine_version(monkeypatch):

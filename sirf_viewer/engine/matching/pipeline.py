@@ -41,6 +41,7 @@ from sirf_viewer.engine.matching.correspondence import (
     map_distortion,
     map_orientation,
     match_raw,
+    orientation_consistency,
     match_spectral,
     nearest_points,
     refine_dense,
@@ -59,7 +60,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 8
+PIPELINE_VERSION = 9
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -642,20 +643,10 @@ def match_shapes(
     quality = None
     if method == "refined":
         clock = time.perf_counter()
-        dense, quality = checked_refinement(
-            source,
-            target,
-            sparse_src,
-            tgt_points,
-            matched,
-            confidence,
-            d_src,
-            d_tgt,
-            turn_src,
-            turn_tgt,
-            refine_params,
-            progress,
+        dense, quality, matched = oriented_refinement(
+            pair, matched, confidence, sym_tgt.result(), refine_params, progress
         )
+        sparse_tgt = tgt_points[matched]
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
         out_tgt = dense[out_src]
         timings["refining"] = time.perf_counter() - clock
@@ -890,6 +881,98 @@ def checked_refinement(
         "mean_distortion": distortion,
     }
     return candidates[kept], quality
+
+
+def oriented_refinement(
+    pair: MatchedPoints,
+    matched: np.ndarray,
+    confidence: Optional[np.ndarray],
+    sym: np.ndarray,
+    refine_params: RefineParams = MatchOptions().refine,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, dict, np.ndarray]:
+    """The refined map of ``matched`` or of its mirror image, whichever keeps the orientation.
+
+    Both shapes' outward normals fix an orientation, and a right map keeps it; its mirror image
+    (left and right swapped) reverses it. Between shapes of different classes (gorilla ->
+    human) neither the descriptors nor :func:`mirror_test` decide left from right reliably
+    (docs/nonisometric.md, section 10). The seed's mirror image under the target's
+    self-symmetry ``sym`` is a second candidate. When the seed's mean orientation consistency
+    (:func:`~.correspondence.orientation_consistency` of its sparse matches) does not lead the
+    mirror image's by :data:`ORIENTATION_MARGIN`, both are refined (:func:`checked_refinement`)
+    and the dense map with the higher area-weighted mean orientation
+    (:func:`mean_orientation`) is kept; otherwise the seed alone is refined.
+
+    Parameters
+    ----------
+    pair : MatchedPoints
+    matched : (n,) int64 rows of ``pair.target_points`` (the seed); confidence : (n,) float64 or None
+    sym : (m,) int64 rows of ``pair.target_points``: the target's mirror symmetry on its points
+    refine_params : RefineParams
+
+    Returns
+    -------
+    dense : (n_source_vertices,) int64
+    quality : dict
+        :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency``, ``orientation``
+        of the kept map and, when the mirror image was refined too, ``other_orientation`` (of the
+        map not kept) and ``mirrored`` (bool: the mirror image's map was kept).
+    matched : (n,) int64 the seed of the kept map
+    """
+    seeds = {"seed": matched}
+    flipped = np.asarray(sym, dtype=np.int64)[matched]
+    consistency, flipped_consistency = (
+        float(np.mean(orientation_consistency(pair.source_turn, pair.target_turn, seed, pair.source_dist)))
+        for seed in (matched, flipped)
+    )
+    doubt = consistency - flipped_consistency < ORIENTATION_MARGIN
+    if doubt and np.mean(flipped != matched) >= FLIP_TEST_MIN_CHANGE:
+        seeds["mirror"] = flipped
+    refined = {}
+    for k, (name, seed) in enumerate(seeds.items()):
+        part = substage(progress, k / len(seeds), (k + 1) / len(seeds))
+        dense, quality = checked_refinement(
+            pair.source,
+            pair.target,
+            pair.source_points,
+            pair.target_points,
+            seed,
+            confidence,
+            pair.source_dist,
+            pair.target_dist,
+            pair.source_turn,
+            pair.target_turn,
+            refine_params,
+            part,
+        )
+        refined[name] = (dense, quality, seed, mean_orientation(pair.source, pair.target, dense))
+    kept = max(refined, key=lambda name: (refined[name][3], name == "seed"))
+    dense, quality, seed, orientation = refined[kept]
+    quality["orientation"] = {
+        "seed_consistency": consistency,
+        "mirror_consistency": flipped_consistency,
+        "orientation": orientation,
+    }
+    if "mirror" in refined:
+        quality["orientation"].update(
+            other_orientation=refined["mirror" if kept == "seed" else "seed"][3], mirrored=kept == "mirror"
+        )
+    return dense, quality, seed
+
+
+#: :func:`oriented_refinement` also refines the seed's mirror image unless the seed's mean
+#: orientation consistency leads the mirror image's by this much. Measured (docs/nonisometric.md,
+#: section 10): right seeds lead by 0.03-0.12, mirrored ones trail by 0.02-0.09; the sparse
+#: measure is too weak to decide alone (victoria12 -> victoria7: +0.026), the dense maps'
+#: orientation is not
+ORIENTATION_MARGIN = 0.05
+
+
+def mean_orientation(source: MatchShape, target: MatchShape, dense: np.ndarray) -> float:
+    """Area-weighted mean over the source of :func:`~.correspondence.map_orientation`, in [-1, 1]:
+    +1 for a map that keeps the orientation everywhere, -1 for a mirror image."""
+    local = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, dense)
+    return float(np.average(local, weights=source.vertex_areas))
 
 
 class MapMeasure:
