@@ -81,6 +81,7 @@ def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
     assert "seed" in scores and "zoomout" in scores
     kept = text.split("kept: ")[1].split()[0]
     assert kept in scores
+    assert "orientation: seed consistency " in text and "kept map +" in text  # the exact copy keeps its orientation
 
 
 def _fails(args, capsys, out, needle):

@@ -263,6 +263,7 @@ def print_pair(k: int, n: int, a: str, b: str, records: list) -> None:
     line = "; ".join(
         f"{r['descriptor']}/{r['method']} {r['within']:.3f} / {r['mean_error']:.4f} "
         f"({r['within_mirror']:.3f} / {r['mean_error_mirror']:.4f})"
+        + (" [mirror image kept]" if r.get("quality", {}).get("orientation", {}).get("mirrored") else "")
         for r in records
     )
     print(f"[{k}/{n}] {a}-{b}: {line}", file=sys.stderr, flush=True)

@@ -79,7 +79,18 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
     if not quality:
         return []
     scores = ", ".join(f"{name} {value:.4f}" for name, value in quality["scores"].items())
-    return [f"refinement check: {quality['criterion']}", f"  scores: {scores}; kept: {quality['kept']}"]
+    lines = [f"refinement check: {quality['criterion']}", f"  scores: {scores}; kept: {quality['kept']}"]
+    orientation = quality.get("orientation")
+    if orientation:
+        line = (
+            f"orientation: seed consistency {orientation['seed_consistency']:+.3f}, its mirror image "
+            f"{orientation['mirror_consistency']:+.3f}; kept map {orientation['orientation']:+.3f}"
+        )
+        if "mirrored" in orientation:
+            chosen = "the mirror image's" if orientation["mirrored"] else "the seed's"
+            line += f", the other {orientation['other_orientation']:+.3f}: {chosen} map kept"
+        lines.append(line)
+    return lines
 
 
 def read_vertex_ids(path: str, n_original: int) -> np.ndarray:
