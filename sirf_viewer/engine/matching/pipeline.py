@@ -962,7 +962,7 @@ def oriented_refinement(
 
 #: :func:`oriented_refinement` also refines the seed's mirror image unless the seed's mean
 #: orientation consistency leads the mirror image's by this much. Measured (docs/nonisometric.md,
-#: section 10): right seeds lead by 0.03-0.12, mirrored ones trail by 0.02-0.09; the sparse
+#: section 10): right seeds lead by 0.02-0.25, mirrored ones trail by 0.02-0.09; the sparse
 #: measure is too weak to decide alone (victoria12 -> victoria7: +0.026), the dense maps'
 #: orientation is not
 ORIENTATION_MARGIN = 0.05
