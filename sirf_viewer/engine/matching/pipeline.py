@@ -914,8 +914,8 @@ def oriented_refinement(
     -------
     dense : (n_source_vertices,) int64
     quality : dict
-        :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency``, ``orientation``
-        of the kept map and, when the mirror image was refined too, ``other_orientation`` (of the
+        :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency`` and
+        ``mirror_consistency`` (of the seed and of its mirror image), ``orientation`` of the kept map and, when the mirror image was refined too, ``other_orientation`` (of the
         map not kept) and ``mirrored`` (bool: the mirror image's map was kept).
     matched : (n,) int64 the seed of the kept map
     """
