@@ -13,15 +13,28 @@ shapes at once in two threads, as ``engine.pipeline._both_shapes`` runs a pair. 
 the median of ``--repeats`` runs; CPU is the parent's ``process_time`` plus the workers'
 (``parallel.pool.worker_cpu_seconds``). Parallel results are checked bit-identical to serial.
 
+With ``--compare OLD_CHECKOUT`` it prints instead the serial cost per point of this checkout's
+ring code against another checkout's (``git archive`` of an older commit, say), run alternately
+in fresh subprocesses (``PYTHONPATH`` = the checkout) so that both see the same load: ms of CPU
+(``process_time``) and of wall clock per point, for ``--points`` FPS centres of each
+``--meshes`` entry (TOSCA names or .off paths), ``--rounds`` rounds of old then new, each
+round the best of ``--repeats`` runs; and whether the two RingSets are bit-identical (every
+array's bytes).
+
 Usage::
 
     python benchmarks/bench_rings.py [--shapes cat0 david0 ...] [--skip-20k]
     python benchmarks/bench_rings.py --processes [N] [--repeats 3] [--skip-20k] [--skip-scan]
+    python benchmarks/bench_rings.py --compare /tmp/old [--points 300] [--rounds 3] [--meshes cat0 michael13 ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -220,7 +233,86 @@ def _two_shapes(first, second, processes: int):
         return futures[0].result(), futures[1].result()
 
 
+# ------------------------------------------------------------------ --compare
+
+_RING_ARRAYS = ("centers", "radii", "positions", "faces", "barycentric", "status")
+
+
+def _mesh_path(name: str) -> str:
+    return name if name.endswith(".off") else str(tosca_path(name))
+
+
+def time_rings_child(path: str, n_points: int, repeats: int) -> dict:
+    """Serial rings at ``n_points`` FPS centres of ``path`` with the code on ``sys.path``: best-of
+    CPU and wall seconds (the per-mesh tables warmed first) and a digest of every RingSet array."""
+    mesh = load_mesh(path)
+    solver = GeodesicSolver(mesh)
+    graph = solver.edge_graph
+    radius = PARAMS.radius_fraction * geodesic_diameter(solver)
+    points = farthest_point_sampling(mesh, n_points, graph=graph)
+    compute_rings(mesh, points[:5], radius, PARAMS, graph=graph, processes=1)  # tables, imports
+    best_cpu = best_wall = np.inf
+    rings = None
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        rings = compute_rings(mesh, points, radius, PARAMS, graph=graph, processes=1)
+        best_wall = min(best_wall, time.perf_counter() - wall)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    digest = hashlib.sha256()
+    for key in _RING_ARRAYS:
+        array = np.ascontiguousarray(getattr(rings, key))
+        digest.update(f"{key}{array.dtype}{array.shape}".encode())
+        digest.update(array.tobytes())
+    return {"cpu": best_cpu, "wall": best_wall, "n": int(points.size), "digest": digest.hexdigest()}
+
+
+def _run_child(code: Path, path: str, n_points: int, repeats: int) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(code), SIRF_RING_PROCESSES="1")
+    command = [sys.executable, str(Path(__file__).resolve()), "--child", path, str(n_points), str(repeats)]
+    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _load() -> str:
+    try:
+        return "load %.2f %.2f %.2f" % os.getloadavg()
+    except OSError:
+        return "load n/a"
+
+
+def compare_block(old: Path, meshes: list[str], n_points: int, rounds: int, repeats: int) -> None:
+    new = Path(__file__).resolve().parents[1]
+    print(f"serial rings, ms per point (best of {repeats} per run), old = {old}, new = {new}", flush=True)
+    for name in meshes:
+        path = _mesh_path(name)
+        rows = {"old": [], "new": []}
+        digests = set()
+        for r in range(rounds):
+            for label, code in (("old", old), ("new", new)):
+                res = _run_child(code, path, n_points, repeats)
+                rows[label].append(res)
+                digests.add((label, res["digest"]))
+                ms = 1000.0 / res["n"]
+                print(
+                    f"  {name:<12s} round {r + 1} {label}: {res['cpu'] * ms:6.3f} ms CPU {res['wall'] * ms:6.3f} ms wall"
+                    f" per point ({res['n']} points; {_load()})",
+                    flush=True,
+                )
+        same = len({d for _, d in digests}) == 1
+        cpu = {k: float(np.median([x["cpu"] for x in v])) * 1000.0 / v[0]["n"] for k, v in rows.items()}
+        wall = {k: float(np.median([x["wall"] for x in v])) * 1000.0 / v[0]["n"] for k, v in rows.items()}
+        print(
+            f"  {name:<12s} median old {cpu['old']:.3f} ms CPU ({wall['old']:.3f} wall), new {cpu['new']:.3f} ms CPU "
+            f"({wall['new']:.3f} wall): {100 * (cpu['new'] / cpu['old'] - 1):+.1f}% CPU; "
+            f"RingSets {'bit-identical' if same else 'DIFFER'}",
+            flush=True,
+        )
+
+
 def main() -> None:
+    if len(sys.argv) == 5 and sys.argv[1] == "--child":
+        print(json.dumps(time_rings_child(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))))
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shapes", nargs="*", default=["cat0", "david0", "horse0", "michael0", "wolf0", "centaur0"])
     parser.add_argument("--skip-20k", action="store_true")
@@ -234,7 +326,14 @@ def main() -> None:
     )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-scan", action="store_true", help="with --processes: only the 1000-point runs")
+    parser.add_argument("--compare", type=Path, help="time this checkout's serial rings against another checkout's")
+    parser.add_argument("--meshes", nargs="*", default=["cat0", "michael13"], help="with --compare: TOSCA names or .off")
+    parser.add_argument("--points", type=int, default=300, help="with --compare: FPS centres per mesh")
+    parser.add_argument("--rounds", type=int, default=3, help="with --compare: old/new alternations")
     args = parser.parse_args()
+    if args.compare is not None:
+        compare_block(args.compare.resolve(), args.meshes, args.points, args.rounds, args.repeats)
+        return
     if args.processes is not None:
         processes_block(
             args.processes or pool.default_processes(), args.repeats, args.skip_20k, scan=not args.skip_scan

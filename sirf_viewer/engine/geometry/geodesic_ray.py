@@ -138,7 +138,7 @@ class _Tables:
     def _across(self, f: int) -> list:
         """The faces across the sides (row[0], row[1]), (row[1], row[2]), (row[2], row[0]) of face
         ``f`` (-1 on a boundary)."""
-        pairs = self._index.edge_faces[self._index.face_edges[f]].tolist()
+        pairs = self._index.edge_faces.take(self._index.face_edges[f], axis=0).tolist()  # take: fast row gather
         return [g1 if g0 == f else g0 for g0, g1 in pairs]
 
 

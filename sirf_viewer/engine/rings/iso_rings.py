@@ -458,7 +458,7 @@ def _rings_of_point(
             f, b, _ = _resample(arcs, loop, seg, previous, n_samples)
         out_face[level] = patch.face_ids[f]
         out_bary[level] = b
-        out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices[patch.faces[f]])
+        out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices.take(patch.faces.take(f, axis=0), axis=0))
         previous = out_pos[level, 0]
     return int(worst)
 
@@ -504,7 +504,7 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     odd = np.where(odd_above, np.argmax(ab, axis=1), np.argmin(ab, axis=1))
     rows = np.arange(lev.size)
     k0, k1, k2 = odd, (odd + 1) % 3, (odd + 2) % 3
-    corners = F[face]
+    corners = F.take(face, axis=0)  # take: a row gather several times faster than [ ]
     o, p, q = corners[rows, k0], corners[rows, k1], corners[rows, k2]
     L = levels[lev]
     do, dp, dq = d[o], d[p], d[q]
@@ -521,7 +521,7 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     start_b = np.where(forward[:, None], b_op, b_qo)
     end_b = np.where(forward[:, None], b_qo, b_op)
     V = patch.vertices
-    tri = V[corners]
+    tri = V.take(corners, axis=0)
     return _Segments(
         lev,
         face,
@@ -631,8 +631,8 @@ class _LoopArcs:
 
 def _loop_arcs(loop: _Chain, seg: _Segments) -> _LoopArcs:
     idx = loop.idx
-    a = seg.start[idx]
-    ab = seg.end[idx] - a
+    a = seg.start.take(idx, axis=0)
+    ab = seg.end.take(idx, axis=0) - a
     length = np.sqrt(np.add.reduce(ab * ab, axis=1))  # = np.linalg.norm(ab, axis=1), without its overhead
     cum = np.empty(idx.size + 1)
     cum[0] = 0.0
@@ -651,18 +651,19 @@ def _resample(
     idx = loop.idx
     a, ab, seg_len, cum = arcs.a, arcs.ab, arcs.length, arcs.cum
     total = cum[-1]
-    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / arcs.length_sq, 0.0, 1.0)
+    # np.minimum(np.maximum()) instead of np.clip (its Python wrapper costs more than the work)
+    t = np.minimum(np.maximum(np.einsum("ij,ij->i", target - a, ab) / arcs.length_sq, 0.0), 1.0)
     off = a + t[:, None] * ab - target
     gap = np.sqrt(np.add.reduce(off * off, axis=1))
     j0 = int(np.argmin(gap))
     s0 = cum[j0] + t[j0] * seg_len[j0]
     s = np.mod(s0 + total * np.arange(n_samples) / n_samples, total)
-    j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, idx.size - 1)
+    j = np.minimum(np.maximum(np.searchsorted(cum, s, side="right") - 1, 0), idx.size - 1)
     lj = seg_len[j]
     w = np.where(lj > 0, (s - cum[j]) / np.where(lj > 0, lj, 1.0), 0.0)
-    w = np.clip(w, 0.0, 1.0)[:, None]
+    w = np.minimum(np.maximum(w, 0.0), 1.0)[:, None]
     ij = idx[j]
-    weights = (1.0 - w) * seg.start_bary[ij] + w * seg.end_bary[ij]
+    weights = (1.0 - w) * seg.start_bary.take(ij, axis=0) + w * seg.end_bary.take(ij, axis=0)
     return seg.face[ij], weights, float(gap[j0])
 
 
