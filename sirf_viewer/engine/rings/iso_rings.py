@@ -495,18 +495,19 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     nv = patch.vertices.shape[0]
     dF = d[F]  # (m, 3)
     above = dF[None, :, :] >= levels[:, None, None]  # (L, m, 3)
-    as_int = above.view(np.int8)
-    count = as_int[:, :, 0] + as_int[:, :, 1] + as_int[:, :, 2]  # corners above (a bool sum over 3 is slow)
-    lev, face = np.nonzero((count == 1) | (count == 2))
-    ab = above[lev, face]  # (S, 3)
-    odd_above = count[lev, face] == 1
-    # the corner that differs from the other two
-    odd = np.where(odd_above, np.argmax(ab, axis=1), np.argmin(ab, axis=1))
+    # crossed: some corners above and some not (column by column: reductions over axis 2 are slow)
+    lev, face = np.nonzero((above[:, :, 0] != above[:, :, 1]) | (above[:, :, 1] != above[:, :, 2]))
+    L = levels[lev]
+    ab = dF.take(face, axis=0) >= L[:, None]  # (S, 3) = above[lev, face]
+    b0, b1, b2 = ab[:, 0], ab[:, 1], ab[:, 2]
+    # the corner that differs from the other two, and whether it is the one above
+    first, second = b1 == b2, b0 == b2
+    odd = np.where(first, 0, np.where(second, 1, 2))
+    odd_above = np.where(first, b0, np.where(second, b1, b2))
     rows = np.arange(lev.size)
     k0, k1, k2 = odd, (odd + 1) % 3, (odd + 2) % 3
     corners = F.take(face, axis=0)  # take: a row gather several times faster than [ ]
     o, p, q = corners[rows, k0], corners[rows, k1], corners[rows, k2]
-    L = levels[lev]
     do, dp, dq = d[o], d[p], d[q]
     t_op = (L - do) / (dp - do)  # point on edge o->p
     t_qo = (L - dq) / (do - dq)  # point on edge q->o
