@@ -603,9 +603,16 @@ def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: Local
     F, d = patch.faces, patch.distance
     nv = d.size
     far = d >= level
-    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    edges = edges[far[edges[:, 0]] & far[edges[:, 1]]]
-    graph = sp.coo_matrix((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
+    head = np.concatenate((F[:, 0], F[:, 1], F[:, 2]))  # the sides (0, 1), (1, 2), (2, 0) of every face
+    tail = np.concatenate((F[:, 1], F[:, 2], F[:, 0]))
+    keep = far[head] & far[tail]
+    head, tail = head[keep], tail[keep]
+    # the far-far sides as a csr graph built directly (a coo one costs two more conversions); the
+    # labels number the components by their smallest vertex, so they do not depend on edge order
+    indptr = np.zeros(nv + 1, dtype=np.int32)  # int32: what csgraph works in (no cast)
+    np.cumsum(np.bincount(head, minlength=nv), out=indptr[1:])
+    indices = tail[np.argsort(head, kind="stable")].astype(np.int32)
+    graph = sp.csr_matrix((np.ones(indices.size), indices, indptr), shape=(nv, nv))
     n_comp, label = connected_components(graph, directed=False)
     outside = np.zeros(n_comp, dtype=bool)
     outside[label[far & patch.outside]] = True
