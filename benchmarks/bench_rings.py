@@ -299,14 +299,15 @@ def compare_block(old: Path, meshes: list[str], n_points: int, rounds: int, repe
                     flush=True,
                 )
         same = len({d for _, d in digests}) == 1
-        cpu = {k: float(np.median([x["cpu"] for x in v])) * 1000.0 / v[0]["n"] for k, v in rows.items()}
-        wall = {k: float(np.median([x["wall"] for x in v])) * 1000.0 / v[0]["n"] for k, v in rows.items()}
-        print(
-            f"  {name:<12s} median old {cpu['old']:.3f} ms CPU ({wall['old']:.3f} wall), new {cpu['new']:.3f} ms CPU "
-            f"({wall['new']:.3f} wall): {100 * (cpu['new'] / cpu['old'] - 1):+.1f}% CPU; "
-            f"RingSets {'bit-identical' if same else 'DIFFER'}",
-            flush=True,
-        )
+        for stat in (np.median, np.min):
+            cpu = {k: float(stat([x["cpu"] for x in v])) * 1000.0 / v[0]["n"] for k, v in rows.items()}
+            wall = {k: float(stat([x["wall"] for x in v])) * 1000.0 / v[0]["n"] for k, v in rows.items()}
+            print(
+                f"  {name:<12s} {stat.__name__} old {cpu['old']:.3f} ms CPU ({wall['old']:.3f} wall), new "
+                f"{cpu['new']:.3f} ms CPU ({wall['new']:.3f} wall): {100 * (cpu['new'] / cpu['old'] - 1):+.1f}% CPU",
+                flush=True,
+            )
+        print(f"  {name:<12s} RingSets {'bit-identical' if same else 'DIFFER'} (old and new, every run)", flush=True)
 
 
 def main() -> None:
@@ -327,7 +328,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-scan", action="store_true", help="with --processes: only the 1000-point runs")
     parser.add_argument("--compare", type=Path, help="time this checkout's serial rings against another checkout's")
-    parser.add_argument("--meshes", nargs="*", default=["cat0", "michael13"], help="with --compare: TOSCA names or .off")
+    parser.add_argument(
+        "--meshes", nargs="*", default=["cat0", "michael13"], help="with --compare: TOSCA names or .off"
+    )
     parser.add_argument("--points", type=int, default=300, help="with --compare: FPS centres per mesh")
     parser.add_argument("--rounds", type=int, default=3, help="with --compare: old/new alternations")
     args = parser.parse_args()

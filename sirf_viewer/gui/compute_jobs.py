@@ -206,7 +206,9 @@ def child_main(conn, cancel_event, parent_pid: int, job: Callable, processes: bo
     """
     from sirf_viewer.engine.parallel import pool
     from sirf_viewer.engine.parallel.lifeline import watch_parent
+    from sirf_viewer.engine.parallel.threads import limit_malloc_arenas
 
+    limit_malloc_arenas()  # as the CLI: before any thread (the lifeline's is the first), see docs/speed.md
     watch_parent(parent_pid)
     try:
         os.nice(WORKER_NICE)
