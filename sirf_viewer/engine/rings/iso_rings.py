@@ -458,7 +458,7 @@ def _rings_of_point(
             f, b, _ = _resample(arcs, loop, seg, previous, n_samples)
         out_face[level] = patch.face_ids[f]
         out_bary[level] = b
-        out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices[patch.faces[f]])
+        out_pos[level] = np.einsum("sc,scx->sx", b, patch.vertices.take(patch.faces.take(f, axis=0), axis=0))
         previous = out_pos[level, 0]
     return int(worst)
 
@@ -495,18 +495,19 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     nv = patch.vertices.shape[0]
     dF = d[F]  # (m, 3)
     above = dF[None, :, :] >= levels[:, None, None]  # (L, m, 3)
-    as_int = above.view(np.int8)
-    count = as_int[:, :, 0] + as_int[:, :, 1] + as_int[:, :, 2]  # corners above (a bool sum over 3 is slow)
-    lev, face = np.nonzero((count == 1) | (count == 2))
-    ab = above[lev, face]  # (S, 3)
-    odd_above = count[lev, face] == 1
-    # the corner that differs from the other two
-    odd = np.where(odd_above, np.argmax(ab, axis=1), np.argmin(ab, axis=1))
+    # crossed: some corners above and some not (column by column: reductions over axis 2 are slow)
+    lev, face = np.nonzero((above[:, :, 0] != above[:, :, 1]) | (above[:, :, 1] != above[:, :, 2]))
+    L = levels[lev]
+    ab = dF.take(face, axis=0) >= L[:, None]  # (S, 3) = above[lev, face]
+    b0, b1, b2 = ab[:, 0], ab[:, 1], ab[:, 2]
+    # the corner that differs from the other two, and whether it is the one above
+    first, second = b1 == b2, b0 == b2
+    odd = np.where(first, 0, np.where(second, 1, 2))
+    odd_above = np.where(first, b0, np.where(second, b1, b2))
     rows = np.arange(lev.size)
     k0, k1, k2 = odd, (odd + 1) % 3, (odd + 2) % 3
-    corners = F[face]
+    corners = F.take(face, axis=0)  # take: a row gather several times faster than [ ]
     o, p, q = corners[rows, k0], corners[rows, k1], corners[rows, k2]
-    L = levels[lev]
     do, dp, dq = d[o], d[p], d[q]
     t_op = (L - do) / (dp - do)  # point on edge o->p
     t_qo = (L - dq) / (do - dq)  # point on edge q->o
@@ -521,7 +522,7 @@ def _level_segments(patch: LocalPatch, levels: np.ndarray) -> _Segments:
     start_b = np.where(forward[:, None], b_op, b_qo)
     end_b = np.where(forward[:, None], b_qo, b_op)
     V = patch.vertices
-    tri = V[corners]
+    tri = V.take(corners, axis=0)
     return _Segments(
         lev,
         face,
@@ -602,9 +603,16 @@ def _far_side_reaches_outside(chains: list[_Chain], seg: _Segments, patch: Local
     F, d = patch.faces, patch.distance
     nv = d.size
     far = d >= level
-    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    edges = edges[far[edges[:, 0]] & far[edges[:, 1]]]
-    graph = sp.coo_matrix((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
+    head = np.concatenate((F[:, 0], F[:, 1], F[:, 2]))  # the sides (0, 1), (1, 2), (2, 0) of every face
+    tail = np.concatenate((F[:, 1], F[:, 2], F[:, 0]))
+    keep = far[head] & far[tail]
+    head, tail = head[keep], tail[keep]
+    # the far-far sides as a csr graph built directly (a coo one costs two more conversions); the
+    # labels number the components by their smallest vertex, so they do not depend on edge order
+    indptr = np.zeros(nv + 1, dtype=np.int32)  # int32: what csgraph works in (no cast)
+    np.cumsum(np.bincount(head, minlength=nv), out=indptr[1:])
+    indices = tail[np.argsort(head, kind="stable")].astype(np.int32)
+    graph = sp.csr_matrix((np.ones(indices.size), indices, indptr), shape=(nv, nv))
     n_comp, label = connected_components(graph, directed=False)
     outside = np.zeros(n_comp, dtype=bool)
     outside[label[far & patch.outside]] = True
@@ -631,8 +639,8 @@ class _LoopArcs:
 
 def _loop_arcs(loop: _Chain, seg: _Segments) -> _LoopArcs:
     idx = loop.idx
-    a = seg.start[idx]
-    ab = seg.end[idx] - a
+    a = seg.start.take(idx, axis=0)
+    ab = seg.end.take(idx, axis=0) - a
     length = np.sqrt(np.add.reduce(ab * ab, axis=1))  # = np.linalg.norm(ab, axis=1), without its overhead
     cum = np.empty(idx.size + 1)
     cum[0] = 0.0
@@ -651,18 +659,19 @@ def _resample(
     idx = loop.idx
     a, ab, seg_len, cum = arcs.a, arcs.ab, arcs.length, arcs.cum
     total = cum[-1]
-    t = np.clip(np.einsum("ij,ij->i", target - a, ab) / arcs.length_sq, 0.0, 1.0)
+    # np.minimum(np.maximum()) instead of np.clip (its Python wrapper costs more than the work)
+    t = np.minimum(np.maximum(np.einsum("ij,ij->i", target - a, ab) / arcs.length_sq, 0.0), 1.0)
     off = a + t[:, None] * ab - target
     gap = np.sqrt(np.add.reduce(off * off, axis=1))
     j0 = int(np.argmin(gap))
     s0 = cum[j0] + t[j0] * seg_len[j0]
     s = np.mod(s0 + total * np.arange(n_samples) / n_samples, total)
-    j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, idx.size - 1)
+    j = np.minimum(np.maximum(np.searchsorted(cum, s, side="right") - 1, 0), idx.size - 1)
     lj = seg_len[j]
     w = np.where(lj > 0, (s - cum[j]) / np.where(lj > 0, lj, 1.0), 0.0)
-    w = np.clip(w, 0.0, 1.0)[:, None]
+    w = np.minimum(np.maximum(w, 0.0), 1.0)[:, None]
     ij = idx[j]
-    weights = (1.0 - w) * seg.start_bary[ij] + w * seg.end_bary[ij]
+    weights = (1.0 - w) * seg.start_bary.take(ij, axis=0) + w * seg.end_bary.take(ij, axis=0)
     return seg.face[ij], weights, float(gap[j0])
 
 
