@@ -808,6 +808,7 @@ def checked_refinement(
     turn_tgt: np.ndarray,
     refine_params: RefineParams = MatchOptions().refine,
     progress: Optional[ProgressCallback] = None,
+    measure: Optional[MapMeasure] = None,
 ) -> tuple[np.ndarray, dict]:
     """The dense map of ``method="refined"``: refined from the sparse matches, kept unless a
     ground-truth-free measure says it is grossly wrong where its seed is not.
@@ -838,6 +839,9 @@ def checked_refinement(
     d_src, d_tgt : (n, n), (m, m) float64 geodesic distances among the points
     turn_src, turn_tgt : (n, n), (m, m) float64 turning senses (:func:`~.correspondence.turning_sense`)
     refine_params : RefineParams
+    measure : MapMeasure, optional
+        The measure of this pair (made here when not given; :func:`oriented_refinement` shares
+        one between a seed and its mirror image, so the probe distances are computed once).
 
     Returns
     -------
@@ -849,7 +853,8 @@ def checked_refinement(
     """
     report(progress, "refining", 0.0)
     sparse_tgt = tgt_points[matched]
-    measure = MapMeasure(source, target, (float(d_src.max()), float(d_tgt.max())))
+    if measure is None:
+        measure = MapMeasure(source, target, (float(d_src.max()), float(d_tgt.max())))
 
     def score(dense: np.ndarray) -> tuple[float, float]:
         return measure(dense)[:2]
@@ -928,6 +933,8 @@ def oriented_refinement(
     doubt = consistency - flipped_consistency < ORIENTATION_MARGIN
     if doubt and np.mean(flipped != matched) >= FLIP_TEST_MIN_CHANGE:
         seeds["mirror"] = flipped
+    scales = (float(pair.source_dist.max()), float(pair.target_dist.max()))
+    measure = MapMeasure(pair.source, pair.target, scales)
     refined = {}
     for k, (name, seed) in enumerate(seeds.items()):
         part = substage(progress, k / len(seeds), (k + 1) / len(seeds))
@@ -944,6 +951,7 @@ def oriented_refinement(
             pair.target_turn,
             refine_params,
             part,
+            measure,
         )
         refined[name] = (dense, quality, seed, mean_orientation(pair.source, pair.target, dense))
     kept = max(refined, key=lambda name: (refined[name][3], name == "seed"))
