@@ -163,6 +163,41 @@ def test_oriented_refinement_keeps_the_orientation_either_way_round():
     )
 
 
+def test_the_mirror_image_is_kept_only_on_clear_evidence():
+    """The measured cases of docs/nonisometric.md (sections 11 and 13): the seven dev pairs whose
+    seed is mirrored as a whole switch; the TOSCA pairs whose two refined maps read near zero
+    (victoria10/12 -> victoria21) and a right TOSCA map that reads higher keep the seed's map."""
+    from sirf_viewer.engine.matching.pipeline import keeps_mirror_image
+
+    repaired = [(0.332, 0.412), (0.338, 0.411), (-0.366, 0.329), (0.214, 0.431), (0.246, 0.383), (0.176, 0.348)]
+    repaired.append((-0.001, 0.332))
+    assert all(keeps_mirror_image(seed, mirror) for seed, mirror in repaired)
+    no_evidence = [(-0.045, 0.122), (0.003, 0.009), (0.374, 0.278), (0.30, 0.33)]
+    assert not any(keeps_mirror_image(seed, mirror) for seed, mirror in no_evidence)
+
+
+@pytest.mark.slow
+def test_a_right_tosca_seed_is_not_swapped_for_a_mirror_without_orientation(tosca_dir):
+    """victoria12 -> victoria21: the right seed's refined map reads near zero orientation (its
+    legs are reflected locally), the mirror image's map slightly higher; the right map stays."""
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
+    from sirf_viewer.engine.data.datasets import TOSCADataset
+    from sirf_viewer.engine.matching.dataset_eval import ShapeCache, evaluate_pair
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
+    from pathlib import Path
+
+    ds = TOSCADataset.open(tosca_dir)
+    dictionary = load_dictionary(
+        Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "default_dictionary.npz"
+    )
+    cache = ShapeCache(ds, ShapeAnalysis.from_file, 0)
+    (record,) = evaluate_pair(ds, cache, "victoria12", "victoria21", [("sirf", "refined")], MatchOptions(), dictionary)
+    orientation = record["quality"]["orientation"]
+    assert orientation.get("mirrored") is False
+    assert record["within"] > 0.9
+
+
 def test_result_cache_keys_change_with_the_engine_version(monkeypatch):
     import sirf_viewer.engine.matching.pipeline as pipeline
     from sirf_viewer.gui.cache import cache_key

@@ -60,7 +60,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 9
+PIPELINE_VERSION = 10
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -905,8 +905,9 @@ def oriented_refinement(
     self-symmetry ``sym`` is a second candidate. When the seed's mean orientation consistency
     (:func:`~.correspondence.orientation_consistency` of its sparse matches) does not lead the
     mirror image's by :data:`ORIENTATION_MARGIN`, both are refined (:func:`checked_refinement`)
-    and the dense map with the higher area-weighted mean orientation
-    (:func:`mean_orientation`) is kept; otherwise the seed alone is refined.
+    and the mirror image's dense map replaces the seed's only when its area-weighted mean
+    orientation (:func:`mean_orientation`) is clearly positive and clearly higher
+    (:func:`keeps_mirror_image`); otherwise the seed alone is refined.
 
     Parameters
     ----------
@@ -954,7 +955,8 @@ def oriented_refinement(
             measure,
         )
         refined[name] = (dense, quality, seed, mean_orientation(pair.source, pair.target, dense))
-    kept = max(refined, key=lambda name: (refined[name][3], name == "seed"))
+    mirrored = "mirror" in refined and keeps_mirror_image(refined["seed"][3], refined["mirror"][3])
+    kept = "mirror" if mirrored else "seed"
     dense, quality, seed, orientation = refined[kept]
     quality["orientation"] = {
         "seed_consistency": consistency,
@@ -974,6 +976,28 @@ def oriented_refinement(
 #: measure is too weak to decide alone (victoria12 -> victoria7: +0.026), the dense maps'
 #: orientation is not
 ORIENTATION_MARGIN = 0.05
+
+
+#: :func:`keeps_mirror_image`: the mirror image's map must read at least this mean orientation.
+#: Measured (docs/nonisometric.md, sections 10 and 13): the ground truth of TOSCA pairs reads
+#: 0.61-0.69, the kept right maps of the dev pairs 0.23-0.43; maps that carry no orientation
+#: (a locally reflected or piecewise-constant map, victoria10/12 -> victoria21) read -0.05-0.12
+MIRROR_MIN_ORIENTATION = 0.25
+
+#: :func:`keeps_mirror_image`: and at least this much more than the seed's map (the seven dev
+#: pairs it repairs gain 0.07-0.70; victoria10 -> victoria21's two maps differ by 0.006)
+MIRROR_MIN_GAIN = 0.05
+
+
+def keeps_mirror_image(seed_orientation: float, mirror_orientation: float) -> bool:
+    """Whether :func:`oriented_refinement` keeps the mirror image's map over the seed's.
+
+    Only on clear evidence: the mirror image's mean orientation (:func:`mean_orientation`, in
+    [-1, 1]) is at least :data:`MIRROR_MIN_ORIENTATION` and leads the seed's by
+    :data:`MIRROR_MIN_GAIN`. Between two maps that both read near zero the orientation says
+    nothing, and the descriptors' side decision (the seed) stands.
+    """
+    return mirror_orientation >= MIRROR_MIN_ORIENTATION and mirror_orientation - seed_orientation >= MIRROR_MIN_GAIN
 
 
 def mean_orientation(source: MatchShape, target: MatchShape, dense: np.ndarray) -> float:
