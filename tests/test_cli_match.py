@@ -81,7 +81,8 @@ def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
     assert "seed" in scores and "zoomout" in scores
     kept = text.split("kept: ")[1].split()[0]
     assert kept in scores
-    assert "orientation: seed consistency " in text and "kept map +" in text  # the exact copy keeps its orientation
+    # the exact copy keeps its orientation, and it is near-isometric
+    assert "orientation: seed consistency " in text and "kept map +" in text and "(near-isometric)" in text
 
 
 def _fails(args, capsys, out, needle):

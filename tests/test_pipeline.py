@@ -143,13 +143,19 @@ def test_mean_orientation_is_positive_for_the_truth_and_negative_for_its_mirror_
 
 
 @pytest.mark.slow
-def test_oriented_refinement_keeps_the_orientation_either_way_round():
-    """A seed mirrored as a whole is refined together with its mirror image, and the refined map
-    that keeps the orientation wins; a right seed keeps its own map."""
-    from sirf_viewer.engine.matching.pipeline import oriented_refinement
+def test_oriented_refinement_keeps_the_orientation_either_way_round(monkeypatch):
+    """Treated as shapes of different classes, a seed mirrored as a whole is refined together
+    with its mirror image, and the refined map that keeps the orientation wins; a right seed
+    keeps its own map. As the near-isometric pair it is, the seed's sides stand."""
+    import sirf_viewer.engine.matching.pipeline as pipeline
 
     pair, sym, right, mirrored, gt, _ = _demo_mirror_case()
     src = pair.source_points
+    _, as_is, as_is_seed = pipeline.oriented_refinement(pair, mirrored, None, sym)
+    assert as_is["orientation"]["near_isometric"] is True and as_is["orientation"]["seed_distortion"] < 0.12
+    assert "mirrored" not in as_is["orientation"] and np.array_equal(as_is_seed, mirrored)
+    monkeypatch.setattr(pipeline, "NEAR_ISOMETRIC_DISTORTION", 0.0)
+    oriented_refinement = pipeline.oriented_refinement
     dense, quality, seed = oriented_refinement(pair, mirrored, None, sym)
     assert quality["orientation"]["mirrored"] is True and np.array_equal(seed, sym[mirrored])
     assert quality["orientation"]["orientation"] > quality["orientation"]["other_orientation"]
@@ -176,10 +182,8 @@ def test_the_mirror_image_is_kept_only_on_clear_evidence():
     assert not any(keeps_mirror_image(seed, mirror) for seed, mirror in no_evidence)
 
 
-@pytest.mark.slow
-def test_a_right_tosca_seed_is_not_swapped_for_a_mirror_without_orientation(tosca_dir):
-    """victoria12 -> victoria21: the right seed's refined map reads near zero orientation (its
-    legs are reflected locally), the mirror image's map slightly higher; the right map stays."""
+def _evaluated(dataset_dir, source, target):
+    """``sirf eval``'s record of one SI-RF refined match of the dataset at ``dataset_dir``."""
     from sirf_viewer.engine.api.shape import ShapeAnalysis
     from sirf_viewer.engine.coding.dictionary_file import load_dictionary
     from sirf_viewer.engine.data.datasets import TOSCADataset
@@ -187,14 +191,36 @@ def test_a_right_tosca_seed_is_not_swapped_for_a_mirror_without_orientation(tosc
     from sirf_viewer.engine.matching.pipeline import MatchOptions
     from pathlib import Path
 
-    ds = TOSCADataset.open(tosca_dir)
+    ds = TOSCADataset.open(dataset_dir)
     dictionary = load_dictionary(
         Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "default_dictionary.npz"
     )
     cache = ShapeCache(ds, ShapeAnalysis.from_file, 0)
-    (record,) = evaluate_pair(ds, cache, "victoria12", "victoria21", [("sirf", "refined")], MatchOptions(), dictionary)
+    (record,) = evaluate_pair(ds, cache, source, target, [("sirf", "refined")], MatchOptions(), dictionary)
+    return record
+
+
+@pytest.mark.slow
+def test_a_near_isometric_pair_keeps_its_sides(tosca_dir):
+    """michael19 -> michael5: the seed's refined map reads reversed (-0.53: limbs reflected in
+    place) and its mirror image's +0.45, but the mirror image swaps the limbs (0.19 within
+    0.15). Between near-isometric shapes the seed's sides stand."""
+    record = _evaluated(tosca_dir, "michael19", "michael5")
     orientation = record["quality"]["orientation"]
-    assert orientation.get("mirrored") is False
+    assert orientation["near_isometric"] is True and "mirrored" not in orientation
+    assert orientation["orientation"] < 0 and record["within"] > 0.9
+
+
+@pytest.mark.slow
+def test_a_gorilla_seed_mirrored_as_a_whole_is_repaired(tosca_dir):
+    """gorilla_02 -> man_04 (TOSCA non-isometric dev set): the seed is mirrored (0.28 within
+    0.15); its mirror image's refined map keeps the orientation and is kept."""
+    dev = tosca_dir.parent / "tosca_nonisometric_dev"
+    if not (dev / "vtx_5k").is_dir():
+        pytest.skip("../shared/data/tosca_nonisometric_dev is absent")
+    record = _evaluated(dev, "8_gorilla_02", "8_man_04")
+    orientation = record["quality"]["orientation"]
+    assert orientation["near_isometric"] is False and orientation["mirrored"] is True
     assert record["within"] > 0.9
 
 

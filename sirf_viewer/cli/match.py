@@ -89,6 +89,9 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
         if "mirrored" in orientation:
             chosen = "the mirror image's" if orientation["mirrored"] else "the seed's"
             line += f", the other {orientation['other_orientation']:+.3f}: {chosen} map kept"
+        if "seed_distortion" in orientation:
+            kind = "near-isometric" if orientation["near_isometric"] else "not near-isometric"
+            line += f"; seed's map distortion {orientation['seed_distortion']:.3f} ({kind})"
         lines.append(line)
     return lines
 

@@ -60,7 +60,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 10
+PIPELINE_VERSION = 11
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -904,10 +904,14 @@ def oriented_refinement(
     (docs/nonisometric.md, section 10). The seed's mirror image under the target's
     self-symmetry ``sym`` is a second candidate. When the seed's mean orientation consistency
     (:func:`~.correspondence.orientation_consistency` of its sparse matches) does not lead the
-    mirror image's by :data:`ORIENTATION_MARGIN`, both are refined (:func:`checked_refinement`)
-    and the mirror image's dense map replaces the seed's only when its area-weighted mean
-    orientation (:func:`mean_orientation`) is clearly positive and clearly higher
-    (:func:`keeps_mirror_image`); otherwise the seed alone is refined.
+    mirror image's by :data:`ORIENTATION_MARGIN`, and the seed's refined map
+    (:func:`checked_refinement`) distorts distances by :data:`NEAR_ISOMETRIC_DISTORTION` or more
+    on average (shapes of different classes), the mirror image is refined too, and its dense
+    map replaces the seed's only when its area-weighted mean orientation
+    (:func:`mean_orientation`) is clearly positive and clearly higher
+    (:func:`keeps_mirror_image`). Between near-isometric shapes the descriptors' side decision
+    stands: there a refined map can read reversed without being mirrored (its limbs reflected
+    in place; michael19 -> michael5, docs/nonisometric.md section 13).
 
     Parameters
     ----------
@@ -921,24 +925,25 @@ def oriented_refinement(
     dense : (n_source_vertices,) int64
     quality : dict
         :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency`` and
-        ``mirror_consistency`` (of the seed and of its mirror image), ``orientation`` of the kept map and, when the mirror image was refined too, ``other_orientation`` (of the
-        map not kept) and ``mirrored`` (bool: the mirror image's map was kept).
+        ``mirror_consistency`` (of the seed and of its mirror image), ``orientation`` of the
+        kept map, ``seed_distortion`` (mean distortion of the seed's refined map) and
+        ``near_isometric`` (bool: below :data:`NEAR_ISOMETRIC_DISTORTION`) and, when the mirror
+        image was refined too, ``other_orientation`` (of the map not kept) and ``mirrored``
+        (bool: the mirror image's map was kept).
     matched : (n,) int64 the seed of the kept map
     """
-    seeds = {"seed": matched}
     flipped = np.asarray(sym, dtype=np.int64)[matched]
     consistency, flipped_consistency = (
         float(np.mean(orientation_consistency(pair.source_turn, pair.target_turn, seed, pair.source_dist)))
         for seed in (matched, flipped)
     )
-    doubt = consistency - flipped_consistency < ORIENTATION_MARGIN
-    if doubt and np.mean(flipped != matched) >= FLIP_TEST_MIN_CHANGE:
-        seeds["mirror"] = flipped
+    doubt = (
+        consistency - flipped_consistency < ORIENTATION_MARGIN and np.mean(flipped != matched) >= FLIP_TEST_MIN_CHANGE
+    )
     scales = (float(pair.source_dist.max()), float(pair.target_dist.max()))
     measure = MapMeasure(pair.source, pair.target, scales)
-    refined = {}
-    for k, (name, seed) in enumerate(seeds.items()):
-        part = substage(progress, k / len(seeds), (k + 1) / len(seeds))
+
+    def refine(seed: np.ndarray, part: Optional[ProgressCallback]) -> tuple[np.ndarray, dict, np.ndarray, float]:
         dense, quality = checked_refinement(
             pair.source,
             pair.target,
@@ -954,7 +959,14 @@ def oriented_refinement(
             part,
             measure,
         )
-        refined[name] = (dense, quality, seed, mean_orientation(pair.source, pair.target, dense))
+        return dense, quality, seed, mean_orientation(pair.source, pair.target, dense)
+
+    refined = {"seed": refine(matched, substage(progress, 0.0, 0.5 if doubt else 1.0))}
+    seed_quality = refined["seed"][1]
+    distortion = float(seed_quality["mean_distortion"][seed_quality["kept"]])
+    near_isometric = distortion < NEAR_ISOMETRIC_DISTORTION
+    if doubt and not near_isometric:
+        refined["mirror"] = refine(flipped, substage(progress, 0.5, 1.0))
     mirrored = "mirror" in refined and keeps_mirror_image(refined["seed"][3], refined["mirror"][3])
     kept = "mirror" if mirrored else "seed"
     dense, quality, seed, orientation = refined[kept]
@@ -962,6 +974,8 @@ def oriented_refinement(
         "seed_consistency": consistency,
         "mirror_consistency": flipped_consistency,
         "orientation": orientation,
+        "seed_distortion": distortion,
+        "near_isometric": near_isometric,
     }
     if "mirror" in refined:
         quality["orientation"].update(
@@ -977,6 +991,13 @@ def oriented_refinement(
 #: orientation is not
 ORIENTATION_MARGIN = 0.05
 
+
+#: :func:`oriented_refinement` considers the mirror image only when the seed's refined map
+#: distorts distances (:func:`~.correspondence.map_distortion`) by at least this much on average.
+#: Measured (docs/nonisometric.md, section 13): TOSCA ground truth 0.08-0.10 and refined maps
+#: 0.065-0.080 (0.133 for a map that kept its piecewise-constant seed); the dev gorilla ->
+#: human pairs' 0.155-0.252
+NEAR_ISOMETRIC_DISTORTION = 0.12
 
 #: :func:`keeps_mirror_image`: the mirror image's map must read at least this mean orientation.
 #: Measured (docs/nonisometric.md, sections 10 and 13): the ground truth of TOSCA pairs reads
