@@ -257,13 +257,24 @@ def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
     return resolve_dictionary(path, "sirf")
 
 
+def orientation_marks(record: dict) -> str:
+    """`` [mirror image kept]`` / `` [unoriented: seed kept]`` when the orientation decision
+    (``record["quality"]["orientation"]``) switched the refined map, else ``""``."""
+    orientation = record.get("quality", {}).get("orientation", {})
+    marks = [
+        text
+        for key, text in (("mirrored", "mirror image kept"), ("unoriented", "unoriented: seed kept"))
+        if orientation.get(key)
+    ]
+    return "".join(f" [{text}]" for text in marks)
+
+
 def print_pair(k: int, n: int, a: str, b: str, records: list) -> None:
     """One progress line per pair on stderr: within 0.15 / mean error, mirror forgiven in brackets
     (enough to summarise a run that is stopped before its report is written)."""
     line = "; ".join(
         f"{r['descriptor']}/{r['method']} {r['within']:.3f} / {r['mean_error']:.4f} "
-        f"({r['within_mirror']:.3f} / {r['mean_error_mirror']:.4f})"
-        + (" [mirror image kept]" if r.get("quality", {}).get("orientation", {}).get("mirrored") else "")
+        f"({r['within_mirror']:.3f} / {r['mean_error_mirror']:.4f})" + orientation_marks(r)
         for r in records
     )
     print(f"[{k}/{n}] {a}-{b}: {line}", file=sys.stderr, flush=True)

@@ -60,7 +60,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 11
+PIPELINE_VERSION = 12
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -911,7 +911,9 @@ def oriented_refinement(
     (:func:`mean_orientation`) is clearly positive and clearly higher
     (:func:`keeps_mirror_image`). Between near-isometric shapes the descriptors' side decision
     stands: there a refined map can read reversed without being mirrored (its limbs reflected
-    in place; michael19 -> michael5, docs/nonisometric.md section 13).
+    in place; michael19 -> michael5, docs/nonisometric.md section 13). Between shapes that are
+    not near-isometric, a kept refined map that reads below :data:`UNORIENTED_ORIENTATION` is
+    replaced by the seed's own dense extension (section 14).
 
     Parameters
     ----------
@@ -927,7 +929,9 @@ def oriented_refinement(
         :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency`` and
         ``mirror_consistency`` (of the seed and of its mirror image), ``orientation`` of the
         kept map, ``seed_distortion`` (mean distortion of the seed's refined map) and
-        ``near_isometric`` (bool: below :data:`NEAR_ISOMETRIC_DISTORTION`) and, when the mirror
+        ``near_isometric`` (bool: below :data:`NEAR_ISOMETRIC_DISTORTION`), ``unoriented``
+        (bool: the refined map read below :data:`UNORIENTED_ORIENTATION` and the seed's dense
+        extension was kept; ``kept`` then says ``"seed"``) and, when the mirror
         image was refined too, ``other_orientation`` (of the map not kept) and ``mirrored``
         (bool: the mirror image's map was kept).
     matched : (n,) int64 the seed of the kept map
@@ -970,12 +974,17 @@ def oriented_refinement(
     mirrored = "mirror" in refined and keeps_mirror_image(refined["seed"][3], refined["mirror"][3])
     kept = "mirror" if mirrored else "seed"
     dense, quality, seed, orientation = refined[kept]
+    unoriented = not near_isometric and quality["kept"] != "seed" and orientation < UNORIENTED_ORIENTATION
+    if unoriented:
+        dense = pair.target_points[seed][nearest_points(pair.source.edge_graph, pair.source_points)]
+        quality["kept"] = "seed"
     quality["orientation"] = {
         "seed_consistency": consistency,
         "mirror_consistency": flipped_consistency,
         "orientation": orientation,
         "seed_distortion": distortion,
         "near_isometric": near_isometric,
+        "unoriented": unoriented,
     }
     if "mirror" in refined:
         quality["orientation"].update(
@@ -998,6 +1007,13 @@ ORIENTATION_MARGIN = 0.05
 #: 0.065-0.080 (0.133 for a map that kept its piecewise-constant seed); the dev gorilla ->
 #: human pairs' 0.155-0.252
 NEAR_ISOMETRIC_DISTORTION = 0.12
+
+#: :func:`oriented_refinement`: between shapes that are not near-isometric, a refined map whose
+#: mean orientation is below this keeps no orientation (mirrored and right parts mixed, or
+#: folded), and the seed's own dense extension is kept instead. Measured on the 38 dev pairs
+#: (docs/nonisometric.md, section 14): right maps read 0.23-0.45; gorilla_01 -> woman_07's
+#: refined map, 0.34 within 0.15 from a 0.62 seed, reads 0.076
+UNORIENTED_ORIENTATION = 0.15
 
 #: :func:`keeps_mirror_image`: the mirror image's map must read at least this mean orientation.
 #: Measured (docs/nonisometric.md, sections 10 and 13): the ground truth of TOSCA pairs reads
