@@ -222,3 +222,12 @@ def test_eval_in_two_jobs_gives_the_same_report(tosca_dir, tmp_path, capsys, mon
     assert f"{row['source']}-{row['target']}: sihks/raw {expected} (" in err
     assert main(args + ["--jobs", "0", "-o", str(tmp_path / "bad")]) == 2
     assert "argument --jobs: must be a whole number in 1..256" in capsys.readouterr().err
+
+
+def test_eval_progress_marks_the_orientation_decisions():
+    from sirf_viewer.cli.eval import orientation_marks
+
+    assert orientation_marks({"quality": {"orientation": {"mirrored": False, "unoriented": False}}}) == ""
+    assert orientation_marks({"quality": {"orientation": {"mirrored": True}}}) == " [mirror image kept]"
+    assert orientation_marks({"quality": {"orientation": {"unoriented": True}}}) == " [unoriented: seed kept]"
+    assert orientation_marks({}) == ""

@@ -200,6 +200,37 @@ def _evaluated(dataset_dir, source, target):
     return record
 
 
+def test_an_unoriented_refined_map_gives_way_to_the_seed(monkeypatch):
+    """Between shapes that are not near-isometric, a refined map that reads below
+    UNORIENTED_ORIENTATION is replaced by the seed's own dense extension; as the near-isometric
+    pair it is, the demo keeps its refined map."""
+    import sirf_viewer.engine.matching.pipeline as pipeline
+    from sirf_viewer.engine.matching.correspondence import nearest_points
+
+    pair, sym, right, mirrored, gt, _ = _demo_mirror_case()
+    refined, quality, _ = pipeline.oriented_refinement(pair, right, None, sym)
+    assert quality["orientation"]["unoriented"] is False
+    extension = pair.target_points[right][nearest_points(pair.source.edge_graph, pair.source_points)]
+    assert not np.array_equal(refined, extension)
+    monkeypatch.setattr(pipeline, "NEAR_ISOMETRIC_DISTORTION", 0.0)
+    monkeypatch.setattr(pipeline, "UNORIENTED_ORIENTATION", 1.5)  # every map reads below
+    dense, quality, seed = pipeline.oriented_refinement(pair, right, None, sym)
+    assert quality["orientation"]["unoriented"] is True and quality["kept"] == "seed"
+    assert np.array_equal(dense, pair.target_points[seed][nearest_points(pair.source.edge_graph, pair.source_points)])
+
+
+@pytest.mark.slow
+def test_a_weak_seed_is_not_made_worse_across_classes(tosca_dir):
+    """gorilla_01 -> woman_07: the checked refinement's best candidate from a weak seed (0.62)
+    keeps no orientation (0.34 within 0.15); the seed's dense extension is kept."""
+    dev = tosca_dir.parent / "tosca_nonisometric_dev"
+    if not (dev / "vtx_5k").is_dir():
+        pytest.skip("../shared/data/tosca_nonisometric_dev is absent")
+    record = _evaluated(dev, "8_gorilla_01", "8_woman_07")
+    assert record["quality"]["orientation"]["unoriented"] is True
+    assert record["within"] > 0.6
+
+
 @pytest.mark.slow
 def test_a_near_isometric_pair_keeps_its_sides(tosca_dir):
     """michael19 -> michael5: the seed's refined map reads reversed (-0.53: limbs reflected in
