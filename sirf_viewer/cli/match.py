@@ -92,6 +92,8 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
         if "seed_distortion" in orientation:
             kind = "near-isometric" if orientation["near_isometric"] else "not near-isometric"
             line += f"; seed's map distortion {orientation['seed_distortion']:.3f} ({kind})"
+        if orientation.get("unoriented"):
+            line += "; the refined map keeps no orientation: the seed's dense extension kept"
         lines.append(line)
     return lines
 
