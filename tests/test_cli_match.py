@@ -231,3 +231,18 @@ def test_eval_progress_marks_the_orientation_decisions():
     assert orientation_marks({"quality": {"orientation": {"mirrored": True}}}) == " [mirror image kept]"
     assert orientation_marks({"quality": {"orientation": {"unoriented": True}}}) == " [unoriented: seed kept]"
     assert orientation_marks({}) == ""
+
+
+def test_verbose_lines_name_every_orientation_decision():
+    from sirf_viewer.cli.match import describe_quality
+
+    quality = {"criterion": "gross distortion", "scores": {"seed": 0.1, "zoomout": 0.05}, "kept": "seed"}
+    orientation = {"seed_consistency": 0.01, "mirror_consistency": 0.02, "orientation": 0.07}
+    orientation.update(seed_distortion=0.25, near_isometric=False, unoriented=True)
+    orientation.update(other_orientation=-0.1, mirrored=False)
+    text = "\n".join(describe_quality({**quality, "orientation": orientation}))
+    assert "the seed's map kept" in text and "0.250 (not near-isometric)" in text
+    assert "the seed's dense extension kept" in text
+    orientation.update(unoriented=False, mirrored=True)
+    text = "\n".join(describe_quality({**quality, "orientation": orientation}))
+    assert "the mirror image's map kept" in text and "dense extension" not in text
