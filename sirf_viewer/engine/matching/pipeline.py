@@ -1052,13 +1052,15 @@ class MapMeasure:
     :data:`QUALITY_POINTS` random source vertices (seeded by ``seed``): edge-graph distances
     among them and among their images (one Dijkstra per distinct image), divided by ``scales``
     ``(source length, target length)`` (:func:`~.correspondence.gross_distortion`,
-    :func:`~.correspondence.map_distortion`).
+    :func:`~.correspondence.map_distortion`). The Dijkstra rows run in the worker processes when
+    those are in use (the same values; at 80k vertices 14 s instead of 25 s for the probe and two
+    maps, docs/speed.md "Session 9").
     """
 
     def __init__(self, source: MatchShape, target: MatchShape, scales: tuple[float, float], seed: int = 0):
         n = source.mesh.n_vertices
         self.probe = np.sort(np.random.default_rng(seed).choice(n, min(QUALITY_POINTS, n), replace=False))
-        self.source_dist = point_distances(source.solver, self.probe, processes=1)
+        self.source_dist = point_distances(source.solver, self.probe)
         self.target, self.scales = target, scales
         self._measured: dict[bytes, tuple[float, float, float]] = {}
 
@@ -1067,7 +1069,7 @@ class MapMeasure:
         key = images.tobytes()
         if key not in self._measured:
             distinct, rows = np.unique(images, return_inverse=True)
-            dt, rows = point_distances(self.target.solver, distinct, processes=1), rows.reshape(-1)
+            dt, rows = point_distances(self.target.solver, distinct), rows.reshape(-1)
             ds, scales = self.source_dist, self.scales
             self._measured[key] = (
                 gross_distortion(ds, dt, rows, GROSS_THRESHOLD, scales=scales),
