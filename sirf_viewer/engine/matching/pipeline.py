@@ -928,7 +928,7 @@ def oriented_refinement(
     quality : dict
         :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency`` and
         ``mirror_consistency`` (of the seed and of its mirror image), ``orientation`` of the
-        kept map, ``seed_distortion`` (mean distortion of the seed's refined map) and
+        kept refined map (before the fallback to the seed's extension), ``seed_distortion`` (mean distortion of the seed's refined map) and
         ``near_isometric`` (bool: below :data:`NEAR_ISOMETRIC_DISTORTION`), ``unoriented``
         (bool: the refined map read below :data:`UNORIENTED_ORIENTATION` and the seed's dense
         extension was kept; ``kept`` then says ``"seed"``) and, when the mirror
