@@ -859,7 +859,7 @@ def checked_refinement(
     def score(dense: np.ndarray) -> tuple[float, float]:
         return measure(dense)[:2]
 
-    candidates = {"seed": sparse_tgt[nearest_points(source.edge_graph, sparse_src)]}
+    candidates = {"seed": seed_extension(source, sparse_src, sparse_tgt)}
     refined = refined_candidates(
         source,
         target,
@@ -886,6 +886,13 @@ def checked_refinement(
         "mean_distortion": distortion,
     }
     return candidates[kept], quality
+
+
+def seed_extension(source: MatchShape, sparse_src: np.ndarray, sparse_tgt: np.ndarray) -> np.ndarray:
+    """(n_source_vertices,) int64 target vertex of every source vertex: the match
+    ``sparse_tgt`` (n,) int64 of its nearest (along the edges) source point ``sparse_src``
+    (n,) int64. The seed's own piecewise-constant dense map."""
+    return np.asarray(sparse_tgt, dtype=np.int64)[nearest_points(source.edge_graph, sparse_src)]
 
 
 def oriented_refinement(
@@ -928,12 +935,12 @@ def oriented_refinement(
     quality : dict
         :func:`checked_refinement`'s, with ``"orientation"``: ``seed_consistency`` and
         ``mirror_consistency`` (of the seed and of its mirror image), ``orientation`` of the
-        kept refined map (before the fallback to the seed's extension), ``seed_distortion`` (mean distortion of the seed's refined map) and
-        ``near_isometric`` (bool: below :data:`NEAR_ISOMETRIC_DISTORTION`), ``unoriented``
-        (bool: the refined map read below :data:`UNORIENTED_ORIENTATION` and the seed's dense
-        extension was kept; ``kept`` then says ``"seed"``) and, when the mirror
-        image was refined too, ``other_orientation`` (of the map not kept) and ``mirrored``
-        (bool: the mirror image's map was kept).
+        kept refined map (before the fallback to :func:`seed_extension`), ``seed_distortion``
+        (mean distortion of the seed's refined map), ``near_isometric`` (bool: below
+        :data:`NEAR_ISOMETRIC_DISTORTION`), ``unoriented`` (bool: the refined map read below
+        :data:`UNORIENTED_ORIENTATION` and the seed's dense extension was kept; ``kept`` then
+        says ``"seed"``) and, when the mirror image was refined too, ``other_orientation`` (of
+        the map not kept) and ``mirrored`` (bool: the mirror image's map was kept).
     matched : (n,) int64 the seed of the kept map
     """
     flipped = np.asarray(sym, dtype=np.int64)[matched]
@@ -976,7 +983,7 @@ def oriented_refinement(
     dense, quality, seed, orientation = refined[kept]
     unoriented = not near_isometric and quality["kept"] != "seed" and orientation < UNORIENTED_ORIENTATION
     if unoriented:
-        dense = pair.target_points[seed][nearest_points(pair.source.edge_graph, pair.source_points)]
+        dense = seed_extension(pair.source, pair.source_points, pair.target_points[seed])
         quality["kept"] = "seed"
     quality["orientation"] = {
         "seed_consistency": consistency,
