@@ -14,6 +14,7 @@ import potpourri3d as pp3d
 import scipy.sparse as sp
 
 from sirf_viewer.engine.geometry.mesh import Mesh, face_edges
+from sirf_viewer.engine.geometry.ops import unique_rows
 
 Method = Literal["fmm", "heat"]
 
@@ -54,7 +55,7 @@ class GeodesicSolver:
 
 def edge_graph(mesh: Mesh) -> sp.csr_matrix:
     """(n_vertices, n_vertices) CSR matrix of edge lengths, symmetric."""
-    E = np.unique(face_edges(mesh.faces), axis=0)
+    E = unique_rows(face_edges(mesh.faces))
     length = np.linalg.norm(mesh.vertices[E[:, 0]] - mesh.vertices[E[:, 1]], axis=1)
     n = mesh.n_vertices
     graph = sp.coo_matrix((np.r_[length, length], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n))

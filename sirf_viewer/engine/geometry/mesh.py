@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from sirf_viewer.engine.geometry.ops import face_areas
+from sirf_viewer.engine.geometry.ops import face_areas, unique_rows
 
 SUPPORTED_SUFFIXES = (".off", ".obj", ".ply", ".stl")
 
@@ -335,7 +335,7 @@ def _read_with_meshio(path: str) -> tuple[np.ndarray, list]:
 
 def _merge_stl_vertices(V: np.ndarray, faces: list) -> tuple[np.ndarray, list]:
     """STL stores each triangle's corners separately: merge identical positions."""
-    unique, inverse = np.unique(V, axis=0, return_inverse=True)
+    unique, inverse = unique_rows(V, return_inverse=True)
     inverse = inverse.reshape(-1)
     return unique, [inverse[f] for f in faces]
 
@@ -371,7 +371,7 @@ def _drop_bad_faces(V: np.ndarray, F: np.ndarray, repairs: list[str]) -> np.ndar
     if degenerate.any():
         repairs.append(f"removed {int(degenerate.sum())} degenerate face(s)")
     F = F[~degenerate]
-    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    _, first = unique_rows(np.sort(F, axis=1), return_index=True)
     n_dup = F.shape[0] - first.size
     if n_dup:
         repairs.append(f"removed {n_dup} duplicate face(s)")
@@ -387,7 +387,7 @@ def face_edges(F: np.ndarray) -> np.ndarray:
 
 def _fix_non_manifold(F: np.ndarray, V: np.ndarray, source: str, repair: bool, repairs: list[str]) -> np.ndarray:
     E = face_edges(F)
-    _, inverse, counts = np.unique(E, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = unique_rows(E, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     over = counts[inverse] > 2
     if not over.any():
@@ -471,7 +471,7 @@ def _merge_duplicate_vertices(
     Returns the merged vertices, the faces on them and ``origin`` ((n_file,) int64: the merged
     id of each file vertex). A file without duplicates comes back unchanged.
     """
-    _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
+    _, first, inverse = unique_rows(V, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
     if first.size == V.shape[0]:
         return V, F, np.arange(V.shape[0], dtype=np.int64)
@@ -493,13 +493,13 @@ def _split_non_manifold_vertices(F: np.ndarray, n_vertices: int, repairs: list[s
     corner_vertex = F.reshape(-1)
     nxt, prv = F[:, [1, 2, 0]].reshape(-1), F[:, [2, 0, 1]].reshape(-1)
     keys = np.concatenate([np.c_[corner_vertex, nxt], np.c_[corner_vertex, prv]])
-    _, key_id = np.unique(keys, axis=0, return_inverse=True)
+    _, key_id = unique_rows(keys, return_inverse=True)
     key_id = key_id.reshape(-1)
     corners = np.tile(np.arange(3 * m), 2)
     n_keys = int(key_id.max()) + 1
     incidence = sp.csr_matrix((np.ones(corners.size), (corners, 3 * m + key_id)), shape=(3 * m + n_keys,) * 2)
     _, labels = connected_components(incidence, directed=False)
-    fans, fan_of_corner = np.unique(np.c_[corner_vertex, labels[: 3 * m]], axis=0, return_inverse=True)
+    fans, fan_of_corner = unique_rows(np.c_[corner_vertex, labels[: 3 * m]], return_inverse=True)
     fan_of_corner = fan_of_corner.reshape(-1)
     extra = np.ones(fans.shape[0], dtype=bool)
     extra[np.unique(fans[:, 0], return_index=True)[1]] = False  # the first fan keeps the vertex
