@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -246,3 +248,39 @@ def test_verbose_lines_name_every_orientation_decision():
     orientation.update(unoriented=False, mirrored=True)
     text = "\n".join(describe_quality({**quality, "orientation": orientation}))
     assert "the mirror image's map kept" in text and "dense extension" not in text
+
+
+DEMO = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
+
+
+def test_proxy_sizes_are_checked_before_any_work(tmp_path, capsys, monkeypatch):
+    from sirf_viewer.engine.api import shape
+
+    def no_decimation(*args, **kwargs):
+        raise AssertionError("refused options must not decimate")
+
+    monkeypatch.setattr(shape, "decimated_proxy", no_decimation)
+    out = tmp_path / "map.txt"
+    pair = ["match", str(DEMO / "demo_a.off"), str(DEMO / "demo_b.off"), "-o", str(out)]
+    _fails([*pair, "--max-vertices", "500"], capsys, out, "at least 2000")
+    _fails([*pair, "--max-vertices", "3000", "--proxy-vertices", "4000"], capsys, out, "above --max-vertices 3000")
+    _fails(
+        [*pair, "--max-vertices", "3000", "--proxy-vertices", "2500", "--samples", "2600"],
+        capsys,
+        out,
+        "demo_a.off: 4713 vertices are matched on a copy of --proxy-vertices 2500, fewer than --samples 2600",
+    )
+
+
+@pytest.mark.slow
+def test_verbose_says_when_the_meshes_were_matched_on_decimated_copies(tmp_path, capsys):
+    out = tmp_path / "map.txt"
+    pair = ["match", str(DEMO / "demo_a.off"), str(DEMO / "demo_b.off"), "-o", str(out), "--samples", "200", "-v"]
+    assert main([*pair, "--max-vertices", "3000", "--proxy-vertices", "2500"]) == 0
+    said = capsys.readouterr().out
+    assert "matched on 2501 and 2501 vertices (a mesh above --max-vertices 3000 is decimated)" in said
+    assert "proxy" in said.splitlines()[0]  # the stage's time in the summary line
+    pairs = _read_map(out)
+    assert pairs.shape == (200, 2) and pairs.max() < 4713
+    assert main([*pair, "--max-vertices", "0"]) == 0
+    assert "matched on" not in capsys.readouterr().out

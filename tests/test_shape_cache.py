@@ -117,3 +117,37 @@ def test_cli_cache_must_be_a_folder(tmp_path, capsys):
     )
     assert "--cache must be a folder" in capsys.readouterr().err
     assert not (tmp_path / "m.txt").exists()
+
+
+@pytest.mark.slow
+def test_big_shapes_cache_the_work_of_their_decimated_copy(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from sirf_viewer.cli.match import resolve_dictionary
+    from sirf_viewer.engine.api import shape as shape_module
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.api.shape_cache import DiskShapeCache, match_shapes_cached
+    from sirf_viewer.engine.matching.pipeline import MatchOptions
+
+    assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
+    options = MatchOptions(method="refined", n_samples=200, max_vertices=3000, proxy_vertices=2500)
+    dictionary = resolve_dictionary(None, "sirf")
+
+    def run() -> tuple:
+        cache = DiskShapeCache(tmp_path / "cache")
+        pair = [ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off")]
+        result = match_shapes_cached(*pair, cache, options, dictionary=dictionary)
+        return cache, pair, result
+
+    first_cache, pair, first = run()
+    assert sorted(first_cache.last_status.values()) == ["miss", "miss"] and first.matched_on is not None
+    coarse_hashes = {analysis.proxy(2500)[0].mesh.content_hash for analysis in pair}
+    assert {p.name.split("-match-")[0] for p in (tmp_path / "cache").glob("*.npz")} == coarse_hashes
+
+    def no_rings(*args, **kwargs):
+        raise AssertionError("a cached copy must not compute rings again")
+
+    monkeypatch.setattr(shape_module.ShapeAnalysis, "rings", no_rings)
+    second_cache, _, second = run()
+    assert sorted(second_cache.last_status.values()) == ["hit", "hit"]
+    np.testing.assert_array_equal(second.target_vertices, first.target_vertices)

@@ -19,6 +19,7 @@ from ._io import atomic_path, check_output_file
 from ._progress import progress_bar
 
 from sirf_viewer.engine.data.package_files import DEFAULT_DICTIONARY, asset_path, default_dictionary_path
+from sirf_viewer.engine.matching.sizes import MAX_VERTICES, MIN_PROXY_VERTICES, PROXY_VERTICES
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -66,12 +67,50 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "otherwise, so a template matched against many shapes is analysed once",
     )
     parser.add_argument(
+        "--max-vertices",
+        type=max_vertices_value,
+        default=MAX_VERTICES,
+        metavar="N",
+        help=f"a mesh with more vertices is matched on a copy decimated to --proxy-vertices, the map "
+        f"reported on its own vertices (default {MAX_VERTICES}; 0: never)",
+    )
+    parser.add_argument(
+        "--proxy-vertices",
+        type=v.int_range(MIN_PROXY_VERTICES),
+        default=PROXY_VERTICES,
+        metavar="N",
+        help=f"vertices of that decimated copy (default {PROXY_VERTICES})",
+    )
+    parser.add_argument(
         "-v",
         "--verbose",
         action="store_true",
         help="also print the refinement check (criterion, each candidate's score, the map kept)",
     )
     return parser
+
+
+def max_vertices_value(text: str) -> int:
+    """``--max-vertices``: 0 (never decimate) or a whole number >= the smallest proxy."""
+    value = v.non_negative_int(text)
+    if 0 < value < MIN_PROXY_VERTICES:
+        raise argparse.ArgumentTypeError(f"must be 0 (never) or at least {MIN_PROXY_VERTICES}, got {text!r}")
+    return value
+
+
+def check_proxy_sizes(args: argparse.Namespace, n_vertices: dict[str, int]) -> Optional[int]:
+    """The ``max_vertices`` option of ``args``; CliError, before any long step, when a mesh to be
+    decimated would get fewer vertices than the samples asked for."""
+    limit = args.max_vertices or None
+    if limit is not None and args.proxy_vertices > limit:
+        raise CliError(f"--proxy-vertices {args.proxy_vertices} is above --max-vertices {limit}")
+    for path, count in n_vertices.items():
+        if limit is not None and count > limit and args.samples > args.proxy_vertices:
+            raise CliError(
+                f"{path}: {count} vertices are matched on a copy of --proxy-vertices {args.proxy_vertices}, "
+                f"fewer than --samples {args.samples}"
+            )
+    return limit
 
 
 def describe_quality(quality: Optional[dict]) -> list[str]:
@@ -162,8 +201,16 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"{args.source}: the source has {source.mesh.n_vertices} vertices, fewer than --samples {args.samples}"
         )
+    limit = check_proxy_sizes(args, {args.source: source.mesh.n_vertices, args.target: target.mesh.n_vertices})
     try:
-        options = MatchOptions(descriptor=args.descriptor, method=args.method, n_samples=args.samples, seed=args.seed)
+        options = MatchOptions(
+            descriptor=args.descriptor,
+            method=args.method,
+            n_samples=args.samples,
+            seed=args.seed,
+            max_vertices=limit,
+            proxy_vertices=args.proxy_vertices,
+        )
         with progress_bar() as bars:
             result = match_shapes_cached(
                 source, target, cache, options, dictionary=dictionary, source_vertices=clean_ids, progress=bars
@@ -183,6 +230,11 @@ def run(args: argparse.Namespace) -> int:
         f"{timing}{cached}) -> {args.output}"
     )
     if getattr(args, "verbose", False):
+        if result.matched_on is not None:
+            print(
+                f"matched on {result.matched_on[0]} and {result.matched_on[1]} vertices (a mesh above "
+                f"--max-vertices {args.max_vertices} is decimated); the map is on the meshes' own vertices"
+            )
         for line in describe_quality(result.quality):
             print(line)
     return 0

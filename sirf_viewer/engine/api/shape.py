@@ -26,6 +26,7 @@ from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver, geodesic_diameter
 from sirf_viewer.engine.geometry.mesh import Mesh, check_analysable, load_mesh
 from sirf_viewer.engine.geometry.ops import total_area
+from sirf_viewer.engine.geometry.proxy import Proxy, decimated_proxy
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 
 T = TypeVar("T")
@@ -143,6 +144,22 @@ class ShapeAnalysis:
         mesh = load_mesh(path)
         check_analysable(mesh)
         return cls(mesh, seed=seed)
+
+    # ------------------------------------------------------------ proxy
+
+    def proxy(self, n_vertices: int) -> tuple["ShapeAnalysis", Proxy]:
+        """A facade over this mesh decimated to about ``n_vertices`` vertices, and the
+        :class:`~sirf_viewer.engine.geometry.proxy.Proxy` that leads back (built once per size).
+
+        Big meshes are matched on it (``MatchOptions.max_vertices``). Raises ``ProxyError`` if
+        ``n_vertices`` is not below the vertex count or the decimation fails.
+        """
+
+        def compute() -> tuple["ShapeAnalysis", Proxy]:
+            coarse = decimated_proxy(self.mesh, int(n_vertices), self.edge_graph)
+            return ShapeAnalysis(coarse.mesh, seed=self.seed), coarse
+
+        return self._cached(("proxy", int(n_vertices)), compute)
 
     # ------------------------------------------------------------ geometry
 

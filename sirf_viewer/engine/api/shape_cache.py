@@ -36,7 +36,7 @@ import numpy as np
 from sirf_viewer.engine.api.shape import ShapeAnalysis
 from sirf_viewer.engine.coding.sisc import Dictionary
 from sirf_viewer.engine.data.npz_file import write_npz_atomic
-from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes
+from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes, matching_shape
 from sirf_viewer.engine.progress import ProgressCallback
 
 #: Bump when the layout or meaning of an entry changes.
@@ -205,9 +205,15 @@ def match_shapes_cached(
     if cache is None:
         return run()
     n_samples, n_target = options.sample_counts()
-    roles = [(target, settings_for(target, min(n_target, target.mesh.n_vertices), dictionary, options))]
+    # a big shape is matched on its decimated copy (``options.max_vertices``): that copy's work is cached
+    computed_on = {id(shape): matching_shape(shape, options)[0] for shape in (source, target)}
+    coarse_tgt = computed_on[id(target)]
+    roles = [(coarse_tgt, settings_for(coarse_tgt, min(n_target, coarse_tgt.mesh.n_vertices), dictionary, options))]
     if source is not target:
-        roles.insert(0, (source, settings_for(source, min(n_samples, source.mesh.n_vertices), dictionary, options)))
+        coarse_src = computed_on[id(source)]
+        roles.insert(
+            0, (coarse_src, settings_for(coarse_src, min(n_samples, coarse_src.mesh.n_vertices), dictionary, options))
+        )
     for analysis, settings in roles:
         cache.load(analysis, settings, dictionary)
     result = run()

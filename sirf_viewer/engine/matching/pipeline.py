@@ -16,7 +16,7 @@ import contextlib
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import wraps
 from typing import Callable, Hashable, Optional, Protocol, TypeVar
 
@@ -31,6 +31,8 @@ from sirf_viewer.engine.features.handedness import N_FIELDS
 from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.geometry.proxy import Proxy
+from sirf_viewer.engine.matching.sizes import MAX_VERTICES, MIN_PROXY_VERTICES, PROXY_VERTICES
 from sirf_viewer.engine.rings.iso_rings import RingParams, fill_failed_rings
 from sirf_viewer.engine.matching.correspondence import (
     RefineParams,
@@ -114,6 +116,7 @@ class MatchShape(Protocol):
         self, points: np.ndarray, progress: Optional[ProgressCallback] = None, stage: str = "matching"
     ) -> np.ndarray: ...
     def memo(self, kind: str, key: Hashable, compute: Callable[[], T], keep: int = 2) -> T: ...
+    def proxy(self, n_vertices: int) -> tuple["MatchShape", Proxy]: ...
     def memo_from_prefix(
         self, kind: str, key: tuple, compute: Callable[[], np.ndarray], take: Callable[[np.ndarray, int], np.ndarray]
     ) -> np.ndarray: ...
@@ -149,6 +152,12 @@ class MatchOptions:
     refine_samples : int, optional
         ``method="refined"``: FPS points of each shape whose sparse matches seed the dense map
         (default :data:`REFINE_SAMPLES`; at most ``n_samples``), see :func:`sample_counts`.
+    max_vertices : int, optional
+        A shape with more vertices is matched on a copy decimated to ``proxy_vertices``
+        (:func:`~sirf_viewer.engine.geometry.proxy.decimated_proxy`), and the result is reported
+        on its own vertices (default :data:`MAX_VERTICES`; None: every shape as it is).
+    proxy_vertices : int
+        Vertices of that copy (default :data:`PROXY_VERTICES`; at most ``max_vertices``).
     """
 
     descriptor: str = "sirf"
@@ -163,12 +172,25 @@ class MatchOptions:
     handedness_weight: float = HANDEDNESS_WEIGHT
     sides: SideParams = SideParams()
     refine_samples: Optional[int] = None
+    max_vertices: Optional[int] = MAX_VERTICES
+    proxy_vertices: int = PROXY_VERTICES
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "descriptor", normalise_descriptor(self.descriptor))
         object.__setattr__(self, "method", normalise_method(self.method))
         if int(self.n_samples) != self.n_samples or self.n_samples < 3:
             raise MatchError(f"n_samples must be an integer of at least 3, got {self.n_samples}")
+        if int(self.proxy_vertices) != self.proxy_vertices or self.proxy_vertices < MIN_PROXY_VERTICES:
+            raise MatchError(
+                f"proxy_vertices must be an integer of at least {MIN_PROXY_VERTICES}, got {self.proxy_vertices}"
+            )
+        if self.max_vertices is not None and (
+            int(self.max_vertices) != self.max_vertices or self.max_vertices < self.proxy_vertices
+        ):
+            raise MatchError(
+                f"max_vertices must be an integer of at least proxy_vertices ({self.proxy_vertices}) "
+                f"or None, got {self.max_vertices}"
+            )
 
     def sample_counts(self) -> tuple[int, int]:
         """``(source points, target points)`` sampled by FPS (:func:`sample_counts`)."""
@@ -197,6 +219,10 @@ class MatchResult:
         For ``method="refined"``: the ground-truth-free check of the refinement
         (:func:`checked_refinement`): ``criterion`` (what was measured), ``scores`` (each
         candidate map's value, lower is better), ``kept`` (the name of the map returned).
+    matched_on : tuple of (int, int) or None
+        Vertex counts of the decimated copies the shapes were matched on
+        (``MatchOptions.max_vertices``), None when both were matched as they are. Every vertex
+        id above is one of the shapes' own.
     """
 
     source_vertices: np.ndarray
@@ -208,6 +234,7 @@ class MatchResult:
     sparse_target: Optional[np.ndarray] = None
     confidence: Optional[np.ndarray] = None
     quality: Optional[dict] = None
+    matched_on: Optional[tuple[int, int]] = None
 
 
 def normalise_descriptor(name: str) -> str:
@@ -526,6 +553,96 @@ def match_shapes(
     -------
     MatchResult
     """
+    limit = options.max_vertices
+    if limit is not None and max(source.mesh.n_vertices, target.mesh.n_vertices) > limit:
+        return _match_on_proxies(source, target, options, dictionary, source_vertices, progress)
+    return _match_as_given(source, target, options, dictionary, source_vertices, progress)
+
+
+def matching_shape(shape: MatchShape, options: MatchOptions) -> tuple[MatchShape, Optional[Proxy]]:
+    """The shape :func:`match_shapes` computes on: ``shape`` itself, or its copy decimated to
+    ``options.proxy_vertices`` (``shape.proxy``) when it has more than ``options.max_vertices``
+    vertices; and the proxy (or None)."""
+    if options.max_vertices is None or shape.mesh.n_vertices <= options.max_vertices:
+        return shape, None
+    return shape.proxy(int(options.proxy_vertices))
+
+
+def _match_on_proxies(
+    source: MatchShape,
+    target: MatchShape,
+    options: MatchOptions,
+    dictionary: Optional[Dictionary],
+    source_vertices: Optional[np.ndarray],
+    progress: Optional[ProgressCallback],
+) -> MatchResult:
+    """:func:`match_shapes` on the shapes' decimated copies, reported on the shapes' own vertices.
+
+    Source vertices go to their edge-nearest proxy vertex; matched proxy vertices are vertices
+    of the full meshes (the decimation moves none), so a dense map is the proxy's map of each
+    vertex's nearest proxy vertex.
+    """
+    clock = time.perf_counter()
+    report(progress, "proxy", 0.0)
+    if source_vertices is not None:
+        source_vertices = _checked_source_vertices(source, source_vertices)
+    with two_threads("sirf-proxy") as pool:
+        jobs = [pool.submit(matching_shape, shape, options) for shape in (source, target)]
+        (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = (job.result() for job in jobs)
+    report(progress, "proxy", 1.0)
+    elapsed = time.perf_counter() - clock
+    to_src, from_src = _vertex_maps(source, proxy_src)
+    to_tgt, from_tgt = _vertex_maps(target, proxy_tgt)
+    explicit = source_vertices is not None
+    coarse_vertices = from_src[source_vertices] if explicit else None
+    result = _match_as_given(coarse_src, coarse_tgt, options, dictionary, coarse_vertices, progress)
+    if result.method == "refined":
+        dense = np.full(coarse_src.mesh.n_vertices, -1, dtype=np.int64)
+        dense[result.source_vertices] = result.target_vertices
+        out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
+        out_tgt = to_tgt[dense[from_src[out_src]]]
+    elif explicit:
+        out_src, out_tgt = source_vertices, to_tgt[result.target_vertices]
+    else:
+        out_src, out_tgt = to_src[result.source_vertices], to_tgt[result.target_vertices]
+    result.timings["proxy"] = elapsed
+    return replace(
+        result,
+        source_vertices=np.asarray(out_src, dtype=np.int64),
+        target_vertices=np.asarray(out_tgt, dtype=np.int64),
+        sparse_source=to_src[result.sparse_source],
+        sparse_target=to_tgt[result.sparse_target],
+        matched_on=(coarse_src.mesh.n_vertices, coarse_tgt.mesh.n_vertices),
+    )
+
+
+def _vertex_maps(shape: MatchShape, proxy: Optional[Proxy]) -> tuple[np.ndarray, np.ndarray]:
+    """``(matched vertex -> own vertex, own vertex -> matched vertex)`` int64 arrays."""
+    if proxy is None:
+        identity = np.arange(shape.mesh.n_vertices, dtype=np.int64)
+        return identity, identity
+    return proxy.full_ids, proxy.nearest
+
+
+def _checked_source_vertices(source: MatchShape, source_vertices: np.ndarray) -> np.ndarray:
+    source_vertices = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
+    if source_vertices.size == 0:
+        raise MatchError("source_vertices is empty")
+    bad = source_vertices[(source_vertices < 0) | (source_vertices >= source.mesh.n_vertices)]
+    if bad.size:
+        raise MatchError(f"source vertex {int(bad[0])} is out of range 0..{source.mesh.n_vertices - 1}")
+    return source_vertices
+
+
+def _match_as_given(
+    source: MatchShape,
+    target: MatchShape,
+    options: MatchOptions,
+    dictionary: Optional[Dictionary],
+    source_vertices: Optional[np.ndarray],
+    progress: Optional[ProgressCallback],
+) -> MatchResult:
+    """:func:`match_shapes` on the two shapes as they are."""
     descriptor, method, seed = options.descriptor, options.method, options.seed
     n_samples, n_target = sample_counts(method, options.n_samples, options.n_target_samples, options.refine_samples)
     ring_params, sirf_options, handedness_weight = options.rings, options.sirf, options.handedness_weight
@@ -539,12 +656,7 @@ def match_shapes(
     if descriptor == "sirf" and dictionary is not None:
         check_dictionary(dictionary, ring_params)
     if explicit:
-        source_vertices = np.asarray(source_vertices, dtype=np.int64).reshape(-1)
-        if source_vertices.size == 0:
-            raise MatchError("source_vertices is empty")
-        bad = source_vertices[(source_vertices < 0) | (source_vertices >= source.mesh.n_vertices)]
-        if bad.size:
-            raise MatchError(f"source vertex {int(bad[0])} is out of range 0..{source.mesh.n_vertices - 1}")
+        source_vertices = _checked_source_vertices(source, source_vertices)
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     report(progress, "descriptors", 0.0)
