@@ -6,7 +6,8 @@ ground truth at the original vertices are unchanged), this prints:
 
 1. **Stages** (``--stages``): each stage of the refined SI-RF pipeline run *one after the
    other* for both shapes, in a fresh process per size, worker processes on as in ``sirf``:
-   load, diameter, FPS, eigenpairs, SDF, SI-HKS, AGD, handedness fields, rings, ring
+   load, proxy (meshes above ``MAX_VERTICES``: the decimated copies the rest runs on, as
+   ``sirf match`` does), diameter, FPS, eigenpairs, SDF, SI-HKS, AGD, handedness fields, rings, ring
    descriptors, coding, SI-RF, point distances, self-symmetries (sides), raw, spectral,
    refinement, writing. Wall seconds, CPU seconds of the whole process tree (parent + ring
    workers) and its peak summed RSS during the stage (:mod:`_proctree`). In the real run
@@ -188,6 +189,12 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         clock.rows[1]["cpu"] += clock.rows[0]["cpu"]
         clock.rows[1]["peak_mb"] = max(clock.rows[0]["peak_mb"], clock.rows[1]["peak_mb"])
         del clock.rows[0]
+        full = shapes  # above pl.MAX_VERTICES a shape is matched on its decimated copy, as sirf match does
+        if max(s.mesh.n_vertices for s in full) > pl.MAX_VERTICES:
+            proxied = clock.run("proxy", lambda: [pl.matching_shape(s, pl.MatchOptions()) for s in full])
+            shapes = [coarse for coarse, _ in proxied]
+        else:
+            proxied = [(s, None) for s in full]
         each = lambda f: [f(s) for s in shapes]
         clock.run("diameter", each, lambda s: s.diameter)
         counts = pl.sample_counts("refined", samples) if hasattr(pl, "sample_counts") else (samples, samples)
@@ -318,8 +325,12 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         result = results["refined"]
 
         def write():
-            src_file = shapes[0].mesh.original_ids[result.source_vertices]
-            tgt_file = shapes[1].mesh.original_ids[result.target_vertices]
+            (_, proxy_src), (_, proxy_tgt) = proxied
+            dense = np.asarray(result.target_vertices)  # every vertex of the (copy of the) source
+            src = np.arange(full[0].mesh.n_vertices)
+            tgt = dense[src if proxy_src is None else proxy_src.nearest]
+            tgt = tgt if proxy_tgt is None else proxy_tgt.full_ids[tgt]
+            src_file, tgt_file = full[0].mesh.original_ids[src], full[1].mesh.original_ids[tgt]
             np.savetxt(out_map, np.column_stack([src_file, tgt_file]), fmt="%d")
 
         clock.run("writing", write)
@@ -327,7 +338,8 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
     return {
         "rows": clock.rows,
         "peak_mb": total_peak,
-        "n_vertices": [s.mesh.n_vertices for s in shapes],
+        "n_vertices": [s.mesh.n_vertices for s in full],
+        "matched_on": [s.mesh.n_vertices for s in shapes],
         "n_points": list(counts),
         "timings": {m: r.timings for m, r in results.items()},
     }
@@ -374,11 +386,19 @@ def sirf_command() -> list[str]:
     return [sys.executable, "-c", "import sys; from sirf_viewer.cli import main; sys.exit(main())"]
 
 
+def matched_on(figures: dict) -> str:
+    """ ", matched on decimated copies of a / b" when the stages ran on proxies (above MAX_VERTICES)."""
+    coarse = figures.get("matched_on", figures["n_vertices"])
+    if coarse == figures["n_vertices"]:
+        return ""
+    return f", matched on decimated copies of {coarse[0]} / {coarse[1]}"
+
+
 def print_stage_table(size: str, figures: dict, e2e_refined: Optional[dict]) -> list[str]:
     rows = figures["rows"]
     lines = [
         f"### {size}: stages one after the other ({figures['n_vertices'][0]} / {figures['n_vertices'][1]} "
-        f"vertices, {figures['n_points'][0]} / {figures['n_points'][1]} FPS points as refined matching "
+        f"vertices{matched_on(figures)}, {figures['n_points'][0]} / {figures['n_points'][1]} FPS points as refined matching "
         f"samples them; {figures['load']})",
         "",
         "| stage (both shapes) | wall s | CPU s (tree) | peak MB (tree) |",
