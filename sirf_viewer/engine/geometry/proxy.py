@@ -129,3 +129,96 @@ def _nearest_proxy_vertex(edge_graph: sp.csr_matrix, full_ids: np.ndarray) -> np
     if (sources < 0).any() or (nearest < 0).any():
         raise ProxyError("a full-mesh vertex is not connected to any proxy vertex")
     return nearest
+
+
+def lift_dense_map(
+    source: Mesh, source_proxy: Proxy, target: Mesh, target_proxy: Proxy, coarse_map: np.ndarray
+) -> np.ndarray:
+    """A dense map of every full source vertex from a dense map between the two proxies.
+
+    Each full source vertex ``v`` lies near a proxy triangle around its nearest proxy vertex
+    ``p``: the closest of the triangles at ``p`` to ``v`` (projection, barycentric weights
+    clamped to the triangle). Its image is the same barycentric combination of the images of
+    that triangle's corners, snapped to the nearest full target vertex. Where the map tears
+    (the corners' images farther apart than :data:`TEAR_FACTOR` proxy edges) or the snap lands
+    away from the image, ``v`` takes the image of ``p`` itself. So the full map has the full
+    target's resolution, not the proxy's, and never jumps where the proxy map does not.
+
+    Parameters
+    ----------
+    source, target : Mesh
+        The full meshes.
+    source_proxy, target_proxy : Proxy
+        Their proxies (:func:`decimated_proxy`).
+    coarse_map : (n_source_proxy_vertices,) int64
+        Target proxy vertex of each source proxy vertex.
+
+    Returns
+    -------
+    (n_source_vertices,) int64
+        Full target vertex of each full source vertex.
+    """
+    coarse_map = np.asarray(coarse_map, dtype=np.int64)
+    coarse_src, coarse_tgt = source_proxy.mesh, target_proxy.mesh
+    nearest = source_proxy.nearest
+    fallback = target_proxy.full_ids[coarse_map[nearest]]
+    faces, weights = _closest_proxy_triangle(source.vertices, coarse_src, nearest)
+    images = coarse_map[coarse_src.faces[faces]]  # (n, 3) target proxy corners
+    corners = coarse_tgt.vertices[images]  # (n, 3, 3)
+    edge = _mean_edge_length(coarse_tgt)
+    spread = np.linalg.norm(corners - corners.mean(axis=1, keepdims=True), axis=2).max(axis=1)
+    position = np.einsum("nk,nkd->nd", weights, corners)
+    distance, snapped = cKDTree(target.vertices).query(position)
+    snapped = snapped.astype(np.int64)
+    torn = spread > TEAR_FACTOR * edge
+    astray = distance > edge
+    return np.where(torn | astray, fallback, snapped)
+
+
+#: the images of a proxy triangle's corners farther apart than this many mean proxy edges: a tear
+TEAR_FACTOR = 2.0
+
+
+def _mean_edge_length(mesh: Mesh) -> float:
+    a, b = mesh.vertices[mesh.faces], np.roll(mesh.vertices[mesh.faces], 1, axis=1)
+    return float(np.linalg.norm(a - b, axis=2).mean())
+
+
+def _closest_proxy_triangle(points: np.ndarray, coarse: Mesh, nearest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each point, the proxy face at its nearest proxy vertex closest to it, and clamped
+    barycentric weights ``(n, 3)`` of the point's projection on that face."""
+    n_faces = coarse.faces.shape[0]
+    incidence = sp.csr_matrix(
+        (np.ones(3 * n_faces), (coarse.faces.reshape(-1), np.repeat(np.arange(n_faces), 3))),
+        shape=(coarse.n_vertices, n_faces),
+    )
+    starts, counts = incidence.indptr[nearest], np.diff(incidence.indptr)[nearest]
+    best_face = np.zeros(points.shape[0], dtype=np.int64)
+    best_weights = np.zeros((points.shape[0], 3))
+    best_distance = np.full(points.shape[0], np.inf)
+    for k in range(int(counts.max())):
+        has = counts > k
+        face = incidence.indices[starts[has] + k]
+        weights = _clamped_barycentric(points[has], coarse.vertices[coarse.faces[face]])
+        foot = np.einsum("nk,nkd->nd", weights, coarse.vertices[coarse.faces[face]])
+        distance = np.linalg.norm(points[has] - foot, axis=1)
+        closer = distance < best_distance[has]
+        rows = np.flatnonzero(has)[closer]
+        best_face[rows], best_weights[rows], best_distance[rows] = face[closer], weights[closer], distance[closer]
+    return best_face, best_weights
+
+
+def _clamped_barycentric(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(n, 3) barycentric weights of each point's projection on its triangle ((n, 3, 3)), negative
+    ones set to 0 and the rest renormalised (a point beyond an edge goes to that edge's side)."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    e0, e1, d = b - a, c - a, points - a
+    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+    d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
+    denom = d00 * d11 - d01 * d01
+    denom = np.where(np.abs(denom) > 0, denom, 1.0)
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    weights = np.maximum(np.stack([1.0 - v - w, v, w], axis=1), 0.0)
+    total = weights.sum(axis=1, keepdims=True)
+    return np.where(total > 0, weights / np.where(total > 0, total, 1.0), [[1.0, 0.0, 0.0]])

@@ -31,7 +31,7 @@ from sirf_viewer.engine.features.handedness import N_FIELDS
 from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
-from sirf_viewer.engine.geometry.proxy import Proxy
+from sirf_viewer.engine.geometry.proxy import Proxy, lift_dense_map
 from sirf_viewer.engine.matching.sizes import MAX_VERTICES, MIN_PROXY_VERTICES, PROXY_VERTICES
 from sirf_viewer.engine.rings.iso_rings import RingParams, fill_failed_rings
 from sirf_viewer.engine.matching.correspondence import (
@@ -600,7 +600,10 @@ def _match_on_proxies(
         dense = np.full(coarse_src.mesh.n_vertices, -1, dtype=np.int64)
         dense[result.source_vertices] = result.target_vertices
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
-        out_tgt = to_tgt[dense[from_src[out_src]]]
+        if explicit:  # the copy's map is complete where asked: its nearest vertices
+            out_tgt = to_tgt[dense[from_src[out_src]]]
+        else:
+            out_tgt = _full_dense_map(source, proxy_src, target, proxy_tgt, dense)
     elif explicit:
         out_src, out_tgt = source_vertices, to_tgt[result.target_vertices]
     else:
@@ -614,6 +617,19 @@ def _match_on_proxies(
         sparse_target=to_tgt[result.sparse_target],
         matched_on=(coarse_src.mesh.n_vertices, coarse_tgt.mesh.n_vertices),
     )
+
+
+def _full_dense_map(
+    source: MatchShape, proxy_src: Optional[Proxy], target: MatchShape, proxy_tgt: Optional[Proxy], dense: np.ndarray
+) -> np.ndarray:
+    """(n_source_vertices,) int64 full target vertex of every full source vertex, from the copies'
+    dense map (:func:`~sirf_viewer.engine.geometry.proxy.lift_dense_map`)."""
+    if proxy_src is None:
+        return dense if proxy_tgt is None else proxy_tgt.full_ids[dense]
+    if proxy_tgt is None:
+        identity = np.arange(target.mesh.n_vertices, dtype=np.int64)
+        proxy_tgt = Proxy(target.mesh, identity, identity)
+    return lift_dense_map(source.mesh, proxy_src, target.mesh, proxy_tgt, dense)
 
 
 def _vertex_maps(shape: MatchShape, proxy: Optional[Proxy]) -> tuple[np.ndarray, np.ndarray]:
