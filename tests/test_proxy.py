@@ -13,7 +13,7 @@ from scipy.sparse.csgraph import dijkstra
 from sirf_viewer.engine.api.shape import ShapeAnalysis
 from sirf_viewer.engine.geometry.geodesic import edge_graph
 from sirf_viewer.engine.geometry.mesh import load_mesh
-from sirf_viewer.engine.geometry.proxy import ProxyError, decimated_proxy
+from sirf_viewer.engine.geometry.proxy import ProxyError, decimated_proxy, lift_dense_map
 from sirf_viewer.engine.matching.pipeline import MatchError, MatchOptions, match_shapes
 
 ASSETS = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
@@ -45,6 +45,22 @@ def test_the_proxy_is_deterministic_and_refuses_a_size_it_cannot_have():
     np.testing.assert_array_equal(first.full_ids, second.full_ids)
     with pytest.raises(ProxyError, match="demo_a.off"):
         decimated_proxy(mesh, mesh.n_vertices, graph)
+
+
+def test_the_identity_of_the_proxies_lifts_to_the_identity_of_the_meshes():
+    mesh, graph = _demo_a()
+    proxy = decimated_proxy(mesh, 1500, graph)
+    lifted = lift_dense_map(mesh, proxy, mesh, proxy, np.arange(proxy.mesh.n_vertices))
+    assert np.mean(lifted == np.arange(mesh.n_vertices)) > 0.95  # measured 0.975
+    assert np.mean(proxy.full_ids[proxy.nearest] == np.arange(mesh.n_vertices)) < 0.4  # the nearest alone: 0.32
+
+
+def test_where_the_proxy_map_tears_a_vertex_takes_its_nearest_proxy_vertex_image():
+    mesh, graph = _demo_a()
+    proxy = decimated_proxy(mesh, 1500, graph)
+    scrambled = np.random.default_rng(0).permutation(proxy.mesh.n_vertices)  # tears everywhere
+    lifted = lift_dense_map(mesh, proxy, mesh, proxy, scrambled)
+    assert np.mean(lifted == proxy.full_ids[scrambled[proxy.nearest]]) > 0.99
 
 
 def test_proxy_options_are_checked():

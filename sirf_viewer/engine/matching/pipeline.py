@@ -578,9 +578,10 @@ def _match_on_proxies(
 ) -> MatchResult:
     """:func:`match_shapes` on the shapes' decimated copies, reported on the shapes' own vertices.
 
-    Source vertices go to their edge-nearest proxy vertex; matched proxy vertices are vertices
-    of the full meshes (the decimation moves none), so a dense map is the proxy's map of each
-    vertex's nearest proxy vertex.
+    Matched proxy vertices are vertices of the full meshes (the decimation moves none). Raw and
+    spectral matching of explicit source vertices match their edge-nearest proxy vertices; a
+    refined dense map is lifted from the copies' dense map
+    (:func:`~sirf_viewer.engine.geometry.proxy.lift_dense_map`).
     """
     clock = time.perf_counter()
     report(progress, "proxy", 0.0)
@@ -592,18 +593,16 @@ def _match_on_proxies(
     report(progress, "proxy", 1.0)
     elapsed = time.perf_counter() - clock
     to_src, from_src = _vertex_maps(source, proxy_src)
-    to_tgt, from_tgt = _vertex_maps(target, proxy_tgt)
+    to_tgt, _ = _vertex_maps(target, proxy_tgt)
     explicit = source_vertices is not None
-    coarse_vertices = from_src[source_vertices] if explicit else None
+    # refined: the copy's dense map of every vertex (explicit vertices only pick from the lifted map)
+    coarse_vertices = from_src[source_vertices] if explicit and options.method != "refined" else None
     result = _match_as_given(coarse_src, coarse_tgt, options, dictionary, coarse_vertices, progress)
     if result.method == "refined":
         dense = np.full(coarse_src.mesh.n_vertices, -1, dtype=np.int64)
         dense[result.source_vertices] = result.target_vertices
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
-        if explicit:  # the copy's map is complete where asked: its nearest vertices
-            out_tgt = to_tgt[dense[from_src[out_src]]]
-        else:
-            out_tgt = _full_dense_map(source, proxy_src, target, proxy_tgt, dense)
+        out_tgt = _full_dense_map(source, proxy_src, target, proxy_tgt, dense)[out_src]
     elif explicit:
         out_src, out_tgt = source_vertices, to_tgt[result.target_vertices]
     else:
