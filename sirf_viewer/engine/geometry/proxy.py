@@ -3,7 +3,7 @@
 Matching a pair costs what the descriptors of ~1000 FPS points cost plus what every per-vertex
 step costs (eigenpairs, AGD, point distances, the dense refinement): on 80k-vertex meshes the
 latter are most of the time, while the map, measured in fractions of the geodesic diameter,
-is not better than from a ~10k-vertex copy of the same surface. :func:`decimated_proxy`
+is not better than from an 8k-vertex copy of the same surface. :func:`decimated_proxy`
 makes that copy by quadric edge collapse (pymeshlab, Garland-Heckbert) **without moving a
 vertex** (``optimalplacement=False``: each kept vertex is a vertex of the full mesh), so a
 matched proxy vertex is a full-mesh vertex exactly, and every full-mesh vertex gets the proxy

@@ -8,6 +8,6 @@ are matched on a decimated copy").
 #: shapes with more vertices are matched on a decimated copy (``MatchOptions.max_vertices``)
 MAX_VERTICES = 20000
 #: vertices of that copy (``MatchOptions.proxy_vertices``)
-PROXY_VERTICES = 10000
+PROXY_VERTICES = 8000
 #: the smallest copy: the descriptors need 100 eigenpairs, and FPS 1000 points on it
 MIN_PROXY_VERTICES = 2000
