@@ -28,8 +28,18 @@ from sirf_viewer.engine.parallel import pool
 
 
 #: pymeshlab is not thread-safe: two decimations at once in two threads corrupted the heap
-#: ("corrupted size vs. prev_size", 80k meshes), so one runs at a time
+#: ("corrupted size vs. prev_size", 80k meshes), so one runs at a time. Even one at a time, a
+#: decimation in a thread other than the main one left the heap corrupt at interpreter exit in
+#: 2 of 5 in-process matches ("malloc_consolidate(): unaligned fastbin chunk", none in 3 with
+#: the main thread): see :func:`decimates_in_workers`.
 _PYMESHLAB_LOCK = threading.Lock()
+
+
+def decimates_in_workers() -> bool:
+    """True when :func:`decimated_proxy` runs pymeshlab in a worker process (the pool is in use,
+    :mod:`~sirf_viewer.engine.parallel.pool`); otherwise it runs in the calling thread, which
+    should be the main thread."""
+    return pool.processes_for(pool.MIN_CENTERS_TO_START) > 1
 
 
 class ProxyError(MeshError):
@@ -111,7 +121,9 @@ def quadric_decimation_arrays(vertices: np.ndarray, faces: np.ndarray, n_faces: 
             targetfacenum=int(n_faces), optimalplacement=False, preservetopology=True, preservenormal=True
         )
         out = meshes.current_mesh()
-        return np.array(out.vertex_matrix(), dtype=np.float64), np.array(out.face_matrix(), dtype=np.int64)
+        vertices, faces = np.array(out.vertex_matrix(), dtype=np.float64), np.array(out.face_matrix(), dtype=np.int64)
+        del out, meshes  # freed under the lock too: a MeshSet freed beside another thread's filter corrupted the heap
+    return vertices, faces
 
 
 def _full_vertex_ids(mesh: Mesh, coarse: Mesh) -> np.ndarray:

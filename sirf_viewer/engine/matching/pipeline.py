@@ -31,7 +31,7 @@ from sirf_viewer.engine.features.handedness import N_FIELDS
 from sirf_viewer.engine.geometry.distances import point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
-from sirf_viewer.engine.geometry.proxy import Proxy, lift_dense_map
+from sirf_viewer.engine.geometry.proxy import Proxy, decimates_in_workers, lift_dense_map
 from sirf_viewer.engine.matching.sizes import MAX_VERTICES, MIN_PROXY_VERTICES, PROXY_VERTICES
 from sirf_viewer.engine.rings.iso_rings import RingParams, fill_failed_rings
 from sirf_viewer.engine.matching.correspondence import (
@@ -587,9 +587,12 @@ def _match_on_proxies(
     report(progress, "proxy", 0.0)
     if source_vertices is not None:
         source_vertices = _checked_source_vertices(source, source_vertices)
-    with two_threads("sirf-proxy") as pool:
-        jobs = [pool.submit(matching_shape, shape, options) for shape in (source, target)]
-        (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = (job.result() for job in jobs)
+    if decimates_in_workers():  # the two decimations at once, each in a worker process
+        with two_threads("sirf-proxy") as pool:
+            jobs = [pool.submit(matching_shape, shape, options) for shape in (source, target)]
+            (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = (job.result() for job in jobs)
+    else:  # pymeshlab in this thread only (see proxy._PYMESHLAB_LOCK)
+        (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = (matching_shape(s, options) for s in (source, target))
     report(progress, "proxy", 1.0)
     elapsed = time.perf_counter() - clock
     to_src, from_src = _vertex_maps(source, proxy_src)
