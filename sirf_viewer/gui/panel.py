@@ -36,7 +36,10 @@ _STAGE_WORDS = (
     ("dictionary", ("dictionary", "learn", "sisc", "atoms", "iteration")),
     ("coding", ("cod", "encod", "sirf", "feature")),
     ("matching", ("match", "corres", "spectral", "refin", "nearest", "evaluat", "geodesics", "error")),
-    ("descriptors", ("descriptor", "sdf", "hks", "agd", "eigen", "laplac", "ring", "fps", "sampl", "diameter")),
+    (
+        "descriptors",
+        ("descriptor", "sdf", "hks", "agd", "eigen", "laplac", "ring", "fps", "sampl", "diameter", "proxy"),
+    ),
 )
 
 
