@@ -284,3 +284,26 @@ def test_verbose_says_when_the_meshes_were_matched_on_decimated_copies(tmp_path,
     assert pairs.shape == (200, 2) and pairs.max() < 4713
     assert main([*pair, "--max-vertices", "0"]) == 0
     assert "matched on" not in capsys.readouterr().out
+
+
+CRASH_MESH = Path(__file__).resolve().parents[2] / "shared" / "data" / "crash_repro" / "shrec07_302.off"
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_a_25k_mesh_is_matched_through_its_copy_with_worker_processes(tmp_path, capsys, monkeypatch):
+    """The crash mesh (25125 vertices, above --max-vertices) matched to itself as a user runs it."""
+    if not CRASH_MESH.is_file():
+        pytest.skip("../shared/data/crash_repro is absent")
+    from sirf_viewer.engine.parallel import pool
+
+    monkeypatch.setenv("SIRF_RING_PROCESSES", "2")  # as the sirf command: decimations in the workers
+    out = tmp_path / "map.txt"
+    try:
+        assert main(["match", str(CRASH_MESH), str(CRASH_MESH), "-o", str(out), "--method", "refined", "-v"]) == 0
+    finally:
+        pool.shutdown_pool()
+    assert "matched on 8001 and 8001 vertices" in capsys.readouterr().out
+    pairs = _read_map(out)
+    assert pairs.shape == (25125, 2)
+    assert np.mean(pairs[:, 0] == pairs[:, 1]) > 0.6  # the lifted self-match: 0.81 (0.40 by nearest copy vertices alone)
