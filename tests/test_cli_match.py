@@ -306,4 +306,6 @@ def test_a_25k_mesh_is_matched_through_its_copy_with_worker_processes(tmp_path, 
     assert "matched on 8001 and 8001 vertices" in capsys.readouterr().out
     pairs = _read_map(out)
     assert pairs.shape == (25125, 2)
-    assert np.mean(pairs[:, 0] == pairs[:, 1]) > 0.6  # the lifted self-match: 0.81 (0.40 by nearest copy vertices alone)
+    assert (
+        np.mean(pairs[:, 0] == pairs[:, 1]) > 0.6
+    )  # the lifted self-match: 0.81 (0.40 by nearest copy vertices alone)
