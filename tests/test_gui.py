@@ -208,6 +208,7 @@ def test_demo_workflow_learn_match_correspondence_click_export(qtbot, tmp_path, 
     assert not p.learn.isEnabled()  # bug 13: Learn is off during a Match
     qtbot.waitUntil(lambda: window.model.match is not None, timeout=4 * WAIT)
     assert not dialogs and window.tabs.currentIndex() == 1
+    assert p.stage_label.text() == "matched: SI-RF raw"  # the demo meshes are matched as they are
     mv = window.model.match
     assert mv.settings.dictionary.startswith("learned:") and mv.errors.shape == (120,)
     assert "lines" in window.corr_plotter.actors

@@ -44,7 +44,7 @@ from sirf_viewer.scene.picking import SurfacePicker
 
 from . import compute_jobs
 from .cache import ResultCache, cache_key
-from .panel import ControlPanel, stage_bar
+from .panel import ControlPanel, match_status, stage_bar
 from .process_runner import ProcessRunner
 from .views import View3D
 from .worker import TaskRunner
@@ -988,7 +988,8 @@ class MainWindow(QMainWindow):
 
     def show_match(self, state: MatchState) -> None:
         self.model.set_match(state)
-        self.panel.stage_label.setText(f"matched: {state.settings.descriptor} {state.settings.method}")
+        matched_on = getattr(state.result, "matched_on", None)
+        self.panel.stage_label.setText(match_status(state.settings.descriptor, state.settings.method, matched_on))
         self.tabs.setCurrentIndex(1)
 
     def _on_match(self) -> None:

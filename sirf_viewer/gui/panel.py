@@ -52,6 +52,15 @@ def stage_bar(stage: str) -> str:
     return "matching"
 
 
+def match_status(descriptor: str, method: str, matched_on: tuple[int, int] | None) -> str:
+    """The stage label after a match: the feature and method, and the decimated copies' sizes
+    when big meshes were matched on them (``MatchResult.matched_on``)."""
+    text = f"matched: {descriptor} {method}"
+    if matched_on is not None:
+        text += f" (on copies of {matched_on[0]} / {matched_on[1]} vertices)"
+    return text
+
+
 def _spin(lo, hi, value, step=1, decimals=None, tip=""):
     box = QDoubleSpinBox() if decimals is not None else QSpinBox()
     box.setRange(lo, hi)
