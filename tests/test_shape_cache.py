@@ -100,6 +100,29 @@ def test_other_settings_do_not_share_an_entry(shapes, tmp_path):
     assert cache.path(ShapeAnalysis(shapes[1]), settings_for(source, 40, shapes[2])) != base
 
 
+def test_a_stored_copy_that_does_not_fit_is_made_again(tmp_path):
+    from pathlib import Path
+
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.api.shape_cache import DiskShapeCache
+
+    demo = ShapeAnalysis.from_file(Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets" / "demo_a.off")
+    cache = DiskShapeCache(tmp_path / "cache")
+    assert not cache.load_proxy(demo, 2500) and cache.save_proxy(demo, 2500) is None  # nothing made yet
+    demo.proxy(2500)
+    path = cache.save_proxy(demo, 2500)
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    arrays["full_ids"] = arrays["full_ids"][::-1].copy()  # another vertex under each copy vertex
+    np.savez(path, **arrays)
+    fresh = ShapeAnalysis(demo.mesh)
+    assert not cache.load_proxy(fresh, 2500) and cache.last_status[path.name] == "corrupt"
+    path.write_bytes(b"not an npz")
+    assert not cache.load_proxy(fresh, 2500) and cache.last_status[path.name] == "corrupt"
+    assert cache.save_proxy(demo, 2500) == path and cache.load_proxy(fresh, 2500)
+    np.testing.assert_array_equal(fresh.proxy(2500)[1].full_ids, demo.proxy(2500)[1].full_ids)
+
+
 def test_cli_cache_must_be_a_folder(tmp_path, capsys):
     from sirf_viewer.cli import main
 
@@ -140,14 +163,22 @@ def test_big_shapes_cache_the_work_of_their_decimated_copy(tmp_path, monkeypatch
         return cache, pair, result
 
     first_cache, pair, first = run()
-    assert sorted(first_cache.last_status.values()) == ["miss", "miss"] and first.matched_on is not None
+    assert sorted(first_cache.last_status.values()) == ["miss"] * 4 and first.matched_on is not None
     coarse_hashes = {analysis.proxy(2500)[0].mesh.content_hash for analysis in pair}
-    assert {p.name.split("-match-")[0] for p in (tmp_path / "cache").glob("*.npz")} == coarse_hashes
+    assert {p.name.split("-match-")[0] for p in (tmp_path / "cache").glob("*-match-*.npz")} == coarse_hashes
+    stored_copies = sorted(p.name for p in (tmp_path / "cache").glob("*-proxy-2500-*.npz"))
+    assert [name.split("-proxy-")[0] for name in stored_copies] == sorted(a.mesh.content_hash for a in pair)
 
     def no_rings(*args, **kwargs):
         raise AssertionError("a cached copy must not compute rings again")
 
+    def no_decimation(*args, **kwargs):
+        raise AssertionError("a cached copy must not be decimated again")
+
     monkeypatch.setattr(shape_module.ShapeAnalysis, "rings", no_rings)
-    second_cache, _, second = run()
-    assert sorted(second_cache.last_status.values()) == ["hit", "hit"]
+    monkeypatch.setattr(shape_module, "decimated_proxy", no_decimation)
+    second_cache, pair, second = run()
+    assert sorted(second_cache.last_status.values()) == ["hit"] * 4
+    assert {analysis.proxy(2500)[0].mesh.content_hash for analysis in pair} == coarse_hashes
     np.testing.assert_array_equal(second.target_vertices, first.target_vertices)
+    np.testing.assert_array_equal(second.sparse_target, first.sparse_target)

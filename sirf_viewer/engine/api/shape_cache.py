@@ -18,6 +18,12 @@ the same as without the cache (the arrays are the same bits). An entry that cann
 does not fit (corrupted, truncated, another key) is a miss: the shape is recomputed and the
 entry rewritten.
 
+A shape matched on a decimated copy (more than ``MatchOptions.max_vertices`` vertices) also
+stores the copy itself, ``<mesh content hash>-proxy-<n>-v<PROXY_FORMAT>.npz`` (its cleaned
+arrays, the full-mesh vertex of each copy vertex and the copy vertex nearest to each mesh
+vertex, checked against the mesh on reading), so a cached big shape is not decimated again; the
+copy's own work goes in a ``-match-`` entry named by the copy's content hash.
+
 The CLI uses it as ``sirf match --cache DIR``; the app can call :func:`match_shapes_cached`
 (or :meth:`DiskShapeCache.load` / :meth:`DiskShapeCache.save` around its own calls).
 """
@@ -27,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -36,11 +43,15 @@ import numpy as np
 from sirf_viewer.engine.api.shape import ShapeAnalysis
 from sirf_viewer.engine.coding.sisc import Dictionary
 from sirf_viewer.engine.data.npz_file import write_npz_atomic
-from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes, matching_shape
+from sirf_viewer.engine.geometry.mesh import Mesh
+from sirf_viewer.engine.geometry.proxy import Proxy
+from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes, matching_shapes
 from sirf_viewer.engine.progress import ProgressCallback
 
 #: Bump when the layout or meaning of an entry changes.
 CACHE_VERSION = 1
+#: Bump when the decimated copies' entries or the decimation change.
+PROXY_FORMAT = 1
 N_EIGENPAIRS = 100  # what the descriptors use (the refinement and the side functions use the first 60)
 
 
@@ -156,6 +167,51 @@ class DiskShapeCache:
         self._loaded[path.name] = frozenset(arrays)
         return True
 
+    # ------------------------------------------------------------------ decimated copies
+
+    def proxy_path(self, analysis: ShapeAnalysis, n_vertices: int) -> Path:
+        """The file of ``analysis``'s copy decimated to ``n_vertices``: ``<hash>-proxy-<n>-v<format>.npz``."""
+        return self.folder / f"{analysis.mesh.content_hash}-proxy-{int(n_vertices)}-v{PROXY_FORMAT}.npz"
+
+    def load_proxy(self, analysis: ShapeAnalysis, n_vertices: int) -> bool:
+        """Put the stored decimated copy into ``analysis`` (``ShapeAnalysis.proxy``); False on a
+        miss or an entry that does not fit (then the copy is made again and rewritten)."""
+        path = self.proxy_path(analysis, n_vertices)
+        if not path.is_file():
+            self.last_status[path.name] = "miss"
+            return False
+        try:
+            copy = _read_proxy(path, analysis)
+        except Exception:  # noqa: BLE001 - any unreadable or misfitting file is a miss
+            self.last_status[path.name] = "corrupt"
+            return False
+        analysis.restore(("proxy", int(n_vertices)), (ShapeAnalysis(copy.mesh, seed=analysis.seed), copy))
+        self.last_status[path.name] = "hit"
+        return True
+
+    def save_proxy(self, analysis: ShapeAnalysis, n_vertices: int) -> Optional[Path]:
+        """Write ``analysis``'s decimated copy (atomically) unless it is not made or already stored."""
+        path = self.proxy_path(analysis, n_vertices)
+        held = analysis.cached_value(("proxy", int(n_vertices)))
+        if held is None or (path.is_file() and self.last_status.get(path.name) == "hit"):
+            return None
+        copy = held[1]
+        self.folder.mkdir(parents=True, exist_ok=True)
+        write_npz_atomic(
+            path,
+            {
+                "mesh": np.array(analysis.mesh.content_hash),
+                "vertices": copy.mesh.vertices,
+                "faces": copy.mesh.faces,
+                "original_ids": copy.mesh.original_ids,
+                "n_original": np.array(copy.mesh.n_original),
+                "repairs": np.array(list(copy.mesh.repairs), dtype=str),
+                "full_ids": copy.full_ids,
+                "nearest": copy.nearest,
+            },
+        )
+        return path
+
     # ------------------------------------------------------------------ writing
 
     def save(
@@ -205,8 +261,18 @@ def match_shapes_cached(
     if cache is None:
         return run()
     n_samples, n_target = options.sample_counts()
-    # a big shape is matched on its decimated copy (``options.max_vertices``): that copy's work is cached
-    computed_on = {id(shape): matching_shape(shape, options)[0] for shape in (source, target)}
+    # a big shape is matched on its decimated copy (``options.max_vertices``): the copy is cached, and its work
+    big = [shape for shape in {id(s): s for s in (source, target)}.values() if matching_shape_is_copy(shape, options)]
+    for shape in big:
+        cache.load_proxy(shape, options.proxy_vertices)
+    clock = time.perf_counter()
+    (coarse_src, _), (coarse_tgt, _) = (
+        matching_shapes(source, target, options) if big else ((source, None), (target, None))
+    )
+    proxy_seconds = time.perf_counter() - clock
+    computed_on = {id(source): coarse_src, id(target): coarse_tgt}
+    for shape in big:
+        cache.save_proxy(shape, options.proxy_vertices)
     coarse_tgt = computed_on[id(target)]
     roles = [(coarse_tgt, settings_for(coarse_tgt, min(n_target, coarse_tgt.mesh.n_vertices), dictionary, options))]
     if source is not target:
@@ -219,10 +285,47 @@ def match_shapes_cached(
     result = run()
     for analysis, settings in roles:
         cache.save(analysis, settings, dictionary)
+    if "proxy" in result.timings:  # the copies were made (or read) above
+        result.timings["proxy"] += proxy_seconds
     return result
 
 
 # ---------------------------------------------------------------------- entries
+
+
+def matching_shape_is_copy(analysis: ShapeAnalysis, options: MatchOptions) -> bool:
+    """True when :func:`~sirf_viewer.engine.matching.pipeline.match_shapes` matches ``analysis``
+    on a decimated copy (more than ``options.max_vertices`` vertices)."""
+    return options.max_vertices is not None and analysis.mesh.n_vertices > options.max_vertices
+
+
+def _read_proxy(path: Path, analysis: ShapeAnalysis) -> Proxy:
+    """A stored decimated copy, checked against the full mesh (ValueError when it does not fit)."""
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    full = analysis.mesh
+    if str(arrays["mesh"]) != full.content_hash:
+        raise ValueError(f"{path}: written for another mesh")
+    vertices, faces = np.asarray(arrays["vertices"], dtype=np.float64), np.asarray(arrays["faces"], dtype=np.int64)
+    full_ids, nearest = np.asarray(arrays["full_ids"], dtype=np.int64), np.asarray(arrays["nearest"], dtype=np.int64)
+    n = vertices.shape[0]
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 or n == 0:
+        raise ValueError(f"{path}: bad vertex or face arrays")
+    if full_ids.shape != (n,) or nearest.shape != (full.n_vertices,):
+        raise ValueError(f"{path}: vertex maps of the wrong size")
+    if faces.min() < 0 or faces.max() >= n or full_ids.min() < 0 or full_ids.max() >= full.n_vertices:
+        raise ValueError(f"{path}: ids out of range")
+    if nearest.min() < 0 or nearest.max() >= n or not np.array_equal(full.vertices[full_ids], vertices):
+        raise ValueError(f"{path}: the copy's vertices are not the mesh's")
+    mesh = Mesh(
+        vertices,
+        faces,
+        np.asarray(arrays["original_ids"], dtype=np.int64),
+        int(arrays["n_original"]),
+        f"{full.source} (proxy)",
+        tuple(str(line) for line in arrays["repairs"]),
+    )  # cleaned when it was made: rebuilt as it is (the same content hash)
+    return Proxy(mesh, full_ids, nearest)
 
 
 def _read_entry(path: Path, analysis: ShapeAnalysis, settings: CacheSettings) -> dict:

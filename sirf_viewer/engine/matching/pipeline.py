@@ -568,6 +568,19 @@ def matching_shape(shape: MatchShape, options: MatchOptions) -> tuple[MatchShape
     return shape.proxy(int(options.proxy_vertices))
 
 
+def matching_shapes(
+    source: MatchShape, target: MatchShape, options: MatchOptions
+) -> tuple[tuple[MatchShape, Optional[Proxy]], tuple[MatchShape, Optional[Proxy]]]:
+    """:func:`matching_shape` of both shapes: the two decimations at once when they run in worker
+    processes, else one after the other in this thread (pymeshlab only in the main thread or a
+    worker, see ``proxy._PYMESHLAB_LOCK``)."""
+    if not decimates_in_workers():
+        return matching_shape(source, options), matching_shape(target, options)
+    with two_threads("sirf-proxy") as pool:
+        jobs = [pool.submit(matching_shape, shape, options) for shape in (source, target)]
+        return jobs[0].result(), jobs[1].result()
+
+
 def _match_on_proxies(
     source: MatchShape,
     target: MatchShape,
@@ -587,12 +600,7 @@ def _match_on_proxies(
     report(progress, "proxy", 0.0)
     if source_vertices is not None:
         source_vertices = _checked_source_vertices(source, source_vertices)
-    if decimates_in_workers():  # the two decimations at once, each in a worker process
-        with two_threads("sirf-proxy") as pool:
-            jobs = [pool.submit(matching_shape, shape, options) for shape in (source, target)]
-            (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = (job.result() for job in jobs)
-    else:  # pymeshlab in this thread only (see proxy._PYMESHLAB_LOCK)
-        (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = (matching_shape(s, options) for s in (source, target))
+    (coarse_src, proxy_src), (coarse_tgt, proxy_tgt) = matching_shapes(source, target, options)
     report(progress, "proxy", 1.0)
     elapsed = time.perf_counter() - clock
     to_src, from_src = _vertex_maps(source, proxy_src)
