@@ -270,13 +270,10 @@ def match_shapes_cached(
         matching_shapes(source, target, options) if big else ((source, None), (target, None))
     )
     proxy_seconds = time.perf_counter() - clock
-    computed_on = {id(source): coarse_src, id(target): coarse_tgt}
     for shape in big:
         cache.save_proxy(shape, options.proxy_vertices)
-    coarse_tgt = computed_on[id(target)]
     roles = [(coarse_tgt, settings_for(coarse_tgt, min(n_target, coarse_tgt.mesh.n_vertices), dictionary, options))]
     if source is not target:
-        coarse_src = computed_on[id(source)]
         roles.insert(
             0, (coarse_src, settings_for(coarse_src, min(n_samples, coarse_src.mesh.n_vertices), dictionary, options))
         )
