@@ -190,7 +190,7 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         clock.rows[1]["peak_mb"] = max(clock.rows[0]["peak_mb"], clock.rows[1]["peak_mb"])
         del clock.rows[0]
         full = shapes  # above pl.MAX_VERTICES a shape is matched on its decimated copy, as sirf match does
-        if max(s.mesh.n_vertices for s in full) > pl.MAX_VERTICES:
+        if any(pl.matched_on_copy(s, pl.MatchOptions()) for s in full):
             proxied = clock.run("proxy", lambda: [pl.matching_shape(s, pl.MatchOptions()) for s in full])
             shapes = [coarse for coarse, _ in proxied]
         else:
@@ -327,10 +327,8 @@ def stages_child(src: str, tgt: str, out_map: str, samples: int) -> dict:
         def write():
             (_, proxy_src), (_, proxy_tgt) = proxied
             dense = np.asarray(result.target_vertices)  # every vertex of the (copy of the) source
-            src = np.arange(full[0].mesh.n_vertices)
-            tgt = dense[src if proxy_src is None else proxy_src.nearest]
-            tgt = tgt if proxy_tgt is None else proxy_tgt.full_ids[tgt]
-            src_file, tgt_file = full[0].mesh.original_ids[src], full[1].mesh.original_ids[tgt]
+            tgt = pl._full_dense_map(full[0], proxy_src, full[1], proxy_tgt, dense)  # as sirf match lifts it
+            src_file, tgt_file = full[0].mesh.original_ids, full[1].mesh.original_ids[tgt]
             np.savetxt(out_map, np.column_stack([src_file, tgt_file]), fmt="%d")
 
         clock.run("writing", write)

@@ -45,7 +45,13 @@ from sirf_viewer.engine.coding.sisc import Dictionary
 from sirf_viewer.engine.data.npz_file import write_npz_atomic
 from sirf_viewer.engine.geometry.mesh import Mesh
 from sirf_viewer.engine.geometry.proxy import Proxy
-from sirf_viewer.engine.matching.pipeline import MatchOptions, MatchResult, match_shapes, matching_shapes
+from sirf_viewer.engine.matching.pipeline import (
+    MatchOptions,
+    MatchResult,
+    match_shapes,
+    matched_on_copy,
+    matching_shapes,
+)
 from sirf_viewer.engine.progress import ProgressCallback
 
 #: Bump when the layout or meaning of an entry changes.
@@ -262,7 +268,7 @@ def match_shapes_cached(
         return run()
     n_samples, n_target = options.sample_counts()
     # a big shape is matched on its decimated copy (``options.max_vertices``): the copy is cached, and its work
-    big = [shape for shape in {id(s): s for s in (source, target)}.values() if matching_shape_is_copy(shape, options)]
+    big = [shape for shape in {id(s): s for s in (source, target)}.values() if matched_on_copy(shape, options)]
     for shape in big:
         cache.load_proxy(shape, options.proxy_vertices)
     clock = time.perf_counter()
@@ -288,12 +294,6 @@ def match_shapes_cached(
 
 
 # ---------------------------------------------------------------------- entries
-
-
-def matching_shape_is_copy(analysis: ShapeAnalysis, options: MatchOptions) -> bool:
-    """True when :func:`~sirf_viewer.engine.matching.pipeline.match_shapes` matches ``analysis``
-    on a decimated copy (more than ``options.max_vertices`` vertices)."""
-    return options.max_vertices is not None and analysis.mesh.n_vertices > options.max_vertices
 
 
 def _read_proxy(path: Path, analysis: ShapeAnalysis) -> Proxy:

@@ -553,17 +553,21 @@ def match_shapes(
     -------
     MatchResult
     """
-    limit = options.max_vertices
-    if limit is not None and max(source.mesh.n_vertices, target.mesh.n_vertices) > limit:
+    if matched_on_copy(source, options) or matched_on_copy(target, options):
         return _match_on_proxies(source, target, options, dictionary, source_vertices, progress)
     return _match_as_given(source, target, options, dictionary, source_vertices, progress)
 
 
+def matched_on_copy(shape: MatchShape, options: MatchOptions) -> bool:
+    """True when :func:`match_shapes` matches ``shape`` on a decimated copy (more than
+    ``options.max_vertices`` vertices)."""
+    return options.max_vertices is not None and shape.mesh.n_vertices > options.max_vertices
+
+
 def matching_shape(shape: MatchShape, options: MatchOptions) -> tuple[MatchShape, Optional[Proxy]]:
     """The shape :func:`match_shapes` computes on: ``shape`` itself, or its copy decimated to
-    ``options.proxy_vertices`` (``shape.proxy``) when it has more than ``options.max_vertices``
-    vertices; and the proxy (or None)."""
-    if options.max_vertices is None or shape.mesh.n_vertices <= options.max_vertices:
+    ``options.proxy_vertices`` (``shape.proxy``) when :func:`matched_on_copy`; and the proxy (or None)."""
+    if not matched_on_copy(shape, options):
         return shape, None
     return shape.proxy(int(options.proxy_vertices))
 
