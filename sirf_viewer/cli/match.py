@@ -117,6 +117,8 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
     """Lines for ``--verbose``: the checked refinement's criterion, scores and choice."""
     if not quality:
         return []
+    if "raw_sides" in quality:
+        return [describe_raw_sides(quality["raw_sides"])]
     scores = ", ".join(f"{name} {value:.4f}" for name, value in quality["scores"].items())
     lines = [f"refinement check: {quality['criterion']}", f"  scores: {scores}; kept: {quality['kept']}"]
     orientation = quality.get("orientation")
@@ -135,6 +137,23 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
             line += "; the refined map keeps no orientation: the seed's dense extension kept"
         lines.append(line)
     return lines
+
+
+def describe_raw_sides(sides: dict) -> str:
+    """The ``--verbose`` line of a raw match: how its sides were made one."""
+    lead, other = sides["consistency"]
+    line = (
+        f"raw sides: one side kept for all points ({sides['kept_share']:.3f} of the raw matches kept); "
+        f"orientation consistency {lead:+.3f}, its mirror image {other:+.3f}"
+    )
+    if not sides["in_doubt"]:
+        return line + ": kept"
+    agree, agree_mirror = sides["reference_agreement"]
+    chosen = "the mirror image" if sides["mirrored"] else "the majority"
+    return line + (
+        f": in doubt; agreement with the oriented refinement's seed {agree:.3f}, "
+        f"its mirror image {agree_mirror:.3f}: {chosen} kept"
+    )
 
 
 def read_vertex_ids(path: str, n_original: int) -> np.ndarray:

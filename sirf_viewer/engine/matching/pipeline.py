@@ -51,6 +51,7 @@ from sirf_viewer.engine.matching.correspondence import (
 )
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.parallel.threads import single_threaded_blas
+from sirf_viewer.engine.matching.raw_sides import SideCandidates, agreeing_side, synchronised_candidates
 from sirf_viewer.engine.matching.symmetry import (
     SideParams,
     match_raw_with_sides,
@@ -62,7 +63,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 12
+PIPELINE_VERSION = 13
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -219,6 +220,8 @@ class MatchResult:
         For ``method="refined"``: the ground-truth-free check of the refinement
         (:func:`checked_refinement`): ``criterion`` (what was measured), ``scores`` (each
         candidate map's value, lower is better), ``kept`` (the name of the map returned).
+        For ``method="raw"`` with side functions: ``{"raw_sides": ...}``, how the matches were
+        made one-sided (:func:`raw_sides_quality`).
     matched_on : tuple of (int, int) or None
         Vertex counts of the decimated copies the shapes were matched on
         (``MatchOptions.max_vertices``), None when both were matched as they are. Every vertex
@@ -766,7 +769,8 @@ def _match_as_given(
                     side_params,
                 )
             if method == "raw":
-                matched = reference
+                candidates = raw_candidates(pair, reference, sym_tgt.result())
+                matched, raw_quality = candidates.majority, raw_sides_quality(candidates)
             else:
                 result = spectral.result()
                 matched, confidence = result.target, result.confidence
@@ -778,11 +782,17 @@ def _match_as_given(
                     progress=substage(progress, 0.9, 1.0),
                     reference=reference,
                 )
+    if method == "raw" and with_sides and candidates.in_doubt:
+        report(progress, "refining", 0.0)
+        oriented = _oriented_seed(pair, f_src, f_tgt, sym_tgt.result(), reference, options, progress)
+        mirrored, shares = agreeing_side(candidates, oriented, pair.target_dist)
+        matched = candidates.minority if mirrored else candidates.majority
+        raw_quality["raw_sides"].update(reference_agreement=shares, mirrored=mirrored)
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
     out_src, out_tgt = sparse_src, sparse_tgt
-    quality = None
+    quality = raw_quality if method == "raw" and with_sides else None
     if method == "refined":
         clock = time.perf_counter()
         dense, quality, matched = oriented_refinement(
@@ -803,6 +813,57 @@ def _match_as_given(
         confidence,
         quality,
     )
+
+
+def raw_candidates(pair: MatchedPoints, raw: np.ndarray, sym: np.ndarray) -> SideCandidates:
+    """:func:`~.raw_sides.synchronised_candidates` of the raw matches ``raw`` (rows of
+    ``pair.target_points``) under the target's mirror symmetry ``sym``."""
+    return synchronised_candidates(raw, sym, pair.source_dist, pair.target_dist, pair.source_turn, pair.target_turn)
+
+
+def raw_sides_quality(candidates: SideCandidates) -> dict:
+    """``MatchResult.quality`` of a raw match with side functions: ``{"raw_sides": {...}}`` with
+    ``kept_share`` (points whose raw match the one-sided map keeps), ``consistency`` (mean
+    orientation consistency of the majority and of the minority map), ``in_doubt`` (bool); when in
+    doubt also ``reference_agreement`` (share of points agreeing with the oriented refinement's
+    seed, each map) and ``mirrored`` (bool: the minority map was kept)."""
+    return {
+        "raw_sides": {
+            "kept_share": candidates.kept_share,
+            "consistency": candidates.consistency,
+            "in_doubt": candidates.in_doubt,
+        }
+    }
+
+
+def _oriented_seed(
+    pair: MatchedPoints,
+    f_src: np.ndarray,
+    f_tgt: np.ndarray,
+    sym: np.ndarray,
+    reference: np.ndarray,
+    options: MatchOptions,
+    progress: Optional[ProgressCallback],
+) -> np.ndarray:
+    """(n,) int64 rows of ``pair.target_points``: the seed :func:`oriented_refinement` keeps, as the
+    refined method computes it (spectral matching, :func:`mirror_test` against ``reference``,
+    then the dense orientation decision)."""
+    result = match_spectral(
+        f_src,
+        f_tgt,
+        pair.source_dist,
+        pair.target_dist,
+        options.spectral,
+        pair.source_turn,
+        pair.target_turn,
+        seed=options.seed,
+        progress=substage(progress, 0.0, 0.3),
+    )
+    matched = mirror_test(pair, result.target, sym, seed=options.seed, reference=reference)
+    _, _, kept = oriented_refinement(
+        pair, matched, result.confidence, sym, options.refine, substage(progress, 0.3, 1.0)
+    )
+    return kept
 
 
 def _handedness_columns(descriptor: str, handedness_weight: float) -> int:
