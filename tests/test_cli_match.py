@@ -309,3 +309,16 @@ def test_a_25k_mesh_is_matched_through_its_copy_with_worker_processes(tmp_path, 
     assert (
         np.mean(pairs[:, 0] == pairs[:, 1]) > 0.6
     )  # the lifted self-match: 0.81 (0.40 by nearest copy vertices alone)
+
+
+def test_verbose_line_of_a_raw_match_says_how_its_sides_were_made_one():
+    from sirf_viewer.cli.match import describe_quality
+
+    sides = {"kept_share": 0.812, "consistency": (0.151, 0.012), "in_doubt": False, "kept": "one-sided"}
+    (line,) = describe_quality({"raw_sides": sides})
+    assert "0.812 of the raw matches kept" in line and "+0.151, its mirror image +0.012: one-sided kept" in line
+    agreement = {"one-sided": 0.12, "one-sided, mirrored": 0.64, "as matched": 0.3, "as matched, mirrored": 0.5}
+    sides.update(in_doubt=True, reference_agreement=agreement, kept="one-sided, mirrored")
+    (line,) = describe_quality({"raw_sides": sides})
+    assert "in doubt" in line and "one-sided 0.120, one-sided, mirrored 0.640" in line
+    assert line.endswith("; one-sided, mirrored kept")

@@ -348,3 +348,79 @@ def test_methods_of_one_pair_code_each_shape_once_and_match_as_fresh_shapes():
     assert len(coded) == 4
     assert np.array_equal(spectral.target_vertices, fresh.target_vertices)
     assert raw.source_vertices.size == 120
+
+
+def test_a_partly_mirrored_raw_map_comes_back_to_one_side():
+    """Raw matches right on 60% of the demo points and mirrored on the rest are made one-sided
+    under the target's (estimated) self-symmetry; the map most points keep is the right one and
+    keeps the orientation clearly (not in doubt); its mirror image does not."""
+    from sirf_viewer.engine.matching.pipeline import raw_candidates
+
+    pair, sym, right, mirrored, gt, _ = _demo_mirror_case()
+    x = pair.source.mesh.vertices[pair.source_points, 0]
+    partial = np.where(x < np.quantile(x, 0.4), mirrored, right)
+    assert _near_truth(pair, gt, partial) < 0.8  # measured 0.753
+    candidates = raw_candidates(pair, partial, sym)
+    assert _near_truth(pair, gt, candidates.majority) > 0.88  # measured 0.913
+    assert _near_truth(pair, gt, candidates.minority) < 0.5
+    assert 0.5 <= candidates.kept_share < 0.9
+    assert candidates.consistency[0] - candidates.consistency[1] > 0.05 and not candidates.in_doubt
+
+
+def test_raw_sides_in_doubt_follow_the_reference():
+    """agreeing_side keeps the map that agrees with the reference matches, either way round, and
+    prefers the one-sided map on a tie."""
+    from sirf_viewer.engine.matching.raw_sides import SideCandidates, agreeing_side
+
+    pair, _, right, mirrored, _, _ = _demo_mirror_case()
+    reference = right.copy()
+    reference[::3] = mirrored[::3]  # a reference right on two thirds of the points
+    candidates = SideCandidates(mirrored, mirrored, right, mirrored, 0.6, (0.01, 0.02))
+    assert candidates.in_doubt
+    kept, shares = agreeing_side(candidates, reference, pair.target_dist)
+    assert kept == "one-sided" and shares["one-sided"] > shares["one-sided, mirrored"] + 0.1  # measured 0.767 / 0.600
+    kept, shares = agreeing_side(
+        SideCandidates(mirrored, right, mirrored, mirrored, 0.6, (0.01, 0.02)), reference, pair.target_dist
+    )
+    assert kept == "as matched, mirrored" and shares["as matched, mirrored"] > shares["as matched"] + 0.1
+    kept, _ = agreeing_side(SideCandidates(right, right, right, right, 0.6, (0.0, 0.0)), reference, pair.target_dist)
+    assert kept == "one-sided"
+
+
+@pytest.mark.slow
+def test_raw_matches_report_their_sides_and_consult_the_refinement_when_in_doubt(monkeypatch):
+    """`method="raw"` on the demo pair: the one-sided map keeps its orientation clearly and is
+    kept; with the margin forced up the side is in doubt, the oriented refinement's seed is asked
+    and agrees with the same map."""
+    from pathlib import Path
+
+    import sirf_viewer.engine.matching.pipeline as pipeline
+    import sirf_viewer.engine.matching.raw_sides as raw_sides
+    from sirf_viewer.engine.api.shape import ShapeAnalysis
+    from sirf_viewer.engine.coding.dictionary_file import load_dictionary
+
+    assets = Path(__file__).resolve().parents[1] / "sirf_viewer" / "assets"
+    A, B = (ShapeAnalysis.from_file(assets / name) for name in ("demo_a.off", "demo_b.off"))
+    dictionary = load_dictionary(assets / "default_dictionary.npz")
+    truth = np.loadtxt(assets / "demo_map.txt", dtype=np.int64)
+    gt = np.full(A.mesh.n_vertices, -1)
+    gt[A.mesh.original_to_clean()[truth[:, 0]]] = B.mesh.original_to_clean()[truth[:, 1]]
+    options = pipeline.MatchOptions(method="raw", n_samples=300)
+    size = np.ptp(B.mesh.vertices, axis=0).max()
+
+    def near_truth(result):
+        error = B.mesh.vertices[result.target_vertices] - B.mesh.vertices[gt[result.source_vertices]]
+        return np.mean(np.linalg.norm(error, axis=1) < 0.1 * size)
+
+    clear = pipeline.match_shapes(A, B, options, dictionary=dictionary)
+    sides = clear.quality["raw_sides"]
+    assert sides["in_doubt"] is False and sides["kept"] == "one-sided" and "reference_agreement" not in sides
+    assert sides["consistency"][0] > sides["consistency"][1] + 0.05
+    assert near_truth(clear) > 0.8
+    monkeypatch.setattr(raw_sides, "RAW_SIDE_MARGIN", 10.0)
+    asked = pipeline.match_shapes(A, B, options, dictionary=dictionary)
+    sides = asked.quality["raw_sides"]
+    assert sides["in_doubt"] is True and sides["kept"] == "one-sided"
+    agreement = sides["reference_agreement"]
+    assert agreement["one-sided"] > agreement["one-sided, mirrored"] + 0.3
+    assert np.array_equal(asked.target_vertices, clear.target_vertices)

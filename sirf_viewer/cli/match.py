@@ -143,17 +143,13 @@ def describe_raw_sides(sides: dict) -> str:
     """The ``--verbose`` line of a raw match: how its sides were made one."""
     lead, other = sides["consistency"]
     line = (
-        f"raw sides: one side kept for all points ({sides['kept_share']:.3f} of the raw matches kept); "
+        f"raw sides: one side for all points ({sides['kept_share']:.3f} of the raw matches kept); "
         f"orientation consistency {lead:+.3f}, its mirror image {other:+.3f}"
     )
     if not sides["in_doubt"]:
-        return line + ": kept"
-    agree, agree_mirror = sides["reference_agreement"]
-    chosen = "the mirror image" if sides["mirrored"] else "the majority"
-    return line + (
-        f": in doubt; agreement with the oriented refinement's seed {agree:.3f}, "
-        f"its mirror image {agree_mirror:.3f}: {chosen} kept"
-    )
+        return line + f": {sides['kept']} kept"
+    shares = ", ".join(f"{name} {share:.3f}" for name, share in sides["reference_agreement"].items())
+    return line + f": in doubt; agreement with the oriented refinement's seed: {shares}; {sides['kept']} kept"
 
 
 def read_vertex_ids(path: str, n_original: int) -> np.ndarray:

@@ -785,9 +785,9 @@ def _match_as_given(
     if method == "raw" and with_sides and candidates.in_doubt:
         report(progress, "refining", 0.0)
         oriented = _oriented_seed(pair, f_src, f_tgt, sym_tgt.result(), reference, options, progress)
-        mirrored, shares = agreeing_side(candidates, oriented, pair.target_dist)
-        matched = candidates.minority if mirrored else candidates.majority
-        raw_quality["raw_sides"].update(reference_agreement=shares, mirrored=mirrored)
+        kept, shares = agreeing_side(candidates, oriented, pair.target_dist)
+        matched = candidates.maps()[kept]
+        raw_quality["raw_sides"].update(reference_agreement=shares, kept=kept)
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
@@ -824,14 +824,16 @@ def raw_candidates(pair: MatchedPoints, raw: np.ndarray, sym: np.ndarray) -> Sid
 def raw_sides_quality(candidates: SideCandidates) -> dict:
     """``MatchResult.quality`` of a raw match with side functions: ``{"raw_sides": {...}}`` with
     ``kept_share`` (points whose raw match the one-sided map keeps), ``consistency`` (mean
-    orientation consistency of the majority and of the minority map), ``in_doubt`` (bool); when in
-    doubt also ``reference_agreement`` (share of points agreeing with the oriented refinement's
-    seed, each map) and ``mirrored`` (bool: the minority map was kept)."""
+    orientation consistency of the majority and of the minority map), ``in_doubt`` (bool) and
+    ``kept`` (the name of the map returned, :meth:`~.raw_sides.SideCandidates.maps`); when in doubt
+    also ``reference_agreement`` (each map's share of points agreeing with the oriented
+    refinement's seed)."""
     return {
         "raw_sides": {
             "kept_share": candidates.kept_share,
             "consistency": candidates.consistency,
             "in_doubt": candidates.in_doubt,
+            "kept": "one-sided",
         }
     }
 

@@ -13,13 +13,14 @@ and its mirror image (the *minority*). Which of the two is right:
 * between near-isometric shapes the majority's sparse orientation consistency
   (:func:`~.correspondence.orientation_consistency`) leads the minority's clearly (by 0.08-0.28
   on 17 TOSCA pairs, and the majority was right on all of them), and the majority is kept;
-* when the lead is below :data:`RAW_SIDE_MARGIN` (30 of the 38 dev pairs) the side is in doubt,
-  and the caller asks a more global decision: :func:`agreeing_side` keeps the candidate that
-  agrees with reference matches, the seed of the oriented refinement
-  (:func:`~.pipeline.oriented_refinement`, whose dense orientation decides the side).
+* when the lead is below :data:`RAW_SIDE_MARGIN` (most dev pairs) the side is in doubt, and the
+  caller asks a more global decision: :func:`agreeing_side` keeps, of the two one-sided maps and
+  the raw matches as made and mirrored, the one that agrees with reference matches, the seed of
+  the oriented refinement (:func:`~.pipeline.oriented_refinement`, whose dense orientation
+  decides the side).
 
-Only one bit comes from the reference: every point's match is still its SI-RF match or that
-match's mirror image.
+Only a choice among four whole maps comes from the reference: every point's match is still its
+SI-RF match or that match's mirror image.
 """
 
 from __future__ import annotations
@@ -51,10 +52,12 @@ RAW_VOTE_RADIUS = 0.1
 
 @dataclass(frozen=True)
 class SideCandidates:
-    """The raw matches made one-sided, and its mirror image.
+    """The raw matches, their mirror image and the two one-sided maps made of them.
 
     Attributes
     ----------
+    raw, mirrored : (n,) int64 rows of the target points
+        The raw matches as made, and their image under the target's mirror symmetry.
     majority, minority : (n,) int64 rows of the target points
         The synchronised map that most points keep from the raw matches, and its mirror image.
     kept_share : float
@@ -63,6 +66,8 @@ class SideCandidates:
         Mean orientation consistency of ``majority`` and ``minority`` (in [-1, 1]).
     """
 
+    raw: np.ndarray
+    mirrored: np.ndarray
     majority: np.ndarray
     minority: np.ndarray
     kept_share: float
@@ -73,6 +78,15 @@ class SideCandidates:
         """Whether the orientation does not tell the two apart (lead below :data:`RAW_SIDE_MARGIN`)."""
         return self.consistency[0] - self.consistency[1] < RAW_SIDE_MARGIN
 
+    def maps(self) -> dict[str, np.ndarray]:
+        """The four maps by name, in the order :func:`agreeing_side` prefers them on a tie."""
+        return {
+            "one-sided": self.majority,
+            "one-sided, mirrored": self.minority,
+            "as matched": self.raw,
+            "as matched, mirrored": self.mirrored,
+        }
+
 
 def synchronised_candidates(
     raw: np.ndarray,
@@ -82,7 +96,7 @@ def synchronised_candidates(
     source_turn: np.ndarray,
     target_turn: np.ndarray,
 ) -> SideCandidates:
-    """The two one-sided maps made of ``raw`` and its mirror image ``sym[raw]``.
+    """The raw matches ``raw``, their mirror image ``sym[raw]`` and the two one-sided maps made of them.
 
     Parameters
     ----------
@@ -105,11 +119,19 @@ def synchronised_candidates(
         float(np.mean(orientation_consistency(source_turn, target_turn, candidate, source_dist)))
         for candidate in (majority, minority)
     )
-    return SideCandidates(majority, minority, float(keep.mean()), consistency)
+    return SideCandidates(raw, mirrored, majority, minority, float(keep.mean()), consistency)
 
 
-def agreeing_side(candidates: SideCandidates, reference: np.ndarray, target_dist: np.ndarray) -> tuple[bool, tuple]:
-    """Whether the minority agrees with ``reference`` on more points than the majority, and the two shares.
+def agreeing_side(
+    candidates: SideCandidates, reference: np.ndarray, target_dist: np.ndarray
+) -> tuple[str, dict[str, float]]:
+    """The name of the map of ``candidates`` (:meth:`SideCandidates.maps`) that agrees with
+    ``reference`` on the most points, and each map's share of agreeing points.
+
+    When the one-sided maps are poor (the synchronisation splits the points about half and
+    half, as on 4 of the 38 dev pairs), the raw matches as made may agree better; the reference
+    chooses among all four (measured on the dev pairs, within 0.15: 0.720 from the two
+    one-sided maps, 0.725 from the four; docs/nonisometric.md, section 16).
 
     Parameters
     ----------
@@ -119,8 +141,5 @@ def agreeing_side(candidates: SideCandidates, reference: np.ndarray, target_dist
     target_dist : (m, m) float64
     """
     near = RAW_VOTE_RADIUS * float(target_dist.max())
-    shares = tuple(
-        float(np.mean(target_dist[candidate, reference] <= near))
-        for candidate in (candidates.majority, candidates.minority)
-    )
-    return shares[1] > shares[0], shares
+    shares = {name: float(np.mean(target_dist[rows, reference] <= near)) for name, rows in candidates.maps().items()}
+    return max(shares, key=lambda name: shares[name]), shares
