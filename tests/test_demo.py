@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -98,14 +100,46 @@ def test_demo_paths_finds_the_repository_assets():
     assert [p.resolve() for p in paths] == [(ASSETS / n).resolve() for n in demo.DEMO_FILES]
 
 
+#: Regenerates the demo in a fresh interpreter: with no assets anywhere, demo_paths makes them in
+#: the cache (XDG_CACHE_HOME) and prints their paths
+_REGENERATE = """
+import sys
+from pathlib import Path
+from sirf_viewer.engine.data import demo
+demo._candidate_folders = lambda: [Path(sys.argv[1])]
+try:
+    demo.demo_paths(generate_if_missing=False)
+    sys.exit("found assets where there are none")
+except demo.DemoError as exc:
+    assert "not found" in str(exc), exc
+for path in demo.demo_paths():
+    print(path)
+"""
+
+
 @pytest.mark.slow
-def test_regeneration_is_byte_identical(tmp_path, monkeypatch):
-    """With no assets anywhere, demo_paths makes them in the cache: the same bytes as assets/."""
-    monkeypatch.setattr(demo, "_candidate_folders", lambda: [tmp_path / "nowhere"])
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    with pytest.raises(demo.DemoError, match="not found"):
-        demo.demo_paths(generate_if_missing=False)
-    made = demo.demo_paths()
+def test_regeneration_is_byte_identical(tmp_path):
+    """With no assets anywhere, demo_paths makes them in the cache: the same bytes as assets/.
+
+    In a fresh process, as the app and the CLI make them: in a process that has run other
+    pymeshlab filters before, the isotropic remeshing was once measured to give 10 other faces
+    of 9422 (the full test suite, one run of two; its results then depend on the process's
+    history, not on the inputs)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    run = subprocess.run(
+        [sys.executable, "-c", _REGENERATE, str(tmp_path / "nowhere")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    made = [Path(line) for line in run.stdout.split()]
+    assert len(made) == len(demo.DEMO_FILES)
     assert all(str(p).startswith(str(tmp_path / "cache")) for p in made)
     for path, name in zip(made, demo.DEMO_FILES):
         if path.read_bytes() == (ASSETS / name).read_bytes():
