@@ -42,7 +42,7 @@ RAW_SYNC_CAP = 0.2
 #: The majority candidate is kept without a reference when its mean orientation consistency
 #: leads the minority's by at least this much. Measured (section 16): 17 TOSCA pairs lead by
 #: 0.081-0.281 and the majority is right on all; on the dev pairs the lead is -0.017..+0.077 and
-#: the majority is wrong on 13 of the 38 (all of them below 0.03)
+#: the majority scores below its mirror image on 12 of the 38 (all of them below 0.03)
 RAW_SIDE_MARGIN = 0.05
 
 #: :func:`agreeing_side`: a candidate agrees with the reference at a point when their targets lie
