@@ -714,6 +714,7 @@ def _match_as_given(
     clock = time.perf_counter()
     report(progress, "matching", 0.0)
     confidence = None
+    candidates, quality = None, None  # raw with side functions: its one-sided maps and their report
     n_hand = _handedness_columns(descriptor, handedness_weight)
     with_sides = descriptor == "sirf" and not explicit and side_params.n_functions > 0
     if method == "raw" and not with_sides:
@@ -770,7 +771,7 @@ def _match_as_given(
                 )
             if method == "raw":
                 candidates = raw_candidates(pair, reference, sym_tgt.result())
-                matched, raw_quality = candidates.majority, raw_sides_quality(candidates)
+                matched, quality = candidates.majority, raw_sides_quality(candidates)
             else:
                 result = spectral.result()
                 matched, confidence = result.target, result.confidence
@@ -782,17 +783,16 @@ def _match_as_given(
                     progress=substage(progress, 0.9, 1.0),
                     reference=reference,
                 )
-    if method == "raw" and with_sides and candidates.in_doubt:
+    if candidates is not None and candidates.in_doubt:
         report(progress, "refining", 0.0)
         oriented = _oriented_seed(pair, f_src, f_tgt, sym_tgt.result(), reference, options, progress)
         kept, shares = agreeing_side(candidates, oriented, pair.target_dist)
         matched = candidates.maps()[kept]
-        raw_quality["raw_sides"].update(reference_agreement=shares, kept=kept)
+        quality["raw_sides"].update(reference_agreement=shares, kept=kept)
     timings["matching"] = time.perf_counter() - clock
     report(progress, "matching", 1.0)
     sparse_tgt = tgt_points[matched]
     out_src, out_tgt = sparse_src, sparse_tgt
-    quality = raw_quality if method == "raw" and with_sides else None
     if method == "refined":
         clock = time.perf_counter()
         dense, quality, matched = oriented_refinement(
