@@ -224,6 +224,8 @@ def main() -> int:
     parser.add_argument("--dump", default=None, metavar="DIR", help="save each pair's matches here (npz)")
     args = parser.parse_args()
     args.methods = [m for m in METHODS if m in args.methods.split(",")]
+    if not {"spectral", "refined"} <= set(args.methods):
+        parser.error("--methods must include spectral and refined (the refined map is compared with its seed)")
     dictionary = resolve_dictionary(args.dictionary, "sirf")
     load = os.getloadavg()
     out: dict = {"dataset": args.dataset, "every": args.every, "load_at_start": load}

@@ -136,7 +136,21 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
         if orientation.get("unoriented"):
             line += "; the refined map keeps no orientation: the seed's dense extension kept"
         lines.append(line)
+    smoothing = quality.get("smoothing")
+    if smoothing:
+        lines.append(describe_smoothing(smoothing))
     return lines
+
+
+def describe_smoothing(smoothing: dict) -> str:
+    """The ``--verbose`` line of the Dirichlet smoothing after a refinement."""
+    if not smoothing["ran"]:
+        return "smoothing: not run (the seed's dense extension is kept)"
+    verdict = "smoothed map kept" if smoothing["kept"] else "refined map kept as it was"
+    return (
+        f"smoothing: gross distortion {smoothing['score_before']:.4f} before, "
+        f"{smoothing['score_after']:.4f} after: {verdict}"
+    )
 
 
 def describe_raw_sides(sides: dict) -> str:

@@ -52,6 +52,7 @@ from sirf_viewer.engine.matching.correspondence import (
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.parallel.threads import single_threaded_blas
 from sirf_viewer.engine.matching.raw_sides import SideCandidates, agreeing_side, synchronised_candidates
+from sirf_viewer.engine.matching.smoothing import SmoothParams, smoothed_map
 from sirf_viewer.engine.matching.symmetry import (
     SideParams,
     match_raw_with_sides,
@@ -63,7 +64,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 13
+PIPELINE_VERSION = 14
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -96,6 +97,7 @@ class MatchShape(Protocol):
 
     @property
     def vertex_areas(self) -> np.ndarray: ...
+    def laplacian(self) -> tuple[sp.csr_matrix, sp.csr_matrix]: ...
     @property
     def edge_graph(self) -> sp.csr_matrix: ...
     def feature_points(
@@ -140,6 +142,9 @@ class MatchOptions:
         Seed of every random choice.
     spectral, refine : SpectralParams, RefineParams
         See :mod:`.correspondence`.
+    smooth : SmoothParams, optional
+        ``method="refined"``: the Dirichlet-smoothed ZoomOut after the refinement
+        (:mod:`.smoothing`, checked by :func:`checked_smoothing`); None: not run.
     rings : RingParams
         Rings for SI-RF (default: the paper's Nr=4, Ns=80, r=0.08); a dictionary must fit them.
     sirf : SirfOptions
@@ -168,6 +173,7 @@ class MatchOptions:
     seed: int = 0
     spectral: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05)
     refine: RefineParams = RefineParams(k_final=60)
+    smooth: Optional[SmoothParams] = SmoothParams()
     rings: RingParams = RingParams()
     sirf: SirfOptions = RECOMMENDED
     handedness_weight: float = HANDEDNESS_WEIGHT
@@ -796,7 +802,7 @@ def _match_as_given(
     if method == "refined":
         clock = time.perf_counter()
         dense, quality, matched = oriented_refinement(
-            pair, matched, confidence, sym_tgt.result(), refine_params, progress
+            pair, matched, confidence, sym_tgt.result(), refine_params, progress, options.smooth
         )
         sparse_tgt = tgt_points[matched]
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
@@ -1107,6 +1113,7 @@ def oriented_refinement(
     sym: np.ndarray,
     refine_params: RefineParams = MatchOptions().refine,
     progress: Optional[ProgressCallback] = None,
+    smooth_params: Optional[SmoothParams] = None,
 ) -> tuple[np.ndarray, dict, np.ndarray]:
     """The refined map of ``matched`` or of its mirror image, whichever keeps the orientation.
 
@@ -1125,7 +1132,8 @@ def oriented_refinement(
     stands: there a refined map can read reversed without being mirrored (its limbs reflected
     in place; michael19 -> michael5, docs/nonisometric.md section 13). Between shapes that are
     not near-isometric, a kept refined map that reads below :data:`UNORIENTED_ORIENTATION` is
-    replaced by the seed's own dense extension (section 14).
+    replaced by the seed's own dense extension (section 14). With ``smooth_params``, a kept
+    refined map then goes through :func:`checked_smoothing` (section 17).
 
     Parameters
     ----------
@@ -1133,6 +1141,7 @@ def oriented_refinement(
     matched : (n,) int64 rows of ``pair.target_points`` (the seed); confidence : (n,) float64 or None
     sym : (m,) int64 rows of ``pair.target_points``: the target's mirror symmetry on its points
     refine_params : RefineParams
+    smooth_params : SmoothParams, optional
 
     Returns
     -------
@@ -1145,7 +1154,8 @@ def oriented_refinement(
         :data:`NEAR_ISOMETRIC_DISTORTION`), ``unoriented`` (bool: the refined map read below
         :data:`UNORIENTED_ORIENTATION` and the seed's dense extension was kept; ``kept`` then
         says ``"seed"``) and, when the mirror image was refined too, ``other_orientation`` (of
-        the map not kept) and ``mirrored`` (bool: the mirror image's map was kept).
+        the map not kept) and ``mirrored`` (bool: the mirror image's map was kept); with
+        ``smooth_params``, ``"smoothing"`` (:func:`checked_smoothing`).
     matched : (n,) int64 the seed of the kept map
     """
     flipped = np.asarray(sym, dtype=np.int64)[matched]
@@ -1177,12 +1187,13 @@ def oriented_refinement(
         )
         return dense, quality, seed, mean_orientation(pair.source, pair.target, dense)
 
-    refined = {"seed": refine(matched, substage(progress, 0.0, 0.5 if doubt else 1.0))}
+    span = 1.0 if smooth_params is None else SMOOTHING_START
+    refined = {"seed": refine(matched, substage(progress, 0.0, span * (0.5 if doubt else 1.0)))}
     seed_quality = refined["seed"][1]
     distortion = float(seed_quality["mean_distortion"][seed_quality["kept"]])
     near_isometric = distortion < NEAR_ISOMETRIC_DISTORTION
     if doubt and not near_isometric:
-        refined["mirror"] = refine(flipped, substage(progress, 0.5, 1.0))
+        refined["mirror"] = refine(flipped, substage(progress, 0.5 * span, span))
     mirrored = "mirror" in refined and keeps_mirror_image(refined["seed"][3], refined["mirror"][3])
     kept = "mirror" if mirrored else "seed"
     dense, quality, seed, orientation = refined[kept]
@@ -1202,7 +1213,54 @@ def oriented_refinement(
         quality["orientation"].update(
             other_orientation=refined["mirror" if kept == "seed" else "seed"][3], mirrored=kept == "mirror"
         )
+    if smooth_params is not None:
+        dense, quality["smoothing"] = checked_smoothing(
+            pair, dense, quality["kept"], measure, smooth_params, substage(progress, span, 1.0)
+        )
     return dense, quality, seed
+
+
+#: :func:`oriented_refinement` with smoothing: the share of its progress before the smoothing
+SMOOTHING_START = 0.9
+
+
+def checked_smoothing(
+    pair: MatchedPoints,
+    dense: np.ndarray,
+    kept: str,
+    measure: "MapMeasure",
+    params: SmoothParams,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, dict]:
+    """A refined map after :func:`~.smoothing.smoothed_map`, unless that distorts it more.
+
+    The smoothed map replaces ``dense`` unless its gross-distortion share (``measure``, the
+    criterion of :func:`checked_refinement`) is higher by more than :data:`SEED_MARGIN`. The
+    seed's piecewise-constant extension (``kept == "seed"``: the refinement was judged worse
+    than its seed) is left as it is: smoothing it would make it a refined map that nothing
+    compared with the seed (on one dev pair it fell 0.02 below, docs/nonisometric.md
+    section 17).
+
+    Returns
+    -------
+    dense : (n_source_vertices,) int64
+    summary : dict
+        ``ran`` (bool), and when it ran ``score_before``, ``score_after`` (gross shares, lower
+        is better) and ``kept`` (bool: the smoothed map was kept).
+    """
+    if kept == "seed":
+        return dense, {"ran": False}
+    source, target = pair.source, pair.target
+    basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, params.k))
+    basis_t, mass_t = _eigenbasis(target, max(REFINE_EIGENPAIRS, params.k))
+    laplacians = (source.laplacian()[0], target.laplacian()[0])
+    smoothed = smoothed_map(
+        basis_s, basis_t, *laplacians, mass_s, mass_t, target.mesh.vertices, dense, params, progress
+    )
+    before, after = measure(dense)[0], measure(smoothed)[0]
+    keep = bool(after <= before + SEED_MARGIN)
+    summary = {"ran": True, "score_before": before, "score_after": after, "kept": keep}
+    return (smoothed if keep else dense), summary
 
 
 #: :func:`oriented_refinement` also refines the seed's mirror image unless the seed's mean
