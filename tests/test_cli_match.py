@@ -85,7 +85,7 @@ def test_verbose_reports_the_refinement_check(meshes, tmp_path, capsys):
     assert kept in scores
     # the exact copy keeps its orientation, and it is near-isometric
     assert "orientation: seed consistency " in text and "kept map +" in text and "(near-isometric)" in text
-    assert "smoothing: gross distortion " in text or "smoothing: not run" in text
+    assert "smoothing: not run (near-isometric shapes)" in text
 
 
 def test_verbose_line_of_the_smoothing_says_which_map_was_kept():
@@ -95,7 +95,8 @@ def test_verbose_line_of_the_smoothing_says_which_map_was_kept():
     assert describe_smoothing(report).endswith("0.0800 before, 0.0100 after: smoothed map kept")
     report.update(score_after=0.09, kept=False)
     assert describe_smoothing(report).endswith("0.0900 after: refined map kept as it was")
-    assert "not run" in describe_smoothing({"ran": False})
+    assert describe_smoothing({"ran": False, "skipped": "near-isometric"}).endswith("(near-isometric shapes)")
+    assert "dense extension" in describe_smoothing({"ran": False, "skipped": "seed kept"})
 
 
 def _fails(args, capsys, out, needle):

@@ -229,6 +229,7 @@ def test_a_weak_seed_is_not_made_worse_across_classes(tosca_dir):
     record = _evaluated(dev, "8_gorilla_01", "8_woman_07")
     assert record["quality"]["orientation"]["unoriented"] is True
     assert record["within"] > 0.6
+    assert record["quality"]["smoothing"] == {"ran": False, "skipped": "seed kept"}
 
 
 @pytest.mark.slow
@@ -240,19 +241,23 @@ def test_a_near_isometric_pair_keeps_its_sides(tosca_dir):
     orientation = record["quality"]["orientation"]
     assert orientation["near_isometric"] is True and "mirrored" not in orientation
     assert orientation["orientation"] < 0 and record["within"] > 0.9
+    assert record["quality"]["smoothing"] == {"ran": False, "skipped": "near-isometric"}
 
 
 @pytest.mark.slow
 def test_a_gorilla_seed_mirrored_as_a_whole_is_repaired(tosca_dir):
     """gorilla_02 -> man_04 (TOSCA non-isometric dev set): the seed is mirrored (0.28 within
-    0.15); its mirror image's refined map keeps the orientation and is kept."""
+    0.15); its mirror image's refined map keeps the orientation and is kept, and the smoothing
+    puts back the patches ZoomOut misplaced (0.962 / 0.065 before it, 0.986 / 0.047 after)."""
     dev = tosca_dir.parent / "tosca_nonisometric_dev"
     if not (dev / "vtx_5k").is_dir():
         pytest.skip("../shared/data/tosca_nonisometric_dev is absent")
     record = _evaluated(dev, "8_gorilla_02", "8_man_04")
     orientation = record["quality"]["orientation"]
     assert orientation["near_isometric"] is False and orientation["mirrored"] is True
-    assert record["within"] > 0.9
+    smoothing = record["quality"]["smoothing"]
+    assert smoothing["kept"] is True and smoothing["score_after"] < smoothing["score_before"]
+    assert record["within"] > 0.97 and record["mean_error"] < 0.055
 
 
 def test_result_cache_keys_change_with_the_engine_version(monkeypatch):

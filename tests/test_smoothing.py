@@ -115,11 +115,13 @@ def test_checked_smoothing_keeps_the_map_that_distorts_less(pair):
     source, target, truth = pair
     matched = MatchedPoints(source, target, *(np.zeros(1),) * 6)
     noisy = _scattered_errors(truth, 0.15, seed=4)
-    dense, summary = checked_smoothing(matched, noisy, "zoomout", _Measure(truth), PARAMS)
+    dense, summary = checked_smoothing(matched, noisy, "zoomout", False, _Measure(truth), PARAMS)
     assert summary["ran"] and summary["kept"] and summary["score_after"] < summary["score_before"]
     assert np.mean(dense == truth) > 0.9
-    dense, summary = checked_smoothing(matched, noisy, "zoomout", _Measure(truth, reverse=True), PARAMS)
+    dense, summary = checked_smoothing(matched, noisy, "zoomout", False, _Measure(truth, reverse=True), PARAMS)
     assert summary["ran"] and not summary["kept"]
     assert np.array_equal(dense, noisy)
-    dense, summary = checked_smoothing(matched, noisy, "seed", _Measure(truth), PARAMS)
-    assert summary == {"ran": False} and np.array_equal(dense, noisy)
+    dense, summary = checked_smoothing(matched, noisy, "seed", False, _Measure(truth), PARAMS)
+    assert summary == {"ran": False, "skipped": "seed kept"} and np.array_equal(dense, noisy)
+    dense, summary = checked_smoothing(matched, noisy, "zoomout", True, _Measure(truth), PARAMS)
+    assert summary == {"ran": False, "skipped": "near-isometric"} and np.array_equal(dense, noisy)

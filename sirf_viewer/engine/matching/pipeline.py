@@ -1215,7 +1215,7 @@ def oriented_refinement(
         )
     if smooth_params is not None:
         dense, quality["smoothing"] = checked_smoothing(
-            pair, dense, quality["kept"], measure, smooth_params, substage(progress, span, 1.0)
+            pair, dense, quality["kept"], near_isometric, measure, smooth_params, substage(progress, span, 1.0)
         )
     return dense, quality, seed
 
@@ -1228,28 +1228,34 @@ def checked_smoothing(
     pair: MatchedPoints,
     dense: np.ndarray,
     kept: str,
+    near_isometric: bool,
     measure: "MapMeasure",
     params: SmoothParams,
     progress: Optional[ProgressCallback] = None,
 ) -> tuple[np.ndarray, dict]:
     """A refined map after :func:`~.smoothing.smoothed_map`, unless that distorts it more.
 
-    The smoothed map replaces ``dense`` unless its gross-distortion share (``measure``, the
+    Only between shapes that are not near-isometric (``near_isometric``: the seed's refined map
+    distorts distances by less than :data:`NEAR_ISOMETRIC_DISTORTION`, see
+    :func:`oriented_refinement`): there ZoomOut misplaces patches of limbs, which the smoothing
+    puts back; between near-isometric shapes the refined map is already right and the smoothing
+    only moved it (TOSCA: mean error 0.0127 -> 0.0130 on 12 pairs, docs/nonisometric.md section
+    17). The smoothed map replaces ``dense`` unless its gross-distortion share (``measure``, the
     criterion of :func:`checked_refinement`) is higher by more than :data:`SEED_MARGIN`. The
     seed's piecewise-constant extension (``kept == "seed"``: the refinement was judged worse
     than its seed) is left as it is: smoothing it would make it a refined map that nothing
-    compared with the seed (on one dev pair it fell 0.02 below, docs/nonisometric.md
-    section 17).
+    compared with the seed (on one dev pair it fell 0.02 below).
 
     Returns
     -------
     dense : (n_source_vertices,) int64
     summary : dict
-        ``ran`` (bool), and when it ran ``score_before``, ``score_after`` (gross shares, lower
-        is better) and ``kept`` (bool: the smoothed map was kept).
+        ``ran`` (bool), ``skipped`` (why it did not run: ``"near-isometric"`` or ``"seed kept"``)
+        or, when it ran, ``score_before``, ``score_after`` (gross shares, lower is better) and
+        ``kept`` (bool: the smoothed map was kept).
     """
-    if kept == "seed":
-        return dense, {"ran": False}
+    if near_isometric or kept == "seed":
+        return dense, {"ran": False, "skipped": "near-isometric" if near_isometric else "seed kept"}
     source, target = pair.source, pair.target
     basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, params.k))
     basis_t, mass_t = _eigenbasis(target, max(REFINE_EIGENPAIRS, params.k))

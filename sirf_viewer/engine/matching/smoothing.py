@@ -60,11 +60,19 @@ class SmoothParams:
         normalised; 2 let the coordinates override the spectral term on some dev pairs).
     k : int
         Eigenvectors of the functional map (the refinement's final basis size).
+    max_target_samples : int
+        Every iteration but the last searches at most this many target vertices (a seeded
+        random subset, as ZoomOut's iterations do, :class:`~.correspondence.RefineParams`);
+        the last one searches all of them. Meshes up to this size are not subsampled.
+    seed : int
+        For that subset.
     """
 
     stiffness: float = 30.0
     weights: tuple[float, ...] = (1.0,) * 5
     k: int = 60
+    max_target_samples: int = 6000
+    seed: int = 0
 
 
 def smoothed_map(
@@ -117,12 +125,17 @@ def smoothed_map(
     coords = _normalised_coordinates(target_positions, target_mass)
     smooth_source = _smoothing(source_laplacian, source_mass, params.stiffness)
     reference_coords = _smoothing(target_laplacian, target_mass, params.stiffness)(coords)
+    subset = np.arange(n_target)
+    if n_target > params.max_target_samples:
+        rng = np.random.default_rng(params.seed)
+        subset = np.sort(rng.choice(n_target, params.max_target_samples, replace=False))
     for it, weight in enumerate(params.weights):
         report(progress, "smoothing", it / len(params.weights))
         C = _fit_map(phi_s, phi_t[mapping], np.asarray(source_mass))
         query = np.hstack([phi_s, weight * smooth_source(coords[mapping])])
-        reference = np.hstack([phi_t @ C.T, weight * reference_coords])
-        mapping = _nearest_embedding(query, reference)
+        rows = subset if it < len(params.weights) - 1 else np.arange(n_target)
+        reference = np.hstack([phi_t[rows] @ C.T, weight * reference_coords[rows]])
+        mapping = rows[_nearest_embedding(query, reference)]
     report(progress, "smoothing", 1.0)
     return mapping
 
