@@ -245,6 +245,9 @@ def test_eval_progress_marks_the_orientation_decisions():
     assert orientation_marks({"quality": {"orientation": {"mirrored": True}}}) == " [mirror image kept]"
     assert orientation_marks({"quality": {"orientation": {"unoriented": True}}}) == " [unoriented: seed kept]"
     assert orientation_marks({}) == ""
+    smoothed = {"quality": {"orientation": {"mirrored": True}, "smoothing": {"ran": True, "kept": True}}}
+    assert orientation_marks(smoothed) == " [mirror image kept] [smoothed]"
+    assert orientation_marks({"quality": {"smoothing": {"ran": False, "skipped": "near-isometric"}}}) == ""
 
 
 def test_verbose_lines_name_every_orientation_decision():

@@ -259,13 +259,17 @@ def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
 
 def orientation_marks(record: dict) -> str:
     """`` [mirror image kept]`` / `` [unoriented: seed kept]`` when the orientation decision
-    (``record["quality"]["orientation"]``) switched the refined map, else ``""``."""
-    orientation = record.get("quality", {}).get("orientation", {})
+    (``record["quality"]["orientation"]``) switched the refined map, and `` [smoothed]`` when the
+    Dirichlet smoothing's map was kept (``record["quality"]["smoothing"]``), else ``""``."""
+    quality = record.get("quality", {})
+    orientation = quality.get("orientation", {})
     marks = [
         text
         for key, text in (("mirrored", "mirror image kept"), ("unoriented", "unoriented: seed kept"))
         if orientation.get(key)
     ]
+    if quality.get("smoothing", {}).get("kept"):
+        marks.append("smoothed")
     return "".join(f" [{text}]" for text in marks)
 
 
