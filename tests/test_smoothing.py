@@ -95,6 +95,9 @@ def test_smoothing_checks_its_inputs(pair):
         _smooth(source, target, truth[:-1])
     with pytest.raises(CorrespondenceError):
         _smooth(source, target, truth + truth.size)
+    for bad in (SmoothParams(weights=(), k=40), SmoothParams(stiffness=0.0, k=40)):
+        with pytest.raises(CorrespondenceError):
+            _smooth(source, target, truth, bad)
 
 
 class _Measure:

@@ -1255,6 +1255,7 @@ def checked_smoothing(
         ``kept`` (bool: the smoothed map was kept).
     """
     if near_isometric or kept == "seed":
+        report(progress, "smoothing", 1.0)
         return dense, {"ran": False, "skipped": "near-isometric" if near_isometric else "seed kept"}
     source, target = pair.source, pair.target
     basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, params.k))

@@ -117,6 +117,8 @@ def smoothed_map(
     n_target = target_basis.shape[0]
     if mapping.shape != (source_basis.shape[0],) or k < 1:
         raise CorrespondenceError("smoothing needs one target vertex per source vertex and a basis")
+    if not params.weights or not params.stiffness > 0:
+        raise CorrespondenceError("smoothing needs at least one iteration and a positive stiffness")
     if mapping.size and (mapping.min() < 0 or mapping.max() >= n_target):
         raise CorrespondenceError(f"smoothing: map values must be target vertices 0..{n_target - 1}")
     area_s, area_t = float(np.sum(source_mass)), float(np.sum(target_mass))
