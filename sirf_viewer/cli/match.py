@@ -146,7 +146,7 @@ def describe_smoothing(smoothing: dict) -> str:
     """The ``--verbose`` line of the Dirichlet smoothing after a refinement."""
     if not smoothing["ran"]:
         why = {"near-isometric": "near-isometric shapes", "seed kept": "the seed's dense extension is kept"}
-        return f"smoothing: not run ({why.get(smoothing.get('skipped'), smoothing.get('skipped'))})"
+        return f"smoothing: not run ({why[smoothing['skipped']]})"
     verdict = "smoothed map kept" if smoothing["kept"] else "refined map kept as it was"
     return (
         f"smoothing: gross distortion {smoothing['score_before']:.4f} before, "

@@ -53,8 +53,9 @@ class SmoothParams:
         Weight of staying close to the pulled-back coordinates against their Dirichlet energy,
         on the unit-area source (dimensionless; larger smooths less). The smoothing damps a
         Laplace-Beltrami eigenfunction of eigenvalue ``lambda`` (unit area) by
-        ``stiffness / (stiffness + lambda)`` (Weyl: ``lambda_k ~ 4 pi k``). 10 moved the maps
-        of the development pairs too far, 30-50 gave the same (section 17).
+        ``stiffness / (stiffness + lambda)`` (Weyl: ``lambda_k ~ 4 pi k``). With the paper's
+        comparison, 10 moved the maps of the development pairs too far and 30 and 50 gave the
+        same (docs/nonisometric.md, section 17).
     weights : tuple of float
         Weight of the coordinate term against the spectral term, one per iteration (both
         normalised; 2 let the coordinates override the spectral term on some dev pairs).
