@@ -99,6 +99,23 @@ def test_verbose_line_of_the_smoothing_says_which_map_was_kept():
     assert "dense extension" in describe_smoothing({"ran": False, "skipped": "seed kept"})
 
 
+def test_verbose_line_of_the_mirrored_parts_says_what_was_flipped():
+    from sirf_viewer.cli.match import describe_mirrored_parts
+
+    taken = {"parts": [0.1, 0.05], "scores": [0.03, 0.06], "flipped": 0.1}
+    last = {"parts": [0.05], "scores": [0.04], "flipped": None}
+    report = {"score_before": 0.07, "score_after": 0.03, "flipped": 0.1, "rounds": [taken, last]}
+    line = describe_mirrored_parts(report)
+    assert line.startswith("mirrored parts: 1 part(s) flipped to their mirror image (10.0% of the source vertices")
+    assert line.endswith("3 tried), gross distortion 0.0700 -> 0.0300")
+    report.update(rounds=[last], flipped=0.0, score_after=0.07)
+    assert describe_mirrored_parts(report).endswith(
+        "1 unoriented part(s) tried, none flipped (none lowered the gross distortion)"
+    )
+    report.update(rounds=[{"parts": [], "scores": [], "flipped": None}])
+    assert describe_mirrored_parts(report) == "mirrored parts: no part of the map reads unoriented"
+
+
 def _fails(args, capsys, out, needle):
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -248,6 +265,11 @@ def test_eval_progress_marks_the_orientation_decisions():
     smoothed = {"quality": {"orientation": {"mirrored": True}, "smoothing": {"ran": True, "kept": True}}}
     assert orientation_marks(smoothed) == " [mirror image kept] [smoothed]"
     assert orientation_marks({"quality": {"smoothing": {"ran": False, "skipped": "near-isometric"}}}) == ""
+    rounds = [{"flipped": 0.1}, {"flipped": 0.05}, {"flipped": None}]
+    flipped = {"quality": {"smoothing": {"ran": True, "kept": True}, "mirrored_parts": {"rounds": rounds}}}
+    assert orientation_marks(flipped) == " [smoothed] [2 parts flipped]"
+    flipped["quality"]["mirrored_parts"]["rounds"] = rounds[1:]
+    assert orientation_marks(flipped) == " [smoothed] [1 part flipped]"
 
 
 def test_verbose_lines_name_every_orientation_decision():

@@ -219,6 +219,47 @@ def test_an_unoriented_refined_map_gives_way_to_the_seed(monkeypatch):
     assert np.array_equal(dense, pair.target_points[seed][nearest_points(pair.source.edge_graph, pair.source_points)])
 
 
+def test_mirrored_parts_run_after_a_smoothing_that_ran(monkeypatch):
+    """checked_part_flips follows the smoothing only where the smoothing ran (shapes not
+    near-isometric, a refined map kept); its summary is reported, and the map it returns is the
+    smoothed map unless a flip scored lower."""
+    import sirf_viewer.engine.matching.pipeline as pipeline
+    from sirf_viewer.engine.matching.mirrored_parts import PartFlipParams
+    from sirf_viewer.engine.matching.smoothing import SmoothParams
+
+    pair, sym, right, _, _, _ = _demo_mirror_case()
+    smooth, parts = SmoothParams(), PartFlipParams()
+    _, quality, _ = pipeline.oriented_refinement(pair, right, None, sym, smooth_params=smooth, part_params=parts)
+    assert quality["smoothing"]["ran"] is False and "mirrored_parts" not in quality  # near-isometric
+    monkeypatch.setattr(pipeline, "NEAR_ISOMETRIC_DISTORTION", 0.0)
+    smoothed, quality, _ = pipeline.oriented_refinement(pair, right, None, sym, smooth_params=smooth)
+    assert quality["smoothing"]["ran"] is True and "mirrored_parts" not in quality
+    dense, quality, _ = pipeline.oriented_refinement(pair, right, None, sym, smooth_params=smooth, part_params=parts)
+    summary = quality["mirrored_parts"]
+    assert summary["score_before"] == pytest.approx(
+        quality["smoothing"]["score_after" if quality["smoothing"]["kept"] else "score_before"]
+    )
+    assert summary["score_after"] <= summary["score_before"]
+    if summary["flipped"] == 0.0:
+        assert np.array_equal(dense, smoothed)
+    else:
+        assert summary["score_after"] < summary["score_before"] - parts.margin
+
+
+@pytest.mark.slow
+def test_a_part_mapped_to_its_mirror_image_is_flipped_back(tosca_dir):
+    """gorilla_01 -> woman_04: the smoothed map is right but for parts on the mirror side
+    (0.912 within 0.15, 1.000 with mirror matches forgiven); flipping them back lowers the gross
+    distortion and puts them right (0.991 / 0.040)."""
+    dev = tosca_dir.parent / "tosca_nonisometric_dev"
+    if not (dev / "vtx_5k").is_dir():
+        pytest.skip("../shared/data/tosca_nonisometric_dev is absent")
+    record = _evaluated(dev, "8_gorilla_01", "8_woman_04")
+    parts = record["quality"]["mirrored_parts"]
+    assert parts["flipped"] > 0.05 and parts["score_after"] < parts["score_before"] - 0.02
+    assert record["within"] > 0.98 and record["mean_error"] < 0.045
+
+
 @pytest.mark.slow
 def test_a_weak_seed_is_not_made_worse_across_classes(tosca_dir):
     """gorilla_01 -> woman_07: the checked refinement's best candidate from a weak seed (0.62)
@@ -230,6 +271,7 @@ def test_a_weak_seed_is_not_made_worse_across_classes(tosca_dir):
     assert record["quality"]["orientation"]["unoriented"] is True
     assert record["within"] > 0.6
     assert record["quality"]["smoothing"] == {"ran": False, "skipped": "seed kept"}
+    assert "mirrored_parts" not in record["quality"]
 
 
 @pytest.mark.slow
@@ -257,6 +299,7 @@ def test_a_gorilla_seed_mirrored_as_a_whole_is_repaired(tosca_dir):
     assert orientation["near_isometric"] is False and orientation["mirrored"] is True
     smoothing = record["quality"]["smoothing"]
     assert smoothing["kept"] is True and smoothing["score_after"] < smoothing["score_before"]
+    assert record["quality"]["mirrored_parts"]["flipped"] == 0.0  # no part scored better flipped
     assert record["within"] > 0.97 and record["mean_error"] < 0.055
 
 

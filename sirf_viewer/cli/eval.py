@@ -259,8 +259,10 @@ def load_optional_dictionary(path: Optional[str], descriptors: Sequence[str]):
 
 def orientation_marks(record: dict) -> str:
     """`` [mirror image kept]`` / `` [unoriented: seed kept]`` when the orientation decision
-    (``record["quality"]["orientation"]``) switched the refined map, and `` [smoothed]`` when the
-    Dirichlet smoothing's map was kept (``record["quality"]["smoothing"]``), else ``""``."""
+    (``record["quality"]["orientation"]``) switched the refined map, `` [smoothed]`` when the
+    Dirichlet smoothing's map was kept (``record["quality"]["smoothing"]``) and `` [N parts
+    flipped]`` when mirrored parts were flipped back (``record["quality"]["mirrored_parts"]``),
+    else ``""``."""
     quality = record.get("quality", {})
     orientation = quality.get("orientation", {})
     marks = [
@@ -270,6 +272,9 @@ def orientation_marks(record: dict) -> str:
     ]
     if quality.get("smoothing", {}).get("kept"):
         marks.append("smoothed")
+    flipped = sum(r["flipped"] is not None for r in quality.get("mirrored_parts", {}).get("rounds", []))
+    if flipped:
+        marks.append(f"{flipped} part{'s' if flipped > 1 else ''} flipped")
     return "".join(f" [{text}]" for text in marks)
 
 

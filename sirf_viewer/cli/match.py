@@ -139,6 +139,9 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
     smoothing = quality.get("smoothing")
     if smoothing:
         lines.append(describe_smoothing(smoothing))
+    parts = quality.get("mirrored_parts")
+    if parts:
+        lines.append(describe_mirrored_parts(parts))
     return lines
 
 
@@ -151,6 +154,20 @@ def describe_smoothing(smoothing: dict) -> str:
     return (
         f"smoothing: gross distortion {smoothing['score_before']:.4f} before, "
         f"{smoothing['score_after']:.4f} after: {verdict}"
+    )
+
+
+def describe_mirrored_parts(parts: dict) -> str:
+    """The ``--verbose`` line of the mirrored-part flips after the smoothing."""
+    tried = sum(len(round_["parts"]) for round_ in parts["rounds"])
+    flipped = sum(round_["flipped"] is not None for round_ in parts["rounds"])
+    if not tried:
+        return "mirrored parts: no part of the map reads unoriented"
+    if not flipped:
+        return f"mirrored parts: {tried} unoriented part(s) tried, none flipped (none lowered the gross distortion)"
+    return (
+        f"mirrored parts: {flipped} part(s) flipped to their mirror image ({100 * parts['flipped']:.1f}% of the "
+        f"source vertices; {tried} tried), gross distortion {parts['score_before']:.4f} -> {parts['score_after']:.4f}"
     )
 
 

@@ -52,7 +52,8 @@ from sirf_viewer.engine.matching.correspondence import (
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.parallel.threads import single_threaded_blas
 from sirf_viewer.engine.matching.raw_sides import SideCandidates, agreeing_side, synchronised_candidates
-from sirf_viewer.engine.matching.smoothing import SmoothParams, smoothed_map
+from sirf_viewer.engine.matching.mirrored_parts import PartFlipParams, flip_mirrored_parts, symmetry_map
+from sirf_viewer.engine.matching.smoothing import SmoothParams, smoothed_map, smoothing_filter
 from sirf_viewer.engine.matching.symmetry import (
     SideParams,
     match_raw_with_sides,
@@ -64,7 +65,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 14
+PIPELINE_VERSION = 15
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -145,6 +146,10 @@ class MatchOptions:
     smooth : SmoothParams, optional
         ``method="refined"``: the Dirichlet-smoothed ZoomOut after the refinement
         (:mod:`.smoothing`, checked by :func:`checked_smoothing`); None: not run.
+    mirrored_parts : PartFlipParams, optional
+        ``method="refined"``, after a smoothing that ran: parts of the map that went to their
+        mirror image are flipped back where that scores better (:mod:`.mirrored_parts`,
+        :func:`checked_part_flips`); None: not run.
     rings : RingParams
         Rings for SI-RF (default: the paper's Nr=4, Ns=80, r=0.08); a dictionary must fit them.
     sirf : SirfOptions
@@ -174,6 +179,7 @@ class MatchOptions:
     spectral: SpectralParams = SpectralParams(n_candidates=10, sigma=0.05)
     refine: RefineParams = RefineParams(k_final=60)
     smooth: Optional[SmoothParams] = SmoothParams()
+    mirrored_parts: Optional[PartFlipParams] = PartFlipParams()
     rings: RingParams = RingParams()
     sirf: SirfOptions = RECOMMENDED
     handedness_weight: float = HANDEDNESS_WEIGHT
@@ -802,7 +808,14 @@ def _match_as_given(
     if method == "refined":
         clock = time.perf_counter()
         dense, quality, matched = oriented_refinement(
-            pair, matched, confidence, sym_tgt.result(), refine_params, progress, options.smooth
+            pair,
+            matched,
+            confidence,
+            sym_tgt.result(),
+            refine_params,
+            progress,
+            options.smooth,
+            options.mirrored_parts,
         )
         sparse_tgt = tgt_points[matched]
         out_src = source_vertices if explicit else np.arange(source.mesh.n_vertices, dtype=np.int64)
@@ -1114,6 +1127,7 @@ def oriented_refinement(
     refine_params: RefineParams = MatchOptions().refine,
     progress: Optional[ProgressCallback] = None,
     smooth_params: Optional[SmoothParams] = None,
+    part_params: Optional[PartFlipParams] = None,
 ) -> tuple[np.ndarray, dict, np.ndarray]:
     """The refined map of ``matched`` or of its mirror image, whichever keeps the orientation.
 
@@ -1133,7 +1147,8 @@ def oriented_refinement(
     in place; michael19 -> michael5, docs/nonisometric.md section 13). Between shapes that are
     not near-isometric, a kept refined map that reads below :data:`UNORIENTED_ORIENTATION` is
     replaced by the seed's own dense extension (section 14). With ``smooth_params``, a kept
-    refined map then goes through :func:`checked_smoothing` (section 17).
+    refined map then goes through :func:`checked_smoothing` (section 17) and, with
+    ``part_params`` when the smoothing ran, :func:`checked_part_flips` (section 18).
 
     Parameters
     ----------
@@ -1142,6 +1157,7 @@ def oriented_refinement(
     sym : (m,) int64 rows of ``pair.target_points``: the target's mirror symmetry on its points
     refine_params : RefineParams
     smooth_params : SmoothParams, optional
+    part_params : PartFlipParams, optional
 
     Returns
     -------
@@ -1155,7 +1171,8 @@ def oriented_refinement(
         :data:`UNORIENTED_ORIENTATION` and the seed's dense extension was kept; ``kept`` then
         says ``"seed"``) and, when the mirror image was refined too, ``other_orientation`` (of
         the map not kept) and ``mirrored`` (bool: the mirror image's map was kept); with
-        ``smooth_params``, ``"smoothing"`` (:func:`checked_smoothing`).
+        ``smooth_params``, ``"smoothing"`` (:func:`checked_smoothing`); when
+        :func:`checked_part_flips` ran, ``"mirrored_parts"``.
     matched : (n,) int64 the seed of the kept map
     """
     flipped = np.asarray(sym, dtype=np.int64)[matched]
@@ -1214,14 +1231,68 @@ def oriented_refinement(
             other_orientation=refined["mirror" if kept == "seed" else "seed"][3], mirrored=kept == "mirror"
         )
     if smooth_params is not None:
+        parts_start = 1.0 if part_params is None else PARTS_START
         dense, quality["smoothing"] = checked_smoothing(
-            pair, dense, quality["kept"], near_isometric, measure, smooth_params, substage(progress, span, 1.0)
+            pair, dense, quality["kept"], near_isometric, measure, smooth_params, substage(progress, span, parts_start)
         )
+        if part_params is not None and quality["smoothing"]["ran"]:
+            dense, quality["mirrored_parts"] = checked_part_flips(
+                pair, dense, sym, measure, smooth_params, part_params, substage(progress, parts_start, 1.0)
+            )
     return dense, quality, seed
 
 
 #: :func:`oriented_refinement` with smoothing: the share of its progress before the smoothing
 SMOOTHING_START = 0.9
+
+#: ... and before :func:`checked_part_flips`
+PARTS_START = 0.93
+
+
+def checked_part_flips(
+    pair: MatchedPoints,
+    dense: np.ndarray,
+    sym: np.ndarray,
+    measure: "MapMeasure",
+    smooth_params: SmoothParams,
+    params: PartFlipParams,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[np.ndarray, dict]:
+    """A smoothed map with its mirrored parts flipped back (:func:`~.mirrored_parts.flip_mirrored_parts`).
+
+    Run after :func:`checked_smoothing` ran (shapes that are not near-isometric, a refined map
+    kept). ``sym`` (m,) int64 rows of ``pair.target_points`` is the target's self-symmetry on its
+    points; each flipped map is smoothed again with ``smooth_params`` and judged by the
+    refinement check's gross-distortion share (``measure``). Returns the map and the summary of
+    :func:`~.mirrored_parts.flip_mirrored_parts`.
+    """
+    source, target = pair.source, pair.target
+    k = max(REFINE_EIGENPAIRS, smooth_params.k)
+    basis_s, mass_s = _eigenbasis(source, k)
+    basis_t, mass_t = _eigenbasis(target, k)
+    laplacians = (source.laplacian()[0], target.laplacian()[0])
+
+    def resmooth(mapping: np.ndarray, part: Optional[ProgressCallback]) -> np.ndarray:
+        return smoothed_map(
+            basis_s, basis_t, *laplacians, mass_s, mass_t, target.mesh.vertices, mapping, smooth_params, part
+        )
+
+    def orientation_of(mapping: np.ndarray) -> np.ndarray:
+        return map_orientation(
+            source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, mapping
+        )
+
+    return flip_mirrored_parts(
+        dense,
+        symmetry_map(target.edge_graph, pair.target_points, sym),
+        source.edge_graph,
+        orientation_of,
+        smoothing_filter(laplacians[0], mass_s, params.stiffness),
+        resmooth,
+        lambda mapping: measure(mapping)[0],
+        params,
+        progress,
+    )
 
 
 def checked_smoothing(

@@ -126,8 +126,8 @@ def smoothed_map(
     phi_s = source_basis[:, :k] * np.sqrt(area_s / k)
     phi_t = target_basis[:, :k] * np.sqrt(area_t / k)
     coords = _normalised_coordinates(target_positions, target_mass)
-    smooth_source = _smoothing(source_laplacian, source_mass, params.stiffness)
-    reference_coords = _smoothing(target_laplacian, target_mass, params.stiffness)(coords)
+    smooth_source = smoothing_filter(source_laplacian, source_mass, params.stiffness)
+    reference_coords = smoothing_filter(target_laplacian, target_mass, params.stiffness)(coords)
     subset = np.arange(n_target)
     if n_target > params.max_target_samples:
         rng = np.random.default_rng(params.seed)
@@ -143,7 +143,7 @@ def smoothed_map(
     return mapping
 
 
-def _smoothing(laplacian: sp.spmatrix, mass: np.ndarray, stiffness: float):
+def smoothing_filter(laplacian: sp.spmatrix, mass: np.ndarray, stiffness: float):
     """``values (n, d) -> Y (n, d)`` with ``(L + stiffness M) Y = stiffness M values`` on the
     unit-area shape (one sparse LU factorisation, reused for every call)."""
     unit_mass = sp.diags(np.asarray(mass, dtype=np.float64) / float(np.sum(mass)))
