@@ -99,6 +99,19 @@ def test_verbose_line_of_the_smoothing_says_which_map_was_kept():
     assert "dense extension" in describe_smoothing({"ran": False, "skipped": "seed kept"})
 
 
+def test_verbose_line_of_the_seed_rivals_names_the_kept_map():
+    from sirf_viewer.cli.match import describe_quality, describe_seed_rivals
+
+    rivals = {"seed_score": 0.1367, "scores": {"zoomout": 0.1139, "reoriented": 0.0426}, "kept": "reoriented"}
+    rivals["orientations"] = {"zoomout": 0.42, "reoriented": 0.399}
+    line = describe_seed_rivals(rivals)
+    assert line.startswith("seed rivals: gross distortion of the seed 0.1367; finished candidates (orientation): ")
+    assert line.endswith("zoomout 0.1139 (+0.42), reoriented 0.0426 (+0.40): reoriented kept")
+    assert describe_seed_rivals(dict(rivals, kept="seed")).endswith(": seed kept")
+    quality = {"criterion": "c", "scores": {"seed": 0.1}, "kept": "reoriented", "seed_rivals": rivals}
+    assert line in describe_quality(quality)
+
+
 def test_verbose_line_of_the_mirrored_parts_says_what_was_flipped():
     from sirf_viewer.cli.match import describe_mirrored_parts
 

@@ -106,6 +106,22 @@ def test_a_mirrored_part_reads_unoriented_and_is_found(shape):
     assert low_orientation_parts(analysis.edge_graph, orientation_of(broken), smooth, tiny) == []
 
 
+def test_at_most_max_parts_are_tried_the_largest_first(shape):
+    analysis, mirror = shape
+    V = analysis.mesh.vertices
+    two = np.arange(V.shape[0])
+    caps = [V[:, 0] > 0.9, V[:, 0] < -1.1]  # the two ends, of different sizes, sent to their mirror images
+    for cap in caps:
+        two[cap] = mirror[cap]
+    orientation_of, smooth, _ = _tools(analysis)
+    parts = low_orientation_parts(analysis.edge_graph, orientation_of(two), smooth, PartFlipParams())
+    assert len(parts) == 2 and parts[0].size >= parts[1].size
+    largest = low_orientation_parts(analysis.edge_graph, orientation_of(two), smooth, PartFlipParams(max_parts=1))
+    assert len(largest) == 1 and np.array_equal(largest[0], parts[0])
+    with pytest.raises(CorrespondenceError, match="part flip"):
+        PartFlipParams(max_parts=0)
+
+
 def test_the_mirrored_part_is_flipped_back(shape):
     analysis, mirror = shape
     identity, broken, part = _half_mirrored(analysis, mirror)

@@ -246,6 +246,43 @@ def test_mirrored_parts_run_after_a_smoothing_that_ran(monkeypatch):
         assert summary["score_after"] < summary["score_before"] - parts.margin
 
 
+def test_a_kept_seed_gives_way_only_to_a_clearly_better_finished_candidate(monkeypatch):
+    """When the seed is kept between shapes that are not near-isometric, every refined candidate
+    is smoothed, has its mirrored parts flipped back and is compared with the seed again; it
+    replaces the seed only when clearly oriented and lower by more than RIVAL_MARGIN."""
+    import sirf_viewer.engine.matching.pipeline as pipeline
+    from sirf_viewer.engine.matching.correspondence import nearest_points
+    from sirf_viewer.engine.matching.mirrored_parts import PartFlipParams
+    from sirf_viewer.engine.matching.smoothing import SmoothParams
+
+    pair, sym, right, _, _, _ = _demo_mirror_case()
+    monkeypatch.setattr(pipeline, "NEAR_ISOMETRIC_DISTORTION", 0.0)
+    monkeypatch.setattr(pipeline, "UNORIENTED_ORIENTATION", 1.5)  # the refined map gives way to the seed
+
+    def run():
+        return pipeline.oriented_refinement(
+            pair, right, None, sym, smooth_params=SmoothParams(), part_params=PartFlipParams()
+        )
+
+    monkeypatch.setattr(pipeline, "RIVAL_MARGIN", 1.0)  # no candidate can win
+    dense, quality, seed = run()
+    rivals = quality["seed_rivals"]
+    assert quality["kept"] == "seed" and rivals["kept"] == "seed"
+    assert set(rivals["scores"]) == set(rivals["orientations"]) >= {"zoomout", "zoomout-all"}
+    extension = pair.target_points[seed][nearest_points(pair.source.edge_graph, pair.source_points)]
+    assert np.array_equal(dense, extension)
+    assert quality["smoothing"] == {"ran": False, "skipped": "seed kept"} and "mirrored_parts" not in quality
+    monkeypatch.setattr(pipeline, "RIVAL_MARGIN", -1.0)  # any clearly oriented candidate wins
+    dense, quality, _ = run()
+    rivals = quality["seed_rivals"]
+    oriented = {n for n, o in rivals["orientations"].items() if o >= pipeline.MIRROR_MIN_ORIENTATION}
+    assert oriented, "the demo's refined maps keep the orientation"
+    best = min(oriented, key=lambda n: (rivals["scores"][n], n))
+    assert quality["kept"] == rivals["kept"] == best and not np.array_equal(dense, extension)
+    assert quality["smoothing"]["ran"] is True and "mirrored_parts" in quality
+    assert quality["mirrored_parts"]["score_after"] == pytest.approx(rivals["scores"][best])
+
+
 @pytest.mark.slow
 def test_a_part_mapped_to_its_mirror_image_is_flipped_back(tosca_dir):
     """gorilla_01 -> woman_04: the smoothed map is right but for parts on the mirror side
@@ -272,6 +309,24 @@ def test_a_weak_seed_is_not_made_worse_across_classes(tosca_dir):
     assert record["within"] > 0.6
     assert record["quality"]["smoothing"] == {"ran": False, "skipped": "seed kept"}
     assert "mirrored_parts" not in record["quality"]
+    # no finished candidate keeps the orientation clearly (0.10-0.15), so none replaces the seed
+    rivals = record["quality"]["seed_rivals"]
+    assert rivals["kept"] == "seed" and max(rivals["orientations"].values()) < 0.25
+
+
+@pytest.mark.slow
+def test_a_kept_seed_gives_way_to_a_finished_candidate_across_classes(tosca_dir):
+    """gorilla_02 -> woman_09: the check keeps the seed (0.795 within 0.15) over the unfinished
+    candidates; finished (smoothed, mirrored parts flipped back), the reoriented candidate is far
+    less distorted (0.043 against the seed's 0.137) and right (0.890 / 0.072)."""
+    dev = tosca_dir.parent / "tosca_nonisometric_dev"
+    if not (dev / "vtx_5k").is_dir():
+        pytest.skip("../shared/data/tosca_nonisometric_dev is absent")
+    record = _evaluated(dev, "8_gorilla_02", "8_woman_09")
+    rivals = record["quality"]["seed_rivals"]
+    assert rivals["kept"] != "seed" and record["quality"]["kept"] == rivals["kept"]
+    assert rivals["scores"][rivals["kept"]] < rivals["seed_score"] - 0.03
+    assert record["within"] > 0.85 and record["mean_error"] < 0.09
 
 
 @pytest.mark.slow

@@ -136,6 +136,9 @@ def describe_quality(quality: Optional[dict]) -> list[str]:
         if orientation.get("unoriented"):
             line += "; the refined map keeps no orientation: the seed's dense extension kept"
         lines.append(line)
+    rivals = quality.get("seed_rivals")
+    if rivals:
+        lines.append(describe_seed_rivals(rivals))
     smoothing = quality.get("smoothing")
     if smoothing:
         lines.append(describe_smoothing(smoothing))
@@ -154,6 +157,18 @@ def describe_smoothing(smoothing: dict) -> str:
     return (
         f"smoothing: gross distortion {smoothing['score_before']:.4f} before, "
         f"{smoothing['score_after']:.4f} after: {verdict}"
+    )
+
+
+def describe_seed_rivals(rivals: dict) -> str:
+    """The ``--verbose`` line of the refined candidates finished and compared again with a kept seed."""
+    finished = ", ".join(
+        f"{name} {score:.4f} ({rivals['orientations'][name]:+.2f})" for name, score in rivals["scores"].items()
+    )
+    verdict = "seed kept" if rivals["kept"] == "seed" else f"{rivals['kept']} kept"
+    return (
+        f"seed rivals: gross distortion of the seed {rivals['seed_score']:.4f}; finished candidates "
+        f"(orientation): {finished}: {verdict}"
     )
 
 

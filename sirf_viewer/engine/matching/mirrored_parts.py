@@ -56,6 +56,10 @@ class PartFlipParams:
         shares: 0.005 is ~220 of the 44850 probe pairs).
     max_rounds : int
         At most this many parts are flipped, one per round.
+    max_parts : int
+        At most this many parts, the largest, are tried per round (each costs a smoothing and a
+        score; the right parts of the development pairs' maps gave 2-4 candidates a round,
+        maps that keep no orientation many more).
     """
 
     threshold: float = 0.15
@@ -63,9 +67,11 @@ class PartFlipParams:
     min_share: float = 0.01
     margin: float = 0.005
     max_rounds: int = 3
+    max_parts: int = 4
 
     def __post_init__(self) -> None:
-        if not (self.stiffness > 0 and 0 <= self.min_share < 1 and self.margin >= 0 and self.max_rounds >= 0):
+        valid = self.stiffness > 0 and 0 <= self.min_share < 1 and self.margin >= 0
+        if not (valid and self.max_rounds >= 0 and self.max_parts >= 1):
             raise CorrespondenceError(f"invalid part flip parameters: {self}")
 
 
@@ -101,7 +107,8 @@ def low_orientation_parts(
     Returns
     -------
     list of (k,) int64
-        Vertex ids of each part with at least ``params.min_share`` of the vertices, largest first.
+        Vertex ids of each part with at least ``params.min_share`` of the vertices, largest
+        first, at most ``params.max_parts`` of them.
     """
     value = smooth(np.asarray(orientation, dtype=np.float64)[:, None])[:, 0]
     low = value < params.threshold
@@ -112,7 +119,7 @@ def low_orientation_parts(
     _, labels = connected_components(graph, directed=False)
     parts = [ids[labels == label] for label in np.unique(labels)]
     parts = [part for part in parts if part.size >= params.min_share * orientation.size]
-    return sorted(parts, key=lambda part: (-part.size, int(part[0])))
+    return sorted(parts, key=lambda part: (-part.size, int(part[0])))[: params.max_parts]
 
 
 def flip_mirrored_parts(

@@ -65,7 +65,7 @@ from sirf_viewer.engine.matching.symmetry import (
 T = TypeVar("T")
 
 #: Bump when the same inputs give different matches (caches of results key on it).
-PIPELINE_VERSION = 15
+PIPELINE_VERSION = 16
 DESCRIPTORS = ("sirf", "sihks")
 METHODS = ("raw", "spectral", "refined")
 REFINE_EIGENPAIRS = 60
@@ -1033,6 +1033,7 @@ def checked_refinement(
     refine_params: RefineParams = MatchOptions().refine,
     progress: Optional[ProgressCallback] = None,
     measure: Optional[MapMeasure] = None,
+    candidates_out: Optional[dict] = None,
 ) -> tuple[np.ndarray, dict]:
     """The dense map of ``method="refined"``: refined from the sparse matches, kept unless a
     ground-truth-free measure says it is grossly wrong where its seed is not.
@@ -1066,6 +1067,8 @@ def checked_refinement(
     measure : MapMeasure, optional
         The measure of this pair (made here when not given; :func:`oriented_refinement` shares
         one between a seed and its mirror image, so the probe distances are computed once).
+    candidates_out : dict, optional
+        Filled with every candidate map, ``{name: (n_source_vertices,) int64}``.
 
     Returns
     -------
@@ -1099,6 +1102,8 @@ def checked_refinement(
         substage(progress, 0.0, 0.95),
     )
     candidates.update(refined)
+    if candidates_out is not None:
+        candidates_out.update(candidates)
     scores, fine, distortion = ({name: measure(dense)[i] for name, dense in candidates.items()} for i in range(3))
     kept = choose_map(scores, fine)
     report(progress, "refining", 1.0)
@@ -1186,7 +1191,8 @@ def oriented_refinement(
     scales = (float(pair.source_dist.max()), float(pair.target_dist.max()))
     measure = MapMeasure(pair.source, pair.target, scales)
 
-    def refine(seed: np.ndarray, part: Optional[ProgressCallback]) -> tuple[np.ndarray, dict, np.ndarray, float]:
+    def refine(seed: np.ndarray, part: Optional[ProgressCallback]) -> tuple[np.ndarray, dict, np.ndarray, float, dict]:
+        candidates: dict[str, np.ndarray] = {}
         dense, quality = checked_refinement(
             pair.source,
             pair.target,
@@ -1201,8 +1207,9 @@ def oriented_refinement(
             refine_params,
             part,
             measure,
+            candidates,
         )
-        return dense, quality, seed, mean_orientation(pair.source, pair.target, dense)
+        return dense, quality, seed, mean_orientation(pair.source, pair.target, dense), candidates
 
     span = 1.0 if smooth_params is None else SMOOTHING_START
     refined = {"seed": refine(matched, substage(progress, 0.0, span * (0.5 if doubt else 1.0)))}
@@ -1213,7 +1220,7 @@ def oriented_refinement(
         refined["mirror"] = refine(flipped, substage(progress, 0.5 * span, span))
     mirrored = "mirror" in refined and keeps_mirror_image(refined["seed"][3], refined["mirror"][3])
     kept = "mirror" if mirrored else "seed"
-    dense, quality, seed, orientation = refined[kept]
+    dense, quality, seed, orientation, candidates = refined[kept]
     unoriented = not near_isometric and quality["kept"] != "seed" and orientation < UNORIENTED_ORIENTATION
     if unoriented:
         dense = seed_extension(pair.source, pair.source_points, pair.target_points[seed])
@@ -1230,15 +1237,24 @@ def oriented_refinement(
         quality["orientation"].update(
             other_orientation=refined["mirror" if kept == "seed" else "seed"][3], mirrored=kept == "mirror"
         )
-    if smooth_params is not None:
-        parts_start = 1.0 if part_params is None else PARTS_START
-        dense, quality["smoothing"] = checked_smoothing(
-            pair, dense, quality["kept"], near_isometric, measure, smooth_params, substage(progress, span, parts_start)
+    if smooth_params is None:
+        return dense, quality, seed
+    if quality["kept"] == "seed" and not near_isometric and part_params is not None:
+        rival, quality["seed_rivals"] = finished_rival(
+            pair, dense, candidates, sym, measure, smooth_params, part_params, substage(progress, span, 1.0)
         )
-        if part_params is not None and quality["smoothing"]["ran"]:
-            dense, quality["mirrored_parts"] = checked_part_flips(
-                pair, dense, sym, measure, smooth_params, part_params, substage(progress, parts_start, 1.0)
-            )
+        if rival is not None:
+            quality["kept"] = quality["seed_rivals"]["kept"]
+            quality["smoothing"], quality["mirrored_parts"] = rival[1], rival[2]
+            return rival[0], quality, seed
+    parts_start = 1.0 if part_params is None else PARTS_START
+    dense, quality["smoothing"] = checked_smoothing(
+        pair, dense, quality["kept"], near_isometric, measure, smooth_params, substage(progress, span, parts_start)
+    )
+    if part_params is not None and quality["smoothing"]["ran"]:
+        dense, quality["mirrored_parts"] = checked_part_flips(
+            pair, dense, sym, measure, smooth_params, part_params, substage(progress, parts_start, 1.0)
+        )
     return dense, quality, seed
 
 
@@ -1328,17 +1344,89 @@ def checked_smoothing(
     if near_isometric or kept == "seed":
         report(progress, "smoothing", 1.0)
         return dense, {"ran": False, "skipped": "near-isometric" if near_isometric else "seed kept"}
-    source, target = pair.source, pair.target
-    basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, params.k))
-    basis_t, mass_t = _eigenbasis(target, max(REFINE_EIGENPAIRS, params.k))
-    laplacians = (source.laplacian()[0], target.laplacian()[0])
-    smoothed = smoothed_map(
-        basis_s, basis_t, *laplacians, mass_s, mass_t, target.mesh.vertices, dense, params, progress
-    )
+    smoothed = _smoothed(pair, dense, params, progress)
     before, after = measure(dense)[0], measure(smoothed)[0]
     keep = bool(after <= before + SEED_MARGIN)
     summary = {"ran": True, "score_before": before, "score_after": after, "kept": keep}
     return (smoothed if keep else dense), summary
+
+
+def _smoothed(
+    pair: MatchedPoints, dense: np.ndarray, params: SmoothParams, progress: Optional[ProgressCallback] = None
+) -> np.ndarray:
+    """:func:`~.smoothing.smoothed_map` of a dense map of ``pair``, with the shapes' cached bases."""
+    source, target = pair.source, pair.target
+    basis_s, mass_s = _eigenbasis(source, max(REFINE_EIGENPAIRS, params.k))
+    basis_t, mass_t = _eigenbasis(target, max(REFINE_EIGENPAIRS, params.k))
+    laplacians = (source.laplacian()[0], target.laplacian()[0])
+    return smoothed_map(basis_s, basis_t, *laplacians, mass_s, mass_t, target.mesh.vertices, dense, params, progress)
+
+
+#: A refined candidate, finished, replaces a seed the check kept only when its gross-distortion
+#: share is lower by more than this (~1350 of the 44850 probe pairs). The smoothing alone lowers
+#: the share of a map it does not make better by up to ~0.02 (gorilla_02 -> woman_05: 0.136 ->
+#: 0.115, ground-truth mean error 0.154 -> 0.151; docs/nonisometric.md, section 18)
+RIVAL_MARGIN = 0.03
+
+
+def finished_rival(
+    pair: MatchedPoints,
+    seed_dense: np.ndarray,
+    candidates: dict[str, np.ndarray],
+    sym: np.ndarray,
+    measure: "MapMeasure",
+    smooth_params: SmoothParams,
+    part_params: PartFlipParams,
+    progress: Optional[ProgressCallback] = None,
+) -> tuple[Optional[tuple[np.ndarray, dict, dict]], dict]:
+    """A refined candidate, smoothed and with its mirrored parts flipped back, that clearly beats
+    the seed the check kept; None when none does.
+
+    Between shapes that are not near-isometric a kept refined map is finished by
+    :func:`checked_smoothing` and :func:`checked_part_flips`, but :func:`checked_refinement`
+    compares the seed with the candidates before that. So when it (or the orientation fallback
+    of :func:`oriented_refinement`) keeps the seed, every refined candidate is finished the same
+    way and compared again. The best finished candidate by the gross-distortion share replaces
+    the seed's dense extension ``seed_dense`` only when it keeps the orientation clearly
+    (:func:`mean_orientation` at least :data:`MIRROR_MIN_ORIENTATION`) and scores lower than the
+    seed by more than :data:`RIVAL_MARGIN` (docs/nonisometric.md, section 18).
+
+    Returns
+    -------
+    rival : (dense (n_source_vertices,) int64, smoothing summary, part-flip summary) or None
+    summary : dict
+        ``seed_score``, ``scores`` and ``orientations`` of the finished candidates, ``kept`` (a
+        candidate's name or ``"seed"``).
+    """
+    names = [name for name in candidates if name != "seed"]
+    finished, scores, orientations = {}, {}, {}
+    for k, name in enumerate(names):
+        part = substage(progress, k / len(names), (k + 1) / len(names))
+        smoothed = _smoothed(pair, candidates[name], smooth_params, substage(part, 0.0, 0.3))
+        flipped, parts = checked_part_flips(
+            pair, smoothed, sym, measure, smooth_params, part_params, substage(part, 0.3, 1.0)
+        )
+        smoothing = {
+            "ran": True,
+            "score_before": measure(candidates[name])[0],
+            "score_after": measure(smoothed)[0],
+            "kept": True,
+        }
+        finished[name] = (flipped, smoothing, parts)
+        scores[name] = float(measure(flipped)[0])
+        orientations[name] = mean_orientation(pair.source, pair.target, flipped)
+    report(progress, "smoothing", 1.0)
+    seed_score = float(measure(seed_dense)[0])
+    eligible = [name for name in names if orientations[name] >= MIRROR_MIN_ORIENTATION]
+    best = min(eligible, key=lambda name: (scores[name], name)) if eligible else None
+    take = best is not None and scores[best] < seed_score - RIVAL_MARGIN
+    summary = {
+        "seed_score": seed_score,
+        "scores": scores,
+        "orientations": orientations,
+        "kept": best if take else "seed",
+    }
+    return (finished[best] if take else None), summary
 
 
 #: :func:`oriented_refinement` also refines the seed's mirror image unless the seed's mean
