@@ -279,8 +279,10 @@ def test_a_kept_seed_gives_way_only_to_a_clearly_better_finished_candidate(monke
     assert oriented, "the demo's refined maps keep the orientation"
     best = min(oriented, key=lambda n: (rivals["scores"][n], n))
     assert quality["kept"] == rivals["kept"] == best and not np.array_equal(dense, extension)
-    assert quality["smoothing"]["ran"] is True and "mirrored_parts" in quality
-    assert quality["mirrored_parts"]["score_after"] == pytest.approx(rivals["scores"][best])
+    assert quality["smoothing"]["ran"] is True
+    # every smoothed map reads below the patched UNORIENTED_ORIENTATION: scored without part flips
+    assert "mirrored_parts" not in quality
+    assert quality["smoothing"]["score_after"] == pytest.approx(rivals["scores"][best])
 
 
 @pytest.mark.slow
@@ -326,6 +328,7 @@ def test_a_kept_seed_gives_way_to_a_finished_candidate_across_classes(tosca_dir)
     rivals = record["quality"]["seed_rivals"]
     assert rivals["kept"] != "seed" and record["quality"]["kept"] == rivals["kept"]
     assert rivals["scores"][rivals["kept"]] < rivals["seed_score"] - 0.03
+    assert record["quality"]["mirrored_parts"]["flipped"] > 0.1  # finished: parts flipped back
     assert record["within"] > 0.85 and record["mean_error"] < 0.09
 
 

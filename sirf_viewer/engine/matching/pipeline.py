@@ -1245,7 +1245,9 @@ def oriented_refinement(
         )
         if rival is not None:
             quality["kept"] = quality["seed_rivals"]["kept"]
-            quality["smoothing"], quality["mirrored_parts"] = rival[1], rival[2]
+            quality["smoothing"] = rival[1]
+            if rival[2] is not None:
+                quality["mirrored_parts"] = rival[2]
             return rival[0], quality, seed
     parts_start = 1.0 if part_params is None else PARTS_START
     dense, quality["smoothing"] = checked_smoothing(
@@ -1365,7 +1367,7 @@ def _smoothed(
 #: A refined candidate, finished, replaces a seed the check kept only when its gross-distortion
 #: share is lower by more than this (~1350 of the 44850 probe pairs). The smoothing alone lowers
 #: the share of a map it does not make better by up to ~0.02 (gorilla_02 -> woman_05: 0.136 ->
-#: 0.115, ground-truth mean error 0.154 -> 0.151; docs/nonisometric.md, section 18)
+#: 0.115, ground-truth mean error 0.154 -> 0.151; docs/nonisometric.md, section 19)
 RIVAL_MARGIN = 0.03
 
 
@@ -1389,11 +1391,14 @@ def finished_rival(
     way and compared again. The best finished candidate by the gross-distortion share replaces
     the seed's dense extension ``seed_dense`` only when it keeps the orientation clearly
     (:func:`mean_orientation` at least :data:`MIRROR_MIN_ORIENTATION`) and scores lower than the
-    seed by more than :data:`RIVAL_MARGIN` (docs/nonisometric.md, section 18).
+    seed by more than :data:`RIVAL_MARGIN` (docs/nonisometric.md, section 19). A smoothed
+    candidate that keeps no orientation (below :data:`UNORIENTED_ORIENTATION`, the fallback's
+    test) is not put through the part flips: it is scored as it is (gorilla_01 -> woman_07: 17 s
+    of flips for candidates that stayed at 0.10-0.15).
 
     Returns
     -------
-    rival : (dense (n_source_vertices,) int64, smoothing summary, part-flip summary) or None
+    rival : (dense (n_source_vertices,) int64, smoothing summary, part-flip summary or None) or None
     summary : dict
         ``seed_score``, ``scores`` and ``orientations`` of the finished candidates, ``kept`` (a
         candidate's name or ``"seed"``).
@@ -1403,9 +1408,11 @@ def finished_rival(
     for k, name in enumerate(names):
         part = substage(progress, k / len(names), (k + 1) / len(names))
         smoothed = _smoothed(pair, candidates[name], smooth_params, substage(part, 0.0, 0.3))
-        flipped, parts = checked_part_flips(
-            pair, smoothed, sym, measure, smooth_params, part_params, substage(part, 0.3, 1.0)
-        )
+        flipped, parts = smoothed, None
+        if mean_orientation(pair.source, pair.target, smoothed) >= UNORIENTED_ORIENTATION:
+            flipped, parts = checked_part_flips(
+                pair, smoothed, sym, measure, smooth_params, part_params, substage(part, 0.3, 1.0)
+            )
         smoothing = {
             "ran": True,
             "score_before": measure(candidates[name])[0],
