@@ -149,7 +149,9 @@ class MatchOptions:
     mirrored_parts : PartFlipParams, optional
         ``method="refined"``, after a smoothing that ran: parts of the map that went to their
         mirror image are flipped back where that scores better (:mod:`.mirrored_parts`,
-        :func:`checked_part_flips`); None: not run.
+        :func:`checked_part_flips`), and a seed the check kept between shapes that are not
+        near-isometric is compared again with the refined candidates so finished
+        (:func:`finished_rival`); None: neither runs.
     rings : RingParams
         Rings for SI-RF (default: the paper's Nr=4, Ns=80, r=0.08); a dictionary must fit them.
     sirf : SirfOptions
@@ -1153,7 +1155,9 @@ def oriented_refinement(
     not near-isometric, a kept refined map that reads below :data:`UNORIENTED_ORIENTATION` is
     replaced by the seed's own dense extension (section 14). With ``smooth_params``, a kept
     refined map then goes through :func:`checked_smoothing` (section 17) and, with
-    ``part_params`` when the smoothing ran, :func:`checked_part_flips` (section 18).
+    ``part_params`` when the smoothing ran, :func:`checked_part_flips` (section 18); a kept seed
+    between shapes that are not near-isometric is compared again with the finished candidates
+    (:func:`finished_rival`, section 19).
 
     Parameters
     ----------
@@ -1177,7 +1181,9 @@ def oriented_refinement(
         says ``"seed"``) and, when the mirror image was refined too, ``other_orientation`` (of
         the map not kept) and ``mirrored`` (bool: the mirror image's map was kept); with
         ``smooth_params``, ``"smoothing"`` (:func:`checked_smoothing`); when
-        :func:`checked_part_flips` ran, ``"mirrored_parts"``.
+        :func:`checked_part_flips` ran, ``"mirrored_parts"``; when the seed was kept between
+        shapes that are not near-isometric (with ``part_params``), ``"seed_rivals"``
+        (:func:`finished_rival`; ``kept`` then names the candidate that replaced the seed, if one did).
     matched : (n,) int64 the seed of the kept map
     """
     flipped = np.asarray(sym, dtype=np.int64)[matched]
