@@ -1245,9 +1245,13 @@ def oriented_refinement(
         )
     if smooth_params is None:
         return dense, quality, seed
-    if quality["kept"] == "seed" and not near_isometric and part_params is not None:
+    # the target's self-symmetry on every vertex, for the part flips (which run only across classes)
+    mirror = None
+    if part_params is not None and not near_isometric:
+        mirror = symmetry_map(pair.target.edge_graph, pair.target_points, sym)
+    if quality["kept"] == "seed" and mirror is not None:
         rival, quality["seed_rivals"] = finished_rival(
-            pair, dense, candidates, sym, measure, smooth_params, part_params, substage(progress, span, 1.0)
+            pair, dense, candidates, mirror, measure, smooth_params, part_params, substage(progress, span, 1.0)
         )
         if rival is not None:
             quality["kept"] = quality["seed_rivals"]["kept"]
@@ -1259,9 +1263,9 @@ def oriented_refinement(
     dense, quality["smoothing"] = checked_smoothing(
         pair, dense, quality["kept"], near_isometric, measure, smooth_params, substage(progress, span, parts_start)
     )
-    if part_params is not None and quality["smoothing"]["ran"]:
+    if mirror is not None and quality["smoothing"]["ran"]:
         dense, quality["mirrored_parts"] = checked_part_flips(
-            pair, dense, sym, measure, smooth_params, part_params, substage(progress, parts_start, 1.0)
+            pair, dense, mirror, measure, smooth_params, part_params, substage(progress, parts_start, 1.0)
         )
     return dense, quality, seed
 
@@ -1276,7 +1280,7 @@ PARTS_START = 0.93
 def checked_part_flips(
     pair: MatchedPoints,
     dense: np.ndarray,
-    sym: np.ndarray,
+    mirror: np.ndarray,
     measure: "MapMeasure",
     smooth_params: SmoothParams,
     params: PartFlipParams,
@@ -1285,34 +1289,19 @@ def checked_part_flips(
     """A smoothed map with its mirrored parts flipped back (:func:`~.mirrored_parts.flip_mirrored_parts`).
 
     Run after :func:`checked_smoothing` ran (shapes that are not near-isometric, a refined map
-    kept). ``sym`` (m,) int64 rows of ``pair.target_points`` is the target's self-symmetry on its
-    points; each flipped map is smoothed again with ``smooth_params`` and judged by the
-    refinement check's gross-distortion share (``measure``). Returns the map and the summary of
-    :func:`~.mirrored_parts.flip_mirrored_parts`.
+    kept). ``mirror`` (n_target_vertices,) int64 is the target's self-symmetry on every vertex
+    (:func:`~.mirrored_parts.symmetry_map`); each flipped map is smoothed again with
+    ``smooth_params`` and judged by the refinement check's gross-distortion share
+    (``measure``). Returns the map and the summary of :func:`~.mirrored_parts.flip_mirrored_parts`.
     """
-    source, target = pair.source, pair.target
-    k = max(REFINE_EIGENPAIRS, smooth_params.k)
-    basis_s, mass_s = _eigenbasis(source, k)
-    basis_t, mass_t = _eigenbasis(target, k)
-    laplacians = (source.laplacian()[0], target.laplacian()[0])
-
-    def resmooth(mapping: np.ndarray, part: Optional[ProgressCallback]) -> np.ndarray:
-        return smoothed_map(
-            basis_s, basis_t, *laplacians, mass_s, mass_t, target.mesh.vertices, mapping, smooth_params, part
-        )
-
-    def orientation_of(mapping: np.ndarray) -> np.ndarray:
-        return map_orientation(
-            source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, mapping
-        )
-
+    source = pair.source
     return flip_mirrored_parts(
         dense,
-        symmetry_map(target.edge_graph, pair.target_points, sym),
+        mirror,
         source.edge_graph,
-        orientation_of,
-        smoothing_filter(laplacians[0], mass_s, params.stiffness),
-        resmooth,
+        lambda mapping: local_orientation(source, pair.target, mapping),
+        smoothing_filter(source.laplacian()[0], source.vertex_areas, params.stiffness),
+        lambda mapping, part: _smoothed(pair, mapping, smooth_params, part),
         lambda mapping: measure(mapping)[0],
         params,
         progress,
@@ -1381,7 +1370,7 @@ def finished_rival(
     pair: MatchedPoints,
     seed_dense: np.ndarray,
     candidates: dict[str, np.ndarray],
-    sym: np.ndarray,
+    mirror: np.ndarray,
     measure: "MapMeasure",
     smooth_params: SmoothParams,
     part_params: PartFlipParams,
@@ -1415,10 +1404,12 @@ def finished_rival(
         part = substage(progress, k / len(names), (k + 1) / len(names))
         smoothed = _smoothed(pair, candidates[name], smooth_params, substage(part, 0.0, 0.3))
         flipped, parts = smoothed, None
-        if mean_orientation(pair.source, pair.target, smoothed) >= UNORIENTED_ORIENTATION:
+        orientations[name] = mean_orientation(pair.source, pair.target, smoothed)
+        if orientations[name] >= UNORIENTED_ORIENTATION:
             flipped, parts = checked_part_flips(
-                pair, smoothed, sym, measure, smooth_params, part_params, substage(part, 0.3, 1.0)
+                pair, smoothed, mirror, measure, smooth_params, part_params, substage(part, 0.3, 1.0)
             )
+            orientations[name] = mean_orientation(pair.source, pair.target, flipped)
         smoothing = {
             "ran": True,
             "score_before": measure(candidates[name])[0],
@@ -1427,7 +1418,6 @@ def finished_rival(
         }
         finished[name] = (flipped, smoothing, parts)
         scores[name] = float(measure(flipped)[0])
-        orientations[name] = mean_orientation(pair.source, pair.target, flipped)
     report(progress, "smoothing", 1.0)
     seed_score = float(measure(seed_dense)[0])
     eligible = [name for name in names if orientations[name] >= MIRROR_MIN_ORIENTATION]
@@ -1486,11 +1476,16 @@ def keeps_mirror_image(seed_orientation: float, mirror_orientation: float) -> bo
     return mirror_orientation >= MIRROR_MIN_ORIENTATION and mirror_orientation - seed_orientation >= MIRROR_MIN_GAIN
 
 
+def local_orientation(source: MatchShape, target: MatchShape, dense: np.ndarray) -> np.ndarray:
+    """(n_source_vertices,) float64 in [-1, 1]: :func:`~.correspondence.map_orientation` of a
+    dense map between the two shapes."""
+    return map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, dense)
+
+
 def mean_orientation(source: MatchShape, target: MatchShape, dense: np.ndarray) -> float:
-    """Area-weighted mean over the source of :func:`~.correspondence.map_orientation`, in [-1, 1]:
-    +1 for a map that keeps the orientation everywhere, -1 for a mirror image."""
-    local = map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, dense)
-    return float(np.average(local, weights=source.vertex_areas))
+    """Area-weighted mean over the source of :func:`local_orientation`, in [-1, 1]: +1 for a map
+    that keeps the orientation everywhere, -1 for a mirror image."""
+    return float(np.average(local_orientation(source, target, dense), weights=source.vertex_areas))
 
 
 class MapMeasure:
