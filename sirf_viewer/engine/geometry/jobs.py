@@ -129,3 +129,41 @@ def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray, target
 
     _, index = worker_mesh(key, payload)
     return (dijkstra(index.graph, indices=sources)[:, targets],)
+
+
+def graph_rows_in_workers(
+    mesh: Mesh, graph: sp.csr_matrix, points: np.ndarray, processes: Optional[int] = None
+) -> Optional[np.ndarray]:
+    """(n, n_vertices) float64 edge-graph (Dijkstra) rows from ``points``, computed in the pool.
+
+    Exactly ``dijkstra(graph, indices=points)``; None when processes are not to be used (the
+    caller runs it in-process), as :func:`graph_distances_in_workers`.
+    """
+    points = np.asarray(points, dtype=np.int64)
+    wanted = pool.processes_for(int(points.size), processes)
+    if wanted <= 1:
+        return None
+    out = np.empty((points.size, graph.shape[0]))
+    try:
+        pool.run_chunks(
+            _worker_graph_rows,
+            (mesh_key(mesh, graph), mesh_payload(mesh, graph)),
+            points,
+            (),
+            (out,),
+            in_flight=wanted,
+            what=mesh.source,
+            noun="distance rows",
+        )
+    except pool.PoolStartFailed as exc:
+        pool.disable(str(exc))
+        return None
+    return out
+
+
+def _worker_graph_rows(key: str, payload: dict, sources: np.ndarray) -> tuple[np.ndarray]:
+    """Whole Dijkstra rows of one chunk of sources (runs in a worker process)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    _, index = worker_mesh(key, payload)
+    return (dijkstra(index.graph, indices=sources),)

@@ -28,7 +28,7 @@ from sirf_viewer.engine.coding.sirf import RECOMMENDED, SirfOptions, sirf_featur
 from sirf_viewer.engine.coding.sisc import CODING_CHUNK, Dictionary, encode_chunks
 from sirf_viewer.engine.features.descriptors import AGD_COLUMN, SIHKS_COLUMNS
 from sirf_viewer.engine.features.handedness import N_FIELDS
-from sirf_viewer.engine.geometry.distances import point_distances
+from sirf_viewer.engine.geometry.distances import DistanceRowCache, point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
 from sirf_viewer.engine.geometry.proxy import Proxy, decimates_in_workers, lift_dense_map
@@ -1494,7 +1494,9 @@ class MapMeasure:
     ``MapMeasure(source, target, scales)(dense)`` -> ``(gross share at GROSS_THRESHOLD, at
     FINE_THRESHOLD, mean distortion)`` of a ``(n_source_vertices,) int64`` map, on
     :data:`QUALITY_POINTS` random source vertices (seeded by ``seed``): edge-graph distances
-    among them and among their images (one Dijkstra per distinct image), divided by ``scales``
+    among them and among their images (one Dijkstra per distinct image, each image's row kept
+    for the next maps, :class:`~sirf_viewer.engine.geometry.distances.DistanceRowCache`: the
+    candidates of a pair share most images), divided by ``scales``
     ``(source length, target length)`` (:func:`~.correspondence.gross_distortion`,
     :func:`~.correspondence.map_distortion`). The Dijkstra rows run in the worker processes when
     those are in use (the same values; at 80k vertices 14 s instead of 25 s for the probe and two
@@ -1506,6 +1508,7 @@ class MapMeasure:
         self.probe = np.sort(np.random.default_rng(seed).choice(n, min(QUALITY_POINTS, n), replace=False))
         self.source_dist = point_distances(source.solver, self.probe)
         self.target, self.scales = target, scales
+        self._target_distances = DistanceRowCache(target.solver)
         self._measured: dict[bytes, tuple[float, float, float]] = {}
 
     def __call__(self, dense: np.ndarray) -> tuple[float, float, float]:
@@ -1513,7 +1516,7 @@ class MapMeasure:
         key = images.tobytes()
         if key not in self._measured:
             distinct, rows = np.unique(images, return_inverse=True)
-            dt, rows = point_distances(self.target.solver, distinct), rows.reshape(-1)
+            dt, rows = self._target_distances(distinct), rows.reshape(-1)
             ds, scales = self.source_dist, self.scales
             self._measured[key] = (
                 gross_distortion(ds, dt, rows, GROSS_THRESHOLD, scales=scales),
