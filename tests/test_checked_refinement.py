@@ -229,7 +229,7 @@ def test_gross_distortion_ignores_small_errors_and_counts_wrong_matches(bumpy):
 
 
 def test_choose_map_prefers_plain_zoomout_and_keeps_the_seed_only_when_better():
-    from sirf_viewer.engine.matching.pipeline import PLAIN_MARGIN, SEED_MARGIN, choose_map
+    from sirf_viewer.engine.matching.map_quality import PLAIN_MARGIN, SEED_MARGIN, choose_map
 
     # equal gross shares: the finer share decides, plain ZoomOut within the margin
     fine = {"seed": 0.5, "zoomout": 0.2, "zoomout-all": 0.2 - 0.5 * PLAIN_MARGIN}

@@ -134,7 +134,7 @@ def test_mirror_test_undoes_a_whole_shape_mirror_match():
 
 
 def test_mean_orientation_is_positive_for_the_truth_and_negative_for_its_mirror_image():
-    from sirf_viewer.engine.matching.pipeline import mean_orientation
+    from sirf_viewer.engine.matching.map_quality import mean_orientation
 
     pair, _, _, _, gt, sym_a = _demo_mirror_case()
     A, B = pair.source, pair.target

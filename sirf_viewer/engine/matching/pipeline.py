@@ -28,7 +28,6 @@ from sirf_viewer.engine.coding.sirf import RECOMMENDED, SirfOptions, sirf_featur
 from sirf_viewer.engine.coding.sisc import CODING_CHUNK, Dictionary, encode_chunks
 from sirf_viewer.engine.features.descriptors import AGD_COLUMN, SIHKS_COLUMNS
 from sirf_viewer.engine.features.handedness import N_FIELDS
-from sirf_viewer.engine.geometry.distances import DistanceRowCache, point_distances
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 from sirf_viewer.engine.geometry.mesh import Mesh
 from sirf_viewer.engine.geometry.proxy import Proxy, decimates_in_workers, lift_dense_map
@@ -38,9 +37,7 @@ from sirf_viewer.engine.matching.correspondence import (
     RefineParams,
     SpectralParams,
     consistent_matches,
-    gross_distortion,
     map_coverage,
-    map_distortion,
     map_orientation,
     match_raw,
     orientation_consistency,
@@ -52,6 +49,14 @@ from sirf_viewer.engine.matching.correspondence import (
 from sirf_viewer.engine.progress import ProgressCallback, report, substage
 from sirf_viewer.engine.parallel.threads import single_threaded_blas
 from sirf_viewer.engine.matching.raw_sides import SideCandidates, agreeing_side, synchronised_candidates
+from sirf_viewer.engine.matching.map_quality import (
+    QUALITY_CRITERION,
+    SEED_MARGIN,
+    MapMeasure,
+    choose_map,
+    local_orientation,
+    mean_orientation,
+)
 from sirf_viewer.engine.matching.mirrored_parts import PartFlipParams, flip_mirrored_parts, symmetry_map
 from sirf_viewer.engine.matching.smoothing import SmoothParams, smoothed_map, smoothing_filter
 from sirf_viewer.engine.matching.symmetry import (
@@ -1474,110 +1479,6 @@ def keeps_mirror_image(seed_orientation: float, mirror_orientation: float) -> bo
     nothing, and the descriptors' side decision (the seed) stands.
     """
     return mirror_orientation >= MIRROR_MIN_ORIENTATION and mirror_orientation - seed_orientation >= MIRROR_MIN_GAIN
-
-
-def local_orientation(source: MatchShape, target: MatchShape, dense: np.ndarray) -> np.ndarray:
-    """(n_source_vertices,) float64 in [-1, 1]: :func:`~.correspondence.map_orientation` of a
-    dense map between the two shapes."""
-    return map_orientation(source.mesh.vertices, source.mesh.faces, target.mesh.vertices, target.mesh.faces, dense)
-
-
-def mean_orientation(source: MatchShape, target: MatchShape, dense: np.ndarray) -> float:
-    """Area-weighted mean over the source of :func:`local_orientation`, in [-1, 1]: +1 for a map
-    that keeps the orientation everywhere, -1 for a mirror image."""
-    return float(np.average(local_orientation(source, target, dense), weights=source.vertex_areas))
-
-
-class MapMeasure:
-    """The measures :func:`checked_refinement` judges a dense map by, computed once per map.
-
-    ``MapMeasure(source, target, scales)(dense)`` -> ``(gross share at GROSS_THRESHOLD, at
-    FINE_THRESHOLD, mean distortion)`` of a ``(n_source_vertices,) int64`` map, on
-    :data:`QUALITY_POINTS` random source vertices (seeded by ``seed``): edge-graph distances
-    among them and among their images (one Dijkstra per distinct image, each image's row kept
-    for the next maps, :class:`~sirf_viewer.engine.geometry.distances.DistanceRowCache`: the
-    candidates of a pair share most images), divided by ``scales``
-    ``(source length, target length)`` (:func:`~.correspondence.gross_distortion`,
-    :func:`~.correspondence.map_distortion`). The Dijkstra rows run in the worker processes when
-    those are in use (the same values; at 80k vertices 14 s instead of 25 s for the probe and two
-    maps, docs/speed.md "Session 9").
-    """
-
-    def __init__(self, source: MatchShape, target: MatchShape, scales: tuple[float, float], seed: int = 0):
-        n = source.mesh.n_vertices
-        self.probe = np.sort(np.random.default_rng(seed).choice(n, min(QUALITY_POINTS, n), replace=False))
-        self.source_dist = point_distances(source.solver, self.probe)
-        self.target, self.scales = target, scales
-        self._target_distances = DistanceRowCache(target.solver)
-        self._measured: dict[bytes, tuple[float, float, float]] = {}
-
-    def __call__(self, dense: np.ndarray) -> tuple[float, float, float]:
-        images = np.asarray(dense, dtype=np.int64)[self.probe]
-        key = images.tobytes()
-        if key not in self._measured:
-            distinct, rows = np.unique(images, return_inverse=True)
-            dt, rows = self._target_distances(distinct), rows.reshape(-1)
-            ds, scales = self.source_dist, self.scales
-            self._measured[key] = (
-                gross_distortion(ds, dt, rows, GROSS_THRESHOLD, scales=scales),
-                gross_distortion(ds, dt, rows, FINE_THRESHOLD, scales=scales),
-                map_distortion(ds, dt, rows, scales=scales),
-            )
-        return self._measured[key]
-
-
-def choose_map(scores: dict[str, float], fine: Optional[dict[str, float]] = None) -> str:
-    """The name :func:`checked_refinement` keeps (lower scores are better).
-
-    ``scores``: each candidate's gross-distortion share at :data:`GROSS_THRESHOLD`; ``fine``
-    (default: ``scores``): at :data:`FINE_THRESHOLD`, which breaks ties. Of the refined
-    candidates (every name but ``"seed"``), the lowest ``(score, fine)``, but ``"zoomout"``
-    whenever its score is as low and its fine score within :data:`PLAIN_MARGIN`; ``"seed"``
-    instead only when its score is lower than that one's by more than :data:`SEED_MARGIN`.
-    Without refined candidates, ``"seed"``.
-    """
-    fine = scores if fine is None else fine
-    refined = [name for name in scores if name != "seed"]
-    if not refined:
-        return "seed"
-    best = min(refined, key=lambda name: (scores[name], fine[name], name != "zoomout"))
-    if "zoomout" in scores and scores["zoomout"] <= scores[best] and fine["zoomout"] <= fine[best] + PLAIN_MARGIN:
-        best = "zoomout"
-    if "seed" in scores and scores["seed"] < scores[best] - SEED_MARGIN:
-        return "seed"
-    return best
-
-
-#: Random source vertices (seeded) :func:`checked_refinement` measures on: one edge-graph
-#: Dijkstra per distinct image of a map (~0.3 s per candidate at 5k)
-QUALITY_POINTS = 300
-
-#: A pair's distance changed by more than this fraction of the sparse points' largest distance
-#: counts as grossly distorted (:func:`~.correspondence.gross_distortion`). At 0.1 the intrinsic
-#: non-isometry of TOSCA poses already counts (dog0 -> dog6: 6-7% of the pairs for every map,
-#: the seed lowest although ZoomOut is better by the ground truth); at 0.2 right maps of TOSCA
-#: pairs score ~0 and wrong limbs still count (docs/nonisometric.md)
-GROSS_THRESHOLD = 0.2
-
-#: The finer threshold that breaks ties between refined candidates (often all 0 at 0.2 on
-#: near-isometric pairs)
-FINE_THRESHOLD = 0.1
-
-#: Another refined candidate replaces plain ZoomOut only when its fine share is lower by more
-#: than this (TOSCA isometric: ~0.0002-0.005 for right maps)
-PLAIN_MARGIN = 0.001
-
-#: The seed replaces the refined map only when its share is lower by more than this (~90 of the
-#: 44850 probe pairs)
-SEED_MARGIN = 0.002
-
-#: What :func:`checked_refinement` measures (reported in ``MatchResult.quality``)
-QUALITY_CRITERION = (
-    "gross distortion: share of pairs of 300 random source vertices whose edge-graph distance the "
-    "map changes by more than 0.2 of the sparse points' largest distance (ties: 0.1); lower is "
-    "better; plain zoomout unless another refined map is lower, the seed only when lower by "
-    "more than 0.002"
-)
 
 
 def refined_candidates(
