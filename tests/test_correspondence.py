@@ -60,6 +60,25 @@ def test_nearest_features_kdtree_and_brute_force_agree():
     )
 
 
+@pytest.mark.parametrize("k", [1, 3])
+def test_brute_force_gives_the_bits_of_the_plain_formula(k):
+    """The maps are bit-for-bit those of ``target_sq - 2 * (block @ target.T)`` per block (the
+    search folds the -2 into the target, which is exact, and adds in place)."""
+    rng = np.random.default_rng(5)
+    src = rng.standard_normal((300, 40)).astype(np.float32)
+    tgt = rng.standard_normal((500, 40)).astype(np.float32)
+    idx, dist = nearest_features(src, tgt, k=k, chunk=64)
+    tgt_sq = np.einsum("ij,ij->i", tgt, tgt)
+    for start in range(0, 300, 64):
+        block = src[start : start + 64]
+        d2 = tgt_sq[None, :] - 2.0 * (block @ tgt.T)
+        order = np.argsort(d2, axis=1, kind="stable")[:, :k]
+        vals = np.take_along_axis(d2, order, axis=1)
+        np.testing.assert_array_equal(np.take_along_axis(d2, idx[start : start + 64], axis=1), vals)
+        block_sq = np.einsum("ij,ij->i", block, block)[:, None]
+        np.testing.assert_array_equal(dist[start : start + 64], np.sqrt(np.maximum(vals + block_sq, 0.0)))
+
+
 def test_features_must_fit():
     with pytest.raises(CorrespondenceError):
         match_raw(np.zeros((3, 2)), np.zeros((3, 4)))

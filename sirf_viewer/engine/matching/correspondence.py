@@ -76,6 +76,10 @@ def nearest_features(
         dist, index = cKDTree(target).query(source, k=k, workers=-1)
         return index.reshape(-1, k).astype(np.int64), dist.reshape(-1, k).astype(np.float64)
     target_sq = np.einsum("ij,ij->i", target, target)
+    # -2 x target, exact (a power of two): each block's distances are then one product and one
+    # in-place add, the same bits as ``target_sq - 2.0 * (block @ target.T)`` with two fewer
+    # passes over the (chunk, n_target) block (about 40% of a 5000 x 6000 search)
+    minus_twice = -2.0 * target
     index = np.empty((source.shape[0], k), dtype=np.int64)
     dist = np.empty((source.shape[0], k))
     n_threads = _row_threads(source.shape[0], target.shape[0], source.shape[1])
@@ -84,7 +88,8 @@ def nearest_features(
 
     def rows(start: int) -> None:
         block = source[start : start + chunk]
-        d2 = target_sq[None, :] - 2.0 * (block @ target.T)
+        d2 = block @ minus_twice.T
+        d2 += target_sq[None, :]
         if k == 1:
             part = np.argmin(d2, axis=1)[:, None]
         else:
