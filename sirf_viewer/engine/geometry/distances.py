@@ -104,7 +104,7 @@ def distance_rows(solver: GeodesicSolver, points: np.ndarray, *, processes: Opti
 class DistanceRowCache:
     """:func:`point_distances` (Dijkstra) of one mesh for many point sets that overlap.
 
-    Keeps the whole Dijkstra row of every point asked for (the most recently used first out, at
+    Keeps the whole Dijkstra row of every point asked for (the least recently used out first, at
     most :data:`ROW_CACHE_ENTRIES` entries in all), so a point already seen costs no search. The
     values are exactly those of :func:`point_distances` (the same rows, symmetrised the same
     way). A set with more points than the cache holds rows for is passed to
