@@ -236,17 +236,17 @@ def test_graph_distances_in_workers_equal_dijkstra(sphere):
     assert mesh_jobs.graph_distances_in_workers(sphere, graph, points, processes=1) is None
 
 
-def test_graph_rows_in_workers_equal_dijkstra(sphere, small_chunks):
+def test_whole_graph_rows_in_workers_equal_dijkstra(sphere, small_chunks):
     from scipy.sparse.csgraph import dijkstra
 
     from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
 
     graph = GeodesicSolver(sphere).edge_graph
     points = np.arange(3, sphere.n_vertices, 9)
-    pooled = mesh_jobs.graph_rows_in_workers(sphere, graph, points, processes=2)
+    pooled = mesh_jobs.graph_distances_in_workers(sphere, graph, points, processes=2, whole_rows=True)
     assert pooled is not None and pooled.shape == (points.size, sphere.n_vertices)
     assert np.array_equal(pooled, dijkstra(graph, indices=points))
-    assert mesh_jobs.graph_rows_in_workers(sphere, graph, points, processes=1) is None
+    assert mesh_jobs.graph_distances_in_workers(sphere, graph, points, processes=1, whole_rows=True) is None
 
 
 def test_agd_in_a_worker_equals_in_process(sphere):

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
 from sirf_viewer.engine.geometry.geodesic import GeodesicSolver
-from sirf_viewer.engine.geometry.jobs import graph_distances_in_workers, graph_rows_in_workers
+from sirf_viewer.engine.geometry.jobs import graph_distances_in_workers
 from sirf_viewer.engine.progress import ProgressCallback, report
 
 #: how :func:`point_distances` measures
@@ -90,7 +90,7 @@ def distance_rows(solver: GeodesicSolver, points: np.ndarray, *, processes: Opti
     :func:`point_distances` symmetrises.
     """
     points = np.asarray(points, dtype=np.int64).reshape(-1)
-    pooled = graph_rows_in_workers(solver.mesh, solver.edge_graph, points, processes=processes)
+    pooled = graph_distances_in_workers(solver.mesh, solver.edge_graph, points, processes=processes, whole_rows=True)
     if pooled is not None:
         return pooled
     out = np.empty((points.size, solver.edge_graph.shape[0]))

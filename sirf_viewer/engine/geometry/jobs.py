@@ -91,29 +91,31 @@ def graph_distances_in_workers(
     progress: Optional[ProgressCallback] = None,
     processes: Optional[int] = None,
     stage: str = "matching",
+    whole_rows: bool = False,
 ) -> Optional[np.ndarray]:
     """(n, n) float64 edge-graph (Dijkstra) distances among ``points``, computed in the pool.
 
     scipy's Dijkstra holds the GIL, so the two shapes of a pair do not overlap in threads; here
     the sources are split over the worker processes (the same pool and mesh cache as the
     rings). Returns None when processes are not to be used (:func:`~.pool.processes_for`), so
-    the caller runs it in-process; the rows are exactly ``dijkstra(graph, indices=points)[:, points]``.
+    the caller runs it in-process; the rows are exactly ``dijkstra(graph, indices=points)[:, points]``,
+    or with ``whole_rows`` the (n, n_vertices) ``dijkstra(graph, indices=points)``.
     """
     points = np.asarray(points, dtype=np.int64)
     wanted = pool.processes_for(int(points.size), processes)
     if wanted <= 1:
         return None
-    out = np.empty((points.size, points.size))
+    out = np.empty((points.size, graph.shape[0] if whole_rows else points.size))
     try:
         pool.run_chunks(
             _worker_graph_distances,
             (mesh_key(mesh, graph), mesh_payload(mesh, graph)),
             points,
-            (points,),
+            (None if whole_rows else points,),
             (out,),
             in_flight=wanted,
             what=mesh.source,
-            noun="point distances",
+            noun="distance rows" if whole_rows else "point distances",
             progress=progress,
             stage=stage,
         )
@@ -123,47 +125,12 @@ def graph_distances_in_workers(
     return out
 
 
-def _worker_graph_distances(key: str, payload: dict, sources: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray]:
-    """Dijkstra rows of one chunk of sources at ``targets`` (runs in a worker process)."""
+def _worker_graph_distances(
+    key: str, payload: dict, sources: np.ndarray, targets: Optional[np.ndarray]
+) -> tuple[np.ndarray]:
+    """Dijkstra rows of one chunk of sources at ``targets`` (None: whole rows; runs in a worker process)."""
     from scipy.sparse.csgraph import dijkstra
 
     _, index = worker_mesh(key, payload)
-    return (dijkstra(index.graph, indices=sources)[:, targets],)
-
-
-def graph_rows_in_workers(
-    mesh: Mesh, graph: sp.csr_matrix, points: np.ndarray, processes: Optional[int] = None
-) -> Optional[np.ndarray]:
-    """(n, n_vertices) float64 edge-graph (Dijkstra) rows from ``points``, computed in the pool.
-
-    Exactly ``dijkstra(graph, indices=points)``; None when processes are not to be used (the
-    caller runs it in-process), as :func:`graph_distances_in_workers`.
-    """
-    points = np.asarray(points, dtype=np.int64)
-    wanted = pool.processes_for(int(points.size), processes)
-    if wanted <= 1:
-        return None
-    out = np.empty((points.size, graph.shape[0]))
-    try:
-        pool.run_chunks(
-            _worker_graph_rows,
-            (mesh_key(mesh, graph), mesh_payload(mesh, graph)),
-            points,
-            (),
-            (out,),
-            in_flight=wanted,
-            what=mesh.source,
-            noun="distance rows",
-        )
-    except pool.PoolStartFailed as exc:
-        pool.disable(str(exc))
-        return None
-    return out
-
-
-def _worker_graph_rows(key: str, payload: dict, sources: np.ndarray) -> tuple[np.ndarray]:
-    """Whole Dijkstra rows of one chunk of sources (runs in a worker process)."""
-    from scipy.sparse.csgraph import dijkstra
-
-    _, index = worker_mesh(key, payload)
-    return (dijkstra(index.graph, indices=sources),)
+    rows = dijkstra(index.graph, indices=sources)
+    return (rows if targets is None else rows[:, targets],)
