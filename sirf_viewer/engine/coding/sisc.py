@@ -43,6 +43,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional
 
+import ducc0
 import numpy as np
 import scipy.fft as sfft
 import scipy.linalg.blas as sla_blas
@@ -80,8 +81,8 @@ DEFAULT_CODE_ITER = 15
 #: Bumped whenever :func:`encode` gives other codes for the same input and parameters (caches of
 #: codes should include it in their key). 2: dual warm start (before: zero dual). 3: 12 iterations
 #: (before: 15) and the fused update of :meth:`_CodeSolver.iterate` (the same codes to float32
-#: rounding). 4: 15 iterations again, fused update kept.
-CODING_VERSION = 4
+#: rounding). 4: 15 iterations again, fused update kept. 5: the ADMM's FFTs by ducc0 (float32 rounding).
+CODING_VERSION = 5
 
 IterationCallback = Callable[[int, int, float], None]
 
@@ -253,6 +254,12 @@ class _CodeSolver:
         self.D = spectra.astype(ctype)  # (F, R, B)
         self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)  # (F, B, R)
         self.DH_alpha = (ALPHA * spectra.conj().transpose(0, 2, 1)).astype(ctype)  # (F, B, R)
+        # alpha D^H as one real (F, B, 2R) matrix [Re, -Im]: times the (F, 2R, 2n) real stack of
+        # y and -i y (:func:`_stacked_dual`) it gives alpha D^H y as a complex (F, B, n) array
+        # viewed as real, one float32 product instead of a complex one with inner size R
+        self.DH_alpha_real = np.ascontiguousarray(
+            np.concatenate([self.DH_alpha.real, -self.DH_alpha.imag], axis=2), dtype=dtype
+        )
         self.M = M.astype(ctype)  # (F, R, R)
         self.MD = (M @ spectra).astype(ctype)  # (F, R, B)
 
@@ -284,27 +291,70 @@ class _CodeSolver:
         ``w = alpha x + (1 - alpha) z + u = z + (1 - alpha) u + alpha D^H M (b - D v)``: the
         factor alpha is folded into ``D^H`` (:attr:`DH_alpha`) and ``v`` is never added back
         in the frequency domain, so one iteration is two FFTs, two rank-``n_rings`` products
-        per frequency and five element-wise passes (a fused ``axpy`` for ``w += (1 - alpha) u``).
+        per frequency (the second one real, :func:`_stacked_dual`) and five element-wise passes (a
+        fused ``axpy`` for ``w += (1 - alpha) u``), all into buffers made once per chunk. The FFTs
+        are ducc0's (:func:`_rfft_samples`).
         """
         thr = self.lam / self.rho
         ns = self.n_samples
         beta = 1.0 - ALPHA
         mb = self.M @ bf  # (F, R, n), fixed over the iterations
         z, u = np.ascontiguousarray(z), np.ascontiguousarray(u)  # flat views below
-        v = np.empty_like(z)
+        v, w = np.empty_like(z), np.empty_like(z)
+        vf = np.empty((ns // 2 + 1,) + z.shape[1:], self.D.dtype)  # (F, B, n)
+        xf = np.empty_like(vf)
+        y = np.empty(mb.shape, self.D.dtype)  # (F, R, n)
+        stacked = np.empty((y.shape[0], 2 * y.shape[1], 2 * y.shape[2]), self.dtype)  # (F, 2R, 2n)
+        xf_real = xf.view(self.dtype)  # (F, B, 2n): real and imaginary parts interleaved
         axpy = _axpy(z.dtype)
-        flat_u = u.reshape(-1)
+        flat_u, flat_w = u.reshape(-1), w.reshape(-1)
         for _ in range(n_iter):
             np.subtract(z, u, out=v)
-            vf = sfft.rfft(v, axis=0)  # (F, B, n)
-            y = self.MD @ vf
+            _rfft_samples(v, out=vf)
+            np.matmul(self.MD, vf, out=y)
             np.subtract(mb, y, out=y)  # M (b - D v)
-            w = sfft.irfft(self.DH_alpha @ y, n=ns, axis=0, overwrite_x=True)  # alpha (x - v)
+            np.matmul(self.DH_alpha_real, _stacked_dual(y, stacked), out=xf_real)  # alpha D^H y
+            _irfft_samples(xf, ns, out=w)  # alpha (x - v)
             w += z
-            axpy(flat_u, w.reshape(-1), a=beta)  # w = z + (1 - alpha) u + alpha (x - v)
+            axpy(flat_u, flat_w, a=beta)  # w = z + (1 - alpha) u + alpha (x - v)
             np.clip(w, -thr, thr, out=u)  # u' = w - shrink(w)
             np.subtract(w, u, out=z)  # z' = shrink(w)
         return z, u
+
+
+def _stacked_dual(y: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """(F, 2R, 2n) real ``[y; -i y]`` of a complex (F, R, n) ``y``, each viewed as real.
+
+    Row ``r`` holds ``(Re y_r, Im y_r)`` per column pair and row ``R + r`` holds ``(Im y_r, -Re y_r)``,
+    so ``[Re A, -Im A] @ out`` is ``A @ y`` with real and imaginary parts interleaved as a complex
+    array stores them: a float32 product with inner size 2R. Per 16-signal chunk (41, 80, 4) @
+    (41, 4, 16) took 62-68 us this way against 91-114 us for the complex matmul (one thread).
+    """
+    n_rings = y.shape[1]
+    parts = y.view(out.dtype)  # (F, R, 2n)
+    out[:, :n_rings] = parts
+    out[:, n_rings:, 0::2] = parts[:, :, 1::2]
+    np.negative(parts[:, :, 0::2], out=out[:, n_rings:, 1::2])
+    return out
+
+
+def _rfft_samples(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """rfft along axis 0 (the ring samples) into ``out``, by ducc0 (one thread, GIL released).
+
+    ducc0 is the successor of the pocketfft that scipy.fft wraps, by the same author; on the
+    ADMM's (80, 80, 16) float32 blocks it took 106-149 us per transform against 164-326 us for
+    ``scipy.fft.rfft`` (and 112-127 against 176-289 us inverse), which made the coding of 400
+    cat0 points 1.72-2.25 -> 1.35-1.74 s CPU on one thread, with codes equal to float32 rounding
+    (docs/speed.md, session 15).
+    """
+    return ducc0.fft.r2c(x, axes=(0,), out=out)
+
+
+def _irfft_samples(x: np.ndarray, n_samples: int, out: np.ndarray) -> np.ndarray:
+    """irfft along axis 0 to ``n_samples`` real samples into ``out`` (ducc0; ``x`` is overwritten)."""
+    return ducc0.fft.c2r(
+        x, axes=(0,), lastsize=n_samples, forward=False, inorm=2, out=out, allow_overwriting_input=True
+    )
 
 
 def _axpy(dtype):
