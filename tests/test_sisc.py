@@ -288,3 +288,42 @@ def test_single_threaded_blas_overlapping_in_two_threads_restores_the_count():
         t.join(10)
     assert seen["inside after the first left"] == [1] * len(before)
     assert blas_thread_counts() == before
+
+
+def _plain_admm(solver: "sisc._CodeSolver", bf: np.ndarray, z: np.ndarray, u: np.ndarray, n_iter: int):
+    """The over-relaxed ADMM of ``_CodeSolver.iterate`` written out plainly (numpy FFTs, complex products)."""
+    ns, thr = solver.n_samples, solver.lam / solver.rho
+    for _ in range(n_iter):
+        v = z - u
+        vf = np.fft.rfft(v, axis=0)
+        x = v + np.fft.irfft(solver.DH @ (solver.M @ bf - solver.MD @ vf), n=ns, axis=0)
+        w = sisc.ALPHA * x + (1 - sisc.ALPHA) * z + u
+        z = np.sign(w) * np.maximum(np.abs(w) - thr, 0.0)
+        u = w - z
+    return z, u
+
+
+@pytest.mark.parametrize("n_samples", [12, 13])
+def test_admm_iterations_equal_the_plain_formula(n_samples):
+    """The fused iteration (ducc0 FFTs into buffers, alpha D^H y as one real product) is the ADMM."""
+    d = tiny_dictionary(n_bases=5, q=4, n_rings=3, n_samples=n_samples)
+    solver = sisc._CodeSolver(sisc.atom_spectra(d.atoms[0], n_samples), d.lam, d.rho, n_samples, np.float64)
+    rng = np.random.default_rng(3)
+    bf = solver.signal_spectra(rng.standard_normal((7, 3, n_samples)))
+    z0 = np.zeros((n_samples, 5, 7))
+    u0 = solver.initial_dual(bf)
+    want_z, want_u = _plain_admm(solver, bf, z0, u0, 9)
+    got_z, got_u = solver.iterate(bf, z0.copy(), u0.copy(), 9)
+    assert np.count_nonzero(want_z) > 0
+    np.testing.assert_allclose(got_z, want_z, atol=1e-12)
+    np.testing.assert_allclose(got_u, want_u, atol=1e-12)
+
+
+def test_stacked_dual_product_is_the_complex_product():
+    rng = np.random.default_rng(4)
+    a = (rng.standard_normal((6, 9, 4)) + 1j * rng.standard_normal((6, 9, 4))).astype(np.complex64)
+    y = (rng.standard_normal((6, 4, 5)) + 1j * rng.standard_normal((6, 4, 5))).astype(np.complex64)
+    real = np.concatenate([a.real, -a.imag], axis=2).astype(np.float32)
+    out = np.empty((6, 9, 5), np.complex64)
+    np.matmul(real, sisc._stacked_dual(y, np.empty((6, 8, 10), np.float32)), out=out.view(np.float32))
+    np.testing.assert_allclose(out, a @ y, rtol=1e-5, atol=1e-5)
