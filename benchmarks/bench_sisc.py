@@ -10,7 +10,8 @@ when present, else smooth synthetic rings):
    over a converged solution (1000 float64 iterations) on the first ``--ref-points`` points;
 3. objective reached vs ADMM iterations on real rings (``--real``: cat0 of TOSCA 5k coded with
    sirf_viewer/assets/default_dictionary.npz), relative to a 1000-iteration float64 solution;
-4. with ``--chunks``: coding time per chunk size (``sisc.CHUNK``), one thread;
+4. with ``--chunks``: coding time per chunk size (``sisc.CHUNK``), one thread; with ``--parts``:
+   the time of each part of one ADMM iteration (FFTs by scipy.fft and ducc0, the two products);
 5. sporco (if importable; ``pip install sporco``) on the same one-dimension problem:
    ``cbpdn.ConvBPDN`` coding of 200 signals with our learned atoms, and with
    ``--sporco-learn`` a small ``ConvBPDNDictLearn``; time and objective beside ours
@@ -21,7 +22,7 @@ shared, so wall times are noisy; CPU is the steadier figure.
 
 Usage::
 
-    python benchmarks/bench_sisc.py [--threads N] [--sporco-learn] [--cache DIR] [--real] [--chunks]
+    python benchmarks/bench_sisc.py [--threads N] [--sporco-learn] [--cache DIR] [--real] [--chunks] [--parts]
         [--skip-learn] [--iterations 10 20 30] [--ref-points 96] [--no-sporco]
 """
 
@@ -163,6 +164,42 @@ def coding_table(d: sisc.Dictionary, rd: np.ndarray, iterations, n_ref: int, n_t
             )
 
 
+def iteration_parts(d: sisc.Dictionary, repeats: int = 2000) -> None:
+    """Time per part of one ADMM iteration on a 16-signal chunk (one thread): the FFTs by scipy.fft
+    and by ducc0, and ``alpha D^H y`` as a complex product and as the real one the coding uses."""
+    import ducc0
+    import scipy.fft as sfft
+
+    from sirf_viewer.engine.parallel.threads import single_threaded_blas
+
+    ns, n = d.n_samples, sisc.CHUNK
+    solver = sisc._CodeSolver(sisc.atom_spectra(d.atoms[0], ns), d.lam, d.rho, ns, np.float32)
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal((ns, d.n_bases, n)).astype(np.float32)
+    vf = sfft.rfft(v, axis=0)
+    y = rng.standard_normal((vf.shape[0], d.n_rings, n)) + 1j * rng.standard_normal(vf.shape[:1] + (d.n_rings, n))
+    y = y.astype(np.complex64)
+    stacked = np.empty((y.shape[0], 2 * d.n_rings, 2 * n), np.float32)
+    xf = np.empty_like(vf)
+    parts = {
+        "rfft, scipy.fft": lambda: sfft.rfft(v, axis=0),
+        "rfft, ducc0 (used)": lambda: sisc._rfft_samples(v, out=xf),
+        "irfft, scipy.fft": lambda: sfft.irfft(vf, n=ns, axis=0),
+        "irfft, ducc0": lambda: ducc0.fft.c2r(vf, axes=(0,), lastsize=ns, forward=False, inorm=2),
+        "M D v, complex (used)": lambda: solver.MD @ vf,
+        "alpha D^H y, complex": lambda: solver.DH_alpha @ y,
+        "alpha D^H y, real (used)": lambda: np.matmul(solver.DH_alpha_real, sisc._stacked_dual(y, stacked)),
+    }
+    print(f"one ADMM iteration, parts, ({ns}, {d.n_bases}, {n}) float32 chunk, one thread, {repeats} repeats:")
+    with single_threaded_blas():
+        for name, fn in parts.items():
+            fn()
+            start = time.perf_counter()
+            for _ in range(repeats):
+                fn()
+            print(f"  {name:28s} {1e6 * (time.perf_counter() - start) / repeats:7.1f} us", flush=True)
+
+
 def timed(fn, *a, **kw):
     wall, cpu = time.perf_counter(), time.process_time()
     out = fn(*a, **kw)
@@ -200,6 +237,7 @@ def main() -> None:
     parser.add_argument("--cache", default="/tmp/sirf_sweep_cache")
     parser.add_argument("--real", action="store_true", help="objective vs iterations on cat0 rings")
     parser.add_argument("--chunks", action="store_true", help="coding time per chunk size")
+    parser.add_argument("--parts", action="store_true", help="time per part of one ADMM iteration")
     parser.add_argument(
         "--skip-learn", action="store_true", help="do not learn: code with sirf_viewer/assets/default_dictionary.npz"
     )
@@ -217,10 +255,14 @@ def main() -> None:
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, cpu affinity "
         f"{sorted(os.sched_getaffinity(0))}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
     )
-    if args.real or args.chunks:
+    if args.real or args.chunks or args.parts:
         from sirf_viewer.engine.coding.dictionary_file import load_dictionary
 
         d = load_dictionary(REPO / "sirf_viewer" / "assets" / "default_dictionary.npz")
+        if args.parts:
+            iteration_parts(d)
+            if not (args.real or args.chunks):
+                return
         rd = real_rings("cat0")
         if args.real:
             objective_vs_iterations(d, rd[:200], n_threads=args.threads)

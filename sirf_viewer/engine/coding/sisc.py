@@ -81,7 +81,8 @@ DEFAULT_CODE_ITER = 15
 #: Bumped whenever :func:`encode` gives other codes for the same input and parameters (caches of
 #: codes should include it in their key). 2: dual warm start (before: zero dual). 3: 12 iterations
 #: (before: 15) and the fused update of :meth:`_CodeSolver.iterate` (the same codes to float32
-#: rounding). 4: 15 iterations again, fused update kept. 5: the ADMM's FFTs by ducc0 (float32 rounding).
+#: rounding). 4: 15 iterations again, fused update kept. 5: the ADMM's FFTs by ducc0 and alpha D^H y
+#: as one real product (float32 rounding).
 CODING_VERSION = 5
 
 IterationCallback = Callable[[int, int, float], None]
@@ -343,9 +344,9 @@ def _rfft_samples(x: np.ndarray, out: np.ndarray) -> np.ndarray:
 
     ducc0 is the successor of the pocketfft that scipy.fft wraps, by the same author; on the
     ADMM's (80, 80, 16) float32 blocks it took 106-149 us per transform against 164-326 us for
-    ``scipy.fft.rfft`` (and 112-127 against 176-289 us inverse), which made the coding of 400
-    cat0 points 1.72-2.25 -> 1.35-1.74 s CPU on one thread, with codes equal to float32 rounding
-    (docs/speed.md, session 15).
+    ``scipy.fft.rfft`` (and 112-127 against 176-289 us inverse). With :func:`_stacked_dual` the coding
+    of 400 cat0 points took 1.40-1.58 s CPU on one thread instead of 1.98-2.10 s, with codes equal
+    to float32 rounding (docs/speed.md, session 15).
     """
     return ducc0.fft.r2c(x, axes=(0,), out=out)
 
