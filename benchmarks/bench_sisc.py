@@ -181,13 +181,14 @@ def iteration_parts(d: sisc.Dictionary, repeats: int = 2000) -> None:
     y = y.astype(np.complex64)
     stacked = np.empty((y.shape[0], 2 * d.n_rings, 2 * n), np.float32)
     xf = np.empty_like(vf)
+    dh_alpha = (sisc.ALPHA * solver.DH).astype(np.complex64)
     parts = {
         "rfft, scipy.fft": lambda: sfft.rfft(v, axis=0),
         "rfft, ducc0 (used)": lambda: sisc._rfft_samples(v, out=xf),
         "irfft, scipy.fft": lambda: sfft.irfft(vf, n=ns, axis=0),
         "irfft, ducc0": lambda: ducc0.fft.c2r(vf, axes=(0,), lastsize=ns, forward=False, inorm=2),
         "M D v, complex (used)": lambda: solver.MD @ vf,
-        "alpha D^H y, complex": lambda: solver.DH_alpha @ y,
+        "alpha D^H y, complex": lambda: dh_alpha @ y,
         "alpha D^H y, real (used)": lambda: np.matmul(solver.DH_alpha_real, sisc._stacked_dual(y, stacked)),
     }
     print(f"one ADMM iteration, parts, ({ns}, {d.n_bases}, {n}) float32 chunk, one thread, {repeats} repeats:")

@@ -254,13 +254,11 @@ class _CodeSolver:
         M = np.linalg.inv(rho * np.eye(n_rings) + gram)
         self.D = spectra.astype(ctype)  # (F, R, B)
         self.DH = spectra.conj().transpose(0, 2, 1).astype(ctype)  # (F, B, R)
-        self.DH_alpha = (ALPHA * spectra.conj().transpose(0, 2, 1)).astype(ctype)  # (F, B, R)
         # alpha D^H as one real (F, B, 2R) matrix [Re, -Im]: times the (F, 2R, 2n) real stack of
         # y and -i y (:func:`_stacked_dual`) it gives alpha D^H y as a complex (F, B, n) array
         # viewed as real, one float32 product instead of a complex one with inner size R
-        self.DH_alpha_real = np.ascontiguousarray(
-            np.concatenate([self.DH_alpha.real, -self.DH_alpha.imag], axis=2), dtype=dtype
-        )
+        dh_alpha = (ALPHA * spectra.conj().transpose(0, 2, 1)).astype(ctype)  # (F, B, R)
+        self.DH_alpha_real = np.ascontiguousarray(np.concatenate([dh_alpha.real, -dh_alpha.imag], axis=2), dtype=dtype)
         self.M = M.astype(ctype)  # (F, R, R)
         self.MD = (M @ spectra).astype(ctype)  # (F, R, B)
 
@@ -290,7 +288,7 @@ class _CodeSolver:
 
         With ``v = z - u`` and ``x = v + D^H M (b - D v)`` the relaxed point is
         ``w = alpha x + (1 - alpha) z + u = z + (1 - alpha) u + alpha D^H M (b - D v)``: the
-        factor alpha is folded into ``D^H`` (:attr:`DH_alpha`) and ``v`` is never added back
+        factor alpha is folded into ``D^H`` (:attr:`DH_alpha_real`) and ``v`` is never added back
         in the frequency domain, so one iteration is two FFTs, two rank-``n_rings`` products
         per frequency (the second one real, :func:`_stacked_dual`) and five element-wise passes (a
         fused ``axpy`` for ``w += (1 - alpha) u``), all into buffers made once per chunk. The FFTs
